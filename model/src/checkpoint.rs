@@ -1,0 +1,130 @@
+//! A π0 checkpoint directory: `config.json` + `model.safetensors` (+ `tokenizer.json`, norm stats).
+//! Norm stats are read from openpi's `assets/<asset_id>/norm_stats.json`, a top-level `norm_stats.json`,
+//! or lerobot's `policy_preprocessor_step_*_normalizer_processor.safetensors`.
+
+use crate::config::Pi0Config;
+use crate::error::{io_err, Error, Result};
+use crate::norm_stats::NormStats;
+use crate::params::Params;
+use crate::pi0::Pi0;
+use crate::weights::{self, Layout, LoadedWeights};
+use candle_core::{DType, Device, Tensor};
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+pub struct Checkpoint {
+    pub dir: PathBuf,
+    pub config: Pi0Config,
+    pub weights_path: PathBuf,
+    pub tokenizer_path: Option<PathBuf>,
+    pub norm_stats: Option<(PathBuf, NormStats)>,
+}
+
+/// Writes `bytes` to `path` through a temp file in the same directory and a rename, so a crash leaves either
+/// the old file or the new one, never half of one.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    let tmp = weights::tmp_path(path);
+    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))
+}
+
+fn find_norm_stats(dir: &Path) -> Result<Option<(PathBuf, NormStats)>> {
+    let top = dir.join("norm_stats.json");
+    if top.is_file() {
+        return Ok(Some((top.clone(), NormStats::from_openpi_json(&top)?)));
+    }
+    // openpi: assets/<asset_id>/norm_stats.json, where asset_id may itself contain a slash.
+    let assets = dir.join("assets");
+    if assets.is_dir() {
+        let mut stack = vec![assets];
+        while let Some(d) = stack.pop() {
+            let mut entries: Vec<_> = std::fs::read_dir(&d).map_err(io_err(&d))?.filter_map(|e| e.ok()).map(|e| e.path()).collect();
+            entries.sort();
+            for p in entries {
+                if p.is_dir() {
+                    stack.push(p);
+                } else if p.file_name().is_some_and(|n| n == "norm_stats.json") {
+                    return Ok(Some((p.clone(), NormStats::from_openpi_json(&p)?)));
+                }
+            }
+        }
+    }
+    let mut lerobot: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map_err(io_err(dir))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| {
+            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("policy_preprocessor_step_") && n.ends_with("normalizer_processor.safetensors"))
+        })
+        .collect();
+    lerobot.sort();
+    if let Some(p) = lerobot.first() {
+        return Ok(Some((p.clone(), NormStats::from_lerobot_safetensors(p)?)));
+    }
+    Ok(None)
+}
+
+impl Checkpoint {
+    pub fn open(dir: &Path) -> Result<Self> {
+        if !dir.is_dir() {
+            return Err(Error::Io { path: dir.into(), source: std::io::Error::new(std::io::ErrorKind::NotFound, "checkpoint directory not found") });
+        }
+        let config_path = dir.join("config.json");
+        if !config_path.is_file() {
+            return Err(Error::Config { path: config_path, msg: "missing: a checkpoint directory needs config.json next to model.safetensors".into() });
+        }
+        let config = Pi0Config::from_checkpoint_config(&config_path)?;
+        let weights_path = dir.join("model.safetensors");
+        if !weights_path.is_file() {
+            return Err(Error::Io { path: weights_path, source: std::io::Error::new(std::io::ErrorKind::NotFound, "model weights not found") });
+        }
+        let tok = dir.join("tokenizer.json");
+        Ok(Self {
+            dir: dir.into(),
+            config,
+            weights_path,
+            tokenizer_path: tok.is_file().then_some(tok),
+            norm_stats: find_norm_stats(dir)?,
+        })
+    }
+
+    pub fn load_weights(&self, device: &Device) -> Result<LoadedWeights> {
+        weights::load(&self.weights_path, &self.config, device)
+    }
+
+    pub fn load_model(&self, device: &Device) -> Result<(Pi0, Params, LoadedWeights)> {
+        let mut loaded = self.load_weights(device)?;
+        let params = Params::new(std::mem::take(&mut loaded.tensors));
+        let model = Pi0::new(&self.config, &params, device)?;
+        Ok((model, params, loaded))
+    }
+}
+
+/// What to put beside the weights when writing a checkpoint directory.
+pub struct CheckpointFiles<'a> {
+    pub config: &'a Pi0Config,
+    pub tensors: &'a HashMap<String, Tensor>,
+    pub layout: Layout,
+    pub dtype: DType,
+    pub tokenizer_json: Option<&'a [u8]>,
+    pub norm_stats: Option<&'a NormStats>,
+    /// openpi asset id under which norm stats are written (`assets/<id>/norm_stats.json`).
+    pub asset_id: &'a str,
+    pub n_action_steps: usize,
+}
+
+pub fn write_checkpoint_dir(dir: &Path, files: &CheckpointFiles) -> Result<()> {
+    std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+    weights::save(files.tensors, &dir.join("model.safetensors"), files.layout, files.dtype)?;
+    let cfg = serde_json::to_string_pretty(&files.config.to_checkpoint_json(files.n_action_steps)).expect("serialisable");
+    write_atomic(&dir.join("config.json"), cfg.as_bytes())?;
+    if let Some(tok) = files.tokenizer_json {
+        write_atomic(&dir.join("tokenizer.json"), tok)?;
+    }
+    if let Some(ns) = files.norm_stats {
+        let d = dir.join("assets").join(files.asset_id);
+        std::fs::create_dir_all(&d).map_err(io_err(&d))?;
+        ns.to_openpi_json(&d.join("norm_stats.json"))?;
+    }
+    Ok(())
+}

@@ -1,0 +1,303 @@
+//! Every size of π0 as a config field. Presets: `pi0` (the real 3.3B model), `mid` (1/8 of π0's widths at the
+//! same depths, for benchmarks) and `tiny` (same architecture, a few hundred thousand parameters, for tests).
+//!
+//! Sizes come from a robofft architecture file, or from a checkpoint's `config.json` in openpi's
+//! (`paligemma_variant`, `action_expert_variant`, `action_dim`, `action_horizon`) or lerobot's
+//! (`type: "pi0"`, `chunk_size`, `max_action_dim`, `max_state_dim`, `tokenizer_max_length`) form.
+
+use crate::error::{Error, Result};
+use serde::{Deserialize, Serialize};
+use std::path::Path;
+
+/// SigLIP vision tower (pre-LN ViT, no pooling head) + the linear multimodal projector.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct VisionConfig {
+    pub image_size: usize,
+    pub patch_size: usize,
+    pub width: usize,
+    pub depth: usize,
+    pub num_heads: usize,
+    pub mlp_dim: usize,
+    #[serde(default = "default_ln_eps")]
+    pub layer_norm_eps: f64,
+}
+
+/// One Gemma decoder stack. Both experts must share `num_heads`, `num_kv_heads` and `head_dim`, because
+/// their Q/K/V are concatenated along the token axis into one attention per layer.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct GemmaConfig {
+    pub width: usize,
+    pub depth: usize,
+    pub mlp_dim: usize,
+    pub num_heads: usize,
+    pub num_kv_heads: usize,
+    pub head_dim: usize,
+    #[serde(default = "default_rms_eps")]
+    pub rms_norm_eps: f64,
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Pi0Config {
+    pub vision: VisionConfig,
+    /// Expert 0: the PaliGemma language model that reads images and prompt.
+    pub paligemma: GemmaConfig,
+    /// Expert 1: the flow-matching action expert that reads state and noisy actions.
+    pub action_expert: GemmaConfig,
+    pub vocab_size: usize,
+    /// Padded action width of the model (π0: 32); environments use a prefix of it.
+    pub action_dim: usize,
+    /// Padded state width (π0: 32, the same as `action_dim`).
+    pub state_dim: usize,
+    pub action_horizon: usize,
+    pub max_token_len: usize,
+    pub num_cameras: usize,
+    #[serde(default = "default_rope_theta")]
+    pub rope_theta: f64,
+}
+
+fn default_ln_eps() -> f64 {
+    1e-6
+}
+fn default_rms_eps() -> f64 {
+    1e-6
+}
+fn default_rope_theta() -> f64 {
+    10_000.0
+}
+
+impl GemmaConfig {
+    /// openpi `gemma.get_config("gemma_2b")`.
+    pub fn gemma_2b() -> Self {
+        Self { width: 2048, depth: 18, mlp_dim: 16_384, num_heads: 8, num_kv_heads: 1, head_dim: 256, rms_norm_eps: 1e-6 }
+    }
+    /// openpi `gemma.get_config("gemma_300m")`.
+    pub fn gemma_300m() -> Self {
+        Self { width: 1024, depth: 18, mlp_dim: 4096, num_heads: 8, num_kv_heads: 1, head_dim: 256, rms_norm_eps: 1e-6 }
+    }
+    /// openpi's `dummy` variant (used by its own tests).
+    pub fn dummy() -> Self {
+        Self { width: 64, depth: 4, mlp_dim: 128, num_heads: 8, num_kv_heads: 1, head_dim: 16, rms_norm_eps: 1e-6 }
+    }
+    pub fn from_variant(name: &str) -> Option<Self> {
+        // LoRA variants keep the base sizes; the adapters are merged before export in openpi.
+        match name {
+            "gemma_2b" | "gemma_2b_lora" => Some(Self::gemma_2b()),
+            "gemma_300m" | "gemma_300m_lora" => Some(Self::gemma_300m()),
+            "dummy" => Some(Self::dummy()),
+            _ => None,
+        }
+    }
+}
+
+impl VisionConfig {
+    /// SigLIP So400m/14 at 224 px, as π0 uses it (`pool_type="none"`).
+    pub fn so400m_14_224() -> Self {
+        Self { image_size: 224, patch_size: 14, width: 1152, depth: 27, num_heads: 16, mlp_dim: 4304, layer_norm_eps: 1e-6 }
+    }
+    pub fn num_patches(&self) -> usize {
+        (self.image_size / self.patch_size).pow(2)
+    }
+}
+
+impl Pi0Config {
+    /// The real π0 (openpi `Pi0Config()`): 3.24B parameters.
+    pub fn pi0() -> Self {
+        Self {
+            vision: VisionConfig::so400m_14_224(),
+            paligemma: GemmaConfig::gemma_2b(),
+            action_expert: GemmaConfig::gemma_300m(),
+            vocab_size: 257_152,
+            action_dim: 32,
+            state_dim: 32,
+            action_horizon: 50,
+            max_token_len: 48,
+            num_cameras: 3,
+            rope_theta: 10_000.0,
+        }
+    }
+
+    /// About 1/8 of π0's widths at π0's depths and token counts: the benchmark's mid-size model.
+    pub fn mid() -> Self {
+        Self {
+            vision: VisionConfig { image_size: 224, patch_size: 14, width: 144, depth: 27, num_heads: 2, mlp_dim: 538, layer_norm_eps: 1e-6 },
+            paligemma: GemmaConfig { width: 256, depth: 18, mlp_dim: 2048, num_heads: 8, num_kv_heads: 1, head_dim: 32, rms_norm_eps: 1e-6 },
+            action_expert: GemmaConfig { width: 128, depth: 18, mlp_dim: 512, num_heads: 8, num_kv_heads: 1, head_dim: 32, rms_norm_eps: 1e-6 },
+            vocab_size: 32_768,
+            action_dim: 32,
+            state_dim: 32,
+            action_horizon: 50,
+            max_token_len: 48,
+            num_cameras: 3,
+            rope_theta: 10_000.0,
+        }
+    }
+
+    /// Same architecture as π0 at a few hundred thousand parameters; drives every test.
+    pub fn tiny() -> Self {
+        Self {
+            vision: VisionConfig { image_size: 56, patch_size: 14, width: 32, depth: 2, num_heads: 2, mlp_dim: 64, layer_norm_eps: 1e-6 },
+            paligemma: GemmaConfig { width: 64, depth: 2, mlp_dim: 128, num_heads: 8, num_kv_heads: 1, head_dim: 16, rms_norm_eps: 1e-6 },
+            action_expert: GemmaConfig { width: 32, depth: 2, mlp_dim: 64, num_heads: 8, num_kv_heads: 1, head_dim: 16, rms_norm_eps: 1e-6 },
+            vocab_size: 1024,
+            action_dim: 8,
+            state_dim: 8,
+            action_horizon: 5,
+            max_token_len: 16,
+            num_cameras: 3,
+            rope_theta: 10_000.0,
+        }
+    }
+
+    pub fn preset(name: &str) -> Option<Self> {
+        match name {
+            "pi0" => Some(Self::pi0()),
+            "mid" => Some(Self::mid()),
+            "tiny" => Some(Self::tiny()),
+            _ => None,
+        }
+    }
+
+    pub const PRESETS: &'static [&'static str] = &["pi0", "mid", "tiny"];
+
+    pub fn tokens_per_image(&self) -> usize {
+        self.vision.num_patches()
+    }
+    pub fn prefix_len(&self) -> usize {
+        self.num_cameras * self.tokens_per_image() + self.max_token_len
+    }
+    /// One state token followed by the action tokens.
+    pub fn suffix_len(&self) -> usize {
+        1 + self.action_horizon
+    }
+
+    /// Checks the constraints the architecture relies on; the message names the offending field.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        let v = &self.vision;
+        let (p, e) = (&self.paligemma, &self.action_expert);
+        let mut bad = Vec::new();
+        let positive = [
+            ("vision.image_size", v.image_size), ("vision.patch_size", v.patch_size), ("vision.width", v.width),
+            ("vision.num_heads", v.num_heads), ("vision.mlp_dim", v.mlp_dim), ("paligemma.width", p.width),
+            ("paligemma.depth", p.depth), ("paligemma.mlp_dim", p.mlp_dim), ("paligemma.num_heads", p.num_heads),
+            ("paligemma.num_kv_heads", p.num_kv_heads), ("paligemma.head_dim", p.head_dim),
+            ("action_expert.width", e.width), ("action_expert.mlp_dim", e.mlp_dim), ("vocab_size", self.vocab_size),
+            ("action_dim", self.action_dim), ("state_dim", self.state_dim), ("action_horizon", self.action_horizon),
+            ("max_token_len", self.max_token_len), ("num_cameras", self.num_cameras),
+        ];
+        for (name, val) in positive {
+            if val == 0 {
+                bad.push(format!("{name} must be > 0"));
+            }
+        }
+        if v.patch_size > 0 && v.image_size % v.patch_size != 0 {
+            bad.push(format!("vision.image_size {} is not a multiple of vision.patch_size {}", v.image_size, v.patch_size));
+        }
+        if v.num_heads > 0 && v.width % v.num_heads != 0 {
+            bad.push(format!("vision.width {} is not divisible by vision.num_heads {}", v.width, v.num_heads));
+        }
+        if p.depth != e.depth {
+            bad.push(format!("paligemma.depth {} != action_expert.depth {}: the experts share one attention per layer", p.depth, e.depth));
+        }
+        for (field, a, b) in [("num_heads", p.num_heads, e.num_heads), ("num_kv_heads", p.num_kv_heads, e.num_kv_heads), ("head_dim", p.head_dim, e.head_dim)] {
+            if a != b {
+                bad.push(format!("paligemma.{field} {a} != action_expert.{field} {b}: the experts share one attention"));
+            }
+        }
+        if p.num_kv_heads > 0 && p.num_heads % p.num_kv_heads != 0 {
+            bad.push(format!("num_heads {} is not a multiple of num_kv_heads {}", p.num_heads, p.num_kv_heads));
+        }
+        if p.head_dim % 2 != 0 {
+            bad.push(format!("head_dim {} must be even for rotate-half RoPE", p.head_dim));
+        }
+        if e.width % 2 != 0 {
+            bad.push(format!("action_expert.width {} must be even for the sin/cos time embedding", e.width));
+        }
+        if bad.is_empty() { Ok(()) } else { Err(bad.join("; ")) }
+    }
+
+    /// Reads a robofft architecture file (JSON with exactly the fields of this struct).
+    pub fn from_arch_file(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(crate::error::io_err(path))?;
+        let cfg: Self = serde_json::from_str(&text).map_err(|e| Error::Config { path: path.into(), msg: e.to_string() })?;
+        cfg.validate().map_err(|msg| Error::Config { path: path.into(), msg })?;
+        Ok(cfg)
+    }
+
+    /// Sizes from a checkpoint's `config.json`: robofft's own (`robofft_architecture`), openpi's or lerobot's.
+    pub fn from_checkpoint_config(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(crate::error::io_err(path))?;
+        let value: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| Error::Config { path: path.into(), msg: format!("not JSON: {e}") })?;
+        Self::from_checkpoint_json(&value).map_err(|msg| Error::Config { path: path.into(), msg })
+    }
+
+    pub fn from_checkpoint_json(value: &serde_json::Value) -> std::result::Result<Self, String> {
+        let obj = value.as_object().ok_or("config.json is not a JSON object")?;
+        if let Some(arch) = obj.get(ARCH_KEY) {
+            let cfg: Self = serde_json::from_value(arch.clone()).map_err(|e| format!("`{ARCH_KEY}`: {e}"))?;
+            cfg.validate()?;
+            return Ok(cfg);
+        }
+        if let Some(t) = obj.get("type").and_then(|t| t.as_str()) {
+            if t != "pi0" {
+                return Err(format!("policy type `{t}` is not supported: robofft implements π0 (`type: \"pi0\"`)"));
+            }
+        }
+        if obj.get("pi05").and_then(|v| v.as_bool()) == Some(true) {
+            return Err("π0.5 checkpoints (`pi05: true`) are not supported: robofft implements π0".into());
+        }
+        let variant = |key: &str, default: &str| -> std::result::Result<GemmaConfig, String> {
+            let name = obj.get(key).and_then(|v| v.as_str()).unwrap_or(default);
+            GemmaConfig::from_variant(name)
+                .ok_or_else(|| format!("`{key}` = `{name}` is not a known variant (gemma_2b, gemma_300m, their _lora forms, dummy)"))
+        };
+        let usize_of = |keys: &[&str], default: usize| -> std::result::Result<usize, String> {
+            for k in keys {
+                if let Some(v) = obj.get(*k) {
+                    return v.as_u64().map(|x| x as usize).ok_or_else(|| format!("`{k}` must be a positive integer, found {v}"));
+                }
+            }
+            Ok(default)
+        };
+        let base = Self::pi0();
+        let action_dim = usize_of(&["action_dim", "max_action_dim"], base.action_dim)?;
+        let cfg = Self {
+            paligemma: variant("paligemma_variant", "gemma_2b")?,
+            action_expert: variant("action_expert_variant", "gemma_300m")?,
+            action_dim,
+            state_dim: usize_of(&["max_state_dim"], action_dim)?,
+            action_horizon: usize_of(&["action_horizon", "chunk_size"], base.action_horizon)?,
+            max_token_len: usize_of(&["max_token_len", "tokenizer_max_length"], base.max_token_len)?,
+            ..base
+        };
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    /// The checkpoint `config.json` robofft writes: lerobot's π0 keys, plus the full architecture when it is
+    /// not the real π0 (lerobot cannot build other sizes, so only those files carry the extra key).
+    pub fn to_checkpoint_json(&self, n_action_steps: usize) -> serde_json::Value {
+        let mut v = serde_json::json!({
+            "type": "pi0",
+            "paligemma_variant": "gemma_2b",
+            "action_expert_variant": "gemma_300m",
+            "chunk_size": self.action_horizon,
+            "n_action_steps": n_action_steps,
+            "max_state_dim": self.state_dim,
+            "max_action_dim": self.action_dim,
+            "tokenizer_max_length": self.max_token_len,
+            "num_inference_steps": 10,
+        });
+        let standard = Self { action_horizon: self.action_horizon, max_token_len: self.max_token_len, action_dim: self.action_dim, state_dim: self.state_dim, ..Self::pi0() };
+        if *self != standard {
+            v[ARCH_KEY] = serde_json::to_value(self).expect("config serialises");
+        }
+        v
+    }
+}
+
+/// Key under which robofft stores a non-standard architecture in `config.json`.
+pub const ARCH_KEY: &str = "robofft_architecture";

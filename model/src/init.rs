@@ -1,0 +1,64 @@
+//! Random weights for any architecture, and `robofft init`'s checkpoint: config, lerobot-layout weights,
+//! a tokenizer the project builds itself, and neutral norm stats.
+
+use crate::checkpoint::{write_checkpoint_dir, CheckpointFiles};
+use crate::config::Pi0Config;
+use crate::error::Result;
+use crate::norm_stats::NormStats;
+use crate::tokenizer::tiny_tokenizer_json;
+use crate::weights::{expected_tensors, Layout};
+use candle_core::{DType, Device, Tensor};
+use rand::SeedableRng;
+use rand_distr::{Distribution, Normal};
+use std::collections::HashMap;
+use std::path::Path;
+
+/// Scaled Gaussian init that keeps activations O(1) through the stack; norms and biases get small random
+/// values (not zeros/ones) so that tests exercise every parameter's effect.
+pub fn random_weights(cfg: &Pi0Config, seed: u64, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut out = HashMap::new();
+    for (name, shape) in expected_tensors(cfg) {
+        let n: usize = shape.iter().product();
+        let (mean, std) = if name.ends_with("layernorm.weight") && !name.contains("layer_norm") && (name.contains("language_model") || name.contains("gemma_expert")) {
+            (0.0, 0.1) // Gemma RMSNorm: zero-centred scale, used as (1 + w)
+        } else if name.ends_with("norm.weight") && (name.contains("language_model") || name.contains("gemma_expert")) {
+            (0.0, 0.1)
+        } else if name.contains("layer_norm") || name.contains("post_layernorm") {
+            if name.ends_with(".weight") { (1.0, 0.1) } else { (0.0, 0.1) }
+        } else if name.ends_with(".bias") {
+            (0.0, 0.1)
+        } else if name.ends_with("embed_tokens.weight") {
+            (0.0, 1.0 / (cfg.paligemma.width as f64).sqrt())
+        } else if name.ends_with("position_embedding.weight") {
+            (0.0, 0.5)
+        } else {
+            let fan_in: usize = shape[1..].iter().product();
+            (0.0, 1.0 / (fan_in as f64).sqrt())
+        };
+        let dist = Normal::new(mean, std).expect("valid normal");
+        let v: Vec<f32> = (0..n).map(|_| dist.sample(&mut rng) as f32).collect();
+        out.insert(name, Tensor::from_vec(v, shape, device)?);
+    }
+    Ok(out)
+}
+
+/// Writes a complete random-weight checkpoint directory for `cfg`.
+pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout) -> Result<()> {
+    let tensors = random_weights(cfg, seed, &Device::Cpu)?;
+    let tok = serde_json::to_vec_pretty(&tiny_tokenizer_json(cfg.vocab_size)?).expect("serialisable");
+    let stats = NormStats::neutral(cfg.state_dim, cfg.action_dim);
+    write_checkpoint_dir(
+        dir,
+        &CheckpointFiles {
+            config: cfg,
+            tensors: &tensors,
+            layout,
+            dtype: DType::F32,
+            tokenizer_json: Some(&tok),
+            norm_stats: Some(&stats),
+            asset_id: "robofft/random",
+            n_action_steps: cfg.action_horizon.min(5),
+        },
+    )
+}

@@ -1,0 +1,96 @@
+//! The small building blocks shared by SigLIP and Gemma, each in a form that keeps gradients.
+//!
+//! candle's fused `softmax_last_dim`, `rms_norm` and `layer_norm` record no backward op, so a gradient
+//! silently stops at them. Each block here uses the fused kernel only when nothing upstream can want a
+//! gradient (no input tracks an op and no weight is a `Var`), and the differentiable composition otherwise.
+
+use candle_core::{DType, Module, Result, Tensor, D};
+
+fn needs_grad(ts: &[&Tensor]) -> bool {
+    ts.iter().any(|t| t.track_op())
+}
+
+/// `x · Wᵀ + b` over the last axis, done as one 2-D product over all leading axes.
+#[derive(Debug, Clone)]
+pub struct Linear {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
+        Self { weight, bias }
+    }
+    pub fn out_dim(&self) -> usize {
+        self.weight.dims()[0]
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let in_dim = dims[dims.len() - 1];
+        let rows = x.elem_count() / in_dim;
+        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        let mut out_dims = dims.to_vec();
+        *out_dims.last_mut().unwrap() = self.out_dim();
+        y.reshape(out_dims)
+    }
+}
+
+/// Gemma's RMSNorm: `x · rsqrt(mean(x²) + eps) · (1 + w)`, statistics in f32; the stored `w` is zero-centred.
+#[derive(Debug, Clone)]
+pub struct GemmaRmsNorm {
+    pub weight: Tensor,
+    pub eps: f64,
+}
+
+impl Module for GemmaRmsNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let scale = (&self.weight + 1.0)?;
+        if !needs_grad(&[x, &self.weight]) && x.is_contiguous() {
+            return candle_nn::ops::rms_norm(x, &scale, self.eps as f32);
+        }
+        let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+        x.broadcast_div(&(ms + self.eps)?.sqrt()?)?.broadcast_mul(&scale)
+    }
+}
+
+/// LayerNorm with bias (SigLIP).
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    pub weight: Tensor,
+    pub bias: Tensor,
+    pub eps: f64,
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if !needs_grad(&[x, &self.weight, &self.bias]) && x.is_contiguous() {
+            return candle_nn::ops::layer_norm(x, &self.weight, &self.bias, self.eps as f32);
+        }
+        let mean = x.mean_keepdim(D::Minus1)?;
+        let xc = x.broadcast_sub(&mean)?;
+        let var = xc.sqr()?.mean_keepdim(D::Minus1)?;
+        xc.broadcast_div(&(var + self.eps)?.sqrt()?)?.broadcast_mul(&self.weight)?.broadcast_add(&self.bias)
+    }
+}
+
+/// Softmax over the last axis, in f32.
+pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
+    debug_assert_eq!(x.dtype(), DType::F32);
+    if !needs_grad(&[x]) && x.is_contiguous() {
+        candle_nn::ops::softmax_last_dim(x)
+    } else {
+        candle_nn::ops::softmax(x, D::Minus1)
+    }
+}
+
+/// tanh-approximated GELU (flax `nn.gelu` default, HF `gelu_pytorch_tanh`); candle's `gelu` is this one.
+pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
+    x.gelu()
+}

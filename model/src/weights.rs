@@ -1,0 +1,346 @@
+//! π0 `model.safetensors` in its three layouts, read and written.
+//!
+//! Canonical names (the ones the model is built from) are openpi-converted's: no prefix, the
+//! transformers ≥ 4.52 module tree, and the token embedding as `…language_model.embed_tokens.weight`.
+//! - openpi-converted / `lerobot/pi0_base`: canonical names, tied embedding stored as `paligemma.lm_head.weight`.
+//! - lerobot `save_pretrained`: the same with a `model.` prefix.
+//! - legacy lerobot (transformers < 4.52): `paligemma.language_model.model.…`, `paligemma.vision_tower.…`.
+//! The expert's `lm_head` is random in converted files and never used: it is accepted and ignored.
+
+use crate::config::Pi0Config;
+use crate::error::{io_err, Error, Result};
+use candle_core::{DType, Device, Tensor};
+use std::collections::{BTreeMap, HashMap};
+use std::path::{Path, PathBuf};
+
+pub const VT: &str = "paligemma_with_expert.paligemma.model.vision_tower.vision_model";
+pub const PROJECTOR: &str = "paligemma_with_expert.paligemma.model.multi_modal_projector.linear";
+pub const LM: &str = "paligemma_with_expert.paligemma.model.language_model";
+pub const EXPERT: &str = "paligemma_with_expert.gemma_expert.model";
+pub const EMBED: &str = "paligemma_with_expert.paligemma.model.language_model.embed_tokens.weight";
+/// Where `save_model` leaves the tied embedding (lexicographically first of the tied names).
+pub const TIED_LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
+const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
+pub const PROJECTIONS: [&str; 5] = ["state_proj", "action_in_proj", "action_time_mlp_in", "action_time_mlp_out", "action_out_proj"];
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Layout {
+    /// openpi's JAX→PyTorch conversion (also `lerobot/pi0_base` on the hub): no prefix.
+    OpenpiConverted,
+    /// lerobot `PI0Policy.save_pretrained`: `model.` prefix.
+    Lerobot,
+    /// lerobot before its transformers-4.52 module tree.
+    LerobotLegacy,
+}
+
+impl Layout {
+    pub fn name(self) -> &'static str {
+        match self {
+            Layout::OpenpiConverted => "openpi-converted",
+            Layout::Lerobot => "lerobot",
+            Layout::LerobotLegacy => "lerobot-legacy",
+        }
+    }
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "openpi" | "openpi-converted" => Some(Layout::OpenpiConverted),
+            "lerobot" => Some(Layout::Lerobot),
+            "lerobot-legacy" => Some(Layout::LerobotLegacy),
+            _ => None,
+        }
+    }
+}
+
+/// Every tensor the architecture needs, canonical name → shape (PyTorch `[out, in]` Linear layout).
+pub fn expected_tensors(cfg: &Pi0Config) -> BTreeMap<String, Vec<usize>> {
+    let mut m = BTreeMap::new();
+    let v = &cfg.vision;
+    let vw = v.width;
+    m.insert(format!("{VT}.embeddings.patch_embedding.weight"), vec![vw, 3, v.patch_size, v.patch_size]);
+    m.insert(format!("{VT}.embeddings.patch_embedding.bias"), vec![vw]);
+    m.insert(format!("{VT}.embeddings.position_embedding.weight"), vec![v.num_patches(), vw]);
+    for i in 0..v.depth {
+        let p = format!("{VT}.encoder.layers.{i}");
+        for ln in ["layer_norm1", "layer_norm2"] {
+            m.insert(format!("{p}.{ln}.weight"), vec![vw]);
+            m.insert(format!("{p}.{ln}.bias"), vec![vw]);
+        }
+        for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
+            m.insert(format!("{p}.self_attn.{proj}.weight"), vec![vw, vw]);
+            m.insert(format!("{p}.self_attn.{proj}.bias"), vec![vw]);
+        }
+        m.insert(format!("{p}.mlp.fc1.weight"), vec![v.mlp_dim, vw]);
+        m.insert(format!("{p}.mlp.fc1.bias"), vec![v.mlp_dim]);
+        m.insert(format!("{p}.mlp.fc2.weight"), vec![vw, v.mlp_dim]);
+        m.insert(format!("{p}.mlp.fc2.bias"), vec![vw]);
+    }
+    m.insert(format!("{VT}.post_layernorm.weight"), vec![vw]);
+    m.insert(format!("{VT}.post_layernorm.bias"), vec![vw]);
+    let d0 = cfg.paligemma.width;
+    m.insert(format!("{PROJECTOR}.weight"), vec![d0, vw]);
+    m.insert(format!("{PROJECTOR}.bias"), vec![d0]);
+    m.insert(EMBED.to_string(), vec![cfg.vocab_size, d0]);
+    for (root, g) in [(LM, &cfg.paligemma), (EXPERT, &cfg.action_expert)] {
+        let (d, q, kv) = (g.width, g.num_heads * g.head_dim, g.num_kv_heads * g.head_dim);
+        for i in 0..g.depth {
+            let p = format!("{root}.layers.{i}");
+            m.insert(format!("{p}.self_attn.q_proj.weight"), vec![q, d]);
+            m.insert(format!("{p}.self_attn.k_proj.weight"), vec![kv, d]);
+            m.insert(format!("{p}.self_attn.v_proj.weight"), vec![kv, d]);
+            m.insert(format!("{p}.self_attn.o_proj.weight"), vec![d, q]);
+            m.insert(format!("{p}.mlp.gate_proj.weight"), vec![g.mlp_dim, d]);
+            m.insert(format!("{p}.mlp.up_proj.weight"), vec![g.mlp_dim, d]);
+            m.insert(format!("{p}.mlp.down_proj.weight"), vec![d, g.mlp_dim]);
+            m.insert(format!("{p}.input_layernorm.weight"), vec![d]);
+            m.insert(format!("{p}.post_attention_layernorm.weight"), vec![d]);
+        }
+        m.insert(format!("{root}.norm.weight"), vec![d]);
+    }
+    let d1 = cfg.action_expert.width;
+    for (name, out, inp) in [
+        ("state_proj", d1, cfg.state_dim),
+        ("action_in_proj", d1, cfg.action_dim),
+        ("action_time_mlp_in", d1, 2 * d1),
+        ("action_time_mlp_out", d1, d1),
+        ("action_out_proj", cfg.action_dim, d1),
+    ] {
+        m.insert(format!("{name}.weight"), vec![out, inp]);
+        m.insert(format!("{name}.bias"), vec![out]);
+    }
+    m
+}
+
+/// True for the tensors of the action expert and the five projections: the default RL train scope.
+pub fn is_action_expert_param(name: &str) -> bool {
+    name.starts_with("paligemma_with_expert.gemma_expert.") || PROJECTIONS.iter().any(|p| name.starts_with(&format!("{p}.")))
+}
+
+/// What a stored name means. `None`: accepted and ignored.
+fn canonical_name(raw: &str) -> (Option<String>, Option<Layout>) {
+    let (name, mut layout) = match raw.strip_prefix("model.") {
+        Some(rest) => (rest, Some(Layout::Lerobot)),
+        None => (raw, None),
+    };
+    let legacy = [
+        ("paligemma_with_expert.paligemma.language_model.model.", "paligemma_with_expert.paligemma.model.language_model."),
+        ("paligemma_with_expert.paligemma.language_model.lm_head.", "paligemma_with_expert.paligemma.lm_head."),
+        ("paligemma_with_expert.paligemma.vision_tower.", "paligemma_with_expert.paligemma.model.vision_tower."),
+        ("paligemma_with_expert.paligemma.multi_modal_projector.", "paligemma_with_expert.paligemma.model.multi_modal_projector."),
+    ];
+    let mut name = name.to_string();
+    for (old, new) in legacy {
+        if let Some(rest) = name.strip_prefix(old) {
+            name = format!("{new}{rest}");
+            layout = Some(Layout::LerobotLegacy);
+        }
+    }
+    if name == EXPERT_LM_HEAD {
+        return (None, layout);
+    }
+    if name == TIED_LM_HEAD {
+        return (Some(EMBED.to_string()), layout);
+    }
+    // π0 files that carry π0.5's names for the time MLP (lerobot's `_fix_pytorch_state_dict_keys` does the same).
+    for (old, new) in [("time_mlp_in.", "action_time_mlp_in."), ("time_mlp_out.", "action_time_mlp_out.")] {
+        if let Some(rest) = name.strip_prefix(old) {
+            name = format!("{new}{rest}");
+        }
+    }
+    (Some(name), layout)
+}
+
+/// Weights read from disk, by canonical name, in f32 on the requested device.
+pub struct LoadedWeights {
+    pub tensors: HashMap<String, Tensor>,
+    pub layout: Layout,
+    /// dtypes found in the file header, with counts.
+    pub stored_dtypes: BTreeMap<String, usize>,
+    pub path: PathBuf,
+}
+
+fn st_dtype_to_candle(d: safetensors::Dtype) -> Option<DType> {
+    match d {
+        safetensors::Dtype::F32 => Some(DType::F32),
+        safetensors::Dtype::BF16 => Some(DType::BF16),
+        safetensors::Dtype::F16 => Some(DType::F16),
+        safetensors::Dtype::F64 => Some(DType::F64),
+        _ => None,
+    }
+}
+
+/// Loads and validates `model.safetensors` against `cfg`. Reports every missing and unexpected key and every
+/// wrong shape in one error.
+pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeights> {
+    let file = std::fs::File::open(path).map_err(io_err(path))?;
+    // SAFETY: the file is mapped read-only; robofft never writes a file it has mapped (saves go to a temp
+    // file that is renamed over the target, which leaves this mapping's inode intact).
+    let mmap = unsafe { memmap2_map(&file) }.map_err(io_err(path))?;
+    let st = safetensors::SafeTensors::deserialize(&mmap)
+        .map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })?;
+    let expected = expected_tensors(cfg);
+
+    let mut by_canonical: HashMap<String, String> = HashMap::new();
+    let mut unexpected = Vec::new();
+    let mut layout = None;
+    for raw in st.names() {
+        let (canon, lay) = canonical_name(raw);
+        if layout.is_none() || lay == Some(Layout::LerobotLegacy) {
+            layout = lay.or(layout);
+        }
+        let Some(canon) = canon else { continue };
+        if !expected.contains_key(&canon) {
+            unexpected.push(raw.to_string());
+            continue;
+        }
+        // A file may hold both the embedding and its tied lm_head alias: prefer `embed_tokens`.
+        if canon == EMBED && by_canonical.contains_key(&canon) && raw.ends_with("lm_head.weight") {
+            continue;
+        }
+        by_canonical.insert(canon, raw.to_string());
+    }
+    let mut missing = Vec::new();
+    let mut wrong_shape = Vec::new();
+    for (name, shape) in &expected {
+        match by_canonical.get(name) {
+            None => missing.push(name.clone()),
+            Some(raw) => {
+                let view = st.tensor(raw).map_err(|e| Error::Safetensors { path: path.into(), msg: format!("{raw}: {e}") })?;
+                if view.shape() != shape.as_slice() {
+                    wrong_shape.push(format!("{raw}: expected {shape:?}, found {:?}", view.shape()));
+                }
+            }
+        }
+    }
+    unexpected.sort();
+    if !(missing.is_empty() && unexpected.is_empty() && wrong_shape.is_empty()) {
+        let mut report = String::new();
+        let mut section = |title: &str, items: &[String]| {
+            if !items.is_empty() {
+                report.push_str(&format!("{} {title}:\n", items.len()));
+                for it in items {
+                    report.push_str(&format!("  {it}\n"));
+                }
+            }
+        };
+        section("missing keys (canonical names)", &missing);
+        section("unexpected keys", &unexpected);
+        section("wrong shapes", &wrong_shape);
+        return Err(Error::Keys { path: path.into(), report: report.trim_end().to_string() });
+    }
+
+    let mut tensors = HashMap::with_capacity(expected.len());
+    let mut stored_dtypes = BTreeMap::new();
+    for (canon, raw) in &by_canonical {
+        let view = st.tensor(raw).map_err(|e| Error::Safetensors { path: path.into(), msg: format!("{raw}: {e}") })?;
+        let dtype = st_dtype_to_candle(view.dtype())
+            .ok_or_else(|| Error::Dtype { path: path.into(), key: raw.clone(), dtype: format!("{:?}", view.dtype()) })?;
+        *stored_dtypes.entry(format!("{dtype:?}").to_lowercase()).or_insert(0) += 1;
+        let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
+        // f32 on CPU: candle's CPU bf16 matmul widens on every call and is slower than f32.
+        tensors.insert(canon.clone(), t.to_dtype(DType::F32)?.to_device(device)?);
+    }
+    Ok(LoadedWeights { tensors, layout: layout.unwrap_or(Layout::OpenpiConverted), stored_dtypes, path: path.into() })
+}
+
+unsafe fn memmap2_map(file: &std::fs::File) -> std::io::Result<memmap2::Mmap> {
+    memmap2::Mmap::map(file)
+}
+
+/// Stored name of a canonical tensor in `layout`.
+pub fn stored_name(canonical: &str, layout: Layout) -> String {
+    let name = if canonical == EMBED { TIED_LM_HEAD.to_string() } else { canonical.to_string() };
+    match layout {
+        Layout::OpenpiConverted => name,
+        Layout::Lerobot => format!("model.{name}"),
+        Layout::LerobotLegacy => {
+            let legacy = [
+                ("paligemma_with_expert.paligemma.model.language_model.", "paligemma_with_expert.paligemma.language_model.model."),
+                ("paligemma_with_expert.paligemma.lm_head.", "paligemma_with_expert.paligemma.language_model.lm_head."),
+                ("paligemma_with_expert.paligemma.model.vision_tower.", "paligemma_with_expert.paligemma.vision_tower."),
+                ("paligemma_with_expert.paligemma.model.multi_modal_projector.", "paligemma_with_expert.paligemma.multi_modal_projector."),
+            ];
+            let mut n = name;
+            for (new, old) in legacy {
+                if let Some(rest) = n.strip_prefix(new) {
+                    n = format!("{old}{rest}");
+                    break;
+                }
+            }
+            format!("model.{n}")
+        }
+    }
+}
+
+/// Writes canonical tensors as `model.safetensors` in `layout`, atomically (temp file + rename).
+pub fn save(tensors: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtype: DType) -> Result<()> {
+    let mut named: Vec<(String, Tensor)> = Vec::with_capacity(tensors.len());
+    for (k, t) in tensors {
+        named.push((stored_name(k, layout), t.to_dtype(dtype)?.to_device(&Device::Cpu)?.contiguous()?));
+    }
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    let st_dtype = match dtype {
+        DType::F32 => safetensors::Dtype::F32,
+        DType::BF16 => safetensors::Dtype::BF16,
+        DType::F16 => safetensors::Dtype::F16,
+        other => return Err(Error::Input(format!("cannot save weights as {other:?}; use f32, bf16 or f16"))),
+    };
+    let mut bytes: Vec<(String, Vec<u8>, Vec<usize>)> = Vec::with_capacity(named.len());
+    for (name, t) in &named {
+        let data = tensor_bytes(t)?;
+        bytes.push((name.clone(), data, t.dims().to_vec()));
+    }
+    let views = bytes
+        .iter()
+        .map(|(n, b, s)| {
+            safetensors::tensor::TensorView::new(st_dtype, s.clone(), b)
+                .map(|v| (n.clone(), v))
+                .map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let metadata: HashMap<String, String> = [("format".to_string(), "pt".to_string())].into_iter().collect();
+    let tmp = tmp_path(path);
+    safetensors::serialize_to_file(views, Some(metadata), &tmp)
+        .map_err(|e| Error::Safetensors { path: tmp.clone(), msg: e.to_string() })?;
+    std::fs::rename(&tmp, path).map_err(io_err(path))?;
+    Ok(())
+}
+
+pub(crate) fn tmp_path(path: &Path) -> PathBuf {
+    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    name.push(format!(".tmp{}", std::process::id()));
+    path.with_file_name(name)
+}
+
+/// Little-endian raw bytes of a contiguous CPU tensor.
+fn tensor_bytes(t: &Tensor) -> Result<Vec<u8>> {
+    let flat = t.flatten_all()?;
+    Ok(match t.dtype() {
+        DType::F32 => flat.to_vec1::<f32>()?.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        DType::BF16 => flat.to_vec1::<half::bf16>()?.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        DType::F16 => flat.to_vec1::<half::f16>()?.iter().flat_map(|x| x.to_le_bytes()).collect(),
+        other => return Err(Error::Input(format!("cannot serialise {other:?}"))),
+    })
+}
+
+/// Parameter counts by block, for `robofft info`.
+pub fn parameter_counts(cfg: &Pi0Config) -> Vec<(&'static str, usize)> {
+    let mut counts: BTreeMap<&'static str, usize> = BTreeMap::new();
+    for (name, shape) in expected_tensors(cfg) {
+        let n: usize = shape.iter().product();
+        let block = if name.starts_with(VT) {
+            "siglip vision tower"
+        } else if name.starts_with(PROJECTOR) {
+            "multimodal projector"
+        } else if name == EMBED {
+            "token embedding"
+        } else if name.starts_with(LM) {
+            "gemma prefix expert (layers)"
+        } else if name.starts_with(EXPERT) {
+            "gemma action expert"
+        } else {
+            "action/state/time projections"
+        };
+        *counts.entry(block).or_insert(0) += n;
+    }
+    counts.into_iter().collect()
+}

@@ -1,0 +1,126 @@
+//! `robofft bench model`: chunk sampling with vs without the prefix cache, and one flow-matching-loss
+//! forward+backward for N_mc noised copies per observation (cached prefix, expert-only train scope) against
+//! the naive way (the observation repeated N_mc times, prefix recomputed). All figures come from one run;
+//! the ratios are what to read, absolute times depend on the machine.
+
+use anyhow::{bail, Result};
+use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use robofft_model::flow::{flow_matching_loss, gaussian, sample_actions, time_grid, Sampler};
+use robofft_model::init::random_weights;
+use robofft_model::weights::is_action_expert_param;
+use robofft_model::{Observation, Params, Pi0, Pi0Config};
+use std::time::Instant;
+
+#[derive(clap::Args)]
+pub struct BenchArgs {
+    /// What to measure: `model`.
+    #[arg(default_value = "model")]
+    what: String,
+    /// Comma-separated presets.
+    #[arg(long, default_value = "tiny,mid")]
+    presets: String,
+    /// Observations per batch.
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
+    /// Timed repetitions per figure (the median is reported).
+    #[arg(long, default_value_t = 3)]
+    reps: usize,
+}
+
+fn median_secs(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+    f()?; // warm-up
+    let mut v = Vec::with_capacity(reps);
+    for _ in 0..reps.max(1) {
+        let t0 = Instant::now();
+        f()?;
+        v.push(t0.elapsed().as_secs_f64());
+    }
+    v.sort_by(|a, b| a.partial_cmp(b).unwrap());
+    Ok(v[v.len() / 2])
+}
+
+pub fn random_observation(cfg: &Pi0Config, b: usize, rng: &mut impl rand::Rng, device: &Device) -> Result<Observation> {
+    let s = cfg.vision.image_size;
+    let images = (gaussian(rng, &[b, cfg.num_cameras, 3, s, s], device)?.tanh())?;
+    let ids: Vec<u32> = (0..b * cfg.max_token_len).map(|_| rng.random_range(0..cfg.vocab_size as u32)).collect();
+    let real = (cfg.max_token_len * 2 / 3).max(1);
+    Ok(Observation {
+        images,
+        // LIBERO's layout: the third camera is absent.
+        image_masks: vec![(0..cfg.num_cameras).map(|c| c + 1 < cfg.num_cameras || cfg.num_cameras == 1).collect(); b],
+        tokens: Tensor::from_vec(ids, (b, cfg.max_token_len), device)?,
+        token_masks: vec![(0..cfg.max_token_len).map(|i| i < real).collect(); b],
+        state: gaussian(rng, &[b, cfg.state_dim], device)?,
+    })
+}
+
+pub fn run(args: BenchArgs) -> Result<()> {
+    if args.what != "model" {
+        bail!("unknown benchmark `{}`; available: model", args.what);
+    }
+    let device = Device::Cpu;
+    println!("robofft bench model — batch {}, f32 CPU, {} threads, median of {} reps", args.batch, candle_core::utils::get_num_threads(), args.reps);
+    for name in args.presets.split(',') {
+        let cfg = Pi0Config::preset(name.trim()).ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
+        bench_preset(name.trim(), &cfg, &args, &device)?;
+    }
+    Ok(())
+}
+
+fn bench_preset(name: &str, cfg: &Pi0Config, args: &BenchArgs, device: &Device) -> Result<()> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let mut params = Params::new(random_weights(cfg, 0, device)?);
+    let vars = params.make_trainable(is_action_expert_param)?;
+    let model = Pi0::new(cfg, &params, device)?;
+    let b = args.batch;
+    let obs = random_observation(cfg, b, &mut rng, device)?;
+    let (h, a) = (cfg.action_horizon, cfg.action_dim);
+    let noise = gaussian(&mut rng, &[b, h, a], device)?;
+    let steps = 10;
+    println!("\n[{name}] prefix {} tokens (the masked camera dropped: {}), suffix {} tokens", cfg.prefix_len(), cfg.tokens_per_image(), cfg.suffix_len());
+
+    let cached = median_secs(args.reps, || {
+        sample_actions(&model, &obs, &noise, Sampler::Ode { steps }, &mut rng)?;
+        Ok(())
+    })?;
+    let uncached = median_secs(args.reps, || {
+        let mut x = noise.clone();
+        for t in time_grid(steps) {
+            let v = model.velocity_joint(&obs, &x, &vec![t; b])?.velocity;
+            x = (x - (v * (1.0 / steps as f64))?)?;
+        }
+        Ok(())
+    })?;
+    println!("  sample {steps}-step chunk      cached {:>9.2} ms   uncached {:>9.2} ms   cached/uncached = {:.3}", cached * 1e3, uncached * 1e3, cached / uncached);
+
+    let actions = gaussian(&mut rng, &[b, h, a], device)?;
+    let mut base = None;
+    for n in [1usize, 2, 8] {
+        let t: Vec<f32> = (0..b * n).map(|_| rng.random::<f32>()).collect();
+        let eps = gaussian(&mut rng, &[b * n, h, a], device)?;
+        let fast = median_secs(args.reps, || {
+            let cache = model.prefix_cache(&obs)?.detach();
+            let loss = flow_matching_loss(&model, &cache, &obs.state, &actions, &t, &eps, None)?;
+            let grads = loss.per_sample.mean_all()?.backward()?;
+            debug_assert!(grads.get(vars[0].1.as_tensor()).is_some());
+            Ok(())
+        })?;
+        let naive = median_secs(args.reps, || {
+            let rep = obs.repeat_rows(n)?;
+            let cache = model.prefix_cache(&rep)?.detach();
+            let loss = flow_matching_loss(&model, &cache, &rep.state, &robofft_model::pi0::repeat_rows(&actions, n)?, &t, &eps, None)?;
+            loss.per_sample.mean_all()?.backward()?;
+            Ok(())
+        })?;
+        let base_t = *base.get_or_insert(fast);
+        println!(
+            "  FM loss fwd+bwd N_mc={n}     {:>9.2} ms  (×{:.2} of N_mc=1)   naive (prefix per copy) {:>9.2} ms   cached/naive = {:.3}",
+            fast * 1e3,
+            fast / base_t,
+            naive * 1e3,
+            fast / naive
+        );
+    }
+    Ok(())
+}

@@ -1,0 +1,125 @@
+//! `robofft`: finetune π0-style VLA policies with forward-process RL, evaluate them on LIBERO.
+
+mod bench;
+mod sample;
+
+use anyhow::{bail, Context, Result};
+use clap::{Parser, Subcommand};
+use robofft_model::checkpoint::Checkpoint;
+use robofft_model::config::Pi0Config;
+use robofft_model::weights::{self, Layout};
+use std::path::PathBuf;
+
+#[derive(Parser)]
+#[command(name = "robofft", version, about = "Forward-process RL finetuning of π0 policies")]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write a random-weight checkpoint (config, model.safetensors, tokenizer.json, neutral norm stats).
+    Init {
+        /// Architecture preset: pi0 (3.3B), mid (1/8 widths), tiny (tests).
+        #[arg(long, default_value = "tiny")]
+        preset: String,
+        /// A robofft architecture JSON file instead of a preset.
+        #[arg(long, conflicts_with = "preset")]
+        arch: Option<PathBuf>,
+        #[arg(long)]
+        out: PathBuf,
+        #[arg(long, default_value_t = 0)]
+        seed: u64,
+        /// Weight layout: lerobot (default, `model.` prefix) or openpi (openpi-converted, no prefix).
+        #[arg(long, default_value = "lerobot")]
+        layout: String,
+        /// Overwrite an existing checkpoint directory.
+        #[arg(long)]
+        force: bool,
+    },
+    /// Describe a checkpoint: architecture, parameter counts, weight layout and dtype.
+    Info { checkpoint: PathBuf },
+    /// Batch inference on pre-processed tensors from a safetensors file.
+    Sample(sample::SampleArgs),
+    /// Benchmarks, printed as ratios measured side by side in one run.
+    Bench(bench::BenchArgs),
+}
+
+fn main() {
+    if let Err(e) = run() {
+        eprintln!("error: {e:#}");
+        std::process::exit(1);
+    }
+}
+
+fn run() -> Result<()> {
+    match Cli::parse().command {
+        Command::Init { preset, arch, out, seed, layout, force } => {
+            let cfg = match arch {
+                Some(path) => Pi0Config::from_arch_file(&path)?,
+                None => Pi0Config::preset(&preset).with_context(|| format!("unknown preset `{preset}`; choose one of {:?}", Pi0Config::PRESETS))?,
+            };
+            let layout = Layout::parse(&layout).with_context(|| format!("unknown layout `{layout}`; choose lerobot or openpi"))?;
+            if out.join("model.safetensors").exists() && !force {
+                bail!("{} already holds a checkpoint; pass --force to overwrite it", out.display());
+            }
+            robofft_model::init::init_checkpoint(&out, &cfg, seed, layout)?;
+            println!("wrote a random-weight checkpoint ({} layout) to {}", layout.name(), out.display());
+            Ok(())
+        }
+        Command::Info { checkpoint } => info(&checkpoint),
+        Command::Sample(args) => sample::run(args),
+        Command::Bench(args) => bench::run(args),
+    }
+}
+
+fn info(dir: &std::path::Path) -> Result<()> {
+    let ck = Checkpoint::open(dir)?;
+    let cfg = &ck.config;
+    let loaded = ck.load_weights(&candle_core::Device::Cpu)?;
+    println!("checkpoint      {}", dir.display());
+    println!("weights         {} ({} layout)", ck.weights_path.display(), loaded.layout.name());
+    let dtypes: Vec<String> = loaded.stored_dtypes.iter().map(|(d, n)| format!("{d} ×{n}")).collect();
+    println!("stored dtype    {}", dtypes.join(", "));
+    let v = &cfg.vision;
+    println!(
+        "vision          SigLIP {}px patch {} → {} tokens/image, width {}, depth {}, {} heads, mlp {}",
+        v.image_size, v.patch_size, v.num_patches(), v.width, v.depth, v.num_heads, v.mlp_dim
+    );
+    for (name, g) in [("prefix expert", &cfg.paligemma), ("action expert", &cfg.action_expert)] {
+        println!(
+            "{name:<15} Gemma width {}, depth {}, mlp {}, {} heads / {} kv heads × {}",
+            g.width, g.depth, g.mlp_dim, g.num_heads, g.num_kv_heads, g.head_dim
+        );
+    }
+    println!(
+        "io              {} cameras, prompt {} tokens, vocab {}, state {}, actions {}×{}",
+        cfg.num_cameras, cfg.max_token_len, cfg.vocab_size, cfg.state_dim, cfg.action_horizon, cfg.action_dim
+    );
+    println!("sequence        prefix {} tokens, suffix {} tokens", cfg.prefix_len(), cfg.suffix_len());
+    let counts = weights::parameter_counts(cfg);
+    let total: usize = counts.iter().map(|(_, n)| n).sum();
+    println!("parameters      {} total", human(total));
+    for (block, n) in counts {
+        println!("  {block:<30} {:>10}", human(n));
+    }
+    match &ck.tokenizer_path {
+        Some(p) => println!("tokenizer       {}", p.display()),
+        None => println!("tokenizer       none (pass --tokenizer when prompts are given as text)"),
+    }
+    match &ck.norm_stats {
+        Some((p, s)) => println!("norm stats      {} (state {}, actions {})", p.display(), s.state.dim(), s.actions.dim()),
+        None => println!("norm stats      none"),
+    }
+    Ok(())
+}
+
+fn human(n: usize) -> String {
+    match n {
+        n if n >= 1_000_000_000 => format!("{:.3}B", n as f64 / 1e9),
+        n if n >= 1_000_000 => format!("{:.2}M", n as f64 / 1e6),
+        n if n >= 1_000 => format!("{:.1}k", n as f64 / 1e3),
+        n => n.to_string(),
+    }
+}
