@@ -1,0 +1,19 @@
+#!/usr/bin/env bash
+# Fresh machine → a built robofft and its main job on the embedded default (the tiny π0).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+if ! command -v cargo >/dev/null; then
+  echo "cargo not found: install Rust (https://rustup.rs) first" >&2
+  exit 1
+fi
+echo "[setup] building robofft (release)"
+cargo build --release
+BIN=target/release/robofft
+CK=checkpoints/tiny
+if [ ! -f "$CK/model.safetensors" ]; then
+  echo "[setup] writing the tiny random-weight π0 to $CK"
+  "$BIN" init --preset tiny --out "$CK"
+fi
+"$BIN" info "$CK"
+echo "[setup] benchmark: cached vs uncached sampling, flow-matching loss for N_mc = 1, 2, 8"
+"$BIN" bench model --presets tiny
