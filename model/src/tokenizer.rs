@@ -25,6 +25,15 @@ impl PromptTokenizer {
         Ok(Self { tokenizer, bos_id, path: path.into() })
     }
 
+    /// From the contents of a `tokenizer.json` (`origin` names it in errors).
+    pub fn from_bytes(bytes: &[u8], origin: &Path) -> Result<Self> {
+        let tokenizer = Tokenizer::from_bytes(bytes).map_err(|e| Error::Tokenizer { path: origin.into(), msg: e.to_string() })?;
+        let bos_id = tokenizer
+            .token_to_id("<bos>")
+            .ok_or_else(|| Error::Tokenizer { path: origin.into(), msg: "has no `<bos>` token".into() })?;
+        Ok(Self { tokenizer, bos_id, path: origin.into() })
+    }
+
     pub fn vocab_size(&self) -> usize {
         self.tokenizer.get_vocab_size(true)
     }

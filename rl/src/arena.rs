@@ -1,0 +1,192 @@
+//! The built-in task: a 2-D arena rendered as a small RGB image, with three coloured targets in three of
+//! four corner slots and an instruction naming one of them ("reach the red target"). The agent (a white
+//! dot) starts near the centre; state = its position; actions = 2-D displacements (clipped per step),
+//! executed in chunks; reward +1 when it first comes within reach of the *named* target.
+//! Vision and language both matter: colours and slots are reshuffled every episode.
+//!
+//! It runs in microseconds per step, so learning can be shown in CI where real LIBERO (≈4 steps/s) cannot.
+
+use crate::env::{EnvObservation, StepOutcome, VecEnv};
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, Normal};
+use robofft_model::preprocess::RgbImage;
+
+pub const COLOURS: [(&str, [u8; 3]); 4] = [("red", [230, 40, 40]), ("green", [40, 200, 60]), ("blue", [50, 90, 240]), ("yellow", [235, 220, 40])];
+pub const SLOTS: [[f32; 2]; 4] = [[-0.6, -0.6], [0.6, -0.6], [-0.6, 0.6], [0.6, 0.6]];
+
+#[derive(Debug, Clone)]
+pub struct ArenaConfig {
+    pub image_size: usize,
+    /// Camera slots of the model; only the first is real (the arena has one camera).
+    pub num_cameras: usize,
+    pub max_steps: usize,
+    /// Largest displacement per step along each axis.
+    pub max_step: f32,
+    pub reach_radius: f32,
+}
+
+impl Default for ArenaConfig {
+    fn default() -> Self {
+        Self { image_size: 56, num_cameras: 3, max_steps: 25, max_step: 0.15, reach_radius: 0.2 }
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct ArenaEpisode {
+    pub targets: Vec<(usize, [f32; 2])>, // (colour index, position)
+    pub goal: usize,                     // index into targets
+    pub agent: [f32; 2],
+    pub steps: usize,
+    pub done: bool,
+}
+
+impl ArenaEpisode {
+    pub fn sample(episode: u64) -> Self {
+        let mut rng = rand::rngs::StdRng::seed_from_u64(episode.wrapping_mul(0x9E37_79B9_7F4A_7C15) ^ 0xA5A5);
+        let mut colours = [0usize, 1, 2, 3];
+        colours.shuffle(&mut rng);
+        let mut slots = [0usize, 1, 2, 3];
+        slots.shuffle(&mut rng);
+        let targets = (0..3).map(|i| (colours[i], SLOTS[slots[i]])).collect();
+        let goal = rng.random_range(0..3);
+        let agent = [rng.random_range(-0.3..0.3), rng.random_range(-0.3..0.3)];
+        Self { targets, goal, agent, steps: 0, done: false }
+    }
+
+    pub fn goal_position(&self) -> [f32; 2] {
+        self.targets[self.goal].1
+    }
+
+    pub fn prompt(&self) -> String {
+        format!("reach the {} target", COLOURS[self.targets[self.goal].0].0)
+    }
+}
+
+pub struct Arena {
+    pub cfg: ArenaConfig,
+    pub episodes: Vec<ArenaEpisode>,
+}
+
+fn to_px(v: f32, size: usize) -> f32 {
+    (v + 1.0) * 0.5 * (size as f32 - 1.0)
+}
+
+impl Arena {
+    pub fn new(cfg: ArenaConfig, num_envs: usize) -> Self {
+        Self { episodes: (0..num_envs).map(|i| ArenaEpisode::sample(i as u64)).collect(), cfg }
+    }
+
+    pub fn render(&self, ep: &ArenaEpisode) -> RgbImage {
+        let s = self.cfg.image_size;
+        let mut data = vec![0u8; s * s * 3];
+        for px in data.chunks_exact_mut(3) {
+            px.copy_from_slice(&[40, 40, 48]);
+        }
+        let mut disc = |c: [f32; 2], r: f32, col: [u8; 3]| {
+            let (cx, cy) = (to_px(c[0], s), to_px(c[1], s));
+            for y in 0..s {
+                for x in 0..s {
+                    let (dx, dy) = (x as f32 - cx, y as f32 - cy);
+                    if dx * dx + dy * dy <= r * r {
+                        data[(y * s + x) * 3..(y * s + x) * 3 + 3].copy_from_slice(&col);
+                    }
+                }
+            }
+        };
+        let target_r = s as f32 * 0.09;
+        for &(colour, pos) in &ep.targets {
+            disc(pos, target_r, COLOURS[colour].1);
+        }
+        disc(ep.agent, s as f32 * 0.05, [255, 255, 255]);
+        RgbImage { height: s, width: s, data }
+    }
+
+    pub fn observe(&self, i: usize) -> EnvObservation {
+        let ep = &self.episodes[i];
+        let s = self.cfg.image_size;
+        let blank = RgbImage { height: s, width: s, data: vec![0; s * s * 3] };
+        let mut images = vec![self.render(ep)];
+        images.extend((1..self.cfg.num_cameras).map(|_| blank.clone()));
+        EnvObservation {
+            images,
+            image_masks: (0..self.cfg.num_cameras).map(|c| c == 0).collect(),
+            prompt: ep.prompt(),
+            state: ep.agent.to_vec(),
+        }
+    }
+
+    /// Applies one displacement to episode `i`.
+    pub fn apply(&mut self, i: usize, action: &[f32]) -> StepOutcome {
+        let max = self.cfg.max_step;
+        let ep = &mut self.episodes[i];
+        for (d, a) in ep.agent.iter_mut().zip(action) {
+            let a = if a.is_finite() { a.clamp(-max, max) } else { 0.0 };
+            *d = (*d + a).clamp(-1.0, 1.0);
+        }
+        ep.steps += 1;
+        let g = ep.goal_position();
+        let dist = ((ep.agent[0] - g[0]).powi(2) + (ep.agent[1] - g[1]).powi(2)).sqrt();
+        let success = dist <= self.cfg.reach_radius;
+        let truncated = !success && ep.steps >= self.cfg.max_steps;
+        ep.done = success || truncated;
+        StepOutcome { reward: success as u8 as f32, success, terminated: success, truncated, infra_failure: false }
+    }
+}
+
+impl VecEnv for Arena {
+    fn num_envs(&self) -> usize {
+        self.episodes.len()
+    }
+    fn action_dim(&self) -> usize {
+        2
+    }
+    fn max_steps(&self) -> usize {
+        self.cfg.max_steps
+    }
+    fn reset(&mut self, i: usize, episode: u64) -> anyhow::Result<EnvObservation> {
+        self.episodes[i] = ArenaEpisode::sample(episode);
+        Ok(self.observe(i))
+    }
+    fn step(&mut self, active: &[usize], actions: &[Vec<f32>]) -> anyhow::Result<Vec<(EnvObservation, StepOutcome)>> {
+        anyhow::ensure!(active.len() == actions.len(), "{} envs but {} actions", active.len(), actions.len());
+        let mut out = Vec::with_capacity(active.len());
+        for (&i, a) in active.iter().zip(actions) {
+            anyhow::ensure!(!self.episodes[i].done, "env {i} stepped after its episode ended");
+            let o = self.apply(i, a);
+            out.push((self.observe(i), o));
+        }
+        Ok(out)
+    }
+}
+
+/// A scripted but imperfect demonstrator: heads for the named target with proportional control and
+/// Gaussian noise — except, with probability `p_wrong` per episode, for a wrong target.
+pub struct Demonstrator {
+    pub p_wrong: f64,
+    pub noise: f32,
+    pub gain: f32,
+}
+
+impl Default for Demonstrator {
+    fn default() -> Self {
+        Self { p_wrong: 0.4, noise: 0.03, gain: 0.5 }
+    }
+}
+
+impl Demonstrator {
+    /// The target this demonstrator pursues in `ep` (decided once per episode).
+    pub fn choose_target(&self, ep: &ArenaEpisode, rng: &mut impl Rng) -> [f32; 2] {
+        if rng.random_bool(self.p_wrong) {
+            let wrong: Vec<usize> = (0..ep.targets.len()).filter(|&k| k != ep.goal).collect();
+            ep.targets[wrong[rng.random_range(0..wrong.len())]].1
+        } else {
+            ep.goal_position()
+        }
+    }
+
+    pub fn act(&self, agent: [f32; 2], target: [f32; 2], max_step: f32, rng: &mut impl Rng) -> Vec<f32> {
+        let n = Normal::new(0.0f32, self.noise).expect("valid noise");
+        (0..2).map(|d| ((target[d] - agent[d]) * self.gain).clamp(-max_step, max_step) + n.sample(rng)).collect()
+    }
+}

@@ -1,0 +1,61 @@
+//! The built-in task end to end: demonstrations → BC pretraining → evaluation → RL → evaluation.
+//! Used by the learning test and by the CLI's quickstart.
+
+use crate::arena::{Arena, ArenaConfig, Demonstrator};
+use crate::config::RlConfig;
+use crate::policy_io::PolicyIo;
+use crate::pretrain::{collect_demos, norm_stats_from_demos, pretrain, PretrainConfig};
+use crate::rollout::{evaluate, success_rate};
+use crate::trainer::{Metrics, Trainer};
+use anyhow::Result;
+use candle_core::Device;
+use rand::SeedableRng;
+use robofft_model::init::random_weights;
+use robofft_model::tokenizer::{tiny_tokenizer_json, PromptTokenizer};
+use robofft_model::{Params, Pi0, Pi0Config};
+
+/// Held-out evaluation episodes start here (demos and training use ids far below).
+pub const EVAL_EPISODE_BASE: u64 = 1 << 50;
+
+pub struct Pretrained {
+    pub model_cfg: Pi0Config,
+    pub params: Params,
+    pub io: PolicyIo,
+    pub bc_curve: Vec<f32>,
+}
+
+pub fn tiny_io(cfg: &Pi0Config, norm: robofft_model::norm_stats::NormStats) -> Result<PolicyIo> {
+    let json = serde_json::to_vec(&tiny_tokenizer_json(cfg.vocab_size)?)?;
+    let tok = PromptTokenizer::from_bytes(&json, std::path::Path::new("<built-in tiny tokenizer>"))?;
+    Ok(PolicyIo::new(cfg.clone(), tok, norm))
+}
+
+pub fn pretrain_builtin(model_cfg: &Pi0Config, demos: usize, pcfg: &PretrainConfig, device: &Device) -> Result<Pretrained> {
+    let arena = ArenaConfig { image_size: model_cfg.vision.image_size, num_cameras: model_cfg.num_cameras, ..Default::default() };
+    let data = collect_demos(&arena, &Demonstrator::default(), demos, 0, model_cfg.action_horizon, pcfg.seed);
+    let norm = norm_stats_from_demos(&data, 2, 2);
+    let io = tiny_io(model_cfg, norm)?;
+    let init = Params::new(random_weights(model_cfg, pcfg.seed, device)?);
+    let (params, bc_curve) = pretrain(model_cfg, init, &io, &data, 2, pcfg, device)?;
+    Ok(Pretrained { model_cfg: model_cfg.clone(), params, io, bc_curve })
+}
+
+pub fn eval_success(model: &Pi0, io: &PolicyIo, episodes: usize, steps: usize, replan: usize, num_envs: usize, seed: u64) -> Result<f64> {
+    let arena_cfg = ArenaConfig { image_size: model.cfg.vision.image_size, num_cameras: model.cfg.num_cameras, ..Default::default() };
+    let mut env = Arena::new(arena_cfg, num_envs);
+    let ids: Vec<u64> = (0..episodes as u64).map(|i| EVAL_EPISODE_BASE + i).collect();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    Ok(success_rate(&evaluate(model, io, &mut env, &ids, steps, replan, &mut rng)?))
+}
+
+/// Runs `cfg.iterations` RL iterations on the arena from `start`; calls `on_iter` after each.
+pub fn finetune_builtin(start: &Pretrained, cfg: RlConfig, device: &Device, mut on_iter: impl FnMut(&Trainer, &Metrics)) -> Result<Trainer> {
+    let arena_cfg = ArenaConfig { image_size: start.model_cfg.vision.image_size, num_cameras: start.model_cfg.num_cameras, ..Default::default() };
+    let mut env = Arena::new(arena_cfg, cfg.num_envs);
+    let mut trainer = Trainer::new(cfg.clone(), &start.model_cfg, start.params.clone(), device)?;
+    for _ in 0..cfg.iterations {
+        let m = trainer.iterate(&start.io, &mut env)?;
+        on_iter(&trainer, &m);
+    }
+    Ok(trainer)
+}

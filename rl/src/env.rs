@@ -1,0 +1,47 @@
+//! The environment interface every rollout uses: the built-in arena implements it, and so does the
+//! LIBERO bridge. A `VecEnv` steps a batch of environments with one action per environment.
+
+use robofft_model::preprocess::RgbImage;
+
+/// What the policy sees of one environment, before model pre-processing.
+#[derive(Debug, Clone)]
+pub struct EnvObservation {
+    /// One image per camera slot of the model, already in the orientation the policy was trained on.
+    pub images: Vec<RgbImage>,
+    /// Which camera slots are real.
+    pub image_masks: Vec<bool>,
+    pub prompt: String,
+    /// Raw (unnormalised, unpadded) proprioceptive state.
+    pub state: Vec<f32>,
+}
+
+/// The result of one environment step.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOutcome {
+    pub reward: f32,
+    pub success: bool,
+    /// The episode ended by the task (success): no bootstrapping past it.
+    pub terminated: bool,
+    /// The episode was cut by the time limit: the value of the last observation still counts.
+    pub truncated: bool,
+    /// The environment failed for reasons outside the policy (crashed worker); the episode does not count.
+    pub infra_failure: bool,
+}
+
+impl StepOutcome {
+    pub fn done(&self) -> bool {
+        self.terminated || self.truncated || self.infra_failure
+    }
+}
+
+pub trait VecEnv {
+    fn num_envs(&self) -> usize;
+    /// Action width the environments take (the first dims of the model's padded action).
+    fn action_dim(&self) -> usize;
+    /// Maximum number of environment steps of an episode.
+    fn max_steps(&self) -> usize;
+    /// Starts a new episode in environment `i`; `episode` picks its initial state (reproducible).
+    fn reset(&mut self, i: usize, episode: u64) -> anyhow::Result<EnvObservation>;
+    /// Steps the environments in `active` with one action each; returns the new observation and outcome.
+    fn step(&mut self, active: &[usize], actions: &[Vec<f32>]) -> anyhow::Result<Vec<(EnvObservation, StepOutcome)>>;
+}

@@ -1,0 +1,25 @@
+//! RoboFFT: forward-process PPO for π0 (the flow-matching loss as a surrogate log-likelihood), the π_RL
+//! baselines beside it on the same buffer, critic and GAE, and a fast built-in task that proves learning.
+//!
+//! Where each idea of the paper lives: the surrogate ratio and KL in `surrogate.rs`, the clipped objective
+//! in `ppo.rs`, GAE in `gae.rs`, the value head in `critic.rs`, Flow-SDE / Flow-Noise in `pi_rl.rs`, the
+//! loop in `trainer.rs`, data collection in `rollout.rs`, the built-in task in `arena.rs`, behaviour-cloning
+//! pretraining in `pretrain.rs`.
+
+pub mod arena;
+pub mod builtin;
+pub mod config;
+pub mod critic;
+pub mod env;
+pub mod gae;
+pub mod optim;
+pub mod pi_rl;
+pub mod policy_io;
+pub mod ppo;
+pub mod pretrain;
+pub mod rollout;
+pub mod surrogate;
+pub mod trainer;
+
+pub use config::{Algorithm, RlConfig};
+pub use trainer::Trainer;

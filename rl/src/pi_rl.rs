@@ -1,0 +1,195 @@
+//! The π_RL baselines (RLinf `openpi_action_model.py`): the denoising chain as an MDP with Gaussian
+//! transitions, whose exact log-probabilities feed PPO.
+//!
+//! Grid t_k = linspace(1, 1/K, K) then 0; step k at t = t_k with δ = 1/K and v = v_θ(x_k, t_k, o):
+//!   x0_pred = x − v·t,  x1_pred = x + v·(1 − t)
+//!   mean    = x0_pred·(1 − (t − δ)) + x1_pred·w1,  x_{k+1} = mean + std·ε
+//! - Flow-SDE: w1 = t − δ − σ_k²·δ/(2t), std = √δ·σ_k, σ_k = a·√(t_k / (1 − t'_k)) (t'_k = t_1 at t_k = 1);
+//!   one random step k* per rollout call is stochastic, the others are ODE; the log-prob is that step's.
+//! - Flow-Noise: w1 = t − δ (Euler mean), std from a learned head on the expert output, every step
+//!   stochastic; the log-prob is the mean over [log N(x_0; 0, I)] + the K transitions.
+//!   Each log-prob is summed over the executed elements (steps × env dims).
+
+use crate::critic::{Activation, Mlp};
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use rand::Rng;
+use robofft_model::flow::gaussian;
+use robofft_model::{Pi0, PrefixCache};
+
+/// t_0 = 1 … t_{K−1} = 1/K, t_K = 0.
+pub fn flow_grid(steps: usize) -> Vec<f64> {
+    let mut g: Vec<f64> = (0..steps).map(|k| 1.0 - k as f64 / steps as f64).collect();
+    g.push(0.0);
+    g
+}
+
+/// σ_k of Flow-SDE.
+pub fn flow_sde_sigma(steps: usize, noise_level: f64) -> Vec<f64> {
+    let g = flow_grid(steps);
+    (0..steps)
+        .map(|k| {
+            let tp = if g[k] == 1.0 { g[1] } else { g[k] };
+            noise_level * (g[k] / (1.0 - tp)).sqrt()
+        })
+        .collect()
+}
+
+/// std of each Flow-SDE transition: √δ·σ_k. K = 4, a = 0.5 → 0.500, 0.433, 0.250, 0.144.
+pub fn flow_sde_std(steps: usize, noise_level: f64) -> Vec<f64> {
+    let delta = 1.0 / steps as f64;
+    flow_sde_sigma(steps, noise_level).into_iter().map(|s| delta.sqrt() * s).collect()
+}
+
+/// The Flow-SDE transition mean at step k; with `sigma = 0` it is the plain Euler step x − δ·v.
+pub fn transition_mean(x: &Tensor, v: &Tensor, t: f64, delta: f64, sigma: f64) -> Result<Tensor> {
+    let x0 = (x - (v * t)?)?;
+    let x1 = (x + (v * (1.0 - t))?)?;
+    let w1 = t - delta - sigma * sigma * delta / (2.0 * t);
+    Ok(((x0 * (1.0 - (t - delta)))? + (x1 * w1)?)?)
+}
+
+/// Per-element log N(x; mean, std²).
+pub fn gaussian_log_prob(x: &Tensor, mean: &Tensor, std: &Tensor) -> Result<Tensor> {
+    let z = ((x - mean)? / std)?;
+    Ok(((std.log()?.neg()? - 0.5 * (2.0 * std::f64::consts::PI).ln())? - (z.sqr()? * 0.5)?)?)
+}
+
+/// A rollout chunk sampled through the chain, with what PPO needs to recompute its log-prob.
+pub struct ChainSample {
+    pub actions: Tensor,
+    /// K + 1 states, [B, H, A] each.
+    pub chain: Vec<Tensor>,
+    /// Flow-SDE: the stochastic step shared by the batch.
+    pub sde_step: Option<usize>,
+    /// [B] log-prob summed over the executed elements (Flow-SDE: of step k*; Flow-Noise: mean over K+1 entries).
+    pub log_prob: Vec<f32>,
+}
+
+fn masked_sum(lp: &Tensor, mask: &Tensor) -> Result<Tensor> {
+    Ok(lp.broadcast_mul(mask)?.flatten_from(1)?.sum(1)?)
+}
+
+/// Flow-SDE rollout: ODE steps except one uniformly drawn k*, which uses the SDE kernel.
+pub fn flow_sde_rollout(model: &Pi0, cache: &PrefixCache, state: &Tensor, noise: &Tensor, steps: usize, noise_level: f64, mask: &Tensor, rng: &mut impl Rng) -> Result<ChainSample> {
+    let grid = flow_grid(steps);
+    let sigma = flow_sde_sigma(steps, noise_level);
+    let std = flow_sde_std(steps, noise_level);
+    let delta = 1.0 / steps as f64;
+    let k_star = rng.random_range(0..steps);
+    let b = noise.dim(0)?;
+    let mut x = noise.clone();
+    let mut chain = vec![x.clone()];
+    let mut log_prob = vec![0f32; b];
+    for k in 0..steps {
+        let v = model.velocity(cache, state, &x, &vec![grid[k] as f32; b])?.velocity;
+        if k == k_star {
+            let mean = transition_mean(&x, &v, grid[k], delta, sigma[k])?;
+            let eps = gaussian(rng, x.dims(), x.device())?;
+            let next = (&mean + (eps * std[k])?)?;
+            let s = Tensor::full(std[k] as f32, next.dims(), next.device())?;
+            log_prob = masked_sum(&gaussian_log_prob(&next, &mean, &s)?, mask)?.to_vec1()?;
+            x = next;
+        } else {
+            x = transition_mean(&x, &v, grid[k], delta, 0.0)?;
+        }
+        chain.push(x.clone());
+    }
+    Ok(ChainSample { actions: x, chain, sde_step: Some(k_star), log_prob })
+}
+
+/// log-prob of the recorded Flow-SDE step under the current θ, [B] (one expert pass per sample).
+/// `x_k`, `x_next` [B, H, A]; `k` per sample.
+pub fn flow_sde_log_prob(model: &Pi0, cache: &PrefixCache, state: &Tensor, x_k: &Tensor, x_next: &Tensor, k: &[usize], steps: usize, noise_level: f64, mask: &Tensor) -> Result<Tensor> {
+    let grid = flow_grid(steps);
+    let sigma = flow_sde_sigma(steps, noise_level);
+    let std = flow_sde_std(steps, noise_level);
+    let delta = 1.0 / steps as f64;
+    let t: Vec<f32> = k.iter().map(|&k| grid[k] as f32).collect();
+    let v = model.velocity(cache, state, x_k, &t)?.velocity;
+    let dev = x_k.device();
+    let (b, h, a) = x_k.dims3()?;
+    let col = |f: &dyn Fn(usize) -> f64| Tensor::from_vec(k.iter().map(|&k| f(k) as f32).collect::<Vec<_>>(), (b, 1, 1), dev);
+    // mean = x0·(1 − (t − δ)) + x1·w1 with per-row t, σ.
+    let tt = col(&|k| grid[k])?;
+    let x0 = (x_k - v.broadcast_mul(&tt)?)?;
+    let x1 = (x_k + v.broadcast_mul(&(1.0 - &tt)?)?)?;
+    let w0 = col(&|k| 1.0 - (grid[k] - delta))?;
+    let w1 = col(&|k| grid[k] - delta - sigma[k] * sigma[k] * delta / (2.0 * grid[k]))?;
+    let mean = (x0.broadcast_mul(&w0)? + x1.broadcast_mul(&w1)?)?;
+    let s = col(&|k| std[k])?.broadcast_as((b, h, a))?.contiguous()?;
+    masked_sum(&gaussian_log_prob(x_next, &mean, &s)?, mask)
+}
+
+/// Flow-Noise's learned exploration noise: MLP (width → 128 → 64 → action_dim, tanh hidden) on the expert
+/// output; log σ² mapped into [log σ_min², log σ_max²].
+pub struct NoiseHead {
+    pub mlp: Mlp,
+    pub log_var_min: f64,
+    pub log_var_max: f64,
+}
+
+impl NoiseHead {
+    pub fn new(width: usize, action_dim: usize, std_range: [f64; 2], rng: &mut impl Rng, device: &Device) -> Result<Self> {
+        Ok(Self {
+            mlp: Mlp::new("noise_head", &[width, 128, 64, action_dim], Activation::Tanh, 0.02, rng, device)?,
+            log_var_min: (std_range[0] * std_range[0]).ln(),
+            log_var_max: (std_range[1] * std_range[1]).ln(),
+        })
+    }
+    /// action_hidden [B, H, D] → std [B, H, A].
+    pub fn std(&self, action_hidden: &Tensor) -> Result<Tensor> {
+        let h = self.mlp.forward(action_hidden)?;
+        let unit = ((h.tanh()? + 1.0)? * 0.5)?;
+        let log_var = ((unit * (self.log_var_max - self.log_var_min))? + self.log_var_min)?;
+        Ok((log_var * 0.5)?.exp()?)
+    }
+}
+
+/// Flow-Noise rollout: every step stochastic with the learned std.
+pub fn flow_noise_rollout(model: &Pi0, head: &NoiseHead, cache: &PrefixCache, state: &Tensor, noise: &Tensor, steps: usize, mask: &Tensor, rng: &mut impl Rng) -> Result<ChainSample> {
+    let grid = flow_grid(steps);
+    let delta = 1.0 / steps as f64;
+    let b = noise.dim(0)?;
+    let ones = Tensor::ones(noise.dims(), candle_core::DType::F32, noise.device())?;
+    let mut total = masked_sum(&gaussian_log_prob(noise, &noise.zeros_like()?, &ones)?, mask)?;
+    let mut x = noise.clone();
+    let mut chain = vec![x.clone()];
+    for &t in grid.iter().take(steps) {
+        let out = model.velocity(cache, state, &x, &vec![t as f32; b])?;
+        let mean = transition_mean(&x, &out.velocity, t, delta, 0.0)?;
+        let std = head.std(&out.action_hidden)?;
+        let eps = gaussian(rng, x.dims(), x.device())?;
+        let next = (&mean + (eps * &std)?)?;
+        total = (total + masked_sum(&gaussian_log_prob(&next, &mean, &std)?, mask)?)?;
+        x = next.detach();
+        chain.push(x.clone());
+    }
+    let log_prob = (total / (steps + 1) as f64)?.to_vec1()?;
+    Ok(ChainSample { actions: x, chain, sde_step: None, log_prob })
+}
+
+/// Flow-Noise log-prob of a recorded chain under θ, [B], and the mean Gaussian entropy of its steps.
+/// All K steps run as one batched suffix pass: K suffix rows per cached prefix row.
+pub fn flow_noise_log_prob(model: &Pi0, head: &NoiseHead, cache: &PrefixCache, state: &Tensor, chain: &[Tensor], mask: &Tensor) -> Result<(Tensor, Tensor)> {
+    let steps = chain.len() - 1;
+    let grid = flow_grid(steps);
+    let delta = 1.0 / steps as f64;
+    let (b, h, a) = chain[0].dims3()?;
+    // Rows ordered (sample, step): row r = sample r / K, step r % K.
+    let xs = Tensor::stack(&chain[..steps], 1)?.reshape((b * steps, h, a))?;
+    let next = Tensor::stack(&chain[1..], 1)?.reshape((b * steps, h, a))?;
+    let t: Vec<f32> = (0..b * steps).map(|r| grid[r % steps] as f32).collect();
+    let out = model.velocity(cache, state, &xs, &t)?;
+    // The Flow-Noise mean is the Euler step x − δ·v at every t.
+    let mean = (&xs - (&out.velocity * delta)?)?;
+    let std = head.std(&out.action_hidden)?;
+    let lp_steps = masked_sum(&gaussian_log_prob(&next, &mean, &std)?, mask)?.reshape((b, steps))?.sum(1)?;
+    let ones = Tensor::ones((b, h, a), candle_core::DType::F32, xs.device())?;
+    let lp0 = masked_sum(&gaussian_log_prob(&chain[0], &chain[0].zeros_like()?, &ones)?, mask)?;
+    let log_prob = ((lp_steps + lp0)? / (steps + 1) as f64)?;
+    let entropy = ((std.sqr()? * (2.0 * std::f64::consts::PI * std::f64::consts::E))?.log()? * 0.5)?;
+    let n = mask.sum_all()?.to_scalar::<f32>()? as f64;
+    let entropy = (entropy.broadcast_mul(mask)?.flatten_from(1)?.sum(1)? / n)?.reshape((b, steps))?.mean(1)?;
+    Ok((log_prob, entropy))
+}

@@ -1,0 +1,58 @@
+//! PPO's clipped objective over any per-sample log-ratio (exact log-probs for π_RL, the surrogate for
+//! RoboFFT), with separate low/high clip and the optional negative-advantage discount β_neg.
+
+use candle_core::{Result, Tensor};
+
+#[derive(Debug, Clone, Copy)]
+pub struct ClipConfig {
+    pub clip_low: f64,
+    pub clip_high: f64,
+    /// Multiplies the loss of negative-advantage samples (1 = plain PPO).
+    pub beta_neg: f64,
+}
+
+#[derive(Debug, Clone, Copy, Default)]
+pub struct RatioStats {
+    pub ratio_mean: f64,
+    pub ratio_min: f64,
+    pub ratio_max: f64,
+    pub clip_fraction: f64,
+    /// E[(ρ − 1) − log ρ]: low-variance estimate of KL(π_old ‖ π_θ).
+    pub approx_kl: f64,
+}
+
+/// `mean(max(−Â·ρ, −Â·clip(ρ, 1−ε_low, 1+ε_high)))`, with negative-advantage rows scaled by β_neg.
+/// log_ratio and advantages are [B].
+pub fn clipped_objective(log_ratio: &Tensor, advantages: &Tensor, c: ClipConfig) -> Result<(Tensor, RatioStats)> {
+    let ratio = log_ratio.exp()?;
+    let unclipped = (advantages.neg()? * &ratio)?;
+    let clipped = (advantages.neg()? * ratio.clamp(1.0 - c.clip_low, 1.0 + c.clip_high)?)?;
+    let per_sample = unclipped.maximum(&clipped)?;
+    let per_sample = if c.beta_neg != 1.0 {
+        let neg = advantages.lt(0f32)?.to_dtype(candle_core::DType::F32)?;
+        let w = ((neg * (c.beta_neg - 1.0))? + 1.0)?;
+        (per_sample * w)?
+    } else {
+        per_sample
+    };
+    let loss = per_sample.mean_all()?;
+    let r: Vec<f32> = ratio.to_vec1()?;
+    let a: Vec<f32> = advantages.to_vec1()?;
+    let lr: Vec<f32> = log_ratio.to_vec1()?;
+    let n = r.len().max(1) as f64;
+    let clipped_n = r.iter().zip(&a).filter(|(&r, &a)| is_clipped(r as f64, a as f64, c)).count();
+    let stats = RatioStats {
+        ratio_mean: r.iter().map(|&x| x as f64).sum::<f64>() / n,
+        ratio_min: r.iter().cloned().fold(f32::INFINITY, f32::min) as f64,
+        ratio_max: r.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as f64,
+        clip_fraction: clipped_n as f64 / n,
+        approx_kl: r.iter().zip(&lr).map(|(&r, &l)| (r as f64 - 1.0) - l as f64).sum::<f64>() / n,
+    };
+    Ok((loss, stats))
+}
+
+/// Where the clipped branch is the one taken (and its gradient is zero): ρ above 1+ε_high with Â > 0,
+/// or below 1−ε_low with Â < 0.
+pub fn is_clipped(ratio: f64, advantage: f64, c: ClipConfig) -> bool {
+    (advantage > 0.0 && ratio > 1.0 + c.clip_high) || (advantage < 0.0 && ratio < 1.0 - c.clip_low)
+}

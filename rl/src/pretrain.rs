@@ -1,0 +1,139 @@
+//! Behaviour cloning with the flow-matching loss on the built-in task's demonstrations, so that RL starts
+//! from a policy that succeeds sometimes — as a few-shot SFT checkpoint does on LIBERO.
+//! Norm stats are computed from the demonstrations (mean/std of state and of the env action dims), as
+//! openpi's `compute_norm_stats` does, and stored with the checkpoint.
+
+use crate::arena::{Arena, ArenaConfig, ArenaEpisode, Demonstrator};
+use crate::env::EnvObservation;
+use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
+use crate::policy_io::PolicyIo;
+use crate::surrogate::element_weights;
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use rand::seq::SliceRandom;
+use rand::SeedableRng;
+use robofft_model::flow::{flow_matching_loss, gaussian, sample_pi0_time};
+use robofft_model::norm_stats::{NormStats, Stats};
+use robofft_model::{Params, Pi0, Pi0Config};
+
+/// One demonstration sample: the observation and the next `horizon` environment actions.
+#[derive(Clone)]
+pub struct DemoSample {
+    pub obs: EnvObservation,
+    pub actions: Vec<Vec<f32>>,
+}
+
+/// Runs the demonstrator for `episodes` episodes (ids `first_episode..`). The demonstrator keeps acting past
+/// the end of an episode so that every recorded step has a full chunk of future actions.
+pub fn collect_demos(arena_cfg: &ArenaConfig, demo: &Demonstrator, episodes: usize, first_episode: u64, horizon: usize, seed: u64) -> Vec<DemoSample> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let mut arena = Arena::new(arena_cfg.clone(), 1);
+    let mut out = Vec::new();
+    for e in 0..episodes {
+        arena.episodes[0] = ArenaEpisode::sample(first_episode + e as u64);
+        let target = demo.choose_target(&arena.episodes[0], &mut rng);
+        let mut obs = Vec::new();
+        let mut acts = Vec::new();
+        let mut end = None;
+        for t in 0..arena_cfg.max_steps + horizon {
+            if end.is_none() {
+                obs.push(arena.observe(0));
+            }
+            let a = demo.act(arena.episodes[0].agent, target, arena_cfg.max_step, &mut rng);
+            let o = arena.apply(0, &a);
+            arena.episodes[0].done = false;
+            acts.push(a);
+            if end.is_none() && o.done() {
+                end = Some(t + 1);
+            }
+        }
+        for (t, o) in obs.into_iter().enumerate() {
+            out.push(DemoSample { obs: o, actions: acts[t..t + horizon].to_vec() });
+        }
+    }
+    out
+}
+
+fn stats(rows: impl Iterator<Item = Vec<f32>>, dim: usize) -> Stats {
+    let mut n = 0f64;
+    let mut sum = vec![0f64; dim];
+    let mut sq = vec![0f64; dim];
+    for r in rows {
+        n += 1.0;
+        for d in 0..dim {
+            sum[d] += r[d] as f64;
+            sq[d] += (r[d] as f64).powi(2);
+        }
+    }
+    let mean: Vec<f64> = sum.iter().map(|s| s / n.max(1.0)).collect();
+    let std: Vec<f32> = sq.iter().zip(&mean).map(|(s, m)| ((s / n.max(1.0) - m * m).max(0.0)).sqrt() as f32).collect();
+    Stats { mean: mean.iter().map(|&m| m as f32).collect(), std, q01: None, q99: None }
+}
+
+pub fn norm_stats_from_demos(demos: &[DemoSample], state_dim: usize, action_dim: usize) -> NormStats {
+    NormStats {
+        state: stats(demos.iter().map(|d| d.obs.state.clone()), state_dim),
+        actions: stats(demos.iter().flat_map(|d| d.actions.clone()), action_dim),
+    }
+}
+
+#[derive(Debug, Clone)]
+pub struct PretrainConfig {
+    pub steps: usize,
+    pub batch_size: usize,
+    pub lr: f64,
+    pub warmup: usize,
+    pub seed: u64,
+}
+
+impl Default for PretrainConfig {
+    fn default() -> Self {
+        Self { steps: 1500, batch_size: 64, lr: 1e-3, warmup: 100, seed: 0 }
+    }
+}
+
+/// Full-scope flow-matching BC (openpi's `compute_loss`: t ~ Beta(1.5, 1), one (t, ε) per chunk), loss on
+/// the env action dims only (lerobot's convention). Returns the trained constants and the loss curve.
+pub fn pretrain(model_cfg: &Pi0Config, params: Params, io: &PolicyIo, demos: &[DemoSample], env_dims: usize, cfg: &PretrainConfig, device: &Device) -> Result<(Params, Vec<f32>)> {
+    let mut params = params;
+    let vars = params.make_trainable(|_| true)?;
+    let model = Pi0::new(model_cfg, &params, device)?;
+    let mut opt = AdamW::new(vars.clone(), AdamWConfig { lr: cfg.lr, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 1e-4 })?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
+    let (h, a) = (model_cfg.action_horizon, model_cfg.action_dim);
+    let w = (element_weights(h, a, h, env_dims, device)? / h as f64)?; // mean over steps × env dims
+    let mut order: Vec<usize> = (0..demos.len()).collect();
+    let mut pos = order.len();
+    let mut curve = Vec::with_capacity(cfg.steps);
+    for step in 0..cfg.steps {
+        if pos + cfg.batch_size > order.len() {
+            order.shuffle(&mut rng);
+            pos = 0;
+        }
+        let idx = &order[pos..pos + cfg.batch_size.min(order.len())];
+        pos += idx.len();
+        let batch: Vec<&EnvObservation> = idx.iter().map(|&i| &demos[i].obs).collect();
+        let obs = io.observation(&batch, device)?;
+        let mut act = Vec::with_capacity(idx.len() * h * a);
+        for &i in idx {
+            for s in &demos[i].actions {
+                act.extend(io.model_action(s)?);
+            }
+        }
+        let actions = Tensor::from_vec(act, (idx.len(), h, a), device)?;
+        let cache = model.prefix_cache(&obs)?;
+        let t = sample_pi0_time(&mut rng, idx.len());
+        let noise = gaussian(&mut rng, &[idx.len(), h, a], device)?;
+        let fm = flow_matching_loss(&model, &cache, &obs.state, &actions, &t, &noise, None)?;
+        let loss = fm.per_element.broadcast_mul(&w)?.flatten_from(1)?.sum(1)?.mean_all()?;
+        curve.push(loss.to_scalar::<f32>()?);
+        let grads = loss.backward()?;
+        let mut acc = GradAccumulator::new(vars.len());
+        acc.add(&vars, &grads)?;
+        acc.clip_global_norm(1.0)?;
+        opt.set_lr(scheduled_lr(cfg.lr, step, cfg.warmup, cfg.steps, 0.1));
+        opt.apply(&acc.grads)?;
+    }
+    drop(model);
+    Ok((params.snapshot()?, curve))
+}

@@ -1,0 +1,241 @@
+//! Data collection: every environment runs its episodes to the end, one policy call per executed chunk.
+//! Each call records the observation, the sampled chunk a⁰ (model space), the critic's value, and — for the
+//! π_RL baselines — the chain states their log-probs are recomputed from.
+
+use crate::config::{Algorithm, RlConfig, RolloutSampler};
+use crate::critic::{value_features, ValueHead};
+use crate::env::{EnvObservation, VecEnv};
+use crate::gae::{chunk_advantage, ChunkStep};
+use crate::pi_rl::{flow_noise_rollout, flow_sde_rollout, NoiseHead};
+use crate::policy_io::PolicyIo;
+use crate::surrogate::element_weights;
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use rand::Rng;
+use robofft_model::flow::{gaussian, sample_with_cache, Sampler};
+use robofft_model::Pi0;
+
+/// One policy call of one environment.
+#[derive(Debug, Clone)]
+pub struct ChunkSample {
+    pub env: usize,
+    pub obs: EnvObservation,
+    /// a⁰, model space, [H·A].
+    pub actions: Vec<f32>,
+    /// π_RL: Flow-SDE keeps [x_k*, x_k*+1], Flow-Noise the whole chain (K+1 states), each [H·A].
+    pub chain: Vec<Vec<f32>>,
+    pub sde_step: usize,
+    pub old_log_prob: f32,
+    pub value: f32,
+    pub reward: f32,
+    pub terminated: bool,
+    pub truncated: bool,
+    pub bootstrap_value: f32,
+    pub advantage: f32,
+    pub ret: f32,
+}
+
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeRecord {
+    pub episode: u64,
+    pub success: bool,
+    pub length: usize,
+    pub ret: f32,
+    pub infra_failure: bool,
+}
+
+/// The policy as the rollout sees it.
+pub struct Policy<'a> {
+    pub model: &'a Pi0,
+    pub io: &'a PolicyIo,
+    pub value_head: Option<&'a ValueHead>,
+    pub noise_head: Option<&'a NoiseHead>,
+}
+
+/// Mask [H, A] of the executed steps × env action dims (1/0), for log-probs.
+pub fn executed_mask(horizon: usize, action_dim: usize, steps: usize, dims: usize, device: &Device) -> Result<Tensor> {
+    Ok((element_weights(horizon, action_dim, steps, dims, device)? * dims as f64)?)
+}
+
+fn flat(t: &Tensor) -> Result<Vec<Vec<f32>>> {
+    let b = t.dim(0)?;
+    Ok(t.reshape((b, ()))?.to_vec2()?)
+}
+
+pub struct ChunkDecision {
+    pub chunks: Tensor,
+    pub values: Vec<f32>,
+    pub chain: Vec<Vec<Vec<f32>>>,
+    pub sde_step: usize,
+    pub log_prob: Vec<f32>,
+}
+
+/// One policy call for a batch of observations with the configured rollout sampler.
+pub fn decide(policy: &Policy, cfg: &RlConfig, obs: &[&EnvObservation], env_dims: usize, rng: &mut impl Rng) -> Result<ChunkDecision> {
+    let m = policy.model;
+    let dev = m.device().clone();
+    let o = policy.io.observation(obs, &dev)?;
+    let cache = m.prefix_cache(&o)?.detach();
+    let b = obs.len();
+    let (h, a) = (m.cfg.action_horizon, m.cfg.action_dim);
+    let values = match policy.value_head {
+        Some(vh) => vh.forward(&value_features(m, &cache, &o.state)?)?.to_vec1()?,
+        None => vec![0.0; b],
+    };
+    let noise = gaussian(rng, &[b, h, a], &dev)?;
+    let mask = executed_mask(h, a, cfg.replan_steps, env_dims, &dev)?;
+    let k = cfg.denoise_steps;
+    let (chunks, chain, sde_step, log_prob) = match cfg.rollout_sampler {
+        RolloutSampler::Ode => (sample_with_cache(m, &cache, &o.state, &noise, Sampler::Ode { steps: k }, rng)?.actions, vec![], 0, vec![0.0; b]),
+        RolloutSampler::Sde { eta } => (sample_with_cache(m, &cache, &o.state, &noise, Sampler::Sde { steps: k, eta }, rng)?.actions, vec![], 0, vec![0.0; b]),
+        RolloutSampler::FlowSde { noise_level } => {
+            let s = flow_sde_rollout(m, &cache, &o.state, &noise, k, noise_level, &mask, rng)?;
+            let ks = s.sde_step.unwrap_or(0);
+            let (xk, xn) = (flat(&s.chain[ks])?, flat(&s.chain[ks + 1])?);
+            let chain = xk.into_iter().zip(xn).map(|(a, b)| vec![a, b]).collect();
+            (s.actions, chain, ks, s.log_prob)
+        }
+        RolloutSampler::FlowNoise => {
+            let head = policy.noise_head.ok_or_else(|| anyhow::anyhow!("the flow_noise sampler needs a noise head"))?;
+            let s = flow_noise_rollout(m, head, &cache, &o.state, &noise, k, &mask, rng)?;
+            let per_step: Vec<Vec<Vec<f32>>> = s.chain.iter().map(flat).collect::<Result<_>>()?;
+            let chain = (0..b).map(|i| per_step.iter().map(|st| st[i].clone()).collect()).collect();
+            (s.actions, chain, 0, s.log_prob)
+        }
+    };
+    let chain = if chain.is_empty() { vec![vec![]; b] } else { chain };
+    Ok(ChunkDecision { chunks, values, chain, sde_step, log_prob })
+}
+
+/// Runs `cfg.episodes_per_env` episodes in every environment; `next_episode` gives each reset's episode id.
+pub fn collect(policy: &Policy, cfg: &RlConfig, env: &mut dyn VecEnv, next_episode: &mut dyn FnMut() -> u64, rng: &mut impl Rng) -> Result<(Vec<ChunkSample>, Vec<EpisodeRecord>)> {
+    let n = env.num_envs();
+    let dims = env.action_dim();
+    let mut samples: Vec<ChunkSample> = Vec::new();
+    let mut episodes = Vec::new();
+    for _round in 0..cfg.episodes_per_env {
+        let mut obs: Vec<EnvObservation> = Vec::with_capacity(n);
+        let mut records: Vec<EpisodeRecord> = Vec::with_capacity(n);
+        for i in 0..n {
+            let id = next_episode();
+            obs.push(env.reset(i, id)?);
+            records.push(EpisodeRecord { episode: id, ..Default::default() });
+        }
+        let mut active: Vec<usize> = (0..n).collect();
+        let mut truncated_last: Vec<(usize, EnvObservation)> = Vec::new();
+        while !active.is_empty() {
+            let batch: Vec<&EnvObservation> = active.iter().map(|&i| &obs[i]).collect();
+            let d = decide(policy, cfg, &batch, dims, rng)?;
+            let plan = policy.io.env_actions(&d.chunks, cfg.replan_steps, dims)?;
+            let chunks = flat(&d.chunks)?;
+            let mut reward = vec![0f32; active.len()];
+            let mut ended = vec![None; active.len()];
+            let start_obs: Vec<EnvObservation> = active.iter().map(|&i| obs[i].clone()).collect();
+            for step in 0..cfg.replan_steps {
+                let live: Vec<usize> = (0..active.len()).filter(|&j| ended[j].is_none()).collect();
+                if live.is_empty() {
+                    break;
+                }
+                let ids: Vec<usize> = live.iter().map(|&j| active[j]).collect();
+                let acts: Vec<Vec<f32>> = live.iter().map(|&j| plan[j][step].clone()).collect();
+                for (&j, (o, out)) in live.iter().zip(env.step(&ids, &acts)?) {
+                    let i = active[j];
+                    reward[j] += out.reward;
+                    let r = &mut records[i];
+                    r.length += 1;
+                    r.ret += out.reward;
+                    r.success |= out.success;
+                    r.infra_failure |= out.infra_failure;
+                    obs[i] = o;
+                    if out.done() {
+                        ended[j] = Some(out);
+                    }
+                }
+            }
+            let mut still = Vec::new();
+            for (j, &i) in active.iter().enumerate() {
+                let out = ended[j];
+                let terminated = out.is_some_and(|o| o.terminated);
+                let truncated = out.is_some_and(|o| o.truncated || o.infra_failure);
+                samples.push(ChunkSample {
+                    env: i,
+                    obs: start_obs[j].clone(),
+                    actions: chunks[j].clone(),
+                    chain: d.chain[j].clone(),
+                    sde_step: d.sde_step,
+                    old_log_prob: d.log_prob[j],
+                    value: d.values[j],
+                    reward: reward[j],
+                    terminated,
+                    truncated,
+                    bootstrap_value: 0.0,
+                    advantage: 0.0,
+                    ret: 0.0,
+                });
+                if truncated {
+                    truncated_last.push((samples.len() - 1, obs[i].clone()));
+                }
+                if out.is_none() {
+                    still.push(i);
+                }
+            }
+            active = still;
+        }
+        // A time limit is not a failure of the state: bootstrap with V(last observation).
+        if let (Some(vh), false) = (policy.value_head, truncated_last.is_empty()) {
+            let batch: Vec<&EnvObservation> = truncated_last.iter().map(|(_, o)| o).collect();
+            let o = policy.io.observation(&batch, policy.model.device())?;
+            let cache = policy.model.prefix_cache(&o)?.detach();
+            let v: Vec<f32> = vh.forward(&value_features(policy.model, &cache, &o.state)?)?.to_vec1()?;
+            for ((idx, _), v) in truncated_last.iter().zip(v) {
+                samples[*idx].bootstrap_value = v;
+            }
+        }
+        episodes.extend(records);
+    }
+    Ok((samples, episodes))
+}
+
+/// Fills `advantage` and `ret` per environment trajectory (samples of one env are in time order).
+pub fn compute_advantages(samples: &mut [ChunkSample], gamma: f32, lambda: f32) {
+    let mut by_env: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
+    for (k, s) in samples.iter().enumerate() {
+        by_env.entry(s.env).or_default().push(k);
+    }
+    for idx in by_env.values() {
+        let steps: Vec<ChunkStep> = idx
+            .iter()
+            .map(|&k| {
+                let s = &samples[k];
+                ChunkStep { reward: s.reward, value: s.value, terminated: s.terminated, truncated: s.truncated, bootstrap_value: s.bootstrap_value }
+            })
+            .collect();
+        let (adv, ret) = chunk_advantage(&steps, gamma, lambda);
+        for (j, &k) in idx.iter().enumerate() {
+            samples[k].advantage = adv[j];
+            samples[k].ret = ret[j];
+        }
+    }
+}
+
+/// Success rate of the deterministic (ODE) policy on the given episodes; `steps` denoising steps.
+pub fn evaluate(model: &Pi0, io: &PolicyIo, env: &mut dyn VecEnv, episodes: &[u64], steps: usize, replan: usize, rng: &mut impl Rng) -> Result<Vec<EpisodeRecord>> {
+    let cfg = RlConfig { rollout_sampler: RolloutSampler::Ode, denoise_steps: steps, replan_steps: replan, episodes_per_env: 1, algorithm: Algorithm::Fpo, ..RlConfig::fpo() };
+    let policy = Policy { model, io, value_head: None, noise_head: None };
+    let mut out = Vec::new();
+    for chunk in episodes.chunks(env.num_envs()) {
+        let mut it = chunk.iter().copied().chain(std::iter::repeat(u64::MAX));
+        let mut next = || it.next().unwrap();
+        let (_, recs) = collect(&policy, &cfg, env, &mut next, rng)?;
+        out.extend(recs.into_iter().filter(|r| r.episode != u64::MAX).take(chunk.len()));
+    }
+    Ok(out)
+}
+
+pub fn success_rate(records: &[EpisodeRecord]) -> f64 {
+    let counted: Vec<&EpisodeRecord> = records.iter().filter(|r| !r.infra_failure).collect();
+    if counted.is_empty() {
+        return 0.0;
+    }
+    counted.iter().filter(|r| r.success).count() as f64 / counted.len() as f64
+}
