@@ -14,7 +14,8 @@ fn explore_bc() {
     let bs: usize = std::env::var("BC_BS").ok().and_then(|s| s.parse().ok()).unwrap_or(64);
     let lr: f64 = std::env::var("BC_LR").ok().and_then(|s| s.parse().ok()).unwrap_or(1e-3);
     let t0 = std::time::Instant::now();
-    let pre = pretrain_builtin(&cfg, 300, &PretrainConfig { steps, batch_size: bs, lr, ..Default::default() }, &dev).unwrap();
+    let pw: f64 = std::env::var("PWRONG").ok().and_then(|s| s.parse().ok()).unwrap_or(0.4);
+    let pre = pretrain_builtin(&cfg, &robofft_rl::arena::Demonstrator { p_wrong: pw, ..Default::default() }, 300, &PretrainConfig { steps, batch_size: bs, lr, ..Default::default() }, &dev).unwrap();
     println!("pretrain {:.1}s, loss first {:.3} last {:.3}", t0.elapsed().as_secs_f64(), pre.bc_curve[0], pre.bc_curve.iter().rev().take(50).sum::<f32>() / 50.0);
     let m = Pi0::new(&cfg, &pre.params, &dev).unwrap();
     let t1 = std::time::Instant::now();
