@@ -28,7 +28,7 @@ pub struct ArenaConfig {
 
 impl Default for ArenaConfig {
     fn default() -> Self {
-        Self { image_size: 56, num_cameras: 3, max_steps: 25, max_step: 0.15, reach_radius: 0.2 }
+        Self { image_size: 56, num_cameras: 3, max_steps: 15, max_step: 0.15, reach_radius: 0.2 }
     }
 }
 
@@ -160,33 +160,37 @@ impl VecEnv for Arena {
     }
 }
 
-/// A scripted but imperfect demonstrator: heads for the named target with proportional control and
-/// Gaussian noise — except, with probability `p_wrong` per episode, for a wrong target.
+/// A scripted but imperfect demonstrator: it always heads for the named target (so behaviour cloning can
+/// learn the grounding), with Gaussian noise, but in a `p_hesitant` fraction of its episodes it moves at
+/// `hesitant_speed` instead of the arena's full speed, and those episodes mostly run out of time.
 pub struct Demonstrator {
-    pub p_wrong: f64,
+    pub p_hesitant: f64,
+    pub hesitant_speed: f32,
     pub noise: f32,
     pub gain: f32,
 }
 
 impl Default for Demonstrator {
     fn default() -> Self {
-        Self { p_wrong: 0.4, noise: 0.03, gain: 0.5 }
+        Self { p_hesitant: 0.5, hesitant_speed: 0.03, noise: 0.03, gain: 0.5 }
     }
 }
 
+/// The demonstrator's plan for one episode.
+pub struct DemoPlan {
+    pub target: [f32; 2],
+    /// Largest displacement per step this episode.
+    pub speed: f32,
+}
+
 impl Demonstrator {
-    /// The target this demonstrator pursues in `ep` (decided once per episode).
-    pub fn choose_target(&self, ep: &ArenaEpisode, rng: &mut impl Rng) -> [f32; 2] {
-        if rng.random_bool(self.p_wrong) {
-            let wrong: Vec<usize> = (0..ep.targets.len()).filter(|&k| k != ep.goal).collect();
-            ep.targets[wrong[rng.random_range(0..wrong.len())]].1
-        } else {
-            ep.goal_position()
-        }
+    pub fn plan(&self, ep: &ArenaEpisode, max_step: f32, rng: &mut impl Rng) -> DemoPlan {
+        let speed = if rng.random_bool(self.p_hesitant) { self.hesitant_speed } else { max_step };
+        DemoPlan { target: ep.goal_position(), speed }
     }
 
-    pub fn act(&self, agent: [f32; 2], target: [f32; 2], max_step: f32, rng: &mut impl Rng) -> Vec<f32> {
+    pub fn act(&self, agent: [f32; 2], plan: &DemoPlan, rng: &mut impl Rng) -> Vec<f32> {
         let n = Normal::new(0.0f32, self.noise).expect("valid noise");
-        (0..2).map(|d| ((target[d] - agent[d]) * self.gain).clamp(-max_step, max_step) + n.sample(rng)).collect()
+        (0..2).map(|d| ((plan.target[d] - agent[d]) * self.gain).clamp(-plan.speed, plan.speed) + n.sample(rng)).collect()
     }
 }

@@ -33,7 +33,8 @@ pub fn tiny_io(cfg: &Pi0Config, norm: robofft_model::norm_stats::NormStats) -> R
 pub fn pretrain_builtin(model_cfg: &Pi0Config, demo: &Demonstrator, demos: usize, pcfg: &PretrainConfig, device: &Device) -> Result<Pretrained> {
     let arena = ArenaConfig { image_size: model_cfg.vision.image_size, num_cameras: model_cfg.num_cameras, ..Default::default() };
     let data = collect_demos(&arena, demo, demos, 0, model_cfg.action_horizon, pcfg.seed);
-    let norm = norm_stats_from_demos(&data, 2, 2);
+    let sd = data[0].obs.state.len();
+    let norm = norm_stats_from_demos(&data, sd, 2);
     let io = tiny_io(model_cfg, norm)?;
     let init = Params::new(random_weights(model_cfg, pcfg.seed, device)?);
     let (params, bc_curve) = pretrain(model_cfg, init, &io, &data, 2, pcfg, device)?;

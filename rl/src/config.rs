@@ -193,6 +193,31 @@ impl RlConfig {
         Self { algorithm: Algorithm::Drwr, kl_beta: 0.0, n_mc: 1, ..Self::robofft_vla() }
     }
 
+    /// RoboFFT sized for the built-in arena and the tiny π0 on a CPU: the same method with task-scale
+    /// hyperparameters — α = 2 (the paper's Robomimic value), N_mc = 4, a light KL (β = 0.05: with a
+    /// 200k-parameter model the surrogate KL grows fast and β = 0.5 freezes the policy), tiny-model lr.
+    pub fn arena_robofft() -> Self {
+        Self {
+            iterations: 50,
+            num_envs: 32,
+            episodes_per_env: 2,
+            n_mc: 4,
+            alpha_ratio: 2.0,
+            kl_beta: 0.05,
+            minibatch_size: 64,
+            micro_batch_size: 64,
+            actor_lr: 3e-4,
+            value_lr: 1e-3,
+            critic_hidden: vec![64, 64],
+            ..Self::robofft_vla()
+        }
+    }
+
+    /// π_RL Flow-SDE on the arena: the same shared settings as `arena_robofft`, π_RL's clip and no KL.
+    pub fn arena_flow_sde() -> Self {
+        Self { algorithm: Algorithm::FlowSde, clip_low: 0.2, clip_high: 0.2, kl_beta: 0.0, ..Self::arena_robofft() }
+    }
+
     pub fn preset(name: &str) -> Option<Self> {
         Some(match name {
             "robofft" => Self::robofft_vla(),
@@ -200,6 +225,8 @@ impl RlConfig {
             "pi_rl_flow_noise" | "flow_noise" => Self::pi_rl_flow_noise(),
             "fpo" => Self::fpo(),
             "drwr" => Self::drwr(),
+            "arena_robofft" => Self::arena_robofft(),
+            "arena_flow_sde" => Self::arena_flow_sde(),
             _ => return None,
         })
     }

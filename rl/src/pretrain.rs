@@ -31,7 +31,7 @@ pub fn collect_demos(arena_cfg: &ArenaConfig, demo: &Demonstrator, episodes: usi
     let mut out = Vec::new();
     for e in 0..episodes {
         arena.episodes[0] = ArenaEpisode::sample(first_episode + e as u64);
-        let target = demo.choose_target(&arena.episodes[0], &mut rng);
+        let plan = demo.plan(&arena.episodes[0], arena_cfg.max_step, &mut rng);
         let mut obs = Vec::new();
         let mut acts = Vec::new();
         let mut end = None;
@@ -39,7 +39,7 @@ pub fn collect_demos(arena_cfg: &ArenaConfig, demo: &Demonstrator, episodes: usi
             if end.is_none() {
                 obs.push(arena.observe(0));
             }
-            let a = demo.act(arena.episodes[0].agent, target, arena_cfg.max_step, &mut rng);
+            let a = demo.act(arena.episodes[0].agent, &plan, &mut rng);
             let o = arena.apply(0, &a);
             arena.episodes[0].done = false;
             acts.push(a);
@@ -88,7 +88,7 @@ pub struct PretrainConfig {
 
 impl Default for PretrainConfig {
     fn default() -> Self {
-        Self { steps: 1500, batch_size: 64, lr: 1e-3, warmup: 100, seed: 0 }
+        Self { steps: 3000, batch_size: 32, lr: 3e-3, warmup: 100, seed: 0 }
     }
 }
 

@@ -2,7 +2,7 @@
 //! Each call records the observation, the sampled chunk a⁰ (model space), the critic's value, and — for the
 //! π_RL baselines — the chain states their log-probs are recomputed from.
 
-use crate::config::{Algorithm, RlConfig, RolloutSampler};
+use crate::config::{RlConfig, RolloutSampler};
 use crate::critic::{value_features, ValueHead};
 use crate::env::{EnvObservation, VecEnv};
 use crate::gae::{chunk_advantage, ChunkStep};
@@ -220,7 +220,8 @@ pub fn compute_advantages(samples: &mut [ChunkSample], gamma: f32, lambda: f32) 
 
 /// Success rate of the deterministic (ODE) policy on the given episodes; `steps` denoising steps.
 pub fn evaluate(model: &Pi0, io: &PolicyIo, env: &mut dyn VecEnv, episodes: &[u64], steps: usize, replan: usize, rng: &mut impl Rng) -> Result<Vec<EpisodeRecord>> {
-    let cfg = RlConfig { rollout_sampler: RolloutSampler::Ode, denoise_steps: steps, replan_steps: replan, episodes_per_env: 1, algorithm: Algorithm::Fpo, ..RlConfig::fpo() };
+    // Only the rollout fields of the config matter here: deterministic sampling, one episode per env.
+    let cfg = RlConfig { rollout_sampler: RolloutSampler::Ode, denoise_steps: steps, replan_steps: replan, episodes_per_env: 1, ..RlConfig::fpo() };
     let policy = Policy { model, io, value_head: None, noise_head: None };
     let mut out = Vec::new();
     for chunk in episodes.chunks(env.num_envs()) {

@@ -352,16 +352,16 @@ fn arena_rewards_success_and_truncates() -> R<()> {
     let out = last.unwrap();
     assert!(out.truncated && !out.terminated && out.reward == 0.0);
     assert!(env.step(&[0], &[vec![0.0, 0.0]]).is_err(), "stepping a finished episode is an error");
-    // The demonstrator is imperfect by design: about (1 − p_wrong) of its episodes succeed.
+    // The demonstrator is imperfect by design: its hesitant episodes (p = 0.5) mostly time out.
     let demo = Demonstrator::default();
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     let mut wins = 0;
     for e in 0..300u64 {
         let mut a = Arena::new(cfg.clone(), 1);
         a.reset(0, 10_000 + e)?;
-        let target = demo.choose_target(&a.episodes[0], &mut rng);
+        let plan = demo.plan(&a.episodes[0], cfg.max_step, &mut rng);
         for _ in 0..cfg.max_steps {
-            let act = demo.act(a.episodes[0].agent, target, cfg.max_step, &mut rng);
+            let act = demo.act(a.episodes[0].agent, &plan, &mut rng);
             let o = a.apply(0, &act);
             if o.done() {
                 wins += o.success as usize;
@@ -370,6 +370,6 @@ fn arena_rewards_success_and_truncates() -> R<()> {
         }
     }
     let rate = wins as f64 / 300.0;
-    assert!((rate - 0.6).abs() < 0.08, "demonstrator success {rate}");
+    assert!((0.4..0.7).contains(&rate), "demonstrator success {rate}: full-speed episodes succeed, hesitant ones mostly time out");
     Ok(())
 }

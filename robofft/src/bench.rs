@@ -14,7 +14,7 @@ use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
-    /// What to measure: `model`.
+    /// What to measure: `model` (sampling, FM loss) or `rl` (policy-update cost per chunk sample).
     #[arg(default_value = "model")]
     what: String,
     /// Comma-separated presets.
@@ -56,10 +56,13 @@ pub fn random_observation(cfg: &Pi0Config, b: usize, rng: &mut impl rand::Rng, d
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    if args.what != "model" {
-        bail!("unknown benchmark `{}`; available: model", args.what);
-    }
     let device = Device::Cpu;
+    if args.what == "rl" {
+        return bench_rl(&args, &device);
+    }
+    if args.what != "model" {
+        bail!("unknown benchmark `{}`; available: model, rl", args.what);
+    }
     println!("robofft bench model — batch {}, f32 CPU, {} threads, median of {} reps", args.batch, candle_core::utils::get_num_threads(), args.reps);
     for name in args.presets.split(',') {
         let cfg = Pi0Config::preset(name.trim()).ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
@@ -121,6 +124,76 @@ fn bench_preset(name: &str, cfg: &Pi0Config, args: &BenchArgs, device: &Device) 
             naive * 1e3,
             fast / naive
         );
+    }
+    Ok(())
+}
+
+/// `robofft bench rl`: the policy-update cost per chunk sample (forward + backward of the policy term, the
+/// prefix computed once without a graph) of RoboFFT with N_mc = 1, 2, 8 (θ with graph, θ_old and θ_ref
+/// without), against π_RL Flow-SDE (one chain step) and Flow-Noise (all K steps), on the same model and
+/// batch, expert-only train scope.
+fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
+    use robofft_rl::config::{KlEstimator, TimeSampling};
+    use robofft_rl::pi_rl::{flow_noise_log_prob, flow_noise_rollout, flow_sde_log_prob, flow_sde_rollout, NoiseHead};
+    use robofft_rl::rollout::executed_mask;
+    use robofft_rl::surrogate::{element_weights, kl_to_reference, surrogate_log_ratio, surrogate_loss, McDraws};
+    println!("robofft bench rl — batch {} chunk samples, f32 CPU, {} threads, median of {} reps, expert-only scope, K = 4", args.batch, candle_core::utils::get_num_threads(), args.reps);
+    for name in args.presets.split(',') {
+        let cfg = Pi0Config::preset(name.trim()).ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let base = Params::new(random_weights(&cfg, 0, device)?);
+        let reference = Pi0::new(&cfg, &base, device)?;
+        let mut params = base.snapshot()?;
+        params.make_trainable(is_action_expert_param)?;
+        let model = Pi0::new(&cfg, &params, device)?;
+        let b = args.batch;
+        let obs = random_observation(&cfg, b, &mut rng, device)?;
+        let (h, a) = (cfg.action_horizon, cfg.action_dim);
+        let steps = 5.min(h);
+        let mask = executed_mask(h, a, steps, 7.min(a), device)?;
+        let w = element_weights(h, a, steps, 7.min(a), device)?;
+        let noise = gaussian(&mut rng, &[b, h, a], device)?;
+        let cache0 = model.prefix_cache(&obs)?.detach();
+        let sde = flow_sde_rollout(&model, &cache0, &obs.state, &noise, 4, 0.5, &mask, &mut rng)?;
+        let head = NoiseHead::new(cfg.action_expert.width, a, [0.08, 0.16], &mut rng, device)?;
+        let fnoise = flow_noise_rollout(&model, &head, &cache0, &obs.state, &noise, 4, &mask, &mut rng)?;
+        let adv = gaussian(&mut rng, &[b], device)?;
+        println!("\n[{name}]");
+        let t_sde = median_secs(args.reps, || {
+            let cache = model.prefix_cache(&obs)?.detach();
+            let k = sde.sde_step.unwrap();
+            let lp = flow_sde_log_prob(&model, &cache, &obs.state, &sde.chain[k], &sde.chain[k + 1], &vec![k; b], 4, 0.5, &mask)?;
+            (lp * &adv)?.mean_all()?.backward()?;
+            Ok(())
+        })?;
+        let t_noise = median_secs(args.reps, || {
+            let cache = model.prefix_cache(&obs)?.detach();
+            let (lp, ent) = flow_noise_log_prob(&model, &head, &cache, &obs.state, &fnoise.chain, &mask)?;
+            ((lp * &adv)?.mean_all()? + ent.mean_all()?)?.backward()?;
+            Ok(())
+        })?;
+        println!("  π_RL Flow-SDE   (1 step)      {:>9.2} ms/sample", t_sde * 1e3 / b as f64);
+        println!("  π_RL Flow-Noise (K=4 steps)   {:>9.2} ms/sample", t_noise * 1e3 / b as f64);
+        for n in [1usize, 2, 8] {
+            let t = median_secs(args.reps, || {
+                let cache = model.prefix_cache(&obs)?.detach();
+                let draws = McDraws::sample(&mut rng, b, n, h, a, TimeSampling::Uniform, device)?;
+                let l = surrogate_loss(&model, &cache, &obs.state, &noise, &draws, &w)?;
+                let l_old = surrogate_loss(&reference, &cache, &obs.state, &noise, &draws, &w)?;
+                // θ_old and θ_ref are separate passes in training (they differ after the first iteration).
+                let l_ref = surrogate_loss(&reference, &cache, &obs.state, &noise, &draws, &w)?;
+                let s = surrogate_log_ratio(&l_old, &l, 1.0, None)?;
+                let kl = kl_to_reference(&l, &l_ref, 1.0, KlEstimator::K3)?;
+                ((s.exp()? * &adv)?.mean_all()? + kl.mean_all()?)?.backward()?;
+                Ok(())
+            })?;
+            println!(
+                "  RoboFFT N_mc={n:<2} (θ, θ_old, θ_ref) {:>9.2} ms/sample   ×{:.2} Flow-SDE   ×{:.2} Flow-Noise",
+                t * 1e3 / b as f64,
+                t / t_sde,
+                t / t_noise
+            );
+        }
     }
     Ok(())
 }

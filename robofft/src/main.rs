@@ -1,6 +1,7 @@
 //! `robofft`: finetune π0-style VLA policies with forward-process RL, evaluate them on LIBERO.
 
 mod bench;
+mod quickstart;
 mod sample;
 
 use anyhow::{bail, Context, Result};
@@ -44,6 +45,9 @@ enum Command {
     Sample(sample::SampleArgs),
     /// Benchmarks, printed as ratios measured side by side in one run.
     Bench(bench::BenchArgs),
+    /// The embedded default: BC-pretrain the tiny π0 on the built-in task, finetune it with RoboFFT,
+    /// print the before/after success table and write the finetuned checkpoint.
+    Quickstart(quickstart::QuickstartArgs),
 }
 
 fn main() {
@@ -71,6 +75,7 @@ fn run() -> Result<()> {
         Command::Info { checkpoint } => info(&checkpoint),
         Command::Sample(args) => sample::run(args),
         Command::Bench(args) => bench::run(args),
+        Command::Quickstart(args) => quickstart::run(args),
     }
 }
 
