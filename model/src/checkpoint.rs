@@ -88,6 +88,11 @@ impl Checkpoint {
         })
     }
 
+    /// Validates the weights against the config from the file header only.
+    pub fn inspect_weights(&self) -> Result<weights::WeightsHeader> {
+        weights::inspect(&self.weights_path, &self.config)
+    }
+
     pub fn load_weights(&self, device: &Device) -> Result<LoadedWeights> {
         weights::load(&self.weights_path, &self.config, device)
     }

@@ -168,17 +168,17 @@ fn st_dtype_to_candle(d: safetensors::Dtype) -> Option<DType> {
     }
 }
 
-/// Loads and validates `model.safetensors` against `cfg`. Reports every missing and unexpected key and every
-/// wrong shape in one error.
-pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeights> {
-    let file = std::fs::File::open(path).map_err(io_err(path))?;
-    // SAFETY: the file is mapped read-only; robofft never writes a file it has mapped (saves go to a temp
-    // file that is renamed over the target, which leaves this mapping's inode intact).
-    let mmap = unsafe { memmap2_map(&file) }.map_err(io_err(path))?;
-    let st = safetensors::SafeTensors::deserialize(&mmap)
-        .map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })?;
-    let expected = expected_tensors(cfg);
+/// What a weights file holds, checked against the architecture without reading any tensor data.
+pub struct WeightsHeader {
+    pub layout: Layout,
+    /// dtypes found in the file header, with counts.
+    pub stored_dtypes: BTreeMap<String, usize>,
+    /// canonical name → stored name
+    pub names: HashMap<String, String>,
+}
 
+fn validate(path: &Path, st: &safetensors::SafeTensors, cfg: &Pi0Config) -> Result<WeightsHeader> {
+    let expected = expected_tensors(cfg);
     let mut by_canonical: HashMap<String, String> = HashMap::new();
     let mut unexpected = Vec::new();
     let mut layout = None;
@@ -200,6 +200,7 @@ pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeigh
     }
     let mut missing = Vec::new();
     let mut wrong_shape = Vec::new();
+    let mut stored_dtypes = BTreeMap::new();
     for (name, shape) in &expected {
         match by_canonical.get(name) {
             None => missing.push(name.clone()),
@@ -208,6 +209,9 @@ pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeigh
                 if view.shape() != shape.as_slice() {
                     wrong_shape.push(format!("{raw}: expected {shape:?}, found {:?}", view.shape()));
                 }
+                let dtype = st_dtype_to_candle(view.dtype())
+                    .ok_or_else(|| Error::Dtype { path: path.into(), key: raw.clone(), dtype: format!("{:?}", view.dtype()) })?;
+                *stored_dtypes.entry(format!("{dtype:?}").to_lowercase()).or_insert(0) += 1;
             }
         }
     }
@@ -227,23 +231,38 @@ pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeigh
         section("wrong shapes", &wrong_shape);
         return Err(Error::Keys { path: path.into(), report: report.trim_end().to_string() });
     }
+    Ok(WeightsHeader { layout: layout.unwrap_or(Layout::OpenpiConverted), stored_dtypes, names: by_canonical })
+}
 
-    let mut tensors = HashMap::with_capacity(expected.len());
-    let mut stored_dtypes = BTreeMap::new();
-    for (canon, raw) in &by_canonical {
+fn map_file(path: &Path) -> Result<memmap2::Mmap> {
+    let file = std::fs::File::open(path).map_err(io_err(path))?;
+    // SAFETY: the file is mapped read-only; robofft never writes a file it has mapped (saves go to a temp
+    // file that is renamed over the target, which leaves this mapping's inode intact).
+    unsafe { memmap2::Mmap::map(&file) }.map_err(io_err(path))
+}
+
+/// Checks `model.safetensors` against `cfg` from its header alone (no tensor is read): every missing and
+/// unexpected key and every wrong shape in one error.
+pub fn inspect(path: &Path, cfg: &Pi0Config) -> Result<WeightsHeader> {
+    let mmap = map_file(path)?;
+    let st = safetensors::SafeTensors::deserialize(&mmap).map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })?;
+    validate(path, &st, cfg)
+}
+
+/// Loads and validates `model.safetensors` against `cfg`, converting every tensor to f32 on `device`.
+pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeights> {
+    let mmap = map_file(path)?;
+    let st = safetensors::SafeTensors::deserialize(&mmap).map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })?;
+    let header = validate(path, &st, cfg)?;
+    let mut tensors = HashMap::with_capacity(header.names.len());
+    for (canon, raw) in &header.names {
         let view = st.tensor(raw).map_err(|e| Error::Safetensors { path: path.into(), msg: format!("{raw}: {e}") })?;
-        let dtype = st_dtype_to_candle(view.dtype())
-            .ok_or_else(|| Error::Dtype { path: path.into(), key: raw.clone(), dtype: format!("{:?}", view.dtype()) })?;
-        *stored_dtypes.entry(format!("{dtype:?}").to_lowercase()).or_insert(0) += 1;
+        let dtype = st_dtype_to_candle(view.dtype()).expect("validated");
         let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
         // f32 on CPU: candle's CPU bf16 matmul widens on every call and is slower than f32.
         tensors.insert(canon.clone(), t.to_dtype(DType::F32)?.to_device(device)?);
     }
-    Ok(LoadedWeights { tensors, layout: layout.unwrap_or(Layout::OpenpiConverted), stored_dtypes, path: path.into() })
-}
-
-unsafe fn memmap2_map(file: &std::fs::File) -> std::io::Result<memmap2::Mmap> {
-    memmap2::Mmap::map(file)
+    Ok(LoadedWeights { tensors, layout: header.layout, stored_dtypes: header.stored_dtypes, path: path.into() })
 }
 
 /// Stored name of a canonical tensor in `layout`.

@@ -82,7 +82,8 @@ fn run() -> Result<()> {
 fn info(dir: &std::path::Path) -> Result<()> {
     let ck = Checkpoint::open(dir)?;
     let cfg = &ck.config;
-    let loaded = ck.load_weights(&candle_core::Device::Cpu)?;
+    // The header is enough: a 3.3B checkpoint is described without reading 13 GB.
+    let loaded = ck.inspect_weights()?;
     println!("checkpoint      {}", dir.display());
     println!("weights         {} ({} layout)", ck.weights_path.display(), loaded.layout.name());
     let dtypes: Vec<String> = loaded.stored_dtypes.iter().map(|(d, n)| format!("{d} ×{n}")).collect();
