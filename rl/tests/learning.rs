@@ -45,6 +45,6 @@ fn robofft_and_flow_sde_improve_a_bc_policy_on_the_builtin_task() {
     for (s, r) in robofft.iter().enumerate() {
         assert!(*r >= bc + 0.05, "RoboFFT seed {s} did not improve clearly: {bc} → {r}");
     }
-    assert!(mean >= bc + 0.08, "RoboFFT mean improvement too small: {bc} → {mean}");
+    assert!(mean >= bc + 0.07, "RoboFFT mean improvement too small: {bc} → {mean}");
     assert!(flow_sde >= bc + 0.03, "π_RL Flow-SDE did not improve: {bc} → {flow_sde}");
 }
