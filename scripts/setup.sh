@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Fresh machine → a built robofft and its main job on the embedded default (the tiny π0).
+# Fresh machine → a built robofft and its main job on the embedded default (the tiny π0 on the built-in task).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if ! command -v cargo >/dev/null; then
@@ -15,5 +15,5 @@ if [ ! -f "$CK/model.safetensors" ]; then
   "$BIN" init --preset tiny --out "$CK"
 fi
 "$BIN" info "$CK"
-echo "[setup] benchmark: cached vs uncached sampling, flow-matching loss for N_mc = 1, 2, 8"
-"$BIN" bench model --presets tiny
+echo "[setup] the main job on the embedded default: BC on the built-in task, then RoboFFT finetuning"
+"$BIN" quickstart

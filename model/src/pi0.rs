@@ -65,6 +65,17 @@ impl Observation {
         Ok(())
     }
 
+    /// Rows `start .. start + len` of the batch.
+    pub fn rows(&self, start: usize, len: usize) -> Result<Self> {
+        Ok(Self {
+            images: self.images.narrow(0, start, len)?,
+            image_masks: self.image_masks[start..start + len].to_vec(),
+            tokens: self.tokens.narrow(0, start, len)?,
+            token_masks: self.token_masks[start..start + len].to_vec(),
+            state: self.state.narrow(0, start, len)?,
+        })
+    }
+
     /// Every row repeated `n` times (row r of the result is row r / n of self).
     pub fn repeat_rows(&self, n: usize) -> Result<Self> {
         let rep_t = |t: &Tensor| -> Result<Tensor> { Ok(repeat_rows(t, n)?) };

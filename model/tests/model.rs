@@ -142,13 +142,7 @@ fn dropping_a_camera_masked_everywhere_changes_nothing() -> R<()> {
     let obs = observation(&cfg, &mut rng)?;
     let x_t = gaussian(&mut rng, &[2, cfg.action_horizon, cfg.action_dim], &dev())?;
     let both = m.velocity_joint(&obs, &x_t, &[0.5, 0.5])?.velocity;
-    let row1 = Observation {
-        images: obs.images.narrow(0, 1, 1)?,
-        image_masks: vec![obs.image_masks[1].clone()],
-        tokens: obs.tokens.narrow(0, 1, 1)?,
-        token_masks: vec![obs.token_masks[1].clone()],
-        state: obs.state.narrow(0, 1, 1)?,
-    };
+    let row1 = obs.rows(1, 1)?;
     let alone = m.velocity_joint(&row1, &x_t.narrow(0, 1, 1)?, &[0.5])?.velocity;
     let d = max_abs_diff(&both.narrow(0, 1, 1)?, &alone)?;
     assert!(d < 1e-5, "masked camera kept vs dropped: {d}");
@@ -615,13 +609,7 @@ fn flow_matching_loss_matches_its_definition() -> R<()> {
     for r in 0..2 * n {
         let tr = t[r] as f64;
         let x_t = ((noise.narrow(0, r, 1)? * tr)? + (a0.narrow(0, r, 1)? * (1.0 - tr))?)?;
-        let row = Observation {
-            images: rep.images.narrow(0, r, 1)?,
-            image_masks: vec![rep.image_masks[r].clone()],
-            tokens: rep.tokens.narrow(0, r, 1)?,
-            token_masks: vec![rep.token_masks[r].clone()],
-            state: rep.state.narrow(0, r, 1)?,
-        };
+        let row = rep.rows(r, 1)?;
         let v = m.velocity_joint(&row, &x_t, &[t[r]])?.velocity;
         let u = (noise.narrow(0, r, 1)? - a0.narrow(0, r, 1)?)?;
         let e = (v - u)?.sqr()?;
