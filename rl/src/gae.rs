@@ -9,7 +9,8 @@ pub struct ChunkStep {
     pub value: f32,
     pub terminated: bool,
     pub truncated: bool,
-    /// V(final observation), used only when `truncated`.
+    /// V(observation after this step), used when the step is `truncated` or is the last one collected
+    /// without the episode having ended.
     pub bootstrap_value: f32,
 }
 
