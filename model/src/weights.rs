@@ -291,35 +291,47 @@ pub fn stored_name(canonical: &str, layout: Layout) -> String {
 }
 
 /// Writes canonical tensors as `model.safetensors` in `layout`, atomically (temp file + rename).
+/// Tensors are serialised one at a time, so a 3.3B-parameter model needs no second copy in memory.
 pub fn save(tensors: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtype: DType) -> Result<()> {
-    let mut named: Vec<(String, Tensor)> = Vec::with_capacity(tensors.len());
-    for (k, t) in tensors {
-        named.push((stored_name(k, layout), t.to_dtype(dtype)?.to_device(&Device::Cpu)?.contiguous()?));
-    }
-    named.sort_by(|a, b| a.0.cmp(&b.0));
-    let st_dtype = match dtype {
-        DType::F32 => safetensors::Dtype::F32,
-        DType::BF16 => safetensors::Dtype::BF16,
-        DType::F16 => safetensors::Dtype::F16,
+    let (st_dtype, width) = match dtype {
+        DType::F32 => ("F32", 4usize),
+        DType::BF16 => ("BF16", 2),
+        DType::F16 => ("F16", 2),
         other => return Err(Error::Input(format!("cannot save weights as {other:?}; use f32, bf16 or f16"))),
     };
-    let mut bytes: Vec<(String, Vec<u8>, Vec<usize>)> = Vec::with_capacity(named.len());
+    let mut named: Vec<(String, &Tensor)> = tensors.iter().map(|(k, t)| (stored_name(k, layout), t)).collect();
+    named.sort_by(|a, b| a.0.cmp(&b.0));
+    // Header: name → dtype, shape, byte range in the data section (the safetensors format).
+    let mut header = serde_json::Map::new();
+    header.insert("__metadata__".into(), serde_json::json!({"format": "pt"}));
+    let mut offset = 0usize;
     for (name, t) in &named {
-        let data = tensor_bytes(t)?;
-        bytes.push((name.clone(), data, t.dims().to_vec()));
+        let n = t.elem_count() * width;
+        header.insert(name.clone(), serde_json::json!({"dtype": st_dtype, "shape": t.dims(), "data_offsets": [offset, offset + n]}));
+        offset += n;
     }
-    let views = bytes
-        .iter()
-        .map(|(n, b, s)| {
-            safetensors::tensor::TensorView::new(st_dtype, s.clone(), b)
-                .map(|v| (n.clone(), v))
-                .map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })
-        })
-        .collect::<Result<Vec<_>>>()?;
-    let metadata: HashMap<String, String> = [("format".to_string(), "pt".to_string())].into_iter().collect();
+    let mut header_bytes = serde_json::to_vec(&serde_json::Value::Object(header)).expect("serialisable");
+    // The data section must start 8-byte aligned; pad the header with spaces as the reference writer does.
+    while (8 + header_bytes.len()) % 8 != 0 {
+        header_bytes.push(b' ');
+    }
     let tmp = tmp_path(path);
-    safetensors::serialize_to_file(views, Some(metadata), &tmp)
-        .map_err(|e| Error::Safetensors { path: tmp.clone(), msg: e.to_string() })?;
+    let write = || -> Result<()> {
+        use std::io::Write;
+        let file = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
+        let mut w = std::io::BufWriter::new(file);
+        w.write_all(&(header_bytes.len() as u64).to_le_bytes()).map_err(io_err(&tmp))?;
+        w.write_all(&header_bytes).map_err(io_err(&tmp))?;
+        for (_, t) in &named {
+            let t = t.to_dtype(dtype)?.to_device(&Device::Cpu)?.contiguous()?;
+            w.write_all(&tensor_bytes(&t)?).map_err(io_err(&tmp))?;
+        }
+        w.into_inner().map_err(|e| Error::Io { path: tmp.clone(), source: e.into_error() })?.sync_all().map_err(io_err(&tmp))
+    };
+    if let Err(e) = write() {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(e);
+    }
     std::fs::rename(&tmp, path).map_err(io_err(path))?;
     Ok(())
 }
