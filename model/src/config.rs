@@ -192,10 +192,10 @@ impl Pi0Config {
                 bad.push(format!("{name} must be > 0"));
             }
         }
-        if v.patch_size > 0 && v.image_size % v.patch_size != 0 {
+        if v.patch_size > 0 && !v.image_size.is_multiple_of(v.patch_size) {
             bad.push(format!("vision.image_size {} is not a multiple of vision.patch_size {}", v.image_size, v.patch_size));
         }
-        if v.num_heads > 0 && v.width % v.num_heads != 0 {
+        if v.num_heads > 0 && !v.width.is_multiple_of(v.num_heads) {
             bad.push(format!("vision.width {} is not divisible by vision.num_heads {}", v.width, v.num_heads));
         }
         if p.depth != e.depth {

@@ -20,10 +20,9 @@ pub fn random_weights(cfg: &Pi0Config, seed: u64, device: &Device) -> Result<Has
     let mut out = HashMap::new();
     for (name, shape) in expected_tensors(cfg) {
         let n: usize = shape.iter().product();
-        let (mean, std) = if name.ends_with("layernorm.weight") && !name.contains("layer_norm") && (name.contains("language_model") || name.contains("gemma_expert")) {
+        let gemma = name.contains("language_model") || name.contains("gemma_expert");
+        let (mean, std) = if gemma && name.ends_with("norm.weight") {
             (0.0, 0.1) // Gemma RMSNorm: zero-centred scale, used as (1 + w)
-        } else if name.ends_with("norm.weight") && (name.contains("language_model") || name.contains("gemma_expert")) {
-            (0.0, 0.1)
         } else if name.contains("layer_norm") || name.contains("post_layernorm") {
             if name.ends_with(".weight") { (1.0, 0.1) } else { (0.0, 0.1) }
         } else if name.ends_with(".bias") {

@@ -79,7 +79,7 @@ impl Observation {
     /// Every row repeated `n` times (row r of the result is row r / n of self).
     pub fn repeat_rows(&self, n: usize) -> Result<Self> {
         let rep_t = |t: &Tensor| -> Result<Tensor> { Ok(repeat_rows(t, n)?) };
-        let rep_v = |v: &Vec<Vec<bool>>| v.iter().flat_map(|r| std::iter::repeat(r.clone()).take(n)).collect();
+        let rep_v = |v: &Vec<Vec<bool>>| v.iter().flat_map(|r| std::iter::repeat_n(r.clone(), n)).collect();
         Ok(Self {
             images: rep_t(&self.images)?,
             image_masks: rep_v(&self.image_masks),
@@ -214,7 +214,7 @@ impl Pi0 {
             parts.push(tokens.reshape((b, k * per_image, self.cfg.paligemma.width))?);
             for (row, masks) in pad.iter_mut().zip(&obs.image_masks) {
                 for &cam in &kept {
-                    row.extend(std::iter::repeat(masks[cam]).take(per_image));
+                    row.extend(std::iter::repeat_n(masks[cam], per_image));
                 }
             }
         }
@@ -243,7 +243,7 @@ impl Pi0 {
         let action_tok = self.action_time_mlp_out.forward(&mixed)?;
         let embs = Tensor::cat(&[state_tok, action_tok], 1)?;
         let mut ar = vec![true, true];
-        ar.extend(std::iter::repeat(false).take(h - 1));
+        ar.extend(std::iter::repeat_n(false, h - 1));
         Ok(Embedded { embs, pad: vec![vec![true; 1 + h]; b], ar })
     }
 

@@ -13,7 +13,7 @@ pub struct PromptTokenizer {
 }
 
 pub fn clean_prompt(text: &str) -> String {
-    text.trim().replace('_', " ").replace('\n', " ")
+    text.trim().replace(['_', '\n'], " ")
 }
 
 impl PromptTokenizer {

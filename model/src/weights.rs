@@ -312,7 +312,7 @@ pub fn save(tensors: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtyp
     }
     let mut header_bytes = serde_json::to_vec(&serde_json::Value::Object(header)).expect("serialisable");
     // The data section must start 8-byte aligned; pad the header with spaces as the reference writer does.
-    while (8 + header_bytes.len()) % 8 != 0 {
+    while !(8 + header_bytes.len()).is_multiple_of(8) {
         header_bytes.push(b' ');
     }
     let tmp = tmp_path(path);
