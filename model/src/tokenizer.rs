@@ -18,11 +18,8 @@ pub fn clean_prompt(text: &str) -> String {
 
 impl PromptTokenizer {
     pub fn from_file(path: &Path) -> Result<Self> {
-        let tokenizer = Tokenizer::from_file(path).map_err(|e| Error::Tokenizer { path: path.into(), msg: e.to_string() })?;
-        let bos_id = tokenizer
-            .token_to_id("<bos>")
-            .ok_or_else(|| Error::Tokenizer { path: path.into(), msg: "has no `<bos>` token".into() })?;
-        Ok(Self { tokenizer, bos_id, path: path.into() })
+        let bytes = std::fs::read(path).map_err(crate::error::io_err(path))?;
+        Self::from_bytes(&bytes, path)
     }
 
     /// From the contents of a `tokenizer.json` (`origin` names it in errors).

@@ -115,20 +115,22 @@ pub fn is_action_expert_param(name: &str) -> bool {
     name.starts_with("paligemma_with_expert.gemma_expert.") || PROJECTIONS.iter().any(|p| name.starts_with(&format!("{p}.")))
 }
 
+/// Legacy lerobot (transformers < 4.52) module prefixes and their current names, used in both directions.
+const LEGACY_PREFIXES: [(&str, &str); 4] = [
+    ("paligemma_with_expert.paligemma.language_model.model.", "paligemma_with_expert.paligemma.model.language_model."),
+    ("paligemma_with_expert.paligemma.language_model.lm_head.", "paligemma_with_expert.paligemma.lm_head."),
+    ("paligemma_with_expert.paligemma.vision_tower.", "paligemma_with_expert.paligemma.model.vision_tower."),
+    ("paligemma_with_expert.paligemma.multi_modal_projector.", "paligemma_with_expert.paligemma.model.multi_modal_projector."),
+];
+
 /// What a stored name means. `None`: accepted and ignored.
 fn canonical_name(raw: &str) -> (Option<String>, Option<Layout>) {
     let (name, mut layout) = match raw.strip_prefix("model.") {
         Some(rest) => (rest, Some(Layout::Lerobot)),
         None => (raw, None),
     };
-    let legacy = [
-        ("paligemma_with_expert.paligemma.language_model.model.", "paligemma_with_expert.paligemma.model.language_model."),
-        ("paligemma_with_expert.paligemma.language_model.lm_head.", "paligemma_with_expert.paligemma.lm_head."),
-        ("paligemma_with_expert.paligemma.vision_tower.", "paligemma_with_expert.paligemma.model.vision_tower."),
-        ("paligemma_with_expert.paligemma.multi_modal_projector.", "paligemma_with_expert.paligemma.model.multi_modal_projector."),
-    ];
     let mut name = name.to_string();
-    for (old, new) in legacy {
+    for (old, new) in LEGACY_PREFIXES {
         if let Some(rest) = name.strip_prefix(old) {
             name = format!("{new}{rest}");
             layout = Some(Layout::LerobotLegacy);
@@ -272,14 +274,8 @@ pub fn stored_name(canonical: &str, layout: Layout) -> String {
         Layout::OpenpiConverted => name,
         Layout::Lerobot => format!("model.{name}"),
         Layout::LerobotLegacy => {
-            let legacy = [
-                ("paligemma_with_expert.paligemma.model.language_model.", "paligemma_with_expert.paligemma.language_model.model."),
-                ("paligemma_with_expert.paligemma.lm_head.", "paligemma_with_expert.paligemma.language_model.lm_head."),
-                ("paligemma_with_expert.paligemma.model.vision_tower.", "paligemma_with_expert.paligemma.vision_tower."),
-                ("paligemma_with_expert.paligemma.model.multi_modal_projector.", "paligemma_with_expert.paligemma.multi_modal_projector."),
-            ];
             let mut n = name;
-            for (new, old) in legacy {
+            for (old, new) in LEGACY_PREFIXES {
                 if let Some(rest) = n.strip_prefix(new) {
                     n = format!("{old}{rest}");
                     break;

@@ -24,6 +24,11 @@ pub struct Pretrained {
     pub bc_curve: Vec<f32>,
 }
 
+/// The arena rendered at the model's resolution, with the model's camera slots.
+pub fn arena_config(model_cfg: &Pi0Config) -> ArenaConfig {
+    ArenaConfig { image_size: model_cfg.vision.image_size, num_cameras: model_cfg.num_cameras, ..Default::default() }
+}
+
 pub fn tiny_io(cfg: &Pi0Config, norm: robofft_model::norm_stats::NormStats) -> Result<PolicyIo> {
     let json = serde_json::to_vec(&tiny_tokenizer_json(cfg.vocab_size)?)?;
     let tok = PromptTokenizer::from_bytes(&json, std::path::Path::new("<built-in tiny tokenizer>"))?;
@@ -31,7 +36,7 @@ pub fn tiny_io(cfg: &Pi0Config, norm: robofft_model::norm_stats::NormStats) -> R
 }
 
 pub fn pretrain_builtin(model_cfg: &Pi0Config, demo: &Demonstrator, demos: usize, pcfg: &PretrainConfig, device: &Device) -> Result<Pretrained> {
-    let arena = ArenaConfig { image_size: model_cfg.vision.image_size, num_cameras: model_cfg.num_cameras, ..Default::default() };
+    let arena = arena_config(model_cfg);
     let data = collect_demos(&arena, demo, demos, 0, model_cfg.action_horizon, pcfg.seed);
     let sd = data[0].obs.state.len();
     let norm = norm_stats_from_demos(&data, sd, 2);
@@ -42,7 +47,7 @@ pub fn pretrain_builtin(model_cfg: &Pi0Config, demo: &Demonstrator, demos: usize
 }
 
 pub fn eval_success(model: &Pi0, io: &PolicyIo, episodes: usize, steps: usize, replan: usize, num_envs: usize, seed: u64) -> Result<f64> {
-    let arena_cfg = ArenaConfig { image_size: model.cfg.vision.image_size, num_cameras: model.cfg.num_cameras, ..Default::default() };
+    let arena_cfg = arena_config(&model.cfg);
     let mut env = Arena::new(arena_cfg, num_envs);
     let ids: Vec<u64> = (0..episodes as u64).map(|i| EVAL_EPISODE_BASE + i).collect();
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
@@ -51,7 +56,7 @@ pub fn eval_success(model: &Pi0, io: &PolicyIo, episodes: usize, steps: usize, r
 
 /// Runs `cfg.iterations` RL iterations on the arena from `start`; calls `on_iter` after each.
 pub fn finetune_builtin(start: &Pretrained, cfg: RlConfig, device: &Device, mut on_iter: impl FnMut(&Trainer, &Metrics)) -> Result<Trainer> {
-    let arena_cfg = ArenaConfig { image_size: start.model_cfg.vision.image_size, num_cameras: start.model_cfg.num_cameras, ..Default::default() };
+    let arena_cfg = arena_config(&start.model_cfg);
     let mut env = Arena::new(arena_cfg, cfg.num_envs);
     let mut trainer = Trainer::new(cfg.clone(), &start.model_cfg, start.params.clone(), device)?;
     for _ in 0..cfg.iterations {

@@ -49,6 +49,22 @@ pub fn transition_mean(x: &Tensor, v: &Tensor, t: f64, delta: f64, sigma: f64) -
     Ok(((x0 * (1.0 - (t - delta)))? + (x1 * w1)?)?)
 }
 
+/// The same formula with a time and σ per batch row (training rows come from different rollout calls).
+pub fn transition_mean_rows(x: &Tensor, v: &Tensor, t: &[f64], delta: f64, sigma: &[f64]) -> Result<Tensor> {
+    // [B, 1, …, 1]: one coefficient per row, broadcast over the row's elements whatever its rank.
+    let mut col_shape = vec![1usize; x.rank()];
+    col_shape[0] = t.len();
+    let col = |f: &dyn Fn(usize) -> f64| -> Result<Tensor> {
+        let vals: Vec<f32> = (0..t.len()).map(|i| f(i) as f32).collect();
+        Ok(Tensor::from_vec(vals, col_shape.as_slice(), x.device())?)
+    };
+    let x0 = (x - v.broadcast_mul(&col(&|i| t[i])?)?)?;
+    let x1 = (x + v.broadcast_mul(&col(&|i| 1.0 - t[i])?)?)?;
+    let w0 = col(&|i| 1.0 - (t[i] - delta))?;
+    let w1 = col(&|i| t[i] - delta - sigma[i] * sigma[i] * delta / (2.0 * t[i]))?;
+    Ok((x0.broadcast_mul(&w0)? + x1.broadcast_mul(&w1)?)?)
+}
+
 /// Per-element log N(x; mean, std²).
 pub fn gaussian_log_prob(x: &Tensor, mean: &Tensor, std: &Tensor) -> Result<Tensor> {
     let z = ((x - mean)? / std)?;
@@ -105,19 +121,13 @@ pub fn flow_sde_log_prob(model: &Pi0, cache: &PrefixCache, state: &Tensor, x_k: 
     let sigma = flow_sde_sigma(steps, noise_level);
     let std = flow_sde_std(steps, noise_level);
     let delta = 1.0 / steps as f64;
-    let t: Vec<f32> = k.iter().map(|&k| grid[k] as f32).collect();
-    let v = model.velocity(cache, state, x_k, &t)?.velocity;
-    let dev = x_k.device();
+    let t: Vec<f64> = k.iter().map(|&k| grid[k]).collect();
+    let t32: Vec<f32> = t.iter().map(|&t| t as f32).collect();
+    let v = model.velocity(cache, state, x_k, &t32)?.velocity;
+    let row_sigma: Vec<f64> = k.iter().map(|&k| sigma[k]).collect();
+    let mean = transition_mean_rows(x_k, &v, &t, delta, &row_sigma)?;
     let (b, h, a) = x_k.dims3()?;
-    let col = |f: &dyn Fn(usize) -> f64| Tensor::from_vec(k.iter().map(|&k| f(k) as f32).collect::<Vec<_>>(), (b, 1, 1), dev);
-    // mean = x0·(1 − (t − δ)) + x1·w1 with per-row t, σ.
-    let tt = col(&|k| grid[k])?;
-    let x0 = (x_k - v.broadcast_mul(&tt)?)?;
-    let x1 = (x_k + v.broadcast_mul(&(1.0 - &tt)?)?)?;
-    let w0 = col(&|k| 1.0 - (grid[k] - delta))?;
-    let w1 = col(&|k| grid[k] - delta - sigma[k] * sigma[k] * delta / (2.0 * grid[k]))?;
-    let mean = (x0.broadcast_mul(&w0)? + x1.broadcast_mul(&w1)?)?;
-    let s = col(&|k| std[k])?.broadcast_as((b, h, a))?.contiguous()?;
+    let s = Tensor::from_vec(k.iter().map(|&k| std[k] as f32).collect::<Vec<_>>(), (b, 1, 1), x_k.device())?.broadcast_as((b, h, a))?.contiguous()?;
     masked_sum(&gaussian_log_prob(x_next, &mean, &s)?, mask)
 }
 

@@ -74,6 +74,16 @@ impl Running {
     }
 }
 
+/// One scalar per sample → [B].
+fn per_sample(batch: &[&ChunkSample], f: impl Fn(&ChunkSample) -> f32, dev: &Device) -> candle_core::Result<Tensor> {
+    Tensor::from_vec(batch.iter().map(|s| f(s)).collect::<Vec<f32>>(), batch.len(), dev)
+}
+
+/// One [H·A] chunk per sample → [B, H, A].
+fn per_sample_chunk(batch: &[&ChunkSample], f: impl Fn(&ChunkSample) -> &[f32], h: usize, a: usize, dev: &Device) -> candle_core::Result<Tensor> {
+    Tensor::from_vec(batch.iter().flat_map(|s| f(s).to_vec()).collect::<Vec<f32>>(), (batch.len(), h, a), dev)
+}
+
 impl Trainer {
     /// `params` are the pretrained weights (constants); the train scope decides which become `Var`s.
     pub fn new(cfg: RlConfig, pcfg: &robofft_model::Pi0Config, mut params: Params, device: &Device) -> Result<Self> {
@@ -217,8 +227,8 @@ impl Trainer {
         let other_cache = |model: &Pi0| -> Result<robofft_model::PrefixCache> {
             Ok(if cfg.train_scope == TrainScope::Expert { cache.clone() } else { model.prefix_cache(&obs)?.detach() })
         };
-        let actions = Tensor::from_vec(batch.iter().flat_map(|s| s.actions.clone()).collect::<Vec<f32>>(), (b, h, a), &dev)?;
-        let adv = Tensor::from_vec(batch.iter().map(|s| s.advantage).collect::<Vec<f32>>(), b, &dev)?;
+        let actions = per_sample_chunk(batch, |s| &s.actions, h, a, &dev)?;
+        let adv = per_sample(batch, |s| s.advantage, &dev)?;
         let clip = ClipConfig { clip_low: cfg.clip_low, clip_high: cfg.clip_high, beta_neg: cfg.beta_neg };
         let steps = if cfg.loss_on_executed_only { cfg.replan_steps } else { h };
         let dims = if cfg.loss_on_executed_only { env_dims } else { a };
@@ -253,11 +263,11 @@ impl Trainer {
             Algorithm::FlowSde => {
                 let RolloutSampler::FlowSde { noise_level } = cfg.rollout_sampler else { unreachable!("validated") };
                 let mask = executed_mask(h, a, cfg.replan_steps, env_dims, &dev)?;
-                let xk = Tensor::from_vec(batch.iter().flat_map(|s| s.chain[0].clone()).collect::<Vec<f32>>(), (b, h, a), &dev)?;
-                let xn = Tensor::from_vec(batch.iter().flat_map(|s| s.chain[1].clone()).collect::<Vec<f32>>(), (b, h, a), &dev)?;
+                let xk = per_sample_chunk(batch, |s| &s.chain[0], h, a, &dev)?;
+                let xn = per_sample_chunk(batch, |s| &s.chain[1], h, a, &dev)?;
                 let ks: Vec<usize> = batch.iter().map(|s| s.sde_step).collect();
                 let lp = flow_sde_log_prob(m, &cache, &obs.state, &xk, &xn, &ks, cfg.denoise_steps, noise_level, &mask)?;
-                let old_lp = Tensor::from_vec(batch.iter().map(|s| s.old_log_prob).collect::<Vec<f32>>(), b, &dev)?;
+                let old_lp = per_sample(batch, |s| s.old_log_prob, &dev)?;
                 clipped_objective(&(lp - old_lp)?, &adv, clip)?
             }
             Algorithm::FlowNoise => {
@@ -265,10 +275,10 @@ impl Trainer {
                 let mask = executed_mask(h, a, cfg.replan_steps, env_dims, &dev)?;
                 let k = cfg.denoise_steps;
                 let chain: Vec<Tensor> = (0..=k)
-                    .map(|j| Tensor::from_vec(batch.iter().flat_map(|s| s.chain[j].clone()).collect::<Vec<f32>>(), (b, h, a), &dev))
+                    .map(|j| per_sample_chunk(batch, |s| &s.chain[j], h, a, &dev))
                     .collect::<candle_core::Result<_>>()?;
                 let (lp, ent) = flow_noise_log_prob(m, head, &cache, &obs.state, &chain, &mask)?;
-                let old_lp = Tensor::from_vec(batch.iter().map(|s| s.old_log_prob).collect::<Vec<f32>>(), b, &dev)?;
+                let old_lp = per_sample(batch, |s| s.old_log_prob, &dev)?;
                 let (pg, stats) = clipped_objective(&(lp - old_lp)?, &adv, clip)?;
                 let ent = ent.mean_all()?;
                 extra.push(("train/actor/entropy".into(), ent.to_scalar::<f32>()? as f64));
@@ -279,8 +289,8 @@ impl Trainer {
         // Critic on detached expert features of the current θ.
         let feats = value_features(m, &cache.detach(), &obs.state)?;
         let values = self.value_head.forward(&feats)?;
-        let old_v = Tensor::from_vec(batch.iter().map(|s| s.value).collect::<Vec<f32>>(), b, &dev)?;
-        let rets = Tensor::from_vec(batch.iter().map(|s| s.ret).collect::<Vec<f32>>(), b, &dev)?;
+        let old_v = per_sample(batch, |s| s.value, &dev)?;
+        let rets = per_sample(batch, |s| s.ret, &dev)?;
         let (vloss, vclip) = value_loss(&values, &old_v, &rets, cfg.value_clip, cfg.huber_delta)?;
         extra.push(("train/critic/value_loss".into(), vloss.to_scalar::<f32>()? as f64));
         extra.push(("train/critic/value_clip_ratio".into(), vclip));
