@@ -42,6 +42,10 @@ pub trait VecEnv {
     fn max_steps(&self) -> usize;
     /// Starts a new episode in environment `i`; `episode` picks its initial state (reproducible).
     fn reset(&mut self, i: usize, episode: u64) -> anyhow::Result<EnvObservation>;
+    /// Starts several episodes; environments whose resets are slow (LIBERO: seconds) do them in parallel.
+    fn reset_batch(&mut self, resets: &[(usize, u64)]) -> anyhow::Result<Vec<EnvObservation>> {
+        resets.iter().map(|&(i, e)| self.reset(i, e)).collect()
+    }
     /// Steps the environments in `active` with one action each; returns the new observation and outcome.
     fn step(&mut self, active: &[usize], actions: &[Vec<f32>]) -> anyhow::Result<Vec<(EnvObservation, StepOutcome)>>;
 }

@@ -114,13 +114,10 @@ pub fn collect(policy: &Policy, cfg: &RlConfig, env: &mut dyn VecEnv, next_episo
     let mut samples: Vec<ChunkSample> = Vec::new();
     let mut episodes = Vec::new();
     for _round in 0..cfg.episodes_per_env {
-        let mut obs: Vec<EnvObservation> = Vec::with_capacity(n);
-        let mut records: Vec<EpisodeRecord> = Vec::with_capacity(n);
-        for i in 0..n {
-            let id = next_episode();
-            obs.push(env.reset(i, id)?);
-            records.push(EpisodeRecord { episode: id, ..Default::default() });
-        }
+        let ids: Vec<u64> = (0..n).map(|_| next_episode()).collect();
+        let resets: Vec<(usize, u64)> = ids.iter().copied().enumerate().collect();
+        let mut obs: Vec<EnvObservation> = env.reset_batch(&resets)?;
+        let mut records: Vec<EpisodeRecord> = ids.iter().map(|&id| EpisodeRecord { episode: id, ..Default::default() }).collect();
         let mut active: Vec<usize> = (0..n).collect();
         let mut truncated_last: Vec<(usize, EnvObservation)> = Vec::new();
         while !active.is_empty() {

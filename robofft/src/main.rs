@@ -48,6 +48,9 @@ enum Command {
     /// The embedded default: BC-pretrain the tiny π0 on the built-in task, finetune it with RoboFFT,
     /// print the before/after success table and write the finetuned checkpoint.
     Quickstart(quickstart::QuickstartArgs),
+    /// Internal: a LIBERO worker process (started by robofft itself; speaks the bridge protocol on stdio).
+    #[command(hide = true)]
+    LiberoWorker,
 }
 
 fn main() {
@@ -76,6 +79,7 @@ fn run() -> Result<()> {
         Command::Sample(args) => sample::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Quickstart(args) => quickstart::run(args),
+        Command::LiberoWorker => robofft_libero_bridge::worker::run(),
     }
 }
 

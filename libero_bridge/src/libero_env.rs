@@ -1,0 +1,486 @@
+//! `LiberoEnv`: a batch of real LIBERO environments behind robofft's `VecEnv`, spread over worker processes.
+//!
+//! Env slot `i` lives in worker `i % num_workers`. A batched call sends every request first and then
+//! collects the replies, so the workers simulate and render in parallel while the parent waits.
+//! Episode ids map to the benchmark's fixed init states: episode `e` runs task `tasks[(e / 50) % tasks.len()]`
+//! from init state `e % 50` (50 = init states per task), so ids `0..50·n` cover every (task, init) pair once.
+
+use crate::observation::{env_observation, raw_images};
+use crate::pool::{available_memory_gib, Worker, WorkerFailure, WorkerSpec};
+use crate::protocol::{FrameMeta, Request};
+use crate::suite::{StepLimit, Suite};
+use crate::venv::LiberoVenv;
+use anyhow::{bail, ensure, Context, Result};
+use robofft_model::preprocess::RgbImage;
+use robofft_rl::env::{EnvObservation, StepOutcome, VecEnv};
+use std::path::PathBuf;
+use std::time::{Duration, Instant};
+
+/// LIBERO's dummy action while objects settle: no motion, gripper open.
+pub const NOOP_ACTION: [f64; 7] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+pub const ACTION_DIM: usize = 7;
+pub const STATE_DIM: usize = 8;
+
+#[derive(Debug, Clone)]
+pub struct LiberoConfig {
+    pub suite: Suite,
+    /// Task ids of the suite the episodes cycle through; empty = all.
+    pub tasks: Vec<usize>,
+    pub num_envs: usize,
+    pub num_workers: usize,
+    pub step_limit: StepLimit,
+    /// No-op steps after the init state before the policy acts (openpi 10; RLinf 15).
+    pub num_steps_wait: usize,
+    /// Camera resolution rendered (openpi 256; the model's pre-processing resizes with pad).
+    pub resolution: usize,
+    /// Base of the per-episode seed (openpi seeds 7): fixtures are re-placed randomly at every hard reset,
+    /// the init states do not cover them. Each reset is seeded from (seed, task, init state).
+    pub seed: u64,
+    /// No shadows, reflections or MSAA: about 2× faster, but not the images pretrained policies saw.
+    pub fast_render: bool,
+    /// Camera slots of the model (π0: 3; the third is a masked black image).
+    pub num_cameras: usize,
+    /// Keep every agentview frame of an episode in its record (videos).
+    pub record_frames: bool,
+    pub venv: Option<PathBuf>,
+    /// The executable that serves `libero-worker` (default: this one).
+    pub worker_exe: Option<PathBuf>,
+    pub mujoco_gl: String,
+    pub step_timeout: Duration,
+    /// Env construction plus reset (first use in a fresh venv JIT-compiles numba and fills Mesa's cache).
+    pub reset_timeout: Duration,
+    pub gib_per_env: f64,
+    pub verbose: bool,
+}
+
+impl Default for LiberoConfig {
+    fn default() -> Self {
+        Self {
+            suite: Suite::Spatial,
+            tasks: vec![],
+            num_envs: 1,
+            num_workers: 1,
+            step_limit: StepLimit::Eval,
+            num_steps_wait: 10,
+            resolution: 256,
+            seed: 7,
+            fast_render: false,
+            num_cameras: 3,
+            record_frames: false,
+            venv: None,
+            worker_exe: None,
+            mujoco_gl: std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into()),
+            step_timeout: Duration::from_secs(60),
+            reset_timeout: Duration::from_secs(300),
+            gib_per_env: 2.0,
+            verbose: std::env::var("ROBOFFT_LIBERO_VERBOSE").is_ok_and(|v| v == "1"),
+        }
+    }
+}
+
+/// A task of a suite, as LIBERO describes it.
+#[derive(Debug, Clone)]
+pub struct TaskInfo {
+    pub id: usize,
+    pub name: String,
+    pub language: String,
+    pub num_init_states: usize,
+}
+
+/// One finished episode.
+#[derive(Debug, Clone)]
+pub struct LiberoEpisode {
+    pub episode: u64,
+    pub task: usize,
+    pub init_state: usize,
+    pub success: bool,
+    /// Policy steps (after the warm-up).
+    pub length: usize,
+    pub infra_failure: bool,
+    /// Agentview frames, as the policy saw them (when `record_frames`).
+    pub frames: Vec<RgbImage>,
+}
+
+#[derive(Debug, Default)]
+struct SlotState {
+    episode: Option<LiberoEpisode>,
+    last: Option<EnvObservation>,
+    last_raw: Option<(FrameMeta, Vec<u8>)>,
+    prompt: String,
+    /// The slot's env died with its worker: its episode ends as an infrastructure failure.
+    lost: bool,
+    done: bool,
+}
+
+/// Per-step timing, for the overhead benchmark.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct StepTiming {
+    pub steps: u64,
+    /// Parent wall time of batched step calls.
+    pub wall_seconds: f64,
+    /// Σ over envs of time inside `env.step` in Python.
+    pub python_seconds: f64,
+    /// Σ over envs of the parent's per-reply conversion (frame → EnvObservation).
+    pub convert_seconds: f64,
+}
+
+pub struct LiberoEnv {
+    pub cfg: LiberoConfig,
+    spec: WorkerSpec,
+    workers: Vec<Worker>,
+    slots: Vec<SlotState>,
+    pub tasks: Vec<TaskInfo>,
+    finished: Vec<LiberoEpisode>,
+    pub restarts: usize,
+    pub timing: StepTiming,
+}
+
+impl LiberoEnv {
+    pub fn new(cfg: LiberoConfig) -> Result<Self> {
+        ensure!(cfg.num_envs >= 1, "num_envs must be at least 1");
+        ensure!(cfg.num_workers >= 1 && cfg.num_workers <= cfg.num_envs, "num_workers must be in 1..=num_envs ({}), got {}", cfg.num_envs, cfg.num_workers);
+        ensure!(cfg.resolution >= 32, "resolution {} is too small", cfg.resolution);
+        if let Some(avail) = available_memory_gib() {
+            let need = cfg.num_envs as f64 * cfg.gib_per_env + 0.5;
+            if need > avail {
+                let fit = ((avail - 0.5) / cfg.gib_per_env).floor().max(0.0) as usize;
+                bail!(
+                    "{} LIBERO envs need about {need:.1} GiB ({:.1} GiB per rendering env) but {avail:.1} GiB is available: use at most {fit} envs",
+                    cfg.num_envs,
+                    cfg.gib_per_env
+                );
+            }
+        }
+        let venv = LiberoVenv::locate(cfg.venv.as_deref())?;
+        let exe = match &cfg.worker_exe {
+            Some(p) => p.clone(),
+            None => std::env::current_exe().context("locating the robofft executable for the workers")?,
+        };
+        let spec = WorkerSpec { exe, venv, mujoco_gl: cfg.mujoco_gl.clone(), verbose: cfg.verbose };
+        // Start all workers at once: start-up is mostly importing MuJoCo and LIBERO.
+        let handles: Vec<_> = (0..cfg.num_workers)
+            .map(|_| {
+                let spec = spec.clone();
+                let t = cfg.reset_timeout;
+                std::thread::spawn(move || Worker::spawn(&spec, t))
+            })
+            .collect();
+        let mut workers = Vec::new();
+        for h in handles {
+            workers.push(h.join().map_err(|_| anyhow::anyhow!("worker start-up thread panicked"))??);
+        }
+        let (reply, _) = workers[0]
+            .call(&Request::DescribeSuite { suite: cfg.suite.name().into() }, cfg.reset_timeout)
+            .map_err(|e| anyhow::anyhow!("describing {}: {e}", cfg.suite.name()))?;
+        let all: Vec<serde_json::Value> = serde_json::from_value(reply.value.unwrap_or_default())?;
+        let tasks: Vec<TaskInfo> = all
+            .iter()
+            .enumerate()
+            .map(|(id, t)| TaskInfo {
+                id,
+                name: t["name"].as_str().unwrap_or_default().into(),
+                language: t["language"].as_str().unwrap_or_default().into(),
+                num_init_states: t["num_init_states"].as_u64().unwrap_or(0) as usize,
+            })
+            .collect();
+        for &t in &cfg.tasks {
+            ensure!(t < tasks.len(), "{} has tasks 0..{}, not {t}", cfg.suite.name(), tasks.len() - 1);
+        }
+        let slots = (0..cfg.num_envs).map(|_| SlotState::default()).collect();
+        Ok(Self { cfg, spec, workers, slots, tasks, finished: vec![], restarts: 0, timing: StepTiming::default() })
+    }
+
+    pub fn max_episode_steps(&self) -> usize {
+        self.cfg.suite.max_steps(self.cfg.step_limit)
+    }
+
+    fn task_ids(&self) -> Vec<usize> {
+        if self.cfg.tasks.is_empty() {
+            (0..self.tasks.len()).collect()
+        } else {
+            self.cfg.tasks.clone()
+        }
+    }
+
+    /// (task id, init state) of an episode id.
+    pub fn episode_task(&self, episode: u64) -> (usize, usize) {
+        let ids = self.task_ids();
+        let per = self.tasks[ids[0]].num_init_states.max(1) as u64;
+        let task = ids[((episode / per) % ids.len() as u64) as usize];
+        let n = self.tasks[task].num_init_states.max(1) as u64;
+        (task, (episode % n) as usize)
+    }
+
+    pub fn worker_of(&self, slot: usize) -> usize {
+        slot % self.workers.len()
+    }
+
+    pub fn worker_pids(&self) -> Vec<u32> {
+        self.workers.iter().map(|w| w.pid).collect()
+    }
+
+    pub fn worker_versions(&self) -> &serde_json::Value {
+        &self.workers[0].versions
+    }
+
+    /// Finished episodes since the last call.
+    pub fn take_episodes(&mut self) -> Vec<LiberoEpisode> {
+        std::mem::take(&mut self.finished)
+    }
+
+    fn restart(&mut self, w: usize, why: &str) -> Result<()> {
+        eprintln!("[libero] worker {} (pid {}) failed, restarting it: {why}", w, self.workers[w].pid);
+        self.workers[w].kill();
+        self.workers[w] = Worker::spawn(&self.spec, self.cfg.reset_timeout).context("restarting a LIBERO worker")?;
+        self.restarts += 1;
+        let n = self.workers.len();
+        for (i, s) in self.slots.iter_mut().enumerate() {
+            if i % n == w {
+                s.lost = true;
+            }
+        }
+        Ok(())
+    }
+
+    /// Sends one request per (slot, request) and collects the replies, workers running in parallel. Replies
+    /// come back per worker in request order. A dead worker fails all its requests of this batch.
+    fn batch(&mut self, reqs: Vec<(usize, Request)>, timeout: Duration) -> Result<Vec<std::result::Result<(FrameMeta, Vec<u8>), WorkerFailure>>> {
+        let n = self.workers.len();
+        let mut sent = vec![false; reqs.len()];
+        let mut dead: Vec<Option<String>> = vec![None; n];
+        for (k, (slot, req)) in reqs.iter().enumerate() {
+            let w = slot % n;
+            if dead[w].is_some() {
+                continue;
+            }
+            match self.workers[w].send(req) {
+                Ok(()) => sent[k] = true,
+                Err(e) => dead[w] = Some(format!("{e:#}")),
+            }
+        }
+        let mut out = Vec::with_capacity(reqs.len());
+        for (k, (slot, _)) in reqs.iter().enumerate() {
+            let w = slot % n;
+            if let Some(why) = &dead[w] {
+                out.push(Err(WorkerFailure::Dead(why.clone())));
+                continue;
+            }
+            debug_assert!(sent[k]);
+            match self.workers[w].recv(timeout) {
+                Ok((reply, blob)) => match reply.frame {
+                    Some(f) => out.push(Ok((f, blob))),
+                    None => out.push(Err(WorkerFailure::Python("reply without an observation".into()))),
+                },
+                Err(WorkerFailure::Dead(why)) => {
+                    dead[w] = Some(why.clone());
+                    out.push(Err(WorkerFailure::Dead(why)));
+                }
+                Err(e) => out.push(Err(e)),
+            }
+        }
+        for (w, why) in dead.iter().enumerate() {
+            if let Some(why) = why {
+                self.restart(w, why)?;
+            }
+        }
+        Ok(out)
+    }
+
+    fn observation(&mut self, slot: usize, meta: &FrameMeta, blob: &[u8]) -> Result<EnvObservation> {
+        if let Some(lang) = &meta.language {
+            self.slots[slot].prompt = lang.clone();
+        }
+        env_observation(meta, blob, &self.slots[slot].prompt, self.cfg.num_cameras)
+    }
+
+    fn finish(&mut self, slot: usize, infra: bool) {
+        let s = &mut self.slots[slot];
+        s.done = true;
+        if let Some(mut e) = s.episode.take() {
+            e.infra_failure |= infra;
+            self.finished.push(e);
+        }
+    }
+
+    /// Resets several envs at once (env construction and reset take seconds: they run in parallel).
+    pub fn reset_many(&mut self, resets: &[(usize, u64)]) -> Result<Vec<EnvObservation>> {
+        for &(i, _) in resets {
+            ensure!(i < self.slots.len(), "env {i} out of range: {} envs", self.slots.len());
+        }
+        let make = |env: &Self, (slot, episode): (usize, u64)| {
+            let (task, init_state) = env.episode_task(episode);
+            (
+                slot,
+                Request::Reset {
+                    slot,
+                    suite: env.cfg.suite.name().into(),
+                    task,
+                    init_state,
+                    num_steps_wait: env.cfg.num_steps_wait,
+                    resolution: env.cfg.resolution,
+                    seed: env.cfg.seed,
+                    fast_render: env.cfg.fast_render,
+                },
+            )
+        };
+        // An unfinished episode of a slot being reset is abandoned, not counted.
+        for &(i, _) in resets {
+            self.slots[i].episode = None;
+        }
+        let reqs: Vec<(usize, Request)> = resets.iter().map(|&r| make(self, r)).collect();
+        let mut replies = self.batch(reqs, self.cfg.reset_timeout)?;
+        // A reset is not part of an episode: a worker that died in it is retried once, then it is an error.
+        for (k, &(slot, episode)) in resets.iter().enumerate() {
+            if let Err(WorkerFailure::Dead(_)) = &replies[k] {
+                let req = make(self, (slot, episode));
+                replies[k] = self.batch(vec![req], self.cfg.reset_timeout)?.pop().expect("one reply");
+            }
+        }
+        let mut out = Vec::with_capacity(resets.len());
+        for (k, r) in replies.into_iter().enumerate() {
+            let (slot, episode) = resets[k];
+            let (meta, blob) = r.map_err(|e| anyhow::anyhow!("resetting LIBERO env {slot} for episode {episode}: {e}"))?;
+            let obs = self.observation(slot, &meta, &blob)?;
+            let (task, init_state) = self.episode_task(episode);
+            let frames = if self.cfg.record_frames { vec![obs.images[0].clone()] } else { vec![] };
+            let s = &mut self.slots[slot];
+            s.episode = Some(LiberoEpisode { episode, task, init_state, success: false, length: 0, infra_failure: false, frames });
+            s.last = Some(obs.clone());
+            s.last_raw = Some((meta, blob));
+            s.lost = false;
+            s.done = false;
+            out.push(obs);
+        }
+        Ok(out)
+    }
+
+    /// robosuite's raw values of an env's last observation (test hook): eef pos/quat, gripper qpos and
+    /// robosuite's own axis-angle of the quaternion.
+    pub fn raw_state(&mut self, slot: usize) -> Result<serde_json::Value> {
+        let w = self.worker_of(slot);
+        let t = self.cfg.step_timeout;
+        self.workers[w].call(&Request::RawState { slot }, t).map(|(r, _)| r.value.unwrap_or_default()).map_err(|e| anyhow::anyhow!("{e}"))
+    }
+
+    /// Moves `object` `dz` above `target` (test hook for success detection).
+    pub fn place_object(&mut self, slot: usize, object: &str, target: &str, dz: f64) -> Result<()> {
+        let w = self.worker_of(slot);
+        let t = self.cfg.step_timeout;
+        self.workers[w].call(&Request::PlaceObject { slot, object: object.into(), target: target.into(), dz }, t).map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(())
+    }
+
+    /// The task's BDDL goal predicates, e.g. `[["in", "alphabet_soup_1", "basket_1_contain_region"]]`.
+    pub fn goal_state(&mut self, slot: usize) -> Result<Vec<Vec<String>>> {
+        let w = self.worker_of(slot);
+        let t = self.cfg.step_timeout;
+        let (r, _) = self.workers[w].call(&Request::GoalState { slot }, t).map_err(|e| anyhow::anyhow!("{e}"))?;
+        Ok(serde_json::from_value(r.value.unwrap_or_default())?)
+    }
+
+    /// robosuite's raw camera frames (unrotated) and values of an env's last observation.
+    pub fn raw_frame(&self, slot: usize) -> Result<(FrameMeta, Vec<RgbImage>)> {
+        let (meta, blob) = self.slots[slot].last_raw.as_ref().with_context(|| format!("env {slot} has no observation yet"))?;
+        Ok((meta.clone(), raw_images(meta, blob)?))
+    }
+}
+
+impl VecEnv for LiberoEnv {
+    fn num_envs(&self) -> usize {
+        self.cfg.num_envs
+    }
+
+    fn action_dim(&self) -> usize {
+        ACTION_DIM
+    }
+
+    fn max_steps(&self) -> usize {
+        self.max_episode_steps()
+    }
+
+    fn reset(&mut self, i: usize, episode: u64) -> Result<EnvObservation> {
+        Ok(self.reset_many(&[(i, episode)])?.pop().expect("one observation"))
+    }
+
+    fn reset_batch(&mut self, resets: &[(usize, u64)]) -> Result<Vec<EnvObservation>> {
+        self.reset_many(resets)
+    }
+
+    fn step(&mut self, active: &[usize], actions: &[Vec<f32>]) -> Result<Vec<(EnvObservation, StepOutcome)>> {
+        ensure!(active.len() == actions.len(), "{} envs stepped with {} actions", active.len(), actions.len());
+        let max_steps = self.max_episode_steps();
+        let mut reqs = Vec::new();
+        let mut slot_of_req = Vec::new();
+        for (&i, a) in active.iter().zip(actions) {
+            ensure!(i < self.slots.len(), "env {i} out of range: {} envs", self.slots.len());
+            ensure!(a.len() == ACTION_DIM, "LIBERO takes {ACTION_DIM}-D actions (6 delta EEF + gripper), env {i} got {}", a.len());
+            let s = &self.slots[i];
+            if s.episode.is_none() || s.done {
+                bail!("env {i} is stepped without a running episode: reset it first");
+            }
+            if !s.lost {
+                if let Some(bad) = a.iter().find(|x| !x.is_finite()) {
+                    bail!("non-finite action {bad} for env {i}");
+                }
+                reqs.push((i, Request::Step { slot: i, action: a.iter().map(|&x| x as f64).collect() }));
+                slot_of_req.push(i);
+            }
+        }
+        let t0 = Instant::now();
+        let replies = self.batch(reqs, self.cfg.step_timeout)?;
+        let wall = t0.elapsed().as_secs_f64();
+        let mut by_slot: std::collections::HashMap<usize, _> = slot_of_req.into_iter().zip(replies).collect();
+        let mut out = Vec::with_capacity(active.len());
+        let mut python = 0.0;
+        let t1 = Instant::now();
+        for &i in active {
+            let infra = |env: &mut Self, why: Option<String>| {
+                if let Some(w) = why {
+                    eprintln!("[libero] env {i}: episode lost to an infrastructure failure: {w}");
+                }
+                env.finish(i, true);
+                let obs = env.slots[i].last.clone().expect("a reset env has an observation");
+                (obs, StepOutcome { reward: 0.0, success: false, terminated: false, truncated: false, infra_failure: true })
+            };
+            match by_slot.remove(&i) {
+                None => out.push(infra(self, None)),
+                Some(Err(WorkerFailure::Dead(w))) => out.push(infra(self, Some(w))),
+                Some(Err(WorkerFailure::Python(w))) => {
+                    // The env raised (e.g. unstable physics): its state is unknown, so it is rebuilt at the next reset.
+                    let wk = self.worker_of(i);
+                    let t = self.cfg.step_timeout;
+                    let _ = self.workers[wk].call(&Request::Close { slot: i }, t);
+                    out.push(infra(self, Some(w)))
+                }
+                Some(Ok((meta, blob))) => {
+                    python += meta.python_seconds;
+                    let obs = self.observation(i, &meta, &blob)?;
+                    let record = self.cfg.record_frames;
+                    let s = &mut self.slots[i];
+                    let ep = s.episode.as_mut().expect("checked above");
+                    ep.length += 1;
+                    if record {
+                        ep.frames.push(obs.images[0].clone());
+                    }
+                    // LIBERO's `done` is its success check; the reward is +1 at the first success.
+                    let success = meta.success || meta.done;
+                    let first = success && !ep.success;
+                    ep.success |= success;
+                    let terminated = success;
+                    let truncated = !terminated && ep.length >= max_steps;
+                    s.last = Some(obs.clone());
+                    s.last_raw = Some((meta, blob));
+                    if terminated || truncated {
+                        self.finish(i, false);
+                    }
+                    out.push((obs, StepOutcome { reward: if first { 1.0 } else { 0.0 }, success, terminated, truncated, infra_failure: false }));
+                }
+            }
+        }
+        self.timing.steps += out.len() as u64;
+        self.timing.wall_seconds += wall;
+        self.timing.python_seconds += python;
+        self.timing.convert_seconds += t1.elapsed().as_secs_f64();
+        Ok(out)
+    }
+}

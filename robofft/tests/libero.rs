@@ -1,0 +1,231 @@
+//! The LIBERO bridge against real LIBERO (robosuite 1.4 + MuJoCo, EGL on Mesa): the venv that
+//! `scripts/setup_libero.sh` installs, worker processes that are this package's `robofft` binary.
+//! Kept small (a few envs, tens of steps): one rendered step costs about 0.1–0.25 s on a CPU core.
+
+use robofft_libero_bridge::{LiberoConfig, LiberoEnv, StepLimit, Suite};
+use robofft_rl::env::VecEnv;
+use std::time::Duration;
+
+fn config(suite: Suite, envs: usize, workers: usize) -> LiberoConfig {
+    LiberoConfig {
+        suite,
+        num_envs: envs,
+        num_workers: workers,
+        worker_exe: Some(env!("CARGO_BIN_EXE_robofft").into()),
+        ..Default::default()
+    }
+}
+
+fn max_abs_u8(a: &[u8], b: &[u8]) -> u8 {
+    a.iter().zip(b).map(|(x, y)| x.abs_diff(*y)).max().unwrap_or(0)
+}
+
+#[test]
+fn observations_state_and_actions_follow_openpi_conventions() {
+    let mut env = LiberoEnv::new(config(Suite::Spatial, 1, 1)).expect("LIBERO env");
+    assert_eq!(env.tasks.len(), 10);
+    assert!(env.tasks.iter().all(|t| t.num_init_states == 50), "the benchmark's 50 fixed init states per task");
+    assert_eq!(env.max_steps(), 220, "openpi's eval limit for libero_spatial");
+    assert_eq!(env.action_dim(), 7);
+
+    let obs = env.reset(0, 3).unwrap();
+    assert_eq!(env.episode_task(3), (0, 3));
+    assert_eq!(obs.prompt, env.tasks[0].language);
+    assert_eq!(obs.images.len(), 3);
+    assert_eq!(obs.image_masks, vec![true, true, false], "agentview, wrist, masked right wrist");
+    for img in &obs.images {
+        assert_eq!((img.height, img.width, img.data.len()), (256, 256, 256 * 256 * 3));
+    }
+    assert!(obs.images[2].data.iter().all(|&x| x == 0));
+
+    // The 180° rotation, against robosuite's raw frames.
+    let (meta, raw) = env.raw_frame(0).unwrap();
+    for cam in 0..2 {
+        assert_eq!(obs.images[cam], raw[cam].rotate_180(), "camera {cam} is the raw frame rotated by 180°");
+        assert_ne!(obs.images[cam], raw[cam], "camera {cam}: a rendered scene is not rotation-symmetric");
+    }
+    assert_eq!(meta.images, vec![[256, 256, 3], [256, 256, 3]]);
+
+    // The 8-D state, against robosuite's own values and its quat2axisangle.
+    let r = env.raw_state(0).unwrap();
+    let want: Vec<f64> = ["eef_pos", "axis_angle", "gripper_qpos"]
+        .iter()
+        .flat_map(|k| r[*k].as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect::<Vec<_>>())
+        .collect();
+    assert_eq!(obs.state.len(), 8);
+    for (i, (&got, &w)) in obs.state.iter().zip(&want).enumerate() {
+        assert!((got as f64 - w).abs() < 1e-6, "state[{i}] = {got}, robosuite gives {w}");
+    }
+
+    // An init state reproduces the same first observation; another init state is another scene.
+    let again = env.reset(0, 3).unwrap();
+    assert_eq!(again.state, obs.state);
+    assert!(max_abs_u8(&again.images[0].data, &obs.images[0].data) <= 1, "same init state, same agentview");
+    let other = env.reset(0, 4).unwrap();
+    assert_ne!(other.state, obs.state, "init state 4 differs from init state 3");
+
+    // Scripted delta-EEF actions move the end effector in the commanded direction.
+    let start = other.state.clone();
+    let mut last = start.clone();
+    for _ in 0..8 {
+        let (o, out) = env.step(&[0], &[vec![1.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]]).unwrap().pop().unwrap();
+        assert!(!out.done());
+        last = o.state;
+    }
+    let dx = last[0] - start[0];
+    assert!(dx > 0.03, "+x for 8 steps moved the eef by {dx} m in x");
+    assert!((last[1] - start[1]).abs() < dx / 3.0 && (last[2] - start[2]).abs() < dx / 3.0, "motion stays mostly along x: {start:?} → {last:?}");
+    let before_up = last.clone();
+    for _ in 0..6 {
+        last = env.step(&[0], &[vec![0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]]).unwrap().pop().unwrap().0.state;
+    }
+    assert!(last[2] - before_up[2] > 0.02, "+z moved the eef up: {before_up:?} → {last:?}");
+    assert!(last[6] < before_up[6], "closing the gripper (+1) brings the fingers together: {} → {}", before_up[6], last[6]);
+
+    // Bad input is refused with a message, not sent to the simulator.
+    let e = env.step(&[0], &[vec![0.0; 6]]).unwrap_err().to_string();
+    assert!(e.contains("7-D"), "{e}");
+    let e = env.step(&[0], &[vec![f32::NAN, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0]]).unwrap_err().to_string();
+    assert!(e.contains("non-finite"), "{e}");
+}
+
+#[test]
+fn success_is_detected_when_the_goal_holds_and_episodes_are_recorded() {
+    let mut cfg = config(Suite::Object, 1, 1);
+    cfg.record_frames = true;
+    cfg.step_limit = StepLimit::Custom(40);
+    let mut env = LiberoEnv::new(cfg).unwrap();
+    let obs = env.reset(0, 0).unwrap();
+    assert_eq!(obs.prompt, "pick up the alphabet soup and place it in the basket");
+    let goal = env.goal_state(0).unwrap();
+    assert_eq!(goal, vec![vec!["in".to_string(), "alphabet_soup_1".into(), "basket_1_contain_region".into()]]);
+    let noop = vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+    for _ in 0..3 {
+        let (_, out) = env.step(&[0], &[noop.clone()]).unwrap().pop().unwrap();
+        assert!(!out.success && out.reward == 0.0);
+    }
+    env.place_object(0, "alphabet_soup_1", "basket_1", 0.06).unwrap();
+    let mut steps = 3;
+    let out = loop {
+        let (_, out) = env.step(&[0], &[noop.clone()]).unwrap().pop().unwrap();
+        steps += 1;
+        if out.done() || steps >= 30 {
+            break out;
+        }
+        assert_eq!(out.reward, 0.0);
+    };
+    assert!(out.success && out.terminated && !out.truncated && !out.infra_failure, "the soup in the basket is a success: {out:?}");
+    assert_eq!(out.reward, 1.0, "+1 at the first success");
+    let eps = env.take_episodes();
+    assert_eq!(eps.len(), 1);
+    let e = &eps[0];
+    assert!(e.success && !e.infra_failure);
+    assert_eq!((e.task, e.init_state, e.length), (0, 0, steps));
+    assert_eq!(e.frames.len(), steps + 1, "the first observation and one frame per step");
+
+    // A time limit without success is a truncation, not a termination.
+    env.reset(0, 1).unwrap();
+    let mut last = None;
+    for _ in 0..40 {
+        let (_, out) = env.step(&[0], &[noop.clone()]).unwrap().pop().unwrap();
+        last = Some(out);
+        if out.done() {
+            break;
+        }
+    }
+    let last = last.unwrap();
+    assert!(last.truncated && !last.terminated && !last.success, "{last:?}");
+    assert_eq!(env.take_episodes()[0].length, 40);
+}
+
+#[test]
+fn a_killed_or_hung_worker_is_restarted_and_the_batch_completes() {
+    let mut cfg = config(Suite::Spatial, 2, 2);
+    cfg.fast_render = true;
+    let mut env = LiberoEnv::new(cfg).unwrap();
+    env.reset_batch(&[(0, 0), (1, 51)]).unwrap();
+    assert_eq!((env.episode_task(51)), (1, 1));
+    let a = vec![vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]; 2];
+    let out = env.step(&[0, 1], &a).unwrap();
+    assert!(out.iter().all(|(_, o)| !o.done()));
+
+    // SIGKILL: the reply channel closes at once.
+    let pids = env.worker_pids();
+    assert_eq!(pids.len(), 2);
+    unsafe { libc::kill(pids[1] as i32, libc::SIGKILL) };
+    let out = env.step(&[0, 1], &a).unwrap();
+    assert!(!out[0].1.done(), "env 0's worker is untouched");
+    assert!(out[1].1.infra_failure && !out[1].1.success, "env 1's episode is an infrastructure failure: {:?}", out[1].1);
+    assert_eq!(env.restarts, 1);
+    assert_ne!(env.worker_pids()[1], pids[1], "a new worker took its place");
+    let eps = env.take_episodes();
+    assert_eq!(eps.len(), 1);
+    assert!(eps[0].infra_failure && eps[0].episode == 51);
+
+    // The batch goes on: env 1 resets on the fresh worker, env 0 continues its episode.
+    let o1 = env.reset_batch(&[(1, 52)]).unwrap();
+    assert_eq!(o1[0].images.len(), 3);
+    let out = env.step(&[0, 1], &a).unwrap();
+    assert!(out.iter().all(|(_, o)| !o.done()));
+
+    // SIGSTOP: a hung worker is found by the timeout, killed and replaced.
+    env.cfg.step_timeout = Duration::from_secs(5);
+    let pid0 = env.worker_pids()[0];
+    unsafe { libc::kill(pid0 as i32, libc::SIGSTOP) };
+    let out = env.step(&[0, 1], &a).unwrap();
+    assert!(out[0].1.infra_failure && !out[1].1.done(), "{:?}", out.iter().map(|o| o.1).collect::<Vec<_>>());
+    assert_eq!(env.restarts, 2);
+    env.reset_batch(&[(0, 2)]).unwrap();
+    let out = env.step(&[0, 1], &a).unwrap();
+    assert!(out.iter().all(|(_, o)| !o.done()));
+}
+
+#[test]
+fn tiny_pi0_drives_real_libero_through_the_rollout() {
+    use candle_core::Device;
+    use rand::SeedableRng;
+    use robofft_model::init::random_weights;
+    use robofft_model::norm_stats::NormStats;
+    use robofft_model::{Pi0, Pi0Config};
+    use robofft_rl::builtin::tiny_io;
+    use robofft_rl::rollout::{evaluate, success_rate};
+
+    let mcfg = Pi0Config::tiny();
+    let dev = Device::Cpu;
+    let params = robofft_model::Params::new(random_weights(&mcfg, 0, &dev).unwrap());
+    let model = Pi0::new(&mcfg, &params, &dev).unwrap();
+    let io = tiny_io(&mcfg, NormStats::neutral(mcfg.state_dim, mcfg.action_dim)).unwrap();
+    let mut cfg = config(Suite::Spatial, 2, 2);
+    cfg.fast_render = true;
+    cfg.step_limit = StepLimit::Custom(10);
+    let mut env = LiberoEnv::new(cfg).unwrap();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    // Episodes 0 and 50: task 0 and task 1, init state 0; 10 steps = two chunks of 5 (the tiny horizon).
+    let recs = evaluate(&model, &io, &mut env, &[0, 50], 3, 5, &mut rng).unwrap();
+    assert_eq!(recs.len(), 2);
+    for r in &recs {
+        assert_eq!(r.length, 10, "{r:?}");
+        assert!(!r.infra_failure);
+    }
+    assert_eq!(success_rate(&recs), 0.0, "a random policy does not solve LIBERO in 10 steps");
+    let eps = env.take_episodes();
+    let mut tasks: Vec<usize> = eps.iter().map(|e| e.task).collect();
+    tasks.sort();
+    assert_eq!(tasks, vec![0, 1]);
+}
+
+#[test]
+fn missing_venv_and_oversized_pools_are_refused_with_a_fix() {
+    let mut cfg = config(Suite::Spatial, 1, 1);
+    cfg.venv = Some("/nonexistent/venv".into());
+    let e = format!("{:#}", LiberoEnv::new(cfg).err().expect("no venv"));
+    assert!(e.contains("/nonexistent/venv") && e.contains("setup_libero.sh"), "{e}");
+
+    let cfg = config(Suite::Spatial, 4000, 2);
+    let e = format!("{:#}", LiberoEnv::new(cfg).err().expect("too many envs"));
+    assert!(e.contains("GiB") && e.contains("at most"), "{e}");
+
+    let cfg = config(Suite::Spatial, 2, 3);
+    assert!(LiberoEnv::new(cfg).is_err(), "more workers than envs");
+    assert!(Suite::parse("libero_11").unwrap_err().to_string().contains("libero_spatial"));
+}
