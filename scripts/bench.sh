@@ -22,6 +22,13 @@ out=BENCHMARKS.md
   echo '```'
   "$BIN" bench rl --presets tiny,mid --batch 8 --reps 3
   echo '```'
+  echo
+  echo '## LIBERO: env steps/s for 1 and 2 worker processes, bridge overhead'
+  echo
+  echo '```'
+  bash scripts/setup_libero.sh >/dev/null
+  "$BIN" bench libero --steps 30 --workers 1,2 2>/dev/null
+  echo '```'
 } > "$out.tmp"
 mv "$out.tmp" "$out"
 echo "wrote $out"

@@ -6,6 +6,8 @@ if ! command -v cargo >/dev/null; then
   echo "cargo not found: install Rust (https://rustup.rs) first" >&2
   exit 1
 fi
+echo "[setup] LIBERO: rendering libraries and the pinned venv"
+bash scripts/setup_libero.sh
 echo "[setup] building robofft (release)"
 cargo build --release
 BIN=target/release/robofft

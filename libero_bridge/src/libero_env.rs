@@ -19,6 +19,9 @@ use std::time::{Duration, Instant};
 /// LIBERO's dummy action while objects settle: no motion, gripper open.
 pub const NOOP_ACTION: [f64; 7] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
 pub const ACTION_DIM: usize = 7;
+
+/// A worker's answer to one request: an observation (header + image blob) or why there is none.
+type FrameReply = std::result::Result<(FrameMeta, Vec<u8>), WorkerFailure>;
 pub const STATE_DIM: usize = 8;
 
 #[derive(Debug, Clone)]
@@ -110,6 +113,7 @@ struct SlotState {
     /// The slot's env died with its worker: its episode ends as an infrastructure failure.
     lost: bool,
     done: bool,
+    recording: bool,
 }
 
 /// Per-step timing, for the overhead benchmark.
@@ -133,6 +137,9 @@ pub struct LiberoEnv {
     finished: Vec<LiberoEpisode>,
     pub restarts: usize,
     pub timing: StepTiming,
+    /// With `record_frames`: only these episodes keep frames (None = all). A 220-step episode is 43 MB of
+    /// 256² frames, so evaluations record only the episodes they make videos of.
+    pub record_only: Option<std::collections::HashSet<u64>>,
 }
 
 impl LiberoEnv {
@@ -187,7 +194,7 @@ impl LiberoEnv {
             ensure!(t < tasks.len(), "{} has tasks 0..{}, not {t}", cfg.suite.name(), tasks.len() - 1);
         }
         let slots = (0..cfg.num_envs).map(|_| SlotState::default()).collect();
-        Ok(Self { cfg, spec, workers, slots, tasks, finished: vec![], restarts: 0, timing: StepTiming::default() })
+        Ok(Self { cfg, spec, workers, slots, tasks, finished: vec![], restarts: 0, timing: StepTiming::default(), record_only: None })
     }
 
     pub fn max_episode_steps(&self) -> usize {
@@ -244,7 +251,7 @@ impl LiberoEnv {
 
     /// Sends one request per (slot, request) and collects the replies, workers running in parallel. Replies
     /// come back per worker in request order. A dead worker fails all its requests of this batch.
-    fn batch(&mut self, reqs: Vec<(usize, Request)>, timeout: Duration) -> Result<Vec<std::result::Result<(FrameMeta, Vec<u8>), WorkerFailure>>> {
+    fn batch(&mut self, reqs: Vec<(usize, Request)>, timeout: Duration) -> Result<Vec<FrameReply>> {
         let n = self.workers.len();
         let mut sent = vec![false; reqs.len()];
         let mut dead: Vec<Option<String>> = vec![None; n];
@@ -342,8 +349,10 @@ impl LiberoEnv {
             let (meta, blob) = r.map_err(|e| anyhow::anyhow!("resetting LIBERO env {slot} for episode {episode}: {e}"))?;
             let obs = self.observation(slot, &meta, &blob)?;
             let (task, init_state) = self.episode_task(episode);
-            let frames = if self.cfg.record_frames { vec![obs.images[0].clone()] } else { vec![] };
+            let recording = self.cfg.record_frames && self.record_only.as_ref().is_none_or(|r| r.contains(&episode));
+            let frames = if recording { vec![obs.images[0].clone()] } else { vec![] };
             let s = &mut self.slots[slot];
+            s.recording = recording;
             s.episode = Some(LiberoEpisode { episode, task, init_state, success: false, length: 0, infra_failure: false, frames });
             s.last = Some(obs.clone());
             s.last_raw = Some((meta, blob));
@@ -455,8 +464,8 @@ impl VecEnv for LiberoEnv {
                 Some(Ok((meta, blob))) => {
                     python += meta.python_seconds;
                     let obs = self.observation(i, &meta, &blob)?;
-                    let record = self.cfg.record_frames;
                     let s = &mut self.slots[i];
+                    let record = s.recording;
                     let ep = s.episode.as_mut().expect("checked above");
                     ep.length += 1;
                     if record {

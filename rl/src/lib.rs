@@ -20,6 +20,7 @@ pub mod pretrain;
 pub mod rollout;
 pub mod surrogate;
 pub mod trainer;
+pub mod training_state;
 
 pub use config::{Algorithm, RlConfig};
 pub use trainer::Trainer;

@@ -34,6 +34,20 @@ impl AdamW {
         Ok(Self { vars, m, v, step: 0, cfg })
     }
 
+    /// First and second moments, in `vars` order.
+    pub fn moments(&self) -> (&[Tensor], &[Tensor]) {
+        (&self.m, &self.v)
+    }
+
+    /// Replaces moment `which` (0 = m, 1 = v) of var `i` (restoring a saved state).
+    pub fn set_moment(&mut self, which: usize, i: usize, x: Tensor) {
+        if which == 0 {
+            self.m[i] = x;
+        } else {
+            self.v[i] = x;
+        }
+    }
+
     pub fn set_lr(&mut self, lr: f64) {
         self.cfg.lr = lr;
     }

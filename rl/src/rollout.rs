@@ -107,18 +107,26 @@ pub fn decide(policy: &Policy, cfg: &RlConfig, obs: &[&EnvObservation], env_dims
     Ok(ChunkDecision { chunks, values, chain, sde_step, log_prob })
 }
 
-/// Runs `cfg.episodes_per_env` episodes in every environment; `next_episode` gives each reset's episode id.
-pub fn collect(policy: &Policy, cfg: &RlConfig, env: &mut dyn VecEnv, next_episode: &mut dyn FnMut() -> u64, rng: &mut impl Rng) -> Result<(Vec<ChunkSample>, Vec<EpisodeRecord>)> {
+/// Runs `cfg.episodes_per_env` rounds of one episode per environment; `next_episode` gives each reset's
+/// episode id, or `None` to leave that environment idle for the round (an evaluation's last, partial round).
+pub fn collect(policy: &Policy, cfg: &RlConfig, env: &mut dyn VecEnv, next_episode: &mut dyn FnMut() -> Option<u64>, rng: &mut impl Rng) -> Result<(Vec<ChunkSample>, Vec<EpisodeRecord>)> {
     let n = env.num_envs();
     let dims = env.action_dim();
     let mut samples: Vec<ChunkSample> = Vec::new();
     let mut episodes = Vec::new();
     for _round in 0..cfg.episodes_per_env {
-        let ids: Vec<u64> = (0..n).map(|_| next_episode()).collect();
-        let resets: Vec<(usize, u64)> = ids.iter().copied().enumerate().collect();
-        let mut obs: Vec<EnvObservation> = env.reset_batch(&resets)?;
-        let mut records: Vec<EpisodeRecord> = ids.iter().map(|&id| EpisodeRecord { episode: id, ..Default::default() }).collect();
-        let mut active: Vec<usize> = (0..n).collect();
+        let ids: Vec<Option<u64>> = (0..n).map(|_| next_episode()).collect();
+        let resets: Vec<(usize, u64)> = ids.iter().enumerate().filter_map(|(i, id)| id.map(|id| (i, id))).collect();
+        if resets.is_empty() {
+            break;
+        }
+        // Idle environments keep a placeholder observation that is never shown to the policy.
+        let mut obs: Vec<EnvObservation> = vec![EnvObservation { images: vec![], image_masks: vec![], prompt: String::new(), state: vec![] }; n];
+        for ((i, _), o) in resets.iter().zip(env.reset_batch(&resets)?) {
+            obs[*i] = o;
+        }
+        let mut records: Vec<EpisodeRecord> = ids.iter().map(|id| EpisodeRecord { episode: id.unwrap_or(u64::MAX), ..Default::default() }).collect();
+        let mut active: Vec<usize> = resets.iter().map(|&(i, _)| i).collect();
         let mut truncated_last: Vec<(usize, EnvObservation)> = Vec::new();
         while !active.is_empty() {
             let batch: Vec<&EnvObservation> = active.iter().map(|&i| &obs[i]).collect();
@@ -188,7 +196,7 @@ pub fn collect(policy: &Policy, cfg: &RlConfig, env: &mut dyn VecEnv, next_episo
                 samples[*idx].bootstrap_value = v;
             }
         }
-        episodes.extend(records);
+        episodes.extend(records.into_iter().zip(&ids).filter(|(_, id)| id.is_some()).map(|(r, _)| r));
     }
     Ok((samples, episodes))
 }
@@ -222,10 +230,10 @@ pub fn evaluate(model: &Pi0, io: &PolicyIo, env: &mut dyn VecEnv, episodes: &[u6
     let policy = Policy { model, io, value_head: None, noise_head: None };
     let mut out = Vec::new();
     for chunk in episodes.chunks(env.num_envs()) {
-        let mut it = chunk.iter().copied().chain(std::iter::repeat(u64::MAX));
-        let mut next = || it.next().unwrap();
+        let mut it = chunk.iter().copied();
+        let mut next = || it.next();
         let (_, recs) = collect(&policy, &cfg, env, &mut next, rng)?;
-        out.extend(recs.into_iter().filter(|r| r.episode != u64::MAX).take(chunk.len()));
+        out.extend(recs);
     }
     Ok(out)
 }

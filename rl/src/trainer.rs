@@ -112,6 +112,25 @@ impl Trainer {
         Ok(Self { cfg, params, model, reference, actor_vars, value_head, noise_head, actor_opt, critic_opt, iteration: 0, episode_counter: 0, rng, device: device.clone() })
     }
 
+    pub fn actor_optimizer(&self) -> &AdamW {
+        &self.actor_opt
+    }
+    pub fn critic_optimizer(&self) -> &AdamW {
+        &self.critic_opt
+    }
+    pub fn actor_optimizer_mut(&mut self) -> &mut AdamW {
+        &mut self.actor_opt
+    }
+    pub fn critic_optimizer_mut(&mut self) -> &mut AdamW {
+        &mut self.critic_opt
+    }
+    pub fn episode_counter(&self) -> u64 {
+        self.episode_counter
+    }
+    pub fn set_episode_counter(&mut self, c: u64) {
+        self.episode_counter = c;
+    }
+
     fn policy<'a>(&'a self, io: &'a PolicyIo) -> Policy<'a> {
         Policy { model: &self.model, io, value_head: Some(&self.value_head), noise_head: self.noise_head.as_ref() }
     }
@@ -120,6 +139,8 @@ impl Trainer {
     pub fn iterate(&mut self, io: &PolicyIo, env: &mut dyn VecEnv) -> Result<Metrics> {
         let cfg = self.cfg.clone();
         let mut metrics = Metrics::new();
+        // Every random stream of an iteration derives from (seed, iteration): a resumed run replays it exactly.
+        self.rng = rand::rngs::StdRng::seed_from_u64(cfg.seed.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_mul(self.iteration as u64 + 1));
         // 1. θ_old: a frozen copy of the trainable tensors (frozen ones are shared, not copied).
         let old_params = self.params.snapshot()?;
         let old_model = Pi0::new(&self.model.cfg, &old_params, &self.device)?;
@@ -133,7 +154,7 @@ impl Trainer {
             let policy = self.policy(io);
             let mut next = || {
                 counter += 1;
-                base + counter
+                Some(base + counter)
             };
             collect(&policy, &cfg, env, &mut next, &mut rng).context("rollout")?
         };

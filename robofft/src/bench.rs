@@ -14,7 +14,8 @@ use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
-    /// What to measure: `model` (sampling, FM loss) or `rl` (policy-update cost per chunk sample).
+    /// What to measure: `model` (sampling, FM loss), `rl` (policy-update cost per chunk sample) or
+    /// `libero` (env steps/s for 1 and 2 workers, bridge overhead).
     #[arg(default_value = "model")]
     what: String,
     /// Comma-separated presets.
@@ -26,6 +27,18 @@ pub struct BenchArgs {
     /// Timed repetitions per figure (the median is reported).
     #[arg(long, default_value_t = 3)]
     reps: usize,
+    /// libero: suite to step.
+    #[arg(long, default_value = "libero_spatial")]
+    suite: String,
+    /// libero: timed steps per env.
+    #[arg(long, default_value_t = 30)]
+    steps: usize,
+    /// libero: comma-separated worker counts (one env per worker).
+    #[arg(long, default_value = "1,2")]
+    workers: String,
+    /// libero: no shadows/reflections/MSAA.
+    #[arg(long)]
+    fast_render: bool,
 }
 
 fn median_secs(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
@@ -60,8 +73,12 @@ pub fn run(args: BenchArgs) -> Result<()> {
     if args.what == "rl" {
         return bench_rl(&args, &device);
     }
+    if args.what == "libero" {
+        let workers = args.workers.split(',').map(|w| w.trim().parse::<usize>().map_err(|_| anyhow::anyhow!("--workers: `{w}` is not a count"))).collect::<Result<Vec<_>>>()?;
+        return crate::bench_libero::run(crate::bench_libero::LiberoBenchArgs { suite: args.suite.clone(), steps: args.steps, workers, fast_render: args.fast_render });
+    }
     if args.what != "model" {
-        bail!("unknown benchmark `{}`; available: model, rl", args.what);
+        bail!("unknown benchmark `{}`; available: model, rl, libero", args.what);
     }
     println!("robofft bench model — batch {}, f32 CPU, {} threads, median of {} reps", args.batch, candle_core::utils::get_num_threads(), args.reps);
     for name in args.presets.split(',') {

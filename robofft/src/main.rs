@@ -1,6 +1,16 @@
 //! `robofft`: finetune π0-style VLA policies with forward-process RL, evaluate them on LIBERO.
 
 mod bench;
+mod bench_libero;
+mod eval;
+mod export;
+mod finetune;
+mod plots;
+mod policy;
+mod pretrain_cmd;
+mod run_config;
+mod run_dir;
+mod video;
 mod quickstart;
 mod sample;
 
@@ -39,8 +49,12 @@ enum Command {
         #[arg(long)]
         force: bool,
     },
-    /// Describe a checkpoint: architecture, parameter counts, weight layout and dtype.
-    Info { checkpoint: PathBuf },
+    /// Describe a checkpoint (directory or hub id in the HF cache): architecture, parameter counts, layout, dtype.
+    Info {
+        checkpoint: String,
+        #[arg(long, default_value = "main")]
+        revision: String,
+    },
     /// Batch inference on pre-processed tensors from a safetensors file.
     Sample(sample::SampleArgs),
     /// Benchmarks, printed as ratios measured side by side in one run.
@@ -48,6 +62,14 @@ enum Command {
     /// The embedded default: BC-pretrain the tiny π0 on the built-in task, finetune it with RoboFFT,
     /// print the before/after success table and write the finetuned checkpoint.
     Quickstart(quickstart::QuickstartArgs),
+    /// Finetune a policy with RL from a TOML config (`configs/*.toml`), or resume a run.
+    Finetune(finetune::FinetuneArgs),
+    /// Evaluate a checkpoint on a LIBERO suite with openpi's protocol; writes eval_info.json (+ videos).
+    Eval(eval::EvalArgs),
+    /// Export a run's checkpoint as a lerobot/openpi-layout checkpoint directory.
+    Export(export::ExportArgs),
+    /// Behaviour-clone the tiny π0 on the built-in task's demonstrations and write the checkpoint.
+    Pretrain(pretrain_cmd::PretrainArgs),
     /// Internal: a LIBERO worker process (started by robofft itself; speaks the bridge protocol on stdio).
     #[command(hide = true)]
     LiberoWorker,
@@ -75,10 +97,14 @@ fn run() -> Result<()> {
             println!("wrote a random-weight checkpoint ({} layout) to {}", layout.name(), out.display());
             Ok(())
         }
-        Command::Info { checkpoint } => info(&checkpoint),
+        Command::Info { checkpoint, revision } => info(&policy::resolve_checkpoint_dir(&checkpoint, &revision)?),
         Command::Sample(args) => sample::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Quickstart(args) => quickstart::run(args),
+        Command::Finetune(args) => finetune::run(args),
+        Command::Eval(args) => eval::run(args),
+        Command::Export(args) => export::run(args),
+        Command::Pretrain(args) => pretrain_cmd::run(args),
         Command::LiberoWorker => robofft_libero_bridge::worker::run(),
     }
 }

@@ -101,13 +101,13 @@ fn success_is_detected_when_the_goal_holds_and_episodes_are_recorded() {
     assert_eq!(goal, vec![vec!["in".to_string(), "alphabet_soup_1".into(), "basket_1_contain_region".into()]]);
     let noop = vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
     for _ in 0..3 {
-        let (_, out) = env.step(&[0], &[noop.clone()]).unwrap().pop().unwrap();
+        let (_, out) = env.step(&[0], std::slice::from_ref(&noop)).unwrap().pop().unwrap();
         assert!(!out.success && out.reward == 0.0);
     }
     env.place_object(0, "alphabet_soup_1", "basket_1", 0.06).unwrap();
     let mut steps = 3;
     let out = loop {
-        let (_, out) = env.step(&[0], &[noop.clone()]).unwrap().pop().unwrap();
+        let (_, out) = env.step(&[0], std::slice::from_ref(&noop)).unwrap().pop().unwrap();
         steps += 1;
         if out.done() || steps >= 30 {
             break out;
@@ -127,7 +127,7 @@ fn success_is_detected_when_the_goal_holds_and_episodes_are_recorded() {
     env.reset(0, 1).unwrap();
     let mut last = None;
     for _ in 0..40 {
-        let (_, out) = env.step(&[0], &[noop.clone()]).unwrap().pop().unwrap();
+        let (_, out) = env.step(&[0], std::slice::from_ref(&noop)).unwrap().pop().unwrap();
         last = Some(out);
         if out.done() {
             break;

@@ -1,0 +1,116 @@
+//! Everything a run needs to continue exactly where it stopped, apart from the inference weights: the
+//! trainable tensors, both optimisers' moments and step counts, the value (and noise) head, the iteration and
+//! the episode counter. Random streams are derived from (seed, iteration), so no RNG state is stored.
+//! Saved as `state.safetensors` (tensors, f32) + `state.json` (counters).
+
+use crate::optim::AdamW;
+use crate::trainer::Trainer;
+use anyhow::{bail, ensure, Context, Result};
+use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
+use std::collections::HashMap;
+use std::path::Path;
+
+#[derive(Debug, Clone, Serialize, Deserialize, PartialEq)]
+pub struct TrainingCounters {
+    pub iteration: usize,
+    pub episode_counter: u64,
+    pub actor_opt_step: usize,
+    pub critic_opt_step: usize,
+    /// Environment steps taken so far (for the x-axis of curves).
+    pub env_steps: u64,
+}
+
+impl AdamW {
+    pub fn state_tensors(&self, prefix: &str) -> Vec<(String, Tensor)> {
+        let mut out = Vec::new();
+        for (i, (name, _)) in self.vars.iter().enumerate() {
+            out.push((format!("{prefix}.m.{name}"), self.moments().0[i].clone()));
+            out.push((format!("{prefix}.v.{name}"), self.moments().1[i].clone()));
+        }
+        out
+    }
+
+    pub fn load_state_tensors(&mut self, prefix: &str, t: &HashMap<String, Tensor>) -> Result<()> {
+        let names: Vec<String> = self.vars.iter().map(|(n, _)| n.clone()).collect();
+        for (i, name) in names.iter().enumerate() {
+            for (which, slot) in [("m", 0), ("v", 1)] {
+                let key = format!("{prefix}.{which}.{name}");
+                let x = t.get(&key).with_context(|| format!("training state lacks `{key}`"))?;
+                let want = self.vars[i].1.as_tensor().dims().to_vec();
+                ensure!(x.dims() == want.as_slice(), "training state `{key}` has shape {:?}, the optimiser expects {want:?}", x.dims());
+                self.set_moment(slot, i, x.clone());
+            }
+        }
+        Ok(())
+    }
+}
+
+impl Trainer {
+    /// The state tensors and counters of this trainer.
+    pub fn training_state(&self, env_steps: u64) -> (Vec<(String, Tensor)>, TrainingCounters) {
+        let mut t: Vec<(String, Tensor)> = Vec::new();
+        for (name, v) in &self.actor_vars {
+            t.push((format!("actor.{name}"), v.as_tensor().clone()));
+        }
+        for (name, v) in &self.value_head.mlp.vars {
+            t.push((format!("heads.{name}"), v.as_tensor().clone()));
+        }
+        if let Some(nh) = &self.noise_head {
+            for (name, v) in &nh.mlp.vars {
+                t.push((format!("heads.{name}"), v.as_tensor().clone()));
+            }
+        }
+        t.extend(self.actor_optimizer().state_tensors("actor_opt"));
+        t.extend(self.critic_optimizer().state_tensors("critic_opt"));
+        let c = TrainingCounters {
+            iteration: self.iteration,
+            episode_counter: self.episode_counter(),
+            actor_opt_step: self.actor_optimizer().step,
+            critic_opt_step: self.critic_optimizer().step,
+            env_steps,
+        };
+        (t, c)
+    }
+
+    pub fn save_training_state(&self, dir: &Path, env_steps: u64) -> Result<()> {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+        let (tensors, counters) = self.training_state(env_steps);
+        let map: HashMap<String, Tensor> = tensors.into_iter().collect();
+        candle_core::safetensors::save(&map, dir.join("state.safetensors")).with_context(|| format!("writing {}", dir.join("state.safetensors").display()))?;
+        std::fs::write(dir.join("state.json"), serde_json::to_vec_pretty(&counters)?)?;
+        Ok(())
+    }
+
+    /// Restores a state written by `save_training_state` into a trainer built from the same config and
+    /// the same initial policy. Returns the counters.
+    pub fn load_training_state(&mut self, dir: &Path, device: &Device) -> Result<TrainingCounters> {
+        let sp = dir.join("state.safetensors");
+        let t = candle_core::safetensors::load(&sp, device).with_context(|| format!("reading {}", sp.display()))?;
+        let jp = dir.join("state.json");
+        let c: TrainingCounters = serde_json::from_slice(&std::fs::read(&jp).with_context(|| format!("reading {}", jp.display()))?).with_context(|| format!("parsing {}", jp.display()))?;
+        let set = |prefix: &str, vars: &[(String, candle_core::Var)]| -> Result<()> {
+            for (name, v) in vars {
+                let key = format!("{prefix}.{name}");
+                let x = t.get(&key).with_context(|| format!("{} lacks `{key}` (was it written by another config or train scope?)", sp.display()))?;
+                if x.dims() != v.as_tensor().dims() {
+                    bail!("{}: `{key}` has shape {:?}, the model expects {:?}", sp.display(), x.dims(), v.as_tensor().dims());
+                }
+                v.set(x)?;
+            }
+            Ok(())
+        };
+        set("actor", &self.actor_vars)?;
+        set("heads", &self.value_head.mlp.vars)?;
+        if let Some(nh) = &self.noise_head {
+            set("heads", &nh.mlp.vars)?;
+        }
+        self.actor_optimizer_mut().load_state_tensors("actor_opt", &t)?;
+        self.critic_optimizer_mut().load_state_tensors("critic_opt", &t)?;
+        self.actor_optimizer_mut().step = c.actor_opt_step;
+        self.critic_optimizer_mut().step = c.critic_opt_step;
+        self.iteration = c.iteration;
+        self.set_episode_counter(c.episode_counter);
+        Ok(c)
+    }
+}

@@ -1,0 +1,59 @@
+//! `robofft bench libero`: env steps/s of real LIBERO for 1 and 2 worker processes (one env each), and what
+//! the Rust↔Python bridge adds to a step: the parent's wall time per batched step against the time spent
+//! inside robosuite's `env.step` (measured in Python). Both come from the same steps of one run.
+
+use anyhow::Result;
+use rand::{Rng, SeedableRng};
+use robofft_libero_bridge::{LiberoConfig, LiberoEnv, Suite};
+use robofft_rl::env::VecEnv;
+use std::time::Instant;
+
+pub struct LiberoBenchArgs {
+    pub suite: String,
+    pub steps: usize,
+    pub workers: Vec<usize>,
+    pub fast_render: bool,
+}
+
+pub fn run(a: LiberoBenchArgs) -> Result<()> {
+    let suite = Suite::parse(&a.suite)?;
+    println!("LIBERO {} task 0, agentview + wrist at 256², {} render, {} timed steps per env after 3 warm-up steps", suite.name(), if a.fast_render { "fast" } else { "default" }, a.steps);
+    println!("{:>8} {:>8} {:>12} {:>14} {:>16} {:>14} {:>10}", "workers", "envs", "steps/s", "wall/step ms", "env.step ms(py)", "other ms", "other %");
+    let mut base = None;
+    for &w in &a.workers {
+        let cfg = LiberoConfig { suite, tasks: vec![0], num_envs: w, num_workers: w, fast_render: a.fast_render, ..Default::default() };
+        let mut env = LiberoEnv::new(cfg)?;
+        let resets: Vec<(usize, u64)> = (0..w).map(|i| (i, i as u64)).collect();
+        env.reset_batch(&resets)?;
+        let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+        let ids: Vec<usize> = (0..w).collect();
+        let act = |rng: &mut rand::rngs::StdRng| -> Vec<Vec<f32>> { (0..w).map(|_| (0..7).map(|d| if d == 6 { -1.0 } else { rng.random_range(-0.3..0.3) }).collect()).collect() };
+        for _ in 0..3 {
+            env.step(&ids, &act(&mut rng))?;
+        }
+        env.timing = Default::default();
+        let t0 = Instant::now();
+        for _ in 0..a.steps {
+            let out = env.step(&ids, &act(&mut rng))?;
+            anyhow::ensure!(out.iter().all(|(_, o)| !o.done()), "an episode ended during the benchmark (raise the step limit)");
+        }
+        let wall = t0.elapsed().as_secs_f64();
+        let t = env.timing;
+        let sps = t.steps as f64 / wall;
+        let wall_per_batch = t.wall_seconds / a.steps as f64 * 1e3;
+        let py = t.python_seconds / t.steps as f64 * 1e3;
+        // With one env per worker and the workers in parallel, a batch takes as long as one env's step plus
+        // the bridge: the remainder after robosuite's own step time is what crossing into Python costs.
+        let bridge = wall_per_batch - py + t.convert_seconds / a.steps as f64 * 1e3;
+        println!("{w:>8} {w:>8} {sps:>12.2} {wall_per_batch:>14.1} {py:>16.1} {bridge:>14.2} {:>9.1}%", 100.0 * bridge / (wall_per_batch + t.convert_seconds / a.steps as f64 * 1e3));
+        base.get_or_insert(sps);
+        if let Some(b) = base {
+            if w != a.workers[0] {
+                println!("{:>8} throughput ×{:.2} against {} worker(s)", "", sps / b, a.workers[0]);
+            }
+        }
+    }
+    println!("other = wall per batched step − robosuite's env.step: with 1 worker that is the whole bridge (pipe, packing,");
+    println!("JSON, images into Rust buffers, 180° rotation); with several it also holds the wait for the slowest worker.");
+    Ok(())
+}

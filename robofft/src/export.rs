@@ -1,0 +1,70 @@
+//! `robofft export`: a run's checkpoint (`checkpoints/<iteration>/pretrained_model`) → a standalone
+//! checkpoint directory in lerobot's or openpi's key layout (config.json, model.safetensors, tokenizer.json,
+//! norm stats under assets/), loadable by lerobot/openpi and by robofft itself.
+
+use crate::run_dir::RunDir;
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device};
+use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles};
+use robofft_model::weights::Layout;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct ExportArgs {
+    /// The run directory.
+    #[arg(long)]
+    run: PathBuf,
+    /// Iteration to export (default: checkpoints/last).
+    #[arg(long)]
+    step: Option<usize>,
+    #[arg(long)]
+    out: PathBuf,
+    /// lerobot (`model.`-prefixed keys) or openpi (openpi-converted keys).
+    #[arg(long, default_value = "lerobot")]
+    layout: String,
+    /// f32 or bf16 (openpi's released weights are bf16).
+    #[arg(long, default_value = "f32")]
+    dtype: String,
+    #[arg(long)]
+    force: bool,
+}
+
+pub fn run(a: ExportArgs) -> Result<()> {
+    let layout = Layout::parse(&a.layout).with_context(|| format!("unknown layout `{}`; choose lerobot or openpi", a.layout))?;
+    let dtype = match a.dtype.as_str() {
+        "f32" => DType::F32,
+        "bf16" => DType::BF16,
+        d => bail!("unknown dtype `{d}`; choose f32 or bf16"),
+    };
+    if a.out.join("model.safetensors").exists() && !a.force {
+        bail!("{} already holds a checkpoint; pass --force to overwrite it", a.out.display());
+    }
+    let rd = RunDir { root: a.run.clone() };
+    let (it, dir) = rd.find_checkpoint(a.step)?;
+    let src = dir.join("pretrained_model");
+    let ck = Checkpoint::open(&src)?;
+    let loaded = ck.load_weights(&Device::Cpu)?;
+    let tokenizer = match &ck.tokenizer_path {
+        Some(p) => Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?),
+        None => None,
+    };
+    let n_action_steps = serde_json::from_slice::<serde_json::Value>(&std::fs::read(src.join("config.json"))?)?
+        .get("n_action_steps")
+        .and_then(|v| v.as_u64())
+        .unwrap_or(5) as usize;
+    write_checkpoint_dir(
+        &a.out,
+        &CheckpointFiles {
+            config: &ck.config,
+            tensors: &loaded.tensors,
+            layout,
+            dtype,
+            tokenizer_json: tokenizer.as_deref(),
+            norm_stats: ck.norm_stats.as_ref().map(|(_, s)| s),
+            asset_id: "robofft",
+            n_action_steps,
+        },
+    )?;
+    println!("exported iteration {it} of {} → {} ({} layout, {})", a.run.display(), a.out.display(), layout.name(), a.dtype);
+    Ok(())
+}

@@ -1,0 +1,72 @@
+//! Training curves against environment steps, as PNGs in `plots/`: success (rollout and held-out), KL to
+//! the reference and to θ_old, clip fraction, policy and value losses. Text uses a bundled DejaVu Sans
+//! (`assets/DejaVuSans.ttf`, Bitstream Vera licence), so no system fonts are needed.
+
+use crate::run_dir::RunDir;
+use anyhow::{anyhow, Result};
+use plotters::prelude::*;
+use std::sync::Once;
+
+static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
+static REGISTER: Once = Once::new();
+
+/// (file stem, title, metric keys).
+const PANELS: &[(&str, &str, &[&str])] = &[
+    ("success", "success rate", &["env/success_once", "eval/success"]),
+    ("kl", "KL", &["train/actor/kl_ref", "train/actor/approx_kl"]),
+    ("clip_fraction", "clip fraction", &["train/actor/clip_fraction"]),
+    ("losses", "losses", &["train/actor/policy_loss", "train/critic/value_loss"]),
+];
+
+pub fn write_plots(rd: &RunDir) -> Result<()> {
+    REGISTER.call_once(|| {
+        let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
+    });
+    let recs = rd.read_metrics()?;
+    let dir = rd.root.join("plots");
+    std::fs::create_dir_all(&dir)?;
+    for (stem, title, keys) in PANELS {
+        let series: Vec<(&str, Vec<(f64, f64)>)> = keys
+            .iter()
+            .map(|k| (*k, recs.iter().filter_map(|r| Some((r["env_steps"].as_f64()?, r.get(*k)?.as_f64()?))).filter(|(_, y)| y.is_finite()).collect::<Vec<_>>()))
+            .filter(|(_, pts)| !pts.is_empty())
+            .collect();
+        if series.is_empty() {
+            continue;
+        }
+        let path = dir.join(format!("{stem}.png"));
+        let tmp = dir.join(format!(".{stem}.tmp.png"));
+        draw(&tmp, title, &series).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+        std::fs::rename(&tmp, &path)?;
+    }
+    Ok(())
+}
+
+fn draw(path: &std::path::Path, title: &str, series: &[(&str, Vec<(f64, f64)>)]) -> std::result::Result<(), Box<dyn std::error::Error>> {
+    let root = BitMapBackend::new(path, (720, 420)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let xs = series.iter().flat_map(|(_, p)| p.iter().map(|q| q.0));
+    let ys = series.iter().flat_map(|(_, p)| p.iter().map(|q| q.1));
+    let (x0, x1) = xs.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), x| (a.min(x), b.max(x)));
+    let (y0, y1) = ys.fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), y| (a.min(y), b.max(y)));
+    let x1 = if x1 > x0 { x1 } else { x0 + 1.0 };
+    let pad = ((y1 - y0) * 0.05).max(1e-6);
+    let mut chart = ChartBuilder::on(&root)
+        .caption(title, ("sans-serif", 22))
+        .margin(12)
+        .x_label_area_size(40)
+        .y_label_area_size(60)
+        .build_cartesian_2d(x0..x1, (y0 - pad)..(y1 + pad))?;
+    chart.configure_mesh().x_desc("environment steps").label_style(("sans-serif", 13)).draw()?;
+    let colors = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44)];
+    for (i, (name, pts)) in series.iter().enumerate() {
+        let c = colors[i % colors.len()];
+        chart.draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?.label(*name).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+        if pts.len() < 30 {
+            chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
+        }
+    }
+    chart.configure_series_labels().background_style(WHITE.mix(0.8)).border_style(BLACK).label_font(("sans-serif", 13)).draw()?;
+    root.present()?;
+    Ok(())
+}

@@ -1,0 +1,125 @@
+//! Where a policy comes from: a checkpoint directory, a Hugging Face hub id (resolved in the standard HF
+//! cache), or `builtin:tiny`. Everything the rollout needs travels together: architecture, weights,
+//! tokenizer bytes (to write beside finetuned weights) and norm stats.
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device};
+use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles};
+use robofft_model::init::random_weights;
+use robofft_model::norm_stats::NormStats;
+use robofft_model::tokenizer::{tiny_tokenizer_json, PromptTokenizer};
+use robofft_model::weights::Layout;
+use robofft_model::{Params, Pi0Config};
+use robofft_rl::policy_io::PolicyIo;
+use std::path::{Path, PathBuf};
+
+pub struct StartPolicy {
+    pub cfg: Pi0Config,
+    pub params: Params,
+    pub io: PolicyIo,
+    pub tokenizer_json: Vec<u8>,
+    /// Where it was loaded from, for logs.
+    pub source: String,
+}
+
+impl StartPolicy {
+    pub fn builtin_tiny(seed: u64, device: &Device) -> Result<Self> {
+        let cfg = Pi0Config::tiny();
+        let tokenizer_json = serde_json::to_vec(&tiny_tokenizer_json(cfg.vocab_size)?)?;
+        let tok = PromptTokenizer::from_bytes(&tokenizer_json, Path::new("<built-in tiny tokenizer>"))?;
+        let io = PolicyIo::new(cfg.clone(), tok, NormStats::neutral(cfg.state_dim, cfg.action_dim));
+        let params = Params::new(random_weights(&cfg, seed, device)?);
+        Ok(Self { cfg, params, io, tokenizer_json, source: "builtin:tiny".into() })
+    }
+
+    pub fn from_dir(dir: &Path, device: &Device) -> Result<Self> {
+        let ck = Checkpoint::open(dir)?;
+        let tok_path = ck.tokenizer_path.clone().with_context(|| format!("{} has no tokenizer.json (the prompt tokenizer π0 needs; PaliGemma's is google/paligemma-3b-pt-224's)", dir.display()))?;
+        let tokenizer_json = std::fs::read(&tok_path).with_context(|| format!("reading {}", tok_path.display()))?;
+        let tok = PromptTokenizer::from_bytes(&tokenizer_json, &tok_path)?;
+        let (_, norm) = ck.norm_stats.clone().with_context(|| {
+            format!("{} has no norm stats (assets/<id>/norm_stats.json as openpi writes them, or lerobot's normaliser safetensors); compute them on the finetuning data first", dir.display())
+        })?;
+        let (_, params, _) = ck.load_model(device)?;
+        let io = PolicyIo::new(ck.config.clone(), tok, norm);
+        Ok(Self { cfg: ck.config.clone(), params, io, tokenizer_json, source: dir.display().to_string() })
+    }
+
+    /// A checkpoint directory, a hub id or `builtin:tiny`.
+    pub fn resolve(spec: &str, revision: &str, seed: u64, device: &Device) -> Result<Self> {
+        if spec == "builtin:tiny" {
+            return Self::builtin_tiny(seed, device);
+        }
+        let dir = resolve_checkpoint_dir(spec, revision)?;
+        Self::from_dir(&dir, device)
+    }
+
+    /// Writes this policy (its current constants) as an inference checkpoint directory.
+    pub fn write(&self, dir: &Path, params: &Params, layout: Layout, dtype: DType, n_action_steps: usize) -> Result<()> {
+        let tensors = params.snapshot()?.into_tensors();
+        write_checkpoint_dir(
+            dir,
+            &CheckpointFiles {
+                config: &self.cfg,
+                tensors: &tensors,
+                layout,
+                dtype,
+                tokenizer_json: Some(&self.tokenizer_json),
+                norm_stats: Some(&self.io.norm),
+                asset_id: "robofft",
+                n_action_steps,
+            },
+        )?;
+        Ok(())
+    }
+}
+
+/// The HF hub cache root: `$HF_HUB_CACHE`, `$HUGGINGFACE_HUB_CACHE`, `$HF_HOME/hub`, `$XDG_CACHE_HOME/huggingface/hub`,
+/// `~/.cache/huggingface/hub` (huggingface_hub's order).
+pub fn hf_cache_root() -> PathBuf {
+    let var = |k: &str| std::env::var_os(k).filter(|v| !v.is_empty()).map(PathBuf::from);
+    if let Some(p) = var("HF_HUB_CACHE").or_else(|| var("HUGGINGFACE_HUB_CACHE")) {
+        return p;
+    }
+    if let Some(h) = var("HF_HOME") {
+        return h.join("hub");
+    }
+    let cache = var("XDG_CACHE_HOME").unwrap_or_else(|| var("HOME").unwrap_or_else(|| PathBuf::from("/root")).join(".cache"));
+    cache.join("huggingface").join("hub")
+}
+
+fn looks_like_hub_id(s: &str) -> bool {
+    let parts: Vec<&str> = s.split('/').collect();
+    parts.len() == 2 && parts.iter().all(|p| !p.is_empty() && p.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) && !p.starts_with('.'))
+}
+
+/// A local directory as is; a hub id through the HF cache (`models--org--name/refs/<revision>` → commit →
+/// `snapshots/<commit>/`). Without a cached snapshot the error says where it looked and what to do.
+pub fn resolve_checkpoint_dir(spec: &str, revision: &str) -> Result<PathBuf> {
+    let p = Path::new(spec);
+    if p.is_dir() {
+        return Ok(p.to_path_buf());
+    }
+    if !looks_like_hub_id(spec) {
+        bail!("checkpoint `{spec}` is neither a directory nor a hub id (org/name)");
+    }
+    let root = hf_cache_root();
+    let repo = root.join(format!("models--{}", spec.replace('/', "--")));
+    let commit = if revision.len() == 40 && revision.chars().all(|c| c.is_ascii_hexdigit()) {
+        revision.to_string()
+    } else {
+        let r = repo.join("refs").join(revision);
+        match std::fs::read_to_string(&r) {
+            Ok(c) => c.trim().to_string(),
+            Err(_) => bail!(
+                "hub checkpoint {spec}@{revision} is not in the Hugging Face cache (looked for {}); this machine does not download: fetch it where there is network (`huggingface-cli download {spec}`), copy the cache, set HF_HUB_CACHE/HF_HOME to it, or pass a local directory",
+                r.display()
+            ),
+        }
+    };
+    let snap = repo.join("snapshots").join(&commit);
+    if !snap.join("model.safetensors").exists() {
+        bail!("hub checkpoint {spec}@{revision}: snapshot {} has no model.safetensors (incomplete download?)", snap.display());
+    }
+    Ok(snap)
+}

@@ -1,0 +1,57 @@
+//! `robofft pretrain`: flow-matching behaviour cloning of the tiny π0 on the built-in task's scripted,
+//! imperfect demonstrations (the SFT stand-in the built-in RL runs start from), written as a checkpoint.
+
+use anyhow::{bail, Result};
+use candle_core::{DType, Device};
+use robofft_model::tokenizer::tiny_tokenizer_json;
+use robofft_model::weights::Layout;
+use robofft_model::{Pi0, Pi0Config};
+use robofft_rl::arena::Demonstrator;
+use robofft_rl::builtin::{eval_success, pretrain_builtin};
+use robofft_rl::pretrain::PretrainConfig;
+use std::path::PathBuf;
+
+#[derive(clap::Args)]
+pub struct PretrainArgs {
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = 3000)]
+    steps: usize,
+    #[arg(long, default_value_t = 300)]
+    demos: usize,
+    #[arg(long, default_value_t = 32)]
+    batch_size: usize,
+    #[arg(long, default_value_t = 3e-3)]
+    lr: f64,
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Held-out episodes to report the BC policy's success on (0 = skip).
+    #[arg(long, default_value_t = 200)]
+    eval_episodes: usize,
+    #[arg(long)]
+    force: bool,
+}
+
+pub fn run(a: PretrainArgs) -> Result<()> {
+    if a.out.join("model.safetensors").exists() && !a.force {
+        bail!("{} already holds a checkpoint; pass --force to overwrite it", a.out.display());
+    }
+    let dev = Device::Cpu;
+    let cfg = Pi0Config::tiny();
+    let pcfg = PretrainConfig { steps: a.steps, batch_size: a.batch_size, lr: a.lr, seed: a.seed, ..Default::default() };
+    let t0 = std::time::Instant::now();
+    let pre = pretrain_builtin(&cfg, &Demonstrator::default(), a.demos, &pcfg, &dev)?;
+    println!("behaviour cloning: {} steps, loss {:.3} → {:.3}, {:.0} s", a.steps, pre.bc_curve[0], pre.bc_curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
+    if a.eval_episodes > 0 {
+        let m = Pi0::new(&cfg, &pre.params, &dev)?;
+        println!("held-out success (ODE, {} episodes): {:.1}%", a.eval_episodes, 100.0 * eval_success(&m, &pre.io, a.eval_episodes, 10, 5, 50, a.seed)?);
+    }
+    let tok = serde_json::to_vec_pretty(&tiny_tokenizer_json(cfg.vocab_size)?)?;
+    let tensors = pre.params.snapshot()?.into_tensors();
+    robofft_model::checkpoint::write_checkpoint_dir(
+        &a.out,
+        &robofft_model::checkpoint::CheckpointFiles { config: &cfg, tensors: &tensors, layout: Layout::Lerobot, dtype: DType::F32, tokenizer_json: Some(&tok), norm_stats: Some(&pre.io.norm), asset_id: "robofft/arena", n_action_steps: 5 },
+    )?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}

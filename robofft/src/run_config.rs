@@ -1,0 +1,275 @@
+//! A finetuning run's configuration: one TOML file (`configs/*.toml`) plus `--set section.key=value`
+//! overrides (hydra/draccus style). The `[rl]` table starts from a named preset (`preset = "robofft"`) and
+//! its keys override the preset's. Unknown keys anywhere are errors that name the key. The resolved config
+//! (preset expanded, overrides applied) is what the run directory keeps and what `--resume` reads.
+
+use anyhow::{bail, Context, Result};
+use robofft_libero_bridge::{StepLimit, Suite};
+use robofft_rl::RlConfig;
+use serde::{Deserialize, Serialize};
+use std::path::{Path, PathBuf};
+
+/// The `[rl] preset` value written into resolved configs: every field is present, no preset applies.
+pub const RESOLVED: &str = "none";
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RunConfig {
+    /// Run name; the run directory is `<run.out_dir>/<name>-<UTC timestamp>`.
+    pub name: String,
+    pub policy: PolicySection,
+    /// Behaviour cloning on the built-in task before RL (the quickstart's SFT stand-in).
+    pub pretrain: Option<PretrainSection>,
+    pub env: EnvSection,
+    pub rl: RlConfig,
+    #[serde(default)]
+    pub eval: EvalSection,
+    #[serde(default)]
+    pub run: RunSection,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PolicySection {
+    /// A checkpoint directory, a Hugging Face hub id (`org/name`), or `builtin:tiny` (random tiny π0 with the
+    /// built-in tokenizer and neutral norm stats).
+    pub checkpoint: String,
+    /// Hub revision (branch, tag or commit).
+    #[serde(default = "default_revision")]
+    pub revision: String,
+}
+
+fn default_revision() -> String {
+    "main".into()
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PretrainSection {
+    pub steps: usize,
+    pub demos: usize,
+    #[serde(default = "default_bc_batch")]
+    pub batch_size: usize,
+    #[serde(default = "default_bc_lr")]
+    pub lr: f64,
+}
+
+fn default_bc_batch() -> usize {
+    32
+}
+fn default_bc_lr() -> f64 {
+    3e-3
+}
+
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum EnvKind {
+    /// The built-in 2-D arena (coloured targets, instruction).
+    Arena,
+    /// Real LIBERO through the bridge.
+    Libero,
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvSection {
+    pub kind: EnvKind,
+    /// LIBERO suite: libero_spatial | libero_object | libero_goal | libero_10 | libero_90.
+    #[serde(default)]
+    pub suite: Option<String>,
+    /// Task ids the training episodes cycle through (empty = all of the suite).
+    #[serde(default)]
+    pub tasks: Vec<usize>,
+    /// LIBERO worker processes (the envs, `rl.num_envs`, are spread over them).
+    #[serde(default = "one")]
+    pub num_workers: usize,
+    /// "train" (RLinf: 240/240/320/480), "eval" (openpi: 220/280/300/520/400) or a number of steps.
+    #[serde(default = "default_limit")]
+    pub step_limit: toml::Value,
+    #[serde(default = "default_wait")]
+    pub num_steps_wait: usize,
+    /// No shadows/reflections/MSAA: for smoke tests only.
+    #[serde(default)]
+    pub fast_render: bool,
+}
+
+fn one() -> usize {
+    1
+}
+fn default_limit() -> toml::Value {
+    toml::Value::String("train".into())
+}
+fn default_wait() -> usize {
+    10
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct EvalSection {
+    /// Evaluate every this many iterations (0 = only at the end).
+    pub every: usize,
+    /// Arena: held-out episodes. LIBERO: trials per task (openpi: 50).
+    pub episodes: usize,
+    /// LIBERO tasks evaluated (empty = the training tasks).
+    pub tasks: Vec<usize>,
+    /// Videos kept per task at each LIBERO evaluation.
+    pub videos: usize,
+    /// LIBERO: episode limit of evaluations (default: openpi's per-suite limit).
+    pub max_steps: Option<usize>,
+}
+
+impl Default for EvalSection {
+    fn default() -> Self {
+        Self { every: 0, episodes: 50, tasks: vec![], videos: 0, max_steps: None }
+    }
+}
+
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct RunSection {
+    pub out_dir: PathBuf,
+    /// Save a checkpoint every this many iterations (the last iteration is always saved).
+    pub save_every: usize,
+    /// Keep at most this many iteration checkpoints (0 = all).
+    pub keep: usize,
+}
+
+impl Default for RunSection {
+    fn default() -> Self {
+        Self { out_dir: "runs".into(), save_every: 1, keep: 0 }
+    }
+}
+
+impl EnvSection {
+    pub fn suite(&self) -> Result<Suite> {
+        Suite::parse(self.suite.as_deref().context("env.suite is required for env.kind = \"libero\"")?)
+    }
+    pub fn step_limit(&self) -> Result<StepLimit> {
+        match &self.step_limit {
+            toml::Value::String(s) if s == "train" => Ok(StepLimit::Train),
+            toml::Value::String(s) if s == "eval" => Ok(StepLimit::Eval),
+            toml::Value::Integer(n) if *n > 0 => Ok(StepLimit::Custom(*n as usize)),
+            v => bail!("env.step_limit must be \"train\", \"eval\" or a positive number of steps, not {v}"),
+        }
+    }
+}
+
+/// Parses `a.b.c=value`: the value as a TOML literal (number, bool, string, array, inline table), or as a
+/// bare string when it is not one.
+fn parse_override(s: &str) -> Result<(Vec<String>, toml::Value)> {
+    let (path, value) = s.split_once('=').with_context(|| format!("--set `{s}`: expected section.key=value"))?;
+    let keys: Vec<String> = path.trim().split('.').map(|k| k.trim().to_string()).collect();
+    if keys.iter().any(|k| k.is_empty()) {
+        bail!("--set `{s}`: empty key in `{path}`");
+    }
+    let v = match toml::from_str::<toml::Table>(&format!("v = {}", value.trim())) {
+        Ok(mut t) => t.remove("v").expect("parsed"),
+        Err(_) => toml::Value::String(value.trim().to_string()),
+    };
+    Ok((keys, v))
+}
+
+fn set_path(t: &mut toml::Table, keys: &[String], v: toml::Value) -> Result<()> {
+    let (last, parents) = keys.split_last().expect("non-empty");
+    let mut cur = t;
+    for k in parents {
+        let entry = cur.entry(k.clone()).or_insert_with(|| toml::Value::Table(Default::default()));
+        cur = match entry {
+            toml::Value::Table(t) => t,
+            _ => bail!("--set {}: `{k}` is not a table", keys.join(".")),
+        };
+    }
+    cur.insert(last.clone(), v);
+    Ok(())
+}
+
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+impl RunConfig {
+    pub fn load(path: &Path, overrides: &[String]) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+        Self::parse(&text, overrides).with_context(|| format!("config {}", path.display()))
+    }
+
+    pub fn parse(text: &str, overrides: &[String]) -> Result<Self> {
+        let mut t: toml::Table = toml::from_str(text).context("not valid TOML")?;
+        for o in overrides {
+            let (keys, v) = parse_override(o)?;
+            set_path(&mut t, &keys, v)?;
+        }
+        let rl = match t.remove("rl") {
+            Some(toml::Value::Table(rl)) => rl,
+            Some(_) => bail!("`rl` must be a table"),
+            None => toml::Table::new(),
+        };
+        let mut rl = rl;
+        let preset = match rl.remove("preset") {
+            Some(toml::Value::String(p)) => p,
+            Some(v) => bail!("rl.preset must be a string, not {v}"),
+            None => "robofft".into(),
+        };
+        let resolved_rl = if preset == RESOLVED {
+            rl
+        } else {
+            let base = RlConfig::preset(&preset).with_context(|| format!("unknown rl.preset `{preset}`; choose one of robofft, pi_rl_flow_sde, pi_rl_flow_noise, fpo, drwr, arena_robofft, arena_flow_sde"))?;
+            let mut b = toml::Table::try_from(&base).context("serialising the rl preset")?;
+            merge(&mut b, rl);
+            b
+        };
+        t.insert("rl".into(), toml::Value::Table(resolved_rl));
+        let cfg: RunConfig = toml::Value::Table(t).try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.message()))?;
+        cfg.validate()?;
+        Ok(cfg)
+    }
+
+    pub fn validate(&self) -> Result<()> {
+        self.rl.validate().map_err(|e| anyhow::anyhow!("rl: {e}"))?;
+        if self.name.is_empty() || self.name.contains('/') {
+            bail!("name `{}` must be non-empty and contain no `/`", self.name);
+        }
+        match self.env.kind {
+            EnvKind::Libero => {
+                let suite = self.env.suite()?;
+                self.env.step_limit()?;
+                for &t in self.env.tasks.iter().chain(&self.eval.tasks) {
+                    if t >= suite.num_tasks() {
+                        bail!("task {t} is not in {} (tasks 0..{})", suite.name(), suite.num_tasks() - 1);
+                    }
+                }
+                if self.env.num_workers == 0 || self.env.num_workers > self.rl.num_envs {
+                    bail!("env.num_workers = {} must be in 1..=rl.num_envs ({})", self.env.num_workers, self.rl.num_envs);
+                }
+                if self.pretrain.is_some() {
+                    bail!("[pretrain] (behaviour cloning on the built-in task) needs env.kind = \"arena\"");
+                }
+            }
+            EnvKind::Arena => {
+                if self.env.suite.is_some() {
+                    bail!("env.suite applies to env.kind = \"libero\" only");
+                }
+            }
+        }
+        if self.run.save_every == 0 {
+            bail!("run.save_every must be at least 1");
+        }
+        Ok(())
+    }
+
+    /// The resolved config as TOML: `[rl]` complete, `preset = "none"`.
+    pub fn to_resolved_toml(&self) -> Result<String> {
+        let mut t = toml::Table::try_from(self).context("serialising the config")?;
+        if let Some(toml::Value::Table(rl)) = t.get_mut("rl") {
+            rl.insert("preset".into(), toml::Value::String(RESOLVED.into()));
+        }
+        Ok(format!("# Resolved robofft run config (preset expanded, --set applied). `robofft finetune --resume` reads it.\n{}", toml::to_string_pretty(&t)?))
+    }
+}
