@@ -229,3 +229,70 @@ fn missing_venv_and_oversized_pools_are_refused_with_a_fix() {
     assert!(LiberoEnv::new(cfg).is_err(), "more workers than envs");
     assert!(Suite::parse("libero_11").unwrap_err().to_string().contains("libero_spatial"));
 }
+
+fn robofft(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_robofft")).args(args).output().expect("robofft runs")
+}
+
+fn ok(out: &std::process::Output) -> String {
+    assert!(out.status.success(), "robofft failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+#[test]
+fn robofft_eval_writes_the_openpi_protocol_results() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("tiny");
+    ok(&robofft(&["init", "--out", ck.to_str().unwrap()]));
+    let out = dir.path().join("eval");
+    let stdout = ok(&robofft(&[
+        "eval", "--checkpoint", ck.to_str().unwrap(), "--suite", "libero_object", "--tasks", "2,5", "--trials", "2", "--workers", "2", "--max-steps", "5",
+        "--video", "1", "--denoise-steps", "2", "--fast-render", "--out", out.to_str().unwrap(),
+    ]));
+    assert!(stdout.contains("| all |"), "{stdout}");
+    let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("eval_info.json")).unwrap()).unwrap();
+    let p = &info["protocol"];
+    assert_eq!((p["suite"].as_str(), p["trials_per_task"].as_u64(), p["num_steps_wait"].as_u64(), p["replan_steps"].as_u64(), p["max_steps"].as_u64()), (Some("libero_object"), Some(2), Some(10), Some(5), Some(5)));
+    let tasks = info["per_task"].as_array().unwrap();
+    assert_eq!(tasks.iter().map(|t| t["task_id"].as_u64().unwrap()).collect::<Vec<_>>(), vec![2, 5]);
+    for t in tasks {
+        assert!(t["language"].as_str().unwrap().starts_with("pick up the"), "{t}");
+        let m = &t["metrics"];
+        assert_eq!(m["init_states"], serde_json::json!([0, 1]), "trial i runs init state i");
+        assert_eq!(m["episode_lengths"], serde_json::json!([5, 5]));
+        assert_eq!(m["successes"], serde_json::json!([false, false]));
+        assert_eq!((t["n_episodes"].as_u64(), t["pc_success"].as_f64()), (Some(2), Some(0.0)));
+        let videos = m["video_paths"].as_array().unwrap();
+        assert_eq!(videos.len(), 1, "one video per task");
+        let v = std::path::Path::new(videos[0].as_str().unwrap());
+        assert!(v.exists() && v.to_str().unwrap().contains("eval_episode_0_failure"), "{v:?}");
+    }
+    let o = &info["overall"];
+    assert_eq!((o["n_episodes"].as_u64(), o["infra_failures"].as_u64(), o["pc_success"].as_f64()), (Some(4), Some(0), Some(0.0)));
+    assert!(info["per_group"]["libero_object"]["n_episodes"].as_u64() == Some(4));
+
+    // Bad input: an unknown suite and an out-of-range task are refused with the fix named.
+    let e = robofft(&["eval", "--checkpoint", ck.to_str().unwrap(), "--suite", "libero_100"]);
+    assert!(String::from_utf8_lossy(&e.stderr).contains("libero_spatial"));
+    let e = robofft(&["eval", "--checkpoint", ck.to_str().unwrap(), "--suite", "libero_goal", "--tasks", "10", "--fast-render"]);
+    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("not 10"), "{}", String::from_utf8_lossy(&e.stderr));
+}
+
+#[test]
+fn libero_smoke_config_runs_finetuning_end_to_end() {
+    let dir = tempfile::tempdir().unwrap();
+    let run = dir.path().join("run");
+    let cfg = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/libero_smoke.toml");
+    let out = ok(&robofft(&["finetune", "--config", cfg.to_str().unwrap(), "--run-dir", run.to_str().unwrap()]));
+    assert!(out.contains("[it    2/2]"), "{out}");
+    let lines: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
+    assert_eq!(lines.iter().map(|l| l["iteration"].as_u64().unwrap()).collect::<Vec<_>>(), vec![0, 1, 2]);
+    assert_eq!(lines[1]["env/episodes"].as_f64(), Some(2.0));
+    assert_eq!(lines[1]["env/episode_len"].as_f64(), Some(10.0));
+    assert_eq!(lines[2]["env_steps"].as_u64(), Some(40));
+    assert!(lines[2].get("eval/success").is_some() && lines[1].get("train/actor/ratio").is_some());
+    assert!(run.join("plots/success.png").exists());
+    let videos: Vec<_> = std::fs::read_dir(run.join("eval/iteration_000002/videos/libero_spatial_0")).unwrap().collect();
+    assert_eq!(videos.len(), 1);
+    assert!(run.join("checkpoints/000002/pretrained_model/model.safetensors").exists());
+}
