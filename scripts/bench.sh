@@ -28,6 +28,7 @@ out=BENCHMARKS.md
   echo '```'
   bash scripts/setup_libero.sh >/dev/null
   "$BIN" bench libero --steps 30 --workers 1,2 2>/dev/null
+  "$BIN" bench libero --steps 30 --workers 1,2 --fast-render 2>/dev/null
   echo '```'
 } > "$out.tmp"
 mv "$out.tmp" "$out"

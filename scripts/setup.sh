@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# Fresh machine → a built robofft and its main job on the embedded default (the tiny π0 on the built-in task).
+# Fresh machine → everything installed, robofft built, and its main job on the embedded default: the tiny π0
+# behaviour-cloned and then RoboFFT-finetuned on the built-in task, with a before/after table and an export.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 if ! command -v cargo >/dev/null; then
@@ -11,11 +12,6 @@ bash scripts/setup_libero.sh
 echo "[setup] building robofft (release)"
 cargo build --release
 BIN=target/release/robofft
-CK=checkpoints/tiny
-if [ ! -f "$CK/model.safetensors" ]; then
-  echo "[setup] writing the tiny random-weight π0 to $CK"
-  "$BIN" init --preset tiny --out "$CK"
-fi
-"$BIN" info "$CK"
-echo "[setup] the main job on the embedded default: BC on the built-in task, then RoboFFT finetuning"
+echo "[setup] the main job on the embedded default: robofft quickstart"
 "$BIN" quickstart
+"$BIN" info checkpoints/quickstart

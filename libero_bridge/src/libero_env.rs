@@ -140,6 +140,8 @@ pub struct LiberoEnv {
     /// With `record_frames`: only these episodes keep frames (None = all). A 220-step episode is 43 MB of
     /// 256² frames, so evaluations record only the episodes they make videos of.
     pub record_only: Option<std::collections::HashSet<u64>>,
+    /// Advanced by one per finished episode (rollouts and evaluations take minutes on LIBERO).
+    pub progress: Option<indicatif::ProgressBar>,
 }
 
 impl LiberoEnv {
@@ -194,7 +196,7 @@ impl LiberoEnv {
             ensure!(t < tasks.len(), "{} has tasks 0..{}, not {t}", cfg.suite.name(), tasks.len() - 1);
         }
         let slots = (0..cfg.num_envs).map(|_| SlotState::default()).collect();
-        Ok(Self { cfg, spec, workers, slots, tasks, finished: vec![], restarts: 0, timing: StepTiming::default(), record_only: None })
+        Ok(Self { cfg, spec, workers, slots, tasks, finished: vec![], restarts: 0, timing: StepTiming::default(), record_only: None, progress: None })
     }
 
     pub fn max_episode_steps(&self) -> usize {
@@ -236,7 +238,7 @@ impl LiberoEnv {
     }
 
     fn restart(&mut self, w: usize, why: &str) -> Result<()> {
-        eprintln!("[libero] worker {} (pid {}) failed, restarting it: {why}", w, self.workers[w].pid);
+        tracing::warn!("LIBERO worker {} (pid {}) failed, restarting it: {why}", w, self.workers[w].pid);
         self.workers[w].kill();
         self.workers[w] = Worker::spawn(&self.spec, self.cfg.reset_timeout).context("restarting a LIBERO worker")?;
         self.restarts += 1;
@@ -305,6 +307,12 @@ impl LiberoEnv {
         s.done = true;
         if let Some(mut e) = s.episode.take() {
             e.infra_failure |= infra;
+            if let Some(p) = &self.progress {
+                p.inc(1);
+                if e.success {
+                    p.set_message(format!("{} successes", self.finished.iter().filter(|f| f.success).count() + 1));
+                }
+            }
             self.finished.push(e);
         }
     }
@@ -445,7 +453,7 @@ impl VecEnv for LiberoEnv {
         for &i in active {
             let infra = |env: &mut Self, why: Option<String>| {
                 if let Some(w) = why {
-                    eprintln!("[libero] env {i}: episode lost to an infrastructure failure: {w}");
+                    tracing::warn!("LIBERO env {i}: episode lost to an infrastructure failure: {w}");
                 }
                 env.finish(i, true);
                 let obs = env.slots[i].last.clone().expect("a reset env has an observation");

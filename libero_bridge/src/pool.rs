@@ -96,7 +96,7 @@ impl Worker {
         std::thread::spawn(move || {
             for line in BufReader::new(stderr).lines().map_while(|l| l.ok()) {
                 if verbose {
-                    eprintln!("[libero-worker {pid}] {line}");
+                    tracing::info!(target: "libero_worker", "[pid {pid}] {line}");
                 }
                 let mut t = tail.lock().expect("stderr tail");
                 if t.len() == 40 {

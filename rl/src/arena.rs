@@ -166,13 +166,16 @@ impl VecEnv for Arena {
 pub struct Demonstrator {
     pub p_hesitant: f64,
     pub hesitant_speed: f32,
+    /// When > 0, a hesitant episode instead waits this many steps in place (noise only) and then moves at
+    /// full speed: every demonstration still shows the right direction at full speed.
+    pub hesitant_wait: usize,
     pub noise: f32,
     pub gain: f32,
 }
 
 impl Default for Demonstrator {
     fn default() -> Self {
-        Self { p_hesitant: 0.5, hesitant_speed: 0.03, noise: 0.03, gain: 0.5 }
+        Self { p_hesitant: 0.5, hesitant_speed: 0.03, hesitant_wait: 0, noise: 0.03, gain: 0.5 }
     }
 }
 
@@ -181,16 +184,25 @@ pub struct DemoPlan {
     pub target: [f32; 2],
     /// Largest displacement per step this episode.
     pub speed: f32,
+    /// Steps spent waiting before moving.
+    pub wait: usize,
 }
 
 impl Demonstrator {
     pub fn plan(&self, ep: &ArenaEpisode, max_step: f32, rng: &mut impl Rng) -> DemoPlan {
-        let speed = if rng.random_bool(self.p_hesitant) { self.hesitant_speed } else { max_step };
-        DemoPlan { target: ep.goal_position(), speed }
+        let hesitant = rng.random_bool(self.p_hesitant);
+        let (speed, wait) = match (hesitant, self.hesitant_wait) {
+            (false, _) => (max_step, 0),
+            (true, 0) => (self.hesitant_speed, 0),
+            (true, w) => (max_step, w),
+        };
+        DemoPlan { target: ep.goal_position(), speed, wait }
     }
 
-    pub fn act(&self, agent: [f32; 2], plan: &DemoPlan, rng: &mut impl Rng) -> Vec<f32> {
+    /// The action at step `t` of the episode.
+    pub fn act(&self, agent: [f32; 2], plan: &DemoPlan, t: usize, rng: &mut impl Rng) -> Vec<f32> {
         let n = Normal::new(0.0f32, self.noise).expect("valid noise");
-        (0..2).map(|d| ((plan.target[d] - agent[d]) * self.gain).clamp(-plan.speed, plan.speed) + n.sample(rng)).collect()
+        let speed = if t < plan.wait { 0.0 } else { plan.speed };
+        (0..2).map(|d| ((plan.target[d] - agent[d]) * self.gain).clamp(-speed, speed) + n.sample(rng)).collect()
     }
 }

@@ -39,7 +39,7 @@ pub fn collect_demos(arena_cfg: &ArenaConfig, demo: &Demonstrator, episodes: usi
             if end.is_none() {
                 obs.push(arena.observe(0));
             }
-            let a = demo.act(arena.episodes[0].agent, &plan, &mut rng);
+            let a = demo.act(arena.episodes[0].agent, &plan, t, &mut rng);
             let o = arena.apply(0, &a);
             arena.episodes[0].done = false;
             acts.push(a);

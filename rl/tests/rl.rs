@@ -360,8 +360,8 @@ fn arena_rewards_success_and_truncates() -> R<()> {
         let mut a = Arena::new(cfg.clone(), 1);
         a.reset(0, 10_000 + e)?;
         let plan = demo.plan(&a.episodes[0], cfg.max_step, &mut rng);
-        for _ in 0..cfg.max_steps {
-            let act = demo.act(a.episodes[0].agent, &plan, &mut rng);
+        for t in 0..cfg.max_steps {
+            let act = demo.act(a.episodes[0].agent, &plan, t, &mut rng);
             let o = a.apply(0, &act);
             if o.done() {
                 wins += o.success as usize;

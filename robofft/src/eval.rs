@@ -109,7 +109,11 @@ pub fn evaluate_libero(model: &Pi0, io: &PolicyIo, env: &mut LiberoEnv, tasks: &
     let _ = env.take_episodes();
     let t0 = Instant::now();
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let saved_progress = env.progress.replace(crate::progress::bar(ids.len() as u64, "eval"));
     let result = evaluate(model, io, env, &ids, denoise, replan, &mut rng);
+    if let Some(p) = std::mem::replace(&mut env.progress, saved_progress) {
+        p.finish_and_clear();
+    }
     env.cfg.tasks = saved_tasks;
     env.record_only = None;
     result?;

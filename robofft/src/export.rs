@@ -7,7 +7,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles};
 use robofft_model::weights::Layout;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
 pub struct ExportArgs {
@@ -39,8 +39,15 @@ pub fn run(a: ExportArgs) -> Result<()> {
     if a.out.join("model.safetensors").exists() && !a.force {
         bail!("{} already holds a checkpoint; pass --force to overwrite it", a.out.display());
     }
-    let rd = RunDir { root: a.run.clone() };
-    let (it, dir) = rd.find_checkpoint(a.step)?;
+    let it = export_run(&a.run, a.step, &a.out, layout, dtype)?;
+    println!("exported iteration {it} of {} → {} ({} layout, {})", a.run.display(), a.out.display(), layout.name(), a.dtype);
+    Ok(())
+}
+
+/// Exports iteration `step` (default: last) of a run; returns the iteration.
+pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, dtype: DType) -> Result<usize> {
+    let rd = RunDir { root: run.to_path_buf() };
+    let (it, dir) = rd.find_checkpoint(step)?;
     let src = dir.join("pretrained_model");
     let ck = Checkpoint::open(&src)?;
     let loaded = ck.load_weights(&Device::Cpu)?;
@@ -53,7 +60,7 @@ pub fn run(a: ExportArgs) -> Result<()> {
         .and_then(|v| v.as_u64())
         .unwrap_or(5) as usize;
     write_checkpoint_dir(
-        &a.out,
+        out,
         &CheckpointFiles {
             config: &ck.config,
             tensors: &loaded.tensors,
@@ -65,6 +72,5 @@ pub fn run(a: ExportArgs) -> Result<()> {
             n_action_steps,
         },
     )?;
-    println!("exported iteration {it} of {} → {} ({} layout, {})", a.run.display(), a.out.display(), layout.name(), a.dtype);
-    Ok(())
+    Ok(it)
 }

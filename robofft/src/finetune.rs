@@ -156,7 +156,6 @@ fn run_eval(cfg: &RunConfig, trainer: &Trainer, start: &StartPolicy, envs: &mut 
 }
 
 pub fn run(args: FinetuneArgs) -> Result<()> {
-    let dev = Device::Cpu;
     let (cfg, rd) = match &args.resume {
         Some(dir) => {
             let path = dir.join("config.toml");
@@ -178,6 +177,12 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
             (cfg, RunDir { root })
         }
     };
+    run_in(cfg, rd, args.resume.is_some())
+}
+
+/// Runs (or, with `resume`, continues) the run `cfg` in `rd`.
+pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool) -> Result<()> {
+    let dev = Device::Cpu;
     robofft_model::checkpoint::write_atomic(&rd.root.join("config.toml"), cfg.to_resolved_toml()?.as_bytes())?;
     unsafe {
         libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t);
@@ -189,7 +194,7 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
     let mut trainer = Trainer::new(cfg.rl.clone(), &start.cfg, start.params.clone(), &dev)?;
     let mut env_steps = 0u64;
     match rd.last_checkpoint()? {
-        Some((it, dir)) if args.resume.is_some() => {
+        Some((it, dir)) if resume => {
             let c = trainer.load_training_state(&dir.join("training_state"), &dev)?;
             env_steps = c.env_steps;
             rd.truncate_metrics(it)?;
@@ -211,7 +216,15 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
 
     let total = cfg.rl.iterations;
     while trainer.iteration < total {
+        if let Envs::Libero(env) = &mut envs {
+            env.progress = Some(crate::progress::bar((cfg.rl.num_envs * cfg.rl.episodes_per_env) as u64, "rollout"));
+        }
         let m = trainer.iterate(&start.io, envs.vec_env())?;
+        if let Envs::Libero(env) = &mut envs {
+            if let Some(p) = env.progress.take() {
+                p.finish_and_clear();
+            }
+        }
         let it = trainer.iteration;
         let counted = m["env/episodes"] - m.get("env/infra_failures").copied().unwrap_or(0.0);
         env_steps += (m["env/episode_len"] * counted).round() as u64;
@@ -255,7 +268,7 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
             })?;
             rd.prune(cfg.run.keep)?;
             if let Err(e) = crate::plots::write_plots(&rd) {
-                eprintln!("[plots] not written: {e:#}");
+                tracing::warn!("plots not written: {e:#}");
             }
             if interrupted {
                 println!("[finetune] interrupted: saved {}; continue with `robofft finetune --resume {}`", dir.display(), rd.root.display());

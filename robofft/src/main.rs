@@ -8,6 +8,7 @@ mod finetune;
 mod plots;
 mod policy;
 mod pretrain_cmd;
+mod progress;
 mod run_config;
 mod run_dir;
 mod video;
@@ -76,6 +77,9 @@ enum Command {
 }
 
 fn main() {
+    // Logs go to stderr, filtered by RUST_LOG (default: warnings and robofft's own info lines).
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
+    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
     if let Err(e) = run() {
         eprintln!("error: {e:#}");
         std::process::exit(1);

@@ -93,8 +93,41 @@ fn looks_like_hub_id(s: &str) -> bool {
     parts.len() == 2 && parts.iter().all(|p| !p.is_empty() && p.chars().all(|c| c.is_ascii_alphanumeric() || "-_.".contains(c)) && !p.starts_with('.'))
 }
 
+/// Files of a hub repo that make a robofft/lerobot/openpi checkpoint (weights, config, tokenizer, norm stats).
+fn wanted(name: &str) -> bool {
+    let base = name.rsplit('/').next().unwrap_or(name);
+    name == "config.json"
+        || name == "model.safetensors"
+        || base == "tokenizer.json"
+        || base == "norm_stats.json" && name.starts_with("assets/")
+        || name.starts_with("policy_preprocessor") || name.starts_with("policy_postprocessor")
+}
+
+/// Downloads a hub checkpoint into the HF cache through hf-hub; returns its snapshot directory.
+fn download(spec: &str, revision: &str, root: &Path) -> Result<PathBuf> {
+    use hf_hub::api::sync::ApiBuilder;
+    use hf_hub::{Repo, RepoType};
+    let api = ApiBuilder::from_env().with_cache_dir(root.to_path_buf()).with_progress(std::io::IsTerminal::is_terminal(&std::io::stderr())).build()?;
+    let repo = api.repo(Repo::with_revision(spec.to_string(), RepoType::Model, revision.to_string()));
+    let info = repo.info()?;
+    let files: Vec<String> = info.siblings.iter().map(|s| s.rfilename.clone()).filter(|f| wanted(f)).collect();
+    if !files.iter().any(|f| f == "model.safetensors") {
+        bail!("hub repo {spec}@{revision} has no model.safetensors (files: {})", info.siblings.iter().map(|s| s.rfilename.as_str()).collect::<Vec<_>>().join(", "));
+    }
+    let mut snapshot = None;
+    for f in &files {
+        tracing::info!("downloading {spec}/{f}");
+        let p = repo.get(f)?;
+        if f == "config.json" {
+            snapshot = p.parent().map(Path::to_path_buf);
+        }
+    }
+    snapshot.with_context(|| format!("hub repo {spec}@{revision} has no config.json"))
+}
+
 /// A local directory as is; a hub id through the HF cache (`models--org--name/refs/<revision>` → commit →
-/// `snapshots/<commit>/`). Without a cached snapshot the error says where it looked and what to do.
+/// `snapshots/<commit>/`), downloaded through hf-hub when it is not cached and `HF_HUB_OFFLINE` is not set.
+/// Otherwise the error says where it looked and what to do.
 pub fn resolve_checkpoint_dir(spec: &str, revision: &str) -> Result<PathBuf> {
     let p = Path::new(spec);
     if p.is_dir() {
@@ -111,10 +144,21 @@ pub fn resolve_checkpoint_dir(spec: &str, revision: &str) -> Result<PathBuf> {
         let r = repo.join("refs").join(revision);
         match std::fs::read_to_string(&r) {
             Ok(c) => c.trim().to_string(),
-            Err(_) => bail!(
-                "hub checkpoint {spec}@{revision} is not in the Hugging Face cache (looked for {}); this machine does not download: fetch it where there is network (`huggingface-cli download {spec}`), copy the cache, set HF_HUB_CACHE/HF_HOME to it, or pass a local directory",
-                r.display()
-            ),
+            Err(_) => {
+                let offline = std::env::var("HF_HUB_OFFLINE").is_ok_and(|v| v == "1" || v.eq_ignore_ascii_case("true"));
+                let why = if offline {
+                    "HF_HUB_OFFLINE is set, so nothing was downloaded".to_string()
+                } else {
+                    match download(spec, revision, &root) {
+                        Ok(dir) => return Ok(dir),
+                        Err(e) => format!("downloading it failed: {e:#}"),
+                    }
+                };
+                bail!(
+                    "hub checkpoint {spec}@{revision} is not in the Hugging Face cache (looked for {}) and {why}. Fetch it where there is network (`huggingface-cli download {spec}`) and set HF_HUB_CACHE or HF_HOME to that cache, or pass a local directory",
+                    r.display()
+                )
+            }
         }
     };
     let snap = repo.join("snapshots").join(&commit);

@@ -28,6 +28,15 @@ pub struct PretrainArgs {
     /// Held-out episodes to report the BC policy's success on (0 = skip).
     #[arg(long, default_value_t = 200)]
     eval_episodes: usize,
+    /// Demonstrator: fraction of hesitant episodes.
+    #[arg(long, default_value_t = 0.5)]
+    p_hesitant: f64,
+    /// Demonstrator: speed of a hesitant episode.
+    #[arg(long, default_value_t = 0.03)]
+    hesitant_speed: f32,
+    /// Demonstrator: a hesitant episode waits this many steps, then moves at full speed (0 = move slowly).
+    #[arg(long, default_value_t = 0)]
+    hesitant_wait: usize,
     #[arg(long)]
     force: bool,
 }
@@ -40,7 +49,8 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     let cfg = Pi0Config::tiny();
     let pcfg = PretrainConfig { steps: a.steps, batch_size: a.batch_size, lr: a.lr, seed: a.seed, ..Default::default() };
     let t0 = std::time::Instant::now();
-    let pre = pretrain_builtin(&cfg, &Demonstrator::default(), a.demos, &pcfg, &dev)?;
+    let demo = Demonstrator { p_hesitant: a.p_hesitant, hesitant_speed: a.hesitant_speed, hesitant_wait: a.hesitant_wait, ..Default::default() };
+    let pre = pretrain_builtin(&cfg, &demo, a.demos, &pcfg, &dev)?;
     println!("behaviour cloning: {} steps, loss {:.3} → {:.3}, {:.0} s", a.steps, pre.bc_curve[0], pre.bc_curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
     if a.eval_episodes > 0 {
         let m = Pi0::new(&cfg, &pre.params, &dev)?;

@@ -41,7 +41,7 @@ pub fn write_video(stem: &Path, frames: &[RgbImage]) -> Result<PathBuf> {
         if child.wait()?.success() {
             return Ok(out);
         }
-        eprintln!("ffmpeg failed for {}; writing a GIF instead", out.display());
+        tracing::warn!("ffmpeg failed for {}; writing a GIF instead", out.display());
     }
     let out = stem.with_extension("gif");
     let tmp = out.with_extension("gif.tmp");
@@ -50,8 +50,7 @@ pub fn write_video(stem: &Path, frames: &[RgbImage]) -> Result<PathBuf> {
         let mut enc = gif::Encoder::new(std::io::BufWriter::new(file), w as u16, h as u16, &[])?;
         enc.set_repeat(gif::Repeat::Infinite)?;
         for f in frames {
-            let mut rgb = f.data.clone();
-            let mut frame = gif::Frame::from_rgb_speed(w as u16, h as u16, &mut rgb, 10);
+            let mut frame = gif::Frame::from_rgb_speed(w as u16, h as u16, &f.data, 10);
             frame.delay = (100 / FPS) as u16;
             enc.write_frame(&frame)?;
         }

@@ -288,8 +288,11 @@ fn hub_ids_resolve_in_a_fake_hf_cache() {
     ok(&with(&[("HF_HOME", home)], &["info", "acme/pi0-tiny", "--revision", sha]));
     let e = err_of(&with(&[("HF_HUB_CACHE", &cache)], &["info", "acme/pi0-tiny", "--revision", "v2"]));
     assert!(e.contains("refs/v2") && e.contains("HF_HUB_CACHE") && e.contains("local directory"), "{e}");
+    // Not cached: a download is tried through hf-hub (refused or unreachable here) unless HF_HUB_OFFLINE is set.
     let e = err_of(&with(&[("HF_HUB_CACHE", &cache)], &["info", "acme/other"]));
-    assert!(e.contains("models--acme--other"), "{e}");
+    assert!(e.contains("models--acme--other") && e.contains("downloading it failed"), "{e}");
+    let e = err_of(&with(&[("HF_HUB_CACHE", &cache), ("HF_HUB_OFFLINE", Path::new("1"))], &["info", "acme/other"]));
+    assert!(e.contains("HF_HUB_OFFLINE is set"), "{e}");
     std::fs::remove_file(snap.join("model.safetensors")).unwrap();
     assert!(err_of(&with(&[("HF_HUB_CACHE", &cache)], &["info", "acme/pi0-tiny"])).contains("no model.safetensors"));
 }

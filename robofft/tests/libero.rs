@@ -40,9 +40,9 @@ fn observations_state_and_actions_follow_openpi_conventions() {
 
     // The 180° rotation, against robosuite's raw frames.
     let (meta, raw) = env.raw_frame(0).unwrap();
-    for cam in 0..2 {
-        assert_eq!(obs.images[cam], raw[cam].rotate_180(), "camera {cam} is the raw frame rotated by 180°");
-        assert_ne!(obs.images[cam], raw[cam], "camera {cam}: a rendered scene is not rotation-symmetric");
+    for (cam, raw) in raw.iter().enumerate() {
+        assert_eq!(obs.images[cam], raw.rotate_180(), "camera {cam} is the raw frame rotated by 180°");
+        assert_ne!(&obs.images[cam], raw, "camera {cam}: a rendered scene is not rotation-symmetric");
     }
     assert_eq!(meta.images, vec![[256, 256, 3], [256, 256, 3]]);
 
