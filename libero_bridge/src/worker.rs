@@ -12,7 +12,7 @@ use std::fs::File;
 use std::io::{BufReader, BufWriter};
 use std::os::fd::FromRawFd;
 
-const WORKER_PY: &str = include_str!("../python/libero_worker.py");
+pub const WORKER_PY: &str = include_str!("../python/libero_worker.py");
 
 /// Environment variable through which the parent passes the venv's site-packages.
 pub const SITE_ENV: &str = "ROBOFFT_LIBERO_SITE";

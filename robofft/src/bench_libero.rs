@@ -15,6 +15,27 @@ pub struct LiberoBenchArgs {
     pub fast_render: bool,
 }
 
+/// The same task stepped by a plain Python loop in the venv (`libero_bridge/python/bench_loop.py`).
+fn python_loop(a: &LiberoBenchArgs, suite: Suite, processes: usize) -> Result<f64> {
+    let venv = robofft_libero_bridge::venv::LiberoVenv::locate(None)?;
+    let dir = std::env::temp_dir().join(format!("robofft-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir)?;
+    std::fs::write(dir.join("libero_worker.py"), robofft_libero_bridge::worker::WORKER_PY)?;
+    std::fs::write(dir.join("bench_loop.py"), include_str!("../../libero_bridge/python/bench_loop.py"))?;
+    let out = std::process::Command::new(venv.root.join("bin/python"))
+        .arg(dir.join("bench_loop.py"))
+        .args([suite.name(), "0", &a.steps.to_string(), if a.fast_render { "1" } else { "0" }, &processes.to_string()])
+        .env("MUJOCO_GL", std::env::var("MUJOCO_GL").unwrap_or_else(|_| "egl".into()))
+        .env("LP_NUM_THREADS", "1")
+        .output()?;
+    let _ = std::fs::remove_dir_all(&dir);
+    anyhow::ensure!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr).lines().last().unwrap_or(""));
+    let text = String::from_utf8_lossy(&out.stdout);
+    let line = text.lines().rev().find(|l| l.starts_with('{')).ok_or_else(|| anyhow::anyhow!("no result from bench_loop.py"))?;
+    let v: serde_json::Value = serde_json::from_str(line)?;
+    v["steps_per_s"].as_f64().ok_or_else(|| anyhow::anyhow!("bad result {line}"))
+}
+
 pub fn run(a: LiberoBenchArgs) -> Result<()> {
     let suite = Suite::parse(&a.suite)?;
     println!("LIBERO {} task 0, agentview + wrist at 256², {} render, {} timed steps per env after 3 warm-up steps", suite.name(), if a.fast_render { "fast" } else { "default" }, a.steps);
@@ -46,6 +67,11 @@ pub fn run(a: LiberoBenchArgs) -> Result<()> {
         // the bridge: the remainder after robosuite's own step time is what crossing into Python costs.
         let bridge = wall_per_batch - py + t.convert_seconds / a.steps as f64 * 1e3;
         println!("{w:>8} {w:>8} {sps:>12.2} {wall_per_batch:>14.1} {py:>16.1} {bridge:>14.2} {:>9.1}%", 100.0 * bridge / (wall_per_batch + t.convert_seconds / a.steps as f64 * 1e3));
+        drop(env);
+        match python_loop(&a, suite, w) {
+            Ok(py_sps) => println!("{:>8} pure-Python loop of the same env{}: {py_sps:.2} steps/s → bridge/python = {:.2}", "", if w > 1 { "s (spawned processes)" } else { "" }, sps / py_sps),
+            Err(e) => println!("{:>8} pure-Python loop not run: {e:#}", ""),
+        }
         base.get_or_insert(sps);
         if let Some(b) = base {
             if w != a.workers[0] {
