@@ -94,7 +94,9 @@ impl Default for PretrainConfig {
 
 /// Full-scope flow-matching BC (openpi's `compute_loss`: t ~ Beta(1.5, 1), one (t, ε) per chunk), loss on
 /// the env action dims only (lerobot's convention). Returns the trained constants and the loss curve.
-pub fn pretrain(model_cfg: &Pi0Config, params: Params, io: &PolicyIo, demos: &[DemoSample], env_dims: usize, cfg: &PretrainConfig, device: &Device) -> Result<(Params, Vec<f32>)> {
+/// `on_step(step, loss)` is called after every optimiser step (progress display).
+#[allow(clippy::too_many_arguments)]
+pub fn pretrain(model_cfg: &Pi0Config, params: Params, io: &PolicyIo, demos: &[DemoSample], env_dims: usize, cfg: &PretrainConfig, device: &Device, on_step: &dyn Fn(usize, f32)) -> Result<(Params, Vec<f32>)> {
     let mut params = params;
     let vars = params.make_trainable(|_| true)?;
     let model = Pi0::new(model_cfg, &params, device)?;
@@ -133,6 +135,7 @@ pub fn pretrain(model_cfg: &Pi0Config, params: Params, io: &PolicyIo, demos: &[D
         acc.clip_global_norm(1.0)?;
         opt.set_lr(scheduled_lr(cfg.lr, step, cfg.warmup, cfg.steps, 0.1));
         opt.apply(&acc.grads)?;
+        on_step(step + 1, *curve.last().expect("pushed above"));
     }
     drop(model);
     Ok((params.snapshot()?, curve))

@@ -35,6 +35,8 @@ pub struct Trainer {
     actor_opt: AdamW,
     critic_opt: AdamW,
     pub iteration: usize,
+    /// Called after every optimiser step of an update with (steps done, steps planned).
+    pub on_update_step: Option<Box<dyn Fn(usize, usize)>>,
     episode_counter: u64,
     rng: rand::rngs::StdRng,
     device: Device,
@@ -109,7 +111,7 @@ impl Trainer {
         }
         let actor_opt = AdamW::new(actor_all, adam(cfg.actor_lr))?;
         let critic_opt = AdamW::new(value_head.mlp.vars.clone(), adam(cfg.value_lr))?;
-        Ok(Self { cfg, params, model, reference, actor_vars, value_head, noise_head, actor_opt, critic_opt, iteration: 0, episode_counter: 0, rng, device: device.clone() })
+        Ok(Self { cfg, params, model, reference, actor_vars, value_head, noise_head, actor_opt, critic_opt, iteration: 0, on_update_step: None, episode_counter: 0, rng, device: device.clone() })
     }
 
     pub fn actor_optimizer(&self) -> &AdamW {
@@ -189,6 +191,8 @@ impl Trainer {
         let mut run = Running::default();
         let mut order: Vec<usize> = (0..samples.len()).collect();
         let mut stopped_early = 0.0;
+        let planned = cfg.update_epochs * samples.len().div_ceil(cfg.minibatch_size.max(1));
+        let mut done_steps = 0;
         'epochs: for _epoch in 0..cfg.update_epochs {
             order.shuffle(&mut self.rng);
             for mb in order.chunks(cfg.minibatch_size) {
@@ -216,6 +220,10 @@ impl Trainer {
                 run.add("train/actor/grad_norm", gn);
                 self.actor_opt.apply(&actor_acc.grads)?;
                 self.critic_opt.apply(&critic_acc.grads)?;
+                done_steps += 1;
+                if let Some(f) = &self.on_update_step {
+                    f(done_steps, planned);
+                }
                 if let Some(tk) = cfg.target_kl {
                     if epoch_kl > tk {
                         stopped_early = 1.0;

@@ -14,7 +14,7 @@ use robofft_model::tokenizer::{tiny_tokenizer_json, PromptTokenizer};
 use robofft_model::weights::Layout;
 use robofft_model::Pi0Config;
 use robofft_rl::arena::{Arena, Demonstrator};
-use robofft_rl::builtin::{arena_config, eval_success, pretrain_builtin};
+use robofft_rl::builtin::{arena_config, eval_success, pretrain_builtin_with_progress};
 use robofft_rl::env::VecEnv;
 use robofft_rl::pretrain::PretrainConfig;
 use robofft_rl::Trainer;
@@ -80,7 +80,12 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<StartPolic
         println!("[pretrain] behaviour cloning the tiny π0 on {} built-in demonstrations, {} steps", p.demos, p.steps);
         let t0 = std::time::Instant::now();
         let pcfg = PretrainConfig { steps: p.steps, batch_size: p.batch_size, lr: p.lr, seed: cfg.rl.seed, ..Default::default() };
-        let pre = pretrain_builtin(&mcfg, &Demonstrator::default(), p.demos, &pcfg, dev)?;
+        let bar = crate::progress::steps_bar(p.steps as u64, "BC");
+        let pre = pretrain_builtin_with_progress(&mcfg, &Demonstrator::default(), p.demos, &pcfg, dev, &|s, loss| {
+            bar.set_position(s as u64);
+            bar.set_message(format!("loss {loss:.3}"));
+        })?;
+        bar.finish_and_clear();
         println!("[pretrain] loss {:.3} → {:.3} in {:.0} s", pre.bc_curve[0], pre.bc_curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
         let tokenizer_json = serde_json::to_vec(&tiny_tokenizer_json(mcfg.vocab_size)?)?;
         let tok = PromptTokenizer::from_bytes(&tokenizer_json, Path::new("<built-in tiny tokenizer>"))?;
@@ -192,6 +197,17 @@ pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool) -> Result<()> {
     println!("[finetune] run {} — policy {}, {:?} on {:?} with {} envs, {} iterations", rd.root.display(), start.source, cfg.rl.algorithm, cfg.env.kind, cfg.rl.num_envs, cfg.rl.iterations);
     let mut envs = make_env(&cfg, &start.cfg)?;
     let mut trainer = Trainer::new(cfg.rl.clone(), &start.cfg, start.params.clone(), &dev)?;
+    let update_bar = crate::progress::steps_bar(0, "update");
+    {
+        let bar = update_bar.clone();
+        trainer.on_update_step = Some(Box::new(move |done, planned| {
+            bar.set_length(planned as u64);
+            bar.set_position(done as u64);
+            if done == planned {
+                bar.reset();
+            }
+        }));
+    }
     let mut env_steps = 0u64;
     match rd.last_checkpoint()? {
         Some((it, dir)) if resume => {

@@ -7,7 +7,7 @@ use robofft_model::tokenizer::tiny_tokenizer_json;
 use robofft_model::weights::Layout;
 use robofft_model::{Pi0, Pi0Config};
 use robofft_rl::arena::Demonstrator;
-use robofft_rl::builtin::{eval_success, pretrain_builtin};
+use robofft_rl::builtin::{eval_success, pretrain_builtin_with_progress};
 use robofft_rl::pretrain::PretrainConfig;
 use std::path::PathBuf;
 
@@ -50,7 +50,12 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     let pcfg = PretrainConfig { steps: a.steps, batch_size: a.batch_size, lr: a.lr, seed: a.seed, ..Default::default() };
     let t0 = std::time::Instant::now();
     let demo = Demonstrator { p_hesitant: a.p_hesitant, hesitant_speed: a.hesitant_speed, hesitant_wait: a.hesitant_wait, ..Default::default() };
-    let pre = pretrain_builtin(&cfg, &demo, a.demos, &pcfg, &dev)?;
+    let bar = crate::progress::steps_bar(a.steps as u64, "BC");
+    let pre = pretrain_builtin_with_progress(&cfg, &demo, a.demos, &pcfg, &dev, &|s, loss| {
+        bar.set_position(s as u64);
+        bar.set_message(format!("loss {loss:.3}"));
+    })?;
+    bar.finish_and_clear();
     println!("behaviour cloning: {} steps, loss {:.3} → {:.3}, {:.0} s", a.steps, pre.bc_curve[0], pre.bc_curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
     if a.eval_episodes > 0 {
         let m = Pi0::new(&cfg, &pre.params, &dev)?;

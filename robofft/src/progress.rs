@@ -4,9 +4,20 @@
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use std::io::IsTerminal;
 
-pub fn bar(len: u64, what: &str) -> ProgressBar {
+fn styled(len: u64, what: &str, unit: &str) -> ProgressBar {
     let pb = ProgressBar::with_draw_target(Some(len), if std::io::stderr().is_terminal() { ProgressDrawTarget::stderr() } else { ProgressDrawTarget::hidden() });
-    pb.set_style(ProgressStyle::with_template("{prefix:>10} [{bar:30}] {pos}/{len} episodes  {elapsed_precise} (eta {eta})  {msg}").expect("valid template").progress_chars("=> "));
+    let template = format!("{{prefix:>10}} [{{bar:30}}] {{pos}}/{{len}} {unit}  {{elapsed_precise}} (eta {{eta}})  {{msg}}");
+    pb.set_style(ProgressStyle::with_template(&template).expect("valid template").progress_chars("=> "));
     pb.set_prefix(what.to_string());
     pb
+}
+
+/// Episodes of a rollout or an evaluation.
+pub fn bar(len: u64, what: &str) -> ProgressBar {
+    styled(len, what, "episodes")
+}
+
+/// Optimiser steps (behaviour cloning, PPO update epochs).
+pub fn steps_bar(len: u64, what: &str) -> ProgressBar {
+    styled(len, what, "steps")
 }
