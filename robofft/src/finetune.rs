@@ -144,7 +144,8 @@ fn run_eval(cfg: &RunConfig, trainer: &Trainer, start: &StartPolicy, envs: &mut 
             };
             let limit = std::mem::replace(&mut env.cfg.step_limit, cfg.eval.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval));
             let out = rd.root.join("eval").join(format!("iteration_{iteration:06}"));
-            let info = evaluate_libero(&trainer.model, &start.io, env, &tasks, cfg.eval.episodes, 10, rl.replan_steps, cfg.eval.videos, &out, 7);
+            let videos = rd.root.join("videos").join(format!("iteration_{iteration:06}"));
+            let info = evaluate_libero(&trainer.model, &start.io, env, &tasks, cfg.eval.episodes, 10, rl.replan_steps, cfg.eval.videos, &videos, 7);
             env.cfg.step_limit = limit;
             let info = info?;
             std::fs::create_dir_all(&out)?;

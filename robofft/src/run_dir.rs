@@ -7,7 +7,7 @@
 //!   checkpoints/<iteration:06>/pretrained_model/   inference weights + config + tokenizer + norm stats
 //!                              training_state/     optimiser moments, heads, counters
 //!   checkpoints/last -> <iteration:06>
-//!   plots/*.png, videos/…
+//!   eval/iteration_<N>/eval_info.json, videos/iteration_<N>/<suite>_<task>/…, plots/*.png
 //! ```
 //! Checkpoints are written into a temp directory and renamed into place, then `last` is re-pointed by an
 //! atomic symlink rename: a kill at any moment leaves the previous checkpoint intact and `last` valid.

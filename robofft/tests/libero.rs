@@ -292,7 +292,8 @@ fn libero_smoke_config_runs_finetuning_end_to_end() {
     assert_eq!(lines[2]["env_steps"].as_u64(), Some(40));
     assert!(lines[2].get("eval/success").is_some() && lines[1].get("train/actor/ratio").is_some());
     assert!(run.join("plots/success.png").exists());
-    let videos: Vec<_> = std::fs::read_dir(run.join("eval/iteration_000002/videos/libero_spatial_0")).unwrap().collect();
+    let videos: Vec<_> = std::fs::read_dir(run.join("videos/iteration_000002/libero_spatial_0")).unwrap().collect();
     assert_eq!(videos.len(), 1);
+    assert!(run.join("eval/iteration_000002/eval_info.json").exists());
     assert!(run.join("checkpoints/000002/pretrained_model/model.safetensors").exists());
 }
