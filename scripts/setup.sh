@@ -9,6 +9,8 @@ if ! command -v cargo >/dev/null; then
 fi
 echo "[setup] LIBERO: rendering libraries and the pinned venv"
 bash scripts/setup_libero.sh
+# Build against the interpreter the LIBERO workers will embed (its libpython, its version).
+export PYO3_PYTHON="${PYO3_PYTHON:-${ROBOFFT_LIBERO_VENV:-$PWD/.venv-libero}/bin/python}"
 echo "[setup] building robofft (release)"
 cargo build --release
 BIN=target/release/robofft

@@ -6,4 +6,6 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup_test_env.sh
 bash scripts/setup_libero.sh
+# Build against the interpreter the LIBERO workers will embed (its libpython, its version).
+export PYO3_PYTHON="${PYO3_PYTHON:-${ROBOFFT_LIBERO_VENV:-$PWD/.venv-libero}/bin/python}"
 cargo test --release --workspace
