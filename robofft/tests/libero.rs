@@ -195,14 +195,16 @@ fn tiny_pi0_drives_real_libero_through_the_rollout() {
     let params = robofft_model::Params::new(random_weights(&mcfg, 0, &dev).unwrap());
     let model = Pi0::new(&mcfg, &params, &dev).unwrap();
     let io = tiny_io(&mcfg, NormStats::neutral(mcfg.state_dim, mcfg.action_dim)).unwrap();
-    let mut cfg = config(Suite::Spatial, 2, 2);
+    // 3 envs in 2 workers: worker 0 holds envs 0 and 2.
+    let mut cfg = config(Suite::Spatial, 3, 2);
     cfg.fast_render = true;
     cfg.step_limit = StepLimit::Custom(10);
     let mut env = LiberoEnv::new(cfg).unwrap();
+    assert_eq!((env.worker_of(0), env.worker_of(1), env.worker_of(2)), (0, 1, 0));
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    // Episodes 0 and 50: task 0 and task 1, init state 0; 10 steps = two chunks of 5 (the tiny horizon).
-    let recs = evaluate(&model, &io, &mut env, &[0, 50], 3, 5, &mut rng).unwrap();
-    assert_eq!(recs.len(), 2);
+    // Episodes 0, 50, 100: tasks 0, 1, 2 from init state 0; 10 steps = two chunks of 5 (the tiny horizon).
+    let recs = evaluate(&model, &io, &mut env, &[0, 50, 100], 3, 5, &mut rng).unwrap();
+    assert_eq!(recs.len(), 3);
     for r in &recs {
         assert_eq!(r.length, 10, "{r:?}");
         assert!(!r.infra_failure);
@@ -211,7 +213,7 @@ fn tiny_pi0_drives_real_libero_through_the_rollout() {
     let eps = env.take_episodes();
     let mut tasks: Vec<usize> = eps.iter().map(|e| e.task).collect();
     tasks.sort();
-    assert_eq!(tasks, vec![0, 1]);
+    assert_eq!(tasks, vec![0, 1, 2]);
 }
 
 #[test]
