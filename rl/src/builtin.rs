@@ -24,6 +24,18 @@ pub struct Pretrained {
     pub bc_curve: Vec<f32>,
 }
 
+impl Pretrained {
+    /// A behaviour-cloned checkpoint directory (as `robofft pretrain` writes it): weights, tokenizer, norm stats.
+    pub fn from_checkpoint(dir: &std::path::Path, device: &Device) -> Result<Self> {
+        let ck = robofft_model::checkpoint::Checkpoint::open(dir)?;
+        let tok_path = ck.tokenizer_path.clone().ok_or_else(|| anyhow::anyhow!("{} has no tokenizer.json", dir.display()))?;
+        let tok = PromptTokenizer::from_file(&tok_path)?;
+        let (_, norm) = ck.norm_stats.clone().ok_or_else(|| anyhow::anyhow!("{} has no norm stats", dir.display()))?;
+        let (_, params, _) = ck.load_model(device)?;
+        Ok(Self { model_cfg: ck.config.clone(), params, io: PolicyIo::new(ck.config.clone(), tok, norm), bc_curve: vec![] })
+    }
+}
+
 /// The arena rendered at the model's resolution, with the model's camera slots.
 pub fn arena_config(model_cfg: &Pi0Config) -> ArenaConfig {
     ArenaConfig { image_size: model_cfg.vision.image_size, num_cameras: model_cfg.num_cameras, ..Default::default() }
