@@ -14,6 +14,21 @@ use std::path::Path;
 
 const EVAL_EPISODES: usize = 300;
 
+/// Finetunes `pre` with `rl` (seed `seed`) and returns the held-out ODE success.
+fn run(pre: &Pretrained, mut rl: RlConfig, seed: u64, dev: &Device) -> f64 {
+    rl.seed = seed;
+    let t = std::time::Instant::now();
+    let trainer = finetune_builtin(pre, rl.clone(), dev, |tr, m| {
+        if tr.iteration % 10 == 0 {
+            println!("  {:?} seed {seed} it {:>3}: rollout success {:.2}", rl.algorithm, tr.iteration, m["env/success_once"]);
+        }
+    })
+    .unwrap();
+    let sr = eval_success(&trainer.model, &pre.io, EVAL_EPISODES, rl.denoise_steps, rl.replan_steps, 50, 0).unwrap();
+    println!("{:?} seed {seed}: {:.1}% after {} iterations ({:.0}s)", rl.algorithm, sr * 100.0, rl.iterations, t.elapsed().as_secs_f64());
+    sr
+}
+
 #[test]
 fn robofft_and_flow_sde_improve_a_bc_policy_on_the_builtin_task() {
     let dev = Device::Cpu;
@@ -26,21 +41,8 @@ fn robofft_and_flow_sde_improve_a_bc_policy_on_the_builtin_task() {
     println!("BC start: {:.1}% ODE success on {EVAL_EPISODES} held-out episodes (pretrain {:.0}s, loss {:.3} → {:.3})", bc * 100.0, t0.elapsed().as_secs_f64(), pre.bc_curve[0], pre.bc_curve.last().unwrap());
     assert!((0.15..=0.65).contains(&bc), "the BC start should succeed sometimes, not always: {bc}");
 
-    let run = |mut rl: RlConfig, seed: u64| -> f64 {
-        rl.seed = seed;
-        let t = std::time::Instant::now();
-        let trainer = finetune_builtin(&pre, rl.clone(), &dev, |tr, m| {
-            if tr.iteration % 10 == 0 {
-                println!("  {:?} seed {seed} it {:>3}: rollout success {:.2}", rl.algorithm, tr.iteration, m["env/success_once"]);
-            }
-        })
-        .unwrap();
-        let sr = eval_success(&trainer.model, &pre.io, EVAL_EPISODES, rl.denoise_steps, rl.replan_steps, 50, 0).unwrap();
-        println!("{:?} seed {seed}: {:.1}% after {} iterations ({:.0}s)", rl.algorithm, sr * 100.0, rl.iterations, t.elapsed().as_secs_f64());
-        sr
-    };
-    let robofft: Vec<f64> = [0, 1].iter().map(|&s| run(RlConfig::arena_robofft(), s)).collect();
-    let flow_sde = run(RlConfig::arena_flow_sde(), 0);
+    let robofft: Vec<f64> = [0, 1].iter().map(|&s| run(&pre, RlConfig::arena_robofft(), s, &dev)).collect();
+    let flow_sde = run(&pre, RlConfig::arena_flow_sde(), 0, &dev);
     let mean = robofft.iter().sum::<f64>() / robofft.len() as f64;
     println!("RoboFFT mean {:.1}% (seeds {:?}), π_RL Flow-SDE {:.1}%, BC {:.1}%", mean * 100.0, robofft, flow_sde * 100.0, bc * 100.0);
     // Paired evaluation (the same held-out episodes before and after): the standard error of a difference
@@ -64,21 +66,8 @@ fn robofft_reaches_90_percent_from_an_sft_start() {
     println!("SFT start: {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
     assert!((0.7..=0.88).contains(&bc), "the SFT checkpoint should be as recorded in its README (82 %): {bc}");
 
-    let run = |mut rl: RlConfig, seed: u64| -> f64 {
-        rl.seed = seed;
-        let t = std::time::Instant::now();
-        let trainer = finetune_builtin(&pre, rl.clone(), &dev, |tr, m| {
-            if tr.iteration % 20 == 0 {
-                println!("  {:?} seed {seed} it {:>3}: rollout success {:.2}", rl.algorithm, tr.iteration, m["env/success_once"]);
-            }
-        })
-        .unwrap();
-        let sr = eval_success(&trainer.model, &pre.io, EVAL_EPISODES, rl.denoise_steps, rl.replan_steps, 50, 0).unwrap();
-        println!("{:?} seed {seed}: {:.1}% after {} iterations ({:.0}s)", rl.algorithm, sr * 100.0, rl.iterations, t.elapsed().as_secs_f64());
-        sr
-    };
     let rl = RlConfig { iterations: 40, ..RlConfig::arena_robofft() };
-    let robofft: Vec<f64> = [0, 1].iter().map(|&s| run(rl.clone(), s)).collect();
+    let robofft: Vec<f64> = [0, 1].iter().map(|&s| run(&pre, rl.clone(), s, &dev)).collect();
     let mean = robofft.iter().sum::<f64>() / robofft.len() as f64;
     println!("RoboFFT mean {:.1}% (seeds {:?}), SFT {:.1}%", mean * 100.0, robofft, bc * 100.0);
     for (s, r) in robofft.iter().enumerate() {
