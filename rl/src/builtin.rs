@@ -28,9 +28,11 @@ impl Pretrained {
     /// A behaviour-cloned checkpoint directory (as `robofft pretrain` writes it): weights, tokenizer, norm stats.
     pub fn from_checkpoint(dir: &std::path::Path, device: &Device) -> Result<Self> {
         let ck = robofft_model::checkpoint::Checkpoint::open(dir)?;
-        let tok_path = ck.tokenizer_path.clone().ok_or_else(|| anyhow::anyhow!("{} has no tokenizer.json", dir.display()))?;
+        let tok_path = ck.tokenizer_path.clone().ok_or_else(|| anyhow::anyhow!("{} has no tokenizer.json (the prompt tokenizer π0 needs; PaliGemma's is google/paligemma-3b-pt-224's)", dir.display()))?;
         let tok = PromptTokenizer::from_file(&tok_path)?;
-        let (_, norm) = ck.norm_stats.clone().ok_or_else(|| anyhow::anyhow!("{} has no norm stats", dir.display()))?;
+        let (_, norm) = ck.norm_stats.clone().ok_or_else(|| {
+            anyhow::anyhow!("{} has no norm stats (assets/<id>/norm_stats.json as openpi writes them, or lerobot's normaliser safetensors); compute them on the finetuning data first", dir.display())
+        })?;
         let (_, params, _) = ck.load_model(device)?;
         Ok(Self { model_cfg: ck.config.clone(), params, io: PolicyIo::new(ck.config.clone(), tok, norm), bc_curve: vec![] })
     }

@@ -33,16 +33,11 @@ impl StartPolicy {
     }
 
     pub fn from_dir(dir: &Path, device: &Device) -> Result<Self> {
-        let ck = Checkpoint::open(dir)?;
-        let tok_path = ck.tokenizer_path.clone().with_context(|| format!("{} has no tokenizer.json (the prompt tokenizer π0 needs; PaliGemma's is google/paligemma-3b-pt-224's)", dir.display()))?;
+        let p = robofft_rl::builtin::Pretrained::from_checkpoint(dir, device)?;
+        // The tokenizer's bytes travel along so finetuned checkpoints carry the same file.
+        let tok_path = Checkpoint::open(dir)?.tokenizer_path.expect("checked by from_checkpoint");
         let tokenizer_json = std::fs::read(&tok_path).with_context(|| format!("reading {}", tok_path.display()))?;
-        let tok = PromptTokenizer::from_bytes(&tokenizer_json, &tok_path)?;
-        let (_, norm) = ck.norm_stats.clone().with_context(|| {
-            format!("{} has no norm stats (assets/<id>/norm_stats.json as openpi writes them, or lerobot's normaliser safetensors); compute them on the finetuning data first", dir.display())
-        })?;
-        let (_, params, _) = ck.load_model(device)?;
-        let io = PolicyIo::new(ck.config.clone(), tok, norm);
-        Ok(Self { cfg: ck.config.clone(), params, io, tokenizer_json, source: dir.display().to_string() })
+        Ok(Self { cfg: p.model_cfg, params: p.params, io: p.io, tokenizer_json, source: dir.display().to_string() })
     }
 
     /// A checkpoint directory, a hub id or `builtin:tiny`.
