@@ -1,7 +1,9 @@
 //! π0's attention rules: the block mask, RoPE positions, and the two ways of running one shared attention —
 //! jointly over prefix + suffix tokens, or suffix-only against a prefix KV cache with N suffix rows per
-//! cached prefix row (the cache is broadcast, never copied or appended to).
+//! cached prefix row (the cache is shared, never copied or appended to).
 
+use crate::kernels::split_softmax;
+pub use crate::kernels::SuffixMask;
 use crate::layers::softmax_last;
 use candle_core::{Device, Result, Tensor, D};
 
@@ -139,9 +141,34 @@ pub struct LayerCache {
 }
 
 /// Suffix attention against a prefix cache, with `n = B_s / B_p` suffix rows per prefix row (row r of the
-/// suffix belongs to prefix row r / n). q [B_s,H,T_s,d] (scaled), k/v [B_s,KV,T_s,d],
-/// mask [B_s,1,T_s,T_p+T_s] additive (prefix part first). Returns [B_s, T_s, H·d].
-pub fn cached_attention(q: &Tensor, k: &Tensor, v: &Tensor, cache: &LayerCache, mask: &Tensor) -> Result<Tensor> {
+/// suffix belongs to prefix row r / n). q [B_s,H,T_s,d] (scaled), k/v [B_s,KV,T_s,d]. Returns [B_s, T_s, H·d].
+/// On CPU f32 the softmax is the fused [`split_softmax`] kernel; elsewhere the composed reference below.
+pub fn cached_attention(q: &Tensor, k: &Tensor, v: &Tensor, cache: &LayerCache, mask: &SuffixMask) -> Result<Tensor> {
+    if !crate::kernels::active(q.device(), q.dtype()) {
+        let n = q.dim(0)? / cache.k.dim(0)?.max(1);
+        return cached_attention_composed(q, k, v, cache, &mask.additive(n, q.device())?);
+    }
+    let (bs, h, ts, d) = q.dims4()?;
+    let (bp, kv, tp, _) = cache.k.dims4()?;
+    if bs % bp != 0 || mask.prefix_batch != bp || mask.prefix_len != tp || mask.suffix_len != ts {
+        candle_core::bail!("suffix batch {bs} × {ts} tokens against a cached prefix of {bp} × {tp}: the mask is for {} × {} and {} suffix tokens", mask.prefix_batch, mask.prefix_len, mask.suffix_len);
+    }
+    let n = bs / bp;
+    let g = h / kv;
+    // Prefix keys: all n suffix rows of one prefix row in one product against the shared cache.
+    let qp = q.contiguous()?.reshape((bp, n, kv, g * ts, d))?.transpose(1, 2)?.contiguous()?.reshape((bp, kv, n * g * ts, d))?;
+    let lp = qp.matmul(&cache.k.t()?)?; // [B_p, KV, n·G·T_s, T_p]
+    let ls = group_queries(q, kv)?.matmul(&k.t()?)?; // [B_s, KV, G·T_s, T_s]
+    let (pp, ps) = split_softmax(&lp, &ls, mask, n, kv, g)?;
+    let op = pp.matmul(&cache.v.contiguous()?)?; // [B_p, KV, n·G·T_s, d]
+    let op = op.reshape((bp, kv, n, g * ts, d))?.transpose(1, 2)?.contiguous()?.reshape((bs, kv, g * ts, d))?;
+    let os = ps.matmul(&v.contiguous()?)?;
+    ungroup(&(op + os)?, h)
+}
+
+/// [`cached_attention`] composed from candle ops under an additive mask [B_s,1,T_s,T_p+T_s] (prefix part
+/// first): the reference the fused kernel is tested against, and the path on devices without the kernel.
+pub fn cached_attention_composed(q: &Tensor, k: &Tensor, v: &Tensor, cache: &LayerCache, mask: &Tensor) -> Result<Tensor> {
     let (bs, h, ts, d) = q.dims4()?;
     let (bp, kv, tp, _) = cache.k.dims4()?;
     if bs % bp != 0 {
@@ -149,7 +176,6 @@ pub fn cached_attention(q: &Tensor, k: &Tensor, v: &Tensor, cache: &LayerCache, 
     }
     let n = bs / bp;
     let g = h / kv;
-    // Prefix keys: all n suffix rows of one prefix row in one product against the shared cache.
     let qp = q.contiguous()?.reshape((bp, n, kv, g * ts, d))?.transpose(1, 2)?.contiguous()?.reshape((bp, kv, n * g * ts, d))?;
     let lp = qp.matmul(&cache.k.t()?)?; // [B_p, KV, n·G·T_s, T_p]
     let lp = lp.reshape((bp, kv, n, g * ts, tp))?.transpose(1, 2)?.contiguous()?.reshape((bs, kv, g * ts, tp))?;

@@ -122,6 +122,12 @@ pub fn write_checkpoint_dir(dir: &Path, files: &CheckpointFiles) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     weights::save(files.tensors, &dir.join("model.safetensors"), files.layout, files.dtype)?;
     let cfg = serde_json::to_string_pretty(&files.config.to_checkpoint_json(files.n_action_steps)).expect("serialisable");
+    let arch_path = dir.join(crate::config::ARCH_FILE);
+    match files.config.architecture_json() {
+        Some(arch) => write_atomic(&arch_path, serde_json::to_string_pretty(&arch).expect("serialisable").as_bytes())?,
+        None if arch_path.exists() => std::fs::remove_file(&arch_path).map_err(io_err(&arch_path))?,
+        None => {}
+    }
     write_atomic(&dir.join("config.json"), cfg.as_bytes())?;
     if let Some(tok) = files.tokenizer_json {
         write_atomic(&dir.join("tokenizer.json"), tok)?;

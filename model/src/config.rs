@@ -226,8 +226,13 @@ impl Pi0Config {
         Ok(cfg)
     }
 
-    /// Sizes from a checkpoint's `config.json`: robofft's own (`robofft_architecture`), openpi's or lerobot's.
+    /// Sizes of a checkpoint: its `robofft_architecture.json` when present (robofft's non-standard sizes),
+    /// else its `config.json` (robofft's older files with the architecture inside, openpi's or lerobot's).
     pub fn from_checkpoint_config(path: &Path) -> Result<Self> {
+        let arch = path.with_file_name(ARCH_FILE);
+        if arch.is_file() {
+            return Self::from_arch_file(&arch);
+        }
         let text = std::fs::read_to_string(path).map_err(crate::error::io_err(path))?;
         let value: serde_json::Value =
             serde_json::from_str(&text).map_err(|e| Error::Config { path: path.into(), msg: format!("not JSON: {e}") })?;
@@ -277,11 +282,20 @@ impl Pi0Config {
         Ok(cfg)
     }
 
-    /// The checkpoint `config.json` robofft writes: lerobot's π0 keys, plus the full architecture when it is
-    /// not the real π0 (lerobot cannot build other sizes, so only those files carry the extra key).
+    /// The checkpoint `config.json` robofft writes: a lerobot `PI0Config` (draccus rejects unknown keys, so
+    /// nothing else goes in), with π0's camera names and the features lerobot needs to build its processors.
     pub fn to_checkpoint_json(&self, n_action_steps: usize) -> serde_json::Value {
-        let mut v = serde_json::json!({
+        let s = self.vision.image_size;
+        let mut input = serde_json::Map::new();
+        for cam in CAMERA_NAMES.iter().take(self.num_cameras) {
+            input.insert(format!("observation.images.{cam}"), serde_json::json!({"type": "VISUAL", "shape": [3, s, s]}));
+        }
+        input.insert("observation.state".into(), serde_json::json!({"type": "STATE", "shape": [self.state_dim]}));
+        serde_json::json!({
             "type": "pi0",
+            "n_obs_steps": 1,
+            "input_features": input,
+            "output_features": {"action": {"type": "ACTION", "shape": [self.action_dim]}},
             "paligemma_variant": "gemma_2b",
             "action_expert_variant": "gemma_300m",
             "chunk_size": self.action_horizon,
@@ -290,14 +304,23 @@ impl Pi0Config {
             "max_action_dim": self.action_dim,
             "tokenizer_max_length": self.max_token_len,
             "num_inference_steps": 10,
-        });
+            "image_resolution": [s, s],
+        })
+    }
+
+    /// The full architecture for `robofft_architecture.json`, when it is not the real π0's (which lerobot and
+    /// openpi build from the variant names in `config.json`).
+    pub fn architecture_json(&self) -> Option<serde_json::Value> {
         let standard = Self { action_horizon: self.action_horizon, max_token_len: self.max_token_len, action_dim: self.action_dim, state_dim: self.state_dim, ..Self::pi0() };
-        if *self != standard {
-            v[ARCH_KEY] = serde_json::to_value(self).expect("config serialises");
-        }
-        v
+        (*self != standard).then(|| serde_json::to_value(self).expect("config serialises"))
     }
 }
 
-/// Key under which robofft stores a non-standard architecture in `config.json`.
+/// π0's camera slots (openpi `IMAGE_KEYS`); LIBERO fills the first two.
+pub const CAMERA_NAMES: [&str; 3] = ["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"];
+
+/// File beside `config.json` that holds a non-standard architecture (the tiny and mid sizes).
+pub const ARCH_FILE: &str = "robofft_architecture.json";
+
+/// Key under which older robofft checkpoints stored a non-standard architecture inside `config.json`.
 pub const ARCH_KEY: &str = "robofft_architecture";

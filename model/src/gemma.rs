@@ -5,6 +5,7 @@
 //! pre-FFW RMSNorm → GeGLU MLP (tanh-GELU gate) residual.
 
 use crate::attention::{cached_attention, joint_attention, LayerCache, Rope};
+use crate::kernels::SuffixMask;
 use crate::config::GemmaConfig;
 use crate::layers::{gelu_tanh, GemmaRmsNorm, Linear};
 use crate::params::Params;
@@ -131,7 +132,7 @@ pub fn prefix_layer(layer: &GemmaLayer, x: &Tensor, rope: &Rope, mask: &Tensor) 
 }
 
 /// One layer of the action expert alone against the prefix cache (which it never appends to).
-pub fn suffix_layer(layer: &GemmaLayer, x: &Tensor, rope: &Rope, cache: &LayerCache, mask: &Tensor) -> Result<Tensor> {
+pub fn suffix_layer(layer: &GemmaLayer, x: &Tensor, rope: &Rope, cache: &LayerCache, mask: &SuffixMask) -> Result<Tensor> {
     let Qkv { q, k, v } = layer.qkv(x, rope)?;
     let o = cached_attention(&q, &k, &v, cache, mask)?;
     layer.finish(x, &o)

@@ -90,7 +90,8 @@ pub fn softmax_last(x: &Tensor) -> Result<Tensor> {
     }
 }
 
-/// tanh-approximated GELU (flax `nn.gelu` default, HF `gelu_pytorch_tanh`); candle's `gelu` is this one.
+/// tanh-approximated GELU (flax `nn.gelu` default, HF `gelu_pytorch_tanh`; candle's `gelu` is this one),
+/// through the one-`expf` kernel on CPU.
 pub fn gelu_tanh(x: &Tensor) -> Result<Tensor> {
-    x.gelu()
+    crate::kernels::gelu_tanh(x)
 }

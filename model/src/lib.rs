@@ -9,6 +9,7 @@ pub mod error;
 pub mod flow;
 pub mod gemma;
 pub mod init;
+pub mod kernels;
 pub mod layers;
 pub mod norm_stats;
 pub mod params;

@@ -14,6 +14,7 @@ use crate::attention::{additive_mask, make_attn_mask, positions_from_pad, LayerC
 use crate::config::Pi0Config;
 use crate::error::{Error, Result};
 use crate::gemma::{prefix_layer, shared_layer, suffix_layer, GemmaStack};
+use crate::kernels::SuffixMask;
 use crate::layers::Linear;
 use crate::params::Params;
 use crate::siglip::VisionTower;
@@ -274,24 +275,17 @@ impl Pi0 {
         Ok(PrefixCache { layers, pad: prefix.pad })
     }
 
-    /// The suffix mask and positions for `n` suffix rows per cached prefix row.
-    fn suffix_geometry(&self, cache: &PrefixCache, n: usize, suffix: &Embedded) -> Result<(Tensor, Rope)> {
-        let bs = cache.batch() * n;
-        let tp = cache.len();
-        let ts = suffix.ar.len();
+    /// The suffix mask and positions for `n` suffix rows per cached prefix row: every suffix token sees the
+    /// valid prefix tokens of its own prefix row and the suffix tokens the block rule allows.
+    fn suffix_geometry(&self, cache: &PrefixCache, n: usize, suffix: &Embedded) -> Result<(SuffixMask, Rope)> {
         let inner = make_attn_mask(&suffix.pad[..1], &suffix.ar).remove(0);
-        let mut mask = Vec::with_capacity(bs);
-        let mut positions = Vec::with_capacity(cache.batch());
-        for ppad in &cache.pad {
-            let n_valid = ppad.iter().filter(|&&v| v).count() as i64;
-            positions.push(positions_from_pad(&suffix.pad[0], n_valid));
-            for _ in 0..n {
-                mask.push((0..ts).map(|i| ppad.iter().copied().chain(inner[i].iter().copied()).collect::<Vec<bool>>()).collect::<Vec<_>>());
-            }
-        }
-        debug_assert_eq!(mask[0][0].len(), tp + ts);
+        let positions: Vec<Vec<i64>> = cache
+            .pad
+            .iter()
+            .map(|ppad| positions_from_pad(&suffix.pad[0], ppad.iter().filter(|&&v| v).count() as i64))
+            .collect();
         let rope = self.rope(&positions)?.repeat_rows(n)?;
-        Ok((additive_mask(&mask, &self.device)?, rope))
+        Ok((SuffixMask::new(&cache.pad, &inner), rope))
     }
 
     /// Velocity for `B_s = B_p · n` suffixes against a prefix cache of batch B_p: suffix row r belongs to

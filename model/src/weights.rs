@@ -296,6 +296,15 @@ pub fn save(tensors: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtyp
         other => return Err(Error::Input(format!("cannot save weights as {other:?}; use f32, bf16 or f16"))),
     };
     let mut named: Vec<(String, &Tensor)> = tensors.iter().map(|(k, t)| (stored_name(k, layout), t)).collect();
+    // lerobot's PI0Policy has a (never used) lm_head on the expert and loads strictly: write it as zeros.
+    let expert_lm_head;
+    if matches!(layout, Layout::Lerobot | Layout::LerobotLegacy) {
+        let (embed, proj) = (tensors.get(EMBED), tensors.get("action_in_proj.weight"));
+        if let (Some(embed), Some(proj)) = (embed, proj) {
+            expert_lm_head = Tensor::zeros((embed.dim(0)?, proj.dim(0)?), DType::F32, &Device::Cpu)?;
+            named.push((stored_name(EXPERT_LM_HEAD, layout), &expert_lm_head));
+        }
+    }
     named.sort_by(|a, b| a.0.cmp(&b.0));
     // Header: name → dtype, shape, byte range in the data section (the safetensors format).
     let mut header = serde_json::Map::new();

@@ -132,6 +132,54 @@ fn n_suffix_rows_per_cached_prefix_equal_repeated_observations() -> R<()> {
     Ok(())
 }
 
+/// The fused CPU kernels (split softmax of the cached attention, one-expf GELU) against candle's composed
+/// ops, values and gradients, with padding that differs per prefix row, n = 3 copies, 1 and 2 KV heads.
+#[test]
+fn fused_kernels_equal_the_composed_ops_with_gradients() -> R<()> {
+    use robofft_model::attention::{cached_attention, cached_attention_composed, LayerCache};
+    use robofft_model::kernels::SuffixMask;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(21);
+    for kv in [1usize, 2] {
+        let (bp, n, h, ts, tp, d) = (2usize, 3usize, 4usize, 4usize, 6usize, 8usize);
+        let bs = bp * n;
+        let q = Var::from_tensor(&gaussian(&mut rng, &[bs, h, ts, d], &dev())?)?;
+        let k = Var::from_tensor(&gaussian(&mut rng, &[bs, kv, ts, d], &dev())?)?;
+        let v = Var::from_tensor(&gaussian(&mut rng, &[bs, kv, ts, d], &dev())?)?;
+        let ck = Var::from_tensor(&gaussian(&mut rng, &[bp, kv, tp, d], &dev())?)?;
+        let cv = Var::from_tensor(&gaussian(&mut rng, &[bp, kv, tp, d], &dev())?)?;
+        let cache = LayerCache { k: ck.as_tensor().clone(), v: cv.as_tensor().clone() };
+        let prefix_pad = vec![vec![true, true, true, true, false, false], vec![true, true, false, true, true, true]];
+        let inner = make_attn_mask(&[vec![true; ts]], &[true, true, false, false]).remove(0);
+        let mask = SuffixMask::new(&prefix_pad, &inner);
+        let w = gaussian(&mut rng, &[bs, ts, h * d], &dev())?;
+        let fused = cached_attention(q.as_tensor(), k.as_tensor(), v.as_tensor(), &cache, &mask)?;
+        let composed = cached_attention_composed(q.as_tensor(), k.as_tensor(), v.as_tensor(), &cache, &mask.additive(n, &dev())?)?;
+        let dv = max_abs_diff(&fused, &composed)?;
+        assert!(dv < 1e-5, "kv={kv}: fused vs composed attention differ by {dv}");
+        assert!(composed.abs()?.mean_all()?.to_scalar::<f32>()? > 0.1);
+        let gf = (fused * &w)?.sum_all()?.backward()?;
+        let gc = (composed * &w)?.sum_all()?.backward()?;
+        for (name, var) in [("q", &q), ("k", &k), ("v", &v), ("cache k", &ck), ("cache v", &cv)] {
+            let (a, b) = (gf.get(var).expect("fused grad"), gc.get(var).expect("composed grad"));
+            let dg = max_abs_diff(a, b)?;
+            let scale = b.abs()?.mean_all()?.to_scalar::<f32>()?;
+            assert!(dg < 1e-5 && scale > 1e-3, "kv={kv}: gradient of {name} differs by {dg} (scale {scale})");
+        }
+    }
+    // GELU over a range that reaches both saturated ends, and its gradient.
+    let x = Var::from_tensor(&(gaussian(&mut rng, &[4096], &dev())? * 4.0)?)?;
+    let ours = robofft_model::layers::gelu_tanh(x.as_tensor())?;
+    let candle = x.as_tensor().gelu()?;
+    let dv = max_abs_diff(&ours, &candle)?;
+    assert!(dv < 2e-6, "GELU differs from candle's by {dv}");
+    let w = gaussian(&mut rng, &[4096], &dev())?;
+    let g1 = (ours * &w)?.sum_all()?.backward()?;
+    let g2 = (candle * &w)?.sum_all()?.backward()?;
+    let dg = max_abs_diff(g1.get(&x).unwrap(), g2.get(&x).unwrap())?;
+    assert!(dg < 1e-5, "GELU gradient differs from candle's by {dg}");
+    Ok(())
+}
+
 #[test]
 fn dropping_a_camera_masked_everywhere_changes_nothing() -> R<()> {
     // Row 1 alone drops the left-wrist camera (masked everywhere); in the batch of two it is kept
@@ -432,9 +480,17 @@ fn checkpoint_configs_map_to_the_real_sizes() -> R<()> {
     assert!(e.contains("gemma_7b"), "{e}");
     let e = Pi0Config::from_checkpoint_json(&serde_json::json!({"chunk_size": "fifty"})).unwrap_err();
     assert!(e.contains("chunk_size"), "{e}");
-    // robofft's own files round-trip any architecture; real π0 files stay plain lerobot configs.
-    assert_eq!(Pi0Config::from_checkpoint_json(&tiny().to_checkpoint_json(5))?, tiny());
-    assert!(Pi0Config::pi0().to_checkpoint_json(50).get(robofft_model::config::ARCH_KEY).is_none());
+    // robofft's config.json is a plain lerobot PI0Config (draccus rejects unknown keys) for every size; a
+    // non-standard architecture goes to robofft_architecture.json beside it. Older files kept it inside.
+    let tiny_json = tiny().to_checkpoint_json(5);
+    assert!(tiny_json.get(robofft_model::config::ARCH_KEY).is_none());
+    assert_eq!(tiny_json["image_resolution"], serde_json::json!([56, 56]));
+    assert_eq!(tiny_json["input_features"]["observation.state"]["shape"], serde_json::json!([8]));
+    assert_eq!(tiny_json["output_features"]["action"]["shape"], serde_json::json!([8]));
+    assert!(tiny().architecture_json().is_some() && Pi0Config::pi0().architecture_json().is_none());
+    let mut old_style = tiny_json.clone();
+    old_style[robofft_model::config::ARCH_KEY] = tiny().architecture_json().unwrap();
+    assert_eq!(Pi0Config::from_checkpoint_json(&old_style)?, tiny());
     // Architecture errors name the field.
     let mut bad = tiny();
     bad.action_expert.num_heads = 4;

@@ -202,7 +202,8 @@ impl Trainer {
                 for micro in mb.chunks(cfg.micro_batch_size) {
                     let batch: Vec<&ChunkSample> = micro.iter().map(|&k| &samples[k]).collect();
                     let weight = micro.len() as f64 / mb.len() as f64;
-                    let (loss, stats, extra) = self.micro_batch_loss(io, &old_model, &batch, env.action_dim())?;
+                    // Until the first optimizer step of the iteration θ is θ_old: L_old is θ's own loss, detached.
+                    let (loss, stats, extra) = self.micro_batch_loss(io, &old_model, done_steps == 0, &batch, env.action_dim())?;
                     let grads = (loss * weight)?.backward()?;
                     actor_acc.add(&self.actor_opt.vars, &grads)?;
                     critic_acc.add(&self.critic_opt.vars, &grads)?;
@@ -242,7 +243,7 @@ impl Trainer {
     }
 
     /// Loss of one micro-batch: the policy term of the configured algorithm + the critic's loss.
-    fn micro_batch_loss(&mut self, io: &PolicyIo, old: &Pi0, batch: &[&ChunkSample], env_dims: usize) -> Result<(Tensor, RatioStats, Vec<(String, f64)>)> {
+    fn micro_batch_loss(&mut self, io: &PolicyIo, old: &Pi0, theta_is_old: bool, batch: &[&ChunkSample], env_dims: usize) -> Result<(Tensor, RatioStats, Vec<(String, f64)>)> {
         let cfg = &self.cfg;
         let dev = self.device.clone();
         let m = &self.model;
@@ -275,7 +276,8 @@ impl Trainer {
                     extra.push(("train/actor/fm_loss".into(), l_theta.mean_all()?.to_scalar::<f32>()? as f64));
                     ((l_theta * wt)?.mean_all()?, RatioStats { ratio_mean: 1.0, ratio_min: 1.0, ratio_max: 1.0, ..Default::default() })
                 } else {
-                    let l_old = surrogate_loss(old, &other_cache(old)?, &obs.state, &actions, &draws, &w)?;
+                    // Same (t_i, ε_i) for θ and θ_old; a separate pass only once θ has moved.
+                    let l_old = if theta_is_old { l_theta.detach() } else { surrogate_loss(old, &other_cache(old)?, &obs.state, &actions, &draws, &w)? };
                     let s = surrogate_log_ratio(&l_old, &l_theta, cfg.alpha_ratio, cfg.log_ratio_clamp)?;
                     let (pg, stats) = clipped_objective(&s, &adv, clip)?;
                     extra.push(("train/actor/surrogate_loss".into(), l_theta.mean_all()?.to_scalar::<f32>()? as f64));

@@ -14,8 +14,9 @@ use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct BenchArgs {
-    /// What to measure: `model` (sampling, FM loss), `rl` (policy-update cost per chunk sample) or
-    /// `libero` (env steps/s for 1 and 2 workers, bridge overhead).
+    /// What to measure: `model` (sampling, FM loss), `rl` (policy-update cost per chunk sample), `memory`
+    /// (peak RSS of an update per scope and size, projection for π0) or `libero` (env steps/s for 1 and 2
+    /// workers, bridge overhead).
     #[arg(default_value = "model")]
     what: String,
     /// Comma-separated presets.
@@ -39,14 +40,42 @@ pub struct BenchArgs {
     /// libero: no shadows/reflections/MSAA.
     #[arg(long)]
     fast_render: bool,
+    /// model, rl: `cpu`, or `cuda` (GPU 0; needs a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
+    /// checkpoint: the checkpoint directory to time (the robofft side of `scripts/bench_lerobot.sh`).
+    #[arg(long)]
+    checkpoint: Option<std::path::PathBuf>,
+    /// memory-case (internal): train scope of the child process.
+    #[arg(long, default_value = "expert", hide = true)]
+    scope: String,
+    /// memory-case (internal): the update to run.
+    #[arg(long, default_value = "robofft8", hide = true)]
+    case: String,
 }
 
-fn median_secs(reps: usize, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
+fn device_name(d: &Device) -> &'static str {
+    if d.is_cpu() {
+        "CPU"
+    } else {
+        "CUDA"
+    }
+}
+
+/// On a GPU the clock must wait for the queued kernels.
+fn sync(d: &Device) -> Result<()> {
+    d.synchronize()?;
+    Ok(())
+}
+
+fn median_secs(reps: usize, device: &Device, mut f: impl FnMut() -> Result<()>) -> Result<f64> {
     f()?; // warm-up
+    sync(device)?;
     let mut v = Vec::with_capacity(reps);
     for _ in 0..reps.max(1) {
         let t0 = Instant::now();
         f()?;
+        sync(device)?;
         v.push(t0.elapsed().as_secs_f64());
     }
     v.sort_by(|a, b| a.partial_cmp(b).unwrap());
@@ -69,18 +98,32 @@ pub fn random_observation(cfg: &Pi0Config, b: usize, rng: &mut impl rand::Rng, d
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let device = Device::Cpu;
+    let device = match args.device.as_str() {
+        "cpu" => Device::Cpu,
+        "cuda" => Device::new_cuda(0).map_err(|e| anyhow::anyhow!("--device cuda: {e} (build with `cargo build --release --features cuda`)"))?,
+        other => bail!("--device: `{other}` is not a device; choose cpu or cuda"),
+    };
     if args.what == "rl" {
         return bench_rl(&args, &device);
+    }
+    if args.what == "checkpoint" {
+        let dir = args.checkpoint.as_deref().ok_or_else(|| anyhow::anyhow!("bench checkpoint needs --checkpoint DIR"))?;
+        return bench_checkpoint(dir, &args, &device);
+    }
+    if args.what == "memory" {
+        return crate::bench_memory::run(&args.presets, args.batch);
+    }
+    if args.what == "memory-case" {
+        return crate::bench_memory::run_case(args.presets.trim(), &args.scope, &args.case, args.batch);
     }
     if args.what == "libero" {
         let workers = args.workers.split(',').map(|w| w.trim().parse::<usize>().map_err(|_| anyhow::anyhow!("--workers: `{w}` is not a count"))).collect::<Result<Vec<_>>>()?;
         return crate::bench_libero::run(crate::bench_libero::LiberoBenchArgs { suite: args.suite.clone(), steps: args.steps, workers, fast_render: args.fast_render });
     }
     if args.what != "model" {
-        bail!("unknown benchmark `{}`; available: model, rl, libero", args.what);
+        bail!("unknown benchmark `{}`; available: model, rl, memory, checkpoint, libero", args.what);
     }
-    println!("robofft bench model — batch {}, f32 CPU, {} threads, median of {} reps", args.batch, candle_core::utils::get_num_threads(), args.reps);
+    println!("robofft bench model — batch {}, f32 {}, {} threads, median of {} reps", args.batch, device_name(&device), candle_core::utils::get_num_threads(), args.reps);
     for name in args.presets.split(',') {
         let cfg = Pi0Config::preset(name.trim()).ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
         bench_preset(name.trim(), &cfg, &args, &device)?;
@@ -100,11 +143,11 @@ fn bench_preset(name: &str, cfg: &Pi0Config, args: &BenchArgs, device: &Device) 
     let steps = 10;
     println!("\n[{name}] prefix {} tokens (the masked camera dropped: {}), suffix {} tokens", cfg.prefix_len(), cfg.tokens_per_image(), cfg.suffix_len());
 
-    let cached = median_secs(args.reps, || {
+    let cached = median_secs(args.reps, device, || {
         sample_actions(&model, &obs, &noise, Sampler::Ode { steps }, &mut rng)?;
         Ok(())
     })?;
-    let uncached = median_secs(args.reps, || {
+    let uncached = median_secs(args.reps, device, || {
         let mut x = noise.clone();
         for t in time_grid(steps) {
             let v = model.velocity_joint(&obs, &x, &vec![t; b])?.velocity;
@@ -119,14 +162,14 @@ fn bench_preset(name: &str, cfg: &Pi0Config, args: &BenchArgs, device: &Device) 
     for n in [1usize, 2, 8] {
         let t: Vec<f32> = (0..b * n).map(|_| rng.random::<f32>()).collect();
         let eps = gaussian(&mut rng, &[b * n, h, a], device)?;
-        let fast = median_secs(args.reps, || {
+        let fast = median_secs(args.reps, device, || {
             let cache = model.prefix_cache(&obs)?.detach();
             let loss = flow_matching_loss(&model, &cache, &obs.state, &actions, &t, &eps, None)?;
             let grads = loss.per_sample.mean_all()?.backward()?;
             debug_assert!(grads.get(vars[0].1.as_tensor()).is_some());
             Ok(())
         })?;
-        let naive = median_secs(args.reps, || {
+        let naive = median_secs(args.reps, device, || {
             let rep = obs.repeat_rows(n)?;
             let cache = model.prefix_cache(&rep)?.detach();
             let loss = flow_matching_loss(&model, &cache, &rep.state, &robofft_model::pi0::repeat_rows(&actions, n)?, &t, &eps, None)?;
@@ -145,6 +188,42 @@ fn bench_preset(name: &str, cfg: &Pi0Config, args: &BenchArgs, device: &Device) 
     Ok(())
 }
 
+/// `robofft bench checkpoint`: one JSON line with the median time of a 10-step ODE chunk (prefix cached)
+/// and of one expert-only flow-matching loss forward + backward (one (t, ε) per chunk, VLM frozen, as
+/// lerobot's `train_expert_only`), batch `--batch`, and the process's peak RSS — the figures
+/// `scripts/bench_lerobot.py` measures for lerobot on the same checkpoint.
+fn bench_checkpoint(dir: &std::path::Path, args: &BenchArgs, device: &Device) -> Result<()> {
+    let ck = robofft_model::checkpoint::Checkpoint::open(dir)?;
+    let cfg = ck.config.clone();
+    let mut params = Params::new(ck.load_weights(device)?.tensors);
+    params.make_trainable(is_action_expert_param)?;
+    let model = Pi0::new(&cfg, &params, device)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let b = args.batch;
+    let obs = random_observation(&cfg, b, &mut rng, device)?;
+    let (h, a) = (cfg.action_horizon, cfg.action_dim);
+    let noise = gaussian(&mut rng, &[b, h, a], device)?;
+    let sample_s = median_secs(args.reps, device, || {
+        sample_actions(&model, &obs, &noise, Sampler::Ode { steps: 10 }, &mut rng)?;
+        Ok(())
+    })?;
+    let actions = gaussian(&mut rng, &[b, h, a], device)?;
+    let t: Vec<f32> = (0..b).map(|_| rng.random::<f32>()).collect();
+    let loss_s = median_secs(args.reps, device, || {
+        let cache = model.prefix_cache(&obs)?.detach();
+        let loss = flow_matching_loss(&model, &cache, &obs.state, &actions, &t, &noise, None)?;
+        loss.per_sample.mean_all()?.backward()?;
+        Ok(())
+    })?;
+    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
+    let peak_kb: f64 = status.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN);
+    println!(
+        "{}",
+        serde_json::json!({"impl": "robofft", "batch": b, "threads": candle_core::utils::get_num_threads(), "sample_ms": sample_s * 1e3, "loss_fwd_bwd_ms": loss_s * 1e3, "peak_rss_mib": peak_kb / 1024.0})
+    );
+    Ok(())
+}
+
 /// `robofft bench rl`: the policy-update cost per chunk sample (forward + backward of the policy term, the
 /// prefix computed once without a graph) of RoboFFT with N_mc = 1, 2, 8 (θ with graph, θ_old and θ_ref
 /// without), against π_RL Flow-SDE (one chain step) and Flow-Noise (all K steps), on the same model and
@@ -154,7 +233,7 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
     use robofft_rl::pi_rl::{flow_noise_log_prob, flow_noise_rollout, flow_sde_log_prob, flow_sde_rollout, NoiseHead};
     use robofft_rl::rollout::executed_mask;
     use robofft_rl::surrogate::{element_weights, kl_to_reference, surrogate_log_ratio, surrogate_loss, McDraws};
-    println!("robofft bench rl — batch {} chunk samples, f32 CPU, {} threads, median of {} reps, expert-only scope, K = 4", args.batch, candle_core::utils::get_num_threads(), args.reps);
+    println!("robofft bench rl — ms per chunk sample (forward + backward of the policy term), batch {} chunk samples, f32 {}, {} threads, median of {} reps, expert-only scope, K = 4", args.batch, device_name(device), candle_core::utils::get_num_threads(), args.reps);
     for name in args.presets.split(',') {
         let cfg = Pi0Config::preset(name.trim()).ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
@@ -176,39 +255,74 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
         let fnoise = flow_noise_rollout(&model, &head, &cache0, &obs.state, &noise, 4, &mask, &mut rng)?;
         let adv = gaussian(&mut rng, &[b], device)?;
         println!("\n[{name}]");
-        let t_sde = median_secs(args.reps, || {
-            let cache = model.prefix_cache(&obs)?.detach();
-            let k = sde.sde_step.unwrap();
-            let lp = flow_sde_log_prob(&model, &cache, &obs.state, &sde.chain[k], &sde.chain[k + 1], &vec![k; b], 4, 0.5, &mask)?;
-            (lp * &adv)?.mean_all()?.backward()?;
-            Ok(())
-        })?;
-        let t_noise = median_secs(args.reps, || {
-            let cache = model.prefix_cache(&obs)?.detach();
-            let (lp, ent) = flow_noise_log_prob(&model, &head, &cache, &obs.state, &fnoise.chain, &mask)?;
-            ((lp * &adv)?.mean_all()? + ent.mean_all()?)?.backward()?;
-            Ok(())
-        })?;
-        println!("  π_RL Flow-SDE   (1 step)      {:>9.2} ms/sample", t_sde * 1e3 / b as f64);
-        println!("  π_RL Flow-Noise (K=4 steps)   {:>9.2} ms/sample", t_noise * 1e3 / b as f64);
-        for n in [1usize, 2, 8] {
-            let t = median_secs(args.reps, || {
+        // Every case twice: with the fused CPU kernels (split softmax, GELU) and with candle's composed ops.
+        let mut table: Vec<(String, [f64; 2])> = Vec::new();
+        // The kernels are CPU-only: on a GPU both columns would run the same code.
+        let settings: &[(usize, bool)] = if device.is_cpu() { &[(0, true), (1, false)] } else { &[(0, true)] };
+        for &(col, fused) in settings {
+            robofft_model::kernels::set_enabled(fused);
+            let mut row = 0usize;
+            let mut put = |label: String, t: f64| {
+                if col == 0 {
+                    table.push((label, [t, 0.0]));
+                } else {
+                    table[row].1[1] = t;
+                }
+                row += 1;
+            };
+            let t_sde = median_secs(args.reps, device, || {
                 let cache = model.prefix_cache(&obs)?.detach();
-                let draws = McDraws::sample(&mut rng, b, n, h, a, TimeSampling::Uniform, device)?;
-                let l = surrogate_loss(&model, &cache, &obs.state, &noise, &draws, &w)?;
-                let l_old = surrogate_loss(&reference, &cache, &obs.state, &noise, &draws, &w)?;
-                // θ_old and θ_ref are separate passes in training (they differ after the first iteration).
-                let l_ref = surrogate_loss(&reference, &cache, &obs.state, &noise, &draws, &w)?;
-                let s = surrogate_log_ratio(&l_old, &l, 1.0, None)?;
-                let kl = kl_to_reference(&l, &l_ref, 1.0, KlEstimator::K3)?;
-                ((s.exp()? * &adv)?.mean_all()? + kl.mean_all()?)?.backward()?;
+                let k = sde.sde_step.unwrap();
+                let lp = flow_sde_log_prob(&model, &cache, &obs.state, &sde.chain[k], &sde.chain[k + 1], &vec![k; b], 4, 0.5, &mask)?;
+                (lp * &adv)?.mean_all()?.backward()?;
                 Ok(())
             })?;
+            put("π_RL Flow-SDE   (1 step)".into(), t_sde);
+            let t_noise = median_secs(args.reps, device, || {
+                let cache = model.prefix_cache(&obs)?.detach();
+                let (lp, ent) = flow_noise_log_prob(&model, &head, &cache, &obs.state, &fnoise.chain, &mask)?;
+                ((lp * &adv)?.mean_all()? + ent.mean_all()?)?.backward()?;
+                Ok(())
+            })?;
+            put("π_RL Flow-Noise (K=4 steps)".into(), t_noise);
+            for n in [1usize, 2, 8] {
+                for theta_is_old in [false, true] {
+                    let t = median_secs(args.reps, device, || {
+                        let cache = model.prefix_cache(&obs)?.detach();
+                        let draws = McDraws::sample(&mut rng, b, n, h, a, TimeSampling::Uniform, device)?;
+                        let l = surrogate_loss(&model, &cache, &obs.state, &noise, &draws, &w)?;
+                        // θ_old is a separate pass once θ has taken an optimizer step in the iteration; before
+                        // that (the first minibatch) the trainer uses θ's own loss, detached.
+                        let l_old = if theta_is_old { l.detach() } else { surrogate_loss(&reference, &cache, &obs.state, &noise, &draws, &w)? };
+                        let l_ref = surrogate_loss(&reference, &cache, &obs.state, &noise, &draws, &w)?;
+                        let s = surrogate_log_ratio(&l_old, &l, 1.0, None)?;
+                        let kl = kl_to_reference(&l, &l_ref, 1.0, KlEstimator::K3)?;
+                        ((s.exp()? * &adv)?.mean_all()? + kl.mean_all()?)?.backward()?;
+                        Ok(())
+                    })?;
+                    let passes = if theta_is_old { "θ, θ_ref        " } else { "θ, θ_old, θ_ref " };
+                    put(format!("RoboFFT N_mc={n:<2} ({passes})"), t);
+                }
+            }
+        }
+        robofft_model::kernels::set_enabled(true);
+        if !device.is_cpu() {
+            for row in &mut table {
+                row.1[1] = row.1[0];
+            }
+        }
+        let (sde_t, noise_t) = (table[0].1, table[1].1);
+        println!("  {:<36} {:>12} {:>8} {:>8}   {:>12} {:>8} {:>8}   {:>8}", "", "fused ms", "/SDE", "/Noise", "composed ms", "/SDE", "/Noise", "fused/composed");
+        for (label, [f, c]) in &table {
             println!(
-                "  RoboFFT N_mc={n:<2} (θ, θ_old, θ_ref) {:>9.2} ms/sample   ×{:.2} Flow-SDE   ×{:.2} Flow-Noise",
-                t * 1e3 / b as f64,
-                t / t_sde,
-                t / t_noise
+                "  {label:<36} {:>12.2} {:>8.2} {:>8.2}   {:>12.2} {:>8.2} {:>8.2}   {:>8.2}",
+                f * 1e3 / b as f64,
+                f / sde_t[0],
+                f / noise_t[0],
+                c * 1e3 / b as f64,
+                c / sde_t[1],
+                c / noise_t[1],
+                f / c
             );
         }
     }

@@ -2,6 +2,7 @@
 
 mod bench;
 mod bench_libero;
+mod bench_memory;
 mod eval;
 mod export;
 mod finetune;
@@ -86,8 +87,26 @@ fn main() {
     }
 }
 
+/// glibc returns every freed block above its mmap threshold (and the heap top above its trim threshold) to
+/// the kernel, so each large tensor of a forward/backward is a fresh mapping the kernel must zero: in a
+/// profile of the mid-size RL update, page clearing and faults took ~18 % of the time. Serving blocks up to
+/// glibc's largest mmap threshold (32 MiB) from the heap and keeping 1 GiB of freed heap cuts the page faults
+/// ~9×. Not for the LIBERO workers, whose Python allocations should stay glibc's default.
+fn tune_allocator() {
+    #[cfg(all(target_os = "linux", target_env = "gnu"))]
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, 1 << 30);
+        libc::mallopt(libc::M_TOP_PAD, 64 << 20);
+    }
+}
+
 fn run() -> Result<()> {
-    match Cli::parse().command {
+    let cli = Cli::parse();
+    if !matches!(cli.command, Command::LiberoWorker) {
+        tune_allocator();
+    }
+    match cli.command {
         Command::Init { preset, arch, out, seed, layout, force } => {
             let cfg = match arch {
                 Some(path) => Pi0Config::from_arch_file(&path)?,

@@ -210,8 +210,15 @@ def main():
         steps = int(args[i + 1])
         del args[i:i + 2]
     ckpt, inputs, out_path = args
-    with open(f"{ckpt}/config.json") as f:
-        cfg = json.load(f)["robofft_architecture"]
+    import os
+
+    arch = f"{ckpt}/robofft_architecture.json"
+    if os.path.exists(arch):
+        with open(arch) as f:
+            cfg = json.load(f)
+    else:  # robofft's older checkpoints kept the architecture inside config.json
+        with open(f"{ckpt}/config.json") as f:
+            cfg = json.load(f)["robofft_architecture"]
     W = canonical(read_safetensors(f"{ckpt}/model.safetensors"))
     obs = read_safetensors(inputs)
     B = obs["state"].shape[0]
