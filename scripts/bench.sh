@@ -1,5 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates BENCHMARKS.md: every figure comes from one robofft run, ratios measured side by side.
+#   bash scripts/bench.sh                      # ~25 min on 2 cores (+ the lerobot venv the first time)
+#   LEROBOT_SIZES="tiny pi0" bash scripts/bench.sh   # + the real π0 size against lerobot (~22 GB RAM, ~20 min)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release -q
@@ -23,6 +25,18 @@ out=BENCHMARKS.md
   "$BIN" bench rl --presets tiny,mid --batch 8 --reps 3
   echo '```'
   echo
+  echo '## Memory: peak RSS of one update per train scope and size; projection for π0 on an 80 GB GPU'
+  echo
+  echo '```'
+  "$BIN" bench memory --presets tiny,mid --batch 4
+  echo '```'
+  echo
+  echo '## Against lerobot 0.6.1 (PyTorch π0): same weights, same noise, same batch and threads'
+  echo
+  echo '```'
+  bash scripts/bench_lerobot.sh ${LEROBOT_SIZES:-tiny} 2>/dev/null
+  echo '```'
+  echo
   echo '## LIBERO: env steps/s for 1 and 2 worker processes, bridge overhead'
   echo
   echo '```'
@@ -30,6 +44,8 @@ out=BENCHMARKS.md
   "$BIN" bench libero --steps 30 --workers 1,2 2>/dev/null
   "$BIN" bench libero --steps 30 --workers 1,2 --fast-render 2>/dev/null
   echo '```'
+  echo
+  cat scripts/benchmarks_notes.md
 } > "$out.tmp"
 mv "$out.tmp" "$out"
 echo "wrote $out"
