@@ -61,7 +61,7 @@ def patch_sizes(arch):
 
 def build_policy(ck, train_expert_only=False):
     """PI0Policy from robofft's config.json, weights loaded strictly from model.safetensors."""
-    from safetensors.torch import load_file
+    from safetensors import safe_open
 
     import lerobot.policies.pi0.modeling_pi0 as mp
     from lerobot.configs.policies import PreTrainedConfig
@@ -72,10 +72,22 @@ def build_policy(ck, train_expert_only=False):
     cfg = PreTrainedConfig.from_pretrained(ck)  # lerobot's own parser: rejects unknown keys
     cfg.device, cfg.dtype, cfg.train_expert_only = "cpu", "float32", train_expert_only
     policy = mp.PI0Policy(cfg)
-    sd = policy._fix_pytorch_state_dict_keys(load_file(os.path.join(ck, "model.safetensors")), policy.config)
-    res = policy.load_state_dict(sd, strict=False)
-    if res.missing_keys or res.unexpected_keys:
-        sys.exit(f"robofft's weights do not load strictly: missing {res.missing_keys}, unexpected {res.unexpected_keys}")
+    # load_state_dict semantics (strict: every key once, no stranger), but streamed tensor by tensor through
+    # lerobot's own key fix-ups: the real size would otherwise hold its 13 GB of f32 weights twice.
+    target = policy.state_dict()
+    seen, unexpected = set(), []
+    with safe_open(os.path.join(ck, "model.safetensors"), framework="pt") as f:
+        for key in f.keys():
+            for k, v in policy._fix_pytorch_state_dict_keys({key: f.get_tensor(key)}, policy.config).items():
+                if k not in target or target[k].shape != v.shape:
+                    unexpected.append(f"{k} {tuple(v.shape)}")
+                    continue
+                with torch.no_grad():
+                    target[k].copy_(v)
+                seen.add(k)
+    missing = [k for k in target if k not in seen]
+    if missing or unexpected:
+        sys.exit(f"robofft's weights do not load strictly: missing {missing}, unexpected {unexpected}")
     return policy, cfg, arch
 
 

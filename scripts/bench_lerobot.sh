@@ -11,6 +11,7 @@ cd "$(dirname "$0")/.."
 VENV=.venv-lerobot
 LOCK=scripts/lerobot-requirements.lock
 THREADS=${THREADS:-2}
+REPS=${REPS:-3}   # timed repetitions after a warm-up (REPS=1 for the real size)
 stamp=$(sha256sum "$LOCK" | cut -d' ' -f1)
 if [ "$(cat "$VENV/.lock-sha256" 2>/dev/null)" != "$stamp" ]; then
   py=$(ls -d "$HOME"/.pyenv/versions/3.12*/bin/python 2>/dev/null | tail -1 || true)
@@ -31,7 +32,7 @@ for size in "${@:-tiny}"; do
   [ -f "$d/model.safetensors" ] || "$BIN" init --preset "$size" --layout lerobot --out "$d" --force >/dev/null
   $PY inputs --checkpoint "$d" --out "$d/inputs.safetensors"
   "$BIN" sample --checkpoint "$d" --inputs "$d/inputs.safetensors" --out "$d/robofft_out.safetensors" >/dev/null
-  $PY run --checkpoint "$d" --inputs "$d/inputs.safetensors" --out "$d/lerobot_out.safetensors" --threads "$THREADS" --batch 1 --reps 3 > "$d/lerobot.json"
-  "$BIN" bench checkpoint --checkpoint "$d" --batch 1 --reps 3 > "$d/robofft.json"
+  $PY run --checkpoint "$d" --inputs "$d/inputs.safetensors" --out "$d/lerobot_out.safetensors" --threads "$THREADS" --batch 1 --reps "$REPS" > "$d/lerobot.json"
+  "$BIN" bench checkpoint --checkpoint "$d" --batch 1 --reps "$REPS" > "$d/robofft.json"
   $PY compare --dir "$d"
 done
