@@ -40,7 +40,8 @@ fn contiguous_f32<'a>(s: &'a CpuStorage, l: &Layout, what: &str) -> Result<&'a [
 }
 
 /// Which keys the query rows of a cached attention may see: every valid prefix token of their own prefix
-/// row, and the suffix tokens the block mask allows. Shared by every layer of one forward.
+/// row, and the suffix tokens the block mask allows. Shared by every layer of one forward. Every query must
+/// see at least one key (π0's block rule always lets a token see itself), so no row's softmax is empty.
 #[derive(Debug, Clone)]
 pub struct SuffixMask {
     /// [B_p · T_p]: prefix token j of prefix row b is real.
