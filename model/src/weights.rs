@@ -263,6 +263,15 @@ pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeigh
         let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
         // f32 on CPU: candle's CPU bf16 matmul widens on every call and is slower than f32.
         tensors.insert(canon.clone(), t.to_dtype(DType::F32)?.to_device(device)?);
+        // The bytes are copied: drop their mapped pages from this process (they stay in the page cache), so
+        // loading a 13 GB f32 π0 peaks at the tensors plus one tensor's pages, not tensors plus the file.
+        #[cfg(unix)]
+        {
+            let offset = view.data().as_ptr() as usize - mmap.as_ptr() as usize;
+            // SAFETY: a read-only file mapping; DONTNEED only unmaps the pages, a later read refaults them from
+            // the file, and nothing reads this range again.
+            let _ = unsafe { mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, offset, view.data().len()) };
+        }
     }
     Ok(LoadedWeights { tensors, layout: header.layout, stored_dtypes: header.stored_dtypes, path: path.into() })
 }
