@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates BENCHMARKS.md: every figure comes from one robofft run, ratios measured side by side.
-#   bash scripts/bench.sh                      # ~25 min on 2 cores (+ the lerobot venv the first time)
-#   LEROBOT_SIZES="tiny pi0" bash scripts/bench.sh   # + the real π0 size against lerobot (~22 GB RAM, ~20 min)
+#   bash scripts/bench.sh                      # ~30 min on 2 cores (+ the lerobot venv the first time)
+#   LEROBOT_SIZES="tiny pi0" bash scripts/bench.sh   # + the real π0 size against lerobot (~22 GB RAM, ~15 min)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release -q
@@ -16,13 +16,17 @@ out=BENCHMARKS.md
   echo '## Model: sampling with/without the prefix cache, flow-matching loss for N_mc copies'
   echo
   echo '```'
-  "$BIN" bench model --presets tiny,mid --reps 3
+  "$BIN" bench model --presets tiny --reps 15
+  "$BIN" bench model --presets mid --reps 1
   echo '```'
   echo
   echo '## RL: policy-update cost per chunk sample (RoboFFT vs π_RL, same model and batch)'
   echo
   echo '```'
-  "$BIN" bench rl --presets tiny,mid --batch 8 --reps 3
+  for scope in expert full; do
+    "$BIN" bench rl --presets tiny --batch 8 --reps 15 --scope $scope
+    "$BIN" bench rl --presets mid --batch 2 --reps 1 --scope $scope
+  done
   echo '```'
   echo
   echo '## Memory: peak RSS of one update per train scope and size; projection for π0 on an 80 GB GPU'
@@ -34,7 +38,7 @@ out=BENCHMARKS.md
   echo '## Against lerobot 0.6.1 (PyTorch π0): same weights, same noise, same batch and threads'
   echo
   echo '```'
-  bash scripts/bench_lerobot.sh ${LEROBOT_SIZES:-tiny} 2>/dev/null
+  REPS=1 bash scripts/bench_lerobot.sh ${LEROBOT_SIZES:-tiny} 2>/dev/null
   echo '```'
   echo
   echo '## LIBERO: env steps/s for 1 and 2 worker processes, bridge overhead'

@@ -46,8 +46,8 @@ pub struct BenchArgs {
     /// checkpoint: the checkpoint directory to time (the robofft side of `scripts/bench_lerobot.sh`).
     #[arg(long)]
     checkpoint: Option<std::path::PathBuf>,
-    /// memory-case (internal): train scope of the child process.
-    #[arg(long, default_value = "expert", hide = true)]
+    /// rl: train scope, `expert` (VLM frozen) or `full` (also memory-case, internally).
+    #[arg(long, default_value = "expert")]
     scope: String,
     /// memory-case (internal): the update to run.
     #[arg(long, default_value = "robofft8", hide = true)]
@@ -233,14 +233,23 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
     use robofft_rl::pi_rl::{flow_noise_log_prob, flow_noise_rollout, flow_sde_log_prob, flow_sde_rollout, NoiseHead};
     use robofft_rl::rollout::executed_mask;
     use robofft_rl::surrogate::{element_weights, kl_to_reference, surrogate_log_ratio, surrogate_loss, McDraws};
-    println!("robofft bench rl — ms per chunk sample (forward + backward of the policy term), batch {} chunk samples, f32 {}, {} threads, median of {} reps, expert-only scope, K = 4", args.batch, device_name(device), candle_core::utils::get_num_threads(), args.reps);
+    println!("robofft bench rl — ms per chunk sample (forward + backward of the policy term), batch {} chunk samples, f32 {}, {} threads, median of {} reps, {} scope, K = 4", args.batch, device_name(device), candle_core::utils::get_num_threads(), args.reps, args.scope);
+    let full = match args.scope.as_str() {
+        "expert" => false,
+        "full" => true,
+        other => bail!("--scope: `{other}` is not a train scope; choose expert or full"),
+    };
     for name in args.presets.split(',') {
         let cfg = Pi0Config::preset(name.trim()).ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
         let base = Params::new(random_weights(&cfg, 0, device)?);
         let reference = Pi0::new(&cfg, &base, device)?;
         let mut params = base.snapshot()?;
-        params.make_trainable(is_action_expert_param)?;
+        if full {
+            params.make_trainable(|_| true)?;
+        } else {
+            params.make_trainable(is_action_expert_param)?;
+        }
         let model = Pi0::new(&cfg, &params, device)?;
         let b = args.batch;
         let obs = random_observation(&cfg, b, &mut rng, device)?;
@@ -249,6 +258,12 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
         let mask = executed_mask(h, a, steps, 7.min(a), device)?;
         let w = element_weights(h, a, steps, 7.min(a), device)?;
         let noise = gaussian(&mut rng, &[b, h, a], device)?;
+        // Expert scope: the frozen prefix runs once, without a graph, for θ, θ_old and θ_ref alike. Full
+        // scope: θ's prefix keeps its graph and θ_old/θ_ref run their own prefix without one.
+        let theta_cache = |m: &Pi0| -> Result<robofft_model::PrefixCache> {
+            let c = m.prefix_cache(&obs)?;
+            Ok(if full { c } else { c.detach() })
+        };
         let cache0 = model.prefix_cache(&obs)?.detach();
         let sde = flow_sde_rollout(&model, &cache0, &obs.state, &noise, 4, 0.5, &mask, &mut rng)?;
         let head = NoiseHead::new(cfg.action_expert.width, a, [0.08, 0.16], &mut rng, device)?;
@@ -271,7 +286,7 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
                 row += 1;
             };
             let t_sde = median_secs(args.reps, device, || {
-                let cache = model.prefix_cache(&obs)?.detach();
+                let cache = theta_cache(&model)?;
                 let k = sde.sde_step.unwrap();
                 let lp = flow_sde_log_prob(&model, &cache, &obs.state, &sde.chain[k], &sde.chain[k + 1], &vec![k; b], 4, 0.5, &mask)?;
                 (lp * &adv)?.mean_all()?.backward()?;
@@ -279,7 +294,7 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             })?;
             put("π_RL Flow-SDE   (1 step)".into(), t_sde);
             let t_noise = median_secs(args.reps, device, || {
-                let cache = model.prefix_cache(&obs)?.detach();
+                let cache = theta_cache(&model)?;
                 let (lp, ent) = flow_noise_log_prob(&model, &head, &cache, &obs.state, &fnoise.chain, &mask)?;
                 ((lp * &adv)?.mean_all()? + ent.mean_all()?)?.backward()?;
                 Ok(())
@@ -288,13 +303,14 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             for n in [1usize, 2, 8] {
                 for theta_is_old in [false, true] {
                     let t = median_secs(args.reps, device, || {
-                        let cache = model.prefix_cache(&obs)?.detach();
+                        let cache = theta_cache(&model)?;
                         let draws = McDraws::sample(&mut rng, b, n, h, a, TimeSampling::Uniform, device)?;
                         let l = surrogate_loss(&model, &cache, &obs.state, &noise, &draws, &w)?;
                         // θ_old is a separate pass once θ has taken an optimizer step in the iteration; before
                         // that (the first minibatch) the trainer uses θ's own loss, detached.
-                        let l_old = if theta_is_old { l.detach() } else { surrogate_loss(&reference, &cache, &obs.state, &noise, &draws, &w)? };
-                        let l_ref = surrogate_loss(&reference, &cache, &obs.state, &noise, &draws, &w)?;
+                        let other = if full { reference.prefix_cache(&obs)? } else { cache.clone() };
+                        let l_old = if theta_is_old { l.detach() } else { surrogate_loss(&reference, &other, &obs.state, &noise, &draws, &w)? };
+                        let l_ref = surrogate_loss(&reference, &other, &obs.state, &noise, &draws, &w)?;
                         let s = surrogate_log_ratio(&l_old, &l, 1.0, None)?;
                         let kl = kl_to_reference(&l, &l_ref, 1.0, KlEstimator::K3)?;
                         ((s.exp()? * &adv)?.mean_all()? + kl.mean_all()?)?.backward()?;
