@@ -140,6 +140,19 @@ pub struct LayerCache {
     pub v: Tensor,
 }
 
+/// q [B_p·n, H, T_s, d] → [B_p, KV, n·G·T_s, d]: all n suffix rows of one prefix row stacked, so that one
+/// product per KV head against the shared cache serves them all.
+fn stack_copies(q: &Tensor, bp: usize, n: usize, kv: usize) -> Result<Tensor> {
+    let (_, h, ts, d) = q.dims4()?;
+    q.contiguous()?.reshape((bp, n, kv, (h / kv) * ts, d))?.transpose(1, 2)?.contiguous()?.reshape((bp, kv, n * (h / kv) * ts, d))
+}
+
+/// The inverse of [`stack_copies`]: [B_p, KV, n·G·T_s, d] → [B_p·n, KV, G·T_s, d].
+fn unstack_copies(o: &Tensor, n: usize) -> Result<Tensor> {
+    let (bp, kv, ngt, d) = o.dims4()?;
+    o.reshape((bp, kv, n, ngt / n, d))?.transpose(1, 2)?.contiguous()?.reshape((bp * n, kv, ngt / n, d))
+}
+
 /// Suffix attention against a prefix cache, with `n = B_s / B_p` suffix rows per prefix row (row r of the
 /// suffix belongs to prefix row r / n). q [B_s,H,T_s,d] (scaled), k/v [B_s,KV,T_s,d]. Returns [B_s, T_s, H·d].
 /// On CPU f32 the softmax is the fused [`split_softmax`] kernel; elsewhere the composed reference below.
@@ -148,20 +161,19 @@ pub fn cached_attention(q: &Tensor, k: &Tensor, v: &Tensor, cache: &LayerCache, 
         let n = q.dim(0)? / cache.k.dim(0)?.max(1);
         return cached_attention_composed(q, k, v, cache, &mask.additive(n, q.device())?);
     }
-    let (bs, h, ts, d) = q.dims4()?;
+    let (bs, h, ts, _) = q.dims4()?;
     let (bp, kv, tp, _) = cache.k.dims4()?;
     if bs % bp != 0 || mask.prefix_batch != bp || mask.prefix_len != tp || mask.suffix_len != ts {
         candle_core::bail!("suffix batch {bs} × {ts} tokens against a cached prefix of {bp} × {tp}: the mask is for {} × {} and {} suffix tokens", mask.prefix_batch, mask.prefix_len, mask.suffix_len);
     }
     let n = bs / bp;
     let g = h / kv;
-    // Prefix keys: all n suffix rows of one prefix row in one product against the shared cache.
-    let qp = q.contiguous()?.reshape((bp, n, kv, g * ts, d))?.transpose(1, 2)?.contiguous()?.reshape((bp, kv, n * g * ts, d))?;
+    let qp = stack_copies(q, bp, n, kv)?;
     let lp = qp.matmul(&cache.k.t()?)?; // [B_p, KV, n·G·T_s, T_p]
     let ls = group_queries(q, kv)?.matmul(&k.t()?)?; // [B_s, KV, G·T_s, T_s]
     let (pp, ps) = split_softmax(&lp, &ls, mask, n, kv, g)?;
     let op = pp.matmul(&cache.v.contiguous()?)?; // [B_p, KV, n·G·T_s, d]
-    let op = op.reshape((bp, kv, n, g * ts, d))?.transpose(1, 2)?.contiguous()?.reshape((bs, kv, g * ts, d))?;
+    let op = unstack_copies(&op, n)?;
     let os = ps.matmul(&v.contiguous()?)?;
     ungroup(&(op + os)?, h)
 }
@@ -169,14 +181,14 @@ pub fn cached_attention(q: &Tensor, k: &Tensor, v: &Tensor, cache: &LayerCache, 
 /// [`cached_attention`] composed from candle ops under an additive mask [B_s,1,T_s,T_p+T_s] (prefix part
 /// first): the reference the fused kernel is tested against, and the path on devices without the kernel.
 pub fn cached_attention_composed(q: &Tensor, k: &Tensor, v: &Tensor, cache: &LayerCache, mask: &Tensor) -> Result<Tensor> {
-    let (bs, h, ts, d) = q.dims4()?;
+    let (bs, h, ts, _) = q.dims4()?;
     let (bp, kv, tp, _) = cache.k.dims4()?;
     if bs % bp != 0 {
         candle_core::bail!("suffix batch {bs} is not a multiple of the cached prefix batch {bp}");
     }
     let n = bs / bp;
     let g = h / kv;
-    let qp = q.contiguous()?.reshape((bp, n, kv, g * ts, d))?.transpose(1, 2)?.contiguous()?.reshape((bp, kv, n * g * ts, d))?;
+    let qp = stack_copies(q, bp, n, kv)?;
     let lp = qp.matmul(&cache.k.t()?)?; // [B_p, KV, n·G·T_s, T_p]
     let lp = lp.reshape((bp, kv, n, g * ts, tp))?.transpose(1, 2)?.contiguous()?.reshape((bs, kv, g * ts, tp))?;
     let qs = group_queries(q, kv)?;
@@ -188,7 +200,7 @@ pub fn cached_attention_composed(q: &Tensor, k: &Tensor, v: &Tensor, cache: &Lay
     let ps = p.narrow(D::Minus1, tp, ts)?;
     let pp = pp.reshape((bp, n, kv, g * ts, tp))?.transpose(1, 2)?.contiguous()?.reshape((bp, kv, n * g * ts, tp))?;
     let op = pp.matmul(&cache.v.contiguous()?)?; // [B_p, KV, n·G·T_s, d]
-    let op = op.reshape((bp, kv, n, g * ts, d))?.transpose(1, 2)?.contiguous()?.reshape((bs, kv, g * ts, d))?;
+    let op = unstack_copies(&op, n)?;
     let os = ps.contiguous()?.matmul(&v.contiguous()?)?;
     ungroup(&(op + os)?, h)
 }

@@ -113,6 +113,14 @@ impl Geometry {
         let rs = ((b * self.n + i) * self.kv + j) * gt + within;
         (rs, b, t)
     }
+    /// The inverse of `locate`'s first component: for each row in `ls` order, its row in `lp` order.
+    fn lp_rows_by_ls(&self) -> Vec<usize> {
+        let mut inv = vec![0usize; self.rows()];
+        for r in 0..inv.len() {
+            inv[self.locate(r).0] = r;
+        }
+        inv
+    }
 }
 
 /// Softmax over [prefix logits | suffix logits] of every query row under the block mask. The output is
@@ -169,14 +177,7 @@ impl CustomOp2 for SplitSoftmax {
                 *o = if ok { (*x - m).exp() * inv } else { 0.0 };
             }
         });
-        // ls order → lp order: the inverse of `locate` for the suffix block.
-        let ts_rows: Vec<usize> = {
-            let mut inv = vec![0usize; rows];
-            for r in 0..rows {
-                inv[geo.locate(r).0] = r;
-            }
-            inv
-        };
+        let ts_rows = geo.lp_rows_by_ls();
         out_s.par_chunks_mut(ts.max(1)).enumerate().for_each(|(rs, o)| {
             let r = ts_rows[rs];
             let (_, _, t) = geo.locate(r);
@@ -235,10 +236,7 @@ impl CustomOp2 for SplitSoftmaxGrad {
                 *o = p * (g - d);
             }
         });
-        let mut lp_of_ls = vec![0usize; rows];
-        for r in 0..rows {
-            lp_of_ls[geo.locate(r).0] = r;
-        }
+        let lp_of_ls = geo.lp_rows_by_ls();
         os.par_chunks_mut(ts.max(1)).enumerate().for_each(|(rs, o)| {
             let d = dots[lp_of_ls[rs]];
             for ((o, p), g) in o.iter_mut().zip(&ps[rs * ts..(rs + 1) * ts]).zip(&gs[rs * ts..(rs + 1) * ts]) {

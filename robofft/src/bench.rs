@@ -215,8 +215,7 @@ fn bench_checkpoint(dir: &std::path::Path, args: &BenchArgs, device: &Device) ->
         loss.per_sample.mean_all()?.backward()?;
         Ok(())
     })?;
-    let status = std::fs::read_to_string("/proc/self/status").unwrap_or_default();
-    let peak_kb: f64 = status.lines().find(|l| l.starts_with("VmHWM:")).and_then(|l| l.split_whitespace().nth(1)).and_then(|v| v.parse().ok()).unwrap_or(f64::NAN);
+    let peak_kb = crate::bench_memory::status_kb("VmHWM:").map_or(f64::NAN, |kb| kb as f64);
     println!(
         "{}",
         serde_json::json!({"impl": "robofft", "batch": b, "threads": candle_core::utils::get_num_threads(), "sample_ms": sample_s * 1e3, "loss_fwd_bwd_ms": loss_s * 1e3, "peak_rss_mib": peak_kb / 1024.0})

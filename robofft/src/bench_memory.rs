@@ -15,7 +15,7 @@ use robofft_model::init::random_weights;
 use robofft_model::weights::{expected_tensors, is_action_expert_param};
 use robofft_model::{Params, Pi0};
 
-fn status_kb(field: &str) -> Result<u64> {
+pub fn status_kb(field: &str) -> Result<u64> {
     let s = std::fs::read_to_string("/proc/self/status")?;
     let line = s.lines().find(|l| l.starts_with(field)).with_context(|| format!("no {field} in /proc/self/status"))?;
     Ok(line.split_whitespace().nth(1).context("malformed status line")?.parse()?)
