@@ -190,7 +190,7 @@ pub fn cached_attention_composed(q: &Tensor, k: &Tensor, v: &Tensor, cache: &Lay
     let g = h / kv;
     let qp = stack_copies(q, bp, n, kv)?;
     let lp = qp.matmul(&cache.k.t()?)?; // [B_p, KV, n·G·T_s, T_p]
-    let lp = lp.reshape((bp, kv, n, g * ts, tp))?.transpose(1, 2)?.contiguous()?.reshape((bs, kv, g * ts, tp))?;
+    let lp = unstack_copies(&lp, n)?;
     let qs = group_queries(q, kv)?;
     let ls = qs.matmul(&k.t()?)?; // [B_s, KV, G·T_s, T_s]
     let logits = Tensor::cat(&[lp, ls], D::Minus1)?;
@@ -198,7 +198,7 @@ pub fn cached_attention_composed(q: &Tensor, k: &Tensor, v: &Tensor, cache: &Lay
     let p = softmax_last(&logits.reshape((bs, kv, g * ts, tp + ts))?)?;
     let pp = p.narrow(D::Minus1, 0, tp)?;
     let ps = p.narrow(D::Minus1, tp, ts)?;
-    let pp = pp.reshape((bp, n, kv, g * ts, tp))?.transpose(1, 2)?.contiguous()?.reshape((bp, kv, n * g * ts, tp))?;
+    let pp = stack_copies(&pp, bp, n, kv)?;
     let op = pp.matmul(&cache.v.contiguous()?)?; // [B_p, KV, n·G·T_s, d]
     let op = unstack_copies(&op, n)?;
     let os = ps.contiguous()?.matmul(&v.contiguous()?)?;
