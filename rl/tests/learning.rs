@@ -1,8 +1,9 @@
 //! Proof that the method learns, on the built-in arena, judged by the deterministic (ODE) policy's success on
 //! held-out episodes (figures asserted, never timings; printed for the record):
-//! - from a 3 000-step behaviour-cloned start (~30 %), RoboFFT (two seeds) and π_RL Flow-SDE improve it;
-//! - from the SFT checkpoint `checkpoints/arena_sft` (24 000 BC steps, ~83 %; the command is in its README),
-//!   RoboFFT (two seeds) reaches ≥ 90 %.
+//! - from a 3 000-step behaviour-cloned start made from random weights (~30 %), RoboFFT improves it;
+//! - from the behaviour-cloned checkpoint `checkpoints/arena_bc` (~44 %: BC on demonstrations that dawdle in
+//!   80 % of their episodes; the command is in its README), RoboFFT (two seeds) reaches ≥ 90 % within 60
+//!   iterations, and π_RL Flow-SDE improves on the same budget.
 
 use candle_core::Device;
 use robofft_model::{Pi0, Pi0Config};
@@ -29,8 +30,10 @@ fn run(pre: &Pretrained, mut rl: RlConfig, seed: u64, dev: &Device) -> f64 {
     sr
 }
 
+/// The whole pipeline from random weights (what `--set policy.checkpoint=builtin:tiny --set pretrain.steps=3000`
+/// runs). Seed robustness and the baseline are the next test's.
 #[test]
-fn robofft_and_flow_sde_improve_a_bc_policy_on_the_builtin_task() {
+fn robofft_improves_a_bc_policy_trained_from_scratch() {
     let dev = Device::Cpu;
     let cfg = Pi0Config::tiny();
     let t0 = std::time::Instant::now();
@@ -41,37 +44,32 @@ fn robofft_and_flow_sde_improve_a_bc_policy_on_the_builtin_task() {
     println!("BC start: {:.1}% ODE success on {EVAL_EPISODES} held-out episodes (pretrain {:.0}s, loss {:.3} → {:.3})", bc * 100.0, t0.elapsed().as_secs_f64(), pre.bc_curve[0], pre.bc_curve.last().unwrap());
     assert!((0.15..=0.65).contains(&bc), "the BC start should succeed sometimes, not always: {bc}");
 
-    let robofft: Vec<f64> = [0, 1].iter().map(|&s| run(&pre, RlConfig::arena_robofft(), s, &dev)).collect();
-    let flow_sde = run(&pre, RlConfig::arena_flow_sde(), 0, &dev);
-    let mean = robofft.iter().sum::<f64>() / robofft.len() as f64;
-    println!("RoboFFT mean {:.1}% (seeds {:?}), π_RL Flow-SDE {:.1}%, BC {:.1}%", mean * 100.0, robofft, flow_sde * 100.0, bc * 100.0);
+    let robofft = run(&pre, RlConfig::arena_robofft(), 0, &dev);
     // Paired evaluation (the same held-out episodes before and after): the standard error of a difference
-    // is about 3 points here, so these margins are several standard errors.
-    for (s, r) in robofft.iter().enumerate() {
-        assert!(*r >= bc + 0.05, "RoboFFT seed {s} did not improve clearly: {bc} → {r}");
-    }
-    assert!(mean >= bc + 0.07, "RoboFFT mean improvement too small: {bc} → {mean}");
-    assert!(flow_sde >= bc + 0.03, "π_RL Flow-SDE did not improve: {bc} → {flow_sde}");
+    // is about 3 points here, so this margin is several standard errors.
+    assert!(robofft >= bc + 0.07, "RoboFFT did not improve clearly: {bc} → {robofft}");
 }
 
-const SFT: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_sft");
+const BC_START: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc");
 
 #[test]
-fn robofft_reaches_90_percent_from_an_sft_start() {
+fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent() {
     let dev = Device::Cpu;
-    let pre = Pretrained::from_checkpoint(Path::new(SFT), &dev).unwrap();
+    let pre = Pretrained::from_checkpoint(Path::new(BC_START), &dev).unwrap();
     let k = RlConfig::arena_robofft().denoise_steps;
     let bc_model = Pi0::new(&pre.model_cfg, &pre.params, &dev).unwrap();
     let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
-    println!("SFT start: {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
-    assert!((0.7..=0.88).contains(&bc), "the SFT checkpoint should be as recorded in its README (82 %): {bc}");
+    println!("BC start (checkpoints/arena_bc): {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
+    assert!((0.2..=0.6).contains(&bc), "checkpoints/arena_bc should start at 20–60 % as its README records (44 %): {bc}");
 
-    let rl = RlConfig { iterations: 40, ..RlConfig::arena_robofft() };
-    let robofft: Vec<f64> = [0, 1].iter().map(|&s| run(&pre, rl.clone(), s, &dev)).collect();
+    let iterations = 60;
+    let robofft: Vec<f64> = [0, 1].iter().map(|&s| run(&pre, RlConfig { iterations, ..RlConfig::arena_robofft() }, s, &dev)).collect();
+    let flow_sde = run(&pre, RlConfig { iterations, ..RlConfig::arena_flow_sde() }, 0, &dev);
     let mean = robofft.iter().sum::<f64>() / robofft.len() as f64;
-    println!("RoboFFT mean {:.1}% (seeds {:?}), SFT {:.1}%", mean * 100.0, robofft, bc * 100.0);
+    println!("RoboFFT mean {:.1}% (seeds {:?}), π_RL Flow-SDE {:.1}%, BC {:.1}%", mean * 100.0, robofft, flow_sde * 100.0, bc * 100.0);
     for (s, r) in robofft.iter().enumerate() {
-        assert!(*r >= bc + 0.04, "RoboFFT seed {s} did not improve: {bc} → {r}");
+        assert!(*r >= 0.85, "RoboFFT seed {s}: {bc} → {r}, below 85 %");
     }
-    assert!(mean >= 0.90, "RoboFFT mean {mean} below 90 %");
+    assert!(mean >= 0.90, "RoboFFT mean {mean} below 90 % (from {bc})");
+    assert!(flow_sde >= bc + 0.15, "π_RL Flow-SDE did not improve clearly: {bc} → {flow_sde}");
 }

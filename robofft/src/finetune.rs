@@ -81,7 +81,7 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<StartPolic
         let t0 = std::time::Instant::now();
         let pcfg = PretrainConfig { steps: p.steps, batch_size: p.batch_size, lr: p.lr, seed: cfg.rl.seed, ..Default::default() };
         let bar = crate::progress::steps_bar(p.steps as u64, "BC");
-        let pre = pretrain_builtin_with_progress(&mcfg, &Demonstrator::default(), p.demos, &pcfg, dev, &|s, loss| {
+        let pre = pretrain_builtin_with_progress(&mcfg, None, &Demonstrator::default(), p.demos, &pcfg, dev, &|s, loss| {
             bar.set_position(s as u64);
             bar.set_message(format!("loss {loss:.3}"));
         })?;

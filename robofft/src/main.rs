@@ -61,8 +61,8 @@ enum Command {
     Sample(sample::SampleArgs),
     /// Benchmarks, printed as ratios measured side by side in one run.
     Bench(bench::BenchArgs),
-    /// The embedded default: BC-pretrain the tiny π0 on the built-in task, finetune it with RoboFFT,
-    /// print the before/after success table and write the finetuned checkpoint.
+    /// The embedded default: finetune the compiled-in BC policy of the built-in task (`builtin:arena_bc`)
+    /// with RoboFFT, print the before/after success table and write the finetuned checkpoint.
     Quickstart(quickstart::QuickstartArgs),
     /// Finetune a policy with RL from a TOML config (`configs/*.toml`), or resume a run.
     Finetune(finetune::FinetuneArgs),

@@ -1,5 +1,5 @@
 //! Where a policy comes from: a checkpoint directory, a Hugging Face hub id (resolved in the standard HF
-//! cache), or `builtin:tiny`. Everything the rollout needs travels together: architecture, weights,
+//! cache), `builtin:tiny`, or `builtin:arena_bc` (the committed 44 % BC checkpoint, compiled in). Everything the rollout needs travels together: architecture, weights,
 //! tokenizer bytes (to write beside finetuned weights) and norm stats.
 
 use anyhow::{bail, Context, Result};
@@ -12,6 +12,14 @@ use robofft_model::weights::Layout;
 use robofft_model::{Params, Pi0Config};
 use robofft_rl::policy_io::PolicyIo;
 use std::path::{Path, PathBuf};
+
+const ARENA_BC_FILES: [(&str, &[u8]); 5] = [
+    ("config.json", include_bytes!("../../checkpoints/arena_bc/config.json")),
+    ("robofft_architecture.json", include_bytes!("../../checkpoints/arena_bc/robofft_architecture.json")),
+    ("model.safetensors", include_bytes!("../../checkpoints/arena_bc/model.safetensors")),
+    ("tokenizer.json", include_bytes!("../../checkpoints/arena_bc/tokenizer.json")),
+    ("assets/robofft/arena/norm_stats.json", include_bytes!("../../checkpoints/arena_bc/assets/robofft/arena/norm_stats.json")),
+];
 
 pub struct StartPolicy {
     pub cfg: Pi0Config,
@@ -40,10 +48,27 @@ impl StartPolicy {
         Ok(Self { cfg: p.model_cfg, params: p.params, io: p.io, tokenizer_json, source: dir.display().to_string() })
     }
 
-    /// A checkpoint directory, a hub id or `builtin:tiny`.
+    /// `checkpoints/arena_bc` compiled into the binary, so that the embedded default job needs no file.
+    pub fn builtin_arena_bc(device: &Device) -> Result<Self> {
+        let dir = std::env::temp_dir().join(format!("robofft-arena_bc-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&dir);
+        for (name, bytes) in ARENA_BC_FILES {
+            let path = dir.join(name);
+            std::fs::create_dir_all(path.parent().expect("relative file name"))?;
+            std::fs::write(&path, bytes).with_context(|| format!("writing the built-in checkpoint to {}", path.display()))?;
+        }
+        let loaded = Self::from_dir(&dir, device);
+        let _ = std::fs::remove_dir_all(&dir);
+        Ok(Self { source: "builtin:arena_bc (checkpoints/arena_bc)".into(), ..loaded? })
+    }
+
+    /// A checkpoint directory, a hub id, `builtin:tiny` or `builtin:arena_bc`.
     pub fn resolve(spec: &str, revision: &str, seed: u64, device: &Device) -> Result<Self> {
-        if spec == "builtin:tiny" {
-            return Self::builtin_tiny(seed, device);
+        match spec {
+            "builtin:tiny" => return Self::builtin_tiny(seed, device),
+            "builtin:arena_bc" => return Self::builtin_arena_bc(device),
+            _ if spec.starts_with("builtin:") => bail!("unknown built-in policy `{spec}` (there are builtin:tiny and builtin:arena_bc)"),
+            _ => {}
         }
         let dir = resolve_checkpoint_dir(spec, revision)?;
         Self::from_dir(&dir, device)

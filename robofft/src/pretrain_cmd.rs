@@ -1,13 +1,13 @@
 //! `robofft pretrain`: flow-matching behaviour cloning of the tiny π0 on the built-in task's scripted,
 //! imperfect demonstrations (the SFT stand-in the built-in RL runs start from), written as a checkpoint.
 
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use robofft_model::tokenizer::tiny_tokenizer_json;
 use robofft_model::weights::Layout;
 use robofft_model::{Pi0, Pi0Config};
 use robofft_rl::arena::Demonstrator;
-use robofft_rl::builtin::{eval_success, pretrain_builtin_with_progress};
+use robofft_rl::builtin::{eval_success, pretrain_builtin_with_progress, Pretrained};
 use robofft_rl::pretrain::PretrainConfig;
 use std::path::PathBuf;
 
@@ -15,6 +15,10 @@ use std::path::PathBuf;
 pub struct PretrainArgs {
     #[arg(long)]
     out: PathBuf,
+    /// Continue behaviour cloning from this checkpoint (weights, tokenizer and norm stats kept) instead of
+    /// random weights.
+    #[arg(long)]
+    init: Option<PathBuf>,
     #[arg(long, default_value_t = 3000)]
     steps: usize,
     #[arg(long, default_value_t = 300)]
@@ -46,12 +50,16 @@ pub fn run(a: PretrainArgs) -> Result<()> {
         bail!("{} already holds a checkpoint; pass --force to overwrite it", a.out.display());
     }
     let dev = Device::Cpu;
-    let cfg = Pi0Config::tiny();
+    let init = match &a.init {
+        Some(dir) => Some(Pretrained::from_checkpoint(dir, &dev).with_context(|| format!("--init {}", dir.display()))?),
+        None => None,
+    };
+    let cfg = init.as_ref().map_or_else(Pi0Config::tiny, |p| p.model_cfg.clone());
     let pcfg = PretrainConfig { steps: a.steps, batch_size: a.batch_size, lr: a.lr, seed: a.seed, ..Default::default() };
     let t0 = std::time::Instant::now();
     let demo = Demonstrator { p_hesitant: a.p_hesitant, hesitant_speed: a.hesitant_speed, hesitant_wait: a.hesitant_wait, ..Default::default() };
     let bar = crate::progress::steps_bar(a.steps as u64, "BC");
-    let pre = pretrain_builtin_with_progress(&cfg, &demo, a.demos, &pcfg, &dev, &|s, loss| {
+    let pre = pretrain_builtin_with_progress(&cfg, init.as_ref(), &demo, a.demos, &pcfg, &dev, &|s, loss| {
         bar.set_position(s as u64);
         bar.set_message(format!("loss {loss:.3}"));
     })?;
@@ -61,7 +69,14 @@ pub fn run(a: PretrainArgs) -> Result<()> {
         let m = Pi0::new(&cfg, &pre.params, &dev)?;
         println!("held-out success (ODE, {} episodes): {:.1}%", a.eval_episodes, 100.0 * eval_success(&m, &pre.io, a.eval_episodes, 10, 5, 50, a.seed)?);
     }
-    let tok = serde_json::to_vec_pretty(&tiny_tokenizer_json(cfg.vocab_size)?)?;
+    let tok = match &a.init {
+        // The tokenizer the weights were trained with travels with them.
+        Some(dir) => {
+            let path = robofft_model::checkpoint::Checkpoint::open(dir)?.tokenizer_path.expect("from_checkpoint checked it");
+            std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?
+        }
+        None => serde_json::to_vec_pretty(&tiny_tokenizer_json(cfg.vocab_size)?)?,
+    };
     let tensors = pre.params.snapshot()?.into_tensors();
     robofft_model::checkpoint::write_checkpoint_dir(
         &a.out,

@@ -1,6 +1,7 @@
 //! `robofft quickstart`: the embedded default job — `configs/quickstart.toml` (compiled in) run by
-//! `robofft finetune`: the tiny π0 behaviour-cloned on the built-in arena's imperfect demonstrations, then
-//! finetuned with RoboFFT, a before/after held-out success table, and the finetuned checkpoint exported.
+//! `robofft finetune`: the tiny π0 behaviour-cloned on the built-in arena's imperfect demonstrations
+//! (`builtin:arena_bc`, compiled in) finetuned with RoboFFT, a before/after held-out success table, and the
+//! finetuned checkpoint exported.
 
 use crate::run_config::RunConfig;
 use crate::run_dir::{utc_timestamp, RunDir};

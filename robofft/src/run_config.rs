@@ -31,8 +31,8 @@ pub struct RunConfig {
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct PolicySection {
-    /// A checkpoint directory, a Hugging Face hub id (`org/name`), or `builtin:tiny` (random tiny π0 with the
-    /// built-in tokenizer and neutral norm stats).
+    /// A checkpoint directory, a Hugging Face hub id (`org/name`), `builtin:tiny` (random tiny π0 with the
+    /// built-in tokenizer and neutral norm stats) or `builtin:arena_bc` (`checkpoints/arena_bc`, compiled in).
     pub checkpoint: String,
     /// Hub revision (branch, tag or commit).
     #[serde(default = "default_revision")]

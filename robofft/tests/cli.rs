@@ -168,10 +168,11 @@ fn run_config_errors_name_the_problem() {
     assert!(e.contains("not a robofft run directory"), "{e}");
 }
 
-/// A short built-in run: BC for a few steps, 4 RL iterations of 4 episodes, a checkpoint per iteration.
+/// A short built-in run: BC of the random tiny π0 for a few steps, 4 RL iterations of 4 episodes, a checkpoint per iteration.
 fn small_run_args<'a>(run: &'a str, quick: &'a str) -> Vec<&'a str> {
     let mut v = vec!["finetune", "--config", quick, "--run-dir", run];
     for s in [
+        "policy.checkpoint=builtin:tiny",
         "pretrain.steps=30",
         "pretrain.demos=20",
         "rl.iterations=4",
