@@ -1,6 +1,7 @@
 //! Where a policy comes from: a checkpoint directory, a Hugging Face hub id (resolved in the standard HF
-//! cache), `builtin:tiny`, or `builtin:arena_bc` (the committed 44 % BC checkpoint, compiled in). Everything the rollout needs travels together: architecture, weights,
-//! tokenizer bytes (to write beside finetuned weights) and norm stats.
+//! cache), `builtin:tiny`, or `builtin:arena_bc` (the committed 44 % BC checkpoint, compiled in).
+//! Everything the rollout needs travels together: architecture, weights, tokenizer bytes (to write beside
+//! finetuned weights) and norm stats.
 
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
@@ -54,8 +55,7 @@ impl StartPolicy {
         let _ = std::fs::remove_dir_all(&dir);
         for (name, bytes) in ARENA_BC_FILES {
             let path = dir.join(name);
-            std::fs::create_dir_all(path.parent().expect("relative file name"))?;
-            std::fs::write(&path, bytes).with_context(|| format!("writing the built-in checkpoint to {}", path.display()))?;
+            std::fs::create_dir_all(path.parent().expect("relative file name")).and_then(|_| std::fs::write(&path, bytes)).with_context(|| format!("writing the built-in checkpoint to {}", path.display()))?;
         }
         let loaded = Self::from_dir(&dir, device);
         let _ = std::fs::remove_dir_all(&dir);
