@@ -8,4 +8,8 @@ bash scripts/setup_test_env.sh
 bash scripts/setup_libero.sh
 # Build against the interpreter the LIBERO workers will embed (its libpython, its version).
 export PYO3_PYTHON="${PYO3_PYTHON:-${ROBOFFT_LIBERO_VENV:-$PWD/.venv-libero}/bin/python}"
+# One candle CPU thread per test: the tests run two at a time on 2 cores, and the tiny model's ops are too
+# small to split, so candle's own 2-thread pool only spins (learning tests 518 s → 272 s, same figures).
+# Set RAYON_NUM_THREADS yourself to override.
+export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-1}"
 cargo test --release --workspace
