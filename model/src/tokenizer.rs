@@ -6,7 +6,6 @@ use crate::error::{Error, Result};
 use std::path::{Path, PathBuf};
 use tokenizers::Tokenizer;
 
-#[derive(Clone)]
 pub struct PromptTokenizer {
     tokenizer: Tokenizer,
     bos_id: u32,

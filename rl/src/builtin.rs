@@ -57,19 +57,20 @@ pub fn pretrain_builtin(model_cfg: &Pi0Config, demo: &Demonstrator, demos: usize
 /// checkpoint (its weights, tokenizer and norm stats: the model's normalised action space must not move
 /// under it), as an SFT run continues from a pretrained base; otherwise it starts from random weights and
 /// computes the norm stats on the demonstrations.
-pub fn pretrain_builtin_with_progress(model_cfg: &Pi0Config, init: Option<&Pretrained>, demo: &Demonstrator, demos: usize, pcfg: &PretrainConfig, device: &Device, on_step: &dyn Fn(usize, f32)) -> Result<Pretrained> {
-    let model_cfg = init.map_or(model_cfg, |p| &p.model_cfg);
-    let arena = arena_config(model_cfg);
+/// `model_cfg` is the architecture to build from random weights; with `init`, `init`'s own.
+pub fn pretrain_builtin_with_progress(model_cfg: &Pi0Config, init: Option<Pretrained>, demo: &Demonstrator, demos: usize, pcfg: &PretrainConfig, device: &Device, on_step: &dyn Fn(usize, f32)) -> Result<Pretrained> {
+    let model_cfg = init.as_ref().map_or(model_cfg, |p| &p.model_cfg).clone();
+    let arena = arena_config(&model_cfg);
     let data = collect_demos(&arena, demo, demos, 0, model_cfg.action_horizon, pcfg.seed);
     let (io, start) = match init {
-        Some(p) => (PolicyIo::new(p.io.cfg.clone(), p.io.tokenizer.clone(), p.io.norm.clone()), p.params.clone()),
+        Some(p) => (p.io, p.params),
         None => {
             let sd = data[0].obs.state.len();
-            (tiny_io(model_cfg, norm_stats_from_demos(&data, sd, 2))?, Params::new(random_weights(model_cfg, pcfg.seed, device)?))
+            (tiny_io(&model_cfg, norm_stats_from_demos(&data, sd, 2))?, Params::new(random_weights(&model_cfg, pcfg.seed, device)?))
         }
     };
-    let (params, bc_curve) = pretrain(model_cfg, start, &io, &data, 2, pcfg, device, on_step)?;
-    Ok(Pretrained { model_cfg: model_cfg.clone(), params, io, bc_curve })
+    let (params, bc_curve) = pretrain(&model_cfg, start, &io, &data, 2, pcfg, device, on_step)?;
+    Ok(Pretrained { model_cfg, params, io, bc_curve })
 }
 
 pub fn eval_success(model: &Pi0, io: &PolicyIo, episodes: usize, steps: usize, replan: usize, num_envs: usize, seed: u64) -> Result<f64> {

@@ -7,6 +7,7 @@ use robofft_model::tokenizer::tiny_tokenizer_json;
 use robofft_model::weights::Layout;
 use robofft_model::{Pi0, Pi0Config};
 use robofft_rl::arena::Demonstrator;
+use crate::policy::StartPolicy;
 use robofft_rl::builtin::{eval_success, pretrain_builtin_with_progress, Pretrained};
 use robofft_rl::pretrain::PretrainConfig;
 use std::path::PathBuf;
@@ -50,37 +51,33 @@ pub fn run(a: PretrainArgs) -> Result<()> {
         bail!("{} already holds a checkpoint; pass --force to overwrite it", a.out.display());
     }
     let dev = Device::Cpu;
-    let init = match &a.init {
-        Some(dir) => Some(Pretrained::from_checkpoint(dir, &dev).with_context(|| format!("--init {}", dir.display()))?),
-        None => None,
+    // With --init, the checkpoint's tokenizer bytes are written beside the weights trained with them.
+    let (init, tok) = match &a.init {
+        Some(dir) => {
+            let p = StartPolicy::from_dir(dir, &dev).with_context(|| format!("--init {}", dir.display()))?;
+            (Some(Pretrained { model_cfg: p.cfg, params: p.params, io: p.io, bc_curve: vec![] }), p.tokenizer_json)
+        }
+        None => (None, serde_json::to_vec_pretty(&tiny_tokenizer_json(Pi0Config::tiny().vocab_size)?)?),
     };
-    let cfg = init.as_ref().map_or_else(Pi0Config::tiny, |p| p.model_cfg.clone());
     let pcfg = PretrainConfig { steps: a.steps, batch_size: a.batch_size, lr: a.lr, seed: a.seed, ..Default::default() };
     let t0 = std::time::Instant::now();
     let demo = Demonstrator { p_hesitant: a.p_hesitant, hesitant_speed: a.hesitant_speed, hesitant_wait: a.hesitant_wait, ..Default::default() };
     let bar = crate::progress::steps_bar(a.steps as u64, "BC");
-    let pre = pretrain_builtin_with_progress(&cfg, init.as_ref(), &demo, a.demos, &pcfg, &dev, &|s, loss| {
+    let pre = pretrain_builtin_with_progress(&Pi0Config::tiny(), init, &demo, a.demos, &pcfg, &dev, &|s, loss| {
         bar.set_position(s as u64);
         bar.set_message(format!("loss {loss:.3}"));
     })?;
     bar.finish_and_clear();
     println!("behaviour cloning: {} steps, loss {:.3} → {:.3}, {:.0} s", a.steps, pre.bc_curve[0], pre.bc_curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
+    let cfg = &pre.model_cfg;
     if a.eval_episodes > 0 {
-        let m = Pi0::new(&cfg, &pre.params, &dev)?;
+        let m = Pi0::new(cfg, &pre.params, &dev)?;
         println!("held-out success (ODE, {} episodes): {:.1}%", a.eval_episodes, 100.0 * eval_success(&m, &pre.io, a.eval_episodes, 10, 5, 50, a.seed)?);
     }
-    let tok = match &a.init {
-        // The tokenizer the weights were trained with travels with them.
-        Some(dir) => {
-            let path = robofft_model::checkpoint::Checkpoint::open(dir)?.tokenizer_path.expect("from_checkpoint checked it");
-            std::fs::read(&path).with_context(|| format!("reading {}", path.display()))?
-        }
-        None => serde_json::to_vec_pretty(&tiny_tokenizer_json(cfg.vocab_size)?)?,
-    };
     let tensors = pre.params.snapshot()?.into_tensors();
     robofft_model::checkpoint::write_checkpoint_dir(
         &a.out,
-        &robofft_model::checkpoint::CheckpointFiles { config: &cfg, tensors: &tensors, layout: Layout::Lerobot, dtype: DType::F32, tokenizer_json: Some(&tok), norm_stats: Some(&pre.io.norm), asset_id: "robofft/arena", n_action_steps: 5 },
+        &robofft_model::checkpoint::CheckpointFiles { config: cfg, tensors: &tensors, layout: Layout::Lerobot, dtype: DType::F32, tokenizer_json: Some(&tok), norm_stats: Some(&pre.io.norm), asset_id: "robofft/arena", n_action_steps: 5 },
     )?;
     println!("wrote {}", a.out.display());
     Ok(())
