@@ -14,17 +14,42 @@ const MAX_FRAME: usize = 64 * 1024 * 1024 * 3;
 pub enum Request {
     /// Handshake: versions of the embedded interpreter and of the simulator stack.
     Hello,
-    DescribeSuite { suite: String },
+    DescribeSuite {
+        suite: String,
+    },
     /// (Re)builds the slot's env when the task or render settings changed, resets it to an init state and
     /// runs the no-op warm-up.
-    Reset { slot: usize, suite: String, task: usize, init_state: usize, num_steps_wait: usize, resolution: usize, seed: u64, fast_render: bool },
-    Step { slot: usize, action: Vec<f64> },
+    Reset {
+        slot: usize,
+        suite: String,
+        task: usize,
+        init_state: usize,
+        num_steps_wait: usize,
+        resolution: usize,
+        seed: u64,
+        fast_render: bool,
+    },
+    Step {
+        slot: usize,
+        action: Vec<f64>,
+    },
     /// Drops a slot's env (after a Python error leaves it in an unknown state).
-    Close { slot: usize },
+    Close {
+        slot: usize,
+    },
     /// Test hooks: robosuite's raw values, moving an object, the BDDL goal.
-    RawState { slot: usize },
-    PlaceObject { slot: usize, object: String, target: String, dz: f64 },
-    GoalState { slot: usize },
+    RawState {
+        slot: usize,
+    },
+    PlaceObject {
+        slot: usize,
+        object: String,
+        target: String,
+        dz: f64,
+    },
+    GoalState {
+        slot: usize,
+    },
     Exit,
 }
 

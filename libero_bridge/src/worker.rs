@@ -90,7 +90,8 @@ fn frame(d: &Bound<'_, PyAny>) -> PyResult<(Reply, Vec<u8>)> {
     }
     meta.eef_pos = get("eef_pos")?.extract::<Vec<f64>>()?.try_into().map_err(|_| pyo3::exceptions::PyValueError::new_err("eef_pos is not 3-D"))?;
     meta.eef_quat = get("eef_quat")?.extract::<Vec<f64>>()?.try_into().map_err(|_| pyo3::exceptions::PyValueError::new_err("eef_quat is not 4-D"))?;
-    meta.gripper_qpos = get("gripper_qpos")?.extract::<Vec<f64>>()?.try_into().map_err(|_| pyo3::exceptions::PyValueError::new_err("gripper_qpos is not 2-D"))?;
+    meta.gripper_qpos =
+        get("gripper_qpos")?.extract::<Vec<f64>>()?.try_into().map_err(|_| pyo3::exceptions::PyValueError::new_err("gripper_qpos is not 2-D"))?;
     if let Some(v) = d.get_item("reward")? {
         meta.reward = v.extract()?;
     }

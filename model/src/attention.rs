@@ -75,10 +75,7 @@ impl Rope {
                 }
             }
         }
-        Ok(Self {
-            cos: Tensor::from_vec(cos, (b, 1, t, half), device)?,
-            sin: Tensor::from_vec(sin, (b, 1, t, half), device)?,
-        })
+        Ok(Self { cos: Tensor::from_vec(cos, (b, 1, t, half), device)?, sin: Tensor::from_vec(sin, (b, 1, t, half), device)? })
     }
 
     /// Repeats each batch row `n` times (rows of one prefix share the suffix positions).
@@ -164,7 +161,12 @@ pub fn cached_attention(q: &Tensor, k: &Tensor, v: &Tensor, cache: &LayerCache, 
     let (bs, h, ts, _) = q.dims4()?;
     let (bp, kv, tp, _) = cache.k.dims4()?;
     if bs % bp != 0 || mask.prefix_batch != bp || mask.prefix_len != tp || mask.suffix_len != ts {
-        candle_core::bail!("suffix batch {bs} × {ts} tokens against a cached prefix of {bp} × {tp}: the mask is for {} × {} and {} suffix tokens", mask.prefix_batch, mask.prefix_len, mask.suffix_len);
+        candle_core::bail!(
+            "suffix batch {bs} × {ts} tokens against a cached prefix of {bp} × {tp}: the mask is for {} × {} and {} suffix tokens",
+            mask.prefix_batch,
+            mask.prefix_len,
+            mask.suffix_len
+        );
     }
     let n = bs / bp;
     let g = h / kv;

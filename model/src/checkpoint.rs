@@ -54,7 +54,9 @@ fn find_norm_stats(dir: &Path) -> Result<Option<(PathBuf, NormStats)>> {
         .filter_map(|e| e.ok())
         .map(|e| e.path())
         .filter(|p| {
-            p.file_name().and_then(|n| n.to_str()).is_some_and(|n| n.starts_with("policy_preprocessor_step_") && n.ends_with("normalizer_processor.safetensors"))
+            p.file_name()
+                .and_then(|n| n.to_str())
+                .is_some_and(|n| n.starts_with("policy_preprocessor_step_") && n.ends_with("normalizer_processor.safetensors"))
         })
         .collect();
     lerobot.sort();
@@ -79,13 +81,7 @@ impl Checkpoint {
             return Err(Error::Io { path: weights_path, source: std::io::Error::new(std::io::ErrorKind::NotFound, "model weights not found") });
         }
         let tok = dir.join("tokenizer.json");
-        Ok(Self {
-            dir: dir.into(),
-            config,
-            weights_path,
-            tokenizer_path: tok.is_file().then_some(tok),
-            norm_stats: find_norm_stats(dir)?,
-        })
+        Ok(Self { dir: dir.into(), config, weights_path, tokenizer_path: tok.is_file().then_some(tok), norm_stats: find_norm_stats(dir)? })
     }
 
     /// Validates the weights against the config from the file header only.

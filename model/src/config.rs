@@ -179,13 +179,25 @@ impl Pi0Config {
         let (p, e) = (&self.paligemma, &self.action_expert);
         let mut bad = Vec::new();
         let positive = [
-            ("vision.image_size", v.image_size), ("vision.patch_size", v.patch_size), ("vision.width", v.width),
-            ("vision.num_heads", v.num_heads), ("vision.mlp_dim", v.mlp_dim), ("paligemma.width", p.width),
-            ("paligemma.depth", p.depth), ("paligemma.mlp_dim", p.mlp_dim), ("paligemma.num_heads", p.num_heads),
-            ("paligemma.num_kv_heads", p.num_kv_heads), ("paligemma.head_dim", p.head_dim),
-            ("action_expert.width", e.width), ("action_expert.mlp_dim", e.mlp_dim), ("vocab_size", self.vocab_size),
-            ("action_dim", self.action_dim), ("state_dim", self.state_dim), ("action_horizon", self.action_horizon),
-            ("max_token_len", self.max_token_len), ("num_cameras", self.num_cameras),
+            ("vision.image_size", v.image_size),
+            ("vision.patch_size", v.patch_size),
+            ("vision.width", v.width),
+            ("vision.num_heads", v.num_heads),
+            ("vision.mlp_dim", v.mlp_dim),
+            ("paligemma.width", p.width),
+            ("paligemma.depth", p.depth),
+            ("paligemma.mlp_dim", p.mlp_dim),
+            ("paligemma.num_heads", p.num_heads),
+            ("paligemma.num_kv_heads", p.num_kv_heads),
+            ("paligemma.head_dim", p.head_dim),
+            ("action_expert.width", e.width),
+            ("action_expert.mlp_dim", e.mlp_dim),
+            ("vocab_size", self.vocab_size),
+            ("action_dim", self.action_dim),
+            ("state_dim", self.state_dim),
+            ("action_horizon", self.action_horizon),
+            ("max_token_len", self.max_token_len),
+            ("num_cameras", self.num_cameras),
         ];
         for (name, val) in positive {
             if val == 0 {
@@ -215,7 +227,11 @@ impl Pi0Config {
         if e.width % 2 != 0 {
             bad.push(format!("action_expert.width {} must be even for the sin/cos time embedding", e.width));
         }
-        if bad.is_empty() { Ok(()) } else { Err(bad.join("; ")) }
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            Err(bad.join("; "))
+        }
     }
 
     /// Reads a robofft architecture file (JSON with exactly the fields of this struct).
@@ -234,8 +250,7 @@ impl Pi0Config {
             return Self::from_arch_file(&arch);
         }
         let text = std::fs::read_to_string(path).map_err(crate::error::io_err(path))?;
-        let value: serde_json::Value =
-            serde_json::from_str(&text).map_err(|e| Error::Config { path: path.into(), msg: format!("not JSON: {e}") })?;
+        let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config { path: path.into(), msg: format!("not JSON: {e}") })?;
         Self::from_checkpoint_json(&value).map_err(|msg| Error::Config { path: path.into(), msg })
     }
 
@@ -256,8 +271,7 @@ impl Pi0Config {
         }
         let variant = |key: &str, default: &str| -> std::result::Result<GemmaConfig, String> {
             let name = obj.get(key).and_then(|v| v.as_str()).unwrap_or(default);
-            GemmaConfig::from_variant(name)
-                .ok_or_else(|| format!("`{key}` = `{name}` is not a known variant (gemma_2b, gemma_300m, their _lora forms, dummy)"))
+            GemmaConfig::from_variant(name).ok_or_else(|| format!("`{key}` = `{name}` is not a known variant (gemma_2b, gemma_300m, their _lora forms, dummy)"))
         };
         let usize_of = |keys: &[&str], default: usize| -> std::result::Result<usize, String> {
             for k in keys {
@@ -311,7 +325,13 @@ impl Pi0Config {
     /// The full architecture for `robofft_architecture.json`, when it is not the real π0's (which lerobot and
     /// openpi build from the variant names in `config.json`).
     pub fn architecture_json(&self) -> Option<serde_json::Value> {
-        let standard = Self { action_horizon: self.action_horizon, max_token_len: self.max_token_len, action_dim: self.action_dim, state_dim: self.state_dim, ..Self::pi0() };
+        let standard = Self {
+            action_horizon: self.action_horizon,
+            max_token_len: self.max_token_len,
+            action_dim: self.action_dim,
+            state_dim: self.state_dim,
+            ..Self::pi0()
+        };
         (*self != standard).then(|| serde_json::to_value(self).expect("config serialises"))
     }
 }

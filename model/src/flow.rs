@@ -65,14 +65,7 @@ pub fn sample_actions(model: &Pi0, obs: &Observation, noise: &Tensor, sampler: S
 }
 
 /// The sampling loop over an existing cache; `noise` may hold n rows per prefix row.
-pub fn sample_with_cache(
-    model: &Pi0,
-    cache: &PrefixCache,
-    state: &Tensor,
-    noise: &Tensor,
-    sampler: Sampler,
-    rng: &mut impl Rng,
-) -> Result<SampleOutput> {
+pub fn sample_with_cache(model: &Pi0, cache: &PrefixCache, state: &Tensor, noise: &Tensor, sampler: Sampler, rng: &mut impl Rng) -> Result<SampleOutput> {
     let steps = sampler.steps();
     if steps == 0 {
         return Err(Error::Input("the sampler needs at least one step".into()));
@@ -123,12 +116,7 @@ pub fn flow_matching_loss(
     let b = actions.dim(0)?;
     let bs = noise.dim(0)?;
     if bs % b != 0 || t.len() != bs || noise.dims()[1..] != actions.dims()[1..] {
-        return Err(Error::Input(format!(
-            "noise {:?} / t [{}] must be N copies of actions {:?}",
-            noise.dims(),
-            t.len(),
-            actions.dims()
-        )));
+        return Err(Error::Input(format!("noise {:?} / t [{}] must be N copies of actions {:?}", noise.dims(), t.len(), actions.dims())));
     }
     let a0 = repeat_rows(actions, bs / b)?;
     let tt = Tensor::from_slice(t, (bs, 1, 1), noise.device())?;

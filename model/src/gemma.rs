@@ -5,8 +5,8 @@
 //! pre-FFW RMSNorm → GeGLU MLP (tanh-GELU gate) residual.
 
 use crate::attention::{cached_attention, joint_attention, LayerCache, Rope};
-use crate::kernels::SuffixMask;
 use crate::config::GemmaConfig;
+use crate::kernels::SuffixMask;
 use crate::layers::{gelu_tanh, GemmaRmsNorm, Linear};
 use crate::params::Params;
 use candle_core::{Module, Result, Tensor};
@@ -90,12 +90,7 @@ impl GemmaStack {
 
 /// One layer of both experts over their concatenated tokens (prefix first), full attention under `mask`.
 /// xs[e] is [B, T_e, D_e]; rope covers T_0 + T_1 positions. Either expert may be absent.
-pub fn shared_layer(
-    layers: [Option<&GemmaLayer>; 2],
-    xs: [Option<&Tensor>; 2],
-    rope: &Rope,
-    mask: &Tensor,
-) -> Result<[Option<Tensor>; 2]> {
+pub fn shared_layer(layers: [Option<&GemmaLayer>; 2], xs: [Option<&Tensor>; 2], rope: &Rope, mask: &Tensor) -> Result<[Option<Tensor>; 2]> {
     let lens: Vec<usize> = xs.iter().map(|x| x.map_or(Ok(0), |x| x.dim(1)).unwrap_or(0)).collect();
     let mut qs = Vec::new();
     let mut ks = Vec::new();
@@ -137,4 +132,3 @@ pub fn suffix_layer(layer: &GemmaLayer, x: &Tensor, rope: &Rope, cache: &LayerCa
     let o = cached_attention(&q, &k, &v, cache, mask)?;
     layer.finish(x, &o)
 }
-

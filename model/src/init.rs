@@ -24,7 +24,11 @@ pub fn random_weights(cfg: &Pi0Config, seed: u64, device: &Device) -> Result<Has
         let (mean, std) = if gemma && name.ends_with("norm.weight") {
             (0.0, 0.1) // Gemma RMSNorm: zero-centred scale, used as (1 + w)
         } else if name.contains("layer_norm") || name.contains("post_layernorm") {
-            if name.ends_with(".weight") { (1.0, 0.1) } else { (0.0, 0.1) }
+            if name.ends_with(".weight") {
+                (1.0, 0.1)
+            } else {
+                (0.0, 0.1)
+            }
         } else if name.ends_with(".bias") {
             (0.0, 0.1)
         } else if name.ends_with("embed_tokens.weight") {

@@ -50,10 +50,7 @@ impl Stats {
     }
     /// Unnormalises the first `dim()` values (the rest keep mean 0, std 1).
     pub fn unnormalize(&self, x: &[f32]) -> Vec<f32> {
-        x.iter()
-            .enumerate()
-            .map(|(i, &v)| if i < self.dim() { v * (self.std[i] + EPS) + self.mean[i] } else { v * (1.0 + EPS) })
-            .collect()
+        x.iter().enumerate().map(|(i, &v)| if i < self.dim() { v * (self.std[i] + EPS) + self.mean[i] } else { v * (1.0 + EPS) }).collect()
     }
 }
 
@@ -98,7 +95,12 @@ impl NormStats {
         };
         let opt = |key: &str| -> Option<Vec<f32>> { get(key).ok() };
         let s = Self {
-            state: Stats { mean: get("observation.state.mean")?, std: get("observation.state.std")?, q01: opt("observation.state.q01"), q99: opt("observation.state.q99") },
+            state: Stats {
+                mean: get("observation.state.mean")?,
+                std: get("observation.state.std")?,
+                q01: opt("observation.state.q01"),
+                q99: opt("observation.state.q99"),
+            },
             actions: Stats { mean: get("action.mean")?, std: get("action.std")?, q01: opt("action.q01"), q99: opt("action.q99") },
         };
         s.check(path)?;

@@ -279,11 +279,7 @@ impl Pi0 {
     /// valid prefix tokens of its own prefix row and the suffix tokens the block rule allows.
     fn suffix_geometry(&self, cache: &PrefixCache, n: usize, suffix: &Embedded) -> Result<(SuffixMask, Rope)> {
         let inner = make_attn_mask(&suffix.pad[..1], &suffix.ar).remove(0);
-        let positions: Vec<Vec<i64>> = cache
-            .pad
-            .iter()
-            .map(|ppad| positions_from_pad(&suffix.pad[0], ppad.iter().filter(|&&v| v).count() as i64))
-            .collect();
+        let positions: Vec<Vec<i64>> = cache.pad.iter().map(|ppad| positions_from_pad(&suffix.pad[0], ppad.iter().filter(|&&v| v).count() as i64)).collect();
         let rope = self.rope(&positions)?.repeat_rows(n)?;
         Ok((SuffixMask::new(&cache.pad, &inner), rope))
     }

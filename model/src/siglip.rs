@@ -86,11 +86,7 @@ impl VisionTower {
         let p = self.patch_size;
         let (gh, gw) = (h / p, w / p);
         // A VALID stride-p conv is a product over flattened (c, ky, kx) patches, row-major over the grid.
-        let patches = images
-            .reshape((b, c, gh, p, gw, p))?
-            .permute((0, 2, 4, 1, 3, 5))?
-            .contiguous()?
-            .reshape((b, gh * gw, c * p * p))?;
+        let patches = images.reshape((b, c, gh, p, gw, p))?.permute((0, 2, 4, 1, 3, 5))?.contiguous()?.reshape((b, gh * gw, c * p * p))?;
         let d = self.patch_weight.dim(0)?;
         let kernel = Linear::new(self.patch_weight.reshape((d, c * p * p))?, Some(self.patch_bias.clone()));
         let mut x = kernel.forward(&patches)?.broadcast_add(&self.position_embedding)?;

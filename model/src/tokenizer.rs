@@ -25,9 +25,7 @@ impl PromptTokenizer {
     /// From the contents of a `tokenizer.json` (`origin` names it in errors).
     pub fn from_bytes(bytes: &[u8], origin: &Path) -> Result<Self> {
         let tokenizer = Tokenizer::from_bytes(bytes).map_err(|e| Error::Tokenizer { path: origin.into(), msg: e.to_string() })?;
-        let bos_id = tokenizer
-            .token_to_id("<bos>")
-            .ok_or_else(|| Error::Tokenizer { path: origin.into(), msg: "has no `<bos>` token".into() })?;
+        let bos_id = tokenizer.token_to_id("<bos>").ok_or_else(|| Error::Tokenizer { path: origin.into(), msg: "has no `<bos>` token".into() })?;
         Ok(Self { tokenizer, bos_id, path: origin.into() })
     }
 
@@ -56,24 +54,84 @@ impl PromptTokenizer {
 
 /// Words of LIBERO's instructions and of the built-in task, given whole-word pieces in the tiny vocabulary.
 const TINY_WORDS: &[&str] = &[
-    "pick", "up", "the", "and", "place", "it", "on", "in", "put", "open", "close", "turn", "push", "of", "to", "top",
-    "black", "bowl", "plate", "between", "next", "from", "table", "center", "drawer", "cabinet", "stove", "wooden",
-    "ramekin", "cookie", "box", "basket", "mug", "microwave", "reach", "go", "target", "red", "green", "blue",
-    "yellow", "white", "purple", "orange", "cyan", "left", "right", "front", "back", "move", "a", "ketchup",
-    "butter", "cheese", "milk", "soup", "sauce", "bottle", "wine", "rack", "shelf", "cream", "alphabet", "tomato",
-    "salad", "dressing", "chocolate", "pudding", "orange_juice", "bbq", "cabinet", "flat",
+    "pick",
+    "up",
+    "the",
+    "and",
+    "place",
+    "it",
+    "on",
+    "in",
+    "put",
+    "open",
+    "close",
+    "turn",
+    "push",
+    "of",
+    "to",
+    "top",
+    "black",
+    "bowl",
+    "plate",
+    "between",
+    "next",
+    "from",
+    "table",
+    "center",
+    "drawer",
+    "cabinet",
+    "stove",
+    "wooden",
+    "ramekin",
+    "cookie",
+    "box",
+    "basket",
+    "mug",
+    "microwave",
+    "reach",
+    "go",
+    "target",
+    "red",
+    "green",
+    "blue",
+    "yellow",
+    "white",
+    "purple",
+    "orange",
+    "cyan",
+    "left",
+    "right",
+    "front",
+    "back",
+    "move",
+    "a",
+    "ketchup",
+    "butter",
+    "cheese",
+    "milk",
+    "soup",
+    "sauce",
+    "bottle",
+    "wine",
+    "rack",
+    "shelf",
+    "cream",
+    "alphabet",
+    "tomato",
+    "salad",
+    "dressing",
+    "chocolate",
+    "pudding",
+    "orange_juice",
+    "bbq",
+    "cabinet",
+    "flat",
 ];
 
 /// A small Gemma-style tokenizer (unigram, SentencePiece `▁` word marks without a dummy prefix as in Gemma, byte fallback, `<pad>`=0,
 /// `<eos>`=1, `<bos>`=2 as in Gemma) for the tiny model. Serialised as a standard `tokenizer.json`.
 pub fn tiny_tokenizer_json(vocab_size: usize) -> Result<serde_json::Value> {
-    let mut vocab: Vec<(String, f64)> = vec![
-        ("<pad>".into(), 0.0),
-        ("<eos>".into(), 0.0),
-        ("<bos>".into(), 0.0),
-        ("<unk>".into(), 0.0),
-        ("\n".into(), -1.0),
-    ];
+    let mut vocab: Vec<(String, f64)> = vec![("<pad>".into(), 0.0), ("<eos>".into(), 0.0), ("<bos>".into(), 0.0), ("<unk>".into(), 0.0), ("\n".into(), -1.0)];
     for b in 0..=255u8 {
         vocab.push((format!("<0x{b:02X}>"), -20.0));
     }

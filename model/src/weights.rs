@@ -211,8 +211,11 @@ fn validate(path: &Path, st: &safetensors::SafeTensors, cfg: &Pi0Config) -> Resu
                 if view.shape() != shape.as_slice() {
                     wrong_shape.push(format!("{raw}: expected {shape:?}, found {:?}", view.shape()));
                 }
-                let dtype = st_dtype_to_candle(view.dtype())
-                    .ok_or_else(|| Error::Dtype { path: path.into(), key: raw.clone(), dtype: format!("{:?}", view.dtype()) })?;
+                let dtype = st_dtype_to_candle(view.dtype()).ok_or_else(|| Error::Dtype {
+                    path: path.into(),
+                    key: raw.clone(),
+                    dtype: format!("{:?}", view.dtype()),
+                })?;
                 *stored_dtypes.entry(format!("{dtype:?}").to_lowercase()).or_insert(0) += 1;
             }
         }

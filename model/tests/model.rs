@@ -395,7 +395,12 @@ fn bad_weights_give_clear_errors() -> R<()> {
     let full = dir.path().join("good.safetensors");
     write_raw(&full, &good)?;
     let bytes = std::fs::read(&full)?;
-    for (name, data) in [("truncated", bytes[..bytes.len() / 2].to_vec()), ("header_cut", bytes[..12].to_vec()), ("garbage", b"definitely not safetensors".to_vec()), ("empty", vec![])] {
+    for (name, data) in [
+        ("truncated", bytes[..bytes.len() / 2].to_vec()),
+        ("header_cut", bytes[..12].to_vec()),
+        ("garbage", b"definitely not safetensors".to_vec()),
+        ("empty", vec![]),
+    ] {
         let p = dir.path().join(format!("{name}.safetensors"));
         std::fs::write(&p, data)?;
         let e = load_err(&p, &cfg);

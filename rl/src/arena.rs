@@ -108,12 +108,7 @@ impl Arena {
         let blank = RgbImage { height: s, width: s, data: vec![0; s * s * 3] };
         let mut images = vec![self.render(ep)];
         images.extend((1..self.cfg.num_cameras).map(|_| blank.clone()));
-        EnvObservation {
-            images,
-            image_masks: (0..self.cfg.num_cameras).map(|c| c == 0).collect(),
-            prompt: ep.prompt(),
-            state: ep.agent.to_vec(),
-        }
+        EnvObservation { images, image_masks: (0..self.cfg.num_cameras).map(|c| c == 0).collect(), prompt: ep.prompt(), state: ep.agent.to_vec() }
     }
 
     /// Applies one displacement to episode `i`.

@@ -28,7 +28,9 @@ impl Pretrained {
     /// A behaviour-cloned checkpoint directory (as `robofft pretrain` writes it): weights, tokenizer, norm stats.
     pub fn from_checkpoint(dir: &std::path::Path, device: &Device) -> Result<Self> {
         let ck = robofft_model::checkpoint::Checkpoint::open(dir)?;
-        let tok_path = ck.tokenizer_path.clone().ok_or_else(|| anyhow::anyhow!("{} has no tokenizer.json (the prompt tokenizer π0 needs; PaliGemma's is google/paligemma-3b-pt-224's)", dir.display()))?;
+        let tok_path = ck.tokenizer_path.clone().ok_or_else(|| {
+            anyhow::anyhow!("{} has no tokenizer.json (the prompt tokenizer π0 needs; PaliGemma's is google/paligemma-3b-pt-224's)", dir.display())
+        })?;
         let tok = PromptTokenizer::from_file(&tok_path)?;
         let (_, norm) = ck.norm_stats.clone().ok_or_else(|| {
             anyhow::anyhow!("{} has no norm stats (assets/<id>/norm_stats.json as openpi writes them, or lerobot's normaliser safetensors); compute them on the finetuning data first", dir.display())
@@ -58,7 +60,15 @@ pub fn pretrain_builtin(model_cfg: &Pi0Config, demo: &Demonstrator, demos: usize
 /// under it), as an SFT run continues from a pretrained base; otherwise it starts from random weights and
 /// computes the norm stats on the demonstrations.
 /// `model_cfg` is the architecture to build from random weights; with `init`, `init`'s own.
-pub fn pretrain_builtin_with_progress(model_cfg: &Pi0Config, init: Option<Pretrained>, demo: &Demonstrator, demos: usize, pcfg: &PretrainConfig, device: &Device, on_step: &dyn Fn(usize, f32)) -> Result<Pretrained> {
+pub fn pretrain_builtin_with_progress(
+    model_cfg: &Pi0Config,
+    init: Option<Pretrained>,
+    demo: &Demonstrator,
+    demos: usize,
+    pcfg: &PretrainConfig,
+    device: &Device,
+    on_step: &dyn Fn(usize, f32),
+) -> Result<Pretrained> {
     let model_cfg = init.as_ref().map_or(model_cfg, |p| &p.model_cfg).clone();
     let arena = arena_config(&model_cfg);
     let data = collect_demos(&arena, demo, demos, 0, model_cfg.action_horizon, pcfg.seed);

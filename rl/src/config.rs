@@ -260,6 +260,10 @@ impl RlConfig {
         if !(self.beta_neg > 0.0 && self.beta_neg <= 1.0) {
             bad.push(format!("beta_neg must be in (0, 1], got {}", self.beta_neg));
         }
-        if bad.is_empty() { Ok(()) } else { Err(bad.join("; ")) }
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            Err(bad.join("; "))
+        }
     }
 }

@@ -87,7 +87,16 @@ fn masked_sum(lp: &Tensor, mask: &Tensor) -> Result<Tensor> {
 }
 
 /// Flow-SDE rollout: ODE steps except one uniformly drawn k*, which uses the SDE kernel.
-pub fn flow_sde_rollout(model: &Pi0, cache: &PrefixCache, state: &Tensor, noise: &Tensor, steps: usize, noise_level: f64, mask: &Tensor, rng: &mut impl Rng) -> Result<ChainSample> {
+pub fn flow_sde_rollout(
+    model: &Pi0,
+    cache: &PrefixCache,
+    state: &Tensor,
+    noise: &Tensor,
+    steps: usize,
+    noise_level: f64,
+    mask: &Tensor,
+    rng: &mut impl Rng,
+) -> Result<ChainSample> {
     let grid = flow_grid(steps);
     let sigma = flow_sde_sigma(steps, noise_level);
     let std = flow_sde_std(steps, noise_level);
@@ -116,7 +125,17 @@ pub fn flow_sde_rollout(model: &Pi0, cache: &PrefixCache, state: &Tensor, noise:
 
 /// log-prob of the recorded Flow-SDE step under the current θ, [B] (one expert pass per sample).
 /// `x_k`, `x_next` [B, H, A]; `k` per sample.
-pub fn flow_sde_log_prob(model: &Pi0, cache: &PrefixCache, state: &Tensor, x_k: &Tensor, x_next: &Tensor, k: &[usize], steps: usize, noise_level: f64, mask: &Tensor) -> Result<Tensor> {
+pub fn flow_sde_log_prob(
+    model: &Pi0,
+    cache: &PrefixCache,
+    state: &Tensor,
+    x_k: &Tensor,
+    x_next: &Tensor,
+    k: &[usize],
+    steps: usize,
+    noise_level: f64,
+    mask: &Tensor,
+) -> Result<Tensor> {
     let grid = flow_grid(steps);
     let sigma = flow_sde_sigma(steps, noise_level);
     let std = flow_sde_std(steps, noise_level);
@@ -157,7 +176,16 @@ impl NoiseHead {
 }
 
 /// Flow-Noise rollout: every step stochastic with the learned std.
-pub fn flow_noise_rollout(model: &Pi0, head: &NoiseHead, cache: &PrefixCache, state: &Tensor, noise: &Tensor, steps: usize, mask: &Tensor, rng: &mut impl Rng) -> Result<ChainSample> {
+pub fn flow_noise_rollout(
+    model: &Pi0,
+    head: &NoiseHead,
+    cache: &PrefixCache,
+    state: &Tensor,
+    noise: &Tensor,
+    steps: usize,
+    mask: &Tensor,
+    rng: &mut impl Rng,
+) -> Result<ChainSample> {
     let grid = flow_grid(steps);
     let delta = 1.0 / steps as f64;
     let b = noise.dim(0)?;

@@ -66,10 +66,7 @@ impl PolicyIo {
     /// Model-space chunks [B, H, A] → per env, `steps` actions of width `env_dim`, unnormalised.
     pub fn env_actions(&self, chunks: &Tensor, steps: usize, env_dim: usize) -> Result<Vec<Vec<Vec<f32>>>> {
         let rows: Vec<Vec<Vec<f32>>> = chunks.to_vec3()?;
-        Ok(rows
-            .into_iter()
-            .map(|chunk| chunk.into_iter().take(steps).map(|a| self.norm.actions.unnormalize(&a)[..env_dim].to_vec()).collect())
-            .collect())
+        Ok(rows.into_iter().map(|chunk| chunk.into_iter().take(steps).map(|a| self.norm.actions.unnormalize(&a)[..env_dim].to_vec()).collect()).collect())
     }
 
     /// Environment actions → model space (normalised, zero-padded), for behaviour cloning targets.

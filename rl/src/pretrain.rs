@@ -71,10 +71,7 @@ fn stats(rows: impl Iterator<Item = Vec<f32>>, dim: usize) -> Stats {
 }
 
 pub fn norm_stats_from_demos(demos: &[DemoSample], state_dim: usize, action_dim: usize) -> NormStats {
-    NormStats {
-        state: stats(demos.iter().map(|d| d.obs.state.clone()), state_dim),
-        actions: stats(demos.iter().flat_map(|d| d.actions.clone()), action_dim),
-    }
+    NormStats { state: stats(demos.iter().map(|d| d.obs.state.clone()), state_dim), actions: stats(demos.iter().flat_map(|d| d.actions.clone()), action_dim) }
 }
 
 #[derive(Debug, Clone)]
@@ -96,7 +93,16 @@ impl Default for PretrainConfig {
 /// the env action dims only (lerobot's convention). Returns the trained constants and the loss curve.
 /// `on_step(step, loss)` is called after every optimiser step (progress display).
 #[allow(clippy::too_many_arguments)]
-pub fn pretrain(model_cfg: &Pi0Config, params: Params, io: &PolicyIo, demos: &[DemoSample], env_dims: usize, cfg: &PretrainConfig, device: &Device, on_step: &dyn Fn(usize, f32)) -> Result<(Params, Vec<f32>)> {
+pub fn pretrain(
+    model_cfg: &Pi0Config,
+    params: Params,
+    io: &PolicyIo,
+    demos: &[DemoSample],
+    env_dims: usize,
+    cfg: &PretrainConfig,
+    device: &Device,
+    on_step: &dyn Fn(usize, f32),
+) -> Result<(Params, Vec<f32>)> {
     let mut params = params;
     let vars = params.make_trainable(|_| true)?;
     let model = Pi0::new(model_cfg, &params, device)?;

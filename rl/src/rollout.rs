@@ -109,7 +109,13 @@ pub fn decide(policy: &Policy, cfg: &RlConfig, obs: &[&EnvObservation], env_dims
 
 /// Runs `cfg.episodes_per_env` rounds of one episode per environment; `next_episode` gives each reset's
 /// episode id, or `None` to leave that environment idle for the round (an evaluation's last, partial round).
-pub fn collect(policy: &Policy, cfg: &RlConfig, env: &mut dyn VecEnv, next_episode: &mut dyn FnMut() -> Option<u64>, rng: &mut impl Rng) -> Result<(Vec<ChunkSample>, Vec<EpisodeRecord>)> {
+pub fn collect(
+    policy: &Policy,
+    cfg: &RlConfig,
+    env: &mut dyn VecEnv,
+    next_episode: &mut dyn FnMut() -> Option<u64>,
+    rng: &mut impl Rng,
+) -> Result<(Vec<ChunkSample>, Vec<EpisodeRecord>)> {
     let n = env.num_envs();
     let dims = env.action_dim();
     let mut samples: Vec<ChunkSample> = Vec::new();
@@ -224,7 +230,15 @@ pub fn compute_advantages(samples: &mut [ChunkSample], gamma: f32, lambda: f32) 
 }
 
 /// Success rate of the deterministic (ODE) policy on the given episodes; `steps` denoising steps.
-pub fn evaluate(model: &Pi0, io: &PolicyIo, env: &mut dyn VecEnv, episodes: &[u64], steps: usize, replan: usize, rng: &mut impl Rng) -> Result<Vec<EpisodeRecord>> {
+pub fn evaluate(
+    model: &Pi0,
+    io: &PolicyIo,
+    env: &mut dyn VecEnv,
+    episodes: &[u64],
+    steps: usize,
+    replan: usize,
+    rng: &mut impl Rng,
+) -> Result<Vec<EpisodeRecord>> {
     // Only the rollout fields of the config matter here: deterministic sampling, one episode per env.
     let cfg = RlConfig { rollout_sampler: RolloutSampler::Ode, denoise_steps: steps, replan_steps: replan, episodes_per_env: 1, ..RlConfig::fpo() };
     let policy = Policy { model, io, value_head: None, noise_head: None };

@@ -111,7 +111,22 @@ impl Trainer {
         }
         let actor_opt = AdamW::new(actor_all, adam(cfg.actor_lr))?;
         let critic_opt = AdamW::new(value_head.mlp.vars.clone(), adam(cfg.value_lr))?;
-        Ok(Self { cfg, params, model, reference, actor_vars, value_head, noise_head, actor_opt, critic_opt, iteration: 0, on_update_step: None, episode_counter: 0, rng, device: device.clone() })
+        Ok(Self {
+            cfg,
+            params,
+            model,
+            reference,
+            actor_vars,
+            value_head,
+            noise_head,
+            actor_opt,
+            critic_opt,
+            iteration: 0,
+            on_update_step: None,
+            episode_counter: 0,
+            rng,
+            device: device.clone(),
+        })
     }
 
     pub fn actor_optimizer(&self) -> &AdamW {
@@ -243,7 +258,14 @@ impl Trainer {
     }
 
     /// Loss of one micro-batch: the policy term of the configured algorithm + the critic's loss.
-    fn micro_batch_loss(&mut self, io: &PolicyIo, old: &Pi0, theta_is_old: bool, batch: &[&ChunkSample], env_dims: usize) -> Result<(Tensor, RatioStats, Vec<(String, f64)>)> {
+    fn micro_batch_loss(
+        &mut self,
+        io: &PolicyIo,
+        old: &Pi0,
+        theta_is_old: bool,
+        batch: &[&ChunkSample],
+        env_dims: usize,
+    ) -> Result<(Tensor, RatioStats, Vec<(String, f64)>)> {
         let cfg = &self.cfg;
         let dev = self.device.clone();
         let m = &self.model;
@@ -305,9 +327,7 @@ impl Trainer {
                 let head = self.noise_head.as_ref().expect("flow_noise has a noise head");
                 let mask = executed_mask(h, a, cfg.replan_steps, env_dims, &dev)?;
                 let k = cfg.denoise_steps;
-                let chain: Vec<Tensor> = (0..=k)
-                    .map(|j| per_sample_chunk(batch, |s| &s.chain[j], h, a, &dev))
-                    .collect::<candle_core::Result<_>>()?;
+                let chain: Vec<Tensor> = (0..=k).map(|j| per_sample_chunk(batch, |s| &s.chain[j], h, a, &dev)).collect::<candle_core::Result<_>>()?;
                 let (lp, ent) = flow_noise_log_prob(m, head, &cache, &obs.state, &chain, &mask)?;
                 let old_lp = per_sample(batch, |s| s.old_log_prob, &dev)?;
                 let (pg, stats) = clipped_objective(&(lp - old_lp)?, &adv, clip)?;
@@ -328,4 +348,3 @@ impl Trainer {
         Ok(((policy_loss + vloss)?, stats, extra))
     }
 }
-

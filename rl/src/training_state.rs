@@ -88,7 +88,8 @@ impl Trainer {
         let sp = dir.join("state.safetensors");
         let t = candle_core::safetensors::load(&sp, device).with_context(|| format!("reading {}", sp.display()))?;
         let jp = dir.join("state.json");
-        let c: TrainingCounters = serde_json::from_slice(&std::fs::read(&jp).with_context(|| format!("reading {}", jp.display()))?).with_context(|| format!("parsing {}", jp.display()))?;
+        let c: TrainingCounters = serde_json::from_slice(&std::fs::read(&jp).with_context(|| format!("reading {}", jp.display()))?)
+            .with_context(|| format!("parsing {}", jp.display()))?;
         let set = |prefix: &str, vars: &[(String, candle_core::Var)]| -> Result<()> {
             for (name, v) in vars {
                 let key = format!("{prefix}.{name}");

@@ -41,7 +41,13 @@ fn robofft_improves_a_bc_policy_trained_from_scratch() {
     let k = RlConfig::arena_robofft().denoise_steps;
     let bc_model = Pi0::new(&cfg, &pre.params, &dev).unwrap();
     let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
-    println!("BC start: {:.1}% ODE success on {EVAL_EPISODES} held-out episodes (pretrain {:.0}s, loss {:.3} → {:.3})", bc * 100.0, t0.elapsed().as_secs_f64(), pre.bc_curve[0], pre.bc_curve.last().unwrap());
+    println!(
+        "BC start: {:.1}% ODE success on {EVAL_EPISODES} held-out episodes (pretrain {:.0}s, loss {:.3} → {:.3})",
+        bc * 100.0,
+        t0.elapsed().as_secs_f64(),
+        pre.bc_curve[0],
+        pre.bc_curve.last().unwrap()
+    );
     assert!((0.15..=0.65).contains(&bc), "the BC start should succeed sometimes, not always: {bc}");
 
     let robofft = run(&pre, RlConfig::arena_robofft(), 0, &dev);

@@ -99,7 +99,13 @@ fn robofft_objective_gradient_matches_finite_differences() -> R<()> {
     };
     let grads = objective()?.backward()?;
     let mut checked = 0;
-    for suffix in ["gemma_expert.model.layers.0.self_attn.q_proj.weight", "gemma_expert.model.layers.1.mlp.down_proj.weight", "action_out_proj.weight", "action_time_mlp_in.weight", "state_proj.bias"] {
+    for suffix in [
+        "gemma_expert.model.layers.0.self_attn.q_proj.weight",
+        "gemma_expert.model.layers.1.mlp.down_proj.weight",
+        "action_out_proj.weight",
+        "action_time_mlp_in.weight",
+        "state_proj.bias",
+    ] {
         let (name, var) = vars.iter().find(|(n, _)| n.ends_with(suffix)).unwrap();
         let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
         let orig = var.as_tensor().copy()?;

@@ -117,13 +117,28 @@ pub fn run(args: BenchArgs) -> Result<()> {
         return crate::bench_memory::run_case(args.presets.trim(), &args.scope, &args.case, args.batch);
     }
     if args.what == "libero" {
-        let workers = args.workers.split(',').map(|w| w.trim().parse::<usize>().map_err(|_| anyhow::anyhow!("--workers: `{w}` is not a count"))).collect::<Result<Vec<_>>>()?;
-        return crate::bench_libero::run(crate::bench_libero::LiberoBenchArgs { suite: args.suite.clone(), steps: args.steps, workers, fast_render: args.fast_render });
+        let workers = args
+            .workers
+            .split(',')
+            .map(|w| w.trim().parse::<usize>().map_err(|_| anyhow::anyhow!("--workers: `{w}` is not a count")))
+            .collect::<Result<Vec<_>>>()?;
+        return crate::bench_libero::run(crate::bench_libero::LiberoBenchArgs {
+            suite: args.suite.clone(),
+            steps: args.steps,
+            workers,
+            fast_render: args.fast_render,
+        });
     }
     if args.what != "model" {
         bail!("unknown benchmark `{}`; available: model, rl, memory, checkpoint, libero", args.what);
     }
-    println!("robofft bench model — batch {}, f32 {}, {} threads, median of {} reps", args.batch, device_name(&device), candle_core::utils::get_num_threads(), args.reps);
+    println!(
+        "robofft bench model — batch {}, f32 {}, {} threads, median of {} reps",
+        args.batch,
+        device_name(&device),
+        candle_core::utils::get_num_threads(),
+        args.reps
+    );
     for name in args.presets.split(',') {
         let cfg = Pi0Config::preset(name.trim()).ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
         bench_preset(name.trim(), &cfg, &args, &device)?;
@@ -155,7 +170,12 @@ fn bench_preset(name: &str, cfg: &Pi0Config, args: &BenchArgs, device: &Device) 
         }
         Ok(())
     })?;
-    println!("  sample {steps}-step chunk      cached {:>9.2} ms   uncached {:>9.2} ms   cached/uncached = {:.3}", cached * 1e3, uncached * 1e3, cached / uncached);
+    println!(
+        "  sample {steps}-step chunk      cached {:>9.2} ms   uncached {:>9.2} ms   cached/uncached = {:.3}",
+        cached * 1e3,
+        uncached * 1e3,
+        cached / uncached
+    );
 
     let actions = gaussian(&mut rng, &[b, h, a], device)?;
     let mut base = None;
@@ -327,7 +347,10 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             }
         }
         let (sde_t, noise_t) = (table[0].1, table[1].1);
-        println!("  {:<36} {:>12} {:>8} {:>8}   {:>12} {:>8} {:>8}   {:>8}", "", "fused ms", "/SDE", "/Noise", "composed ms", "/SDE", "/Noise", "fused/composed");
+        println!(
+            "  {:<36} {:>12} {:>8} {:>8}   {:>12} {:>8} {:>8}   {:>8}",
+            "", "fused ms", "/SDE", "/Noise", "composed ms", "/SDE", "/Noise", "fused/composed"
+        );
         for (label, [f, c]) in &table {
             println!(
                 "  {label:<36} {:>12.2} {:>8.2} {:>8.2}   {:>12.2} {:>8.2} {:>8.2}   {:>8.2}",

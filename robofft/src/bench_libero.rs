@@ -38,7 +38,12 @@ fn python_loop(a: &LiberoBenchArgs, suite: Suite, processes: usize) -> Result<f6
 
 pub fn run(a: LiberoBenchArgs) -> Result<()> {
     let suite = Suite::parse(&a.suite)?;
-    println!("LIBERO {} task 0, agentview + wrist at 256², {} render, {} timed steps per env after 3 warm-up steps", suite.name(), if a.fast_render { "fast" } else { "default" }, a.steps);
+    println!(
+        "LIBERO {} task 0, agentview + wrist at 256², {} render, {} timed steps per env after 3 warm-up steps",
+        suite.name(),
+        if a.fast_render { "fast" } else { "default" },
+        a.steps
+    );
     println!("{:>8} {:>8} {:>12} {:>14} {:>16} {:>14} {:>10}", "workers", "envs", "steps/s", "wall/step ms", "env.step ms(py)", "other ms", "other %");
     let mut base = None;
     for &w in &a.workers {
@@ -48,7 +53,9 @@ pub fn run(a: LiberoBenchArgs) -> Result<()> {
         env.reset_batch(&resets)?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
         let ids: Vec<usize> = (0..w).collect();
-        let act = |rng: &mut rand::rngs::StdRng| -> Vec<Vec<f32>> { (0..w).map(|_| (0..7).map(|d| if d == 6 { -1.0 } else { rng.random_range(-0.3..0.3) }).collect()).collect() };
+        let act = |rng: &mut rand::rngs::StdRng| -> Vec<Vec<f32>> {
+            (0..w).map(|_| (0..7).map(|d| if d == 6 { -1.0 } else { rng.random_range(-0.3..0.3) }).collect()).collect()
+        };
         for _ in 0..3 {
             env.step(&ids, &act(&mut rng))?;
         }
@@ -66,10 +73,18 @@ pub fn run(a: LiberoBenchArgs) -> Result<()> {
         // With one env per worker and the workers in parallel, a batch takes as long as one env's step plus
         // the bridge: the remainder after robosuite's own step time is what crossing into Python costs.
         let bridge = wall_per_batch - py + t.convert_seconds / a.steps as f64 * 1e3;
-        println!("{w:>8} {w:>8} {sps:>12.2} {wall_per_batch:>14.1} {py:>16.1} {bridge:>14.2} {:>9.1}%", 100.0 * bridge / (wall_per_batch + t.convert_seconds / a.steps as f64 * 1e3));
+        println!(
+            "{w:>8} {w:>8} {sps:>12.2} {wall_per_batch:>14.1} {py:>16.1} {bridge:>14.2} {:>9.1}%",
+            100.0 * bridge / (wall_per_batch + t.convert_seconds / a.steps as f64 * 1e3)
+        );
         drop(env);
         match python_loop(&a, suite, w) {
-            Ok(py_sps) => println!("{:>8} pure-Python loop of the same env{}: {py_sps:.2} steps/s → bridge/python = {:.2}", "", if w > 1 { "s (spawned processes)" } else { "" }, sps / py_sps),
+            Ok(py_sps) => println!(
+                "{:>8} pure-Python loop of the same env{}: {py_sps:.2} steps/s → bridge/python = {:.2}",
+                "",
+                if w > 1 { "s (spawned processes)" } else { "" },
+                sps / py_sps
+            ),
             Err(e) => println!("{:>8} pure-Python loop not run: {e:#}", ""),
         }
         base.get_or_insert(sps);

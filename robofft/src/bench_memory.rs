@@ -129,13 +129,16 @@ pub fn run(presets: &str, batch: usize) -> Result<()> {
     let pi0 = Pi0Config::pi0();
     let mid = Pi0Config::preset("mid").expect("mid preset");
     let keys = |c: &Pi0Config| c.prefix_len() - c.tokens_per_image() + c.suffix_len();
-    let per_row_formula = |c: &Pi0Config| saved_floats_per_token_layer(&c.action_expert, keys(c)) * (c.suffix_len() * c.action_expert.depth) as f64 * 4.0 / (1 << 20) as f64;
+    let per_row_formula =
+        |c: &Pi0Config| saved_floats_per_token_layer(&c.action_expert, keys(c)) * (c.suffix_len() * c.action_expert.depth) as f64 * 4.0 / (1 << 20) as f64;
     println!("\nProjection for the real π0, expert-only scope, N_mc = 8, micro-batch 32 (256 suffix rows), bf16 activations and frozen weights:");
     let f_mid = per_row_formula(&mid);
     let f_pi0 = per_row_formula(&pi0);
     let measured_row = mid_rows.map(|r| (r[2] - r[1]) / (7.0 * batch as f64));
     match measured_row {
-        Some(m) => println!("  mid: measured {m:.2} MiB per suffix row in f32, the activation count predicts {f_mid:.2} MiB (measured/count = {:.2})", m / f_mid),
+        Some(m) => {
+            println!("  mid: measured {m:.2} MiB per suffix row in f32, the activation count predicts {f_mid:.2} MiB (measured/count = {:.2})", m / f_mid)
+        }
         None => println!("  (run with the mid preset to check the count against a measurement; count for mid: {f_mid:.2} MiB per row)"),
     }
     let calib = measured_row.map_or(1.0, |m| (m / f_mid).max(1.0));
@@ -145,11 +148,20 @@ pub fn run(presets: &str, batch: usize) -> Result<()> {
     let weights = total * 2.0 / (1u64 << 30) as f64;
     let optimizer = trainable * 16.0 / (1u64 << 30) as f64; // f32 master + grad + AdamW m, v
     let copies = trainable * 2.0 * 2.0 / (1u64 << 30) as f64; // θ_old and θ_ref in bf16
-    let kv = 32.0 * (pi0.paligemma.depth * (pi0.prefix_len() - pi0.tokens_per_image()) * pi0.paligemma.num_kv_heads * pi0.paligemma.head_dim * 2 * 2) as f64 / (1u64 << 30) as f64;
+    let kv = 32.0 * (pi0.paligemma.depth * (pi0.prefix_len() - pi0.tokens_per_image()) * pi0.paligemma.num_kv_heads * pi0.paligemma.head_dim * 2 * 2) as f64
+        / (1u64 << 30) as f64;
     let acts = 256.0 * row_bf16;
     let sum = weights + optimizer + copies + kv + acts;
-    println!("  parameters {:.2} B ({:.0} M trainable): weights {weights:.1} GiB, optimizer state {optimizer:.1} GiB, θ_old + θ_ref {copies:.1} GiB", total / 1e9, trainable / 1e6);
+    println!(
+        "  parameters {:.2} B ({:.0} M trainable): weights {weights:.1} GiB, optimizer state {optimizer:.1} GiB, θ_old + θ_ref {copies:.1} GiB",
+        total / 1e9,
+        trainable / 1e6
+    );
     println!("  prefix KV cache (32 observations) {kv:.1} GiB; suffix activations {:.0} MiB per row × 256 rows = {acts:.1} GiB", row_bf16 * 1024.0);
-    println!("  total ≈ {sum:.1} GiB of 80 GB ({:.1} GiB) → {}", 80e9 / (1u64 << 30) as f64, if sum < 0.9 * 80e9 / (1u64 << 30) as f64 { "fits" } else { "does not fit: use a smaller micro-batch or N_mc" });
+    println!(
+        "  total ≈ {sum:.1} GiB of 80 GB ({:.1} GiB) → {}",
+        80e9 / (1u64 << 30) as f64,
+        if sum < 0.9 * 80e9 / (1u64 << 30) as f64 { "fits" } else { "does not fit: use a smaller micro-batch or N_mc" }
+    );
     Ok(())
 }

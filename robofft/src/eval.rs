@@ -71,7 +71,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
         None => (0..suite.num_tasks()).collect(),
     };
     let policy = StartPolicy::resolve(&args.checkpoint, &args.revision, 0, &dev)?;
-    ensure!(policy.cfg.action_dim >= 7 && policy.cfg.num_cameras >= 2, "{}: LIBERO needs ≥ 7 action dims and ≥ 2 cameras, the model has {} and {}", policy.source, policy.cfg.action_dim, policy.cfg.num_cameras);
+    ensure!(
+        policy.cfg.action_dim >= 7 && policy.cfg.num_cameras >= 2,
+        "{}: LIBERO needs ≥ 7 action dims and ≥ 2 cameras, the model has {} and {}",
+        policy.source,
+        policy.cfg.action_dim,
+        policy.cfg.num_cameras
+    );
     let model = Pi0::new(&policy.cfg, &policy.params, &dev)?;
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("eval-{}-{}", suite.name(), crate::run_dir::utc_timestamp())));
     let envs = args.envs.unwrap_or(args.workers);
@@ -88,8 +94,18 @@ pub fn run(args: EvalArgs) -> Result<()> {
         ..Default::default()
     };
     let mut env = LiberoEnv::new(cfg)?;
-    println!("evaluating {} on {} tasks {:?}, {} trials each, {} envs in {} workers → {}", policy.source, suite.name(), tasks, args.trials, envs, args.workers, out.display());
-    let info = evaluate_libero(&model, &policy.io, &mut env, &tasks, args.trials, args.denoise_steps, args.replan_steps, args.video, &out.join("videos"), args.seed)?;
+    println!(
+        "evaluating {} on {} tasks {:?}, {} trials each, {} envs in {} workers → {}",
+        policy.source,
+        suite.name(),
+        tasks,
+        args.trials,
+        envs,
+        args.workers,
+        out.display()
+    );
+    let info =
+        evaluate_libero(&model, &policy.io, &mut env, &tasks, args.trials, args.denoise_steps, args.replan_steps, args.video, &out.join("videos"), args.seed)?;
     print_table(&info);
     std::fs::create_dir_all(&out)?;
     robofft_model::checkpoint::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&info)?.as_bytes())?;
@@ -100,7 +116,18 @@ pub fn run(args: EvalArgs) -> Result<()> {
 /// Runs `trials` episodes of each task (init states 0..trials) and returns lerobot-style eval info.
 #[allow(clippy::too_many_arguments)]
 /// Videos go to `video_dir/<suite>_<task>/eval_episode_<init state>_<success|failure>.{mp4,gif}`.
-pub fn evaluate_libero(model: &Pi0, io: &PolicyIo, env: &mut LiberoEnv, tasks: &[usize], trials: usize, denoise: usize, replan: usize, videos_per_task: usize, video_dir: &Path, seed: u64) -> Result<serde_json::Value> {
+pub fn evaluate_libero(
+    model: &Pi0,
+    io: &PolicyIo,
+    env: &mut LiberoEnv,
+    tasks: &[usize],
+    trials: usize,
+    denoise: usize,
+    replan: usize,
+    videos_per_task: usize,
+    video_dir: &Path,
+    seed: u64,
+) -> Result<serde_json::Value> {
     let per = env.tasks.first().map(|t| t.num_init_states).unwrap_or(50);
     ensure!(trials >= 1 && trials <= per, "trials must be in 1..={per} (the benchmark's init states per task)");
     let saved_tasks = std::mem::replace(&mut env.cfg.tasks, tasks.to_vec());
@@ -131,7 +158,8 @@ pub fn evaluate_libero(model: &Pi0, io: &PolicyIo, env: &mut LiberoEnv, tasks: &
         let succ = counted.iter().filter(|e| e.success).count();
         let mut videos = Vec::new();
         for e in eps.iter().filter(|e| !e.frames.is_empty()) {
-            let stem = video_dir.join(format!("{suite}_{task}")).join(format!("eval_episode_{}_{}", e.init_state, if e.success { "success" } else { "failure" }));
+            let stem =
+                video_dir.join(format!("{suite}_{task}")).join(format!("eval_episode_{}_{}", e.init_state, if e.success { "success" } else { "failure" }));
             videos.push(write_video(&stem, &e.frames)?.display().to_string());
         }
         all_succ += succ;

@@ -55,10 +55,9 @@ pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, d
         Some(p) => Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?),
         None => None,
     };
-    let n_action_steps = serde_json::from_slice::<serde_json::Value>(&std::fs::read(src.join("config.json"))?)?
-        .get("n_action_steps")
-        .and_then(|v| v.as_u64())
-        .unwrap_or(5) as usize;
+    let n_action_steps =
+        serde_json::from_slice::<serde_json::Value>(&std::fs::read(src.join("config.json"))?)?.get("n_action_steps").and_then(|v| v.as_u64()).unwrap_or(5)
+            as usize;
     write_checkpoint_dir(
         out,
         &CheckpointFiles {

@@ -175,7 +175,11 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
             let root = args.run_dir.clone().unwrap_or_else(|| cfg.run.out_dir.join(format!("{}-{}", cfg.name, utc_timestamp())));
             if root.exists() && std::fs::read_dir(&root)?.next().is_some() {
                 if !args.overwrite {
-                    bail!("{} already exists and is not empty: continue it with --resume {}, or pass --overwrite to replace it", root.display(), root.display());
+                    bail!(
+                        "{} already exists and is not empty: continue it with --resume {}, or pass --overwrite to replace it",
+                        root.display(),
+                        root.display()
+                    );
                 }
                 std::fs::remove_dir_all(&root).with_context(|| format!("removing {}", root.display()))?;
             }
@@ -195,7 +199,15 @@ pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool) -> Result<()> {
     }
 
     let start = start_policy(&cfg, &rd, &dev)?;
-    println!("[finetune] run {} — policy {}, {:?} on {:?} with {} envs, {} iterations", rd.root.display(), start.source, cfg.rl.algorithm, cfg.env.kind, cfg.rl.num_envs, cfg.rl.iterations);
+    println!(
+        "[finetune] run {} — policy {}, {:?} on {:?} with {} envs, {} iterations",
+        rd.root.display(),
+        start.source,
+        cfg.rl.algorithm,
+        cfg.env.kind,
+        cfg.rl.num_envs,
+        cfg.rl.iterations
+    );
     let mut envs = make_env(&cfg, &start.cfg)?;
     let mut trainer = Trainer::new(cfg.rl.clone(), &start.cfg, start.params.clone(), &dev)?;
     let update_bar = crate::progress::steps_bar(0, "update");

@@ -10,11 +10,11 @@ mod plots;
 mod policy;
 mod pretrain_cmd;
 mod progress;
+mod quickstart;
 mod run_config;
 mod run_dir;
-mod video;
-mod quickstart;
 mod sample;
+mod video;
 
 use anyhow::{bail, Context, Result};
 use clap::{Parser, Subcommand};
@@ -144,7 +144,13 @@ fn info(dir: &std::path::Path) -> Result<()> {
     let v = &cfg.vision;
     println!(
         "vision          SigLIP {}px patch {} → {} tokens/image, width {}, depth {}, {} heads, mlp {}",
-        v.image_size, v.patch_size, v.num_patches(), v.width, v.depth, v.num_heads, v.mlp_dim
+        v.image_size,
+        v.patch_size,
+        v.num_patches(),
+        v.width,
+        v.depth,
+        v.num_heads,
+        v.mlp_dim
     );
     for (name, g) in [("prefix expert", &cfg.paligemma), ("action expert", &cfg.action_expert)] {
         println!(

@@ -28,7 +28,9 @@ pub fn write_plots(rd: &RunDir) -> Result<()> {
     for (stem, title, keys) in PANELS {
         let series: Vec<(&str, Vec<(f64, f64)>)> = keys
             .iter()
-            .map(|k| (*k, recs.iter().filter_map(|r| Some((r["env_steps"].as_f64()?, r.get(*k)?.as_f64()?))).filter(|(_, y)| y.is_finite()).collect::<Vec<_>>()))
+            .map(|k| {
+                (*k, recs.iter().filter_map(|r| Some((r["env_steps"].as_f64()?, r.get(*k)?.as_f64()?))).filter(|(_, y)| y.is_finite()).collect::<Vec<_>>())
+            })
             .filter(|(_, pts)| !pts.is_empty())
             .collect();
         if series.is_empty() {
@@ -61,7 +63,10 @@ fn draw(path: &std::path::Path, title: &str, series: &[(&str, Vec<(f64, f64)>)])
     let colors = [RGBColor(31, 119, 180), RGBColor(214, 39, 40), RGBColor(44, 160, 44)];
     for (i, (name, pts)) in series.iter().enumerate() {
         let c = colors[i % colors.len()];
-        chart.draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?.label(*name).legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+        chart
+            .draw_series(LineSeries::new(pts.iter().copied(), c.stroke_width(2)))?
+            .label(*name)
+            .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
         if pts.len() < 30 {
             chart.draw_series(pts.iter().map(|&p| Circle::new(p, 3, c.filled())))?;
         }

@@ -55,7 +55,9 @@ impl StartPolicy {
         let _ = std::fs::remove_dir_all(&dir);
         for (name, bytes) in ARENA_BC_FILES {
             let path = dir.join(name);
-            std::fs::create_dir_all(path.parent().expect("relative file name")).and_then(|_| std::fs::write(&path, bytes)).with_context(|| format!("writing the built-in checkpoint to {}", path.display()))?;
+            std::fs::create_dir_all(path.parent().expect("relative file name"))
+                .and_then(|_| std::fs::write(&path, bytes))
+                .with_context(|| format!("writing the built-in checkpoint to {}", path.display()))?;
         }
         let loaded = Self::from_dir(&dir, device);
         let _ = std::fs::remove_dir_all(&dir);
@@ -120,7 +122,8 @@ fn wanted(name: &str) -> bool {
         || name == "model.safetensors"
         || base == "tokenizer.json"
         || base == "norm_stats.json" && name.starts_with("assets/")
-        || name.starts_with("policy_preprocessor") || name.starts_with("policy_postprocessor")
+        || name.starts_with("policy_preprocessor")
+        || name.starts_with("policy_postprocessor")
 }
 
 /// Downloads a hub checkpoint into the HF cache through hf-hub; returns its snapshot directory.
@@ -132,7 +135,10 @@ fn download(spec: &str, revision: &str, root: &Path) -> Result<PathBuf> {
     let info = repo.info()?;
     let files: Vec<String> = info.siblings.iter().map(|s| s.rfilename.clone()).filter(|f| wanted(f)).collect();
     if !files.iter().any(|f| f == "model.safetensors") {
-        bail!("hub repo {spec}@{revision} has no model.safetensors (files: {})", info.siblings.iter().map(|s| s.rfilename.as_str()).collect::<Vec<_>>().join(", "));
+        bail!(
+            "hub repo {spec}@{revision} has no model.safetensors (files: {})",
+            info.siblings.iter().map(|s| s.rfilename.as_str()).collect::<Vec<_>>().join(", ")
+        );
     }
     let mut snapshot = None;
     for f in &files {

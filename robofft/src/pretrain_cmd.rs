@@ -1,13 +1,13 @@
 //! `robofft pretrain`: flow-matching behaviour cloning of the tiny π0 on the built-in task's scripted,
 //! imperfect demonstrations (the SFT stand-in the built-in RL runs start from), written as a checkpoint.
 
+use crate::policy::StartPolicy;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use robofft_model::tokenizer::tiny_tokenizer_json;
 use robofft_model::weights::Layout;
 use robofft_model::{Pi0, Pi0Config};
 use robofft_rl::arena::Demonstrator;
-use crate::policy::StartPolicy;
 use robofft_rl::builtin::{eval_success, pretrain_builtin_with_progress, Pretrained};
 use robofft_rl::pretrain::PretrainConfig;
 use std::path::PathBuf;
@@ -68,7 +68,13 @@ pub fn run(a: PretrainArgs) -> Result<()> {
         bar.set_message(format!("loss {loss:.3}"));
     })?;
     bar.finish_and_clear();
-    println!("behaviour cloning: {} steps, loss {:.3} → {:.3}, {:.0} s", a.steps, pre.bc_curve[0], pre.bc_curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
+    println!(
+        "behaviour cloning: {} steps, loss {:.3} → {:.3}, {:.0} s",
+        a.steps,
+        pre.bc_curve[0],
+        pre.bc_curve.last().copied().unwrap_or(f32::NAN),
+        t0.elapsed().as_secs_f64()
+    );
     let cfg = &pre.model_cfg;
     if a.eval_episodes > 0 {
         let m = Pi0::new(cfg, &pre.params, &dev)?;
@@ -77,7 +83,16 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     let tensors = pre.params.snapshot()?.into_tensors();
     robofft_model::checkpoint::write_checkpoint_dir(
         &a.out,
-        &robofft_model::checkpoint::CheckpointFiles { config: cfg, tensors: &tensors, layout: Layout::Lerobot, dtype: DType::F32, tokenizer_json: Some(&tok), norm_stats: Some(&pre.io.norm), asset_id: "robofft/arena", n_action_steps: 5 },
+        &robofft_model::checkpoint::CheckpointFiles {
+            config: cfg,
+            tensors: &tensors,
+            layout: Layout::Lerobot,
+            dtype: DType::F32,
+            tokenizer_json: Some(&tok),
+            norm_stats: Some(&pre.io.norm),
+            asset_id: "robofft/arena",
+            n_action_steps: 5,
+        },
     )?;
     println!("wrote {}", a.out.display());
     Ok(())

@@ -220,7 +220,9 @@ impl RunConfig {
         let resolved_rl = if preset == RESOLVED {
             rl
         } else {
-            let base = RlConfig::preset(&preset).with_context(|| format!("unknown rl.preset `{preset}`; choose one of robofft, pi_rl_flow_sde, pi_rl_flow_noise, fpo, drwr, arena_robofft, arena_flow_sde"))?;
+            let base = RlConfig::preset(&preset).with_context(|| {
+                format!("unknown rl.preset `{preset}`; choose one of robofft, pi_rl_flow_sde, pi_rl_flow_noise, fpo, drwr, arena_robofft, arena_flow_sde")
+            })?;
             let mut b = toml::Table::try_from(&base).context("serialising the rl preset")?;
             merge(&mut b, rl);
             b

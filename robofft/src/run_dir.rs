@@ -91,10 +91,8 @@ impl RunDir {
         if keep == 0 {
             return Ok(());
         }
-        let mut its: Vec<usize> = std::fs::read_dir(self.checkpoints())?
-            .filter_map(|e| e.ok())
-            .filter_map(|e| e.file_name().to_str().and_then(|n| n.parse().ok()))
-            .collect();
+        let mut its: Vec<usize> =
+            std::fs::read_dir(self.checkpoints())?.filter_map(|e| e.ok()).filter_map(|e| e.file_name().to_str().and_then(|n| n.parse().ok())).collect();
         its.sort();
         let last = self.last_checkpoint()?.map(|(i, _)| i);
         let n = its.len();
@@ -129,7 +127,8 @@ impl RunDir {
 
     /// Keeps the records of iterations ≤ `iteration` (a resumed run re-does the later ones).
     pub fn truncate_metrics(&self, iteration: usize) -> Result<()> {
-        let keep: Vec<serde_json::Value> = self.read_metrics()?.into_iter().filter(|r| r["iteration"].as_u64().is_some_and(|i| i as usize <= iteration)).collect();
+        let keep: Vec<serde_json::Value> =
+            self.read_metrics()?.into_iter().filter(|r| r["iteration"].as_u64().is_some_and(|i| i as usize <= iteration)).collect();
         let mut text = String::new();
         for r in keep {
             text.push_str(&serde_json::to_string(&r)?);

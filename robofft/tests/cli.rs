@@ -53,7 +53,16 @@ fn write_inputs(path: &Path, with_velocity: bool) -> HashMap<String, Tensor> {
 }
 
 fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
-    (a.to_dtype(DType::F64).unwrap() - b.to_dtype(DType::F64).unwrap()).unwrap().abs().unwrap().flatten_all().unwrap().max(0).unwrap().to_scalar::<f64>().unwrap()
+    (a.to_dtype(DType::F64).unwrap() - b.to_dtype(DType::F64).unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap()
 }
 
 #[test]
@@ -330,22 +339,46 @@ fn quickstart_starts_from_the_compiled_in_bc_policy_and_pretrain_continues_a_che
     let d = |p: &str| dir.path().join(p).to_str().unwrap().to_string();
     let (runs, qs) = (d("runs"), d("qs"));
     let mut args = vec!["quickstart".to_string(), "--out".into(), qs.clone()];
-    for s in ["rl.iterations=1", "rl.num_envs=4", "rl.episodes_per_env=1", "rl.minibatch_size=8", "rl.micro_batch_size=8", "rl.update_epochs=1", "eval.every=1", "eval.episodes=100"] {
+    for s in [
+        "rl.iterations=1",
+        "rl.num_envs=4",
+        "rl.episodes_per_env=1",
+        "rl.minibatch_size=8",
+        "rl.micro_batch_size=8",
+        "rl.update_epochs=1",
+        "eval.every=1",
+        "eval.episodes=100",
+    ] {
         args.extend(["--set".into(), s.into()]);
     }
     args.extend(["--set".into(), format!("run.out_dir={runs}")]);
     let out = ok(&robofft(&args.iter().map(String::as_str).collect::<Vec<_>>()));
     assert!(out.contains("policy builtin:arena_bc"), "{out}");
-    let start: f64 = out.lines().find(|l| l.contains("iteration    0")).and_then(|l| l.split('|').nth(2)).and_then(|c| c.trim().trim_end_matches('%').parse().ok()).unwrap_or_else(|| panic!("no start row in:\n{out}"));
+    let start: f64 = out
+        .lines()
+        .find(|l| l.contains("iteration    0"))
+        .and_then(|l| l.split('|').nth(2))
+        .and_then(|c| c.trim().trim_end_matches('%').parse().ok())
+        .unwrap_or_else(|| panic!("no start row in:\n{out}"));
     assert!((25.0..=65.0).contains(&start), "checkpoints/arena_bc records ~44 % on held-out episodes, got {start} % on 100");
     assert!(Path::new(&qs).join("model.safetensors").exists());
-    let e = err_of(&robofft(&["finetune", "--config", workspace_root().join("configs/quickstart.toml").to_str().unwrap(), "--set", "policy.checkpoint=builtin:arena", "--run-dir", &d("bad")]));
+    let e = err_of(&robofft(&[
+        "finetune",
+        "--config",
+        workspace_root().join("configs/quickstart.toml").to_str().unwrap(),
+        "--set",
+        "policy.checkpoint=builtin:arena",
+        "--run-dir",
+        &d("bad"),
+    ]));
     assert!(e.contains("unknown built-in policy `builtin:arena`"), "{e}");
 
     let init = workspace_root().join("checkpoints/arena_bc");
     let p = d("p");
     ok(&robofft(&["pretrain", "--init", init.to_str().unwrap(), "--out", &p, "--steps", "3", "--demos", "4", "--eval-episodes", "0"]));
-    let norm = |root: &Path| -> serde_json::Value { serde_json::from_str(&std::fs::read_to_string(root.join("assets/robofft/arena/norm_stats.json")).unwrap()).unwrap() };
+    let norm = |root: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(root.join("assets/robofft/arena/norm_stats.json")).unwrap()).unwrap()
+    };
     assert_eq!(norm(Path::new(&p)), norm(&init), "pretrain --init keeps the checkpoint's norm stats");
     assert_eq!(std::fs::read(Path::new(&p).join("tokenizer.json")).unwrap(), std::fs::read(init.join("tokenizer.json")).unwrap());
     let e = err_of(&robofft(&["pretrain", "--init", &d("missing"), "--out", &d("p2"), "--steps", "3"]));

@@ -7,13 +7,7 @@ use robofft_rl::env::VecEnv;
 use std::time::Duration;
 
 fn config(suite: Suite, envs: usize, workers: usize) -> LiberoConfig {
-    LiberoConfig {
-        suite,
-        num_envs: envs,
-        num_workers: workers,
-        worker_exe: Some(env!("CARGO_BIN_EXE_robofft").into()),
-        ..Default::default()
-    }
+    LiberoConfig { suite, num_envs: envs, num_workers: workers, worker_exe: Some(env!("CARGO_BIN_EXE_robofft").into()), ..Default::default() }
 }
 
 fn max_abs_u8(a: &[u8], b: &[u8]) -> u8 {
@@ -248,13 +242,34 @@ fn robofft_eval_writes_the_openpi_protocol_results() {
     ok(&robofft(&["init", "--out", ck.to_str().unwrap()]));
     let out = dir.path().join("eval");
     let stdout = ok(&robofft(&[
-        "eval", "--checkpoint", ck.to_str().unwrap(), "--suite", "libero_object", "--tasks", "2,5", "--trials", "2", "--workers", "2", "--max-steps", "5",
-        "--video", "1", "--denoise-steps", "2", "--fast-render", "--out", out.to_str().unwrap(),
+        "eval",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--suite",
+        "libero_object",
+        "--tasks",
+        "2,5",
+        "--trials",
+        "2",
+        "--workers",
+        "2",
+        "--max-steps",
+        "5",
+        "--video",
+        "1",
+        "--denoise-steps",
+        "2",
+        "--fast-render",
+        "--out",
+        out.to_str().unwrap(),
     ]));
     assert!(stdout.contains("| all |"), "{stdout}");
     let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("eval_info.json")).unwrap()).unwrap();
     let p = &info["protocol"];
-    assert_eq!((p["suite"].as_str(), p["trials_per_task"].as_u64(), p["num_steps_wait"].as_u64(), p["replan_steps"].as_u64(), p["max_steps"].as_u64()), (Some("libero_object"), Some(2), Some(10), Some(5), Some(5)));
+    assert_eq!(
+        (p["suite"].as_str(), p["trials_per_task"].as_u64(), p["num_steps_wait"].as_u64(), p["replan_steps"].as_u64(), p["max_steps"].as_u64()),
+        (Some("libero_object"), Some(2), Some(10), Some(5), Some(5))
+    );
     let tasks = info["per_task"].as_array().unwrap();
     assert_eq!(tasks.iter().map(|t| t["task_id"].as_u64().unwrap()).collect::<Vec<_>>(), vec![2, 5]);
     for t in tasks {
