@@ -5,7 +5,7 @@ use crate::checkpoint::{write_checkpoint_dir, CheckpointFiles};
 use crate::config::Pi0Config;
 use crate::error::Result;
 use crate::norm_stats::NormStats;
-use crate::tokenizer::tiny_tokenizer_json;
+use crate::tokenizer::PromptTokenizer;
 use crate::weights::{expected_tensors, Layout};
 use candle_core::{DType, Device, Tensor};
 use rand::SeedableRng;
@@ -49,7 +49,7 @@ pub fn random_weights(cfg: &Pi0Config, seed: u64, device: &Device) -> Result<Has
 /// Writes a complete random-weight checkpoint directory for `cfg`.
 pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout) -> Result<()> {
     let tensors = random_weights(cfg, seed, &Device::Cpu)?;
-    let tok = serde_json::to_vec_pretty(&tiny_tokenizer_json(cfg.vocab_size)?).expect("serialisable");
+    let tok = PromptTokenizer::tiny(cfg.vocab_size)?;
     let stats = NormStats::neutral(cfg.state_dim, cfg.action_dim);
     write_checkpoint_dir(
         dir,
@@ -58,7 +58,7 @@ pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout) -
             tensors: &tensors,
             layout,
             dtype: DType::F32,
-            tokenizer_json: Some(&tok),
+            tokenizer_json: Some(tok.json_bytes()),
             norm_stats: Some(&stats),
             asset_id: "robofft/random",
             n_action_steps: cfg.action_horizon.min(5),

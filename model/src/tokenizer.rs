@@ -10,6 +10,8 @@ pub struct PromptTokenizer {
     tokenizer: Tokenizer,
     bos_id: u32,
     path: PathBuf,
+    /// The `tokenizer.json` it was read from, byte for byte: written beside weights trained with it.
+    json: Vec<u8>,
 }
 
 pub fn clean_prompt(text: &str) -> String {
@@ -26,7 +28,18 @@ impl PromptTokenizer {
     pub fn from_bytes(bytes: &[u8], origin: &Path) -> Result<Self> {
         let tokenizer = Tokenizer::from_bytes(bytes).map_err(|e| Error::Tokenizer { path: origin.into(), msg: e.to_string() })?;
         let bos_id = tokenizer.token_to_id("<bos>").ok_or_else(|| Error::Tokenizer { path: origin.into(), msg: "has no `<bos>` token".into() })?;
-        Ok(Self { tokenizer, bos_id, path: origin.into() })
+        Ok(Self { tokenizer, bos_id, path: origin.into(), json: bytes.to_vec() })
+    }
+
+    /// The built-in tiny tokenizer (see [`tiny_tokenizer_json`]) for a model with `vocab_size` ids.
+    pub fn tiny(vocab_size: usize) -> Result<Self> {
+        let json = serde_json::to_vec_pretty(&tiny_tokenizer_json(vocab_size)?).expect("serialisable");
+        Self::from_bytes(&json, Path::new("<built-in tiny tokenizer>"))
+    }
+
+    /// The `tokenizer.json` bytes this tokenizer was built from.
+    pub fn json_bytes(&self) -> &[u8] {
+        &self.json
     }
 
     pub fn vocab_size(&self) -> usize {

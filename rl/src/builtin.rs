@@ -10,48 +10,21 @@ use crate::trainer::{Metrics, Trainer};
 use anyhow::Result;
 use candle_core::Device;
 use rand::SeedableRng;
-use robofft_model::init::random_weights;
-use robofft_model::tokenizer::{tiny_tokenizer_json, PromptTokenizer};
-use robofft_model::{Params, Pi0, Pi0Config};
+use crate::loaded_policy::LoadedPolicy;
+use robofft_model::{Pi0, Pi0Config};
 
 /// Held-out evaluation episodes start here (demos and training use ids far below).
 pub const EVAL_EPISODE_BASE: u64 = 1 << 50;
-
-pub struct Pretrained {
-    pub model_cfg: Pi0Config,
-    pub params: Params,
-    pub io: PolicyIo,
-    pub bc_curve: Vec<f32>,
-}
-
-impl Pretrained {
-    /// A behaviour-cloned checkpoint directory (as `robofft pretrain` writes it): weights, tokenizer, norm stats.
-    pub fn from_checkpoint(dir: &std::path::Path, device: &Device) -> Result<Self> {
-        let ck = robofft_model::checkpoint::Checkpoint::open(dir)?;
-        let tok_path = ck.tokenizer_path.clone().ok_or_else(|| {
-            anyhow::anyhow!("{} has no tokenizer.json (the prompt tokenizer π0 needs; PaliGemma's is google/paligemma-3b-pt-224's)", dir.display())
-        })?;
-        let tok = PromptTokenizer::from_file(&tok_path)?;
-        let (_, norm) = ck.norm_stats.clone().ok_or_else(|| {
-            anyhow::anyhow!("{} has no norm stats (assets/<id>/norm_stats.json as openpi writes them, or lerobot's normaliser safetensors); compute them on the finetuning data first", dir.display())
-        })?;
-        let (_, params, _) = ck.load_model(device)?;
-        Ok(Self { model_cfg: ck.config.clone(), params, io: PolicyIo::new(ck.config.clone(), tok, norm), bc_curve: vec![] })
-    }
-}
 
 /// The arena rendered at the model's resolution, with the model's camera slots.
 pub fn arena_config(model_cfg: &Pi0Config) -> ArenaConfig {
     ArenaConfig { image_size: model_cfg.vision.image_size, num_cameras: model_cfg.num_cameras, ..Default::default() }
 }
 
-pub fn tiny_io(cfg: &Pi0Config, norm: robofft_model::norm_stats::NormStats) -> Result<PolicyIo> {
-    let json = serde_json::to_vec(&tiny_tokenizer_json(cfg.vocab_size)?)?;
-    let tok = PromptTokenizer::from_bytes(&json, std::path::Path::new("<built-in tiny tokenizer>"))?;
-    Ok(PolicyIo::new(cfg.clone(), tok, norm))
-}
+/// A behaviour-cloned policy and its BC loss curve.
+pub type BcResult = (LoadedPolicy, Vec<f32>);
 
-pub fn pretrain_builtin(model_cfg: &Pi0Config, demo: &Demonstrator, demos: usize, pcfg: &PretrainConfig, device: &Device) -> Result<Pretrained> {
+pub fn pretrain_builtin(model_cfg: &Pi0Config, demo: &Demonstrator, demos: usize, pcfg: &PretrainConfig, device: &Device) -> Result<BcResult> {
     pretrain_builtin_with_progress(model_cfg, None, demo, demos, pcfg, device, &|_, _| {})
 }
 
@@ -62,25 +35,26 @@ pub fn pretrain_builtin(model_cfg: &Pi0Config, demo: &Demonstrator, demos: usize
 /// `model_cfg` is the architecture to build from random weights; with `init`, `init`'s own.
 pub fn pretrain_builtin_with_progress(
     model_cfg: &Pi0Config,
-    init: Option<Pretrained>,
+    init: Option<LoadedPolicy>,
     demo: &Demonstrator,
     demos: usize,
     pcfg: &PretrainConfig,
     device: &Device,
     on_step: &dyn Fn(usize, f32),
-) -> Result<Pretrained> {
-    let model_cfg = init.as_ref().map_or(model_cfg, |p| &p.model_cfg).clone();
+) -> Result<BcResult> {
+    let model_cfg = init.as_ref().map_or(model_cfg, |p| p.cfg()).clone();
     let arena = arena_config(&model_cfg);
     let data = collect_demos(&arena, demo, demos, 0, model_cfg.action_horizon, pcfg.seed);
-    let (io, start) = match init {
-        Some(p) => (p.io, p.params),
+    let start = match init {
+        Some(p) => p,
         None => {
-            let sd = data[0].obs.state.len();
-            (tiny_io(&model_cfg, norm_stats_from_demos(&data, sd, 2))?, Params::new(random_weights(&model_cfg, pcfg.seed, device)?))
+            let norm = norm_stats_from_demos(&data, data[0].obs.state.len(), 2);
+            LoadedPolicy::random(model_cfg.clone(), pcfg.seed, Some(norm), device)?
         }
     };
-    let (params, bc_curve) = pretrain(&model_cfg, start, &io, &data, 2, pcfg, device, on_step)?;
-    Ok(Pretrained { model_cfg, params, io, bc_curve })
+    let (params, bc_curve) = pretrain(&model_cfg, start.params.clone(), &start.io, &data, 2, pcfg, device, on_step)?;
+    let source = format!("{} + behaviour cloning", start.source);
+    Ok((start.with_params(params, source), bc_curve))
 }
 
 pub fn eval_success(model: &Pi0, io: &PolicyIo, episodes: usize, steps: usize, replan: usize, num_envs: usize, seed: u64) -> Result<f64> {
@@ -92,10 +66,10 @@ pub fn eval_success(model: &Pi0, io: &PolicyIo, episodes: usize, steps: usize, r
 }
 
 /// Runs `cfg.iterations` RL iterations on the arena from `start`; calls `on_iter` after each.
-pub fn finetune_builtin(start: &Pretrained, cfg: RlConfig, device: &Device, mut on_iter: impl FnMut(&Trainer, &Metrics)) -> Result<Trainer> {
-    let arena_cfg = arena_config(&start.model_cfg);
-    let mut env = Arena::new(arena_cfg, cfg.num_envs);
-    let mut trainer = Trainer::new(cfg.clone(), &start.model_cfg, start.params.clone(), device)?;
+pub fn finetune_builtin(start: &LoadedPolicy, cfg: RlConfig, device: &Device, mut on_iter: impl FnMut(&Trainer, &Metrics)) -> Result<Trainer> {
+    let arena_cfg = arena_config(start.cfg());
+    let mut env = Arena::new(arena_cfg, cfg.rollout.num_envs);
+    let mut trainer = Trainer::new(cfg.clone(), start.cfg(), start.params.clone(), device)?;
     for _ in 0..cfg.iterations {
         let m = trainer.iterate(&start.io, &mut env)?;
         on_iter(&trainer, &m);

@@ -1,4 +1,5 @@
-//! Every RL hyperparameter in one struct (CleanRL style), with the paper's and π_RL's presets.
+//! Every RL hyperparameter in one struct of documented sections (CleanRL style), with the paper's and
+//! π_RL's presets. In a run config each section is a TOML table under `[rl]` (`[rl.ppo]`, `[rl.optim]`, …).
 
 use serde::{Deserialize, Serialize};
 
@@ -42,7 +43,9 @@ pub enum TimeSampling {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum KlEstimator {
+    /// log π_θ − log π_ref (unbiased, can be negative).
     K1,
+    /// (r − 1) − log r with r = π_ref/π_θ (non-negative, low variance; RLinf's `low_var_kl`).
     K3,
 }
 
@@ -55,68 +58,186 @@ pub enum TrainScope {
     Full,
 }
 
+/// Every RL hyperparameter (CleanRL style: one value, one place), in the TOML tables of `[rl]`: the top level
+/// names the algorithm and the run, each section one part of the loop.
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct RlConfig {
+    /// Which policy objective the update optimises (see `Algorithm`).
     pub algorithm: Algorithm,
+    /// RL iterations (rollout + update) of the run.
     pub iterations: usize,
+    /// Seed of every random stream (rollout noise, MC draws, minibatch order, heads' init).
     pub seed: u64,
-    // ---- rollout
+    /// Which parameters the update trains.
+    pub train_scope: TrainScope,
+    pub rollout: RolloutConfig,
+    pub surrogate: SurrogateConfig,
+    pub ppo: PpoConfig,
+    pub pi_rl: PiRlConfig,
+    pub drwr: DrwrConfig,
+    pub critic: CriticConfig,
+    pub optim: OptimConfig,
+}
+
+/// `[rl.rollout]`: data collection.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RolloutConfig {
+    /// Parallel environments stepped together.
     pub num_envs: usize,
     /// Episodes per environment per iteration (RLinf's rollout epochs).
     pub episodes_per_env: usize,
-    pub rollout_sampler: RolloutSampler,
+    /// How chunks are sampled during rollouts (evaluations always use the ODE).
+    pub sampler: RolloutSampler,
     /// Denoising steps of the rollout sampler.
     pub denoise_steps: usize,
     /// Actions executed per policy call (the rest of the chunk is discarded).
     pub replan_steps: usize,
-    // ---- surrogate (RoboFFT / FPO)
+}
+
+/// `[rl.surrogate]`: RoboFFT's forward-process ratio (RoboFFT, FPO; DRWR uses its loss only).
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SurrogateConfig {
+    /// Monte-Carlo (t, ε) pairs per chunk sample.
     pub n_mc: usize,
+    /// Ratio temperature α: s = α·(L_old − L_θ).
     pub alpha_ratio: f64,
+    /// How the flow times t_i are drawn.
     pub t_sampling: TimeSampling,
     /// Count only the executed steps × env action dims in L (default) or the whole padded chunk.
     pub loss_on_executed_only: bool,
-    /// Clamp on |s| with straight-through gradient (FPO++); `None` = off.
+    /// Clamp on |s| with straight-through gradient (FPO++); absent = off.
     pub log_ratio_clamp: Option<f64>,
+    /// Weight β of the KL to the frozen initial policy (0 = off).
     pub kl_beta: f64,
+    /// Estimator of that KL from surrogate log-likelihoods.
     pub kl_estimator: KlEstimator,
-    // ---- PPO
+}
+
+/// `[rl.ppo]`: the clipped objective and the update's batching.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PpoConfig {
+    /// Lower clip ε_low: ρ is clipped at 1 − ε_low, in [0, 1).
     pub clip_low: f64,
+    /// Upper clip ε_high: ρ is clipped at 1 + ε_high, > 0.
     pub clip_high: f64,
     /// Negative-advantage discount (1 = off).
     pub beta_neg: f64,
+    /// Passes over the iteration's samples.
     pub update_epochs: usize,
     /// Samples per optimiser step (global batch).
     pub minibatch_size: usize,
     /// Samples per forward/backward (gradients accumulate to the minibatch).
     pub micro_batch_size: usize,
+    /// Stop the update epochs once a minibatch's approx. KL(π_old‖π_θ) exceeds this; absent = never.
     pub target_kl: Option<f64>,
-    // ---- π_RL
+}
+
+/// `[rl.pi_rl]`: the π_RL baselines' extras.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PiRlConfig {
+    /// Flow-Noise: weight of the Gaussian entropy bonus.
     pub entropy_bonus: f64,
+    /// Flow-Noise: the learned noise std's range [σ_min, σ_max].
     pub noise_std_range: [f64; 2],
-    // ---- DRWR
-    pub drwr_temperature: f64,
-    // ---- critic / GAE
+}
+
+/// `[rl.drwr]`: reward-weighted flow matching.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DrwrConfig {
+    /// Temperature τ of the weights exp(Â/τ).
+    pub temperature: f64,
+}
+
+/// `[rl.critic]`: the value head and the chunk-level GAE it feeds.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CriticConfig {
+    /// Discount per chunk step.
     pub gamma: f32,
+    /// GAE λ.
     pub gae_lambda: f32,
-    pub critic_hidden: Vec<usize>,
+    /// Hidden widths of the value MLP on the expert features.
+    pub hidden: Vec<usize>,
+    /// Value clip around the rollout's value (PPO's value clipping).
     pub value_clip: f64,
+    /// Huber δ of the value loss.
     pub huber_delta: f64,
-    // ---- optimiser
+}
+
+/// `[rl.optim]`: AdamW for the actor and the critic, schedule, clipping.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OptimConfig {
+    /// Actor (policy and noise head) learning rate.
     pub actor_lr: f64,
+    /// Critic learning rate.
     pub value_lr: f64,
+    /// Adam β₁.
     pub adam_beta1: f64,
+    /// Adam β₂.
     pub adam_beta2: f64,
+    /// Adam ε.
     pub adam_eps: f64,
+    /// Decoupled weight decay.
     pub weight_decay: f64,
+    /// Global gradient-norm clip (actor and critic separately).
     pub max_grad_norm: f64,
+    /// Linear warm-up iterations of both learning rates.
     pub lr_warmup_iters: usize,
     /// Cosine decay to this fraction of the lr at the last iteration (1 = constant).
     pub lr_min_ratio: f64,
-    pub train_scope: TrainScope,
 }
 
+/// Keys of the flat `[rl]` table before it was split into sections: old name → new place.
+pub const MOVED_KEYS: &[(&str, &str)] = &[
+    ("num_envs", "rollout.num_envs"),
+    ("episodes_per_env", "rollout.episodes_per_env"),
+    ("rollout_sampler", "rollout.sampler"),
+    ("denoise_steps", "rollout.denoise_steps"),
+    ("replan_steps", "rollout.replan_steps"),
+    ("n_mc", "surrogate.n_mc"),
+    ("alpha_ratio", "surrogate.alpha_ratio"),
+    ("t_sampling", "surrogate.t_sampling"),
+    ("loss_on_executed_only", "surrogate.loss_on_executed_only"),
+    ("log_ratio_clamp", "surrogate.log_ratio_clamp"),
+    ("kl_beta", "surrogate.kl_beta"),
+    ("kl_estimator", "surrogate.kl_estimator"),
+    ("clip_low", "ppo.clip_low"),
+    ("clip_high", "ppo.clip_high"),
+    ("beta_neg", "ppo.beta_neg"),
+    ("update_epochs", "ppo.update_epochs"),
+    ("minibatch_size", "ppo.minibatch_size"),
+    ("micro_batch_size", "ppo.micro_batch_size"),
+    ("target_kl", "ppo.target_kl"),
+    ("entropy_bonus", "pi_rl.entropy_bonus"),
+    ("noise_std_range", "pi_rl.noise_std_range"),
+    ("drwr_temperature", "drwr.temperature"),
+    ("gamma", "critic.gamma"),
+    ("gae_lambda", "critic.gae_lambda"),
+    ("critic_hidden", "critic.hidden"),
+    ("value_clip", "critic.value_clip"),
+    ("huber_delta", "critic.huber_delta"),
+    ("actor_lr", "optim.actor_lr"),
+    ("value_lr", "optim.value_lr"),
+    ("adam_beta1", "optim.adam_beta1"),
+    ("adam_beta2", "optim.adam_beta2"),
+    ("adam_eps", "optim.adam_eps"),
+    ("weight_decay", "optim.weight_decay"),
+    ("max_grad_norm", "optim.max_grad_norm"),
+    ("lr_warmup_iters", "optim.lr_warmup_iters"),
+    ("lr_min_ratio", "optim.lr_min_ratio"),
+];
+
 impl RlConfig {
+    /// The names `preset` accepts.
+    pub const PRESETS: [&'static str; 7] = ["robofft", "pi_rl_flow_sde", "pi_rl_flow_noise", "fpo", "drwr", "arena_robofft", "arena_flow_sde"];
+
     /// The paper's VLA setting (RoboFFT on π0/LIBERO): π_RL's data collection and PPO, with the surrogate
     /// log-prob, KL β = 0.5, clip 0.05/0.05, N_mc = 8.
     pub fn robofft_vla() -> Self {
@@ -124,98 +245,100 @@ impl RlConfig {
             algorithm: Algorithm::Robofft,
             iterations: 100,
             seed: 0,
-            num_envs: 64,
-            episodes_per_env: 8,
-            rollout_sampler: RolloutSampler::FlowSde { noise_level: 0.5 },
-            denoise_steps: 4,
-            replan_steps: 5,
-            n_mc: 8,
-            alpha_ratio: 1.0,
-            t_sampling: TimeSampling::Uniform,
-            loss_on_executed_only: true,
-            log_ratio_clamp: None,
-            kl_beta: 0.5,
-            kl_estimator: KlEstimator::K3,
-            clip_low: 0.05,
-            clip_high: 0.05,
-            beta_neg: 1.0,
-            update_epochs: 4,
-            minibatch_size: 2048,
-            micro_batch_size: 128,
-            target_kl: None,
-            entropy_bonus: 0.0,
-            noise_std_range: [0.08, 0.16],
-            drwr_temperature: 1.0,
-            gamma: 0.99,
-            gae_lambda: 0.95,
-            critic_hidden: vec![512, 256, 128],
-            value_clip: 0.2,
-            huber_delta: 10.0,
-            actor_lr: 5e-6,
-            value_lr: 1e-4,
-            adam_beta1: 0.9,
-            adam_beta2: 0.95,
-            adam_eps: 1e-8,
-            weight_decay: 0.01,
-            max_grad_norm: 1.0,
-            lr_warmup_iters: 0,
-            lr_min_ratio: 1.0,
             train_scope: TrainScope::Expert,
+            rollout: RolloutConfig {
+                num_envs: 64,
+                episodes_per_env: 8,
+                sampler: RolloutSampler::FlowSde { noise_level: 0.5 },
+                denoise_steps: 4,
+                replan_steps: 5,
+            },
+            surrogate: SurrogateConfig {
+                n_mc: 8,
+                alpha_ratio: 1.0,
+                t_sampling: TimeSampling::Uniform,
+                loss_on_executed_only: true,
+                log_ratio_clamp: None,
+                kl_beta: 0.5,
+                kl_estimator: KlEstimator::K3,
+            },
+            ppo: PpoConfig { clip_low: 0.05, clip_high: 0.05, beta_neg: 1.0, update_epochs: 4, minibatch_size: 2048, micro_batch_size: 128, target_kl: None },
+            pi_rl: PiRlConfig { entropy_bonus: 0.0, noise_std_range: [0.08, 0.16] },
+            drwr: DrwrConfig { temperature: 1.0 },
+            critic: CriticConfig { gamma: 0.99, gae_lambda: 0.95, hidden: vec![512, 256, 128], value_clip: 0.2, huber_delta: 10.0 },
+            optim: OptimConfig {
+                actor_lr: 5e-6,
+                value_lr: 1e-4,
+                adam_beta1: 0.9,
+                adam_beta2: 0.95,
+                adam_eps: 1e-8,
+                weight_decay: 0.01,
+                max_grad_norm: 1.0,
+                lr_warmup_iters: 0,
+                lr_min_ratio: 1.0,
+            },
         }
     }
 
     /// π_RL's π0 PPO (RLinf `libero_*_ppo_openpi`): Flow-SDE log-prob, clip 0.2/0.2, no KL.
     pub fn pi_rl_flow_sde() -> Self {
-        Self { algorithm: Algorithm::FlowSde, clip_low: 0.2, clip_high: 0.2, kl_beta: 0.0, ..Self::robofft_vla() }
+        let mut c = Self::robofft_vla();
+        c.algorithm = Algorithm::FlowSde;
+        (c.ppo.clip_low, c.ppo.clip_high, c.surrogate.kl_beta) = (0.2, 0.2, 0.0);
+        c
     }
 
     /// π_RL Flow-Noise (RLinf's ManiSkill reference config): learned noise, entropy bonus 0.005.
     pub fn pi_rl_flow_noise() -> Self {
-        Self { algorithm: Algorithm::FlowNoise, rollout_sampler: RolloutSampler::FlowNoise, entropy_bonus: 0.005, ..Self::pi_rl_flow_sde() }
+        let mut c = Self::pi_rl_flow_sde();
+        c.algorithm = Algorithm::FlowNoise;
+        c.rollout.sampler = RolloutSampler::FlowNoise;
+        c.pi_rl.entropy_bonus = 0.005;
+        c
     }
 
     /// FPO: no SDE exploration, α = 1, N_mc = 8, clip 0.05, no KL, t on the sampling grid.
     pub fn fpo() -> Self {
-        Self {
-            algorithm: Algorithm::Fpo,
-            rollout_sampler: RolloutSampler::Ode,
-            alpha_ratio: 1.0,
-            n_mc: 8,
-            kl_beta: 0.0,
-            t_sampling: TimeSampling::Grid { steps: 10 },
-            denoise_steps: 10,
-            ..Self::robofft_vla()
-        }
+        let mut c = Self::robofft_vla();
+        c.algorithm = Algorithm::Fpo;
+        c.rollout.sampler = RolloutSampler::Ode;
+        c.rollout.denoise_steps = 10;
+        c.surrogate.alpha_ratio = 1.0;
+        c.surrogate.n_mc = 8;
+        c.surrogate.kl_beta = 0.0;
+        c.surrogate.t_sampling = TimeSampling::Grid { steps: 10 };
+        c
     }
 
     /// Reward-weighted flow matching (no ratio, no clip).
     pub fn drwr() -> Self {
-        Self { algorithm: Algorithm::Drwr, kl_beta: 0.0, n_mc: 1, ..Self::robofft_vla() }
+        let mut c = Self::robofft_vla();
+        c.algorithm = Algorithm::Drwr;
+        c.surrogate.kl_beta = 0.0;
+        c.surrogate.n_mc = 1;
+        c
     }
 
     /// RoboFFT sized for the built-in arena and the tiny π0 on a CPU: the same method with task-scale
     /// hyperparameters — α = 2 (the paper's Robomimic value), N_mc = 4, a light KL (β = 0.05: with a
     /// 200k-parameter model the surrogate KL grows fast and β = 0.5 freezes the policy), tiny-model lr.
     pub fn arena_robofft() -> Self {
-        Self {
-            iterations: 50,
-            num_envs: 32,
-            episodes_per_env: 2,
-            n_mc: 4,
-            alpha_ratio: 2.0,
-            kl_beta: 0.05,
-            minibatch_size: 64,
-            micro_batch_size: 64,
-            actor_lr: 3e-4,
-            value_lr: 1e-3,
-            critic_hidden: vec![64, 64],
-            ..Self::robofft_vla()
-        }
+        let mut c = Self::robofft_vla();
+        c.iterations = 50;
+        (c.rollout.num_envs, c.rollout.episodes_per_env) = (32, 2);
+        (c.surrogate.n_mc, c.surrogate.alpha_ratio, c.surrogate.kl_beta) = (4, 2.0, 0.05);
+        (c.ppo.minibatch_size, c.ppo.micro_batch_size) = (64, 64);
+        (c.optim.actor_lr, c.optim.value_lr) = (3e-4, 1e-3);
+        c.critic.hidden = vec![64, 64];
+        c
     }
 
     /// π_RL Flow-SDE on the arena: the same shared settings as `arena_robofft`, π_RL's clip and no KL.
     pub fn arena_flow_sde() -> Self {
-        Self { algorithm: Algorithm::FlowSde, clip_low: 0.2, clip_high: 0.2, kl_beta: 0.0, ..Self::arena_robofft() }
+        let mut c = Self::arena_robofft();
+        c.algorithm = Algorithm::FlowSde;
+        (c.ppo.clip_low, c.ppo.clip_high, c.surrogate.kl_beta) = (0.2, 0.2, 0.0);
+        c
     }
 
     pub fn preset(name: &str) -> Option<Self> {
@@ -231,35 +354,30 @@ impl RlConfig {
         })
     }
 
+    /// Every problem with the values, each naming its key; the algorithm adds its own constraints.
     pub fn validate(&self) -> Result<(), String> {
         let mut bad = Vec::new();
-        if self.num_envs == 0 || self.episodes_per_env == 0 {
-            bad.push("num_envs and episodes_per_env must be > 0".to_string());
+        let r = &self.rollout;
+        if r.num_envs == 0 || r.episodes_per_env == 0 {
+            bad.push("rollout.num_envs and rollout.episodes_per_env must be > 0".to_string());
         }
-        if self.n_mc == 0 && matches!(self.algorithm, Algorithm::Robofft | Algorithm::Fpo | Algorithm::Drwr) {
-            bad.push("n_mc must be > 0".into());
+        if r.denoise_steps == 0 || r.replan_steps == 0 {
+            bad.push("rollout.denoise_steps and rollout.replan_steps must be > 0".into());
         }
-        if self.micro_batch_size == 0 || self.minibatch_size == 0 {
-            bad.push("minibatch_size and micro_batch_size must be > 0".into());
+        let p = &self.ppo;
+        if p.micro_batch_size == 0 || p.minibatch_size == 0 {
+            bad.push("ppo.minibatch_size and ppo.micro_batch_size must be > 0".into());
         }
-        if self.micro_batch_size > self.minibatch_size {
-            bad.push(format!("micro_batch_size {} > minibatch_size {}", self.micro_batch_size, self.minibatch_size));
+        if p.micro_batch_size > p.minibatch_size {
+            bad.push(format!("ppo.micro_batch_size {} > ppo.minibatch_size {}", p.micro_batch_size, p.minibatch_size));
         }
-        if !(0.0..1.0).contains(&self.clip_low) || self.clip_high <= 0.0 {
-            bad.push(format!("clip_low must be in [0, 1) and clip_high > 0 (got {} / {})", self.clip_low, self.clip_high));
+        if !(0.0..1.0).contains(&p.clip_low) || p.clip_high <= 0.0 {
+            bad.push(format!("ppo.clip_low must be in [0, 1) and ppo.clip_high > 0 (got {} / {})", p.clip_low, p.clip_high));
         }
-        if self.denoise_steps == 0 || self.replan_steps == 0 {
-            bad.push("denoise_steps and replan_steps must be > 0".into());
+        if !(p.beta_neg > 0.0 && p.beta_neg <= 1.0) {
+            bad.push(format!("ppo.beta_neg must be in (0, 1], got {}", p.beta_neg));
         }
-        if (self.algorithm == Algorithm::FlowNoise) != (self.rollout_sampler == RolloutSampler::FlowNoise) {
-            bad.push("the flow_noise algorithm and the flow_noise rollout sampler go together".into());
-        }
-        if self.algorithm == Algorithm::FlowSde && !matches!(self.rollout_sampler, RolloutSampler::FlowSde { .. }) {
-            bad.push("the flow_sde algorithm needs the flow_sde rollout sampler (its log-prob is of that chain)".into());
-        }
-        if !(self.beta_neg > 0.0 && self.beta_neg <= 1.0) {
-            bad.push(format!("beta_neg must be in (0, 1], got {}", self.beta_neg));
-        }
+        bad.extend(crate::algorithm::objective(self.algorithm).check(self));
         if bad.is_empty() {
             Ok(())
         } else {

@@ -6,12 +6,15 @@
 //! loop in `trainer.rs`, data collection in `rollout.rs`, the built-in task in `arena.rs`, behaviour-cloning
 //! pretraining in `pretrain.rs`.
 
+pub mod algorithm;
+pub mod algorithms;
 pub mod arena;
 pub mod builtin;
 pub mod config;
 pub mod critic;
 pub mod env;
 pub mod gae;
+pub mod loaded_policy;
 pub mod optim;
 pub mod pi_rl;
 pub mod policy_io;

@@ -2,7 +2,7 @@
 //! Each call records the observation, the sampled chunk a⁰ (model space), the critic's value, and — for the
 //! π_RL baselines — the chain states their log-probs are recomputed from.
 
-use crate::config::{RlConfig, RolloutSampler};
+use crate::config::{RolloutConfig, RolloutSampler};
 use crate::critic::{value_features, ValueHead};
 use crate::env::{EnvObservation, VecEnv};
 use crate::gae::{chunk_advantage, ChunkStep};
@@ -71,7 +71,7 @@ pub struct ChunkDecision {
 }
 
 /// One policy call for a batch of observations with the configured rollout sampler.
-pub fn decide(policy: &Policy, cfg: &RlConfig, obs: &[&EnvObservation], env_dims: usize, rng: &mut impl Rng) -> Result<ChunkDecision> {
+pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env_dims: usize, rng: &mut impl Rng) -> Result<ChunkDecision> {
     let m = policy.model;
     let dev = m.device().clone();
     let o = policy.io.observation(obs, &dev)?;
@@ -85,7 +85,7 @@ pub fn decide(policy: &Policy, cfg: &RlConfig, obs: &[&EnvObservation], env_dims
     let noise = gaussian(rng, &[b, h, a], &dev)?;
     let mask = executed_mask(h, a, cfg.replan_steps, env_dims, &dev)?;
     let k = cfg.denoise_steps;
-    let (chunks, chain, sde_step, log_prob) = match cfg.rollout_sampler {
+    let (chunks, chain, sde_step, log_prob) = match cfg.sampler {
         RolloutSampler::Ode => (sample_with_cache(m, &cache, &o.state, &noise, Sampler::Ode { steps: k }, rng)?.actions, vec![], 0, vec![0.0; b]),
         RolloutSampler::Sde { eta } => (sample_with_cache(m, &cache, &o.state, &noise, Sampler::Sde { steps: k, eta }, rng)?.actions, vec![], 0, vec![0.0; b]),
         RolloutSampler::FlowSde { noise_level } => {
@@ -111,7 +111,7 @@ pub fn decide(policy: &Policy, cfg: &RlConfig, obs: &[&EnvObservation], env_dims
 /// episode id, or `None` to leave that environment idle for the round (an evaluation's last, partial round).
 pub fn collect(
     policy: &Policy,
-    cfg: &RlConfig,
+    cfg: &RolloutConfig,
     env: &mut dyn VecEnv,
     next_episode: &mut dyn FnMut() -> Option<u64>,
     rng: &mut impl Rng,
@@ -239,8 +239,8 @@ pub fn evaluate(
     replan: usize,
     rng: &mut impl Rng,
 ) -> Result<Vec<EpisodeRecord>> {
-    // Only the rollout fields of the config matter here: deterministic sampling, one episode per env.
-    let cfg = RlConfig { rollout_sampler: RolloutSampler::Ode, denoise_steps: steps, replan_steps: replan, episodes_per_env: 1, ..RlConfig::fpo() };
+    // Deterministic sampling, one episode per env and round.
+    let cfg = RolloutConfig { num_envs: env.num_envs(), episodes_per_env: 1, sampler: RolloutSampler::Ode, denoise_steps: steps, replan_steps: replan };
     let policy = Policy { model, io, value_head: None, noise_head: None };
     let mut out = Vec::new();
     for chunk in episodes.chunks(env.num_envs()) {

@@ -2,16 +2,16 @@
 //! over minibatches (micro-batches accumulate gradients) → metrics. One `Trainer` serves every algorithm:
 //! only the per-sample log-ratio (and its extra terms) differs between RoboFFT and the π_RL baselines.
 
-use crate::config::{Algorithm, RlConfig, RolloutSampler, TrainScope};
+use crate::algorithm::{objective, MicroBatch, Models, PolicyLoss};
+use crate::config::{RlConfig, TrainScope};
 use crate::critic::{value_features, value_loss, ValueHead};
 use crate::env::VecEnv;
 use crate::gae::{explained_variance, normalize};
 use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
-use crate::pi_rl::{flow_noise_log_prob, flow_sde_log_prob, NoiseHead};
+use crate::pi_rl::NoiseHead;
 use crate::policy_io::PolicyIo;
-use crate::ppo::{clipped_objective, ClipConfig, RatioStats};
-use crate::rollout::{collect, compute_advantages, executed_mask, ChunkSample, Policy};
-use crate::surrogate::{element_weights, kl_to_reference, surrogate_log_ratio, surrogate_loss, McDraws};
+use crate::ppo::RatioStats;
+use crate::rollout::{collect, compute_advantages, ChunkSample, Policy};
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
@@ -76,16 +76,6 @@ impl Running {
     }
 }
 
-/// One scalar per sample → [B].
-fn per_sample(batch: &[&ChunkSample], f: impl Fn(&ChunkSample) -> f32, dev: &Device) -> candle_core::Result<Tensor> {
-    Tensor::from_vec(batch.iter().map(|s| f(s)).collect::<Vec<f32>>(), batch.len(), dev)
-}
-
-/// One [H·A] chunk per sample → [B, H, A].
-fn per_sample_chunk(batch: &[&ChunkSample], f: impl Fn(&ChunkSample) -> &[f32], h: usize, a: usize, dev: &Device) -> candle_core::Result<Tensor> {
-    Tensor::from_vec(batch.iter().flat_map(|s| f(s).to_vec()).collect::<Vec<f32>>(), (batch.len(), h, a), dev)
-}
-
 impl Trainer {
     /// `params` are the pretrained weights (constants); the train scope decides which become `Var`s.
     pub fn new(cfg: RlConfig, pcfg: &robofft_model::Pi0Config, mut params: Params, device: &Device) -> Result<Self> {
@@ -99,18 +89,19 @@ impl Trainer {
         let reference = Pi0::new(pcfg, &reference_params, device)?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
         let width = pcfg.action_expert.width;
-        let value_head = ValueHead::new(width, &cfg.critic_hidden, &mut rng, device)?;
-        let noise_head = match cfg.algorithm {
-            Algorithm::FlowNoise => Some(NoiseHead::new(width, pcfg.action_dim, cfg.noise_std_range, &mut rng, device)?),
-            _ => None,
+        let value_head = ValueHead::new(width, &cfg.critic.hidden, &mut rng, device)?;
+        let noise_head = if objective(cfg.algorithm).needs_noise_head() {
+            Some(NoiseHead::new(width, pcfg.action_dim, cfg.pi_rl.noise_std_range, &mut rng, device)?)
+        } else {
+            None
         };
-        let adam = |lr| AdamWConfig { lr, beta1: cfg.adam_beta1, beta2: cfg.adam_beta2, eps: cfg.adam_eps, weight_decay: cfg.weight_decay };
+        let adam = |lr| AdamWConfig { lr, beta1: cfg.optim.adam_beta1, beta2: cfg.optim.adam_beta2, eps: cfg.optim.adam_eps, weight_decay: cfg.optim.weight_decay };
         let mut actor_all = actor_vars.clone();
         if let Some(nh) = &noise_head {
             actor_all.extend(nh.mlp.vars.iter().cloned());
         }
-        let actor_opt = AdamW::new(actor_all, adam(cfg.actor_lr))?;
-        let critic_opt = AdamW::new(value_head.mlp.vars.clone(), adam(cfg.value_lr))?;
+        let actor_opt = AdamW::new(actor_all, adam(cfg.optim.actor_lr))?;
+        let critic_opt = AdamW::new(value_head.mlp.vars.clone(), adam(cfg.optim.value_lr))?;
         Ok(Self {
             cfg,
             params,
@@ -173,7 +164,7 @@ impl Trainer {
                 counter += 1;
                 Some(base + counter)
             };
-            collect(&policy, &cfg, env, &mut next, &mut rng).context("rollout")?
+            collect(&policy, &cfg.rollout, env, &mut next, &mut rng).context("rollout")?
         };
         self.episode_counter = counter;
         let rollout_s = t0.elapsed().as_secs_f64();
@@ -187,7 +178,7 @@ impl Trainer {
         metrics.insert("env/chunk_samples".into(), samples.len() as f64);
 
         // 3. GAE over chunk steps, advantages normalised over the batch.
-        compute_advantages(&mut samples, cfg.gamma, cfg.gae_lambda);
+        compute_advantages(&mut samples, cfg.critic.gamma, cfg.critic.gae_lambda);
         let values: Vec<f32> = samples.iter().map(|s| s.value).collect();
         let returns: Vec<f32> = samples.iter().map(|s| s.ret).collect();
         metrics.insert("train/critic/explained_variance".into(), explained_variance(&values, &returns) as f64);
@@ -199,22 +190,22 @@ impl Trainer {
 
         // 4. Update epochs over shuffled minibatches.
         let t1 = Instant::now();
-        let lr = scheduled_lr(cfg.actor_lr, self.iteration, cfg.lr_warmup_iters, cfg.iterations, cfg.lr_min_ratio);
+        let lr = scheduled_lr(cfg.optim.actor_lr, self.iteration, cfg.optim.lr_warmup_iters, cfg.iterations, cfg.optim.lr_min_ratio);
         self.actor_opt.set_lr(lr);
-        self.critic_opt.set_lr(scheduled_lr(cfg.value_lr, self.iteration, cfg.lr_warmup_iters, cfg.iterations, cfg.lr_min_ratio));
+        self.critic_opt.set_lr(scheduled_lr(cfg.optim.value_lr, self.iteration, cfg.optim.lr_warmup_iters, cfg.iterations, cfg.optim.lr_min_ratio));
         metrics.insert("train/actor/lr".into(), lr);
         let mut run = Running::default();
         let mut order: Vec<usize> = (0..samples.len()).collect();
         let mut stopped_early = 0.0;
-        let planned = cfg.update_epochs * samples.len().div_ceil(cfg.minibatch_size.max(1));
+        let planned = cfg.ppo.update_epochs * samples.len().div_ceil(cfg.ppo.minibatch_size.max(1));
         let mut done_steps = 0;
-        'epochs: for _epoch in 0..cfg.update_epochs {
+        'epochs: for _epoch in 0..cfg.ppo.update_epochs {
             order.shuffle(&mut self.rng);
-            for mb in order.chunks(cfg.minibatch_size) {
+            for mb in order.chunks(cfg.ppo.minibatch_size) {
                 let mut actor_acc = GradAccumulator::new(self.actor_opt.vars.len());
                 let mut critic_acc = GradAccumulator::new(self.critic_opt.vars.len());
                 let mut epoch_kl = 0.0;
-                for micro in mb.chunks(cfg.micro_batch_size) {
+                for micro in mb.chunks(cfg.ppo.micro_batch_size) {
                     let batch: Vec<&ChunkSample> = micro.iter().map(|&k| &samples[k]).collect();
                     let weight = micro.len() as f64 / mb.len() as f64;
                     // Until the first optimizer step of the iteration θ is θ_old: L_old is θ's own loss, detached.
@@ -231,8 +222,8 @@ impl Trainer {
                     run.add("train/actor/approx_kl", stats.approx_kl);
                     epoch_kl += stats.approx_kl * weight;
                 }
-                let gn = actor_acc.clip_global_norm(cfg.max_grad_norm)?;
-                critic_acc.clip_global_norm(cfg.max_grad_norm)?;
+                let gn = actor_acc.clip_global_norm(cfg.optim.max_grad_norm)?;
+                critic_acc.clip_global_norm(cfg.optim.max_grad_norm)?;
                 run.add("train/actor/grad_norm", gn);
                 self.actor_opt.apply(&actor_acc.grads)?;
                 self.critic_opt.apply(&critic_acc.grads)?;
@@ -240,7 +231,7 @@ impl Trainer {
                 if let Some(f) = &self.on_update_step {
                     f(done_steps, planned);
                 }
-                if let Some(tk) = cfg.target_kl {
+                if let Some(tk) = cfg.ppo.target_kl {
                     if epoch_kl > tk {
                         stopped_early = 1.0;
                         break 'epochs;
@@ -257,92 +248,24 @@ impl Trainer {
         Ok(metrics)
     }
 
-    /// Loss of one micro-batch: the policy term of the configured algorithm + the critic's loss.
-    fn micro_batch_loss(
-        &mut self,
-        io: &PolicyIo,
-        old: &Pi0,
-        theta_is_old: bool,
-        batch: &[&ChunkSample],
-        env_dims: usize,
-    ) -> Result<(Tensor, RatioStats, Vec<(String, f64)>)> {
+    /// Loss of one micro-batch: the configured algorithm's policy term + the critic's loss.
+    fn micro_batch_loss(&mut self, io: &PolicyIo, old: &Pi0, theta_is_old: bool, batch: &[&ChunkSample], env_dims: usize) -> Result<(Tensor, RatioStats, Vec<(String, f64)>)> {
         let cfg = &self.cfg;
         let dev = self.device.clone();
         let m = &self.model;
-        let (h, a) = (m.cfg.action_horizon, m.cfg.action_dim);
-        let b = batch.len();
-        let env_obs: Vec<_> = batch.iter().map(|s| &s.obs).collect();
-        let obs = io.observation(&env_obs, &dev)?;
+        let mb = MicroBatch::from_samples(batch, io, env_dims, &dev)?;
         // With the VLM frozen the prefix is the same for θ, θ_old and θ_ref: computed once, without a graph.
-        let cache = m.prefix_cache(&obs)?;
+        let cache = m.prefix_cache(&mb.obs)?;
         let cache = if cfg.train_scope == TrainScope::Expert { cache.detach() } else { cache };
-        let other_cache = |model: &Pi0| -> Result<robofft_model::PrefixCache> {
-            Ok(if cfg.train_scope == TrainScope::Expert { cache.clone() } else { model.prefix_cache(&obs)?.detach() })
-        };
-        let actions = per_sample_chunk(batch, |s| &s.actions, h, a, &dev)?;
-        let adv = per_sample(batch, |s| s.advantage, &dev)?;
-        let clip = ClipConfig { clip_low: cfg.clip_low, clip_high: cfg.clip_high, beta_neg: cfg.beta_neg };
-        let steps = if cfg.loss_on_executed_only { cfg.replan_steps } else { h };
-        let dims = if cfg.loss_on_executed_only { env_dims } else { a };
-        let mut extra = Vec::new();
-        let (policy_loss, stats) = match cfg.algorithm {
-            Algorithm::Robofft | Algorithm::Fpo | Algorithm::Drwr => {
-                let draws = McDraws::sample(&mut self.rng, b, cfg.n_mc, h, a, cfg.t_sampling, &dev)?;
-                let w = element_weights(h, a, steps, dims, &dev)?;
-                let l_theta = surrogate_loss(m, &cache, &obs.state, &actions, &draws, &w)?;
-                if cfg.algorithm == Algorithm::Drwr {
-                    // exp(Â/τ), normalised to mean 1 over the micro-batch, capped for stability.
-                    let wv: Vec<f32> = batch.iter().map(|s| (s.advantage as f64 / cfg.drwr_temperature).min(3.0).exp() as f32).collect();
-                    let mean = wv.iter().sum::<f32>() / b as f32;
-                    let wt = Tensor::from_vec(wv.iter().map(|x| x / mean).collect::<Vec<f32>>(), b, &dev)?;
-                    extra.push(("train/actor/fm_loss".into(), l_theta.mean_all()?.to_scalar::<f32>()? as f64));
-                    ((l_theta * wt)?.mean_all()?, RatioStats { ratio_mean: 1.0, ratio_min: 1.0, ratio_max: 1.0, ..Default::default() })
-                } else {
-                    // Same (t_i, ε_i) for θ and θ_old; a separate pass only once θ has moved.
-                    let l_old = if theta_is_old { l_theta.detach() } else { surrogate_loss(old, &other_cache(old)?, &obs.state, &actions, &draws, &w)? };
-                    let s = surrogate_log_ratio(&l_old, &l_theta, cfg.alpha_ratio, cfg.log_ratio_clamp)?;
-                    let (pg, stats) = clipped_objective(&s, &adv, clip)?;
-                    extra.push(("train/actor/surrogate_loss".into(), l_theta.mean_all()?.to_scalar::<f32>()? as f64));
-                    let mut loss = pg;
-                    if cfg.kl_beta > 0.0 {
-                        let l_ref = surrogate_loss(&self.reference, &other_cache(&self.reference)?, &obs.state, &actions, &draws, &w)?;
-                        let kl = kl_to_reference(&l_theta, &l_ref, cfg.alpha_ratio, cfg.kl_estimator)?.mean_all()?;
-                        extra.push(("train/actor/kl_ref".into(), kl.to_scalar::<f32>()? as f64));
-                        loss = (loss + (kl * cfg.kl_beta)?)?;
-                    }
-                    (loss, stats)
-                }
-            }
-            Algorithm::FlowSde => {
-                let RolloutSampler::FlowSde { noise_level } = cfg.rollout_sampler else { unreachable!("validated") };
-                let mask = executed_mask(h, a, cfg.replan_steps, env_dims, &dev)?;
-                let xk = per_sample_chunk(batch, |s| &s.chain[0], h, a, &dev)?;
-                let xn = per_sample_chunk(batch, |s| &s.chain[1], h, a, &dev)?;
-                let ks: Vec<usize> = batch.iter().map(|s| s.sde_step).collect();
-                let lp = flow_sde_log_prob(m, &cache, &obs.state, &xk, &xn, &ks, cfg.denoise_steps, noise_level, &mask)?;
-                let old_lp = per_sample(batch, |s| s.old_log_prob, &dev)?;
-                clipped_objective(&(lp - old_lp)?, &adv, clip)?
-            }
-            Algorithm::FlowNoise => {
-                let head = self.noise_head.as_ref().expect("flow_noise has a noise head");
-                let mask = executed_mask(h, a, cfg.replan_steps, env_dims, &dev)?;
-                let k = cfg.denoise_steps;
-                let chain: Vec<Tensor> = (0..=k).map(|j| per_sample_chunk(batch, |s| &s.chain[j], h, a, &dev)).collect::<candle_core::Result<_>>()?;
-                let (lp, ent) = flow_noise_log_prob(m, head, &cache, &obs.state, &chain, &mask)?;
-                let old_lp = per_sample(batch, |s| s.old_log_prob, &dev)?;
-                let (pg, stats) = clipped_objective(&(lp - old_lp)?, &adv, clip)?;
-                let ent = ent.mean_all()?;
-                extra.push(("train/actor/entropy".into(), ent.to_scalar::<f32>()? as f64));
-                ((pg - (ent * cfg.entropy_bonus)?)?, stats)
-            }
-        };
+        let models = Models { theta: m, old, reference: &self.reference, noise_head: self.noise_head.as_ref(), theta_is_old, scope: cfg.train_scope };
+        let PolicyLoss { loss: policy_loss, stats, mut extra } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, &mut self.rng)?;
         extra.push(("train/actor/policy_loss".into(), policy_loss.to_scalar::<f32>()? as f64));
         // Critic on detached expert features of the current θ.
-        let feats = value_features(m, &cache.detach(), &obs.state)?;
+        let feats = value_features(m, &cache.detach(), &mb.obs.state)?;
         let values = self.value_head.forward(&feats)?;
-        let old_v = per_sample(batch, |s| s.value, &dev)?;
-        let rets = per_sample(batch, |s| s.ret, &dev)?;
-        let (vloss, vclip) = value_loss(&values, &old_v, &rets, cfg.value_clip, cfg.huber_delta)?;
+        let old_v = Tensor::from_vec(batch.iter().map(|s| s.value).collect::<Vec<f32>>(), batch.len(), &dev)?;
+        let rets = Tensor::from_vec(batch.iter().map(|s| s.ret).collect::<Vec<f32>>(), batch.len(), &dev)?;
+        let (vloss, vclip) = value_loss(&values, &old_v, &rets, cfg.critic.value_clip, cfg.critic.huber_delta)?;
         extra.push(("train/critic/value_loss".into(), vloss.to_scalar::<f32>()? as f64));
         extra.push(("train/critic/value_clip_ratio".into(), vclip));
         Ok(((policy_loss + vloss)?, stats, extra))

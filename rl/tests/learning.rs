@@ -8,7 +8,8 @@
 use candle_core::Device;
 use robofft_model::{Pi0, Pi0Config};
 use robofft_rl::arena::Demonstrator;
-use robofft_rl::builtin::{eval_success, finetune_builtin, pretrain_builtin, Pretrained};
+use robofft_rl::builtin::{eval_success, finetune_builtin, pretrain_builtin};
+use robofft_rl::loaded_policy::LoadedPolicy;
 use robofft_rl::pretrain::PretrainConfig;
 use robofft_rl::RlConfig;
 use std::path::Path;
@@ -16,7 +17,7 @@ use std::path::Path;
 const EVAL_EPISODES: usize = 300;
 
 /// Finetunes `pre` with `rl` (seed `seed`) and returns the held-out ODE success.
-fn run(pre: &Pretrained, mut rl: RlConfig, seed: u64, dev: &Device) -> f64 {
+fn run(pre: &LoadedPolicy, mut rl: RlConfig, seed: u64, dev: &Device) -> f64 {
     rl.seed = seed;
     let t = std::time::Instant::now();
     let trainer = finetune_builtin(pre, rl.clone(), dev, |tr, m| {
@@ -25,7 +26,7 @@ fn run(pre: &Pretrained, mut rl: RlConfig, seed: u64, dev: &Device) -> f64 {
         }
     })
     .unwrap();
-    let sr = eval_success(&trainer.model, &pre.io, EVAL_EPISODES, rl.denoise_steps, rl.replan_steps, 50, 0).unwrap();
+    let sr = eval_success(&trainer.model, &pre.io, EVAL_EPISODES, rl.rollout.denoise_steps, rl.rollout.replan_steps, 50, 0).unwrap();
     println!("{:?} seed {seed}: {:.1}% after {} iterations ({:.0}s)", rl.algorithm, sr * 100.0, rl.iterations, t.elapsed().as_secs_f64());
     sr
 }
@@ -37,16 +38,16 @@ fn robofft_improves_a_bc_policy_trained_from_scratch() {
     let dev = Device::Cpu;
     let cfg = Pi0Config::tiny();
     let t0 = std::time::Instant::now();
-    let pre = pretrain_builtin(&cfg, &Demonstrator::default(), 300, &PretrainConfig::default(), &dev).unwrap();
-    let k = RlConfig::arena_robofft().denoise_steps;
+    let (pre, curve) = pretrain_builtin(&cfg, &Demonstrator::default(), 300, &PretrainConfig::default(), &dev).unwrap();
+    let k = RlConfig::arena_robofft().rollout.denoise_steps;
     let bc_model = Pi0::new(&cfg, &pre.params, &dev).unwrap();
     let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
     println!(
         "BC start: {:.1}% ODE success on {EVAL_EPISODES} held-out episodes (pretrain {:.0}s, loss {:.3} → {:.3})",
         bc * 100.0,
         t0.elapsed().as_secs_f64(),
-        pre.bc_curve[0],
-        pre.bc_curve.last().unwrap()
+        curve[0],
+        curve.last().unwrap()
     );
     assert!((0.15..=0.65).contains(&bc), "the BC start should succeed sometimes, not always: {bc}");
 
@@ -61,9 +62,9 @@ const BC_START: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/aren
 #[test]
 fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent() {
     let dev = Device::Cpu;
-    let pre = Pretrained::from_checkpoint(Path::new(BC_START), &dev).unwrap();
-    let k = RlConfig::arena_robofft().denoise_steps;
-    let bc_model = Pi0::new(&pre.model_cfg, &pre.params, &dev).unwrap();
+    let pre = LoadedPolicy::from_dir(Path::new(BC_START), &dev).unwrap();
+    let k = RlConfig::arena_robofft().rollout.denoise_steps;
+    let bc_model = Pi0::new(pre.cfg(), &pre.params, &dev).unwrap();
     let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
     println!("BC start (checkpoints/arena_bc): {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
     assert!((0.2..=0.6).contains(&bc), "checkpoints/arena_bc should start at 20–60 % as its README records (44 %): {bc}");

@@ -244,100 +244,46 @@ fn bench_checkpoint(dir: &std::path::Path, args: &BenchArgs, device: &Device) ->
 }
 
 /// `robofft bench rl`: the policy-update cost per chunk sample (forward + backward of the policy term, the
-/// prefix computed once without a graph) of RoboFFT with N_mc = 1, 2, 8 (θ with graph, θ_old and θ_ref
-/// without), against π_RL Flow-SDE (one chain step) and Flow-Noise (all K steps), on the same model and
-/// batch, expert-only train scope.
+/// trainer's own objective; the prefix computed once without a graph in expert scope) of RoboFFT with
+/// N_mc = 1, 2, 8 (θ with graph, θ_old and θ_ref without; the paper's VLA settings: α 1, KL β 0.5), against
+/// π_RL Flow-SDE (one chain step) and Flow-Noise (all K steps), on the same model and batch.
 fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
-    use robofft_rl::config::{KlEstimator, TimeSampling};
-    use robofft_rl::pi_rl::{flow_noise_log_prob, flow_noise_rollout, flow_sde_log_prob, flow_sde_rollout, NoiseHead};
-    use robofft_rl::rollout::executed_mask;
-    use robofft_rl::surrogate::{element_weights, kl_to_reference, surrogate_log_ratio, surrogate_loss, McDraws};
-    println!("robofft bench rl — ms per chunk sample (forward + backward of the policy term), batch {} chunk samples, f32 {}, {} threads, median of {} reps, {} scope, K = 4", args.batch, device_name(device), candle_core::utils::get_num_threads(), args.reps, args.scope);
-    let full = match args.scope.as_str() {
-        "expert" => false,
-        "full" => true,
+    use crate::bench_update::UpdateBench;
+    use robofft_rl::config::{RlConfig, TrainScope};
+    println!("robofft bench rl — ms per chunk sample (forward + backward of the policy term), batch {} chunk samples, f32 {}, {} threads, median of {} reps, {} scope, K = {}", args.batch, device_name(device), candle_core::utils::get_num_threads(), args.reps, args.scope, crate::bench_update::BENCH_DENOISE_STEPS);
+    let scope = match args.scope.as_str() {
+        "expert" => TrainScope::Expert,
+        "full" => TrainScope::Full,
         other => bail!("--scope: `{other}` is not a train scope; choose expert or full"),
     };
     for name in args.presets.split(',') {
         let cfg = Pi0Config::preset(name.trim()).ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-        let base = Params::new(random_weights(&cfg, 0, device)?);
-        let reference = Pi0::new(&cfg, &base, device)?;
-        let mut params = base.snapshot()?;
-        if full {
-            params.make_trainable(|_| true)?;
-        } else {
-            params.make_trainable(is_action_expert_param)?;
-        }
-        let model = Pi0::new(&cfg, &params, device)?;
+        let bench = UpdateBench::new(&cfg, args.batch, scope, &mut rng, device)?;
         let b = args.batch;
-        let obs = random_observation(&cfg, b, &mut rng, device)?;
-        let (h, a) = (cfg.action_horizon, cfg.action_dim);
-        let steps = 5.min(h);
-        let mask = executed_mask(h, a, steps, 7.min(a), device)?;
-        let w = element_weights(h, a, steps, 7.min(a), device)?;
-        let noise = gaussian(&mut rng, &[b, h, a], device)?;
-        // Expert scope: the frozen prefix runs once, without a graph, for θ, θ_old and θ_ref alike. Full
-        // scope: θ's prefix keeps its graph and θ_old/θ_ref run their own prefix without one.
-        let theta_cache = |m: &Pi0| -> Result<robofft_model::PrefixCache> {
-            let c = m.prefix_cache(&obs)?;
-            Ok(if full { c } else { c.detach() })
-        };
-        let cache0 = model.prefix_cache(&obs)?.detach();
-        let sde = flow_sde_rollout(&model, &cache0, &obs.state, &noise, 4, 0.5, &mask, &mut rng)?;
-        let head = NoiseHead::new(cfg.action_expert.width, a, [0.08, 0.16], &mut rng, device)?;
-        let fnoise = flow_noise_rollout(&model, &head, &cache0, &obs.state, &noise, 4, &mask, &mut rng)?;
-        let adv = gaussian(&mut rng, &[b], device)?;
+        let mut cases: Vec<(String, RlConfig, bool)> = vec![
+            ("π_RL Flow-SDE   (1 step)".into(), bench.config(RlConfig::pi_rl_flow_sde()), false),
+            ("π_RL Flow-Noise (K=4 steps)".into(), bench.config(RlConfig::pi_rl_flow_noise()), false),
+        ];
+        for n in [1usize, 2, 8] {
+            for theta_is_old in [false, true] {
+                let mut rl = bench.config(RlConfig::robofft_vla());
+                rl.surrogate.n_mc = n;
+                // θ_old is a separate pass once θ has taken an optimizer step in the iteration; before that
+                // (the first minibatch) the trainer uses θ's own loss, detached.
+                let passes = if theta_is_old { "θ, θ_ref        " } else { "θ, θ_old, θ_ref " };
+                cases.push((format!("RoboFFT N_mc={n:<2} ({passes})"), rl, theta_is_old));
+            }
+        }
         println!("\n[{name}]");
         // Every case twice: with the fused CPU kernels (split softmax, GELU) and with candle's composed ops.
-        let mut table: Vec<(String, [f64; 2])> = Vec::new();
         // The kernels are CPU-only: on a GPU both columns would run the same code.
+        let mut table: Vec<(String, [f64; 2])> = cases.iter().map(|(l, _, _)| (l.clone(), [0.0; 2])).collect();
         let settings: &[(usize, bool)] = if device.is_cpu() { &[(0, true), (1, false)] } else { &[(0, true)] };
         for &(col, fused) in settings {
             robofft_model::kernels::set_enabled(fused);
-            let mut row = 0usize;
-            let mut put = |label: String, t: f64| {
-                if col == 0 {
-                    table.push((label, [t, 0.0]));
-                } else {
-                    table[row].1[1] = t;
-                }
-                row += 1;
-            };
-            let t_sde = median_secs(args.reps, device, || {
-                let cache = theta_cache(&model)?;
-                let k = sde.sde_step.unwrap();
-                let lp = flow_sde_log_prob(&model, &cache, &obs.state, &sde.chain[k], &sde.chain[k + 1], &vec![k; b], 4, 0.5, &mask)?;
-                (lp * &adv)?.mean_all()?.backward()?;
-                Ok(())
-            })?;
-            put("π_RL Flow-SDE   (1 step)".into(), t_sde);
-            let t_noise = median_secs(args.reps, device, || {
-                let cache = theta_cache(&model)?;
-                let (lp, ent) = flow_noise_log_prob(&model, &head, &cache, &obs.state, &fnoise.chain, &mask)?;
-                ((lp * &adv)?.mean_all()? + ent.mean_all()?)?.backward()?;
-                Ok(())
-            })?;
-            put("π_RL Flow-Noise (K=4 steps)".into(), t_noise);
-            for n in [1usize, 2, 8] {
-                for theta_is_old in [false, true] {
-                    let t = median_secs(args.reps, device, || {
-                        let cache = theta_cache(&model)?;
-                        let draws = McDraws::sample(&mut rng, b, n, h, a, TimeSampling::Uniform, device)?;
-                        let l = surrogate_loss(&model, &cache, &obs.state, &noise, &draws, &w)?;
-                        // θ_old is a separate pass once θ has taken an optimizer step in the iteration; before
-                        // that (the first minibatch) the trainer uses θ's own loss, detached.
-                        let other = if full { reference.prefix_cache(&obs)? } else { cache.clone() };
-                        let l_old = if theta_is_old { l.detach() } else { surrogate_loss(&reference, &other, &obs.state, &noise, &draws, &w)? };
-                        let l_ref = surrogate_loss(&reference, &other, &obs.state, &noise, &draws, &w)?;
-                        let s = surrogate_log_ratio(&l_old, &l, 1.0, None)?;
-                        let kl = kl_to_reference(&l, &l_ref, 1.0, KlEstimator::K3)?;
-                        ((s.exp()? * &adv)?.mean_all()? + kl.mean_all()?)?.backward()?;
-                        Ok(())
-                    })?;
-                    let passes = if theta_is_old { "θ, θ_ref        " } else { "θ, θ_old, θ_ref " };
-                    put(format!("RoboFFT N_mc={n:<2} ({passes})"), t);
-                }
+            for (row, (_, rl, theta_is_old)) in cases.iter().enumerate() {
+                table[row].1[col] = median_secs(args.reps, device, || bench.step(rl, *theta_is_old, &mut rng))?;
             }
         }
         robofft_model::kernels::set_enabled(true);
@@ -347,10 +293,7 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             }
         }
         let (sde_t, noise_t) = (table[0].1, table[1].1);
-        println!(
-            "  {:<36} {:>12} {:>8} {:>8}   {:>12} {:>8} {:>8}   {:>8}",
-            "", "fused ms", "/SDE", "/Noise", "composed ms", "/SDE", "/Noise", "fused/composed"
-        );
+        println!("  {:<36} {:>12} {:>8} {:>8}   {:>12} {:>8} {:>8}   {:>8}", "", "fused ms", "/SDE", "/Noise", "composed ms", "/SDE", "/Noise", "fused/composed");
         for (label, [f, c]) in &table {
             println!(
                 "  {label:<36} {:>12.2} {:>8.2} {:>8.2}   {:>12.2} {:>8.2} {:>8.2}   {:>8.2}",

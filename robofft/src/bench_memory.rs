@@ -10,10 +10,7 @@ use anyhow::{bail, Context, Result};
 use candle_core::Device;
 use rand::SeedableRng;
 use robofft_model::config::{GemmaConfig, Pi0Config};
-use robofft_model::flow::gaussian;
-use robofft_model::init::random_weights;
 use robofft_model::weights::{expected_tensors, is_action_expert_param};
-use robofft_model::{Params, Pi0};
 
 pub fn status_kb(field: &str) -> Result<u64> {
     let s = std::fs::read_to_string("/proc/self/status")?;
@@ -21,61 +18,33 @@ pub fn status_kb(field: &str) -> Result<u64> {
     Ok(line.split_whitespace().nth(1).context("malformed status line")?.parse()?)
 }
 
-/// One case, run in this (child) process: prints `setup_kb peak_kb`.
+/// One case, run in this (child) process: prints `setup_kb peak_kb`. Cases: `flow_sde`, `robofft<N_mc>`
+/// (the paper's VLA settings), each the trainer's own objective with a separate θ_old pass.
 pub fn run_case(preset: &str, scope: &str, case: &str, batch: usize) -> Result<()> {
-    use robofft_rl::config::{KlEstimator, TimeSampling};
-    use robofft_rl::pi_rl::{flow_sde_log_prob, flow_sde_rollout};
-    use robofft_rl::rollout::executed_mask;
-    use robofft_rl::surrogate::{element_weights, kl_to_reference, surrogate_log_ratio, surrogate_loss, McDraws};
+    use crate::bench_update::UpdateBench;
+    use robofft_rl::config::{RlConfig, TrainScope};
     let device = Device::Cpu;
     let cfg = Pi0Config::preset(preset).with_context(|| format!("unknown preset `{preset}`"))?;
-    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
-    let base = Params::new(random_weights(&cfg, 0, &device)?);
-    let reference = Pi0::new(&cfg, &base, &device)?;
-    let mut params = base.snapshot()?;
-    match scope {
-        "expert" => params.make_trainable(is_action_expert_param)?,
-        "full" => params.make_trainable(|_| true)?,
+    let scope = match scope {
+        "expert" => TrainScope::Expert,
+        "full" => TrainScope::Full,
         _ => bail!("unknown scope `{scope}`"),
     };
-    let model = Pi0::new(&cfg, &params, &device)?;
-    let obs = crate::bench::random_observation(&cfg, batch, &mut rng, &device)?;
-    let (h, a) = (cfg.action_horizon, cfg.action_dim);
-    let mask = executed_mask(h, a, 5.min(h), 7.min(a), &device)?;
-    let w = element_weights(h, a, 5.min(h), 7.min(a), &device)?;
-    let noise = gaussian(&mut rng, &[batch, h, a], &device)?;
-    let adv = gaussian(&mut rng, &[batch], &device)?;
-    let sde = {
-        let c = model.prefix_cache(&obs)?.detach();
-        flow_sde_rollout(&model, &c, &obs.state, &noise, 4, 0.5, &mask, &mut rng)?
-    };
-    let setup = status_kb("VmRSS:")?;
-    std::fs::write("/proc/self/clear_refs", "5").context("resetting the peak RSS (/proc/self/clear_refs)")?;
-    let frozen = scope == "expert";
-    let cache_of = |m: &Pi0| -> Result<robofft_model::PrefixCache> {
-        let c = m.prefix_cache(&obs)?;
-        Ok(if frozen { c.detach() } else { c })
-    };
-    match case {
-        "flow_sde" => {
-            let k = sde.sde_step.context("SDE step")?;
-            let lp = flow_sde_log_prob(&model, &cache_of(&model)?, &obs.state, &sde.chain[k], &sde.chain[k + 1], &vec![k; batch], 4, 0.5, &mask)?;
-            (lp * &adv)?.mean_all()?.backward()?;
-        }
+    let rl = match case {
+        "flow_sde" => RlConfig::pi_rl_flow_sde(),
         c if c.starts_with("robofft") => {
-            let n: usize = c.trim_start_matches("robofft").parse().context("robofft<N_mc>")?;
-            let cache = cache_of(&model)?;
-            let draws = McDraws::sample(&mut rng, batch, n, h, a, TimeSampling::Uniform, &device)?;
-            let l = surrogate_loss(&model, &cache, &obs.state, &noise, &draws, &w)?;
-            let other = if frozen { cache.clone() } else { reference.prefix_cache(&obs)?.detach() };
-            let l_old = surrogate_loss(&reference, &other, &obs.state, &noise, &draws, &w)?;
-            let l_ref = surrogate_loss(&reference, &other, &obs.state, &noise, &draws, &w)?;
-            let s = surrogate_log_ratio(&l_old, &l, 1.0, None)?;
-            let kl = kl_to_reference(&l, &l_ref, 1.0, KlEstimator::K3)?;
-            ((s.exp()? * &adv)?.mean_all()? + kl.mean_all()?)?.backward()?;
+            let mut rl = RlConfig::robofft_vla();
+            rl.surrogate.n_mc = c.trim_start_matches("robofft").parse().context("robofft<N_mc>")?;
+            rl
         }
         _ => bail!("unknown case `{case}`"),
-    }
+    };
+    let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+    let bench = UpdateBench::new(&cfg, batch, scope, &mut rng, &device)?;
+    let rl = bench.config(rl);
+    let setup = status_kb("VmRSS:")?;
+    std::fs::write("/proc/self/clear_refs", "5").context("resetting the peak RSS (/proc/self/clear_refs)")?;
+    bench.step(&rl, false, &mut rng)?;
     println!("{setup} {}", status_kb("VmHWM:")?);
     Ok(())
 }

@@ -3,7 +3,7 @@
 //! fixed seeds. Prints a per-task success table and writes `eval_info.json` (lerobot's layout: per_task,
 //! per_group, overall) and up to N videos per task.
 
-use crate::policy::StartPolicy;
+use crate::policy::resolve_policy;
 use crate::video::write_video;
 use anyhow::{ensure, Context, Result};
 use candle_core::Device;
@@ -70,15 +70,15 @@ pub fn run(args: EvalArgs) -> Result<()> {
         Some(t) => parse_tasks(t)?,
         None => (0..suite.num_tasks()).collect(),
     };
-    let policy = StartPolicy::resolve(&args.checkpoint, &args.revision, 0, &dev)?;
+    let policy = resolve_policy(&args.checkpoint, &args.revision, 0, &dev)?;
     ensure!(
-        policy.cfg.action_dim >= 7 && policy.cfg.num_cameras >= 2,
+        policy.cfg().action_dim >= 7 && policy.cfg().num_cameras >= 2,
         "{}: LIBERO needs ≥ 7 action dims and ≥ 2 cameras, the model has {} and {}",
         policy.source,
-        policy.cfg.action_dim,
-        policy.cfg.num_cameras
+        policy.cfg().action_dim,
+        policy.cfg().num_cameras
     );
-    let model = Pi0::new(&policy.cfg, &policy.params, &dev)?;
+    let model = Pi0::new(policy.cfg(), &policy.params, &dev)?;
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("eval-{}-{}", suite.name(), crate::run_dir::utc_timestamp())));
     let envs = args.envs.unwrap_or(args.workers);
     let cfg = LiberoConfig {
@@ -89,7 +89,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         step_limit: args.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval),
         seed: args.seed,
         fast_render: args.fast_render,
-        num_cameras: policy.cfg.num_cameras,
+        num_cameras: policy.cfg().num_cameras,
         record_frames: args.video > 0,
         ..Default::default()
     };

@@ -4,22 +4,22 @@
 //! Ctrl-C finishes the running iteration, saves a checkpoint and exits.
 
 use crate::eval::evaluate_libero;
-use crate::policy::StartPolicy;
+use crate::policy::resolve_policy;
 use crate::run_config::{EnvKind, RunConfig};
 use crate::run_dir::{utc_timestamp, RunDir};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use robofft_libero_bridge::{LiberoConfig, LiberoEnv, StepLimit};
-use robofft_model::tokenizer::{tiny_tokenizer_json, PromptTokenizer};
 use robofft_model::weights::Layout;
 use robofft_model::Pi0Config;
 use robofft_rl::arena::{Arena, Demonstrator};
 use robofft_rl::builtin::{arena_config, eval_success, pretrain_builtin_with_progress};
 use robofft_rl::env::VecEnv;
+use robofft_rl::loaded_policy::LoadedPolicy;
 use robofft_rl::pretrain::PretrainConfig;
 use robofft_rl::Trainer;
 use serde_json::json;
-use std::path::{Path, PathBuf};
+use std::path::PathBuf;
 use std::sync::atomic::{AtomicBool, Ordering};
 
 #[derive(clap::Args)]
@@ -67,32 +67,28 @@ impl Envs {
 
 /// Builds the policy RL starts from, writing it to `initial_policy/` when the run made it (so a resume
 /// neither re-pretrains nor depends on a random seed).
-fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<StartPolicy> {
+fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPolicy> {
     let init_dir = rd.root.join("initial_policy");
     if init_dir.join("model.safetensors").is_file() {
-        return StartPolicy::from_dir(&init_dir, dev);
+        return LoadedPolicy::from_dir(&init_dir, dev);
     }
     let made = if let Some(p) = &cfg.pretrain {
         if cfg.policy.checkpoint != "builtin:tiny" {
             bail!("[pretrain] starts from policy.checkpoint = \"builtin:tiny\", not `{}`", cfg.policy.checkpoint);
         }
-        let mcfg = Pi0Config::tiny();
         println!("[pretrain] behaviour cloning the tiny π0 on {} built-in demonstrations, {} steps", p.demos, p.steps);
         let t0 = std::time::Instant::now();
         let pcfg = PretrainConfig { steps: p.steps, batch_size: p.batch_size, lr: p.lr, seed: cfg.rl.seed, ..Default::default() };
         let bar = crate::progress::steps_bar(p.steps as u64, "BC");
-        let pre = pretrain_builtin_with_progress(&mcfg, None, &Demonstrator::default(), p.demos, &pcfg, dev, &|s, loss| {
+        let (pre, curve) = pretrain_builtin_with_progress(&Pi0Config::tiny(), None, &Demonstrator::default(), p.demos, &pcfg, dev, &|s, loss| {
             bar.set_position(s as u64);
             bar.set_message(format!("loss {loss:.3}"));
         })?;
         bar.finish_and_clear();
-        println!("[pretrain] loss {:.3} → {:.3} in {:.0} s", pre.bc_curve[0], pre.bc_curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
-        let tokenizer_json = serde_json::to_vec(&tiny_tokenizer_json(mcfg.vocab_size)?)?;
-        let tok = PromptTokenizer::from_bytes(&tokenizer_json, Path::new("<built-in tiny tokenizer>"))?;
-        let io = robofft_rl::policy_io::PolicyIo::new(mcfg.clone(), tok, pre.io.norm.clone());
-        Some(StartPolicy { cfg: mcfg, params: pre.params, io, tokenizer_json, source: "builtin:tiny + behaviour cloning".into() })
+        println!("[pretrain] loss {:.3} → {:.3} in {:.0} s", curve[0], curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
+        Some(LoadedPolicy { source: "builtin:tiny + behaviour cloning".into(), ..pre })
     } else if cfg.policy.checkpoint == "builtin:tiny" {
-        Some(StartPolicy::builtin_tiny(cfg.rl.seed, dev)?)
+        Some(resolve_policy("builtin:tiny", "", cfg.rl.seed, dev)?)
     } else {
         None
     };
@@ -100,21 +96,21 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<StartPolic
         Some(p) => {
             let tmp = rd.root.join(".tmp-initial_policy");
             let _ = std::fs::remove_dir_all(&tmp);
-            p.write(&tmp, &p.params, Layout::Lerobot, DType::F32, cfg.rl.replan_steps)?;
+            p.write(&tmp, &p.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
             std::fs::rename(&tmp, &init_dir)?;
             Ok(p)
         }
-        None => StartPolicy::resolve(&cfg.policy.checkpoint, &cfg.policy.revision, cfg.rl.seed, dev),
+        None => resolve_policy(&cfg.policy.checkpoint, &cfg.policy.revision, cfg.rl.seed, dev),
     }
 }
 
 fn make_env(cfg: &RunConfig, model_cfg: &Pi0Config) -> Result<Envs> {
     Ok(match cfg.env.kind {
-        EnvKind::Arena => Envs::Arena(Arena::new(arena_config(model_cfg), cfg.rl.num_envs)),
+        EnvKind::Arena => Envs::Arena(Arena::new(arena_config(model_cfg), cfg.rl.rollout.num_envs)),
         EnvKind::Libero => Envs::Libero(Box::new(LiberoEnv::new(LiberoConfig {
             suite: cfg.env.suite()?,
             tasks: cfg.env.tasks.clone(),
-            num_envs: cfg.rl.num_envs,
+            num_envs: cfg.rl.rollout.num_envs,
             num_workers: cfg.env.num_workers,
             step_limit: cfg.env.step_limit()?,
             num_steps_wait: cfg.env.num_steps_wait,
@@ -127,11 +123,11 @@ fn make_env(cfg: &RunConfig, model_cfg: &Pi0Config) -> Result<Envs> {
 }
 
 /// Held-out evaluation with the ODE sampler: `eval/success` (fraction) and friends.
-fn run_eval(cfg: &RunConfig, trainer: &Trainer, start: &StartPolicy, envs: &mut Envs, rd: &RunDir, iteration: usize) -> Result<Vec<(String, f64)>> {
+fn run_eval(cfg: &RunConfig, trainer: &Trainer, start: &LoadedPolicy, envs: &mut Envs, rd: &RunDir, iteration: usize) -> Result<Vec<(String, f64)>> {
     let rl = &cfg.rl;
     match envs {
         Envs::Arena(_) => {
-            let s = eval_success(&trainer.model, &start.io, cfg.eval.episodes, rl.denoise_steps.max(10), rl.replan_steps, 50, rl.seed)?;
+            let s = eval_success(&trainer.model, &start.io, cfg.eval.episodes, rl.rollout.denoise_steps.max(10), rl.rollout.replan_steps, 50, rl.seed)?;
             Ok(vec![("eval/success".into(), s), ("eval/episodes".into(), cfg.eval.episodes as f64)])
         }
         Envs::Libero(env) => {
@@ -145,7 +141,7 @@ fn run_eval(cfg: &RunConfig, trainer: &Trainer, start: &StartPolicy, envs: &mut 
             let limit = std::mem::replace(&mut env.cfg.step_limit, cfg.eval.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval));
             let out = rd.root.join("eval").join(format!("iteration_{iteration:06}"));
             let videos = rd.root.join("videos").join(format!("iteration_{iteration:06}"));
-            let info = evaluate_libero(&trainer.model, &start.io, env, &tasks, cfg.eval.episodes, 10, rl.replan_steps, cfg.eval.videos, &videos, 7);
+            let info = evaluate_libero(&trainer.model, &start.io, env, &tasks, cfg.eval.episodes, 10, rl.rollout.replan_steps, cfg.eval.videos, &videos, 7);
             env.cfg.step_limit = limit;
             let info = info?;
             std::fs::create_dir_all(&out)?;
@@ -205,11 +201,11 @@ pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool) -> Result<()> {
         start.source,
         cfg.rl.algorithm,
         cfg.env.kind,
-        cfg.rl.num_envs,
+        cfg.rl.rollout.num_envs,
         cfg.rl.iterations
     );
-    let mut envs = make_env(&cfg, &start.cfg)?;
-    let mut trainer = Trainer::new(cfg.rl.clone(), &start.cfg, start.params.clone(), &dev)?;
+    let mut envs = make_env(&cfg, start.cfg())?;
+    let mut trainer = Trainer::new(cfg.rl.clone(), start.cfg(), start.params.clone(), &dev)?;
     let update_bar = crate::progress::steps_bar(0, "update");
     {
         let bar = update_bar.clone();
@@ -246,7 +242,7 @@ pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool) -> Result<()> {
     let total = cfg.rl.iterations;
     while trainer.iteration < total {
         if let Envs::Libero(env) = &mut envs {
-            env.progress = Some(crate::progress::bar((cfg.rl.num_envs * cfg.rl.episodes_per_env) as u64, "rollout"));
+            env.progress = Some(crate::progress::bar((cfg.rl.rollout.num_envs * cfg.rl.rollout.episodes_per_env) as u64, "rollout"));
         }
         let m = trainer.iterate(&start.io, envs.vec_env())?;
         if let Envs::Libero(env) = &mut envs {
@@ -291,7 +287,7 @@ pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool) -> Result<()> {
         );
         if it % cfg.run.save_every == 0 || last || interrupted {
             let dir = rd.save_checkpoint(it, |tmp| {
-                start.write(&tmp.join("pretrained_model"), &trainer.params, Layout::Lerobot, DType::F32, cfg.rl.replan_steps)?;
+                start.write(&tmp.join("pretrained_model"), &trainer.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
                 trainer.save_training_state(&tmp.join("training_state"), env_steps)?;
                 Ok(())
             })?;

@@ -1,17 +1,11 @@
 //! Where a policy comes from: a checkpoint directory, a Hugging Face hub id (resolved in the standard HF
 //! cache), `builtin:tiny`, or `builtin:arena_bc` (the committed 44 % BC checkpoint, compiled in).
-//! Everything the rollout needs travels together: architecture, weights, tokenizer bytes (to write beside
-//! finetuned weights) and norm stats.
+//! Each resolves to one `LoadedPolicy` (weights, architecture, tokenizer, norm stats).
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device};
-use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles};
-use robofft_model::init::random_weights;
-use robofft_model::norm_stats::NormStats;
-use robofft_model::tokenizer::{tiny_tokenizer_json, PromptTokenizer};
-use robofft_model::weights::Layout;
-use robofft_model::{Params, Pi0Config};
-use robofft_rl::policy_io::PolicyIo;
+use candle_core::Device;
+use robofft_model::Pi0Config;
+use robofft_rl::loaded_policy::LoadedPolicy;
 use std::path::{Path, PathBuf};
 
 const ARENA_BC_FILES: [(&str, &[u8]); 5] = [
@@ -22,78 +16,31 @@ const ARENA_BC_FILES: [(&str, &[u8]); 5] = [
     ("assets/robofft/arena/norm_stats.json", include_bytes!("../../checkpoints/arena_bc/assets/robofft/arena/norm_stats.json")),
 ];
 
-pub struct StartPolicy {
-    pub cfg: Pi0Config,
-    pub params: Params,
-    pub io: PolicyIo,
-    pub tokenizer_json: Vec<u8>,
-    /// Where it was loaded from, for logs.
-    pub source: String,
+/// `checkpoints/arena_bc` compiled into the binary, so that the embedded default job needs no file.
+fn builtin_arena_bc(device: &Device) -> Result<LoadedPolicy> {
+    let dir = std::env::temp_dir().join(format!("robofft-arena_bc-{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&dir);
+    for (name, bytes) in ARENA_BC_FILES {
+        let path = dir.join(name);
+        std::fs::create_dir_all(path.parent().expect("relative file name"))
+            .and_then(|_| std::fs::write(&path, bytes))
+            .with_context(|| format!("writing the built-in checkpoint to {}", path.display()))?;
+    }
+    let loaded = LoadedPolicy::from_dir(&dir, device);
+    let _ = std::fs::remove_dir_all(&dir);
+    Ok(LoadedPolicy { source: "builtin:arena_bc (checkpoints/arena_bc)".into(), ..loaded? })
 }
 
-impl StartPolicy {
-    pub fn builtin_tiny(seed: u64, device: &Device) -> Result<Self> {
-        let cfg = Pi0Config::tiny();
-        let tokenizer_json = serde_json::to_vec(&tiny_tokenizer_json(cfg.vocab_size)?)?;
-        let tok = PromptTokenizer::from_bytes(&tokenizer_json, Path::new("<built-in tiny tokenizer>"))?;
-        let io = PolicyIo::new(cfg.clone(), tok, NormStats::neutral(cfg.state_dim, cfg.action_dim));
-        let params = Params::new(random_weights(&cfg, seed, device)?);
-        Ok(Self { cfg, params, io, tokenizer_json, source: "builtin:tiny".into() })
+/// A checkpoint directory, a hub id, `builtin:tiny` (random weights from `seed`) or `builtin:arena_bc`.
+pub fn resolve_policy(spec: &str, revision: &str, seed: u64, device: &Device) -> Result<LoadedPolicy> {
+    match spec {
+        "builtin:tiny" => return Ok(LoadedPolicy { source: "builtin:tiny".into(), ..LoadedPolicy::random(Pi0Config::tiny(), seed, None, device)? }),
+        "builtin:arena_bc" => return builtin_arena_bc(device),
+        _ if spec.starts_with("builtin:") => bail!("unknown built-in policy `{spec}` (there are builtin:tiny and builtin:arena_bc)"),
+        _ => {}
     }
-
-    pub fn from_dir(dir: &Path, device: &Device) -> Result<Self> {
-        let p = robofft_rl::builtin::Pretrained::from_checkpoint(dir, device)?;
-        // The tokenizer's bytes travel along so finetuned checkpoints carry the same file.
-        let tok_path = Checkpoint::open(dir)?.tokenizer_path.expect("checked by from_checkpoint");
-        let tokenizer_json = std::fs::read(&tok_path).with_context(|| format!("reading {}", tok_path.display()))?;
-        Ok(Self { cfg: p.model_cfg, params: p.params, io: p.io, tokenizer_json, source: dir.display().to_string() })
-    }
-
-    /// `checkpoints/arena_bc` compiled into the binary, so that the embedded default job needs no file.
-    pub fn builtin_arena_bc(device: &Device) -> Result<Self> {
-        let dir = std::env::temp_dir().join(format!("robofft-arena_bc-{}", std::process::id()));
-        let _ = std::fs::remove_dir_all(&dir);
-        for (name, bytes) in ARENA_BC_FILES {
-            let path = dir.join(name);
-            std::fs::create_dir_all(path.parent().expect("relative file name"))
-                .and_then(|_| std::fs::write(&path, bytes))
-                .with_context(|| format!("writing the built-in checkpoint to {}", path.display()))?;
-        }
-        let loaded = Self::from_dir(&dir, device);
-        let _ = std::fs::remove_dir_all(&dir);
-        Ok(Self { source: "builtin:arena_bc (checkpoints/arena_bc)".into(), ..loaded? })
-    }
-
-    /// A checkpoint directory, a hub id, `builtin:tiny` or `builtin:arena_bc`.
-    pub fn resolve(spec: &str, revision: &str, seed: u64, device: &Device) -> Result<Self> {
-        match spec {
-            "builtin:tiny" => return Self::builtin_tiny(seed, device),
-            "builtin:arena_bc" => return Self::builtin_arena_bc(device),
-            _ if spec.starts_with("builtin:") => bail!("unknown built-in policy `{spec}` (there are builtin:tiny and builtin:arena_bc)"),
-            _ => {}
-        }
-        let dir = resolve_checkpoint_dir(spec, revision)?;
-        Self::from_dir(&dir, device)
-    }
-
-    /// Writes this policy (its current constants) as an inference checkpoint directory.
-    pub fn write(&self, dir: &Path, params: &Params, layout: Layout, dtype: DType, n_action_steps: usize) -> Result<()> {
-        let tensors = params.snapshot()?.into_tensors();
-        write_checkpoint_dir(
-            dir,
-            &CheckpointFiles {
-                config: &self.cfg,
-                tensors: &tensors,
-                layout,
-                dtype,
-                tokenizer_json: Some(&self.tokenizer_json),
-                norm_stats: Some(&self.io.norm),
-                asset_id: "robofft",
-                n_action_steps,
-            },
-        )?;
-        Ok(())
-    }
+    let dir = resolve_checkpoint_dir(spec, revision)?;
+    LoadedPolicy::from_dir(&dir, device)
 }
 
 /// The HF hub cache root: `$HF_HUB_CACHE`, `$HUGGINGFACE_HUB_CACHE`, `$HF_HOME/hub`, `$XDG_CACHE_HOME/huggingface/hub`,

@@ -1,14 +1,13 @@
 //! `robofft pretrain`: flow-matching behaviour cloning of the tiny π0 on the built-in task's scripted,
 //! imperfect demonstrations (the SFT stand-in the built-in RL runs start from), written as a checkpoint.
 
-use crate::policy::StartPolicy;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
-use robofft_model::tokenizer::tiny_tokenizer_json;
 use robofft_model::weights::Layout;
 use robofft_model::{Pi0, Pi0Config};
 use robofft_rl::arena::Demonstrator;
-use robofft_rl::builtin::{eval_success, pretrain_builtin_with_progress, Pretrained};
+use robofft_rl::builtin::{eval_success, pretrain_builtin_with_progress};
+use robofft_rl::loaded_policy::LoadedPolicy;
 use robofft_rl::pretrain::PretrainConfig;
 use std::path::PathBuf;
 
@@ -51,19 +50,16 @@ pub fn run(a: PretrainArgs) -> Result<()> {
         bail!("{} already holds a checkpoint; pass --force to overwrite it", a.out.display());
     }
     let dev = Device::Cpu;
-    // With --init, the checkpoint's tokenizer bytes are written beside the weights trained with them.
-    let (init, tok) = match &a.init {
-        Some(dir) => {
-            let p = StartPolicy::from_dir(dir, &dev).with_context(|| format!("--init {}", dir.display()))?;
-            (Some(Pretrained { model_cfg: p.cfg, params: p.params, io: p.io, bc_curve: vec![] }), p.tokenizer_json)
-        }
-        None => (None, serde_json::to_vec_pretty(&tiny_tokenizer_json(Pi0Config::tiny().vocab_size)?)?),
+    // With --init, the checkpoint's tokenizer (its bytes) and norm stats travel with the policy.
+    let init = match &a.init {
+        Some(dir) => Some(LoadedPolicy::from_dir(dir, &dev).with_context(|| format!("--init {}", dir.display()))?),
+        None => None,
     };
     let pcfg = PretrainConfig { steps: a.steps, batch_size: a.batch_size, lr: a.lr, seed: a.seed, ..Default::default() };
     let t0 = std::time::Instant::now();
     let demo = Demonstrator { p_hesitant: a.p_hesitant, hesitant_speed: a.hesitant_speed, hesitant_wait: a.hesitant_wait, ..Default::default() };
     let bar = crate::progress::steps_bar(a.steps as u64, "BC");
-    let pre = pretrain_builtin_with_progress(&Pi0Config::tiny(), init, &demo, a.demos, &pcfg, &dev, &|s, loss| {
+    let (pre, curve) = pretrain_builtin_with_progress(&Pi0Config::tiny(), init, &demo, a.demos, &pcfg, &dev, &|s, loss| {
         bar.set_position(s as u64);
         bar.set_message(format!("loss {loss:.3}"));
     })?;
@@ -71,29 +67,16 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     println!(
         "behaviour cloning: {} steps, loss {:.3} → {:.3}, {:.0} s",
         a.steps,
-        pre.bc_curve[0],
-        pre.bc_curve.last().copied().unwrap_or(f32::NAN),
+        curve[0],
+        curve.last().copied().unwrap_or(f32::NAN),
         t0.elapsed().as_secs_f64()
     );
-    let cfg = &pre.model_cfg;
+    let cfg = pre.cfg();
     if a.eval_episodes > 0 {
         let m = Pi0::new(cfg, &pre.params, &dev)?;
         println!("held-out success (ODE, {} episodes): {:.1}%", a.eval_episodes, 100.0 * eval_success(&m, &pre.io, a.eval_episodes, 10, 5, 50, a.seed)?);
     }
-    let tensors = pre.params.snapshot()?.into_tensors();
-    robofft_model::checkpoint::write_checkpoint_dir(
-        &a.out,
-        &robofft_model::checkpoint::CheckpointFiles {
-            config: cfg,
-            tensors: &tensors,
-            layout: Layout::Lerobot,
-            dtype: DType::F32,
-            tokenizer_json: Some(&tok),
-            norm_stats: Some(&pre.io.norm),
-            asset_id: "robofft/arena",
-            n_action_steps: 5,
-        },
-    )?;
+    pre.write(&a.out, &pre.params, Layout::Lerobot, DType::F32, "robofft/arena", 5)?;
     println!("wrote {}", a.out.display());
     Ok(())
 }

@@ -80,7 +80,7 @@ pub struct EnvSection {
     /// Task ids the training episodes cycle through (empty = all of the suite).
     #[serde(default)]
     pub tasks: Vec<usize>,
-    /// LIBERO worker processes (the envs, `rl.num_envs`, are spread over them).
+    /// LIBERO worker processes (the envs, `rl.rollout.num_envs`, are spread over them).
     #[serde(default = "one")]
     pub num_workers: usize,
     /// "train" (RLinf: 240/240/320/480), "eval" (openpi: 220/280/300/520/400) or a number of steps.
@@ -183,15 +183,30 @@ fn set_path(t: &mut toml::Table, keys: &[String], v: toml::Value) -> Result<()> 
     Ok(())
 }
 
-fn merge(base: &mut toml::Table, over: toml::Table) {
+/// Applies the `[rl]` keys of a config over its preset: a top-level value replaces the preset's, a section
+/// table (`[rl.ppo]`, …) is merged key by key, and every value inside a section — an enum like
+/// `rollout.sampler = {sde = {eta = 0.5}}` included — replaces the preset's whole.
+fn merge_over_preset(base: &mut toml::Table, over: toml::Table) {
     for (k, v) in over {
         match (base.get_mut(&k), v) {
-            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (Some(toml::Value::Table(section)), toml::Value::Table(o)) => section.extend(o),
             (_, v) => {
                 base.insert(k, v);
             }
         }
     }
+}
+
+/// Refuses the keys of the flat `[rl]` table that moved into sections, naming their new place.
+fn check_moved_keys(rl: &toml::Table) -> Result<()> {
+    let moved: Vec<String> = rl
+        .keys()
+        .filter_map(|k| robofft_rl::config::MOVED_KEYS.iter().find(|(old, _)| old == k).map(|(old, new)| format!("rl.{old} is now rl.{new}")))
+        .collect();
+    if !moved.is_empty() {
+        bail!("{} (the [rl] table has sections: [rl.rollout], [rl.surrogate], [rl.ppo], [rl.pi_rl], [rl.drwr], [rl.critic], [rl.optim])", moved.join(", "));
+    }
+    Ok(())
 }
 
 impl RunConfig {
@@ -217,14 +232,13 @@ impl RunConfig {
             Some(v) => bail!("rl.preset must be a string, not {v}"),
             None => "robofft".into(),
         };
+        check_moved_keys(&rl)?;
         let resolved_rl = if preset == RESOLVED {
             rl
         } else {
-            let base = RlConfig::preset(&preset).with_context(|| {
-                format!("unknown rl.preset `{preset}`; choose one of robofft, pi_rl_flow_sde, pi_rl_flow_noise, fpo, drwr, arena_robofft, arena_flow_sde")
-            })?;
+            let base = RlConfig::preset(&preset).with_context(|| format!("unknown rl.preset `{preset}`; choose one of {}", RlConfig::PRESETS.join(", ")))?;
             let mut b = toml::Table::try_from(&base).context("serialising the rl preset")?;
-            merge(&mut b, rl);
+            merge_over_preset(&mut b, rl);
             b
         };
         t.insert("rl".into(), toml::Value::Table(resolved_rl));
@@ -247,8 +261,8 @@ impl RunConfig {
                         bail!("task {t} is not in {} (tasks 0..{})", suite.name(), suite.num_tasks() - 1);
                     }
                 }
-                if self.env.num_workers == 0 || self.env.num_workers > self.rl.num_envs {
-                    bail!("env.num_workers = {} must be in 1..=rl.num_envs ({})", self.env.num_workers, self.rl.num_envs);
+                if self.env.num_workers == 0 || self.env.num_workers > self.rl.rollout.num_envs {
+                    bail!("env.num_workers = {} must be in 1..=rl.rollout.num_envs ({})", self.env.num_workers, self.rl.rollout.num_envs);
                 }
                 if self.pretrain.is_some() {
                     bail!("[pretrain] (behaviour cloning on the built-in task) needs env.kind = \"arena\"");
@@ -273,5 +287,38 @@ impl RunConfig {
             rl.insert("preset".into(), toml::Value::String(RESOLVED.into()));
         }
         Ok(format!("# Resolved robofft run config (preset expanded, --set applied). `robofft finetune --resume` reads it.\n{}", toml::to_string_pretty(&t)?))
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use robofft_rl::config::RolloutSampler;
+
+    const ARENA: &str = "name = \"t\"\n[policy]\ncheckpoint = \"builtin:tiny\"\n[env]\nkind = \"arena\"\n[rl]\npreset = \"arena_robofft\"\n";
+
+    #[test]
+    fn an_enum_value_replaces_the_presets_whole() {
+        // The preset's sampler is `flow_sde = {noise_level = 0.5}`: merging into it would leave two variants.
+        let cfg = RunConfig::parse(ARENA, &["rl.rollout.sampler={sde={eta=0.5}}".into()]).unwrap();
+        assert_eq!(cfg.rl.rollout.sampler, RolloutSampler::Sde { eta: 0.5 });
+        let cfg = RunConfig::parse(ARENA, &["rl.rollout.sampler=\"ode\"".into()]).unwrap();
+        assert_eq!(cfg.rl.rollout.sampler, RolloutSampler::Ode);
+    }
+
+    #[test]
+    fn section_keys_override_one_by_one_and_moved_keys_say_where() {
+        let cfg = RunConfig::parse(ARENA, &["rl.ppo.clip_low=0.1".into()]).unwrap();
+        let preset = RlConfig::arena_robofft();
+        assert_eq!((cfg.rl.ppo.clip_low, cfg.rl.ppo.clip_high, cfg.rl.ppo.update_epochs), (0.1, preset.ppo.clip_high, preset.ppo.update_epochs));
+        let e = RunConfig::parse(ARENA, &["rl.critic_hidden=[32]".into(), "rl.gamma=0.9".into()]).unwrap_err().to_string();
+        assert!(e.contains("rl.critic_hidden is now rl.critic.hidden") && e.contains("rl.gamma is now rl.critic.gamma"), "{e}");
+    }
+
+    #[test]
+    fn the_resolved_config_reads_back_the_same() {
+        let cfg = RunConfig::parse(ARENA, &["rl.rollout.sampler={sde={eta=0.3}}".into(), "rl.surrogate.n_mc=2".into()]).unwrap();
+        let again = RunConfig::parse(&cfg.to_resolved_toml().unwrap(), &[]).unwrap();
+        assert_eq!(toml::to_string(&again).unwrap(), toml::to_string(&cfg).unwrap());
     }
 }

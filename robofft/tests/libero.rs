@@ -178,17 +178,14 @@ fn a_killed_or_hung_worker_is_restarted_and_the_batch_completes() {
 fn tiny_pi0_drives_real_libero_through_the_rollout() {
     use candle_core::Device;
     use rand::SeedableRng;
-    use robofft_model::init::random_weights;
-    use robofft_model::norm_stats::NormStats;
     use robofft_model::{Pi0, Pi0Config};
-    use robofft_rl::builtin::tiny_io;
+    use robofft_rl::loaded_policy::LoadedPolicy;
     use robofft_rl::rollout::{evaluate, success_rate};
 
     let mcfg = Pi0Config::tiny();
     let dev = Device::Cpu;
-    let params = robofft_model::Params::new(random_weights(&mcfg, 0, &dev).unwrap());
+    let LoadedPolicy { params, io, .. } = LoadedPolicy::random(mcfg.clone(), 0, None, &dev).unwrap();
     let model = Pi0::new(&mcfg, &params, &dev).unwrap();
-    let io = tiny_io(&mcfg, NormStats::neutral(mcfg.state_dim, mcfg.action_dim)).unwrap();
     // 3 envs in 2 workers: worker 0 holds envs 0 and 2.
     let mut cfg = config(Suite::Spatial, 3, 2);
     cfg.fast_render = true;

@@ -1,0 +1,125 @@
+//! The seam between the shared RL loop and the algorithms: each algorithm is one `PolicyObjective` (in
+//! `algorithms/`), which says what it needs from the rollout (its sampler), which extra heads it trains, and
+//! its policy loss with ratio statistics for one micro-batch. The trainer, the config check and
+//! `robofft bench rl` all go through it, so a benchmark times exactly the loss the trainer optimises.
+
+use crate::algorithms::{drwr::Drwr, flow_noise::FlowNoise, flow_sde::FlowSde, surrogate_ppo::SurrogatePpo};
+use crate::config::{Algorithm, RlConfig, TrainScope};
+use crate::pi_rl::NoiseHead;
+use crate::policy_io::PolicyIo;
+use crate::ppo::RatioStats;
+use crate::rollout::ChunkSample;
+use anyhow::Result;
+use candle_core::{Device, Tensor};
+use rand::rngs::StdRng;
+use robofft_model::{Observation, Pi0, PrefixCache};
+
+/// One micro-batch of rollout samples as tensors, in model space.
+pub struct MicroBatch {
+    pub obs: Observation,
+    /// a⁰ [B, H, A].
+    pub actions: Tensor,
+    /// Normalised advantages [B].
+    pub advantages: Tensor,
+    /// The rollout's log-prob [B] (π_RL; zeros otherwise).
+    pub old_log_prob: Tensor,
+    /// The recorded chain states, each [B, H, A] (Flow-SDE: x_k*, x_k*+1; Flow-Noise: all K + 1).
+    pub chain: Vec<Tensor>,
+    /// Flow-SDE: the stochastic step of each sample.
+    pub sde_steps: Vec<usize>,
+    /// Action width of the environment (the first dims of the padded action).
+    pub env_dims: usize,
+}
+
+/// One scalar per sample → [B].
+fn per_sample(batch: &[&ChunkSample], f: impl Fn(&ChunkSample) -> f32, dev: &Device) -> candle_core::Result<Tensor> {
+    Tensor::from_vec(batch.iter().map(|s| f(s)).collect::<Vec<f32>>(), batch.len(), dev)
+}
+
+/// One [H·A] chunk per sample → [B, H, A].
+fn per_sample_chunk(batch: &[&ChunkSample], f: impl Fn(&ChunkSample) -> &[f32], h: usize, a: usize, dev: &Device) -> candle_core::Result<Tensor> {
+    Tensor::from_vec(batch.iter().flat_map(|s| f(s).to_vec()).collect::<Vec<f32>>(), (batch.len(), h, a), dev)
+}
+
+impl MicroBatch {
+    pub fn from_samples(batch: &[&ChunkSample], io: &PolicyIo, env_dims: usize, dev: &Device) -> Result<Self> {
+        let (h, a) = (io.cfg.action_horizon, io.cfg.action_dim);
+        let env_obs: Vec<_> = batch.iter().map(|s| &s.obs).collect();
+        let chain_len = batch.first().map_or(0, |s| s.chain.len());
+        Ok(Self {
+            obs: io.observation(&env_obs, dev)?,
+            actions: per_sample_chunk(batch, |s| &s.actions, h, a, dev)?,
+            advantages: per_sample(batch, |s| s.advantage, dev)?,
+            old_log_prob: per_sample(batch, |s| s.old_log_prob, dev)?,
+            chain: (0..chain_len).map(|j| per_sample_chunk(batch, |s| &s.chain[j], h, a, dev)).collect::<candle_core::Result<_>>()?,
+            sde_steps: batch.iter().map(|s| s.sde_step).collect(),
+            env_dims,
+        })
+    }
+
+    pub fn len(&self) -> usize {
+        self.obs.batch()
+    }
+
+    pub fn is_empty(&self) -> bool {
+        self.len() == 0
+    }
+}
+
+/// The policies an update step sees.
+pub struct Models<'a> {
+    /// θ, with the graph of its trainable tensors.
+    pub theta: &'a Pi0,
+    /// θ_old: the policy that collected the rollout (frozen snapshot of this iteration's start).
+    pub old: &'a Pi0,
+    /// The frozen initial policy (KL reference).
+    pub reference: &'a Pi0,
+    /// Flow-Noise's learned noise head.
+    pub noise_head: Option<&'a NoiseHead>,
+    /// Until θ takes its first optimiser step of the iteration it *is* θ_old: no separate θ_old pass.
+    pub theta_is_old: bool,
+    pub scope: TrainScope,
+}
+
+impl Models<'_> {
+    /// The prefix cache of a frozen model (θ_old, θ_ref): with the VLM frozen it is θ's own, detached;
+    /// otherwise that model's own prefix, without a graph.
+    pub fn frozen_cache(&self, model: &Pi0, theta_cache: &PrefixCache, obs: &Observation) -> Result<PrefixCache> {
+        Ok(match self.scope {
+            TrainScope::Expert => theta_cache.clone(),
+            TrainScope::Full => model.prefix_cache(obs)?.detach(),
+        })
+    }
+}
+
+/// What an objective returns for a micro-batch.
+pub struct PolicyLoss {
+    /// The scalar to minimise (policy term only; the trainer adds the critic's).
+    pub loss: Tensor,
+    pub stats: RatioStats,
+    /// Extra metrics (name, value), averaged over the iteration by the trainer.
+    pub extra: Vec<(String, f64)>,
+}
+
+pub trait PolicyObjective: Sync {
+    /// Problems with `cfg` for this algorithm (e.g. the rollout sampler its log-prob is of), each naming its key.
+    fn check(&self, cfg: &RlConfig) -> Vec<String>;
+    /// Whether the algorithm trains a learned noise head beside the policy.
+    fn needs_noise_head(&self) -> bool {
+        false
+    }
+    /// The policy loss of one micro-batch. `theta_cache` is θ's prefix cache (detached in expert scope);
+    /// `rng` draws whatever the objective samples (the surrogate's (t, ε)).
+    fn policy_loss(&self, cfg: &RlConfig, models: &Models, theta_cache: &PrefixCache, mb: &MicroBatch, rng: &mut StdRng) -> Result<PolicyLoss>;
+}
+
+/// The one place an `Algorithm` name becomes its implementation.
+pub fn objective(algorithm: Algorithm) -> &'static dyn PolicyObjective {
+    match algorithm {
+        // FPO is RoboFFT's objective with FPO's settings (α = 1, no KL, ODE rollouts): one implementation.
+        Algorithm::Robofft | Algorithm::Fpo => &SurrogatePpo,
+        Algorithm::Drwr => &Drwr,
+        Algorithm::FlowSde => &FlowSde,
+        Algorithm::FlowNoise => &FlowNoise,
+    }
+}

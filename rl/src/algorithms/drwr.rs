@@ -1,0 +1,43 @@
+//! Reward-weighted flow matching: the flow-matching loss of each rollout chunk weighted by exp(Â/τ)
+//! (normalised to mean 1 over the micro-batch, exponent capped for stability); no ratio, no clip.
+
+use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective};
+use crate::algorithms::surrogate_ppo::{draws, loss_weights};
+use crate::config::RlConfig;
+use crate::ppo::RatioStats;
+use crate::surrogate::surrogate_loss;
+use anyhow::Result;
+use candle_core::Tensor;
+use rand::rngs::StdRng;
+use robofft_model::PrefixCache;
+
+pub struct Drwr;
+
+impl PolicyObjective for Drwr {
+    fn check(&self, cfg: &RlConfig) -> Vec<String> {
+        let mut bad = Vec::new();
+        if cfg.surrogate.n_mc == 0 {
+            bad.push("surrogate.n_mc must be > 0".into());
+        }
+        if !(cfg.drwr.temperature > 0.0) {
+            bad.push(format!("drwr.temperature must be > 0, got {}", cfg.drwr.temperature));
+        }
+        if matches!(cfg.rollout.sampler, crate::config::RolloutSampler::FlowNoise) {
+            bad.push("the flow_noise rollout sampler goes with the flow_noise algorithm only".into());
+        }
+        bad
+    }
+
+    fn policy_loss(&self, cfg: &RlConfig, models: &Models, theta_cache: &PrefixCache, mb: &MicroBatch, rng: &mut StdRng) -> Result<PolicyLoss> {
+        let draws = draws(cfg, mb, rng)?;
+        let w = loss_weights(cfg, mb)?;
+        let l_theta = surrogate_loss(models.theta, theta_cache, &mb.obs.state, &mb.actions, &draws, &w)?;
+        let b = mb.len();
+        let weights: Vec<f32> = mb.advantages.to_vec1::<f32>()?.iter().map(|&a| (a as f64 / cfg.drwr.temperature).min(3.0).exp() as f32).collect();
+        let mean = weights.iter().sum::<f32>() / b as f32;
+        let wt = Tensor::from_vec(weights.iter().map(|x| x / mean).collect::<Vec<f32>>(), b, mb.actions.device())?;
+        let extra = vec![("train/actor/fm_loss".to_string(), l_theta.mean_all()?.to_scalar::<f32>()? as f64)];
+        let stats = RatioStats { ratio_mean: 1.0, ratio_min: 1.0, ratio_max: 1.0, ..Default::default() };
+        Ok(PolicyLoss { loss: (l_theta * wt)?.mean_all()?, stats, extra })
+    }
+}

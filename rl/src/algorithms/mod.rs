@@ -1,0 +1,6 @@
+//! One file per policy objective, each implementing `algorithm::PolicyObjective`.
+
+pub mod drwr;
+pub mod flow_noise;
+pub mod flow_sde;
+pub mod surrogate_ppo;

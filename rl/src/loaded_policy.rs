@@ -1,0 +1,79 @@
+//! The policy bundle: everything that travels with a policy — its weights and its observation/action I/O
+//! (architecture, prompt tokenizer, norm stats) — with the one loader from a checkpoint directory and the one
+//! writer back to one. RL, behaviour cloning, evaluation and export all hand this type around.
+
+use crate::policy_io::PolicyIo;
+use anyhow::{Context, Result};
+use candle_core::{DType, Device};
+use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles};
+use robofft_model::init::random_weights;
+use robofft_model::norm_stats::NormStats;
+use robofft_model::tokenizer::PromptTokenizer;
+use robofft_model::weights::Layout;
+use robofft_model::{Params, Pi0Config};
+use std::path::Path;
+
+pub struct LoadedPolicy {
+    pub params: Params,
+    /// Architecture, tokenizer (with the bytes of its `tokenizer.json`) and norm stats.
+    pub io: PolicyIo,
+    /// Where it came from, for logs.
+    pub source: String,
+}
+
+impl LoadedPolicy {
+    pub fn cfg(&self) -> &Pi0Config {
+        &self.io.cfg
+    }
+
+    /// A checkpoint directory (robofft, lerobot or openpi-converted): weights, `tokenizer.json`, norm stats.
+    /// The directory is opened once.
+    pub fn from_dir(dir: &Path, device: &Device) -> Result<Self> {
+        let ck = Checkpoint::open(dir)?;
+        let tok_path = ck.tokenizer_path.as_deref().with_context(|| {
+            format!("{} has no tokenizer.json (the prompt tokenizer π0 needs; PaliGemma's is google/paligemma-3b-pt-224's)", dir.display())
+        })?;
+        let tokenizer = PromptTokenizer::from_file(tok_path)?;
+        let (_, norm) = ck.norm_stats.clone().with_context(|| {
+            format!(
+                "{} has no norm stats (assets/<id>/norm_stats.json as openpi writes them, or lerobot's normaliser safetensors); compute them on the finetuning data first",
+                dir.display()
+            )
+        })?;
+        let params = Params::new(ck.load_weights(device)?.tensors);
+        Ok(Self { params, io: PolicyIo::new(ck.config.clone(), tokenizer, norm), source: dir.display().to_string() })
+    }
+
+    /// Random weights for `cfg` with the built-in tiny tokenizer; `norm` defaults to the neutral stats.
+    pub fn random(cfg: Pi0Config, seed: u64, norm: Option<NormStats>, device: &Device) -> Result<Self> {
+        let tokenizer = PromptTokenizer::tiny(cfg.vocab_size)?;
+        let norm = norm.unwrap_or_else(|| NormStats::neutral(cfg.state_dim, cfg.action_dim));
+        let params = Params::new(random_weights(&cfg, seed, device)?);
+        Ok(Self { params, io: PolicyIo::new(cfg, tokenizer, norm), source: "random weights".into() })
+    }
+
+    /// The same I/O with other weights (a finetuned or behaviour-cloned policy of this one).
+    pub fn with_params(self, params: Params, source: impl Into<String>) -> Self {
+        Self { params, source: source.into(), ..self }
+    }
+
+    /// Writes `params` (the current constants of this policy's weights) with this policy's tokenizer and norm
+    /// stats as an inference checkpoint directory.
+    pub fn write(&self, dir: &Path, params: &Params, layout: Layout, dtype: DType, asset_id: &str, n_action_steps: usize) -> Result<()> {
+        let tensors = params.snapshot()?.into_tensors();
+        write_checkpoint_dir(
+            dir,
+            &CheckpointFiles {
+                config: self.cfg(),
+                tensors: &tensors,
+                layout,
+                dtype,
+                tokenizer_json: Some(self.io.tokenizer.json_bytes()),
+                norm_stats: Some(&self.io.norm),
+                asset_id,
+                n_action_steps,
+            },
+        )?;
+        Ok(())
+    }
+}

@@ -1,0 +1,102 @@
+//! The policy update as the benchmarks time it: a random micro-batch with the recorded chains of both π_RL
+//! samplers, run through the trainer's own objective (`robofft_rl::algorithm`), so `bench rl` and
+//! `bench memory` measure exactly the loss code that training runs.
+
+use anyhow::{Context, Result};
+use candle_core::{Device, Tensor};
+use rand::rngs::StdRng;
+use robofft_model::flow::gaussian;
+use robofft_model::init::random_weights;
+use robofft_model::weights::is_action_expert_param;
+use robofft_model::{Observation, Params, Pi0, Pi0Config};
+use robofft_rl::algorithm::{objective, MicroBatch, Models};
+use robofft_rl::config::{Algorithm, RlConfig, TrainScope};
+use robofft_rl::pi_rl::{flow_noise_rollout, flow_sde_rollout, ChainSample, NoiseHead};
+use robofft_rl::rollout::executed_mask;
+
+/// Denoising steps of the π_RL chains the benchmarks record (RLinf's LIBERO setting).
+pub const BENCH_DENOISE_STEPS: usize = 4;
+
+pub struct UpdateBench {
+    pub model: Pi0,
+    pub reference: Pi0,
+    pub head: NoiseHead,
+    pub scope: TrainScope,
+    obs: Observation,
+    actions: Tensor,
+    advantages: Tensor,
+    sde: ChainSample,
+    noise_chain: ChainSample,
+    env_dims: usize,
+}
+
+impl UpdateBench {
+    /// Random weights (θ = θ_old = θ_ref at the start, as in an iteration's first minibatch), `batch` random
+    /// observations, and one Flow-SDE and one Flow-Noise rollout of them.
+    pub fn new(cfg: &Pi0Config, batch: usize, scope: TrainScope, rng: &mut StdRng, device: &Device) -> Result<Self> {
+        let base = Params::new(random_weights(cfg, 0, device)?);
+        let reference = Pi0::new(cfg, &base, device)?;
+        let mut params = base.snapshot()?;
+        match scope {
+            TrainScope::Expert => params.make_trainable(is_action_expert_param)?,
+            TrainScope::Full => params.make_trainable(|_| true)?,
+        };
+        let model = Pi0::new(cfg, &params, device)?;
+        let obs = crate::bench::random_observation(cfg, batch, rng, device)?;
+        let (h, a) = (cfg.action_horizon, cfg.action_dim);
+        let env_dims = 7.min(a);
+        let mask = executed_mask(h, a, 5.min(h), env_dims, device)?;
+        let noise = gaussian(rng, &[batch, h, a], device)?;
+        let cache = model.prefix_cache(&obs)?.detach();
+        let sde = flow_sde_rollout(&model, &cache, &obs.state, &noise, BENCH_DENOISE_STEPS, 0.5, &mask, rng)?;
+        let head = NoiseHead::new(cfg.action_expert.width, a, [0.08, 0.16], rng, device)?;
+        let noise_chain = flow_noise_rollout(&model, &head, &cache, &obs.state, &noise, BENCH_DENOISE_STEPS, &mask, rng)?;
+        let advantages = gaussian(rng, &[batch], device)?;
+        Ok(Self { model, reference, head, scope, obs, actions: noise, advantages, sde, noise_chain, env_dims })
+    }
+
+    /// `rl` with the benchmark's shape: 5 executed steps, K = 4 chains, this scope.
+    pub fn config(&self, mut rl: RlConfig) -> RlConfig {
+        rl.rollout.replan_steps = 5.min(self.model.cfg.action_horizon);
+        rl.rollout.denoise_steps = BENCH_DENOISE_STEPS;
+        rl.train_scope = self.scope;
+        rl
+    }
+
+    /// One forward + backward of `rl`'s policy loss through the trainer's objective. `theta_is_old`: θ has
+    /// not moved yet in the iteration, so no separate θ_old pass.
+    pub fn step(&self, rl: &RlConfig, theta_is_old: bool, rng: &mut StdRng) -> Result<()> {
+        let b = self.obs.batch();
+        let (chain, log_prob, sde_steps) = match rl.algorithm {
+            Algorithm::FlowSde => {
+                let k = self.sde.sde_step.context("a Flow-SDE chain has its stochastic step")?;
+                (vec![self.sde.chain[k].clone(), self.sde.chain[k + 1].clone()], &self.sde.log_prob, vec![k; b])
+            }
+            Algorithm::FlowNoise => (self.noise_chain.chain.clone(), &self.noise_chain.log_prob, vec![0; b]),
+            _ => (vec![], &self.sde.log_prob, vec![0; b]),
+        };
+        let device = self.model.device();
+        let mb = MicroBatch {
+            obs: self.obs.clone(),
+            actions: self.actions.clone(),
+            advantages: self.advantages.clone(),
+            old_log_prob: Tensor::from_vec(log_prob.clone(), b, device)?,
+            chain,
+            sde_steps,
+            env_dims: self.env_dims,
+        };
+        // Expert scope: the frozen prefix once, without a graph; full scope: θ's prefix keeps its graph.
+        let cache = self.model.prefix_cache(&mb.obs)?;
+        let cache = if self.scope == TrainScope::Expert { cache.detach() } else { cache };
+        let models = Models {
+            theta: &self.model,
+            old: &self.reference,
+            reference: &self.reference,
+            noise_head: Some(&self.head),
+            theta_is_old,
+            scope: self.scope,
+        };
+        objective(rl.algorithm).policy_loss(rl, &models, &cache, &mb, rng)?.loss.backward()?;
+        Ok(())
+    }
+}
