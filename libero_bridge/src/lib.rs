@@ -16,5 +16,5 @@ pub mod suite;
 pub mod venv;
 pub mod worker;
 
-pub use libero_env::{LiberoConfig, LiberoEnv, LiberoEpisode, TaskInfo};
+pub use libero_env::{EvalSession, EvalSettings, LiberoConfig, LiberoEnv, LiberoEpisode, TaskInfo};
 pub use suite::{StepLimit, Suite};

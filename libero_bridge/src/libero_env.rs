@@ -11,8 +11,9 @@ use crate::protocol::{FrameMeta, Request};
 use crate::suite::{StepLimit, Suite};
 use crate::venv::LiberoVenv;
 use anyhow::{bail, ensure, Context, Result};
+use robofft_env::{EnvObservation, StepOutcome, VecEnv};
 use robofft_model::preprocess::RgbImage;
-use robofft_rl::env::{EnvObservation, StepOutcome, VecEnv};
+use std::collections::HashSet;
 use std::path::PathBuf;
 use std::time::{Duration, Instant};
 
@@ -129,7 +130,7 @@ pub struct StepTiming {
 }
 
 pub struct LiberoEnv {
-    pub cfg: LiberoConfig,
+    cfg: LiberoConfig,
     spec: WorkerSpec,
     workers: Vec<Worker>,
     slots: Vec<SlotState>,
@@ -138,10 +139,66 @@ pub struct LiberoEnv {
     pub restarts: usize,
     pub timing: StepTiming,
     /// With `record_frames`: only these episodes keep frames (None = all). A 220-step episode is 43 MB of
-    /// 256² frames, so evaluations record only the episodes they make videos of.
-    pub record_only: Option<std::collections::HashSet<u64>>,
-    /// Advanced by one per finished episode (rollouts and evaluations take minutes on LIBERO).
-    pub progress: Option<indicatif::ProgressBar>,
+    /// 256² frames, so evaluations record only the episodes they make videos of. Set by an `EvalSession`.
+    record_only: Option<HashSet<u64>>,
+}
+
+/// What an evaluation changes about the training envs, for its duration.
+#[derive(Debug, Clone)]
+pub struct EvalSettings {
+    /// The tasks the evaluation's episode ids map to (see the module doc).
+    pub tasks: Vec<usize>,
+    pub step_limit: StepLimit,
+    /// With `record_frames`: the episodes that keep their frames (videos); the others record none.
+    pub record: HashSet<u64>,
+}
+
+/// The envs under an evaluation's settings; the training settings come back when it is dropped, whatever
+/// happened in between. Episodes finished before it began are not mixed into its own.
+pub struct EvalSession<'a> {
+    env: &'a mut LiberoEnv,
+    saved: Option<(Vec<usize>, StepLimit)>,
+}
+
+impl EvalSession<'_> {
+    pub fn env(&self) -> &LiberoEnv {
+        self.env
+    }
+    /// The evaluation's finished episodes so far.
+    pub fn take_episodes(&mut self) -> Vec<LiberoEpisode> {
+        self.env.take_episodes()
+    }
+}
+
+impl Drop for EvalSession<'_> {
+    fn drop(&mut self) {
+        if let Some((tasks, limit)) = self.saved.take() {
+            self.env.cfg.tasks = tasks;
+            self.env.cfg.step_limit = limit;
+        }
+        self.env.record_only = None;
+    }
+}
+
+impl VecEnv for EvalSession<'_> {
+    fn num_envs(&self) -> usize {
+        self.env.num_envs()
+    }
+    fn action_dim(&self) -> usize {
+        self.env.action_dim()
+    }
+    fn max_steps(&self) -> usize {
+        self.env.max_steps()
+    }
+    fn reset(&mut self, i: usize, episode: u64) -> Result<EnvObservation> {
+        self.env.reset(i, episode)
+    }
+    fn reset_batch(&mut self, resets: &[(usize, u64)]) -> Result<Vec<EnvObservation>> {
+        self.env.reset_many(resets)
+    }
+    fn step(&mut self, active: &[usize], actions: &[Vec<f32>]) -> Result<Vec<(EnvObservation, StepOutcome)>> {
+        self.env.step(active, actions)
+    }
 }
 
 impl LiberoEnv {
@@ -196,7 +253,27 @@ impl LiberoEnv {
             ensure!(t < tasks.len(), "{} has tasks 0..{}, not {t}", cfg.suite.name(), tasks.len() - 1);
         }
         let slots = (0..cfg.num_envs).map(|_| SlotState::default()).collect();
-        Ok(Self { cfg, spec, workers, slots, tasks, finished: vec![], restarts: 0, timing: StepTiming::default(), record_only: None, progress: None })
+        Ok(Self { cfg, spec, workers, slots, tasks, finished: vec![], restarts: 0, timing: StepTiming::default(), record_only: None })
+    }
+
+    pub fn cfg(&self) -> &LiberoConfig {
+        &self.cfg
+    }
+
+    /// Seconds a step may take before its worker counts as hung (and is restarted).
+    pub fn set_step_timeout(&mut self, t: Duration) {
+        self.cfg.step_timeout = t;
+    }
+
+    /// Runs the envs under `settings` until the session is dropped (see `EvalSession`).
+    pub fn evaluation(&mut self, settings: EvalSettings) -> Result<EvalSession<'_>> {
+        for &t in &settings.tasks {
+            ensure!(t < self.tasks.len(), "task {t} is not in {} (tasks 0..{})", self.cfg.suite.name(), self.tasks.len().saturating_sub(1));
+        }
+        let _ = self.take_episodes();
+        let saved = (std::mem::replace(&mut self.cfg.tasks, settings.tasks), std::mem::replace(&mut self.cfg.step_limit, settings.step_limit));
+        self.record_only = Some(settings.record);
+        Ok(EvalSession { env: self, saved: Some(saved) })
     }
 
     pub fn max_episode_steps(&self) -> usize {
@@ -307,12 +384,6 @@ impl LiberoEnv {
         s.done = true;
         if let Some(mut e) = s.episode.take() {
             e.infra_failure |= infra;
-            if let Some(p) = &self.progress {
-                p.inc(1);
-                if e.success {
-                    p.set_message(format!("{} successes", self.finished.iter().filter(|f| f.success).count() + 1));
-                }
-            }
             self.finished.push(e);
         }
     }

@@ -5,8 +5,8 @@
 
 use crate::protocol::FrameMeta;
 use anyhow::{ensure, Result};
+use robofft_env::EnvObservation;
 use robofft_model::preprocess::RgbImage;
-use robofft_rl::env::EnvObservation;
 
 /// robosuite's `quat2axisangle` (quaternion in x, y, z, w order), which openpi copies.
 pub fn quat2axisangle(q: [f64; 4]) -> [f64; 3] {

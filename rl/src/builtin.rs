@@ -3,6 +3,7 @@
 
 use crate::arena::{Arena, ArenaConfig, Demonstrator};
 use crate::config::RlConfig;
+use crate::loaded_policy::LoadedPolicy;
 use crate::policy_io::PolicyIo;
 use crate::pretrain::{collect_demos, norm_stats_from_demos, pretrain, PretrainConfig};
 use crate::rollout::{evaluate, success_rate};
@@ -10,7 +11,6 @@ use crate::trainer::{Metrics, Trainer};
 use anyhow::Result;
 use candle_core::Device;
 use rand::SeedableRng;
-use crate::loaded_policy::LoadedPolicy;
 use robofft_model::{Pi0, Pi0Config};
 
 /// Held-out evaluation episodes start here (demos and training use ids far below).
@@ -62,7 +62,7 @@ pub fn eval_success(model: &Pi0, io: &PolicyIo, episodes: usize, steps: usize, r
     let mut env = Arena::new(arena_cfg, num_envs);
     let ids: Vec<u64> = (0..episodes as u64).map(|i| EVAL_EPISODE_BASE + i).collect();
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    Ok(success_rate(&evaluate(model, io, &mut env, &ids, steps, replan, &mut rng)?))
+    Ok(success_rate(&evaluate(model, io, &mut env, &ids, steps, replan, &mut rng, &mut |_| {})?))
 }
 
 /// Runs `cfg.iterations` RL iterations on the arena from `start`; calls `on_iter` after each.

@@ -1,6 +1,7 @@
 //! RoboFFT: forward-process PPO for π0 (the flow-matching loss as a surrogate log-likelihood), the π_RL
 //! baselines beside it on the same buffer, critic and GAE, and a fast built-in task that proves learning.
 //!
+//! The environment interface (`VecEnv`, observations, episode records) is the `robofft_env` crate.
 //! Where each idea of the paper lives: the surrogate ratio and KL in `surrogate.rs`, the clipped objective
 //! in `ppo.rs`, GAE in `gae.rs`, the value head in `critic.rs`, Flow-SDE / Flow-Noise in `pi_rl.rs`, the
 //! loop in `trainer.rs`, data collection in `rollout.rs`, the built-in task in `arena.rs`, behaviour-cloning
@@ -12,9 +13,9 @@ pub mod arena;
 pub mod builtin;
 pub mod config;
 pub mod critic;
-pub mod env;
 pub mod gae;
 pub mod loaded_policy;
+pub mod metrics;
 pub mod optim;
 pub mod pi_rl;
 pub mod policy_io;

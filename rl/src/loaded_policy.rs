@@ -30,9 +30,10 @@ impl LoadedPolicy {
     /// The directory is opened once.
     pub fn from_dir(dir: &Path, device: &Device) -> Result<Self> {
         let ck = Checkpoint::open(dir)?;
-        let tok_path = ck.tokenizer_path.as_deref().with_context(|| {
-            format!("{} has no tokenizer.json (the prompt tokenizer π0 needs; PaliGemma's is google/paligemma-3b-pt-224's)", dir.display())
-        })?;
+        let tok_path = ck
+            .tokenizer_path
+            .as_deref()
+            .with_context(|| format!("{} has no tokenizer.json (the prompt tokenizer π0 needs; PaliGemma's is google/paligemma-3b-pt-224's)", dir.display()))?;
         let tokenizer = PromptTokenizer::from_file(tok_path)?;
         let (_, norm) = ck.norm_stats.clone().with_context(|| {
             format!(

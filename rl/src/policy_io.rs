@@ -2,9 +2,9 @@
 //! and scaled to [−1, 1], prompt tokens, normalised padded state), and model-space action chunks →
 //! environment actions (unnormalised, cut to the environment's action width and executed steps).
 
-use crate::env::EnvObservation;
 use anyhow::{ensure, Result};
 use candle_core::{Device, Tensor};
+use robofft_env::EnvObservation;
 use robofft_model::norm_stats::NormStats;
 use robofft_model::preprocess::to_model_input;
 use robofft_model::tokenizer::PromptTokenizer;

@@ -4,7 +4,6 @@
 //! openpi's `compute_norm_stats` does, and stored with the checkpoint.
 
 use crate::arena::{Arena, ArenaConfig, ArenaEpisode, Demonstrator};
-use crate::env::EnvObservation;
 use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
 use crate::policy_io::PolicyIo;
 use crate::surrogate::element_weights;
@@ -12,6 +11,7 @@ use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use robofft_env::EnvObservation;
 use robofft_model::flow::{flow_matching_loss, gaussian, sample_pi0_time};
 use robofft_model::norm_stats::{NormStats, Stats};
 use robofft_model::{Params, Pi0, Pi0Config};

@@ -4,7 +4,6 @@
 
 use crate::config::{RolloutConfig, RolloutSampler};
 use crate::critic::{value_features, ValueHead};
-use crate::env::{EnvObservation, VecEnv};
 use crate::gae::{chunk_advantage, ChunkStep};
 use crate::pi_rl::{flow_noise_rollout, flow_sde_rollout, NoiseHead};
 use crate::policy_io::PolicyIo;
@@ -12,6 +11,8 @@ use crate::surrogate::element_weights;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::Rng;
+pub use robofft_env::{success_rate, EpisodeRecord};
+use robofft_env::{EnvObservation, VecEnv};
 use robofft_model::flow::{gaussian, sample_with_cache, Sampler};
 use robofft_model::Pi0;
 
@@ -33,15 +34,6 @@ pub struct ChunkSample {
     pub bootstrap_value: f32,
     pub advantage: f32,
     pub ret: f32,
-}
-
-#[derive(Debug, Clone, Default)]
-pub struct EpisodeRecord {
-    pub episode: u64,
-    pub success: bool,
-    pub length: usize,
-    pub ret: f32,
-    pub infra_failure: bool,
 }
 
 /// The policy as the rollout sees it.
@@ -109,12 +101,14 @@ pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env
 
 /// Runs `cfg.episodes_per_env` rounds of one episode per environment; `next_episode` gives each reset's
 /// episode id, or `None` to leave that environment idle for the round (an evaluation's last, partial round).
+/// `on_episode_end` sees each episode's record as it ends (progress display).
 pub fn collect(
     policy: &Policy,
     cfg: &RolloutConfig,
     env: &mut dyn VecEnv,
     next_episode: &mut dyn FnMut() -> Option<u64>,
     rng: &mut impl Rng,
+    on_episode_end: &mut dyn FnMut(&EpisodeRecord),
 ) -> Result<(Vec<ChunkSample>, Vec<EpisodeRecord>)> {
     let n = env.num_envs();
     let dims = env.action_dim();
@@ -160,6 +154,7 @@ pub fn collect(
                     obs[i] = o;
                     if out.done() {
                         ended[j] = Some(out);
+                        on_episode_end(r);
                     }
                 }
             }
@@ -238,6 +233,7 @@ pub fn evaluate(
     steps: usize,
     replan: usize,
     rng: &mut impl Rng,
+    on_episode_end: &mut dyn FnMut(&EpisodeRecord),
 ) -> Result<Vec<EpisodeRecord>> {
     // Deterministic sampling, one episode per env and round.
     let cfg = RolloutConfig { num_envs: env.num_envs(), episodes_per_env: 1, sampler: RolloutSampler::Ode, denoise_steps: steps, replan_steps: replan };
@@ -246,16 +242,8 @@ pub fn evaluate(
     for chunk in episodes.chunks(env.num_envs()) {
         let mut it = chunk.iter().copied();
         let mut next = || it.next();
-        let (_, recs) = collect(&policy, &cfg, env, &mut next, rng)?;
+        let (_, recs) = collect(&policy, &cfg, env, &mut next, rng, on_episode_end)?;
         out.extend(recs);
     }
     Ok(out)
-}
-
-pub fn success_rate(records: &[EpisodeRecord]) -> f64 {
-    let counted: Vec<&EpisodeRecord> = records.iter().filter(|r| !r.infra_failure).collect();
-    if counted.is_empty() {
-        return 0.0;
-    }
-    counted.iter().filter(|r| r.success).count() as f64 / counted.len() as f64
 }

@@ -5,7 +5,6 @@
 use crate::algorithm::{objective, MicroBatch, Models, PolicyLoss};
 use crate::config::{RlConfig, TrainScope};
 use crate::critic::{value_features, value_loss, ValueHead};
-use crate::env::VecEnv;
 use crate::gae::{explained_variance, normalize};
 use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
 use crate::pi_rl::NoiseHead;
@@ -16,12 +15,23 @@ use anyhow::{Context, Result};
 use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use robofft_env::VecEnv;
 use robofft_model::weights::is_action_expert_param;
 use robofft_model::{Params, Pi0};
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-pub type Metrics = BTreeMap<String, f64>;
+use crate::metrics as key;
+pub use crate::metrics::Metrics;
+
+/// One iteration's rollout, advantages filled in, ready for the update.
+pub struct Rollout {
+    pub samples: Vec<ChunkSample>,
+    /// The rollout's metrics (success, lengths, env steps, explained variance, time).
+    pub metrics: Metrics,
+    /// Action width of the environment.
+    pub env_dims: usize,
+}
 
 pub struct Trainer {
     pub cfg: RlConfig,
@@ -37,6 +47,8 @@ pub struct Trainer {
     pub iteration: usize,
     /// Called after every optimiser step of an update with (steps done, steps planned).
     pub on_update_step: Option<Box<dyn Fn(usize, usize)>>,
+    /// Called as each rollout episode ends with (episodes ended, episodes planned) of the iteration.
+    pub on_rollout_episode: Option<Box<dyn Fn(usize, usize)>>,
     episode_counter: u64,
     rng: rand::rngs::StdRng,
     device: Device,
@@ -95,7 +107,8 @@ impl Trainer {
         } else {
             None
         };
-        let adam = |lr| AdamWConfig { lr, beta1: cfg.optim.adam_beta1, beta2: cfg.optim.adam_beta2, eps: cfg.optim.adam_eps, weight_decay: cfg.optim.weight_decay };
+        let adam =
+            |lr| AdamWConfig { lr, beta1: cfg.optim.adam_beta1, beta2: cfg.optim.adam_beta2, eps: cfg.optim.adam_eps, weight_decay: cfg.optim.weight_decay };
         let mut actor_all = actor_vars.clone();
         if let Some(nh) = &noise_head {
             actor_all.extend(nh.mlp.vars.iter().cloned());
@@ -114,6 +127,7 @@ impl Trainer {
             critic_opt,
             iteration: 0,
             on_update_step: None,
+            on_rollout_episode: None,
             episode_counter: 0,
             rng,
             device: device.clone(),
@@ -143,57 +157,76 @@ impl Trainer {
         Policy { model: &self.model, io, value_head: Some(&self.value_head), noise_head: self.noise_head.as_ref() }
     }
 
-    /// One RL iteration: rollout, advantages, update epochs. Returns the iteration's metrics.
+    /// One RL iteration: rollout and advantages, then the update epochs. Returns the iteration's metrics.
     pub fn iterate(&mut self, io: &PolicyIo, env: &mut dyn VecEnv) -> Result<Metrics> {
+        let rollout = self.collect(io, env)?;
+        self.update(io, rollout)
+    }
+
+    /// Rollout of the current policy (θ_old of this iteration) and chunk-level GAE.
+    pub fn collect(&mut self, io: &PolicyIo, env: &mut dyn VecEnv) -> Result<Rollout> {
         let cfg = self.cfg.clone();
         let mut metrics = Metrics::new();
-        // Every random stream of an iteration derives from (seed, iteration): a resumed run replays it exactly.
-        self.rng = rand::rngs::StdRng::seed_from_u64(cfg.seed.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_mul(self.iteration as u64 + 1));
-        // 1. θ_old: a frozen copy of the trainable tensors (frozen ones are shared, not copied).
-        let old_params = self.params.snapshot()?;
-        let old_model = Pi0::new(&self.model.cfg, &old_params, &self.device)?;
-
-        // 2. Rollout.
         let t0 = Instant::now();
         let base = cfg.seed.wrapping_mul(1_000_003).wrapping_add(1 << 40);
         let mut counter = self.episode_counter;
         let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed ^ (self.iteration as u64).wrapping_mul(0x5851_F42D));
-        let (mut samples, episodes) = {
-            let policy = self.policy(io);
-            let mut next = || {
-                counter += 1;
-                Some(base + counter)
-            };
-            collect(&policy, &cfg.rollout, env, &mut next, &mut rng).context("rollout")?
+        let planned = env.num_envs() * cfg.rollout.episodes_per_env;
+        let mut ended = 0;
+        let on_rollout_episode = &self.on_rollout_episode;
+        let mut on_end = |_: &crate::rollout::EpisodeRecord| {
+            ended += 1;
+            if let Some(f) = on_rollout_episode {
+                f(ended, planned);
+            }
         };
+        let mut next = || {
+            counter += 1;
+            Some(base + counter)
+        };
+        let (mut samples, episodes) = collect(&self.policy(io), &cfg.rollout, env, &mut next, &mut rng, &mut on_end).context("rollout")?;
         self.episode_counter = counter;
-        let rollout_s = t0.elapsed().as_secs_f64();
         let counted: Vec<_> = episodes.iter().filter(|e| !e.infra_failure).collect();
         let n_ep = counted.len().max(1) as f64;
-        metrics.insert("env/success_once".into(), counted.iter().filter(|e| e.success).count() as f64 / n_ep);
-        metrics.insert("env/return".into(), counted.iter().map(|e| e.ret as f64).sum::<f64>() / n_ep);
-        metrics.insert("env/episode_len".into(), counted.iter().map(|e| e.length as f64).sum::<f64>() / n_ep);
-        metrics.insert("env/episodes".into(), episodes.len() as f64);
-        metrics.insert("env/infra_failures".into(), (episodes.len() - counted.len()) as f64);
-        metrics.insert("env/chunk_samples".into(), samples.len() as f64);
+        let steps: usize = counted.iter().map(|e| e.length).sum();
+        metrics.insert(key::ENV_SUCCESS.into(), counted.iter().filter(|e| e.success).count() as f64 / n_ep);
+        metrics.insert(key::ENV_RETURN.into(), counted.iter().map(|e| e.ret as f64).sum::<f64>() / n_ep);
+        metrics.insert(key::ENV_EPISODE_LEN.into(), counted.iter().map(|e| e.length as f64).sum::<f64>() / n_ep);
+        metrics.insert(key::ENV_STEPS_ITER.into(), steps as f64);
+        metrics.insert(key::ENV_EPISODES.into(), episodes.len() as f64);
+        metrics.insert(key::ENV_INFRA_FAILURES.into(), (episodes.len() - counted.len()) as f64);
+        metrics.insert(key::ENV_CHUNK_SAMPLES.into(), samples.len() as f64);
 
-        // 3. GAE over chunk steps, advantages normalised over the batch.
+        // GAE over chunk steps, advantages normalised over the batch.
         compute_advantages(&mut samples, cfg.critic.gamma, cfg.critic.gae_lambda);
         let values: Vec<f32> = samples.iter().map(|s| s.value).collect();
         let returns: Vec<f32> = samples.iter().map(|s| s.ret).collect();
-        metrics.insert("train/critic/explained_variance".into(), explained_variance(&values, &returns) as f64);
+        metrics.insert(key::EXPLAINED_VARIANCE.into(), explained_variance(&values, &returns) as f64);
         let mut adv: Vec<f32> = samples.iter().map(|s| s.advantage).collect();
         normalize(&mut adv);
         for (s, a) in samples.iter_mut().zip(adv) {
             s.advantage = a;
         }
+        metrics.insert(key::TIME_ROLLOUT.into(), t0.elapsed().as_secs_f64());
+        Ok(Rollout { samples, metrics, env_dims: env.action_dim() })
+    }
 
-        // 4. Update epochs over shuffled minibatches.
+    /// The update epochs over a rollout: θ_old snapshot, shuffled minibatches, accumulated micro-batches,
+    /// clipped gradients, AdamW. Returns the iteration's metrics (the rollout's included).
+    pub fn update(&mut self, io: &PolicyIo, rollout: Rollout) -> Result<Metrics> {
+        let cfg = self.cfg.clone();
+        let Rollout { samples, mut metrics, env_dims } = rollout;
+        // Every random stream of an iteration derives from (seed, iteration): a resumed run replays it exactly.
+        self.rng = rand::rngs::StdRng::seed_from_u64(cfg.seed.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_mul(self.iteration as u64 + 1));
+        // θ_old: a frozen copy of the trainable tensors (frozen ones are shared, not copied).
+        let old_params = self.params.snapshot()?;
+        let old_model = Pi0::new(&self.model.cfg, &old_params, &self.device)?;
+
         let t1 = Instant::now();
         let lr = scheduled_lr(cfg.optim.actor_lr, self.iteration, cfg.optim.lr_warmup_iters, cfg.iterations, cfg.optim.lr_min_ratio);
         self.actor_opt.set_lr(lr);
         self.critic_opt.set_lr(scheduled_lr(cfg.optim.value_lr, self.iteration, cfg.optim.lr_warmup_iters, cfg.iterations, cfg.optim.lr_min_ratio));
-        metrics.insert("train/actor/lr".into(), lr);
+        metrics.insert(key::ACTOR_LR.into(), lr);
         let mut run = Running::default();
         let mut order: Vec<usize> = (0..samples.len()).collect();
         let mut stopped_early = 0.0;
@@ -209,22 +242,22 @@ impl Trainer {
                     let batch: Vec<&ChunkSample> = micro.iter().map(|&k| &samples[k]).collect();
                     let weight = micro.len() as f64 / mb.len() as f64;
                     // Until the first optimizer step of the iteration θ is θ_old: L_old is θ's own loss, detached.
-                    let (loss, stats, extra) = self.micro_batch_loss(io, &old_model, done_steps == 0, &batch, env.action_dim())?;
+                    let (loss, stats, extra) = self.micro_batch_loss(io, &old_model, done_steps == 0, &batch, env_dims)?;
                     let grads = (loss * weight)?.backward()?;
                     actor_acc.add(&self.actor_opt.vars, &grads)?;
                     critic_acc.add(&self.critic_opt.vars, &grads)?;
                     for (k, v) in extra {
                         run.add(&k, v);
                     }
-                    run.add("train/actor/ratio", stats.ratio_mean);
-                    run.extreme("train/actor/ratio", stats.ratio_min, stats.ratio_max);
-                    run.add("train/actor/clip_fraction", stats.clip_fraction);
-                    run.add("train/actor/approx_kl", stats.approx_kl);
+                    run.add(key::RATIO, stats.ratio_mean);
+                    run.extreme(key::RATIO, stats.ratio_min, stats.ratio_max);
+                    run.add(key::CLIP_FRACTION, stats.clip_fraction);
+                    run.add(key::APPROX_KL, stats.approx_kl);
                     epoch_kl += stats.approx_kl * weight;
                 }
                 let gn = actor_acc.clip_global_norm(cfg.optim.max_grad_norm)?;
                 critic_acc.clip_global_norm(cfg.optim.max_grad_norm)?;
-                run.add("train/actor/grad_norm", gn);
+                run.add(key::GRAD_NORM, gn);
                 self.actor_opt.apply(&actor_acc.grads)?;
                 self.critic_opt.apply(&critic_acc.grads)?;
                 done_steps += 1;
@@ -240,16 +273,22 @@ impl Trainer {
             }
         }
         run.into_metrics(&mut metrics);
-        metrics.insert("train/actor/target_kl_stop".into(), stopped_early);
-        metrics.insert("time/rollout_s".into(), rollout_s);
-        metrics.insert("time/update_s".into(), t1.elapsed().as_secs_f64());
+        metrics.insert(key::TARGET_KL_STOP.into(), stopped_early);
+        metrics.insert(key::TIME_UPDATE.into(), t1.elapsed().as_secs_f64());
         self.iteration += 1;
-        metrics.insert("iteration".into(), self.iteration as f64);
+        metrics.insert(key::ITERATION.into(), self.iteration as f64);
         Ok(metrics)
     }
 
     /// Loss of one micro-batch: the configured algorithm's policy term + the critic's loss.
-    fn micro_batch_loss(&mut self, io: &PolicyIo, old: &Pi0, theta_is_old: bool, batch: &[&ChunkSample], env_dims: usize) -> Result<(Tensor, RatioStats, Vec<(String, f64)>)> {
+    fn micro_batch_loss(
+        &mut self,
+        io: &PolicyIo,
+        old: &Pi0,
+        theta_is_old: bool,
+        batch: &[&ChunkSample],
+        env_dims: usize,
+    ) -> Result<(Tensor, RatioStats, Vec<(String, f64)>)> {
         let cfg = &self.cfg;
         let dev = self.device.clone();
         let m = &self.model;
@@ -259,15 +298,15 @@ impl Trainer {
         let cache = if cfg.train_scope == TrainScope::Expert { cache.detach() } else { cache };
         let models = Models { theta: m, old, reference: &self.reference, noise_head: self.noise_head.as_ref(), theta_is_old, scope: cfg.train_scope };
         let PolicyLoss { loss: policy_loss, stats, mut extra } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, &mut self.rng)?;
-        extra.push(("train/actor/policy_loss".into(), policy_loss.to_scalar::<f32>()? as f64));
+        extra.push((key::POLICY_LOSS.into(), policy_loss.to_scalar::<f32>()? as f64));
         // Critic on detached expert features of the current θ.
         let feats = value_features(m, &cache.detach(), &mb.obs.state)?;
         let values = self.value_head.forward(&feats)?;
         let old_v = Tensor::from_vec(batch.iter().map(|s| s.value).collect::<Vec<f32>>(), batch.len(), &dev)?;
         let rets = Tensor::from_vec(batch.iter().map(|s| s.ret).collect::<Vec<f32>>(), batch.len(), &dev)?;
         let (vloss, vclip) = value_loss(&values, &old_v, &rets, cfg.critic.value_clip, cfg.critic.huber_delta)?;
-        extra.push(("train/critic/value_loss".into(), vloss.to_scalar::<f32>()? as f64));
-        extra.push(("train/critic/value_clip_ratio".into(), vclip));
+        extra.push((key::VALUE_LOSS.into(), vloss.to_scalar::<f32>()? as f64));
+        extra.push((key::VALUE_CLIP_RATIO.into(), vclip));
         Ok(((policy_loss + vloss)?, stats, extra))
     }
 }

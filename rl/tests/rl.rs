@@ -3,6 +3,7 @@
 
 use candle_core::{DType, Device, Tensor, Var};
 use rand::SeedableRng;
+use robofft_env::VecEnv;
 use robofft_model::flow::gaussian;
 use robofft_model::init::random_weights;
 use robofft_model::weights::is_action_expert_param;
@@ -10,7 +11,6 @@ use robofft_model::{Observation, Params, Pi0, Pi0Config};
 use robofft_rl::arena::{Arena, ArenaConfig, ArenaEpisode, Demonstrator};
 use robofft_rl::config::{KlEstimator, TimeSampling};
 use robofft_rl::critic::value_loss;
-use robofft_rl::env::VecEnv;
 use robofft_rl::gae::{chunk_advantage, ChunkStep};
 use robofft_rl::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
 use robofft_rl::pi_rl::*;

@@ -40,7 +40,7 @@ pub struct BenchArgs {
     /// libero: no shadows/reflections/MSAA.
     #[arg(long)]
     fast_render: bool,
-    /// model, rl: `cpu`, or `cuda` (GPU 0; needs a build with `--features cuda`).
+    /// model, rl, checkpoint: `cpu`, `cuda` or `cuda:N` (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     device: String,
     /// checkpoint: the checkpoint directory to time (the robofft side of `scripts/bench_lerobot.sh`).
@@ -98,11 +98,7 @@ pub fn random_observation(cfg: &Pi0Config, b: usize, rng: &mut impl rand::Rng, d
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
-    let device = match args.device.as_str() {
-        "cpu" => Device::Cpu,
-        "cuda" => Device::new_cuda(0).map_err(|e| anyhow::anyhow!("--device cuda: {e} (build with `cargo build --release --features cuda`)"))?,
-        other => bail!("--device: `{other}` is not a device; choose cpu or cuda"),
-    };
+    let device = crate::device::parse(&args.device)?;
     if args.what == "rl" {
         return bench_rl(&args, &device);
     }
@@ -293,7 +289,10 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             }
         }
         let (sde_t, noise_t) = (table[0].1, table[1].1);
-        println!("  {:<36} {:>12} {:>8} {:>8}   {:>12} {:>8} {:>8}   {:>8}", "", "fused ms", "/SDE", "/Noise", "composed ms", "/SDE", "/Noise", "fused/composed");
+        println!(
+            "  {:<36} {:>12} {:>8} {:>8}   {:>12} {:>8} {:>8}   {:>8}",
+            "", "fused ms", "/SDE", "/Noise", "composed ms", "/SDE", "/Noise", "fused/composed"
+        );
         for (label, [f, c]) in &table {
             println!(
                 "  {label:<36} {:>12.2} {:>8.2} {:>8.2}   {:>12.2} {:>8.2} {:>8.2}   {:>8.2}",

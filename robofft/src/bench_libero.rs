@@ -4,8 +4,8 @@
 
 use anyhow::Result;
 use rand::{Rng, SeedableRng};
+use robofft_env::VecEnv;
 use robofft_libero_bridge::{LiberoConfig, LiberoEnv, Suite};
-use robofft_rl::env::VecEnv;
 use std::time::Instant;
 
 pub struct LiberoBenchArgs {

@@ -6,9 +6,9 @@
 use crate::policy::resolve_policy;
 use crate::video::write_video;
 use anyhow::{ensure, Context, Result};
-use candle_core::Device;
+
 use rand::SeedableRng;
-use robofft_libero_bridge::{LiberoConfig, LiberoEnv, StepLimit, Suite};
+use robofft_libero_bridge::{EvalSettings, LiberoConfig, LiberoEnv, StepLimit, Suite};
 use robofft_model::Pi0;
 use robofft_rl::policy_io::PolicyIo;
 use robofft_rl::rollout::evaluate;
@@ -19,6 +19,9 @@ use std::time::Instant;
 
 #[derive(clap::Args)]
 pub struct EvalArgs {
+    /// Where the model runs: cpu, cuda or cuda:N (a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
     /// Checkpoint directory or Hugging Face hub id.
     #[arg(long)]
     checkpoint: String,
@@ -64,7 +67,7 @@ fn parse_tasks(s: &str) -> Result<Vec<usize>> {
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let dev = Device::Cpu;
+    let dev = crate::device::parse(&args.device)?;
     let suite = Suite::parse(&args.suite)?;
     let tasks = match &args.tasks {
         Some(t) => parse_tasks(t)?,
@@ -81,12 +84,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let model = Pi0::new(policy.cfg(), &policy.params, &dev)?;
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("eval-{}-{}", suite.name(), crate::run_dir::utc_timestamp())));
     let envs = args.envs.unwrap_or(args.workers);
+    let step_limit = args.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval);
     let cfg = LiberoConfig {
         suite,
         tasks: tasks.clone(),
         num_envs: envs,
         num_workers: args.workers,
-        step_limit: args.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval),
+        step_limit,
         seed: args.seed,
         fast_render: args.fast_render,
         num_cameras: policy.cfg().num_cameras,
@@ -104,8 +108,19 @@ pub fn run(args: EvalArgs) -> Result<()> {
         args.workers,
         out.display()
     );
-    let info =
-        evaluate_libero(&model, &policy.io, &mut env, &tasks, args.trials, args.denoise_steps, args.replan_steps, args.video, &out.join("videos"), args.seed)?;
+    let info = evaluate_libero(
+        &model,
+        &policy.io,
+        &mut env,
+        &tasks,
+        args.trials,
+        args.denoise_steps,
+        args.replan_steps,
+        step_limit,
+        args.video,
+        &out.join("videos"),
+        args.seed,
+    )?;
     print_table(&info);
     std::fs::create_dir_all(&out)?;
     robofft_model::checkpoint::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&info)?.as_bytes())?;
@@ -113,9 +128,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     Ok(())
 }
 
-/// Runs `trials` episodes of each task (init states 0..trials) and returns lerobot-style eval info.
+/// Runs `trials` episodes of each task (init states 0..trials) under `step_limit` and returns lerobot-style
+/// eval info. Videos go to `video_dir/<suite>_<task>/eval_episode_<init state>_<success|failure>.{mp4,gif}`.
 #[allow(clippy::too_many_arguments)]
-/// Videos go to `video_dir/<suite>_<task>/eval_episode_<init state>_<success|failure>.{mp4,gif}`.
 pub fn evaluate_libero(
     model: &Pi0,
     io: &PolicyIo,
@@ -124,31 +139,35 @@ pub fn evaluate_libero(
     trials: usize,
     denoise: usize,
     replan: usize,
+    step_limit: StepLimit,
     videos_per_task: usize,
     video_dir: &Path,
     seed: u64,
 ) -> Result<serde_json::Value> {
     let per = env.tasks.first().map(|t| t.num_init_states).unwrap_or(50);
     ensure!(trials >= 1 && trials <= per, "trials must be in 1..={per} (the benchmark's init states per task)");
-    let saved_tasks = std::mem::replace(&mut env.cfg.tasks, tasks.to_vec());
     // Episode id ti·50 + trial = task tasks[ti], init state `trial` (LiberoEnv's mapping).
     let ids: Vec<u64> = (0..tasks.len()).flat_map(|ti| (0..trials).map(move |k| (ti * per + k) as u64)).collect();
-    env.record_only = Some(ids.iter().copied().filter(|&e| ((e as usize) % per) < videos_per_task).collect::<HashSet<u64>>());
-    let _ = env.take_episodes();
+    let record = ids.iter().copied().filter(|&e| ((e as usize) % per) < videos_per_task).collect::<HashSet<u64>>();
+    let mut session = env.evaluation(EvalSettings { tasks: tasks.to_vec(), step_limit, record })?;
     let t0 = Instant::now();
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let saved_progress = env.progress.replace(crate::progress::bar(ids.len() as u64, "eval"));
-    let result = evaluate(model, io, env, &ids, denoise, replan, &mut rng);
-    if let Some(p) = std::mem::replace(&mut env.progress, saved_progress) {
-        p.finish_and_clear();
-    }
-    env.cfg.tasks = saved_tasks;
-    env.record_only = None;
+    let bar = crate::progress::bar(ids.len() as u64, "eval");
+    let mut successes = 0;
+    let mut on_end = |r: &robofft_env::EpisodeRecord| {
+        bar.inc(1);
+        successes += r.success as usize;
+        bar.set_message(format!("{successes} successes"));
+    };
+    let result = evaluate(model, io, &mut session, &ids, denoise, replan, &mut rng, &mut on_end);
+    bar.finish_and_clear();
     result?;
     let eval_s = t0.elapsed().as_secs_f64();
-    let mut episodes = env.take_episodes();
+    let mut episodes = session.take_episodes();
+    let max_steps = session.env().max_episode_steps();
+    drop(session);
     episodes.sort_by_key(|e| e.episode);
-    let suite = env.cfg.suite.name();
+    let suite = env.cfg().suite.name();
     let mut per_task = Vec::new();
     let (mut all_succ, mut all_n, mut all_infra) = (0usize, 0usize, 0usize);
     let mut all_videos = Vec::new();
@@ -189,7 +208,7 @@ pub fn evaluate_libero(
     let mean_len = if episodes.is_empty() { 0.0 } else { episodes.iter().map(|e| e.length as f64).sum::<f64>() / episodes.len() as f64 };
     let group = json!({ "pc_success": pct(all_succ, all_n), "n_episodes": all_n, "avg_sum_reward": frac(all_succ, all_n), "avg_max_reward": frac(all_succ, all_n), "episode_len_mean": mean_len, "video_paths": all_videos });
     Ok(json!({
-        "protocol": { "suite": suite, "trials_per_task": trials, "num_steps_wait": env.cfg.num_steps_wait, "replan_steps": replan, "denoise_steps": denoise, "sampler": "ode", "max_steps": env.max_episode_steps(), "seed": seed, "fast_render": env.cfg.fast_render },
+        "protocol": { "suite": suite, "trials_per_task": trials, "num_steps_wait": env.cfg().num_steps_wait, "replan_steps": replan, "denoise_steps": denoise, "sampler": "ode", "max_steps": max_steps, "seed": seed, "fast_render": env.cfg().fast_render },
         "per_task": per_task,
         "per_group": { suite: group },
         "overall": { "pc_success": pct(all_succ, all_n), "n_episodes": all_n, "infra_failures": all_infra, "avg_sum_reward": frac(all_succ, all_n), "avg_max_reward": frac(all_succ, all_n), "episode_len_mean": mean_len, "eval_s": eval_s, "eval_ep_s": eval_s / (all_n + all_infra).max(1) as f64, "video_paths": all_videos },

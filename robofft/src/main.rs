@@ -4,6 +4,7 @@ mod bench;
 mod bench_libero;
 mod bench_memory;
 mod bench_update;
+mod device;
 mod eval;
 mod export;
 mod finetune;
@@ -14,6 +15,7 @@ mod progress;
 mod quickstart;
 mod run_config;
 mod run_dir;
+mod runner;
 mod sample;
 mod video;
 

@@ -5,6 +5,7 @@
 use crate::run_dir::RunDir;
 use anyhow::{anyhow, Result};
 use plotters::prelude::*;
+use robofft_rl::metrics as key;
 use std::sync::Once;
 
 static FONT: &[u8] = include_bytes!("../assets/DejaVuSans.ttf");
@@ -12,10 +13,10 @@ static REGISTER: Once = Once::new();
 
 /// (file stem, title, metric keys).
 const PANELS: &[(&str, &str, &[&str])] = &[
-    ("success", "success rate", &["env/success_once", "eval/success"]),
-    ("kl", "KL", &["train/actor/kl_ref", "train/actor/approx_kl"]),
-    ("clip_fraction", "clip fraction", &["train/actor/clip_fraction"]),
-    ("losses", "losses", &["train/actor/policy_loss", "train/critic/value_loss"]),
+    ("success", "success rate", &[key::ENV_SUCCESS, key::EVAL_SUCCESS]),
+    ("kl", "KL", &[key::KL_REF, key::APPROX_KL]),
+    ("clip_fraction", "clip fraction", &[key::CLIP_FRACTION]),
+    ("losses", "losses", &[key::POLICY_LOSS, key::VALUE_LOSS]),
 ];
 
 pub fn write_plots(rd: &RunDir) -> Result<()> {
@@ -29,7 +30,7 @@ pub fn write_plots(rd: &RunDir) -> Result<()> {
         let series: Vec<(&str, Vec<(f64, f64)>)> = keys
             .iter()
             .map(|k| {
-                (*k, recs.iter().filter_map(|r| Some((r["env_steps"].as_f64()?, r.get(*k)?.as_f64()?))).filter(|(_, y)| y.is_finite()).collect::<Vec<_>>())
+                (*k, recs.iter().filter_map(|r| Some((r[key::ENV_STEPS].as_f64()?, r.get(*k)?.as_f64()?))).filter(|(_, y)| y.is_finite()).collect::<Vec<_>>())
             })
             .filter(|(_, pts)| !pts.is_empty())
             .collect();

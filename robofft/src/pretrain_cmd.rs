@@ -2,7 +2,7 @@
 //! imperfect demonstrations (the SFT stand-in the built-in RL runs start from), written as a checkpoint.
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device};
+use candle_core::DType;
 use robofft_model::weights::Layout;
 use robofft_model::{Pi0, Pi0Config};
 use robofft_rl::arena::Demonstrator;
@@ -13,6 +13,9 @@ use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct PretrainArgs {
+    /// Where the model runs: cpu, cuda or cuda:N (a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
     #[arg(long)]
     out: PathBuf,
     /// Continue behaviour cloning from this checkpoint (weights, tokenizer and norm stats kept) instead of
@@ -49,7 +52,7 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     if a.out.join("model.safetensors").exists() && !a.force {
         bail!("{} already holds a checkpoint; pass --force to overwrite it", a.out.display());
     }
-    let dev = Device::Cpu;
+    let dev = crate::device::parse(&a.device)?;
     // With --init, the checkpoint's tokenizer (its bytes) and norm stats travel with the policy.
     let init = match &a.init {
         Some(dir) => Some(LoadedPolicy::from_dir(dir, &dev).with_context(|| format!("--init {}", dir.display()))?),

@@ -132,11 +132,13 @@ pub struct RunSection {
     pub save_every: usize,
     /// Keep at most this many iteration checkpoints (0 = all).
     pub keep: usize,
+    /// Where the model runs: `cpu`, `cuda` or `cuda:N` (a build with `--features cuda`).
+    pub device: String,
 }
 
 impl Default for RunSection {
     fn default() -> Self {
-        Self { out_dir: "runs".into(), save_every: 1, keep: 0 }
+        Self { out_dir: "runs".into(), save_every: 1, keep: 0, device: "cpu".into() }
     }
 }
 
@@ -277,6 +279,7 @@ impl RunConfig {
         if self.run.save_every == 0 {
             bail!("run.save_every must be at least 1");
         }
+        crate::device::check(&self.run.device)?;
         Ok(())
     }
 

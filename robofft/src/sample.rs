@@ -3,7 +3,7 @@
 //! `state` [B,S], optional `noise` [B,H,A]; optional `x_t` [B,H,A] + `time` [B] to evaluate one velocity.
 
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device, Tensor};
+use candle_core::{DType, Tensor};
 use rand::SeedableRng;
 use robofft_model::checkpoint::Checkpoint;
 use robofft_model::flow::{gaussian, sample_with_cache, Sampler};
@@ -13,6 +13,9 @@ use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
 pub struct SampleArgs {
+    /// Where the model runs: cpu, cuda or cuda:N (a build with `--features cuda`).
+    #[arg(long, default_value = "cpu")]
+    device: String,
     #[arg(long)]
     checkpoint: PathBuf,
     #[arg(long)]
@@ -44,7 +47,7 @@ fn bool_rows(t: &Tensor, key: &str) -> Result<Vec<Vec<bool>>> {
 }
 
 pub fn run(args: SampleArgs) -> Result<()> {
-    let device = Device::Cpu;
+    let device = crate::device::parse(&args.device)?;
     let ck = Checkpoint::open(&args.checkpoint)?;
     let (model, _params, _) = ck.load_model(&device)?;
     let inputs = candle_core::safetensors::load(&args.inputs, &device).with_context(|| format!("reading {}", args.inputs.display()))?;

@@ -2,8 +2,8 @@
 //! `scripts/setup_libero.sh` installs, worker processes that are this package's `robofft` binary.
 //! Kept small (a few envs, tens of steps): one rendered step costs about 0.1–0.25 s on a CPU core.
 
+use robofft_env::VecEnv;
 use robofft_libero_bridge::{LiberoConfig, LiberoEnv, StepLimit, Suite};
-use robofft_rl::env::VecEnv;
 use std::time::Duration;
 
 fn config(suite: Suite, envs: usize, workers: usize) -> LiberoConfig {
@@ -163,7 +163,7 @@ fn a_killed_or_hung_worker_is_restarted_and_the_batch_completes() {
     assert!(out.iter().all(|(_, o)| !o.done()));
 
     // SIGSTOP: a hung worker is found by the timeout, killed and replaced.
-    env.cfg.step_timeout = Duration::from_secs(5);
+    env.set_step_timeout(Duration::from_secs(5));
     let pid0 = env.worker_pids()[0];
     unsafe { libc::kill(pid0 as i32, libc::SIGSTOP) };
     let out = env.step(&[0, 1], &a).unwrap();
@@ -194,7 +194,7 @@ fn tiny_pi0_drives_real_libero_through_the_rollout() {
     assert_eq!((env.worker_of(0), env.worker_of(1), env.worker_of(2)), (0, 1, 0));
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     // Episodes 0, 50, 100: tasks 0, 1, 2 from init state 0; 10 steps = two chunks of 5 (the tiny horizon).
-    let recs = evaluate(&model, &io, &mut env, &[0, 50, 100], 3, 5, &mut rng).unwrap();
+    let recs = evaluate(&model, &io, &mut env, &[0, 50, 100], 3, 5, &mut rng, &mut |_| {}).unwrap();
     assert_eq!(recs.len(), 3);
     for r in &recs {
         assert_eq!(r.length, 10, "{r:?}");

@@ -4,6 +4,7 @@
 use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective};
 use crate::algorithms::surrogate_ppo::{draws, loss_weights};
 use crate::config::RlConfig;
+use crate::metrics as key;
 use crate::ppo::RatioStats;
 use crate::surrogate::surrogate_loss;
 use anyhow::Result;
@@ -36,7 +37,7 @@ impl PolicyObjective for Drwr {
         let weights: Vec<f32> = mb.advantages.to_vec1::<f32>()?.iter().map(|&a| (a as f64 / cfg.drwr.temperature).min(3.0).exp() as f32).collect();
         let mean = weights.iter().sum::<f32>() / b as f32;
         let wt = Tensor::from_vec(weights.iter().map(|x| x / mean).collect::<Vec<f32>>(), b, mb.actions.device())?;
-        let extra = vec![("train/actor/fm_loss".to_string(), l_theta.mean_all()?.to_scalar::<f32>()? as f64)];
+        let extra = vec![(key::FM_LOSS.to_string(), l_theta.mean_all()?.to_scalar::<f32>()? as f64)];
         let stats = RatioStats { ratio_mean: 1.0, ratio_min: 1.0, ratio_max: 1.0, ..Default::default() };
         Ok(PolicyLoss { loss: (l_theta * wt)?.mean_all()?, stats, extra })
     }

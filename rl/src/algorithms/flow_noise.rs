@@ -3,6 +3,7 @@
 
 use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective};
 use crate::config::{RlConfig, RolloutSampler};
+use crate::metrics as key;
 use crate::pi_rl::flow_noise_log_prob;
 use crate::ppo::{clipped_objective, ClipConfig};
 use crate::rollout::executed_mask;
@@ -31,14 +32,19 @@ impl PolicyObjective for FlowNoise {
 
     fn policy_loss(&self, cfg: &RlConfig, models: &Models, theta_cache: &PrefixCache, mb: &MicroBatch, _rng: &mut StdRng) -> Result<PolicyLoss> {
         let head = models.noise_head.context("flow_noise trains a noise head, and none was built")?;
-        ensure!(mb.chain.len() == cfg.rollout.denoise_steps + 1, "flow_noise samples carry the whole chain ({} states), got {}", cfg.rollout.denoise_steps + 1, mb.chain.len());
+        ensure!(
+            mb.chain.len() == cfg.rollout.denoise_steps + 1,
+            "flow_noise samples carry the whole chain ({} states), got {}",
+            cfg.rollout.denoise_steps + 1,
+            mb.chain.len()
+        );
         let (_, h, a) = mb.actions.dims3()?;
         let mask = executed_mask(h, a, cfg.rollout.replan_steps, mb.env_dims, mb.actions.device())?;
         let (lp, ent) = flow_noise_log_prob(models.theta, head, theta_cache, &mb.obs.state, &mb.chain, &mask)?;
         let clip = ClipConfig { clip_low: cfg.ppo.clip_low, clip_high: cfg.ppo.clip_high, beta_neg: cfg.ppo.beta_neg };
         let (pg, stats) = clipped_objective(&(lp - &mb.old_log_prob)?, &mb.advantages, clip)?;
         let ent = ent.mean_all()?;
-        let extra = vec![("train/actor/entropy".to_string(), ent.to_scalar::<f32>()? as f64)];
+        let extra = vec![(key::ENTROPY.to_string(), ent.to_scalar::<f32>()? as f64)];
         Ok(PolicyLoss { loss: (pg - (ent * cfg.pi_rl.entropy_bonus)?)?, stats, extra })
     }
 }

@@ -1,5 +1,6 @@
 //! The environment interface every rollout uses: the built-in arena implements it, and so does the
-//! LIBERO bridge. A `VecEnv` steps a batch of environments with one action per environment.
+//! LIBERO bridge. A `VecEnv` steps a batch of environments with one action per environment. This crate is
+//! all the two sides share: the bridge sees neither the model's training nor the trainer.
 
 use robofft_model::preprocess::RgbImage;
 
@@ -48,4 +49,23 @@ pub trait VecEnv {
     }
     /// Steps the environments in `active` with one action each; returns the new observation and outcome.
     fn step(&mut self, active: &[usize], actions: &[Vec<f32>]) -> anyhow::Result<Vec<(EnvObservation, StepOutcome)>>;
+}
+
+/// What a rollout records of one finished episode.
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeRecord {
+    pub episode: u64,
+    pub success: bool,
+    pub length: usize,
+    pub ret: f32,
+    pub infra_failure: bool,
+}
+
+/// Success rate over the episodes that count (infrastructure failures do not); 0 when none does.
+pub fn success_rate(records: &[EpisodeRecord]) -> f64 {
+    let counted: Vec<&EpisodeRecord> = records.iter().filter(|r| !r.infra_failure).collect();
+    if counted.is_empty() {
+        return 0.0;
+    }
+    counted.iter().filter(|r| r.success).count() as f64 / counted.len() as f64
 }

@@ -1,0 +1,44 @@
+//! The names of the metrics an iteration reports, written once: the trainer emits them, the runner records
+//! them in `metrics.jsonl` and prints them, the plots read them.
+
+use std::collections::BTreeMap;
+
+pub type Metrics = BTreeMap<String, f64>;
+
+/// Rollout success rate (episodes that succeeded at least once, infrastructure failures not counted).
+pub const ENV_SUCCESS: &str = "env/success_once";
+pub const ENV_RETURN: &str = "env/return";
+pub const ENV_EPISODE_LEN: &str = "env/episode_len";
+pub const ENV_EPISODES: &str = "env/episodes";
+pub const ENV_INFRA_FAILURES: &str = "env/infra_failures";
+pub const ENV_CHUNK_SAMPLES: &str = "env/chunk_samples";
+/// Environment steps of the iteration's counted episodes (the x-axis of curves accumulates it).
+pub const ENV_STEPS_ITER: &str = "env/steps";
+pub const ACTOR_LR: &str = "train/actor/lr";
+pub const RATIO: &str = "train/actor/ratio";
+pub const RATIO_MIN: &str = "train/actor/ratio_min";
+pub const RATIO_MAX: &str = "train/actor/ratio_max";
+pub const CLIP_FRACTION: &str = "train/actor/clip_fraction";
+/// Low-variance estimate of KL(π_old‖π_θ).
+pub const APPROX_KL: &str = "train/actor/approx_kl";
+/// The surrogate KL(π_θ‖π_ref) (RoboFFT with β > 0).
+pub const KL_REF: &str = "train/actor/kl_ref";
+pub const GRAD_NORM: &str = "train/actor/grad_norm";
+pub const POLICY_LOSS: &str = "train/actor/policy_loss";
+pub const SURROGATE_LOSS: &str = "train/actor/surrogate_loss";
+pub const FM_LOSS: &str = "train/actor/fm_loss";
+pub const ENTROPY: &str = "train/actor/entropy";
+pub const TARGET_KL_STOP: &str = "train/actor/target_kl_stop";
+pub const VALUE_LOSS: &str = "train/critic/value_loss";
+pub const VALUE_CLIP_RATIO: &str = "train/critic/value_clip_ratio";
+pub const EXPLAINED_VARIANCE: &str = "train/critic/explained_variance";
+pub const TIME_ROLLOUT: &str = "time/rollout_s";
+pub const TIME_UPDATE: &str = "time/update_s";
+pub const ITERATION: &str = "iteration";
+/// Cumulative environment steps of the run (a `metrics.jsonl` field).
+pub const ENV_STEPS: &str = "env_steps";
+/// Held-out evaluation success (fraction).
+pub const EVAL_SUCCESS: &str = "eval/success";
+pub const EVAL_EPISODES: &str = "eval/episodes";
+pub const EVAL_EPISODE_LEN: &str = "eval/episode_len";
+pub const EVAL_INFRA_FAILURES: &str = "eval/infra_failures";

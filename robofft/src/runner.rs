@@ -1,0 +1,332 @@
+//! A finetuning run as a library component: its phases as functions, called in order by [`Run::run`]
+//! (CleanRL's loop, one level up): open (start policy, envs, trainer) → resume or baseline evaluation →
+//! per iteration: collect → update → evaluate (on its cadence) → record (metrics.jsonl, console) →
+//! checkpoint (on its cadence) — until the last iteration or a stop request. The CLI (`finetune.rs`) only
+//! parses arguments, prepares the run directory and turns Ctrl-C into a stop request.
+
+use crate::eval::evaluate_libero;
+use crate::policy::resolve_policy;
+use crate::run_config::{EnvKind, RunConfig};
+use crate::run_dir::RunDir;
+use anyhow::{bail, Result};
+use candle_core::{DType, Device};
+use robofft_env::VecEnv;
+use robofft_libero_bridge::{LiberoConfig, LiberoEnv, StepLimit};
+use robofft_model::weights::Layout;
+use robofft_model::Pi0Config;
+use robofft_rl::arena::{Arena, Demonstrator};
+use robofft_rl::builtin::{arena_config, eval_success, pretrain_builtin_with_progress};
+use robofft_rl::loaded_policy::LoadedPolicy;
+use robofft_rl::metrics::{self as key, Metrics};
+use robofft_rl::pretrain::PretrainConfig;
+use robofft_rl::Trainer;
+use serde_json::json;
+
+enum Envs {
+    Arena(Arena),
+    Libero(Box<LiberoEnv>),
+}
+
+impl Envs {
+    fn vec_env(&mut self) -> &mut dyn VecEnv {
+        match self {
+            Envs::Arena(a) => a,
+            Envs::Libero(l) => l.as_mut(),
+        }
+    }
+}
+
+/// Builds the policy RL starts from, writing it to `initial_policy/` when the run made it (so a resume
+/// neither re-pretrains nor depends on a random seed).
+fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPolicy> {
+    let init_dir = rd.root.join("initial_policy");
+    if init_dir.join("model.safetensors").is_file() {
+        return LoadedPolicy::from_dir(&init_dir, dev);
+    }
+    let made = if let Some(p) = &cfg.pretrain {
+        if cfg.policy.checkpoint != "builtin:tiny" {
+            bail!("[pretrain] starts from policy.checkpoint = \"builtin:tiny\", not `{}`", cfg.policy.checkpoint);
+        }
+        println!("[pretrain] behaviour cloning the tiny π0 on {} built-in demonstrations, {} steps", p.demos, p.steps);
+        let t0 = std::time::Instant::now();
+        let pcfg = PretrainConfig { steps: p.steps, batch_size: p.batch_size, lr: p.lr, seed: cfg.rl.seed, ..Default::default() };
+        let bar = crate::progress::steps_bar(p.steps as u64, "BC");
+        let (pre, curve) = pretrain_builtin_with_progress(&Pi0Config::tiny(), None, &Demonstrator::default(), p.demos, &pcfg, dev, &|s, loss| {
+            bar.set_position(s as u64);
+            bar.set_message(format!("loss {loss:.3}"));
+        })?;
+        bar.finish_and_clear();
+        println!("[pretrain] loss {:.3} → {:.3} in {:.0} s", curve[0], curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
+        Some(LoadedPolicy { source: "builtin:tiny + behaviour cloning".into(), ..pre })
+    } else if cfg.policy.checkpoint == "builtin:tiny" {
+        Some(resolve_policy("builtin:tiny", "", cfg.rl.seed, dev)?)
+    } else {
+        None
+    };
+    match made {
+        Some(p) => {
+            let tmp = rd.root.join(".tmp-initial_policy");
+            let _ = std::fs::remove_dir_all(&tmp);
+            p.write(&tmp, &p.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
+            std::fs::rename(&tmp, &init_dir)?;
+            Ok(p)
+        }
+        None => resolve_policy(&cfg.policy.checkpoint, &cfg.policy.revision, cfg.rl.seed, dev),
+    }
+}
+
+fn make_env(cfg: &RunConfig, model_cfg: &Pi0Config) -> Result<Envs> {
+    Ok(match cfg.env.kind {
+        EnvKind::Arena => Envs::Arena(Arena::new(arena_config(model_cfg), cfg.rl.rollout.num_envs)),
+        EnvKind::Libero => Envs::Libero(Box::new(LiberoEnv::new(LiberoConfig {
+            suite: cfg.env.suite()?,
+            tasks: cfg.env.tasks.clone(),
+            num_envs: cfg.rl.rollout.num_envs,
+            num_workers: cfg.env.num_workers,
+            step_limit: cfg.env.step_limit()?,
+            num_steps_wait: cfg.env.num_steps_wait,
+            fast_render: cfg.env.fast_render,
+            num_cameras: model_cfg.num_cameras,
+            record_frames: cfg.eval.videos > 0,
+            ..Default::default()
+        })?)),
+    })
+}
+
+/// An open run: everything its phases share.
+pub struct Run {
+    pub cfg: RunConfig,
+    pub rd: RunDir,
+    pub start: LoadedPolicy,
+    pub trainer: Trainer,
+    envs: Envs,
+    device: Device,
+    /// Environment steps of the run so far (the x-axis of its curves).
+    pub env_steps: u64,
+    rollout_bar: crate::progress::Progress,
+}
+
+/// How a run ended.
+#[derive(Debug, PartialEq, Eq)]
+pub enum Ended {
+    /// Every iteration done.
+    Done,
+    /// Stopped on request after saving the iteration it was in.
+    Stopped,
+}
+
+impl Run {
+    /// The start policy, the environments and the trainer of the run in `rd`, on `cfg.run.device`.
+    pub fn open(cfg: RunConfig, rd: RunDir) -> Result<Self> {
+        let device = crate::device::parse(&cfg.run.device)?;
+        let start = start_policy(&cfg, &rd, &device)?;
+        println!(
+            "[finetune] run {} — policy {}, {:?} on {:?} with {} envs, {} iterations, {}",
+            rd.root.display(),
+            start.source,
+            cfg.rl.algorithm,
+            cfg.env.kind,
+            cfg.rl.rollout.num_envs,
+            cfg.rl.iterations,
+            cfg.run.device
+        );
+        let envs = make_env(&cfg, start.cfg())?;
+        let mut trainer = Trainer::new(cfg.rl.clone(), start.cfg(), start.params.clone(), &device)?;
+        let update_bar = crate::progress::steps_bar(0, "update");
+        trainer.on_update_step = Some(Box::new(move |done, planned| {
+            update_bar.set_length(planned as u64);
+            update_bar.set_position(done as u64);
+            if done == planned {
+                update_bar.reset();
+            }
+        }));
+        let rollout_bar = crate::progress::bar(0, "rollout");
+        let bar = rollout_bar.clone();
+        trainer.on_rollout_episode = Some(Box::new(move |done, planned| {
+            bar.set_length(planned as u64);
+            bar.set_position(done as u64);
+        }));
+        Ok(Self { cfg, rd, start, trainer, envs, device, env_steps: 0, rollout_bar })
+    }
+
+    /// With `resume`, continues from the last checkpoint (training state, env steps, metrics cut back to
+    /// it); otherwise starts fresh, with a baseline evaluation when evaluations are on.
+    pub fn resume_or_start(&mut self, resume: bool) -> Result<()> {
+        match self.rd.last_checkpoint()? {
+            Some((it, dir)) if resume => {
+                let c = self.trainer.load_training_state(&dir.join("training_state"), &self.device)?;
+                self.env_steps = c.env_steps;
+                self.rd.truncate_metrics(it)?;
+                println!("[finetune] resumed from {} (iteration {it}, {} env steps)", dir.display(), self.env_steps);
+            }
+            _ => {
+                self.rd.truncate_metrics(0)?;
+                if self.cfg.eval.every > 0 {
+                    let ev = self.evaluate(0)?;
+                    println!("[eval] iteration 0: success {:.1}%", 100.0 * ev[0].1);
+                    let mut rec = json!({ key::ITERATION: 0, key::ENV_STEPS: 0 });
+                    for (k, v) in ev {
+                        rec[k] = json!(v);
+                    }
+                    self.rd.append_metrics(&rec)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Rollout of the current policy and its advantages.
+    pub fn collect(&mut self) -> Result<robofft_rl::trainer::Rollout> {
+        let r = self.trainer.collect(&self.start.io, self.envs.vec_env());
+        self.rollout_bar.reset();
+        let r = r?;
+        self.env_steps += r.metrics.get(key::ENV_STEPS_ITER).copied().unwrap_or(0.0) as u64;
+        Ok(r)
+    }
+
+    /// The update epochs on a rollout; the iteration's metrics.
+    pub fn update(&mut self, rollout: robofft_rl::trainer::Rollout) -> Result<Metrics> {
+        self.trainer.update(&self.start.io, rollout)
+    }
+
+    /// Held-out evaluation of the current policy with the ODE sampler: `eval/success` (fraction) and friends.
+    pub fn evaluate(&mut self, iteration: usize) -> Result<Vec<(String, f64)>> {
+        let (cfg, rl) = (&self.cfg, &self.cfg.rl);
+        match &mut self.envs {
+            Envs::Arena(_) => {
+                let s = eval_success(
+                    &self.trainer.model,
+                    &self.start.io,
+                    cfg.eval.episodes,
+                    rl.rollout.denoise_steps.max(10),
+                    rl.rollout.replan_steps,
+                    50,
+                    rl.seed,
+                )?;
+                Ok(vec![(key::EVAL_SUCCESS.into(), s), (key::EVAL_EPISODES.into(), cfg.eval.episodes as f64)])
+            }
+            Envs::Libero(env) => {
+                let tasks = if !cfg.eval.tasks.is_empty() {
+                    cfg.eval.tasks.clone()
+                } else if !cfg.env.tasks.is_empty() {
+                    cfg.env.tasks.clone()
+                } else {
+                    (0..env.tasks.len()).collect()
+                };
+                let out = self.rd.root.join("eval").join(format!("iteration_{iteration:06}"));
+                let videos = self.rd.root.join("videos").join(format!("iteration_{iteration:06}"));
+                let limit = cfg.eval.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval);
+                let info = evaluate_libero(
+                    &self.trainer.model,
+                    &self.start.io,
+                    env,
+                    &tasks,
+                    cfg.eval.episodes,
+                    10,
+                    rl.rollout.replan_steps,
+                    limit,
+                    cfg.eval.videos,
+                    &videos,
+                    7,
+                )?;
+                std::fs::create_dir_all(&out)?;
+                robofft_model::checkpoint::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&info)?.as_bytes())?;
+                let o = &info["overall"];
+                Ok(vec![
+                    (key::EVAL_SUCCESS.into(), o["pc_success"].as_f64().unwrap_or(0.0) / 100.0),
+                    (key::EVAL_EPISODES.into(), o["n_episodes"].as_f64().unwrap_or(0.0)),
+                    (key::EVAL_EPISODE_LEN.into(), o["episode_len_mean"].as_f64().unwrap_or(0.0)),
+                    (key::EVAL_INFRA_FAILURES.into(), o["infra_failures"].as_f64().unwrap_or(0.0)),
+                ])
+            }
+        }
+    }
+
+    /// Appends the iteration's record to metrics.jsonl and prints its console line.
+    pub fn record(&self, m: &Metrics, eval: &[(String, f64)]) -> Result<()> {
+        let it = self.trainer.iteration;
+        let mut rec = json!({ key::ITERATION: it, key::ENV_STEPS: self.env_steps });
+        for (k, v) in m.iter().filter(|(k, _)| k.as_str() != key::ITERATION).chain(eval.iter().map(|(k, v)| (k, v))) {
+            rec[k] = json!(v);
+        }
+        self.rd.append_metrics(&rec)?;
+        let g = |k: &str| m.get(k).copied().unwrap_or(f64::NAN);
+        let eval = eval.iter().find(|(k, _)| k == key::EVAL_SUCCESS).map(|(_, s)| format!("  eval {:.1}%", 100.0 * s)).unwrap_or_default();
+        println!(
+            "[it {it:>4}/{}] success {:.2}  len {:.0}  ratio {:.3} [{:.2}, {:.2}]  clip {:.2}  KL(ref) {:.4}  KL(old) {:.4}  loss π {:.4} V {:.4}  EV {:.2}  {:.1}s + {:.1}s{eval}",
+            self.cfg.rl.iterations,
+            g(key::ENV_SUCCESS),
+            g(key::ENV_EPISODE_LEN),
+            g(key::RATIO),
+            g(key::RATIO_MIN),
+            g(key::RATIO_MAX),
+            g(key::CLIP_FRACTION),
+            g(key::KL_REF),
+            g(key::APPROX_KL),
+            g(key::POLICY_LOSS),
+            g(key::VALUE_LOSS),
+            g(key::EXPLAINED_VARIANCE),
+            g(key::TIME_ROLLOUT),
+            g(key::TIME_UPDATE),
+        );
+        Ok(())
+    }
+
+    /// Saves the current iteration atomically (inference weights + training state), prunes old ones,
+    /// redraws the plots. Returns the checkpoint directory.
+    pub fn checkpoint(&self) -> Result<std::path::PathBuf> {
+        let (start, trainer, cfg) = (&self.start, &self.trainer, &self.cfg);
+        let dir = self.rd.save_checkpoint(trainer.iteration, |tmp| {
+            start.write(&tmp.join("pretrained_model"), &trainer.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
+            trainer.save_training_state(&tmp.join("training_state"), self.env_steps)?;
+            Ok(())
+        })?;
+        self.rd.prune(cfg.run.keep)?;
+        if let Err(e) = crate::plots::write_plots(&self.rd) {
+            tracing::warn!("plots not written: {e:#}");
+        }
+        Ok(dir)
+    }
+
+    /// The iterations, in order, until the last one or until `stop()` says so (checked after each).
+    pub fn run(&mut self, stop: &dyn Fn() -> bool) -> Result<Ended> {
+        let total = self.cfg.rl.iterations;
+        while self.trainer.iteration < total {
+            let rollout = self.collect()?;
+            let m = self.update(rollout)?;
+            let it = self.trainer.iteration;
+            let (stopping, last) = (stop(), it == total);
+            let every = self.cfg.eval.every;
+            let eval = if !stopping && every > 0 && (it % every == 0 || last) || (last && every == 0) { self.evaluate(it)? } else { vec![] };
+            self.record(&m, &eval)?;
+            if it % self.cfg.run.save_every == 0 || last || stopping {
+                let dir = self.checkpoint()?;
+                if stopping {
+                    println!("[finetune] interrupted: saved {}; continue with `robofft finetune --resume {}`", dir.display(), self.rd.root.display());
+                    return Ok(Ended::Stopped);
+                }
+            }
+        }
+        summary(&self.rd)?;
+        Ok(Ended::Done)
+    }
+}
+
+/// Before/after table from the metrics file.
+fn summary(rd: &RunDir) -> Result<()> {
+    let recs = rd.read_metrics()?;
+    let evals: Vec<(u64, f64)> = recs.iter().filter_map(|r| Some((r[key::ITERATION].as_u64()?, r.get(key::EVAL_SUCCESS)?.as_f64()?))).collect();
+    println!("[finetune] done: {}", rd.root.display());
+    if let (Some(first), Some(last)) = (evals.first(), evals.last()) {
+        println!("      | policy                 | held-out success |");
+        println!("      |------------------------|------------------|");
+        println!("      | iteration {:>4}         | {:>15.1}% |", first.0, 100.0 * first.1);
+        if last.0 != first.0 {
+            println!("      | iteration {:>4}         | {:>15.1}% |", last.0, 100.0 * last.1);
+        }
+    }
+    if let Some((it, dir)) = rd.last_checkpoint()? {
+        println!("      last checkpoint: {} (iteration {it}); export with `robofft export --run {} --out DIR`", dir.display(), rd.root.display());
+    }
+    Ok(())
+}
