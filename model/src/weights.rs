@@ -5,6 +5,7 @@
 //! - openpi-converted / `lerobot/pi0_base`: canonical names, tied embedding stored as `paligemma.lm_head.weight`.
 //! - lerobot `save_pretrained`: the same with a `model.` prefix.
 //! - legacy lerobot (transformers < 4.52): `paligemma.language_model.model.…`, `paligemma.vision_tower.…`.
+//!
 //! The expert's `lm_head` is random in converted files and never used: it is accepted and ignored.
 
 use crate::config::Pi0Config;

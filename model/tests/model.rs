@@ -69,8 +69,8 @@ fn mask_rule_hand_made_cases() {
     let m = make_attn_mask(&all(6), &ar);
     assert_eq!(m[0][0], vec![true, true, false, false, false, false], "prefix never sees the suffix");
     assert_eq!(m[0][2], vec![true, true, true, false, false, false], "state sees prefix + itself");
-    for i in 3..6 {
-        assert_eq!(m[0][i], vec![true; 6], "actions see everything, bidirectionally");
+    for row in &m[0][3..6] {
+        assert_eq!(row, &vec![true; 6], "actions see everything, bidirectionally");
     }
     // Padding: a padded key is invisible to every query, and a padded query row is empty.
     let pad = vec![vec![true, false, true, true]];
@@ -667,11 +667,11 @@ fn flow_matching_loss_matches_its_definition() -> R<()> {
     let loss = flow_matching_loss(&m, &cache, &obs.state, &actions, &t, &noise, Some(&mask))?;
     let a0 = repeat_rows(&actions, n)?;
     let rep = obs.repeat_rows(n)?;
-    for r in 0..2 * n {
-        let tr = t[r] as f64;
+    for (r, &tr) in t.iter().enumerate().take(2 * n) {
+        let tr = tr as f64;
         let x_t = ((noise.narrow(0, r, 1)? * tr)? + (a0.narrow(0, r, 1)? * (1.0 - tr))?)?;
         let row = rep.rows(r, 1)?;
-        let v = m.velocity_joint(&row, &x_t, &[t[r]])?.velocity;
+        let v = m.velocity_joint(&row, &x_t, &[tr as f32])?.velocity;
         let u = (noise.narrow(0, r, 1)? - a0.narrow(0, r, 1)?)?;
         let e = (v - u)?.sqr()?;
         assert!(max_abs_diff(&e, &loss.per_element.narrow(0, r, 1)?)? < 1e-4);

@@ -7,6 +7,10 @@
 //! loop in `trainer.rs`, data collection in `rollout.rs`, the built-in task in `arena.rs`, behaviour-cloning
 //! pretraining in `pretrain.rs`.
 
+// The π_RL kernels and the rollout take the tensors of their formula explicitly (model, cache, state, chain
+// states, grid, mask, rng): bundling them into structs would hide which quantity each step reads.
+#![allow(clippy::too_many_arguments)]
+
 pub mod algorithm;
 pub mod algorithms;
 pub mod arena;

@@ -16,8 +16,11 @@ pub struct PolicyIo {
     pub cfg: Pi0Config,
     pub tokenizer: PromptTokenizer,
     pub norm: NormStats,
-    prompt_cache: Mutex<HashMap<String, (Vec<u32>, Vec<bool>)>>,
+    prompt_cache: Mutex<HashMap<String, PromptTokens>>,
 }
+
+/// A prompt's token ids and the mask of its real tokens, at the model's prompt length.
+type PromptTokens = (Vec<u32>, Vec<bool>);
 
 impl PolicyIo {
     pub fn new(cfg: Pi0Config, tokenizer: PromptTokenizer, norm: NormStats) -> Self {

@@ -136,6 +136,8 @@ pub fn collect(
             let mut reward = vec![0f32; active.len()];
             let mut ended = vec![None; active.len()];
             let start_obs: Vec<EnvObservation> = active.iter().map(|&i| obs[i].clone()).collect();
+            // `step` indexes the inner (time) axis of every live env's plan.
+            #[allow(clippy::needless_range_loop)]
             for step in 0..cfg.replan_steps {
                 let live: Vec<usize> = (0..active.len()).filter(|&j| ended[j].is_none()).collect();
                 if live.is_empty() {

@@ -24,6 +24,9 @@ use std::time::Instant;
 use crate::metrics as key;
 pub use crate::metrics::Metrics;
 
+/// A named scalar of a micro-batch, averaged over the iteration.
+type Metric = (String, f64);
+
 /// One iteration's rollout, advantages filled in, ready for the update.
 pub struct Rollout {
     pub samples: Vec<ChunkSample>,
@@ -288,7 +291,7 @@ impl Trainer {
         theta_is_old: bool,
         batch: &[&ChunkSample],
         env_dims: usize,
-    ) -> Result<(Tensor, RatioStats, Vec<(String, f64)>)> {
+    ) -> Result<(Tensor, RatioStats, Vec<Metric>)> {
         let cfg = &self.cfg;
         let dev = self.device.clone();
         let m = &self.model;

@@ -231,15 +231,10 @@ fn flow_sde_std_table_and_log_probs_match_closed_forms() -> R<()> {
     let mean = transition_mean(&s.chain[k], &v, flow_grid(4)[k], 0.25, flow_sde_sigma(4, 0.5)[k])?;
     let std = flow_sde_std(4, 0.5)[k];
     let eps: Vec<Vec<Vec<f32>>> = ((&s.chain[k + 1] - mean)? / std)?.to_vec3()?;
-    for i in 0..2 {
-        let mut want = 0f64;
-        for h in 0..5 {
-            for d in 0..7 {
-                let e = eps[i][h][d] as f64;
-                want += -std.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln() - 0.5 * e * e;
-            }
-        }
-        assert!((want - s.log_prob[i] as f64).abs() < 1e-3 * want.abs().max(1.0));
+    for (sample, lp) in eps.iter().zip(&s.log_prob) {
+        // The executed elements: the first 5 steps × 7 env dims.
+        let want: f64 = sample[..5].iter().flat_map(|step| &step[..7]).map(|&e| -std.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln() - 0.5 * (e as f64).powi(2)).sum();
+        assert!((want - *lp as f64).abs() < 1e-3 * want.abs().max(1.0));
     }
     // The other steps are deterministic Euler steps.
     for j in (0..4).filter(|&j| j != k) {

@@ -297,9 +297,9 @@ impl Run {
             let it = self.trainer.iteration;
             let (stopping, last) = (stop(), it == total);
             let every = self.cfg.eval.every;
-            let eval = if !stopping && every > 0 && (it % every == 0 || last) || (last && every == 0) { self.evaluate(it)? } else { vec![] };
+            let eval = if !stopping && every > 0 && (it.is_multiple_of(every) || last) || (last && every == 0) { self.evaluate(it)? } else { vec![] };
             self.record(&m, &eval)?;
-            if it % self.cfg.run.save_every == 0 || last || stopping {
+            if it.is_multiple_of(self.cfg.run.save_every) || last || stopping {
                 let dir = self.checkpoint()?;
                 if stopping {
                     println!("[finetune] interrupted: saved {}; continue with `robofft finetune --resume {}`", dir.display(), self.rd.root.display());

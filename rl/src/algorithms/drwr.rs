@@ -20,7 +20,7 @@ impl PolicyObjective for Drwr {
         if cfg.surrogate.n_mc == 0 {
             bad.push("surrogate.n_mc must be > 0".into());
         }
-        if !(cfg.drwr.temperature > 0.0) {
+        if cfg.drwr.temperature.is_nan() || cfg.drwr.temperature <= 0.0 {
             bad.push(format!("drwr.temperature must be > 0, got {}", cfg.drwr.temperature));
         }
         if matches!(cfg.rollout.sampler, crate::config::RolloutSampler::FlowNoise) {
