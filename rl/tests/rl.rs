@@ -233,7 +233,8 @@ fn flow_sde_std_table_and_log_probs_match_closed_forms() -> R<()> {
     let eps: Vec<Vec<Vec<f32>>> = ((&s.chain[k + 1] - mean)? / std)?.to_vec3()?;
     for (sample, lp) in eps.iter().zip(&s.log_prob) {
         // The executed elements: the first 5 steps × 7 env dims.
-        let want: f64 = sample[..5].iter().flat_map(|step| &step[..7]).map(|&e| -std.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln() - 0.5 * (e as f64).powi(2)).sum();
+        let want: f64 =
+            sample[..5].iter().flat_map(|step| &step[..7]).map(|&e| -std.ln() - 0.5 * (2.0 * std::f64::consts::PI).ln() - 0.5 * (e as f64).powi(2)).sum();
         assert!((want - *lp as f64).abs() < 1e-3 * want.abs().max(1.0));
     }
     // The other steps are deterministic Euler steps.
