@@ -8,7 +8,7 @@ use crate::attention::{cached_attention, joint_attention, LayerCache, Rope};
 use crate::config::GemmaConfig;
 use crate::kernels::SuffixMask;
 use crate::layers::{gelu_tanh, GemmaRmsNorm, Linear};
-use crate::params::Params;
+use crate::params::ParamView;
 use candle_core::{Module, Result, Tensor};
 
 #[derive(Debug, Clone)]
@@ -35,18 +35,21 @@ pub struct Qkv {
 }
 
 impl GemmaLayer {
-    pub fn new(cfg: &GemmaConfig, p: &Params, prefix: &str) -> Result<Self> {
+    pub fn new(cfg: &GemmaConfig, p: &ParamView) -> Result<Self> {
         let eps = cfg.rms_norm_eps;
+        let (d, q, kv) = (cfg.width, cfg.num_heads * cfg.head_dim, cfg.num_kv_heads * cfg.head_dim);
+        let attn = p.pp("self_attn");
+        let mlp = p.pp("mlp");
         Ok(Self {
-            input_layernorm: p.rms_norm(&format!("{prefix}.input_layernorm"), eps)?,
-            q_proj: p.linear(&format!("{prefix}.self_attn.q_proj"), false)?,
-            k_proj: p.linear(&format!("{prefix}.self_attn.k_proj"), false)?,
-            v_proj: p.linear(&format!("{prefix}.self_attn.v_proj"), false)?,
-            o_proj: p.linear(&format!("{prefix}.self_attn.o_proj"), false)?,
-            post_attention_layernorm: p.rms_norm(&format!("{prefix}.post_attention_layernorm"), eps)?,
-            gate_proj: p.linear(&format!("{prefix}.mlp.gate_proj"), false)?,
-            up_proj: p.linear(&format!("{prefix}.mlp.up_proj"), false)?,
-            down_proj: p.linear(&format!("{prefix}.mlp.down_proj"), false)?,
+            input_layernorm: p.rms_norm("input_layernorm", d, eps)?,
+            q_proj: attn.linear("q_proj", d, q, false)?,
+            k_proj: attn.linear("k_proj", d, kv, false)?,
+            v_proj: attn.linear("v_proj", d, kv, false)?,
+            o_proj: attn.linear("o_proj", q, d, false)?,
+            post_attention_layernorm: p.rms_norm("post_attention_layernorm", d, eps)?,
+            gate_proj: mlp.linear("gate_proj", d, cfg.mlp_dim, false)?,
+            up_proj: mlp.linear("up_proj", d, cfg.mlp_dim, false)?,
+            down_proj: mlp.linear("down_proj", cfg.mlp_dim, d, false)?,
             num_heads: cfg.num_heads,
             num_kv_heads: cfg.num_kv_heads,
             head_dim: cfg.head_dim,
@@ -82,9 +85,10 @@ pub struct GemmaStack {
 }
 
 impl GemmaStack {
-    pub fn new(cfg: &GemmaConfig, p: &Params, root: &str) -> Result<Self> {
-        let layers = (0..cfg.depth).map(|i| GemmaLayer::new(cfg, p, &format!("{root}.layers.{i}"))).collect::<Result<_>>()?;
-        Ok(Self { layers, norm: p.rms_norm(&format!("{root}.norm"), cfg.rms_norm_eps)? })
+    /// `p`: the stack's scope (`…language_model` or `…gemma_expert.model`).
+    pub fn new(cfg: &GemmaConfig, p: &ParamView) -> Result<Self> {
+        let layers = (0..cfg.depth).map(|i| GemmaLayer::new(cfg, &p.pp("layers").pp(i))).collect::<Result<_>>()?;
+        Ok(Self { layers, norm: p.rms_norm("norm", cfg.width, cfg.rms_norm_eps)? })
     }
 }
 

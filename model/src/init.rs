@@ -18,7 +18,7 @@ use std::path::Path;
 pub fn random_weights(cfg: &Pi0Config, seed: u64, device: &Device) -> Result<HashMap<String, Tensor>> {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut out = HashMap::new();
-    for (name, shape) in expected_tensors(cfg) {
+    for (name, shape) in expected_tensors(cfg)? {
         let n: usize = shape.iter().product();
         let gemma = name.contains("language_model") || name.contains("gemma_expert");
         let (mean, std) = if gemma && name.ends_with("norm.weight") {

@@ -1,32 +1,57 @@
 //! Named parameter store the model is built from. A tensor is either a constant (frozen) or the tensor of a
 //! `Var` (trainable): which one is decided by the train scope, not by the model code.
+//!
+//! Modules take a scoped view (`ParamView`, in the spirit of candle's `vb.pp("self_attn")`) and ask it for
+//! each tensor by its local name *and shape*: a weight name and its shape are written once, in the module's
+//! constructor. Building the model against a recording store (`Params::recorder`) yields the table of every
+//! tensor an architecture needs (`weights::expected_tensors`), which loading, init and `info` use.
 
 use crate::layers::{GemmaRmsNorm, LayerNorm, Linear};
-use candle_core::{Result, Tensor, Var};
-use std::collections::HashMap;
+use candle_core::{DType, Device, Result, Tensor, Var};
+use std::collections::{BTreeMap, HashMap};
+use std::sync::{Arc, Mutex};
 
 #[derive(Clone, Default)]
 pub struct Params {
     tensors: HashMap<String, Tensor>,
+    /// Set on a recording store: every requested (name, shape) lands here, and `get` returns a zero-cost
+    /// broadcast placeholder instead of a stored tensor.
+    recorded: Option<Arc<Mutex<BTreeMap<String, Vec<usize>>>>>,
 }
 
 impl Params {
     pub fn new(tensors: HashMap<String, Tensor>) -> Self {
-        Self { tensors }
+        Self { tensors, recorded: None }
     }
-    pub fn get(&self, name: &str) -> Result<Tensor> {
-        self.tensors.get(name).cloned().ok_or_else(|| candle_core::Error::Msg(format!("missing parameter `{name}`")))
+
+    /// A store that holds nothing and records what a model built from it asks for.
+    pub fn recorder() -> Self {
+        Self { tensors: HashMap::new(), recorded: Some(Arc::default()) }
     }
-    pub fn linear(&self, prefix: &str, bias: bool) -> Result<Linear> {
-        let b = if bias { Some(self.get(&format!("{prefix}.bias"))?) } else { None };
-        Ok(Linear::new(self.get(&format!("{prefix}.weight"))?, b))
+
+    /// What a recording store was asked for: canonical name → shape.
+    pub fn recorded(&self) -> BTreeMap<String, Vec<usize>> {
+        self.recorded.as_ref().map(|r| r.lock().unwrap_or_else(|e| e.into_inner()).clone()).unwrap_or_default()
     }
-    pub fn rms_norm(&self, prefix: &str, eps: f64) -> Result<GemmaRmsNorm> {
-        Ok(GemmaRmsNorm { weight: self.get(&format!("{prefix}.weight"))?, eps })
+
+    /// The view at the root of the name tree.
+    pub fn root(&self) -> ParamView<'_> {
+        ParamView { params: self, prefix: String::new() }
     }
-    pub fn layer_norm(&self, prefix: &str, eps: f64) -> Result<LayerNorm> {
-        Ok(LayerNorm { weight: self.get(&format!("{prefix}.weight"))?, bias: self.get(&format!("{prefix}.bias"))?, eps })
+
+    /// The tensor `name`, which must have `shape`.
+    pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        if let Some(rec) = &self.recorded {
+            rec.lock().unwrap_or_else(|e| e.into_inner()).insert(name.to_string(), shape.to_vec());
+            return Tensor::zeros((), DType::F32, &Device::Cpu)?.broadcast_as(shape);
+        }
+        let t = self.tensors.get(name).ok_or_else(|| candle_core::Error::Msg(format!("missing parameter `{name}`")))?;
+        if t.dims() != shape {
+            return Err(candle_core::Error::Msg(format!("parameter `{name}` has shape {:?}, the architecture expects {shape:?}", t.dims())));
+        }
+        Ok(t.clone())
     }
+
     pub fn tensors(&self) -> &HashMap<String, Tensor> {
         &self.tensors
     }
@@ -55,6 +80,50 @@ impl Params {
             let t = if t.is_variable() { t.detach().copy()? } else { t.clone() };
             tensors.insert(k.clone(), t);
         }
-        Ok(Self { tensors })
+        Ok(Self { tensors, recorded: self.recorded.clone() })
+    }
+}
+
+/// A scope of the name tree: `pp("layers").pp(3)` names `…layers.3.…`.
+#[derive(Clone)]
+pub struct ParamView<'a> {
+    params: &'a Params,
+    prefix: String,
+}
+
+impl ParamView<'_> {
+    /// The sub-scope `name` (a module path like `self_attn` or a layer index).
+    pub fn pp(&self, name: impl std::fmt::Display) -> Self {
+        let prefix = if self.prefix.is_empty() { name.to_string() } else { format!("{}.{name}", self.prefix) };
+        Self { params: self.params, prefix }
+    }
+
+    fn full(&self, name: &str) -> String {
+        if self.prefix.is_empty() {
+            name.to_string()
+        } else {
+            format!("{}.{name}", self.prefix)
+        }
+    }
+
+    /// The tensor `name` of this scope, which must have `shape`.
+    pub fn get(&self, name: &str, shape: &[usize]) -> Result<Tensor> {
+        self.params.get(&self.full(name), shape)
+    }
+
+    /// `name.weight` [out, in] (PyTorch's layout) and, with `bias`, `name.bias` [out].
+    pub fn linear(&self, name: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
+        let p = self.pp(name);
+        let b = if bias { Some(p.get("bias", &[out_dim])?) } else { None };
+        Ok(Linear::new(p.get("weight", &[out_dim, in_dim])?, b))
+    }
+
+    pub fn rms_norm(&self, name: &str, dim: usize, eps: f64) -> Result<GemmaRmsNorm> {
+        Ok(GemmaRmsNorm { weight: self.pp(name).get("weight", &[dim])?, eps })
+    }
+
+    pub fn layer_norm(&self, name: &str, dim: usize, eps: f64) -> Result<LayerNorm> {
+        let p = self.pp(name);
+        Ok(LayerNorm { weight: p.get("weight", &[dim])?, bias: p.get("bias", &[dim])?, eps })
     }
 }

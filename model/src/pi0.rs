@@ -18,7 +18,7 @@ use crate::kernels::SuffixMask;
 use crate::layers::Linear;
 use crate::params::Params;
 use crate::siglip::VisionTower;
-use crate::weights::{EMBED, EXPERT, LM};
+use crate::weights::{EMBED, EXPERT, LM, PROJECTOR, VT};
 use candle_core::{Device, Module, Tensor, D};
 
 /// A batch of pre-processed observations.
@@ -178,17 +178,19 @@ pub fn posemb_sincos(t: &[f32], dim: usize, min_period: f64, max_period: f64, de
 impl Pi0 {
     pub fn new(cfg: &Pi0Config, p: &Params, device: &Device) -> Result<Self> {
         cfg.validate().map_err(|msg| Error::Input(format!("architecture: {msg}")))?;
+        let root = p.root();
+        let (d0, d1) = (cfg.paligemma.width, cfg.action_expert.width);
         Ok(Self {
             cfg: cfg.clone(),
-            vision: VisionTower::new(&cfg.vision, p)?,
-            embed_tokens: p.get(EMBED)?,
-            paligemma: GemmaStack::new(&cfg.paligemma, p, LM)?,
-            expert: GemmaStack::new(&cfg.action_expert, p, EXPERT)?,
-            state_proj: p.linear("state_proj", true)?,
-            action_in_proj: p.linear("action_in_proj", true)?,
-            action_time_mlp_in: p.linear("action_time_mlp_in", true)?,
-            action_time_mlp_out: p.linear("action_time_mlp_out", true)?,
-            action_out_proj: p.linear("action_out_proj", true)?,
+            vision: VisionTower::new(&cfg.vision, &root.pp(VT), &root.pp(PROJECTOR), d0)?,
+            embed_tokens: root.get(EMBED, &[cfg.vocab_size, d0])?,
+            paligemma: GemmaStack::new(&cfg.paligemma, &root.pp(LM))?,
+            expert: GemmaStack::new(&cfg.action_expert, &root.pp(EXPERT))?,
+            state_proj: root.linear("state_proj", cfg.state_dim, d1, true)?,
+            action_in_proj: root.linear("action_in_proj", cfg.action_dim, d1, true)?,
+            action_time_mlp_in: root.linear("action_time_mlp_in", 2 * d1, d1, true)?,
+            action_time_mlp_out: root.linear("action_time_mlp_out", d1, d1, true)?,
+            action_out_proj: root.linear("action_out_proj", d1, cfg.action_dim, true)?,
             device: device.clone(),
         })
     }

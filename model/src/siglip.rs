@@ -5,8 +5,7 @@
 
 use crate::config::VisionConfig;
 use crate::layers::{gelu_tanh, softmax_last, LayerNorm, Linear};
-use crate::params::Params;
-use crate::weights::{PROJECTOR, VT};
+use crate::params::ParamView;
 use candle_core::{Module, Result, Tensor};
 
 #[derive(Debug, Clone)]
@@ -23,17 +22,19 @@ struct EncoderLayer {
 }
 
 impl EncoderLayer {
-    fn new(cfg: &VisionConfig, p: &Params, prefix: &str) -> Result<Self> {
-        let eps = cfg.layer_norm_eps;
+    fn new(cfg: &VisionConfig, p: &ParamView) -> Result<Self> {
+        let (eps, d) = (cfg.layer_norm_eps, cfg.width);
+        let attn = p.pp("self_attn");
+        let mlp = p.pp("mlp");
         Ok(Self {
-            layer_norm1: p.layer_norm(&format!("{prefix}.layer_norm1"), eps)?,
-            q_proj: p.linear(&format!("{prefix}.self_attn.q_proj"), true)?,
-            k_proj: p.linear(&format!("{prefix}.self_attn.k_proj"), true)?,
-            v_proj: p.linear(&format!("{prefix}.self_attn.v_proj"), true)?,
-            out_proj: p.linear(&format!("{prefix}.self_attn.out_proj"), true)?,
-            layer_norm2: p.layer_norm(&format!("{prefix}.layer_norm2"), eps)?,
-            fc1: p.linear(&format!("{prefix}.mlp.fc1"), true)?,
-            fc2: p.linear(&format!("{prefix}.mlp.fc2"), true)?,
+            layer_norm1: p.layer_norm("layer_norm1", d, eps)?,
+            q_proj: attn.linear("q_proj", d, d, true)?,
+            k_proj: attn.linear("k_proj", d, d, true)?,
+            v_proj: attn.linear("v_proj", d, d, true)?,
+            out_proj: attn.linear("out_proj", d, d, true)?,
+            layer_norm2: p.layer_norm("layer_norm2", d, eps)?,
+            fc1: mlp.linear("fc1", d, cfg.mlp_dim, true)?,
+            fc2: mlp.linear("fc2", cfg.mlp_dim, d, true)?,
             num_heads: cfg.num_heads,
         })
     }
@@ -66,17 +67,19 @@ pub struct VisionTower {
 }
 
 impl VisionTower {
-    pub fn new(cfg: &VisionConfig, p: &Params) -> Result<Self> {
-        let w = p.get(&format!("{VT}.embeddings.patch_embedding.weight"))?;
-        let layers = (0..cfg.depth).map(|i| EncoderLayer::new(cfg, p, &format!("{VT}.encoder.layers.{i}"))).collect::<Result<_>>()?;
+    /// `p`: the vision tower's scope; `projector`: the multimodal projector's, into `out_width`.
+    pub fn new(cfg: &VisionConfig, p: &ParamView, projector: &ParamView, out_width: usize) -> Result<Self> {
+        let (d, ps) = (cfg.width, cfg.patch_size);
+        let patch = p.pp("embeddings").pp("patch_embedding");
+        let encoder = p.pp("encoder").pp("layers");
         Ok(Self {
-            patch_weight: w,
-            patch_bias: p.get(&format!("{VT}.embeddings.patch_embedding.bias"))?,
-            position_embedding: p.get(&format!("{VT}.embeddings.position_embedding.weight"))?,
-            layers,
-            post_layernorm: p.layer_norm(&format!("{VT}.post_layernorm"), cfg.layer_norm_eps)?,
-            projector: p.linear(PROJECTOR, true)?,
-            patch_size: cfg.patch_size,
+            patch_weight: patch.get("weight", &[d, 3, ps, ps])?,
+            patch_bias: patch.get("bias", &[d])?,
+            position_embedding: p.pp("embeddings").pp("position_embedding").get("weight", &[cfg.num_patches(), d])?,
+            layers: (0..cfg.depth).map(|i| EncoderLayer::new(cfg, &encoder.pp(i))).collect::<Result<_>>()?,
+            post_layernorm: p.layer_norm("post_layernorm", d, cfg.layer_norm_eps)?,
+            projector: Linear::new(projector.get("weight", &[out_width, d])?, Some(projector.get("bias", &[out_width])?)),
+            patch_size: ps,
         })
     }
 

@@ -10,6 +10,8 @@
 
 use crate::config::Pi0Config;
 use crate::error::{io_err, Error, Result};
+use crate::params::Params;
+use crate::pi0::Pi0;
 use candle_core::{DType, Device, Tensor};
 use std::collections::{BTreeMap, HashMap};
 use std::path::{Path, PathBuf};
@@ -22,7 +24,8 @@ pub const EMBED: &str = "paligemma_with_expert.paligemma.model.language_model.em
 /// Where `save_model` leaves the tied embedding (lexicographically first of the tied names).
 pub const TIED_LM_HEAD: &str = "paligemma_with_expert.paligemma.lm_head.weight";
 const EXPERT_LM_HEAD: &str = "paligemma_with_expert.gemma_expert.lm_head.weight";
-pub const PROJECTIONS: [&str; 5] = ["state_proj", "action_in_proj", "action_time_mlp_in", "action_time_mlp_out", "action_out_proj"];
+/// The VLM's subtree (SigLIP, projector, embedding, the Gemma prefix expert): frozen in the expert scope.
+const PALIGEMMA: &str = "paligemma_with_expert.paligemma.";
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Layout {
@@ -52,68 +55,19 @@ impl Layout {
     }
 }
 
-/// Every tensor the architecture needs, canonical name → shape (PyTorch `[out, in]` Linear layout).
-pub fn expected_tensors(cfg: &Pi0Config) -> BTreeMap<String, Vec<usize>> {
-    let mut m = BTreeMap::new();
-    let v = &cfg.vision;
-    let vw = v.width;
-    m.insert(format!("{VT}.embeddings.patch_embedding.weight"), vec![vw, 3, v.patch_size, v.patch_size]);
-    m.insert(format!("{VT}.embeddings.patch_embedding.bias"), vec![vw]);
-    m.insert(format!("{VT}.embeddings.position_embedding.weight"), vec![v.num_patches(), vw]);
-    for i in 0..v.depth {
-        let p = format!("{VT}.encoder.layers.{i}");
-        for ln in ["layer_norm1", "layer_norm2"] {
-            m.insert(format!("{p}.{ln}.weight"), vec![vw]);
-            m.insert(format!("{p}.{ln}.bias"), vec![vw]);
-        }
-        for proj in ["q_proj", "k_proj", "v_proj", "out_proj"] {
-            m.insert(format!("{p}.self_attn.{proj}.weight"), vec![vw, vw]);
-            m.insert(format!("{p}.self_attn.{proj}.bias"), vec![vw]);
-        }
-        m.insert(format!("{p}.mlp.fc1.weight"), vec![v.mlp_dim, vw]);
-        m.insert(format!("{p}.mlp.fc1.bias"), vec![v.mlp_dim]);
-        m.insert(format!("{p}.mlp.fc2.weight"), vec![vw, v.mlp_dim]);
-        m.insert(format!("{p}.mlp.fc2.bias"), vec![vw]);
-    }
-    m.insert(format!("{VT}.post_layernorm.weight"), vec![vw]);
-    m.insert(format!("{VT}.post_layernorm.bias"), vec![vw]);
-    let d0 = cfg.paligemma.width;
-    m.insert(format!("{PROJECTOR}.weight"), vec![d0, vw]);
-    m.insert(format!("{PROJECTOR}.bias"), vec![d0]);
-    m.insert(EMBED.to_string(), vec![cfg.vocab_size, d0]);
-    for (root, g) in [(LM, &cfg.paligemma), (EXPERT, &cfg.action_expert)] {
-        let (d, q, kv) = (g.width, g.num_heads * g.head_dim, g.num_kv_heads * g.head_dim);
-        for i in 0..g.depth {
-            let p = format!("{root}.layers.{i}");
-            m.insert(format!("{p}.self_attn.q_proj.weight"), vec![q, d]);
-            m.insert(format!("{p}.self_attn.k_proj.weight"), vec![kv, d]);
-            m.insert(format!("{p}.self_attn.v_proj.weight"), vec![kv, d]);
-            m.insert(format!("{p}.self_attn.o_proj.weight"), vec![d, q]);
-            m.insert(format!("{p}.mlp.gate_proj.weight"), vec![g.mlp_dim, d]);
-            m.insert(format!("{p}.mlp.up_proj.weight"), vec![g.mlp_dim, d]);
-            m.insert(format!("{p}.mlp.down_proj.weight"), vec![d, g.mlp_dim]);
-            m.insert(format!("{p}.input_layernorm.weight"), vec![d]);
-            m.insert(format!("{p}.post_attention_layernorm.weight"), vec![d]);
-        }
-        m.insert(format!("{root}.norm.weight"), vec![d]);
-    }
-    let d1 = cfg.action_expert.width;
-    for (name, out, inp) in [
-        ("state_proj", d1, cfg.state_dim),
-        ("action_in_proj", d1, cfg.action_dim),
-        ("action_time_mlp_in", d1, 2 * d1),
-        ("action_time_mlp_out", d1, d1),
-        ("action_out_proj", cfg.action_dim, d1),
-    ] {
-        m.insert(format!("{name}.weight"), vec![out, inp]);
-        m.insert(format!("{name}.bias"), vec![out]);
-    }
-    m
+/// Every tensor the architecture needs, canonical name → shape (PyTorch `[out, in]` Linear layout): what the
+/// model's constructors ask for, recorded by building it against an empty store, so each name and shape is
+/// written once, in its module.
+pub fn expected_tensors(cfg: &Pi0Config) -> Result<BTreeMap<String, Vec<usize>>> {
+    let rec = Params::recorder();
+    Pi0::new(cfg, &rec, &Device::Cpu)?;
+    Ok(rec.recorded())
 }
 
-/// True for the tensors of the action expert and the five projections: the default RL train scope.
+/// True for the tensors of the action expert and everything outside the PaliGemma VLM (the state/action/time
+/// projections): the default RL train scope.
 pub fn is_action_expert_param(name: &str) -> bool {
-    name.starts_with("paligemma_with_expert.gemma_expert.") || PROJECTIONS.iter().any(|p| name.starts_with(&format!("{p}.")))
+    !name.starts_with(PALIGEMMA)
 }
 
 /// Legacy lerobot (transformers < 4.52) module prefixes and their current names, used in both directions.
@@ -181,7 +135,7 @@ pub struct WeightsHeader {
 }
 
 fn validate(path: &Path, st: &safetensors::SafeTensors, cfg: &Pi0Config) -> Result<WeightsHeader> {
-    let expected = expected_tensors(cfg);
+    let expected = expected_tensors(cfg)?;
     let mut by_canonical: HashMap<String, String> = HashMap::new();
     let mut unexpected = Vec::new();
     let mut layout = None;
@@ -372,9 +326,9 @@ fn tensor_bytes(t: &Tensor) -> Result<Vec<u8>> {
 }
 
 /// Parameter counts by block, for `robofft info`.
-pub fn parameter_counts(cfg: &Pi0Config) -> Vec<(&'static str, usize)> {
+pub fn parameter_counts(cfg: &Pi0Config) -> Result<Vec<(&'static str, usize)>> {
     let mut counts: BTreeMap<&'static str, usize> = BTreeMap::new();
-    for (name, shape) in expected_tensors(cfg) {
+    for (name, shape) in expected_tensors(cfg)? {
         let n: usize = shape.iter().product();
         let block = if name.starts_with(VT) {
             "siglip vision tower"
@@ -391,5 +345,5 @@ pub fn parameter_counts(cfg: &Pi0Config) -> Vec<(&'static str, usize)> {
         };
         *counts.entry(block).or_insert(0) += n;
     }
-    counts.into_iter().collect()
+    Ok(counts.into_iter().collect())
 }

@@ -460,7 +460,7 @@ fn every_expected_tensor_is_used_by_the_model() -> R<()> {
     // A parameter the loader demands but the model never reads would make "0 missing keys" meaningless.
     let cfg = tiny();
     let all = random_weights(&cfg, 14, &dev())?;
-    for name in expected_tensors(&cfg).keys() {
+    for name in expected_tensors(&cfg)?.keys() {
         let mut t = all.clone();
         t.remove(name);
         assert!(Pi0::new(&cfg, &Params::new(t), &dev()).is_err(), "{name} is never read by Pi0::new");
@@ -693,5 +693,19 @@ fn observation_shape_errors_name_the_field() -> R<()> {
     obs.state = Tensor::zeros((2, 5), DType::F32, &dev())?;
     let e = m.prefix_cache(&obs).unwrap_err().to_string();
     assert!(e.contains("`state`") && e.contains("[2, 5]") && e.contains("[2, 8]"), "{e}");
+    Ok(())
+}
+
+/// The tensor table is derived from the constructors; these counts pin it from outside: the real π0 is the
+/// 776 tensors and 3 238 048 528 parameters that lerobot's `PI0Policy` loads strictly (`scripts/bench_lerobot.sh
+/// pi0` loads robofft's random π0 into it), and the table equalled the hand-written one it replaced for the
+/// tiny, mid and π0 presets.
+#[test]
+fn the_tensor_table_has_the_real_pi0_counts() -> R<()> {
+    for (name, tensors, params) in [("tiny", 88, 225_352usize), ("mid", 776, 50_928_190), ("pi0", 776, 3_238_048_528)] {
+        let table = expected_tensors(&Pi0Config::preset(name).unwrap())?;
+        let n: usize = table.values().map(|s| s.iter().product::<usize>()).sum();
+        assert_eq!((table.len(), n), (tensors, params), "{name}");
+    }
     Ok(())
 }

@@ -73,7 +73,7 @@ pub fn saved_floats_per_token_layer(g: &GemmaConfig, keys: usize) -> f64 {
 }
 
 fn param_count(cfg: &Pi0Config, pred: impl Fn(&str) -> bool) -> f64 {
-    expected_tensors(cfg).iter().filter(|(k, _)| pred(k)).map(|(_, s)| s.iter().product::<usize>() as f64).sum()
+    expected_tensors(cfg).unwrap_or_default().iter().filter(|(k, _)| pred(k)).map(|(_, s)| s.iter().product::<usize>() as f64).sum()
 }
 
 pub fn run(presets: &str, batch: usize) -> Result<()> {

@@ -166,7 +166,7 @@ fn info(dir: &std::path::Path) -> Result<()> {
         cfg.num_cameras, cfg.max_token_len, cfg.vocab_size, cfg.state_dim, cfg.action_horizon, cfg.action_dim
     );
     println!("sequence        prefix {} tokens, suffix {} tokens", cfg.prefix_len(), cfg.suffix_len());
-    let counts = weights::parameter_counts(cfg);
+    let counts = weights::parameter_counts(cfg)?;
     let total: usize = counts.iter().map(|(_, n)| n).sum();
     println!("parameters      {} total", human(total));
     for (block, n) in counts {
