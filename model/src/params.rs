@@ -11,12 +11,15 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
 
+/// Canonical name → shape.
+pub type Shapes = BTreeMap<String, Vec<usize>>;
+
 #[derive(Clone, Default)]
 pub struct Params {
     tensors: HashMap<String, Tensor>,
     /// Set on a recording store: every requested (name, shape) lands here, and `get` returns a zero-cost
     /// broadcast placeholder instead of a stored tensor.
-    recorded: Option<Arc<Mutex<BTreeMap<String, Vec<usize>>>>>,
+    recorded: Option<Arc<Mutex<Shapes>>>,
 }
 
 impl Params {
@@ -30,7 +33,7 @@ impl Params {
     }
 
     /// What a recording store was asked for: canonical name → shape.
-    pub fn recorded(&self) -> BTreeMap<String, Vec<usize>> {
+    pub fn recorded(&self) -> Shapes {
         self.recorded.as_ref().map(|r| r.lock().unwrap_or_else(|e| e.into_inner()).clone()).unwrap_or_default()
     }
 
