@@ -12,4 +12,8 @@ export PYO3_PYTHON="${PYO3_PYTHON:-${ROBOFFT_LIBERO_VENV:-$PWD/.venv-libero}/bin
 # small to split, so candle's own 2-thread pool only spins (learning tests 518 s → 272 s, same figures).
 # Set RAYON_NUM_THREADS yourself to override.
 export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-1}"
+# The habits first: formatting (rustfmt.toml) and clippy with every warning an error (release profile: it
+# shares the dependencies' build with the tests below).
+cargo fmt --all -- --check
+cargo clippy --release --workspace --all-targets -- -D warnings
 cargo test --release --workspace

@@ -1,0 +1,116 @@
+use super::common::*;
+
+/// Directional finite difference along a random direction for one parameter, against Σ g·D.
+fn check_direction(var: &Var, grad: &Tensor, loss_fn: &dyn Fn() -> R<f64>, rng: &mut impl Rng, name: &str) -> R<()> {
+    let orig = var.as_tensor().copy()?;
+    // A unit-norm direction: the step stays small relative to the weights whatever the tensor's size.
+    let dir = gaussian(rng, orig.dims(), &dev())?;
+    let dir = (&dir / dir.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>()? as f64)?;
+    let analytic = (grad * &dir)?.sum_all()?.to_dtype(DType::F64)?.to_scalar::<f64>()?;
+    let h = 1e-2;
+    var.set(&(&orig + (&dir * h)?)?)?;
+    let lp = loss_fn()?;
+    var.set(&(&orig - (&dir * h)?)?)?;
+    let lm = loss_fn()?;
+    var.set(&orig)?;
+    let fd = (lp - lm) / (2.0 * h);
+    let tol = 2e-2 * analytic.abs().max(fd.abs()) + 2e-3;
+    assert!((analytic - fd).abs() <= tol, "{name}: analytic {analytic:.6} vs finite difference {fd:.6}");
+    assert!(analytic.abs() > 1e-4, "{name}: gradient is (nearly) zero: {analytic}");
+    Ok(())
+}
+
+#[test]
+fn gradients_of_every_block_match_finite_differences() -> R<()> {
+    let cfg = tiny();
+    let mut params = Params::new(random_weights(&cfg, 7, &dev())?);
+    let vars = params.make_trainable(|_| true)?;
+    let m = Pi0::new(&cfg, &params, &dev())?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(8);
+    let obs = observation(&cfg, &mut rng)?;
+    let actions = gaussian(&mut rng, &[2, cfg.action_horizon, cfg.action_dim], &dev())?;
+    let n = 2;
+    let t = vec![0.9f32, 0.3, 0.6, 0.05];
+    let noise = gaussian(&mut rng, &[2 * n, cfg.action_horizon, cfg.action_dim], &dev())?;
+    // Trainable prefix: the cache keeps its graph, so gradients reach SigLIP and the prefix expert.
+    let loss = || -> R<Tensor> {
+        let cache = m.prefix_cache(&obs)?;
+        Ok(flow_matching_loss(&m, &cache, &obs.state, &actions, &t, &noise, None)?.per_sample.sum_all()?)
+    };
+    let grads = loss()?.backward()?;
+    let eval = || -> R<f64> { Ok(loss()?.to_dtype(DType::F64)?.to_scalar::<f64>()?) };
+    let blocks = [
+        "vision_tower.vision_model.embeddings.patch_embedding.weight",
+        "vision_tower.vision_model.embeddings.patch_embedding.bias",
+        "vision_tower.vision_model.embeddings.position_embedding.weight",
+        "vision_tower.vision_model.encoder.layers.0.layer_norm1.weight",
+        "vision_tower.vision_model.encoder.layers.0.self_attn.q_proj.weight",
+        "vision_tower.vision_model.encoder.layers.0.self_attn.v_proj.bias",
+        "vision_tower.vision_model.encoder.layers.1.mlp.fc1.weight",
+        "vision_tower.vision_model.encoder.layers.1.layer_norm2.bias",
+        "vision_tower.vision_model.post_layernorm.weight",
+        "multi_modal_projector.linear.weight",
+        "language_model.embed_tokens.weight",
+        "language_model.layers.0.input_layernorm.weight",
+        "language_model.layers.0.self_attn.q_proj.weight",
+        "language_model.layers.1.self_attn.k_proj.weight",
+        "language_model.layers.1.self_attn.v_proj.weight",
+        "language_model.layers.0.self_attn.o_proj.weight",
+        "language_model.layers.0.mlp.gate_proj.weight",
+        "language_model.layers.0.mlp.up_proj.weight",
+        "language_model.layers.0.mlp.down_proj.weight",
+        "language_model.layers.0.post_attention_layernorm.weight",
+        "gemma_expert.model.layers.0.input_layernorm.weight",
+        "gemma_expert.model.layers.0.self_attn.q_proj.weight",
+        "gemma_expert.model.layers.1.self_attn.k_proj.weight",
+        "gemma_expert.model.layers.1.self_attn.v_proj.weight",
+        "gemma_expert.model.layers.1.self_attn.o_proj.weight",
+        "gemma_expert.model.layers.1.mlp.gate_proj.weight",
+        "gemma_expert.model.layers.1.mlp.up_proj.weight",
+        "gemma_expert.model.layers.1.mlp.down_proj.weight",
+        "gemma_expert.model.layers.1.post_attention_layernorm.weight",
+        "gemma_expert.model.norm.weight",
+        "state_proj.weight",
+        "action_in_proj.bias",
+        "action_time_mlp_in.weight",
+        "action_time_mlp_out.weight",
+        "action_out_proj.weight",
+        "action_out_proj.bias",
+    ];
+    let mut checked = 0;
+    for suffix in blocks {
+        let (name, var) = vars.iter().find(|(n, _)| n.ends_with(suffix)).unwrap_or_else(|| panic!("no parameter ends with {suffix}"));
+        let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient recorded"));
+        check_direction(var, g, &eval, &mut rng, name)?;
+        checked += 1;
+    }
+    assert_eq!(checked, blocks.len());
+    // The last prefix layer's MLP and the prefix final norm never influence the actions: no gradient.
+    let last_mlp = vars.iter().find(|(n, _)| n.ends_with("language_model.layers.1.mlp.up_proj.weight")).unwrap();
+    assert!(grads.get(last_mlp.1.as_tensor()).is_none_or(|g| g.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() == 0.0));
+    Ok(())
+}
+
+#[test]
+fn frozen_prefix_gives_the_same_expert_gradients_as_the_joint_forward() -> R<()> {
+    let cfg = tiny();
+    let mut params = Params::new(random_weights(&cfg, 9, &dev())?);
+    let vars = params.make_trainable(is_action_expert_param)?;
+    assert!(vars.iter().all(|(n, _)| n.starts_with("paligemma_with_expert.gemma_expert") || !n.starts_with("paligemma")));
+    let m = Pi0::new(&cfg, &params, &dev())?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(10);
+    let obs = observation(&cfg, &mut rng)?;
+    let x_t = gaussian(&mut rng, &[2, cfg.action_horizon, cfg.action_dim], &dev())?;
+    let t = [0.4f32, 0.8];
+    let cache = m.prefix_cache(&obs)?.detach();
+    let g_cached = m.velocity(&cache, &obs.state, &x_t, &t)?.velocity.sqr()?.sum_all()?.backward()?;
+    let g_joint = m.velocity_joint(&obs, &x_t, &t)?.velocity.sqr()?.sum_all()?.backward()?;
+    for (name, var) in &vars {
+        let a = g_cached.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient (cached)"));
+        let b = g_joint.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient (joint)"));
+        let d = max_abs_diff(a, b)?;
+        let s = b.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(d <= 1e-4 * s.max(1.0), "{name}: cached vs joint gradient differ by {d} (scale {s})");
+    }
+    Ok(())
+}

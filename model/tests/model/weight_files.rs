@@ -1,0 +1,224 @@
+use super::common::*;
+
+#[test]
+fn save_load_round_trip_is_bit_exact_in_every_layout() -> R<()> {
+    let cfg = tiny();
+    let tensors = random_weights(&cfg, 11, &dev())?;
+    let dir = tempfile::tempdir()?;
+    for layout in [Layout::OpenpiConverted, Layout::Lerobot, Layout::LerobotLegacy] {
+        let path = dir.path().join(format!("{}.safetensors", layout.name()));
+        weights::save(&tensors, &path, layout, DType::F32)?;
+        let loaded = weights::load(&path, &cfg, &dev())?;
+        assert_eq!(loaded.layout, layout, "layout detection");
+        assert_eq!(loaded.tensors.len(), tensors.len());
+        for (k, t) in &tensors {
+            assert_eq!(bits(t), bits(&loaded.tensors[k]), "{k} in {}", layout.name());
+        }
+        // The stored names are the layout's: the tied embedding lives under lm_head, as save_model leaves it.
+        let st = candle_core::safetensors::load(&path, &dev())?;
+        let embed_key = weights::stored_name(weights::EMBED, layout);
+        assert!(embed_key.ends_with("lm_head.weight") && st.contains_key(&embed_key), "{embed_key}");
+        match layout {
+            Layout::OpenpiConverted => assert!(st.keys().all(|k| !k.starts_with("model."))),
+            Layout::Lerobot => assert!(st.contains_key("model.paligemma_with_expert.paligemma.model.language_model.layers.0.self_attn.q_proj.weight")),
+            Layout::LerobotLegacy => assert!(st.contains_key("model.paligemma_with_expert.paligemma.language_model.model.layers.0.self_attn.q_proj.weight")),
+        }
+    }
+    // bf16 on disk: loads as the bf16-rounded f32 values.
+    let path = dir.path().join("bf16.safetensors");
+    weights::save(&tensors, &path, Layout::Lerobot, DType::BF16)?;
+    let loaded = weights::load(&path, &cfg, &dev())?;
+    assert_eq!(loaded.stored_dtypes.get("bf16"), Some(&tensors.len()));
+    let k = "action_out_proj.weight";
+    let rounded = tensors[k].to_dtype(DType::BF16)?.to_dtype(DType::F32)?;
+    assert_eq!(bits(&rounded), bits(&loaded.tensors[k]));
+    Ok(())
+}
+
+fn write_raw(path: &std::path::Path, tensors: &HashMap<String, Tensor>) -> R<()> {
+    candle_core::safetensors::save(tensors, path)?;
+    Ok(())
+}
+
+fn openpi_named(tensors: &HashMap<String, Tensor>) -> HashMap<String, Tensor> {
+    tensors.iter().map(|(k, v)| (weights::stored_name(k, Layout::OpenpiConverted), v.clone())).collect()
+}
+
+fn load_err(path: &std::path::Path, cfg: &Pi0Config) -> String {
+    match weights::load(path, cfg, &dev()) {
+        Ok(_) => panic!("{} loaded but should not", path.display()),
+        Err(e) => e.to_string(),
+    }
+}
+
+#[test]
+fn bad_weights_give_clear_errors() -> R<()> {
+    let cfg = tiny();
+    let good = openpi_named(&random_weights(&cfg, 12, &dev())?);
+    let dir = tempfile::tempdir()?;
+
+    let missing_key = "paligemma_with_expert.gemma_expert.model.layers.1.mlp.down_proj.weight";
+    let mut t = good.clone();
+    t.remove(missing_key);
+    t.insert("paligemma_with_expert.something_else.weight".into(), Tensor::zeros(3, DType::F32, &dev())?);
+    let wrong = "state_proj.weight";
+    t.insert(wrong.into(), Tensor::zeros((7, 3), DType::F32, &dev())?);
+    let p = dir.path().join("bad_keys.safetensors");
+    write_raw(&p, &t)?;
+    let e = load_err(&p, &cfg);
+    assert!(e.contains(&p.display().to_string()), "names the file: {e}");
+    assert!(e.contains(missing_key), "names the missing key: {e}");
+    assert!(e.contains("paligemma_with_expert.something_else.weight"), "names the unexpected key: {e}");
+    assert!(e.contains("state_proj.weight: expected [32, 8], found [7, 3]"), "expected vs found shape: {e}");
+
+    // Truncated: a prefix of a valid file.
+    let full = dir.path().join("good.safetensors");
+    write_raw(&full, &good)?;
+    let bytes = std::fs::read(&full)?;
+    for (name, data) in [
+        ("truncated", bytes[..bytes.len() / 2].to_vec()),
+        ("header_cut", bytes[..12].to_vec()),
+        ("garbage", b"definitely not safetensors".to_vec()),
+        ("empty", vec![]),
+    ] {
+        let p = dir.path().join(format!("{name}.safetensors"));
+        std::fs::write(&p, data)?;
+        let e = load_err(&p, &cfg);
+        assert!(e.contains(&p.display().to_string()) && (e.contains("truncated or corrupt") || e.contains("safetensors")), "{name}: {e}");
+    }
+    let e = load_err(&dir.path().join("absent.safetensors"), &cfg);
+    assert!(e.contains("absent.safetensors"), "{e}");
+
+    // Unsupported dtype names the key.
+    let mut t = good.clone();
+    t.insert("action_out_proj.bias".into(), Tensor::zeros(cfg.action_dim, DType::U8, &dev())?);
+    let p = dir.path().join("dtype.safetensors");
+    write_raw(&p, &t)?;
+    let e = load_err(&p, &cfg);
+    assert!(e.contains("action_out_proj.bias") && e.contains("U8"), "{e}");
+
+    // A file for another architecture: every mismatch reported at once, not only the first.
+    let e = load_err(&full, &Pi0Config { action_dim: 16, ..tiny() });
+    assert!(e.matches("expected").count() >= 3, "{e}");
+    Ok(())
+}
+
+#[test]
+fn tied_embedding_and_expert_lm_head_conventions() -> R<()> {
+    let cfg = tiny();
+    let tensors = random_weights(&cfg, 13, &dev())?;
+    let dir = tempfile::tempdir()?;
+    // openpi-converted files carry the embedding only as paligemma.lm_head and an unused expert lm_head.
+    let mut t = openpi_named(&tensors);
+    assert!(t.contains_key("paligemma_with_expert.paligemma.lm_head.weight"));
+    t.insert("paligemma_with_expert.gemma_expert.lm_head.weight".into(), Tensor::zeros((cfg.vocab_size, cfg.action_expert.width), DType::F32, &dev())?);
+    let p = dir.path().join("converted.safetensors");
+    write_raw(&p, &t)?;
+    let loaded = weights::load(&p, &cfg, &dev())?;
+    assert_eq!(bits(&loaded.tensors[weights::EMBED]), bits(&tensors[weights::EMBED]));
+    // A file with both embed_tokens and the lm_head alias: embed_tokens wins.
+    let mut t = openpi_named(&tensors);
+    t.insert(weights::EMBED.into(), (tensors[weights::EMBED].clone() * 2.0)?);
+    let p = dir.path().join("both.safetensors");
+    write_raw(&p, &t)?;
+    let loaded = weights::load(&p, &cfg, &dev())?;
+    assert_eq!(bits(&loaded.tensors[weights::EMBED]), bits(&(tensors[weights::EMBED].clone() * 2.0)?));
+    // π0 files carrying π0.5's time-MLP names.
+    let mut t = openpi_named(&tensors);
+    for s in ["weight", "bias"] {
+        let v = t.remove(&format!("action_time_mlp_in.{s}")).unwrap();
+        t.insert(format!("time_mlp_in.{s}"), v);
+    }
+    let p = dir.path().join("renamed.safetensors");
+    write_raw(&p, &t)?;
+    weights::load(&p, &cfg, &dev())?;
+    Ok(())
+}
+
+#[test]
+fn every_expected_tensor_is_used_by_the_model() -> R<()> {
+    // A parameter the loader demands but the model never reads would make "0 missing keys" meaningless.
+    let cfg = tiny();
+    let all = random_weights(&cfg, 14, &dev())?;
+    for name in expected_tensors(&cfg)?.keys() {
+        let mut t = all.clone();
+        t.remove(name);
+        assert!(Pi0::new(&cfg, &Params::new(t), &dev()).is_err(), "{name} is never read by Pi0::new");
+    }
+    Ok(())
+}
+
+/// The tensor table is derived from the constructors; these counts pin it from outside: the real π0 is the
+/// 776 tensors and 3 238 048 528 parameters that lerobot's `PI0Policy` loads strictly (`scripts/bench_lerobot.sh
+/// pi0` loads robofft's random π0 into it), and the table equalled the hand-written one it replaced for the
+/// tiny, mid and π0 presets.
+#[test]
+fn the_tensor_table_has_the_real_pi0_counts() -> R<()> {
+    for (name, tensors, params) in [("tiny", 88, 225_352usize), ("mid", 776, 50_928_190), ("pi0", 776, 3_238_048_528)] {
+        let table = expected_tensors(&Pi0Config::preset(name).unwrap())?;
+        let n: usize = table.values().map(|s| s.iter().product::<usize>()).sum();
+        assert_eq!((table.len(), n), (tensors, params), "{name}");
+    }
+    Ok(())
+}
+
+#[test]
+fn checkpoint_configs_map_to_the_real_sizes() -> R<()> {
+    let openpi = serde_json::json!({"action_dim": 32, "action_horizon": 50, "paligemma_variant": "gemma_2b", "action_expert_variant": "gemma_300m", "precision": "bfloat16"});
+    assert_eq!(Pi0Config::from_checkpoint_json(&openpi)?, Pi0Config::pi0());
+    let lerobot = serde_json::json!({"type": "pi0", "chunk_size": 50, "n_action_steps": 50, "max_state_dim": 32, "max_action_dim": 32,
+        "paligemma_variant": "gemma_2b", "action_expert_variant": "gemma_300m", "tokenizer_max_length": 48});
+    assert_eq!(Pi0Config::from_checkpoint_json(&lerobot)?, Pi0Config::pi0());
+    let lora = serde_json::json!({"paligemma_variant": "gemma_2b_lora", "action_expert_variant": "gemma_300m_lora", "action_horizon": 10});
+    assert_eq!(Pi0Config::from_checkpoint_json(&lora)?.action_horizon, 10);
+    let e = Pi0Config::from_checkpoint_json(&serde_json::json!({"type": "pi05"})).unwrap_err();
+    assert!(e.contains("pi05"), "{e}");
+    let e = Pi0Config::from_checkpoint_json(&serde_json::json!({"paligemma_variant": "gemma_7b"})).unwrap_err();
+    assert!(e.contains("gemma_7b"), "{e}");
+    let e = Pi0Config::from_checkpoint_json(&serde_json::json!({"chunk_size": "fifty"})).unwrap_err();
+    assert!(e.contains("chunk_size"), "{e}");
+    // robofft's config.json is a plain lerobot PI0Config (draccus rejects unknown keys) for every size; a
+    // non-standard architecture goes to robofft_architecture.json beside it. Older files kept it inside.
+    let tiny_json = tiny().to_checkpoint_json(5);
+    assert!(tiny_json.get(robofft_model::config::ARCH_KEY).is_none());
+    assert_eq!(tiny_json["image_resolution"], serde_json::json!([56, 56]));
+    assert_eq!(tiny_json["input_features"]["observation.state"]["shape"], serde_json::json!([8]));
+    assert_eq!(tiny_json["output_features"]["action"]["shape"], serde_json::json!([8]));
+    assert!(tiny().architecture_json().is_some() && Pi0Config::pi0().architecture_json().is_none());
+    let mut old_style = tiny_json.clone();
+    old_style[robofft_model::config::ARCH_KEY] = tiny().architecture_json().unwrap();
+    assert_eq!(Pi0Config::from_checkpoint_json(&old_style)?, tiny());
+    // Architecture errors name the field.
+    let mut bad = tiny();
+    bad.action_expert.num_heads = 4;
+    assert!(bad.validate().unwrap_err().contains("num_heads"));
+    let dir = tempfile::tempdir()?;
+    let p = dir.path().join("arch.json");
+    std::fs::write(&p, r#"{"vision": {}, "bogus": 1}"#)?;
+    let e = Pi0Config::from_arch_file(&p).unwrap_err().to_string();
+    assert!(e.contains("arch.json"), "{e}");
+    Ok(())
+}
+
+#[test]
+fn init_writes_a_checkpoint_that_loads_back() -> R<()> {
+    let dir = tempfile::tempdir()?;
+    init_checkpoint(dir.path(), &tiny(), 0, Layout::Lerobot)?;
+    let ck = Checkpoint::open(dir.path())?;
+    assert_eq!(ck.config, tiny());
+    assert!(ck.tokenizer_path.is_some());
+    let (_, stats) = ck.norm_stats.as_ref().expect("norm stats");
+    assert_eq!(stats, &NormStats::neutral(8, 8));
+    let (m, params, loaded) = ck.load_model(&dev())?;
+    assert_eq!(loaded.layout, Layout::Lerobot);
+    let again = random_weights(&tiny(), 0, &dev())?;
+    for (k, t) in params.tensors() {
+        assert_eq!(bits(t), bits(&again[k]), "{k}");
+    }
+    assert_eq!(m.cfg, tiny());
+    // Missing config.json is named.
+    std::fs::remove_file(dir.path().join("config.json"))?;
+    let e = Checkpoint::open(dir.path()).err().expect("must fail").to_string();
+    assert!(e.contains("config.json"), "{e}");
+    Ok(())
+}

@@ -1,0 +1,89 @@
+use super::common::*;
+
+#[test]
+fn hub_ids_resolve_in_a_fake_hf_cache() {
+    let dir = tempfile::tempdir().unwrap();
+    let cache = dir.path().join("hub");
+    let sha = "0123456789abcdef0123456789abcdef01234567";
+    let repo = cache.join("models--acme--pi0-tiny");
+    let snap = repo.join("snapshots").join(sha);
+    ok(&robofft(&["init", "--out", snap.to_str().unwrap()]));
+    std::fs::create_dir_all(repo.join("refs")).unwrap();
+    std::fs::write(repo.join("refs/main"), sha).unwrap();
+    let with = |vars: &[(&str, &Path)], args: &[&str]| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_robofft"));
+        c.args(args).env_remove("HF_HUB_CACHE").env_remove("HUGGINGFACE_HUB_CACHE").env_remove("HF_HOME");
+        for (k, v) in vars {
+            c.env(k, v);
+        }
+        c.output().unwrap()
+    };
+    let info = ok(&with(&[("HF_HUB_CACHE", &cache)], &["info", "acme/pi0-tiny"]));
+    assert!(info.contains(sha), "{info}");
+    // HF_HOME/hub, and a commit hash as the revision.
+    let home = dir.path();
+    ok(&with(&[("HF_HOME", home)], &["info", "acme/pi0-tiny", "--revision", sha]));
+    let e = err_of(&with(&[("HF_HUB_CACHE", &cache)], &["info", "acme/pi0-tiny", "--revision", "v2"]));
+    assert!(e.contains("refs/v2") && e.contains("HF_HUB_CACHE") && e.contains("local directory"), "{e}");
+    // Not cached: a download is tried through hf-hub (refused or unreachable here) unless HF_HUB_OFFLINE is set.
+    let e = err_of(&with(&[("HF_HUB_CACHE", &cache)], &["info", "acme/other"]));
+    assert!(e.contains("models--acme--other") && e.contains("downloading it failed"), "{e}");
+    let e = err_of(&with(&[("HF_HUB_CACHE", &cache), ("HF_HUB_OFFLINE", Path::new("1"))], &["info", "acme/other"]));
+    assert!(e.contains("HF_HUB_OFFLINE is set"), "{e}");
+    std::fs::remove_file(snap.join("model.safetensors")).unwrap();
+    assert!(err_of(&with(&[("HF_HUB_CACHE", &cache)], &["info", "acme/pi0-tiny"])).contains("no model.safetensors"));
+}
+
+/// The embedded default starts from the compiled-in BC checkpoint at its recorded success, and `pretrain
+/// --init` continues from a checkpoint with its norm stats (the normalised action space stays put).
+#[test]
+fn quickstart_starts_from_the_compiled_in_bc_policy_and_pretrain_continues_a_checkpoint() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = |p: &str| dir.path().join(p).to_str().unwrap().to_string();
+    let (runs, qs) = (d("runs"), d("qs"));
+    let mut args = vec!["quickstart".to_string(), "--out".into(), qs.clone()];
+    for s in [
+        "rl.iterations=1",
+        "rl.rollout.num_envs=4",
+        "rl.rollout.episodes_per_env=1",
+        "rl.ppo.minibatch_size=8",
+        "rl.ppo.micro_batch_size=8",
+        "rl.ppo.update_epochs=1",
+        "eval.every=1",
+        "eval.episodes=100",
+    ] {
+        args.extend(["--set".into(), s.into()]);
+    }
+    args.extend(["--set".into(), format!("run.out_dir={runs}")]);
+    let out = ok(&robofft(&args.iter().map(String::as_str).collect::<Vec<_>>()));
+    assert!(out.contains("policy builtin:arena_bc"), "{out}");
+    let start: f64 = out
+        .lines()
+        .find(|l| l.contains("iteration    0"))
+        .and_then(|l| l.split('|').nth(2))
+        .and_then(|c| c.trim().trim_end_matches('%').parse().ok())
+        .unwrap_or_else(|| panic!("no start row in:\n{out}"));
+    assert!((25.0..=65.0).contains(&start), "checkpoints/arena_bc records ~44 % on held-out episodes, got {start} % on 100");
+    assert!(Path::new(&qs).join("model.safetensors").exists());
+    let e = err_of(&robofft(&[
+        "finetune",
+        "--config",
+        workspace_root().join("configs/quickstart.toml").to_str().unwrap(),
+        "--set",
+        "policy.checkpoint=builtin:arena",
+        "--run-dir",
+        &d("bad"),
+    ]));
+    assert!(e.contains("unknown built-in policy `builtin:arena`"), "{e}");
+
+    let init = workspace_root().join("checkpoints/arena_bc");
+    let p = d("p");
+    ok(&robofft(&["pretrain", "--init", init.to_str().unwrap(), "--out", &p, "--steps", "3", "--demos", "4", "--eval-episodes", "0"]));
+    let norm = |root: &Path| -> serde_json::Value {
+        serde_json::from_str(&std::fs::read_to_string(root.join("assets/robofft/arena/norm_stats.json")).unwrap()).unwrap()
+    };
+    assert_eq!(norm(Path::new(&p)), norm(&init), "pretrain --init keeps the checkpoint's norm stats");
+    assert_eq!(std::fs::read(Path::new(&p).join("tokenizer.json")).unwrap(), std::fs::read(init.join("tokenizer.json")).unwrap());
+    let e = err_of(&robofft(&["pretrain", "--init", &d("missing"), "--out", &d("p2"), "--steps", "3"]));
+    assert!(e.contains("--init") && e.contains("missing"), "{e}");
+}

@@ -1,0 +1,104 @@
+//! Imports and helpers shared by the topic modules (glob-imported by each).
+#![allow(dead_code)]
+
+pub use candle_core::{DType, Device, Tensor};
+pub use rand::{Rng, SeedableRng};
+pub use robofft_model::flow::gaussian;
+pub use std::collections::HashMap;
+pub use std::path::{Path, PathBuf};
+pub use std::process::{Command, Output};
+
+pub fn robofft(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_robofft")).args(args).output().expect("robofft runs")
+}
+
+pub fn ok(out: &Output) -> String {
+    assert!(out.status.success(), "robofft failed:\n{}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+pub fn workspace_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).parent().unwrap().to_path_buf()
+}
+
+/// The reference interpreter: `$ROBOFFT_REF_PYTHON`, else the venv `scripts/setup_test_env.sh` makes.
+pub fn reference_python() -> PathBuf {
+    if let Ok(p) = std::env::var("ROBOFFT_REF_PYTHON") {
+        return p.into();
+    }
+    let p = workspace_root().join(".venv-ref/bin/python");
+    assert!(p.exists(), "{} not found: run `bash scripts/setup_test_env.sh` first (it creates the numpy venv)", p.display());
+    p
+}
+
+pub fn write_inputs(path: &Path, with_velocity: bool) -> HashMap<String, Tensor> {
+    let dev = Device::Cpu;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(42);
+    let (b, cams, s, l, sd, h, a) = (2, 3, 56, 16, 8, 5, 8);
+    let mut m = HashMap::new();
+    m.insert("images".into(), gaussian(&mut rng, &[b, cams, 3, s, s], &dev).unwrap().tanh().unwrap());
+    m.insert("image_masks".into(), Tensor::new(&[[1u8, 1, 0], [1, 0, 0]], &dev).unwrap());
+    let ids: Vec<i64> = (0..b * l).map(|_| rng.random_range(3..1024)).collect();
+    m.insert("tokens".into(), Tensor::from_vec(ids, (b, l), &dev).unwrap());
+    let tm: Vec<u8> = (0..b * l).map(|i| ((i % l) < if i < l { 6 } else { 12 }) as u8).collect();
+    m.insert("token_masks".into(), Tensor::from_vec(tm, (b, l), &dev).unwrap());
+    m.insert("state".into(), gaussian(&mut rng, &[b, sd], &dev).unwrap());
+    m.insert("noise".into(), gaussian(&mut rng, &[b, h, a], &dev).unwrap());
+    if with_velocity {
+        m.insert("x_t".into(), gaussian(&mut rng, &[b, h, a], &dev).unwrap());
+        m.insert("time".into(), Tensor::new(&[0.63f32, 0.17], &dev).unwrap());
+    }
+    candle_core::safetensors::save(&m, path).unwrap();
+    m
+}
+
+pub fn max_abs_diff(a: &Tensor, b: &Tensor) -> f64 {
+    (a.to_dtype(DType::F64).unwrap() - b.to_dtype(DType::F64).unwrap())
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f64>()
+        .unwrap()
+}
+
+pub fn err_of(out: &Output) -> String {
+    assert!(!out.status.success(), "expected a failure:\n{}", String::from_utf8_lossy(&out.stdout));
+    assert_eq!(out.status.code(), Some(1), "an error exit, not a panic: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// A short built-in run: BC of the random tiny π0 for a few steps, 4 RL iterations of 4 episodes, a checkpoint per iteration.
+pub fn small_run_args<'a>(run: &'a str, quick: &'a str) -> Vec<&'a str> {
+    let mut v = vec!["finetune", "--config", quick, "--run-dir", run];
+    for s in [
+        "policy.checkpoint=builtin:tiny",
+        "pretrain.steps=30",
+        "pretrain.demos=20",
+        "rl.iterations=4",
+        "rl.rollout.num_envs=4",
+        "rl.rollout.episodes_per_env=1",
+        "rl.ppo.minibatch_size=8",
+        "rl.ppo.micro_batch_size=8",
+        "rl.ppo.update_epochs=2",
+        "eval.every=0",
+        "eval.episodes=20",
+        "run.save_every=1",
+    ] {
+        v.push("--set");
+        v.push(s);
+    }
+    v
+}
+
+pub fn metric_series(run: &Path, key: &str) -> Vec<(u64, f64)> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| serde_json::from_str::<serde_json::Value>(l).unwrap())
+        .filter_map(|r| Some((r["iteration"].as_u64()?, r.get(key)?.as_f64()?)))
+        .collect()
+}

@@ -1,0 +1,7 @@
+//! The `robofft` binary end to end on the tiny model: init → info → sample, error paths, and parity of
+//! `robofft sample` with the independent float64 numpy re-derivation in `tests/reference/pi0_reference.py`.
+
+mod checkpoints;
+mod common;
+mod runs;
+mod sample;

@@ -1,0 +1,71 @@
+use super::common::*;
+
+#[test]
+fn init_info_sample_and_numpy_reference_parity() {
+    let dir = tempfile::tempdir().unwrap();
+    for layout in ["lerobot", "openpi"] {
+        let ck = dir.path().join(format!("tiny-{layout}"));
+        let ck_s = ck.to_str().unwrap();
+        ok(&robofft(&["init", "--preset", "tiny", "--out", ck_s, "--seed", "3", "--layout", layout]));
+        let again = robofft(&["init", "--preset", "tiny", "--out", ck_s]);
+        assert!(!again.status.success() && String::from_utf8_lossy(&again.stderr).contains("--force"));
+
+        let info = ok(&robofft(&["info", ck_s]));
+        let want_layout = if layout == "openpi" { "(openpi-converted layout)" } else { "(lerobot layout)" };
+        assert!(info.contains(want_layout), "{info}");
+        assert!(info.contains("parameters      225.4k total") && info.contains("f32 ×88"), "{info}");
+
+        let inputs = dir.path().join("inputs.safetensors");
+        write_inputs(&inputs, true);
+        let out = dir.path().join(format!("out-{layout}.safetensors"));
+        ok(&robofft(&["sample", "--checkpoint", ck_s, "--inputs", inputs.to_str().unwrap(), "--out", out.to_str().unwrap()]));
+        let got = candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
+        assert_eq!(got["actions"].dims(), &[2, 5, 8]);
+        assert_eq!(got["velocity"].dims(), &[2, 5, 8]);
+
+        let reference = dir.path().join(format!("ref-{layout}.safetensors"));
+        let script = workspace_root().join("tests/reference/pi0_reference.py");
+        let status = Command::new(reference_python())
+            .args([script.to_str().unwrap(), ck_s, inputs.to_str().unwrap(), reference.to_str().unwrap()])
+            .status()
+            .expect("reference runs");
+        assert!(status.success(), "numpy reference failed");
+        let want = candle_core::safetensors::load(&reference, &Device::Cpu).unwrap();
+        let dv = max_abs_diff(&got["velocity"], &want["velocity"]);
+        let da = max_abs_diff(&got["actions"], &want["actions"]);
+        let scale = want["actions"].abs().unwrap().mean_all().unwrap().to_scalar::<f64>().unwrap();
+        println!("{layout}: |Δvelocity|max = {dv:.2e}, |Δactions|max = {da:.2e} (mean |action| {scale:.3})");
+        assert!(dv < 1e-4, "velocity differs from the float64 reference by {dv}");
+        assert!(da < 1e-4, "10-step ODE actions differ from the float64 reference by {da}");
+        assert!(scale > 0.05, "degenerate actions");
+    }
+}
+
+#[test]
+fn sample_reports_bad_inputs() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("tiny");
+    ok(&robofft(&["init", "--out", ck.to_str().unwrap()]));
+    let inputs = dir.path().join("inputs.safetensors");
+    let mut m = write_inputs(&inputs, false);
+    m.remove("state");
+    candle_core::safetensors::save(&m, &inputs).unwrap();
+    let out = robofft(&["sample", "--checkpoint", ck.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", "/dev/null"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("`state`") && err.contains("inputs.safetensors"), "{err}");
+
+    m.insert("state".into(), Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap());
+    candle_core::safetensors::save(&m, &inputs).unwrap();
+    let out = robofft(&["sample", "--checkpoint", ck.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", "/dev/null"]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success() && err.contains("`state` has shape [2, 3], expected [2, 8]"), "{err}");
+
+    let out = robofft(&["info", dir.path().join("nope").to_str().unwrap()]);
+    assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("nope"));
+    // A corrupt weights file is an error, never a panic.
+    std::fs::write(ck.join("model.safetensors"), b"\x10\x00\x00\x00\x00\x00\x00\x00{\"a\":").unwrap();
+    let out = robofft(&["info", ck.to_str().unwrap()]);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("truncated or corrupt"), "{err}");
+}
