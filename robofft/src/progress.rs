@@ -165,3 +165,26 @@ pub fn bar(len: u64, what: &str) -> Progress {
 pub fn steps_bar(len: u64, what: &str) -> Progress {
     Progress::new(len, what, "steps")
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn a_plain_line_names_phase_count_rate_and_eta() {
+        let start = Instant::now() - Duration::from_secs(20);
+        let p = Plain {
+            what: "rollout".into(),
+            unit: "episodes",
+            len: 64,
+            pos: 16,
+            msg: "3 successes".into(),
+            start,
+            last_line: start,
+            interval: Some(Duration::from_secs(10)),
+        };
+        let line = p.line();
+        assert!(line.starts_with("[rollout] 16/64 episodes (25 %)  0.80 episodes/s  elapsed 20s  eta 1m00s  3 successes"), "{line}");
+        assert_eq!(hms(Duration::from_secs(3725)), "1h02m05s");
+    }
+}
