@@ -173,6 +173,20 @@ impl Pi0Config {
         1 + self.action_horizon
     }
 
+    /// A generous estimate of the activation memory one observation needs during inference (bytes, f32):
+    /// the largest live set of one prefix layer (hidden states, Q/K/V, the score matrix, the GeGLU MLP), the
+    /// prefix KV cache of every layer, and one SigLIP layer per camera, doubled for the allocator's slack.
+    /// Used to refuse batches that cannot fit before any work starts.
+    pub fn inference_bytes_per_observation(&self) -> f64 {
+        let (g, v) = (&self.paligemma, &self.vision);
+        let t = self.prefix_len() as f64;
+        let layer = t * (3.0 * g.width as f64 + 2.0 * g.mlp_dim as f64) + g.num_heads as f64 * t * t;
+        let cache = (g.depth * 2 * g.num_kv_heads * g.head_dim) as f64 * t;
+        let p = v.num_patches() as f64;
+        let vision = self.num_cameras as f64 * (p * (3.0 * v.width as f64 + v.mlp_dim as f64) + v.num_heads as f64 * p * p);
+        2.0 * 4.0 * (layer + cache + vision)
+    }
+
     /// Checks the constraints the architecture relies on; the message names the offending field.
     pub fn validate(&self) -> std::result::Result<(), String> {
         let v = &self.vision;

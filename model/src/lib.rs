@@ -22,5 +22,5 @@ pub mod weights;
 pub use config::Pi0Config;
 pub use error::{Error, Result};
 pub use flow::{sample_actions, Sampler};
-pub use params::Params;
+pub use params::{all_finite, Params};
 pub use pi0::{Observation, Pi0, PrefixCache};

@@ -11,6 +11,12 @@ use candle_core::{DType, Device, Result, Tensor, Var};
 use std::collections::{BTreeMap, HashMap};
 use std::sync::{Arc, Mutex};
 
+/// Whether every element of `t` is finite: `t − t` is 0 for a finite element and NaN for NaN or ±∞, so one
+/// elementwise pass and one sum answer it.
+pub fn all_finite(t: &Tensor) -> Result<bool> {
+    Ok((t - t)?.sum_all()?.to_dtype(DType::F32)?.to_scalar::<f32>()?.is_finite())
+}
+
 /// Canonical name → shape.
 pub type Shapes = BTreeMap<String, Vec<usize>>;
 

@@ -215,12 +215,17 @@ pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeigh
     let st = safetensors::SafeTensors::deserialize(&mmap).map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })?;
     let header = validate(path, &st, cfg)?;
     let mut tensors = HashMap::with_capacity(header.names.len());
+    let mut non_finite = Vec::new();
     for (canon, raw) in &header.names {
         let view = st.tensor(raw).map_err(|e| Error::Safetensors { path: path.into(), msg: format!("{raw}: {e}") })?;
         let dtype = st_dtype_to_candle(view.dtype()).expect("validated");
         let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
         // f32 on CPU: candle's CPU bf16 matmul widens on every call and is slower than f32.
-        tensors.insert(canon.clone(), t.to_dtype(DType::F32)?.to_device(device)?);
+        let t = t.to_dtype(DType::F32)?;
+        if !crate::params::all_finite(&t)? {
+            non_finite.push(raw.clone());
+        }
+        tensors.insert(canon.clone(), t.to_device(device)?);
         // The bytes are copied: drop their mapped pages from this process (they stay in the page cache), so
         // loading a 13 GB f32 π0 peaks at the tensors plus one tensor's pages, not tensors plus the file.
         #[cfg(unix)]
@@ -230,6 +235,12 @@ pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeigh
             // the file, and nothing reads this range again.
             let _ = unsafe { mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, offset, view.data().len()) };
         }
+    }
+    if !non_finite.is_empty() {
+        non_finite.sort();
+        let shown: Vec<&str> = non_finite.iter().take(5).map(String::as_str).collect();
+        let more = if non_finite.len() > 5 { format!(" and {} more", non_finite.len() - 5) } else { String::new() };
+        return Err(Error::Input(format!("{}: {} tensors hold NaN or ±inf: {}{more}", path.display(), non_finite.len(), shown.join(", "))));
     }
     Ok(LoadedWeights { tensors, layout: header.layout, stored_dtypes: header.stored_dtypes, path: path.into() })
 }

@@ -29,6 +29,8 @@ pub const SURROGATE_LOSS: &str = "train/actor/surrogate_loss";
 pub const FM_LOSS: &str = "train/actor/fm_loss";
 pub const ENTROPY: &str = "train/actor/entropy";
 pub const TARGET_KL_STOP: &str = "train/actor/target_kl_stop";
+/// Optimiser steps of the iteration skipped for a non-finite loss or gradient norm.
+pub const SKIPPED_UPDATES: &str = "train/skipped_updates";
 pub const VALUE_LOSS: &str = "train/critic/value_loss";
 pub const VALUE_CLIP_RATIO: &str = "train/critic/value_clip_ratio";
 pub const EXPLAINED_VARIANCE: &str = "train/critic/explained_variance";

@@ -53,6 +53,8 @@ pub struct Trainer {
     /// Called as each rollout episode ends with (episodes ended, episodes planned) of the iteration.
     pub on_rollout_episode: Option<Box<dyn Fn(usize, usize)>>,
     episode_counter: u64,
+    /// Optimiser steps skipped in a row for a non-finite loss or gradient.
+    nonfinite_streak: usize,
     rng: rand::rngs::StdRng,
     device: Device,
 }
@@ -95,6 +97,9 @@ impl Trainer {
     /// `params` are the pretrained weights (constants); the train scope decides which become `Var`s.
     pub fn new(cfg: RlConfig, pcfg: &robofft_model::Pi0Config, mut params: Params, device: &Device) -> Result<Self> {
         cfg.validate().map_err(|e| anyhow::anyhow!("rl config: {e}"))?;
+        if cfg.rollout.replan_steps > pcfg.action_horizon {
+            anyhow::bail!("rl.rollout.replan_steps = {} is out of range (1 to the model's action horizon, {})", cfg.rollout.replan_steps, pcfg.action_horizon);
+        }
         let reference_params = params.clone();
         let actor_vars = match cfg.train_scope {
             TrainScope::Expert => params.make_trainable(is_action_expert_param)?,
@@ -132,9 +137,22 @@ impl Trainer {
             on_update_step: None,
             on_rollout_episode: None,
             episode_counter: 0,
+            nonfinite_streak: 0,
             rng,
             device: device.clone(),
         })
+    }
+
+    /// The names of trainable tensors (policy, heads) that hold NaN or ±inf; empty when a checkpoint is safe.
+    pub fn non_finite_tensors(&self) -> Result<Vec<String>> {
+        let heads = self.value_head.mlp.vars.iter().chain(self.noise_head.iter().flat_map(|h| h.mlp.vars.iter()));
+        let mut bad = Vec::new();
+        for (name, v) in self.actor_vars.iter().chain(heads) {
+            if !robofft_model::all_finite(v.as_tensor())? {
+                bad.push(name.clone());
+            }
+        }
+        Ok(bad)
     }
 
     pub fn actor_optimizer(&self) -> &AdamW {
@@ -235,12 +253,14 @@ impl Trainer {
         let mut stopped_early = 0.0;
         let planned = cfg.ppo.update_epochs * samples.len().div_ceil(cfg.ppo.minibatch_size.max(1));
         let mut done_steps = 0;
+        let mut skipped = 0usize;
         'epochs: for _epoch in 0..cfg.ppo.update_epochs {
             order.shuffle(&mut self.rng);
             for mb in order.chunks(cfg.ppo.minibatch_size) {
                 let mut actor_acc = GradAccumulator::new(self.actor_opt.vars.len());
                 let mut critic_acc = GradAccumulator::new(self.critic_opt.vars.len());
                 let mut epoch_kl = 0.0;
+                let mut finite = true;
                 for micro in mb.chunks(cfg.ppo.micro_batch_size) {
                     let batch: Vec<&ChunkSample> = micro.iter().map(|&k| &samples[k]).collect();
                     let weight = micro.len() as f64 / mb.len() as f64;
@@ -250,6 +270,7 @@ impl Trainer {
                     actor_acc.add(&self.actor_opt.vars, &grads)?;
                     critic_acc.add(&self.critic_opt.vars, &grads)?;
                     for (k, v) in extra {
+                        finite &= v.is_finite();
                         run.add(&k, v);
                     }
                     run.add(key::RATIO, stats.ratio_mean);
@@ -259,7 +280,25 @@ impl Trainer {
                     epoch_kl += stats.approx_kl * weight;
                 }
                 let gn = actor_acc.clip_global_norm(cfg.optim.max_grad_norm)?;
-                critic_acc.clip_global_norm(cfg.optim.max_grad_norm)?;
+                let critic_gn = critic_acc.clip_global_norm(cfg.optim.max_grad_norm)?;
+                // A non-finite loss or gradient would poison θ and the moments: the step is skipped, and a
+                // streak of them ends the run.
+                if !(finite && gn.is_finite() && critic_gn.is_finite()) {
+                    skipped += 1;
+                    self.nonfinite_streak += 1;
+                    tracing::warn!(
+                        "iteration {}: skipped an optimiser step with a non-finite loss or gradient norm (actor {gn}, critic {critic_gn})",
+                        self.iteration + 1
+                    );
+                    if self.nonfinite_streak >= cfg.optim.max_nonfinite_updates {
+                        anyhow::bail!(
+                            "{} optimiser steps in a row had a non-finite loss or gradient norm (actor grad norm {gn}, critic {critic_gn}); stopped before saving anything non-finite. Lower rl.optim.actor_lr / value_lr, or check the policy's inputs and norm stats",
+                            self.nonfinite_streak
+                        );
+                    }
+                    continue;
+                }
+                self.nonfinite_streak = 0;
                 run.add(key::GRAD_NORM, gn);
                 self.actor_opt.apply(&actor_acc.grads)?;
                 self.critic_opt.apply(&critic_acc.grads)?;
@@ -276,6 +315,7 @@ impl Trainer {
             }
         }
         run.into_metrics(&mut metrics);
+        metrics.insert(key::SKIPPED_UPDATES.into(), skipped as f64);
         metrics.insert(key::TARGET_KL_STOP.into(), stopped_early);
         metrics.insert(key::TIME_UPDATE.into(), t1.elapsed().as_secs_f64());
         self.iteration += 1;

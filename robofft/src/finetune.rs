@@ -4,7 +4,7 @@
 //! Ctrl-C finishes the running iteration, saves a checkpoint and exits.
 
 use crate::run_config::RunConfig;
-use crate::run_dir::{utc_timestamp, RunDir};
+use crate::run_dir::{utc_timestamp, RunDir, RunLock};
 use crate::runner::Run;
 use anyhow::{bail, Context, Result};
 use std::path::PathBuf;
@@ -40,18 +40,30 @@ extern "C" fn on_sigint(_: libc::c_int) {
 }
 
 pub fn run(args: FinetuneArgs) -> Result<()> {
-    let (cfg, rd) = match &args.resume {
+    match &args.resume {
         Some(dir) => {
             let path = dir.join("config.toml");
             if !path.is_file() {
                 bail!("{} is not a robofft run directory (no config.toml)", dir.display());
             }
-            (RunConfig::load(&path, &args.set)?, RunDir { root: dir.clone() })
+            let rd = RunDir { root: dir.clone() };
+            let lock = rd.lock()?;
+            // Validated before anything is written: a refused --set leaves the run as it was.
+            let cfg = RunConfig::load(&path, &args.set)?;
+            run_in(cfg, rd, true, lock)
         }
         None => {
-            let cfg = RunConfig::load(args.config.as_deref().expect("clap: --config or --resume"), &args.set)?;
+            let cfg = RunConfig::load(args.config.as_deref().context("--config or --resume is required")?, &args.set)?;
             let root = args.run_dir.clone().unwrap_or_else(|| cfg.run.out_dir.join(format!("{}-{}", cfg.name, utc_timestamp())));
-            if root.exists() && std::fs::read_dir(&root)?.next().is_some() {
+            if root.exists() && !root.is_dir() {
+                bail!("--run-dir {} is a file, not a directory", root.display());
+            }
+            let existed = root.exists();
+            std::fs::create_dir_all(&root).with_context(|| format!("creating the run directory {}", root.display()))?;
+            let rd = RunDir { root: root.clone() };
+            let lock = rd.lock()?;
+            let contents = run_contents(&root)?;
+            if !contents.is_empty() {
                 if !args.overwrite {
                     bail!(
                         "{} already exists and is not empty: continue it with --resume {}, or pass --overwrite to replace it",
@@ -59,24 +71,52 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
                         root.display()
                     );
                 }
-                std::fs::remove_dir_all(&root).with_context(|| format!("removing {}", root.display()))?;
+                for p in contents {
+                    let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+                    r.with_context(|| format!("removing {} (--overwrite)", p.display()))?;
+                }
             }
-            std::fs::create_dir_all(&root).with_context(|| format!("creating {}", root.display()))?;
-            (cfg, RunDir { root })
+            let result = run_in(cfg, rd, false, lock);
+            // A run that failed before it produced anything leaves no empty directory behind.
+            if result.is_err()
+                && !existed
+                && run_contents(&root).is_ok_and(|c| c.iter().all(|p| p.file_name().is_some_and(|n| n == "config.toml" || n == "metrics.jsonl")))
+            {
+                let _ = std::fs::remove_dir_all(&root);
+            }
+            result
         }
-    };
-    run_in(cfg, rd, args.resume.is_some())
+    }
 }
 
-/// Runs (or, with `resume`, continues) the run `cfg` in `rd`; Ctrl-C finishes the running iteration, saves
-/// it and stops.
-pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool) -> Result<()> {
-    robofft_model::checkpoint::write_atomic(&rd.root.join("config.toml"), cfg.to_resolved_toml()?.as_bytes())?;
+/// What a run directory holds, apart from its lock file.
+fn run_contents(root: &std::path::Path) -> Result<Vec<PathBuf>> {
+    Ok(std::fs::read_dir(root)
+        .with_context(|| format!("reading {}", root.display()))?
+        .filter_map(|e| e.ok())
+        .map(|e| e.path())
+        .filter(|p| p.file_name().is_some_and(|n| n != ".lock"))
+        .collect())
+}
+
+/// Runs (or, with `resume`, continues) the run `cfg` in `rd`, whose lock `lock` is held; Ctrl-C finishes
+/// the running iteration, saves it and stops. A resumed run's config.toml is rewritten only once its
+/// checkpoint has loaded, so a refused change leaves the run resumable as it was.
+pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool, lock: RunLock) -> Result<()> {
+    let config_path = rd.root.join("config.toml");
+    let resolved = cfg.to_resolved_toml()?;
+    if !resume {
+        robofft_model::checkpoint::write_atomic(&config_path, resolved.as_bytes())?;
+    }
     unsafe {
         libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t);
     }
     let mut run = Run::open(cfg, rd)?;
     run.resume_or_start(resume)?;
+    if resume && std::fs::read_to_string(&config_path).ok().as_deref() != Some(resolved.as_str()) {
+        robofft_model::checkpoint::write_atomic(&config_path, resolved.as_bytes())?;
+    }
     run.run(&|| INTERRUPTED.load(Ordering::SeqCst))?;
+    drop(lock);
     Ok(())
 }

@@ -48,7 +48,32 @@ pub struct PretrainArgs {
     force: bool,
 }
 
+/// The behaviour-cloning values both `robofft pretrain` and a run's `[pretrain]` take; the error starts with
+/// the key.
+pub fn check_bc_values(steps: usize, demos: usize, batch_size: usize, lr: f64) -> std::result::Result<(), String> {
+    if steps == 0 {
+        return Err("steps = 0 is out of range (≥ 1)".into());
+    }
+    if demos == 0 {
+        return Err("demos = 0 is out of range (≥ 1)".into());
+    }
+    if !(1..=4096).contains(&batch_size) {
+        return Err(format!("batch_size = {batch_size} is out of range (1 to 4096)"));
+    }
+    if !(lr > 0.0 && lr.is_finite()) {
+        return Err(format!("lr = {lr} is out of range (> 0)"));
+    }
+    Ok(())
+}
+
 pub fn run(a: PretrainArgs) -> Result<()> {
+    check_bc_values(a.steps, a.demos, a.batch_size, a.lr).map_err(|e| anyhow::anyhow!("--{}", e.replace('_', "-")))?;
+    if !(0.0..=1.0).contains(&a.p_hesitant) {
+        bail!("--p-hesitant = {} is out of range ([0, 1])", a.p_hesitant);
+    }
+    if !(a.hesitant_speed >= 0.0 && a.hesitant_speed.is_finite()) {
+        bail!("--hesitant-speed = {} is out of range (≥ 0)", a.hesitant_speed);
+    }
     if a.out.join("model.safetensors").exists() && !a.force {
         bail!("{} already holds a checkpoint; pass --force to overwrite it", a.out.display());
     }

@@ -54,6 +54,12 @@ pub struct PretrainSection {
     pub lr: f64,
 }
 
+impl PretrainSection {
+    pub fn validate(&self) -> Result<()> {
+        crate::pretrain_cmd::check_bc_values(self.steps, self.demos, self.batch_size, self.lr).map_err(|e| anyhow::anyhow!("pretrain.{e}"))
+    }
+}
+
 fn default_bc_batch() -> usize {
     32
 }
@@ -275,6 +281,15 @@ impl RunConfig {
                     bail!("env.suite applies to env.kind = \"libero\" only");
                 }
             }
+        }
+        if let Some(p) = &self.pretrain {
+            p.validate()?;
+        }
+        if self.eval.episodes == 0 {
+            bail!("eval.episodes = 0 is out of range (≥ 1: held-out episodes on the arena, trials per task on LIBERO)");
+        }
+        if self.env.kind == EnvKind::Libero && self.eval.episodes > 50 {
+            bail!("eval.episodes = {} is out of range (1 to 50: LIBERO has 50 fixed init states per task)", self.eval.episodes);
         }
         if self.run.save_every == 0 {
             bail!("run.save_every must be at least 1");

@@ -8,7 +8,7 @@ use crate::eval::evaluate_libero;
 use crate::policy::resolve_policy;
 use crate::run_config::{EnvKind, RunConfig};
 use crate::run_dir::RunDir;
-use anyhow::{bail, Result};
+use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use robofft_env::VecEnv;
 use robofft_libero_bridge::{LiberoConfig, LiberoEnv, StepLimit};
@@ -149,28 +149,52 @@ impl Run {
         Ok(Self { cfg, rd, start, trainer, envs, device, env_steps: 0, rollout_bar })
     }
 
-    /// With `resume`, continues from the last checkpoint (training state, env steps, metrics cut back to
-    /// it); otherwise starts fresh, with a baseline evaluation when evaluations are on.
+    /// With `resume`, continues from the newest checkpoint that verifies (training state, env steps,
+    /// metrics cut back to it), setting unusable newer ones aside with a message; otherwise — or when there
+    /// is no checkpoint yet — starts at iteration 0 with a baseline evaluation when evaluations are on.
+    /// Leftovers of a killed process (temp files and directories) are removed first.
     pub fn resume_or_start(&mut self, resume: bool) -> Result<()> {
-        match self.rd.last_checkpoint()? {
-            Some((it, dir)) if resume => {
-                let c = self.trainer.load_training_state(&dir.join("training_state"), &self.device)?;
-                self.env_steps = c.env_steps;
-                self.rd.truncate_metrics(it)?;
-                println!("[finetune] resumed from {} (iteration {it}, {} env steps)", dir.display(), self.env_steps);
+        for p in self.rd.clean_leftovers()? {
+            println!("[finetune] removed {}, left half-written by an interrupted process", p.display());
+        }
+        if resume {
+            let (found, unusable) = self.rd.newest_valid_checkpoint()?;
+            for (dir, why) in &unusable {
+                let aside = self.rd.set_aside(dir)?;
+                println!("[finetune] checkpoint {} is unusable ({why}); moved it to {}", dir.display(), aside.display());
             }
-            _ => {
-                self.rd.truncate_metrics(0)?;
-                if self.cfg.eval.every > 0 {
-                    let ev = self.evaluate(0)?;
-                    println!("[eval] iteration 0: success {:.1}%", 100.0 * ev[0].1);
-                    let mut rec = json!({ key::ITERATION: 0, key::ENV_STEPS: 0 });
-                    for (k, v) in ev {
-                        rec[k] = json!(v);
-                    }
-                    self.rd.append_metrics(&rec)?;
+            match found {
+                Some((it, dir)) => {
+                    let c = self.trainer.load_training_state(&dir.join("training_state"), &self.device).with_context(|| {
+                        let older: Vec<String> =
+                            self.rd.checkpoint_dirs().unwrap_or_default().iter().filter(|(i, _)| *i < it).map(|(i, _)| format!("{i:06}")).collect();
+                        format!(
+                            "resuming from {}{}",
+                            dir.display(),
+                            if older.is_empty() {
+                                String::new()
+                            } else {
+                                format!(" (older checkpoints: {}; move this one aside to resume from them)", older.join(", "))
+                            }
+                        )
+                    })?;
+                    self.env_steps = c.env_steps;
+                    self.rd.truncate_metrics(Some(c.iteration))?;
+                    println!("[finetune] resumed from {} (iteration {it}, {} env steps)", dir.display(), self.env_steps);
+                    return Ok(());
                 }
+                None => println!("[finetune] {} has no usable checkpoint yet: starting at iteration 0", self.rd.root.display()),
             }
+        }
+        self.rd.truncate_metrics(None)?;
+        if self.cfg.eval.every > 0 {
+            let ev = self.evaluate(0)?;
+            println!("[eval] iteration 0: success {:.1}%", 100.0 * ev[0].1);
+            let mut rec = json!({ key::ITERATION: 0, key::ENV_STEPS: 0 });
+            for (k, v) in ev {
+                rec[k] = json!(v);
+            }
+            self.rd.append_metrics(&rec)?;
         }
         Ok(())
     }
@@ -276,6 +300,15 @@ impl Run {
     /// redraws the plots. Returns the checkpoint directory.
     pub fn checkpoint(&self) -> Result<std::path::PathBuf> {
         let (start, trainer, cfg) = (&self.start, &self.trainer, &self.cfg);
+        let bad = trainer.non_finite_tensors()?;
+        if !bad.is_empty() {
+            bail!(
+                "iteration {}: {} trainable tensors hold NaN or ±inf ({}); not saved, the previous checkpoint is the last good one",
+                trainer.iteration,
+                bad.len(),
+                bad.iter().take(5).cloned().collect::<Vec<_>>().join(", ")
+            );
+        }
         let dir = self.rd.save_checkpoint(trainer.iteration, |tmp| {
             start.write(&tmp.join("pretrained_model"), &trainer.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
             trainer.save_training_state(&tmp.join("training_state"), self.env_steps)?;

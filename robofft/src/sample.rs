@@ -28,12 +28,19 @@ pub struct SampleArgs {
     /// `ode` (deterministic Euler) or `sde` (Euler–Maruyama with --eta).
     #[arg(long, default_value = "ode")]
     sampler: String,
-    #[arg(long, default_value_t = 0.5)]
+    /// SDE noise scale η ≥ 0.
+    #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     eta: f64,
     /// Seed for the initial noise (when `noise` is not given) and SDE noise.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    /// Replace an existing --out file.
+    #[arg(long)]
+    force: bool,
 }
+
+/// The largest number of denoising steps `sample` takes (openpi uses 10; RLinf's rollouts 3–4).
+const MAX_STEPS: usize = 1000;
 
 fn take<'a>(inputs: &'a HashMap<String, Tensor>, key: &str, path: &Path) -> Result<&'a Tensor> {
     inputs.get(key).with_context(|| format!("{}: missing input tensor `{key}`", path.display()))
@@ -47,16 +54,48 @@ fn bool_rows(t: &Tensor, key: &str) -> Result<Vec<Vec<bool>>> {
 }
 
 pub fn run(args: SampleArgs) -> Result<()> {
+    if args.out.exists() && !args.force {
+        bail!("--out {} already exists; pass --force to replace it", args.out.display());
+    }
+    if args.out.is_dir() {
+        bail!("--out {} is a directory; give the path of the safetensors file to write", args.out.display());
+    }
+    if !(1..=MAX_STEPS).contains(&args.steps) {
+        bail!("--steps = {} is out of range (1 to {MAX_STEPS})", args.steps);
+    }
+    if !(args.eta >= 0.0 && args.eta.is_finite()) {
+        bail!("--eta = {} is out of range (≥ 0, finite)", args.eta);
+    }
     let device = crate::device::parse(&args.device)?;
     let ck = Checkpoint::open(&args.checkpoint)?;
     let (model, _params, _) = ck.load_model(&device)?;
     let inputs = candle_core::safetensors::load(&args.inputs, &device).with_context(|| format!("reading {}", args.inputs.display()))?;
     let p = &args.inputs;
+    for (k, t) in &inputs {
+        if !t.dtype().is_int() && !robofft_model::all_finite(&t.to_dtype(DType::F32)?)? {
+            bail!("{}: input `{k}` holds NaN or ±inf", p.display());
+        }
+    }
     let tokens = take(&inputs, "tokens", p)?;
+    if tokens.rank() != 2 || tokens.dim(0)? == 0 {
+        bail!("{}: `tokens` must be [B, L] with B ≥ 1, found shape {:?}", p.display(), tokens.dims());
+    }
     let vocab = model.cfg.vocab_size as f64;
-    let max_id = tokens.to_dtype(DType::F64)?.max_all()?.to_scalar::<f64>()?;
-    if max_id >= vocab || tokens.to_dtype(DType::F64)?.min_all()?.to_scalar::<f64>()? < 0.0 {
-        bail!("`tokens` hold ids outside [0, {vocab}) (max {max_id})");
+    let ids = tokens.to_dtype(DType::F64)?;
+    let (min_id, max_id) = (ids.min_all()?.to_scalar::<f64>()?, ids.max_all()?.to_scalar::<f64>()?);
+    if min_id < 0.0 || max_id >= vocab || ids.to_vec2::<f64>()?.iter().flatten().any(|x| x.fract() != 0.0) {
+        bail!("{}: `tokens` must hold whole ids in [0, {vocab}) (found min {min_id}, max {max_id})", p.display());
+    }
+    let b = tokens.dim(0)?;
+    let per_obs = model.cfg.inference_bytes_per_observation();
+    if let Some(avail) = robofft_libero_bridge::pool::available_memory_gib() {
+        let need = per_obs * b as f64 / f64::from(1u32 << 30);
+        if need > avail {
+            let fits = ((avail * f64::from(1u32 << 30)) / per_obs).floor() as usize;
+            bail!(
+                "a batch of {b} observations needs about {need:.1} GiB for activations, {avail:.1} GiB is available: split it (at most about {fits} per call)"
+            );
+        }
     }
     let obs = Observation {
         images: take(&inputs, "images", p)?.to_dtype(DType::F32)?,
@@ -66,10 +105,10 @@ pub fn run(args: SampleArgs) -> Result<()> {
         state: take(&inputs, "state", p)?.to_dtype(DType::F32)?,
     };
     obs.validate(&model.cfg)?;
-    let b = obs.batch();
     let (h, a) = (model.cfg.action_horizon, model.cfg.action_dim);
     let mut rng = rand::rngs::StdRng::seed_from_u64(args.seed);
     let noise = match inputs.get("noise") {
+        Some(n) if n.dims() != [b, h, a] => bail!("{}: `noise` has shape {:?}, expected {:?}", p.display(), n.dims(), [b, h, a]),
         Some(n) => n.to_dtype(DType::F32)?,
         None => gaussian(&mut rng, &[b, h, a], &device)?,
     };
@@ -84,6 +123,9 @@ pub fn run(args: SampleArgs) -> Result<()> {
     out.insert("actions".into(), sample.actions);
     match (inputs.get("x_t"), inputs.get("time")) {
         (Some(x_t), Some(time)) => {
+            if x_t.dims() != [b, h, a] || time.dims() != [b] {
+                bail!("{}: `x_t` must be {:?} and `time` [{b}], found {:?} and {:?}", p.display(), [b, h, a], x_t.dims(), time.dims());
+            }
             let t: Vec<f32> = time.to_dtype(DType::F32)?.flatten_all()?.to_vec1()?;
             let v = model.velocity(&cache, &obs.state, &x_t.to_dtype(DType::F32)?, &t)?.velocity;
             out.insert("velocity".into(), v);
@@ -91,7 +133,13 @@ pub fn run(args: SampleArgs) -> Result<()> {
         (None, None) => {}
         _ => bail!("`x_t` and `time` must be given together"),
     }
-    candle_core::safetensors::save(&out, &args.out).with_context(|| format!("writing {}", args.out.display()))?;
+    // Written beside the target and renamed over it: a failed write never leaves half a file.
+    let tmp = args.out.with_file_name(format!(".{}.tmp{}", args.out.file_name().and_then(|n| n.to_str()).unwrap_or("out"), std::process::id()));
+    if let Err(e) = candle_core::safetensors::save(&out, &tmp) {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(anyhow::anyhow!("writing {}: {e}", args.out.display()));
+    }
+    std::fs::rename(&tmp, &args.out).with_context(|| format!("writing {}", args.out.display()))?;
     let keys: Vec<&String> = out.keys().collect();
     println!("wrote {keys:?} for {b} observations to {}", args.out.display());
     Ok(())

@@ -18,13 +18,13 @@ impl PolicyObjective for Drwr {
     fn check(&self, cfg: &RlConfig) -> Vec<String> {
         let mut bad = Vec::new();
         if cfg.surrogate.n_mc == 0 {
-            bad.push("surrogate.n_mc must be > 0".into());
+            bad.push(format!("rl.surrogate.n_mc = {} is out of range (≥ 1)", cfg.surrogate.n_mc));
         }
         if cfg.drwr.temperature.is_nan() || cfg.drwr.temperature <= 0.0 {
-            bad.push(format!("drwr.temperature must be > 0, got {}", cfg.drwr.temperature));
+            bad.push(format!("rl.drwr.temperature = {} is out of range (> 0)", cfg.drwr.temperature));
         }
         if matches!(cfg.rollout.sampler, crate::config::RolloutSampler::FlowNoise) {
-            bad.push("the flow_noise rollout sampler goes with the flow_noise algorithm only".into());
+            bad.push("rl.rollout.sampler = \"flow_noise\" goes with the flow_noise algorithm only".into());
         }
         bad
     }

@@ -17,11 +17,11 @@ impl PolicyObjective for FlowNoise {
     fn check(&self, cfg: &RlConfig) -> Vec<String> {
         let mut bad = Vec::new();
         if cfg.rollout.sampler != RolloutSampler::FlowNoise {
-            bad.push("the flow_noise algorithm needs rollout.sampler = \"flow_noise\" (its log-prob is of that chain)".into());
+            bad.push("the flow_noise algorithm needs rl.rollout.sampler = \"flow_noise\" (its log-prob is of that chain)".into());
         }
         let [lo, hi] = cfg.pi_rl.noise_std_range;
         if !(lo > 0.0 && lo <= hi) {
-            bad.push(format!("pi_rl.noise_std_range must be [σ_min, σ_max] with 0 < σ_min ≤ σ_max, got [{lo}, {hi}]"));
+            bad.push(format!("rl.pi_rl.noise_std_range must be [σ_min, σ_max] with 0 < σ_min ≤ σ_max, got [{lo}, {hi}]"));
         }
         bad
     }

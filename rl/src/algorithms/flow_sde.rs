@@ -16,7 +16,7 @@ impl PolicyObjective for FlowSde {
     fn check(&self, cfg: &RlConfig) -> Vec<String> {
         match cfg.rollout.sampler {
             RolloutSampler::FlowSde { .. } => vec![],
-            _ => vec!["the flow_sde algorithm needs rollout.sampler = flow_sde (its log-prob is of that chain)".into()],
+            _ => vec!["the flow_sde algorithm needs rl.rollout.sampler = flow_sde (its log-prob is of that chain)".into()],
         }
     }
 

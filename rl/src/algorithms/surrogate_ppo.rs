@@ -35,10 +35,10 @@ impl PolicyObjective for SurrogatePpo {
     fn check(&self, cfg: &RlConfig) -> Vec<String> {
         let mut bad = Vec::new();
         if cfg.surrogate.n_mc == 0 {
-            bad.push("surrogate.n_mc must be > 0".into());
+            bad.push(format!("rl.surrogate.n_mc = {} is out of range (≥ 1)", cfg.surrogate.n_mc));
         }
         if matches!(cfg.rollout.sampler, crate::config::RolloutSampler::FlowNoise) {
-            bad.push("the flow_noise rollout sampler goes with the flow_noise algorithm only".into());
+            bad.push("rl.rollout.sampler = \"flow_noise\" goes with the flow_noise algorithm only".into());
         }
         bad
     }

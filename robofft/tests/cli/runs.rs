@@ -10,7 +10,7 @@ fn run_config_errors_name_the_problem() {
         (&["--set", "foo.bar=1"], "unknown field `foo`"),
         (&["--set", "eval.every"], "expected section.key=value"),
         (&["--set", "rl.preset=robofft_xl"], "unknown rl.preset `robofft_xl`"),
-        (&["--set", "rl.surrogate.n_mc=0"], "surrogate.n_mc must be > 0"),
+        (&["--set", "rl.surrogate.n_mc=0"], "rl.surrogate.n_mc = 0 is out of range (≥ 1)"),
         (&["--set", "rl.n_mc=4"], "rl.n_mc is now rl.surrogate.n_mc"),
         (&["--set", "rl.surrogate.n_mcc=4"], "unknown field `n_mcc`"),
         (&["--set", "rl.iterations=\"many\""], "invalid type"),

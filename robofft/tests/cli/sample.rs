@@ -50,15 +50,61 @@ fn sample_reports_bad_inputs() {
     let mut m = write_inputs(&inputs, false);
     m.remove("state");
     candle_core::safetensors::save(&m, &inputs).unwrap();
-    let out = robofft(&["sample", "--checkpoint", ck.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", "/dev/null"]);
+    let out_file = dir.path().join("out.safetensors");
+    let out = robofft(&["sample", "--checkpoint", ck.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", out_file.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("`state`") && err.contains("inputs.safetensors"), "{err}");
 
     m.insert("state".into(), Tensor::zeros((2, 3), DType::F32, &Device::Cpu).unwrap());
     candle_core::safetensors::save(&m, &inputs).unwrap();
-    let out = robofft(&["sample", "--checkpoint", ck.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", "/dev/null"]);
+    let out = robofft(&["sample", "--checkpoint", ck.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", out_file.to_str().unwrap()]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(!out.status.success() && err.contains("`state` has shape [2, 3], expected [2, 8]"), "{err}");
+
+    // Values that pass the parser but not the range, and inputs the model cannot take: each a named error.
+    let good = dir.path().join("good.safetensors");
+    let mut m = write_inputs(&good, false);
+    let (c, g, o) = (ck.to_str().unwrap(), good.to_str().unwrap(), out_file.to_str().unwrap());
+    let refused = |extra: &[&str], want: &str| {
+        let mut args = vec!["sample", "--checkpoint", c, "--inputs", g, "--out", o];
+        args.extend_from_slice(extra);
+        let out = robofft(&args);
+        let err = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert_eq!(out.status.code(), Some(1), "{extra:?}: an error exit, not a panic or abort: {err}");
+        assert!(err.contains(want), "{extra:?}: expected `{want}` in: {err}");
+        assert!(!out_file.exists(), "{extra:?}: nothing written");
+    };
+    refused(&["--eta", "-1", "--sampler", "sde"], "--eta = -1 is out of range");
+    refused(&["--steps", "0"], "--steps = 0 is out of range (1 to 1000)");
+    refused(&["--steps", "100000000"], "--steps = 100000000 is out of range");
+    let inputs_with = |key: &str, t: Tensor| {
+        let mut m2 = m.clone();
+        m2.insert(key.to_string(), t);
+        candle_core::safetensors::save(&m2, &good).unwrap();
+    };
+    inputs_with("state", Tensor::new(&[[f32::NAN; 8], [0.0; 8]], &Device::Cpu).unwrap());
+    refused(&[], "input `state` holds NaN");
+    inputs_with("tokens", Tensor::new(&[[-1f32; 16], [0.0; 16]], &Device::Cpu).unwrap());
+    refused(&[], "`tokens` must hold whole ids in [0, 1024) (found min -1");
+    inputs_with("x_t", Tensor::zeros((2, 3, 8), DType::F32, &Device::Cpu).unwrap());
+    inputs_with("time", Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap());
+    m.insert("x_t".into(), Tensor::zeros((2, 3, 8), DType::F32, &Device::Cpu).unwrap());
+    m.insert("time".into(), Tensor::zeros(2, DType::F32, &Device::Cpu).unwrap());
+    candle_core::safetensors::save(&m, &good).unwrap();
+    refused(&[], "`x_t` must be [2, 5, 8]");
+    m.remove("x_t");
+    m.remove("time");
+    for k in ["images", "image_masks", "tokens", "token_masks", "state"] {
+        let t = m[k].narrow(0, 0, 0).unwrap();
+        m.insert(k.into(), t);
+    }
+    candle_core::safetensors::save(&m, &good).unwrap();
+    refused(&[], "B ≥ 1");
+    // An existing --out is kept unless --force.
+    std::fs::write(&out_file, b"keep me").unwrap();
+    let out = robofft(&["sample", "--checkpoint", c, "--inputs", inputs.to_str().unwrap(), "--out", o]);
+    assert!(String::from_utf8_lossy(&out.stderr).contains("already exists; pass --force"));
+    assert_eq!(std::fs::read(&out_file).unwrap(), b"keep me");
 
     let out = robofft(&["info", dir.path().join("nope").to_str().unwrap()]);
     assert!(!out.status.success() && String::from_utf8_lossy(&out.stderr).contains("nope"));
