@@ -106,7 +106,11 @@ impl RunDir {
     /// deleted and the iteration can be saved again.
     pub fn set_aside(&self, dir: &Path) -> Result<PathBuf> {
         let name = dir.file_name().and_then(|n| n.to_str()).unwrap_or("checkpoint");
-        let aside = self.checkpoints().join(format!("{name}.unusable-{}", utc_timestamp()));
+        let stamp = utc_timestamp();
+        let aside = (0..)
+            .map(|k| self.checkpoints().join(if k == 0 { format!("{name}.unusable-{stamp}") } else { format!("{name}.unusable-{stamp}-{k}") }))
+            .find(|p| !p.exists())
+            .expect("an unused name");
         std::fs::rename(dir, &aside).with_context(|| format!("moving {} aside to {}", dir.display(), aside.display()))?;
         Ok(aside)
     }

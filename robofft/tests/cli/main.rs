@@ -3,5 +3,6 @@
 
 mod checkpoints;
 mod common;
+mod faults;
 mod runs;
 mod sample;
