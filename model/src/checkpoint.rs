@@ -114,7 +114,48 @@ pub struct CheckpointFiles<'a> {
     pub n_action_steps: usize,
 }
 
+/// Removes the entries of `dir` named `<prefix><pid>` whose process is gone (what a killed writer left).
+pub fn remove_dead_temps(dir: &Path, prefix: &str) {
+    let Ok(entries) = std::fs::read_dir(dir) else { return };
+    for e in entries.filter_map(|e| e.ok()) {
+        let name = e.file_name().to_string_lossy().into_owned();
+        let Some(pid) = name.strip_prefix(prefix).and_then(|p| p.parse::<u32>().ok()) else { continue };
+        if pid != std::process::id() && !Path::new("/proc").join(pid.to_string()).exists() {
+            let p = e.path();
+            let _ = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+        }
+    }
+}
+
+/// Writes a checkpoint directory whole: into a sibling temp directory, then renamed into place (an existing
+/// `dir` is replaced only once the new one is complete). A failure — a full disk — leaves `dir` as it was.
 pub fn write_checkpoint_dir(dir: &Path, files: &CheckpointFiles) -> Result<()> {
+    let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
+    let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
+    std::fs::create_dir_all(parent).map_err(io_err(parent))?;
+    let (tmp_prefix, old_prefix) = (format!(".{name}.tmp"), format!(".{name}.old"));
+    remove_dead_temps(parent, &tmp_prefix);
+    remove_dead_temps(parent, &old_prefix);
+    let tmp = parent.join(format!("{tmp_prefix}{}", std::process::id()));
+    let _ = std::fs::remove_dir_all(&tmp);
+    if let Err(e) = write_checkpoint_files(&tmp, files) {
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(e);
+    }
+    let old = parent.join(format!("{old_prefix}{}", std::process::id()));
+    if dir.exists() {
+        std::fs::rename(dir, &old).map_err(io_err(dir))?;
+    }
+    if let Err(e) = std::fs::rename(&tmp, dir) {
+        let _ = std::fs::rename(&old, dir);
+        let _ = std::fs::remove_dir_all(&tmp);
+        return Err(Error::Io { path: dir.into(), source: e });
+    }
+    let _ = std::fs::remove_dir_all(&old);
+    Ok(())
+}
+
+fn write_checkpoint_files(dir: &Path, files: &CheckpointFiles) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     weights::save(files.tensors, &dir.join("model.safetensors"), files.layout, files.dtype)?;
     let cfg = serde_json::to_string_pretty(&files.config.to_checkpoint_json(files.n_action_steps)).expect("serialisable");

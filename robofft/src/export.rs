@@ -36,12 +36,28 @@ pub fn run(a: ExportArgs) -> Result<()> {
         "bf16" => DType::BF16,
         d => bail!("unknown dtype `{d}`; choose f32 or bf16"),
     };
-    if a.out.join("model.safetensors").exists() && !a.force {
-        bail!("{} already holds a checkpoint; pass --force to overwrite it", a.out.display());
-    }
+    check_out_dir(&a.out, a.force)?;
     let it = export_run(&a.run, a.step, &a.out, layout, dtype)?;
     println!("exported iteration {it} of {} → {} ({} layout, {})", a.run.display(), a.out.display(), layout.name(), a.dtype);
     Ok(())
+}
+
+/// `out` may be written when it does not exist or is empty; with `force` also when it holds a checkpoint
+/// (which is replaced). A directory of other files is never replaced.
+pub fn check_out_dir(out: &Path, force: bool) -> Result<()> {
+    if !out.exists() {
+        return Ok(());
+    }
+    if !out.is_dir() {
+        bail!("--out {} is a file; give a directory path", out.display());
+    }
+    let empty = std::fs::read_dir(out).with_context(|| format!("reading {}", out.display()))?.next().is_none();
+    let checkpoint = out.join("model.safetensors").exists() || out.join("config.json").exists();
+    match (empty, checkpoint, force) {
+        (true, _, _) | (_, true, true) => Ok(()),
+        (_, true, false) => bail!("{} already holds a checkpoint; pass --force to replace it", out.display()),
+        _ => bail!("{} holds other files (no checkpoint); choose another --out", out.display()),
+    }
 }
 
 /// Exports iteration `step` (default: last) of a run; returns the iteration.
@@ -58,6 +74,8 @@ pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, d
     let n_action_steps =
         serde_json::from_slice::<serde_json::Value>(&std::fs::read(src.join("config.json"))?)?.get("n_action_steps").and_then(|v| v.as_u64()).unwrap_or(5)
             as usize;
+    // Atomic: a failure (a full disk) leaves no half export, and an existing `out` (--force) is replaced only
+    // once the new one is complete.
     write_checkpoint_dir(
         out,
         &CheckpointFiles {
@@ -70,6 +88,7 @@ pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, d
             asset_id: "robofft",
             n_action_steps,
         },
-    )?;
+    )
+    .with_context(|| format!("exporting to {}", out.display()))?;
     Ok(it)
 }

@@ -17,6 +17,7 @@ mod run_config;
 mod run_dir;
 mod runner;
 mod sample;
+mod scratch;
 mod video;
 
 use anyhow::{bail, Context, Result};

@@ -18,7 +18,7 @@ const ARENA_BC_FILES: [(&str, &[u8]); 5] = [
 
 /// `checkpoints/arena_bc` compiled into the binary, so that the embedded default job needs no file.
 fn builtin_arena_bc(device: &Device) -> Result<LoadedPolicy> {
-    let dir = std::env::temp_dir().join(format!("robofft-arena_bc-{}", std::process::id()));
+    let dir = crate::scratch::temp_dir("arena_bc");
     let _ = std::fs::remove_dir_all(&dir);
     for (name, bytes) in ARENA_BC_FILES {
         let path = dir.join(name);

@@ -22,6 +22,8 @@ pub struct QuickstartArgs {
 
 pub fn run(args: QuickstartArgs) -> Result<()> {
     let cfg = RunConfig::parse(QUICKSTART_TOML, &args.set)?;
+    // Checked before the run, not after it: the export replaces an earlier quickstart's checkpoint only.
+    crate::export::check_out_dir(&args.out, true)?;
     let root = cfg.run.out_dir.join(format!("{}-{}", cfg.name, utc_timestamp()));
     std::fs::create_dir_all(&root).map_err(|e| anyhow::anyhow!("creating {}: {e}", root.display()))?;
     let rd = RunDir { root: root.clone() };

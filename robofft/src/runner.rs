@@ -65,10 +65,8 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPoli
     };
     match made {
         Some(p) => {
-            let tmp = rd.root.join(".tmp-initial_policy");
-            let _ = std::fs::remove_dir_all(&tmp);
-            p.write(&tmp, &p.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
-            std::fs::rename(&tmp, &init_dir)?;
+            // Written atomically: a resume finds the whole initial policy or none.
+            p.write(&init_dir, &p.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
             Ok(p)
         }
         None => resolve_policy(&cfg.policy.checkpoint, &cfg.policy.revision, cfg.rl.seed, dev),

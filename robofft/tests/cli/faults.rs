@@ -88,6 +88,23 @@ fn resume_never_goes_back_nor_mixes_runs() {
     assert_eq!(iterations(&b), vec![1, 2, 3, 4]);
     // export takes the newest valid checkpoint.
     ok(&robofft(&["export", "--run", b.to_str().unwrap(), "--out", dir.path().join("e").to_str().unwrap()]));
+    // 6. An export that runs out of space (a file-size limit, the write fails with EFBIG) leaves nothing at
+    // --out and no temp files; the retry succeeds. An existing export is replaced only by a complete one.
+    let exe = env!("CARGO_BIN_EXE_robofft");
+    let limited = |out: &Path, force: bool| {
+        let cmd = format!("trap '' XFSZ; ulimit -f 64; exec {exe} export --run {} --out {}{}", b.display(), out.display(), if force { " --force" } else { "" });
+        Command::new("bash").args(["-c", &cmd]).output().unwrap()
+    };
+    let f = dir.path().join("full");
+    let out = limited(&f, false);
+    assert_eq!(out.status.code(), Some(1), "{}", String::from_utf8_lossy(&out.stderr));
+    assert!(!f.exists(), "no half export");
+    assert!(std::fs::read_dir(dir.path()).unwrap().all(|e| !e.unwrap().file_name().to_string_lossy().contains(".tmp")), "no temp files left");
+    ok(&robofft(&["export", "--run", b.to_str().unwrap(), "--out", f.to_str().unwrap()]));
+    assert!(!limited(&f, true).status.success());
+    ok(&robofft(&["info", f.to_str().unwrap()]));
+    let e = err_of(&robofft(&["export", "--run", b.to_str().unwrap(), "--out", dir.path().to_str().unwrap(), "--force"]));
+    assert!(e.contains("holds other files"), "a directory that is not a checkpoint is never replaced: {e}");
 
     // 3. A refused --set changes nothing; the run still resumes.
     let config = std::fs::read(b.join("config.toml")).unwrap();
