@@ -69,7 +69,7 @@ fn find_norm_stats(dir: &Path) -> Result<Option<(PathBuf, NormStats)>> {
 impl Checkpoint {
     pub fn open(dir: &Path) -> Result<Self> {
         if !dir.is_dir() {
-            return Err(Error::Io { path: dir.into(), source: std::io::Error::new(std::io::ErrorKind::NotFound, "checkpoint directory not found") });
+            return Err(Error::Io { path: dir.into(), io: std::io::Error::new(std::io::ErrorKind::NotFound, "checkpoint directory not found") });
         }
         let config_path = dir.join("config.json");
         if !config_path.is_file() {
@@ -78,7 +78,7 @@ impl Checkpoint {
         let config = Pi0Config::from_checkpoint_config(&config_path)?;
         let weights_path = dir.join("model.safetensors");
         if !weights_path.is_file() {
-            return Err(Error::Io { path: weights_path, source: std::io::Error::new(std::io::ErrorKind::NotFound, "model weights not found") });
+            return Err(Error::Io { path: weights_path, io: std::io::Error::new(std::io::ErrorKind::NotFound, "model weights not found") });
         }
         let tok = dir.join("tokenizer.json");
         Ok(Self { dir: dir.into(), config, weights_path, tokenizer_path: tok.is_file().then_some(tok), norm_stats: find_norm_stats(dir)? })
@@ -149,7 +149,7 @@ pub fn write_checkpoint_dir(dir: &Path, files: &CheckpointFiles) -> Result<()> {
     if let Err(e) = std::fs::rename(&tmp, dir) {
         let _ = std::fs::rename(&old, dir);
         let _ = std::fs::remove_dir_all(&tmp);
-        return Err(Error::Io { path: dir.into(), source: e });
+        return Err(Error::Io { path: dir.into(), io: e });
     }
     let _ = std::fs::remove_dir_all(&old);
     Ok(())

@@ -259,13 +259,22 @@ impl Pi0Config {
     /// Sizes of a checkpoint: its `robofft_architecture.json` when present (robofft's non-standard sizes),
     /// else its `config.json` (robofft's older files with the architecture inside, openpi's or lerobot's).
     pub fn from_checkpoint_config(path: &Path) -> Result<Self> {
-        let arch = path.with_file_name(ARCH_FILE);
-        if arch.is_file() {
-            return Self::from_arch_file(&arch);
-        }
+        // config.json is read (and must be valid) even when robofft_architecture.json gives the sizes: a broken
+        // or foreign config beside the weights is an error, not something to skip silently.
         let text = std::fs::read_to_string(path).map_err(crate::error::io_err(path))?;
         let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config { path: path.into(), msg: format!("not JSON: {e}") })?;
-        Self::from_checkpoint_json(&value).map_err(|msg| Error::Config { path: path.into(), msg })
+        let from_config = Self::from_checkpoint_json(&value).map_err(|msg| Error::Config { path: path.into(), msg });
+        let arch = path.with_file_name(ARCH_FILE);
+        if arch.is_file() {
+            // The architecture file overrides the sizes; what config.json says about the policy type still holds.
+            if let Err(Error::Config { msg, .. }) = &from_config {
+                if msg.contains("not supported") || msg.contains("not a JSON object") {
+                    return from_config;
+                }
+            }
+            return Self::from_arch_file(&arch);
+        }
+        from_config
     }
 
     pub fn from_checkpoint_json(value: &serde_json::Value) -> std::result::Result<Self, String> {

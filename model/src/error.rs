@@ -5,8 +5,10 @@ use std::path::PathBuf;
 
 #[derive(Debug, thiserror::Error)]
 pub enum Error {
-    #[error("{path}: {source}")]
-    Io { path: PathBuf, source: std::io::Error },
+    /// The OS error is part of the message and deliberately not a `source`: a chained report would print it
+    /// twice.
+    #[error("{path}: {io}")]
+    Io { path: PathBuf, io: std::io::Error },
 
     #[error("{path}: not a readable safetensors file ({msg}); is it truncated or corrupt?")]
     Safetensors { path: PathBuf, msg: String },
@@ -34,5 +36,5 @@ pub type Result<T> = std::result::Result<T, Error>;
 
 pub(crate) fn io_err(path: impl Into<PathBuf>) -> impl FnOnce(std::io::Error) -> Error {
     let path = path.into();
-    move |source| Error::Io { path, source }
+    move |io| Error::Io { path, io }
 }

@@ -177,12 +177,22 @@ fn validate(path: &Path, st: &safetensors::SafeTensors, cfg: &Pi0Config) -> Resu
     }
     unexpected.sort();
     if !(missing.is_empty() && unexpected.is_empty() && wrong_shape.is_empty()) {
-        let mut report = String::new();
+        let (v, g, e) = (&cfg.vision, &cfg.paligemma, &cfg.action_expert);
+        let mut report = format!(
+            "the architecture assumed (from config.json / robofft_architecture.json): SigLIP width {} depth {}, prefix Gemma width {} depth {}, action expert width {} depth {}, vocab {}, state {}, actions {}×{}; {} tensors expected, the file has {}.\n",
+            v.width, v.depth, g.width, g.depth, e.width, e.depth, cfg.vocab_size, cfg.state_dim, cfg.action_horizon, cfg.action_dim, expected.len(), st.len()
+        );
+        if missing.len() + wrong_shape.len() > expected.len() / 2 {
+            report.push_str("Most tensors disagree: the weights are probably of another size or model. Put the right robofft_architecture.json beside config.json (robofft writes one for every non-standard size), or use the config.json the weights were saved with.\n");
+        }
         let mut section = |title: &str, items: &[String]| {
             if !items.is_empty() {
                 report.push_str(&format!("{} {title}:\n", items.len()));
-                for it in items {
+                for it in items.iter().take(8) {
                     report.push_str(&format!("  {it}\n"));
+                }
+                if items.len() > 8 {
+                    report.push_str(&format!("  … and {} more\n", items.len() - 8));
                 }
             }
         };
@@ -309,7 +319,7 @@ pub fn save(tensors: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtyp
             let t = t.to_dtype(dtype)?.to_device(&Device::Cpu)?.contiguous()?;
             w.write_all(&tensor_bytes(&t)?).map_err(io_err(&tmp))?;
         }
-        w.into_inner().map_err(|e| Error::Io { path: tmp.clone(), source: e.into_error() })?.sync_all().map_err(io_err(&tmp))
+        w.into_inner().map_err(|e| Error::Io { path: tmp.clone(), io: e.into_error() })?.sync_all().map_err(io_err(&tmp))
     };
     if let Err(e) = write() {
         let _ = std::fs::remove_file(&tmp);

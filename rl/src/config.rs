@@ -367,7 +367,7 @@ impl RlConfig {
     /// its own constraints. NaN fails every range.
     pub fn validate(&self) -> Result<(), String> {
         let mut bad = Vec::new();
-        let mut check = |key: &str, value: f64, ok: bool, range: &str| {
+        let mut check = |key: &str, value: &dyn std::fmt::Display, ok: bool, range: &str| {
             if !ok {
                 bad.push(format!("rl.{key} = {value} is out of range ({range})"));
             }
@@ -375,56 +375,56 @@ impl RlConfig {
         let pos = |v: f64| v > 0.0 && v.is_finite();
         let nonneg = |v: f64| v >= 0.0 && v.is_finite();
         let unit_open = |v: f64| (0.0..1.0).contains(&v);
-        check("iterations", self.iterations as f64, self.iterations >= 1, "≥ 1");
+        check("iterations", &self.iterations, self.iterations >= 1, "≥ 1");
         let r = &self.rollout;
-        check("rollout.num_envs", r.num_envs as f64, r.num_envs >= 1, "≥ 1");
-        check("rollout.episodes_per_env", r.episodes_per_env as f64, r.episodes_per_env >= 1, "≥ 1");
-        check("rollout.denoise_steps", r.denoise_steps as f64, (1..=1000).contains(&r.denoise_steps), "1 to 1000");
-        check("rollout.replan_steps", r.replan_steps as f64, r.replan_steps >= 1, "≥ 1, at most the model's action horizon");
+        check("rollout.num_envs", &r.num_envs, r.num_envs >= 1, "≥ 1");
+        check("rollout.episodes_per_env", &r.episodes_per_env, r.episodes_per_env >= 1, "≥ 1");
+        check("rollout.denoise_steps", &r.denoise_steps, (1..=1000).contains(&r.denoise_steps), "1 to 1000");
+        check("rollout.replan_steps", &r.replan_steps, r.replan_steps >= 1, "≥ 1, at most the model's action horizon");
         match r.sampler {
-            RolloutSampler::Sde { eta } => check("rollout.sampler.sde.eta", eta, nonneg(eta), "≥ 0"),
-            RolloutSampler::FlowSde { noise_level } => check("rollout.sampler.flow_sde.noise_level", noise_level, pos(noise_level), "> 0"),
+            RolloutSampler::Sde { eta } => check("rollout.sampler.sde.eta", &eta, nonneg(eta), "≥ 0"),
+            RolloutSampler::FlowSde { noise_level } => check("rollout.sampler.flow_sde.noise_level", &noise_level, pos(noise_level), "> 0"),
             RolloutSampler::Ode | RolloutSampler::FlowNoise => {}
         }
         let sc = &self.surrogate;
-        check("surrogate.n_mc", sc.n_mc as f64, sc.n_mc <= 1024, "≤ 1024");
-        check("surrogate.alpha_ratio", sc.alpha_ratio, pos(sc.alpha_ratio), "> 0");
+        check("surrogate.n_mc", &sc.n_mc, sc.n_mc <= 1024, "≤ 1024");
+        check("surrogate.alpha_ratio", &sc.alpha_ratio, pos(sc.alpha_ratio), "> 0");
         if let TimeSampling::Grid { steps } = sc.t_sampling {
-            check("surrogate.t_sampling.grid.steps", steps as f64, (1..=1000).contains(&steps), "1 to 1000");
+            check("surrogate.t_sampling.grid.steps", &steps, (1..=1000).contains(&steps), "1 to 1000");
         }
         if let Some(c) = sc.log_ratio_clamp {
-            check("surrogate.log_ratio_clamp", c, pos(c), "> 0, or absent for none");
+            check("surrogate.log_ratio_clamp", &c, pos(c), "> 0, or absent for none");
         }
-        check("surrogate.kl_beta", sc.kl_beta, nonneg(sc.kl_beta), "≥ 0");
+        check("surrogate.kl_beta", &sc.kl_beta, nonneg(sc.kl_beta), "≥ 0");
         let p = &self.ppo;
-        check("ppo.clip_low", p.clip_low, unit_open(p.clip_low), "[0, 1)");
-        check("ppo.clip_high", p.clip_high, pos(p.clip_high), "> 0");
-        check("ppo.beta_neg", p.beta_neg, p.beta_neg > 0.0 && p.beta_neg <= 1.0, "(0, 1]");
-        check("ppo.update_epochs", p.update_epochs as f64, p.update_epochs >= 1, "≥ 1");
-        check("ppo.minibatch_size", p.minibatch_size as f64, p.minibatch_size >= 1, "≥ 1");
-        check("ppo.micro_batch_size", p.micro_batch_size as f64, (1..=p.minibatch_size.max(1)).contains(&p.micro_batch_size), "1 to ppo.minibatch_size");
+        check("ppo.clip_low", &p.clip_low, unit_open(p.clip_low), "[0, 1)");
+        check("ppo.clip_high", &p.clip_high, pos(p.clip_high), "> 0");
+        check("ppo.beta_neg", &p.beta_neg, p.beta_neg > 0.0 && p.beta_neg <= 1.0, "(0, 1]");
+        check("ppo.update_epochs", &p.update_epochs, p.update_epochs >= 1, "≥ 1");
+        check("ppo.minibatch_size", &p.minibatch_size, p.minibatch_size >= 1, "≥ 1");
+        check("ppo.micro_batch_size", &p.micro_batch_size, (1..=p.minibatch_size.max(1)).contains(&p.micro_batch_size), "1 to ppo.minibatch_size");
         if let Some(t) = p.target_kl {
-            check("ppo.target_kl", t, pos(t), "> 0, or absent for none");
+            check("ppo.target_kl", &t, pos(t), "> 0, or absent for none");
         }
-        check("pi_rl.entropy_bonus", self.pi_rl.entropy_bonus, nonneg(self.pi_rl.entropy_bonus), "≥ 0");
+        check("pi_rl.entropy_bonus", &self.pi_rl.entropy_bonus, nonneg(self.pi_rl.entropy_bonus), "≥ 0");
         let c = &self.critic;
-        check("critic.gamma", c.gamma as f64, c.gamma > 0.0 && c.gamma <= 1.0, "(0, 1]");
-        check("critic.gae_lambda", c.gae_lambda as f64, (0.0..=1.0).contains(&c.gae_lambda), "[0, 1]");
+        check("critic.gamma", &c.gamma, c.gamma > 0.0 && c.gamma <= 1.0, "(0, 1]");
+        check("critic.gae_lambda", &c.gae_lambda, (0.0..=1.0).contains(&c.gae_lambda), "[0, 1]");
         for (i, &w) in c.hidden.iter().enumerate() {
-            check(&format!("critic.hidden[{i}]"), w as f64, (1..=65_536).contains(&w), "1 to 65536");
+            check(&format!("critic.hidden[{i}]"), &w, (1..=65_536).contains(&w), "1 to 65536");
         }
-        check("critic.value_clip", c.value_clip, pos(c.value_clip), "> 0");
-        check("critic.huber_delta", c.huber_delta, pos(c.huber_delta), "> 0");
+        check("critic.value_clip", &c.value_clip, pos(c.value_clip), "> 0");
+        check("critic.huber_delta", &c.huber_delta, pos(c.huber_delta), "> 0");
         let o = &self.optim;
-        check("optim.actor_lr", o.actor_lr, pos(o.actor_lr), "> 0");
-        check("optim.value_lr", o.value_lr, pos(o.value_lr), "> 0");
-        check("optim.adam_beta1", o.adam_beta1, unit_open(o.adam_beta1), "[0, 1)");
-        check("optim.adam_beta2", o.adam_beta2, unit_open(o.adam_beta2), "[0, 1)");
-        check("optim.adam_eps", o.adam_eps, pos(o.adam_eps), "> 0");
-        check("optim.weight_decay", o.weight_decay, nonneg(o.weight_decay), "≥ 0");
-        check("optim.max_grad_norm", o.max_grad_norm, pos(o.max_grad_norm), "> 0");
-        check("optim.lr_min_ratio", o.lr_min_ratio, (0.0..=1.0).contains(&o.lr_min_ratio), "[0, 1]");
-        check("optim.max_nonfinite_updates", o.max_nonfinite_updates as f64, o.max_nonfinite_updates >= 1, "≥ 1");
+        check("optim.actor_lr", &o.actor_lr, pos(o.actor_lr), "> 0");
+        check("optim.value_lr", &o.value_lr, pos(o.value_lr), "> 0");
+        check("optim.adam_beta1", &o.adam_beta1, unit_open(o.adam_beta1), "[0, 1)");
+        check("optim.adam_beta2", &o.adam_beta2, unit_open(o.adam_beta2), "[0, 1)");
+        check("optim.adam_eps", &o.adam_eps, pos(o.adam_eps), "> 0");
+        check("optim.weight_decay", &o.weight_decay, nonneg(o.weight_decay), "≥ 0");
+        check("optim.max_grad_norm", &o.max_grad_norm, pos(o.max_grad_norm), "> 0");
+        check("optim.lr_min_ratio", &o.lr_min_ratio, (0.0..=1.0).contains(&o.lr_min_ratio), "[0, 1]");
+        check("optim.max_nonfinite_updates", &o.max_nonfinite_updates, o.max_nonfinite_updates >= 1, "≥ 1");
         bad.extend(crate::algorithm::objective(self.algorithm).check(self));
         if bad.is_empty() {
             Ok(())

@@ -62,6 +62,9 @@ pub fn check_out_dir(out: &Path, force: bool) -> Result<()> {
 
 /// Exports iteration `step` (default: last) of a run; returns the iteration.
 pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, dtype: DType) -> Result<usize> {
+    if !run.join("config.toml").is_file() {
+        bail!("{} is not a robofft run directory (no config.toml); to convert a checkpoint directory, give the run that holds it", run.display());
+    }
     let rd = RunDir { root: run.to_path_buf() };
     let (it, dir) = rd.find_checkpoint(step)?;
     let src = dir.join("pretrained_model");

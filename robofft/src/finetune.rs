@@ -78,10 +78,8 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
             }
             let result = run_in(cfg, rd, false, lock);
             // A run that failed before it produced anything leaves no empty directory behind.
-            if result.is_err()
-                && !existed
-                && run_contents(&root).is_ok_and(|c| c.iter().all(|p| p.file_name().is_some_and(|n| n == "config.toml" || n == "metrics.jsonl")))
-            {
+            let nothing_made = |p: &PathBuf| p.ends_with("config.toml") || (p.ends_with("metrics.jsonl") && std::fs::metadata(p).is_ok_and(|m| m.len() == 0));
+            if result.is_err() && !existed && run_contents(&root).is_ok_and(|c| c.iter().all(nothing_made)) {
                 let _ = std::fs::remove_dir_all(&root);
             }
             result

@@ -106,6 +106,12 @@ pub fn resolve_checkpoint_dir(spec: &str, revision: &str) -> Result<PathBuf> {
     if p.is_dir() {
         return Ok(p.to_path_buf());
     }
+    if p.exists() {
+        bail!("checkpoint `{spec}` is a file; a checkpoint is the directory that holds config.json and model.safetensors (give its parent directory)");
+    }
+    if spec.starts_with(['/', '.', '~']) || spec.ends_with(".safetensors") || spec.ends_with(".json") {
+        bail!("checkpoint `{spec}`: no such directory");
+    }
     if !looks_like_hub_id(spec) {
         bail!("checkpoint `{spec}` is neither a directory nor a hub id (org/name)");
     }
@@ -124,7 +130,7 @@ pub fn resolve_checkpoint_dir(spec: &str, revision: &str) -> Result<PathBuf> {
                 } else {
                     match download(spec, revision, &root) {
                         Ok(dir) => return Ok(dir),
-                        Err(e) => format!("downloading it failed: {e:#}"),
+                        Err(e) => format!("downloading it failed: {e}"),
                     }
                 };
                 bail!(

@@ -250,13 +250,21 @@ impl RunConfig {
             b
         };
         t.insert("rl".into(), toml::Value::Table(resolved_rl));
-        let cfg: RunConfig = toml::Value::Table(t).try_into().map_err(|e: toml::de::Error| anyhow::anyhow!("{}", e.message()))?;
+        let cfg: RunConfig = serde_path_to_error::deserialize(toml::Value::Table(t)).map_err(|e| {
+            let path = e.path().to_string();
+            let msg = e.inner().message().to_string();
+            if path == "." || msg.contains("unknown field") {
+                anyhow::anyhow!("{msg}{}", if path == "." { String::new() } else { format!(" (in `{path}`)") })
+            } else {
+                anyhow::anyhow!("`{path}`: {msg}")
+            }
+        })?;
         cfg.validate()?;
         Ok(cfg)
     }
 
     pub fn validate(&self) -> Result<()> {
-        self.rl.validate().map_err(|e| anyhow::anyhow!("rl: {e}"))?;
+        self.rl.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
         if self.name.is_empty() || self.name.contains('/') {
             bail!("name `{}` must be non-empty and contain no `/`", self.name);
         }

@@ -87,3 +87,26 @@ fn quickstart_starts_from_the_compiled_in_bc_policy_and_pretrain_continues_a_che
     let e = err_of(&robofft(&["pretrain", "--init", &d("missing"), "--out", &d("p2"), "--steps", "3"]));
     assert!(e.contains("--init") && e.contains("missing"), "{e}");
 }
+
+/// Messages that help: a checkpoint whose sizes do not match its weights says which architecture was
+/// assumed and how to fix it in a screenful, not a dump of every key; a broken config.json is an error even
+/// beside robofft_architecture.json.
+#[test]
+fn checkpoint_errors_are_short_and_say_what_to_do() {
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("ck");
+    ok(&robofft(&["init", "--out", ck.to_str().unwrap()]));
+    std::fs::remove_file(ck.join("robofft_architecture.json")).unwrap();
+    let e = err_of(&robofft(&["info", ck.to_str().unwrap()]));
+    assert!(e.lines().count() < 40, "{} lines:\n{e}", e.lines().count());
+    assert!(e.contains("the architecture assumed") && e.contains("SigLIP width 1152") && e.contains("robofft_architecture.json") && e.contains("… and"), "{e}");
+    let ck2 = dir.path().join("ck2");
+    ok(&robofft(&["init", "--out", ck2.to_str().unwrap()]));
+    std::fs::write(ck2.join("config.json"), "{not json").unwrap();
+    let e = err_of(&robofft(&["info", ck2.to_str().unwrap()]));
+    assert!(e.contains("config.json: bad config: not JSON"), "{e}");
+    // An OS error is reported once (it used to be repeated by the error chain).
+    std::fs::remove_file(ck.join("model.safetensors")).unwrap();
+    let e = err_of(&robofft(&["info", ck.to_str().unwrap()]));
+    assert_eq!(e.matches("model weights not found").count(), 1, "{e}");
+}

@@ -216,3 +216,61 @@ fn random_kills_and_resumes_end_where_an_uninterrupted_run_ends() {
     assert_eq!(final_files(&run, total), final_files(&straight, total), "final weights and training state");
     assert_eq!(metrics_without_times(&run), metrics_without_times(&straight), "metrics, each iteration once, in order");
 }
+
+/// A run whose updates go non-finite (an absurd learning rate) skips those steps, stops after
+/// `rl.optim.max_nonfinite_updates` in a row with an error, and never saves a non-finite checkpoint;
+/// non-finite weights in a checkpoint are refused on load.
+#[test]
+fn non_finite_updates_stop_the_run_and_nothing_non_finite_is_saved() {
+    let dir = tempfile::tempdir().unwrap();
+    let quick = workspace_root().join("configs/quickstart.toml");
+    let run = dir.path().join("run");
+    let mut args = vec!["finetune", "--config", quick.to_str().unwrap(), "--run-dir", run.to_str().unwrap()];
+    for s in [
+        "rl.optim.actor_lr=1e30",
+        "rl.iterations=6",
+        "rl.rollout.num_envs=4",
+        "rl.rollout.episodes_per_env=1",
+        "rl.ppo.minibatch_size=8",
+        "rl.ppo.micro_batch_size=8",
+        "eval.every=0",
+        "eval.episodes=5",
+    ] {
+        args.extend(["--set", s]);
+    }
+    let out = robofft(&args);
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(1), "{err}");
+    assert!(err.contains("skipped an optimiser step") && err.contains("3 optimiser steps in a row had a non-finite loss"), "{err}");
+    for e in std::fs::read_dir(run.join("checkpoints")).into_iter().flatten().filter_map(|e| e.ok()) {
+        let w = e.path().join("pretrained_model/model.safetensors");
+        if w.exists() {
+            let t = candle_core::safetensors::load(&w, &Device::Cpu).unwrap();
+            assert!(
+                t.values().all(|x| x.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().all(|v| v.is_finite())),
+                "{} holds a non-finite tensor",
+                w.display()
+            );
+        }
+    }
+    // A checkpoint with a NaN weight: refused on load, naming the tensor.
+    let ck = dir.path().join("ck");
+    ok(&robofft(&["init", "--out", ck.to_str().unwrap()]));
+    let wpath = ck.join("model.safetensors");
+    let mut t = candle_core::safetensors::load(&wpath, &Device::Cpu).unwrap();
+    let n = t["model.state_proj.bias"].dims().to_vec();
+    t.insert("model.state_proj.bias".into(), Tensor::full(f32::NAN, n, &Device::Cpu).unwrap());
+    candle_core::safetensors::save(&t, &wpath).unwrap();
+    let inputs = dir.path().join("in.safetensors");
+    write_inputs(&inputs, false);
+    let e = err_of(&robofft(&[
+        "sample",
+        "--checkpoint",
+        ck.to_str().unwrap(),
+        "--inputs",
+        inputs.to_str().unwrap(),
+        "--out",
+        dir.path().join("o.safetensors").to_str().unwrap(),
+    ]));
+    assert!(e.contains("1 tensors hold NaN or ±inf: model.state_proj.bias"), "{e}");
+}

@@ -16,6 +16,26 @@ fn run_config_errors_name_the_problem() {
         (&["--set", "rl.iterations=\"many\""], "invalid type"),
         (&["--set", "env.kind=\"libero\"", "--set", "env.suite=\"libero_spatial\"", "--set", "env.tasks=[12]"], "task 12 is not in libero_spatial"),
         (&["--set", "env.kind=\"mujoco\""], "unknown variant `mujoco`"),
+        (&["--set", "rl.iterations=\"many\""], "`rl.iterations`: invalid type"),
+        // Values that used to pass validation and then panicked, or ran on nonsense.
+        (&["--set", "rl.critic.hidden=[0]"], "rl.critic.hidden[0] = 0 is out of range (1 to 65536)"),
+        (&["--set", "rl.surrogate.t_sampling={grid={steps=0}}"], "rl.surrogate.t_sampling.grid.steps = 0 is out of range (1 to 1000)"),
+        (&["--set", "pretrain.steps=0", "--set", "pretrain.demos=5"], "pretrain.steps = 0 is out of range (≥ 1)"),
+        (&["--set", "pretrain.steps=5", "--set", "pretrain.demos=0"], "pretrain.demos = 0 is out of range (≥ 1)"),
+        (&["--set", "rl.optim.actor_lr=0"], "rl.optim.actor_lr = 0 is out of range (> 0)"),
+        (&["--set", "rl.optim.actor_lr=nan"], "rl.optim.actor_lr = NaN is out of range (> 0)"),
+        (&["--set", "rl.optim.adam_eps=0"], "rl.optim.adam_eps = 0 is out of range (> 0)"),
+        (&["--set", "rl.critic.gamma=1.5"], "rl.critic.gamma = 1.5 is out of range ((0, 1])"),
+        (&["--set", "rl.critic.gae_lambda=-0.1"], "rl.critic.gae_lambda = -0.1 is out of range ([0, 1])"),
+        (&["--set", "rl.optim.max_grad_norm=-1"], "rl.optim.max_grad_norm = -1 is out of range (> 0)"),
+        (&["--set", "rl.surrogate.kl_beta=-1"], "rl.surrogate.kl_beta = -1 is out of range (≥ 0)"),
+        (&["--set", "rl.optim.weight_decay=-1"], "rl.optim.weight_decay = -1 is out of range (≥ 0)"),
+        (&["--set", "rl.critic.value_clip=-1"], "rl.critic.value_clip = -1 is out of range (> 0)"),
+        (&["--set", "rl.optim.adam_beta1=1"], "rl.optim.adam_beta1 = 1 is out of range ([0, 1))"),
+        (&["--set", "rl.ppo.update_epochs=0"], "rl.ppo.update_epochs = 0 is out of range (≥ 1)"),
+        (&["--set", "rl.iterations=0"], "rl.iterations = 0 is out of range (≥ 1)"),
+        (&["--set", "eval.episodes=0"], "eval.episodes = 0 is out of range"),
+        (&["--set", "run.device=\"tpu\""], "run.device = `tpu` is not one of cpu, cuda, cuda:N"),
     ];
     for (sets, want) in cases {
         let mut args = vec!["finetune", "--config", q];
@@ -36,6 +56,21 @@ fn run_config_errors_name_the_problem() {
     assert!(run.join("metrics.jsonl").exists());
     let e = err_of(&robofft(&["finetune", "--resume", dir.path().to_str().unwrap()]));
     assert!(e.contains("not a robofft run directory"), "{e}");
+    // Checked once the policy is known (its action horizon is 5): a refused start leaves no run directory.
+    let r2 = dir.path().join("r2");
+    let e = err_of(&robofft(&["finetune", "--config", q, "--run-dir", r2.to_str().unwrap(), "--set", "rl.rollout.replan_steps=50"]));
+    assert!(e.contains("rl.rollout.replan_steps = 50 is out of range (1 to the model's action horizon, 5)"), "{e}");
+    assert!(!r2.exists(), "a failed start leaves no empty run directory");
+    let file = dir.path().join("a-file");
+    std::fs::write(&file, "x").unwrap();
+    let e = err_of(&robofft(&["finetune", "--config", q, "--run-dir", file.to_str().unwrap()]));
+    assert!(e.contains("a-file is a file, not a directory"), "{e}");
+    let e = err_of(&robofft(&["pretrain", "--steps", "0", "--out", dir.path().join("p").to_str().unwrap()]));
+    assert!(e.contains("--steps = 0 is out of range (≥ 1)"), "{e}");
+    let e = err_of(&robofft(&["info", file.to_str().unwrap()]));
+    assert!(e.contains("is a file; a checkpoint is the directory"), "no hub lookup for a file: {e}");
+    let e = err_of(&robofft(&["export", "--run", dir.path().to_str().unwrap(), "--out", dir.path().join("x").to_str().unwrap()]));
+    assert!(e.contains("is not a robofft run directory"), "{e}");
 }
 
 #[test]
