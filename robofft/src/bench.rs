@@ -98,6 +98,9 @@ pub fn random_observation(cfg: &Pi0Config, b: usize, rng: &mut impl rand::Rng, d
 }
 
 pub fn run(args: BenchArgs) -> Result<()> {
+    if args.batch == 0 || args.reps == 0 || args.steps == 0 {
+        bail!("--batch, --reps and --steps must be ≥ 1 (got {}, {}, {})", args.batch, args.reps, args.steps);
+    }
     let device = crate::device::parse(&args.device)?;
     if args.what == "rl" {
         return bench_rl(&args, &device);
