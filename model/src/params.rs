@@ -13,6 +13,8 @@ use std::sync::{Arc, Mutex};
 
 /// Whether every element of `t` is finite: `t − t` is 0 for a finite element and NaN for NaN or ±∞, so one
 /// elementwise pass and one sum answer it.
+// `t − t` is the point, not a typo.
+#[allow(clippy::eq_op)]
 pub fn all_finite(t: &Tensor) -> Result<bool> {
     Ok((t - t)?.sum_all()?.to_dtype(DType::F32)?.to_scalar::<f32>()?.is_finite())
 }

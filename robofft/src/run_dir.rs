@@ -17,6 +17,11 @@ use anyhow::{bail, Context, Result};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 
+/// A checkpoint directory resume cannot use, and why.
+pub type Unusable = (PathBuf, String);
+/// A checkpoint's iteration and directory.
+pub type Found = (usize, PathBuf);
+
 pub struct RunDir {
     pub root: PathBuf,
 }
@@ -54,14 +59,14 @@ impl RunDir {
                 }
             })
             .collect();
-        its.sort_by(|a, b| b.0.cmp(&a.0));
+        its.sort_by_key(|(it, _)| std::cmp::Reverse(*it));
         Ok(its)
     }
 
     /// The newest checkpoint that passes [`verify_checkpoint`], found by scanning (the `last` link is a
     /// convenience, not the truth: a kill can leave it behind, a user can delete it). Unusable newer ones are
     /// returned with the reason, newest first.
-    pub fn newest_valid_checkpoint(&self) -> Result<(Option<(usize, PathBuf)>, Vec<(PathBuf, String)>)> {
+    pub fn newest_valid_checkpoint(&self) -> Result<(Option<Found>, Vec<Unusable>)> {
         let mut bad = Vec::new();
         for (it, dir) in self.checkpoint_dirs()? {
             match verify_checkpoint(&dir, it) {
