@@ -4,7 +4,7 @@
 
 use crate::config::Pi0Config;
 use crate::error::{io_err, Error, Result};
-use crate::norm_stats::NormStats;
+use crate::norm_stats::{NormMode, NormStats};
 use crate::params::Params;
 use crate::pi0::Pi0;
 use crate::weights::{self, Layout, LoadedWeights};
@@ -18,6 +18,84 @@ pub struct Checkpoint {
     pub weights_path: PathBuf,
     pub tokenizer_path: Option<PathBuf>,
     pub norm_stats: Option<(PathBuf, NormStats)>,
+    /// How states and actions map to the environment, with the reason for each choice.
+    pub io: ResolvedIo,
+}
+
+/// The file robofft keeps the policy's I/O conventions in (what openpi keeps in its training config).
+pub const IO_FILE: &str = "robofft_io.json";
+
+/// What the weights alone do not say about a policy's inputs and outputs: openpi's `use_quantile_norm` and
+/// `extra_delta_transform` (`DeltaActions` / `AbsoluteActions` with a mask), stored as `robofft_io.json`.
+#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IoSettings {
+    /// `zscore` (π0) or `quantile` (π0.5).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub normalization: Option<NormMode>,
+    /// Action dims trained relative to the state (openpi `make_bool_mask(6, -1)` for `pi0_libero`): the
+    /// model's action is the delta, the state is added back before the env step. Empty = absolute actions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub delta_action_mask: Option<Vec<bool>>,
+}
+
+/// The settings in force for a checkpoint and where each came from.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ResolvedIo {
+    pub normalization: NormMode,
+    pub delta_action_mask: Vec<bool>,
+    pub why: String,
+}
+
+/// openpi's `make_bool_mask(6, -1)`: the 6 EEF dims relative, the gripper absolute.
+pub fn libero_delta_mask() -> Vec<bool> {
+    let mut m = vec![true; 6];
+    m.push(false);
+    m
+}
+
+impl ResolvedIo {
+    /// `robofft_io.json` when present; otherwise the source's convention: openpi's and RLinf's π0 LIBERO
+    /// checkpoints (norm stats under `physical-intelligence/libero`, openpi's `pi0_libero` asset) were trained
+    /// with `extra_delta_transform`, every other source (lerobot, robofft) with absolute actions.
+    pub fn resolve(dir: &Path, norm_stats: Option<&Path>) -> Result<Self> {
+        let file = dir.join(IO_FILE);
+        let set: Option<IoSettings> = if file.is_file() {
+            let text = std::fs::read_to_string(&file).map_err(io_err(&file))?;
+            Some(serde_json::from_str(&text).map_err(|e| Error::Config { path: file.clone(), msg: e.to_string() })?)
+        } else {
+            None
+        };
+        let openpi_libero = norm_stats.is_some_and(|p| {
+            let s = p.to_string_lossy();
+            s.contains("physical-intelligence/libero")
+        });
+        let (delta, why_delta) = match set.as_ref().and_then(|s| s.delta_action_mask.clone()) {
+            Some(m) => (m, format!("from {IO_FILE}")),
+            None if openpi_libero => (libero_delta_mask(), "openpi's pi0_libero convention (its norm stats are physical-intelligence/libero's)".into()),
+            None => (vec![], "absolute actions (no robofft_io.json, not an openpi LIBERO asset)".into()),
+        };
+        let (norm, why_norm) = match set.as_ref().and_then(|s| s.normalization) {
+            Some(n) => (n, format!("from {IO_FILE}")),
+            None => (NormMode::Zscore, "π0's default".into()),
+        };
+        let why = format!("normalisation {} ({why_norm}); delta actions: {} ({why_delta})", norm.name(), mask_name(&delta));
+        Ok(Self { normalization: norm, delta_action_mask: delta, why })
+    }
+
+    pub fn settings(&self) -> IoSettings {
+        IoSettings { normalization: Some(self.normalization), delta_action_mask: Some(self.delta_action_mask.clone()) }
+    }
+}
+
+/// `dims 0–5 relative to the state` or `none`.
+pub fn mask_name(mask: &[bool]) -> String {
+    let dims: Vec<String> = mask.iter().enumerate().filter(|(_, &m)| m).map(|(i, _)| i.to_string()).collect();
+    if dims.is_empty() {
+        "none".into()
+    } else {
+        format!("dims {} relative to the state", dims.join(","))
+    }
 }
 
 /// Writes `bytes` to `path` through a temp file in the same directory and a rename, so a crash leaves either
@@ -28,38 +106,47 @@ pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 
+/// Every place the sources put norm stats, in this order: `<dir>/norm_stats.json`; openpi's
+/// `assets/<asset_id>/norm_stats.json` (the asset id may contain a slash); RLinf's
+/// `<dir>/<org>/<dataset>/norm_stats.json` (`physical-intelligence/libero`); lerobot's
+/// `policy_preprocessor_step_*_normalizer_processor.safetensors`. The first found is used and named.
 fn find_norm_stats(dir: &Path) -> Result<Option<(PathBuf, NormStats)>> {
     let top = dir.join("norm_stats.json");
     if top.is_file() {
         return Ok(Some((top.clone(), NormStats::from_openpi_json(&top)?)));
     }
-    // openpi: assets/<asset_id>/norm_stats.json, where asset_id may itself contain a slash.
-    let assets = dir.join("assets");
-    if assets.is_dir() {
-        let mut stack = vec![assets];
-        while let Some(d) = stack.pop() {
-            let mut entries: Vec<_> = std::fs::read_dir(&d).map_err(io_err(&d))?.filter_map(|e| e.ok()).map(|e| e.path()).collect();
-            entries.sort();
-            for p in entries {
-                if p.is_dir() {
-                    stack.push(p);
+    let sorted_entries = |d: &Path| -> Result<Vec<PathBuf>> {
+        let mut v: Vec<PathBuf> = std::fs::read_dir(d).map_err(io_err(d))?.filter_map(|e| e.ok()).map(|e| e.path()).collect();
+        v.sort();
+        Ok(v)
+    };
+    // Up to three directory levels below `dir` (assets/<org>/<name>/, <org>/<name>/), assets first.
+    let mut roots = vec![dir.join("assets")];
+    roots.extend(
+        sorted_entries(dir)?
+            .into_iter()
+            .filter(|p| p.is_dir() && !p.ends_with("assets") && !p.file_name().is_some_and(|n| n.to_string_lossy().starts_with('.'))),
+    );
+    for root in roots.into_iter().filter(|r| r.is_dir()) {
+        let mut stack = vec![(root, 0)];
+        while let Some((d, depth)) = stack.pop() {
+            for p in sorted_entries(&d)?.into_iter().rev() {
+                if p.is_dir() && depth < 2 {
+                    stack.push((p, depth + 1));
                 } else if p.file_name().is_some_and(|n| n == "norm_stats.json") {
                     return Ok(Some((p.clone(), NormStats::from_openpi_json(&p)?)));
                 }
             }
         }
     }
-    let mut lerobot: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map_err(io_err(dir))?
-        .filter_map(|e| e.ok())
-        .map(|e| e.path())
+    let lerobot: Vec<PathBuf> = sorted_entries(dir)?
+        .into_iter()
         .filter(|p| {
             p.file_name()
                 .and_then(|n| n.to_str())
                 .is_some_and(|n| n.starts_with("policy_preprocessor_step_") && n.ends_with("normalizer_processor.safetensors"))
         })
         .collect();
-    lerobot.sort();
     if let Some(p) = lerobot.first() {
         return Ok(Some((p.clone(), NormStats::from_lerobot_safetensors(p)?)));
     }
@@ -81,7 +168,9 @@ impl Checkpoint {
             return Err(Error::Io { path: weights_path, io: std::io::Error::new(std::io::ErrorKind::NotFound, "model weights not found") });
         }
         let tok = dir.join("tokenizer.json");
-        Ok(Self { dir: dir.into(), config, weights_path, tokenizer_path: tok.is_file().then_some(tok), norm_stats: find_norm_stats(dir)? })
+        let norm_stats = find_norm_stats(dir)?;
+        let io = ResolvedIo::resolve(dir, norm_stats.as_ref().map(|(p, _)| p.as_path()))?;
+        Ok(Self { dir: dir.into(), config, weights_path, tokenizer_path: tok.is_file().then_some(tok), norm_stats, io })
     }
 
     /// Validates the weights against the config from the file header only.
@@ -108,6 +197,8 @@ pub struct CheckpointFiles<'a> {
     pub layout: Layout,
     pub dtype: DType,
     pub tokenizer_json: Option<&'a [u8]>,
+    /// Written as `robofft_io.json`, so the conventions travel with the weights.
+    pub io: Option<&'a IoSettings>,
     pub norm_stats: Option<&'a NormStats>,
     /// openpi asset id under which norm stats are written (`assets/<id>/norm_stats.json`).
     pub asset_id: &'a str,
@@ -166,6 +257,9 @@ fn write_checkpoint_files(dir: &Path, files: &CheckpointFiles) -> Result<()> {
         None => {}
     }
     write_atomic(&dir.join("config.json"), cfg.as_bytes())?;
+    if let Some(io) = files.io {
+        write_atomic(&dir.join(IO_FILE), serde_json::to_string_pretty(io).expect("serialisable").as_bytes())?;
+    }
     if let Some(tok) = files.tokenizer_json {
         write_atomic(&dir.join("tokenizer.json"), tok)?;
     }

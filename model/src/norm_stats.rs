@@ -1,7 +1,13 @@
 //! Normalisation statistics: openpi `norm_stats.json` (`{"norm_stats": {"state": {mean,std,q01,q99}, "actions": …}}`)
 //! and lerobot's normaliser safetensors (`observation.state.mean`, `action.std`, …).
-//! π0 uses z-scores: `(x − mean)/(std + 1e-6)` in, `x·(std + 1e-6) + mean` out; stats are unpadded and
-//! padded with (mean 0, std 1) to the model width.
+//!
+//! Applied exactly as openpi's `transforms.Normalize` / `Unnormalize` do:
+//! - z-score (π0): `(x − mean)/(std + 1e-6)` in, `x·(std + 1e-6) + mean` out;
+//! - quantile (π0.5): `(x − q01)/(q99 − q01 + 1e-6)·2 − 1` in, the inverse out.
+//!
+//! Stats *longer* than the value are cut to its width when normalising (old openpi stats were computed on the
+//! state padded to 32 dims); when unnormalising a value wider than the stats, the extra dims are treated as
+//! mean 0 / std 1 (z-score) or passed through unchanged (quantile).
 
 use crate::error::{io_err, Error, Result};
 use serde::{Deserialize, Serialize};
@@ -30,6 +36,24 @@ struct NormStatsFile {
 
 const EPS: f32 = 1e-6;
 
+/// How values are normalised for the model: π0 uses z-scores, π0.5 quantiles (openpi `use_quantile_norm`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum NormMode {
+    #[default]
+    Zscore,
+    Quantile,
+}
+
+impl NormMode {
+    pub fn name(self) -> &'static str {
+        match self {
+            NormMode::Zscore => "zscore",
+            NormMode::Quantile => "quantile",
+        }
+    }
+}
+
 impl Stats {
     pub fn neutral(dim: usize) -> Self {
         Self { mean: vec![0.0; dim], std: vec![1.0; dim], q01: Some(vec![-1.0; dim]), q99: Some(vec![1.0; dim]) }
@@ -37,20 +61,56 @@ impl Stats {
     pub fn dim(&self) -> usize {
         self.mean.len()
     }
-    /// Normalises the first `dim()` values and zero-pads to `width`.
-    pub fn normalize_padded(&self, x: &[f32], width: usize) -> Result<Vec<f32>> {
-        if x.len() < self.dim() || self.dim() > width {
-            return Err(Error::Input(format!("value of length {} does not fit stats of dim {} / model width {width}", x.len(), self.dim())));
+    fn quantiles(&self) -> Result<(&[f32], &[f32])> {
+        match (&self.q01, &self.q99) {
+            (Some(lo), Some(hi)) if lo.len() == self.dim() && hi.len() == self.dim() => Ok((lo, hi)),
+            (Some(_), Some(_)) => Err(Error::Input(format!("norm stats: q01/q99 do not have the {} dims of mean/std", self.dim()))),
+            _ => Err(Error::Input(
+                "norm stats have no q01/q99, which quantile normalisation (π0.5) needs: recompute them (openpi's compute_norm_stats writes both), or normalise with z-scores".into(),
+            )),
         }
-        let mut out = vec![0.0; width];
-        for i in 0..self.dim() {
-            out[i] = (x[i] - self.mean[i]) / (self.std[i] + EPS);
+    }
+
+    /// `x` in model space, the stats cut to `x`'s width. Stats narrower than `x` are an error: the model would
+    /// see raw values in the extra dims.
+    pub fn normalize(&self, x: &[f32], mode: NormMode) -> Result<Vec<f32>> {
+        if x.len() > self.dim() {
+            return Err(Error::Input(format!(
+                "a value of {} dims does not fit norm stats of {} dims: the stats were computed for another robot; recompute them on the finetuning data",
+                x.len(),
+                self.dim()
+            )));
         }
+        Ok(match mode {
+            NormMode::Zscore => x.iter().enumerate().map(|(i, &v)| (v - self.mean[i]) / (self.std[i] + EPS)).collect(),
+            NormMode::Quantile => {
+                let (lo, hi) = self.quantiles()?;
+                x.iter().enumerate().map(|(i, &v)| (v - lo[i]) / (hi[i] - lo[i] + EPS) * 2.0 - 1.0).collect()
+            }
+        })
+    }
+
+    /// [`Stats::normalize`], then zero-padded to the model's `width`.
+    pub fn normalize_padded(&self, x: &[f32], width: usize, mode: NormMode) -> Result<Vec<f32>> {
+        if x.len() > width {
+            return Err(Error::Input(format!("a value of {} dims does not fit the model's {width}", x.len())));
+        }
+        let mut out = self.normalize(x, mode)?;
+        out.resize(width, 0.0);
         Ok(out)
     }
-    /// Unnormalises the first `dim()` values (the rest keep mean 0, std 1).
-    pub fn unnormalize(&self, x: &[f32]) -> Vec<f32> {
-        x.iter().enumerate().map(|(i, &v)| if i < self.dim() { v * (self.std[i] + EPS) + self.mean[i] } else { v * (1.0 + EPS) }).collect()
+
+    /// Back from model space: the stats' dims inverted, the dims beyond them as openpi pads (z-score: mean 0,
+    /// std 1; quantile: unchanged).
+    pub fn unnormalize(&self, x: &[f32], mode: NormMode) -> Result<Vec<f32>> {
+        let d = self.dim();
+        Ok(match mode {
+            NormMode::Zscore => x.iter().enumerate().map(|(i, &v)| if i < d { v * (self.std[i] + EPS) + self.mean[i] } else { v * (1.0 + EPS) }).collect(),
+            NormMode::Quantile => {
+                let (lo, hi) = self.quantiles()?;
+                x.iter().enumerate().map(|(i, &v)| if i < d { (v + 1.0) / 2.0 * (hi[i] - lo[i] + EPS) + lo[i] } else { v }).collect()
+            }
+        })
     }
 }
 

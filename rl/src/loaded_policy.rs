@@ -5,7 +5,7 @@
 use crate::policy_io::PolicyIo;
 use anyhow::{Context, Result};
 use candle_core::{DType, Device};
-use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles};
+use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles, IoSettings};
 use robofft_model::init::random_weights;
 use robofft_model::norm_stats::NormStats;
 use robofft_model::tokenizer::PromptTokenizer;
@@ -19,6 +19,8 @@ pub struct LoadedPolicy {
     pub io: PolicyIo,
     /// Where it came from, for logs.
     pub source: String,
+    /// Which norm stats file and I/O conventions are in force, and why (for logs and `robofft info`).
+    pub io_report: String,
 }
 
 impl LoadedPolicy {
@@ -42,7 +44,11 @@ impl LoadedPolicy {
             )
         })?;
         let params = Params::new(ck.load_weights(device)?.tensors);
-        Ok(Self { params, io: PolicyIo::new(ck.config.clone(), tokenizer, norm), source: dir.display().to_string() })
+        let mut io = PolicyIo::new(ck.config.clone(), tokenizer, norm);
+        io.norm_mode = ck.io.normalization;
+        io.delta_action_mask = ck.io.delta_action_mask.clone();
+        let norm_path = ck.norm_stats.as_ref().map(|(p, _)| p.display().to_string()).unwrap_or_default();
+        Ok(Self { params, io, source: dir.display().to_string(), io_report: format!("norm stats {norm_path}; {}", ck.io.why) })
     }
 
     /// Random weights for `cfg` with the built-in tiny tokenizer; `norm` defaults to the neutral stats.
@@ -50,7 +56,12 @@ impl LoadedPolicy {
         let tokenizer = PromptTokenizer::tiny(cfg.vocab_size)?;
         let norm = norm.unwrap_or_else(|| NormStats::neutral(cfg.state_dim, cfg.action_dim));
         let params = Params::new(random_weights(&cfg, seed, device)?);
-        Ok(Self { params, io: PolicyIo::new(cfg, tokenizer, norm), source: "random weights".into() })
+        Ok(Self {
+            params,
+            io: PolicyIo::new(cfg, tokenizer, norm),
+            source: "random weights".into(),
+            io_report: "built-in tokenizer and norm stats; normalisation zscore, absolute actions".into(),
+        })
     }
 
     /// The same I/O with other weights (a finetuned or behaviour-cloned policy of this one).
@@ -70,6 +81,7 @@ impl LoadedPolicy {
                 layout,
                 dtype,
                 tokenizer_json: Some(self.io.tokenizer.json_bytes()),
+                io: Some(&IoSettings { normalization: Some(self.io.norm_mode), delta_action_mask: Some(self.io.delta_action_mask.clone()) }),
                 norm_stats: Some(&self.io.norm),
                 asset_id,
                 n_action_steps,

@@ -5,7 +5,7 @@
 use anyhow::{ensure, Result};
 use candle_core::{Device, Tensor};
 use robofft_env::EnvObservation;
-use robofft_model::norm_stats::NormStats;
+use robofft_model::norm_stats::{delta_to_absolute, NormMode, NormStats};
 use robofft_model::preprocess::to_model_input;
 use robofft_model::tokenizer::PromptTokenizer;
 use robofft_model::{Observation, Pi0Config};
@@ -16,6 +16,10 @@ pub struct PolicyIo {
     pub cfg: Pi0Config,
     pub tokenizer: PromptTokenizer,
     pub norm: NormStats,
+    /// z-score for π0 (openpi's default), quantile for π0.5.
+    pub norm_mode: NormMode,
+    /// Action dims the model makes relative to the state (openpi's `extra_delta_transform`); empty = none.
+    pub delta_action_mask: Vec<bool>,
     prompt_cache: Mutex<HashMap<String, PromptTokens>>,
 }
 
@@ -24,7 +28,7 @@ type PromptTokens = (Vec<u32>, Vec<bool>);
 
 impl PolicyIo {
     pub fn new(cfg: Pi0Config, tokenizer: PromptTokenizer, norm: NormStats) -> Self {
-        Self { cfg, tokenizer, norm, prompt_cache: Mutex::new(HashMap::new()) }
+        Self { cfg, tokenizer, norm, norm_mode: NormMode::Zscore, delta_action_mask: vec![], prompt_cache: Mutex::new(HashMap::new()) }
     }
 
     fn tokens(&self, prompt: &str) -> Result<(Vec<u32>, Vec<bool>)> {
@@ -55,7 +59,7 @@ impl PolicyIo {
             let (ids, mask) = self.tokens(&o.prompt)?;
             tokens.extend(ids);
             token_masks.push(mask);
-            state.extend(self.norm.state.normalize_padded(&o.state, cfg.state_dim)?);
+            state.extend(self.norm.state.normalize_padded(&o.state, cfg.state_dim, self.norm_mode)?);
         }
         Ok(Observation {
             images: Tensor::from_vec(images, (b, cfg.num_cameras, 3, s, s), device)?,
@@ -66,14 +70,39 @@ impl PolicyIo {
         })
     }
 
-    /// Model-space chunks [B, H, A] → per env, `steps` actions of width `env_dim`, unnormalised.
-    pub fn env_actions(&self, chunks: &Tensor, steps: usize, env_dim: usize) -> Result<Vec<Vec<Vec<f32>>>> {
+    /// Model-space chunks [B, H, A] → per env, `steps` actions of width `env_dim` as openpi's output
+    /// transforms make them: unnormalised, the delta dims made absolute with the env's raw state at the policy
+    /// call (`AbsoluteActions`), cut to the env's width. `states[b]` is env b's raw state.
+    pub fn env_actions(&self, chunks: &Tensor, states: &[&[f32]], steps: usize, env_dim: usize) -> Result<Vec<Vec<Vec<f32>>>> {
         let rows: Vec<Vec<Vec<f32>>> = chunks.to_vec3()?;
-        Ok(rows.into_iter().map(|chunk| chunk.into_iter().take(steps).map(|a| self.norm.actions.unnormalize(&a)[..env_dim].to_vec()).collect()).collect())
+        ensure!(rows.len() == states.len(), "{} chunks for {} states", rows.len(), states.len());
+        rows.into_iter()
+            .zip(states)
+            .map(|(chunk, state)| {
+                chunk
+                    .into_iter()
+                    .take(steps)
+                    .map(|a| {
+                        let mut a = self.norm.actions.unnormalize(&a, self.norm_mode)?;
+                        delta_to_absolute(&mut a, usize::MAX, state, &self.delta_action_mask);
+                        ensure!(env_dim <= a.len(), "the environment takes {env_dim}-D actions, the model makes {}", a.len());
+                        a.truncate(env_dim);
+                        Ok(a)
+                    })
+                    .collect()
+            })
+            .collect()
     }
 
-    /// Environment actions → model space (normalised, zero-padded), for behaviour cloning targets.
-    pub fn model_action(&self, action: &[f32]) -> Result<Vec<f32>> {
-        Ok(self.norm.actions.normalize_padded(action, self.cfg.action_dim)?)
+    /// An environment action at raw state `state` → model space (`DeltaActions` on the delta dims, then
+    /// normalised and zero-padded), for behaviour-cloning targets.
+    pub fn model_action(&self, action: &[f32], state: &[f32]) -> Result<Vec<f32>> {
+        let mut a = action.to_vec();
+        for (i, &m) in self.delta_action_mask.iter().enumerate() {
+            if m && i < a.len() && i < state.len() {
+                a[i] -= state[i];
+            }
+        }
+        Ok(self.norm.actions.normalize_padded(&a, self.cfg.action_dim, self.norm_mode)?)
     }
 }

@@ -125,7 +125,7 @@ pub fn pretrain(
         let mut act = Vec::with_capacity(idx.len() * h * a);
         for &i in idx {
             for s in &demos[i].actions {
-                act.extend(io.model_action(s)?);
+                act.extend(io.model_action(s, &demos[i].obs.state)?);
             }
         }
         let actions = Tensor::from_vec(act, (idx.len(), h, a), device)?;

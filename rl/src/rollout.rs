@@ -131,7 +131,8 @@ pub fn collect(
         while !active.is_empty() {
             let batch: Vec<&EnvObservation> = active.iter().map(|&i| &obs[i]).collect();
             let d = decide(policy, cfg, &batch, dims, rng)?;
-            let plan = policy.io.env_actions(&d.chunks, cfg.replan_steps, dims)?;
+            let states: Vec<&[f32]> = batch.iter().map(|o| o.state.as_slice()).collect();
+            let plan = policy.io.env_actions(&d.chunks, &states, cfg.replan_steps, dims)?;
             let chunks = flat(&d.chunks)?;
             let mut reward = vec![0f32; active.len()];
             let mut ended = vec![None; active.len()];

@@ -60,6 +60,10 @@ pub struct EvalArgs {
     /// No shadows/reflections/MSAA (smoke tests only: not what pretrained policies saw).
     #[arg(long)]
     fast_render: bool,
+    /// Override the checkpoint's action convention: true = the first 6 dims relative to the state (openpi's
+    /// `pi0_libero`), false = absolute. Default: the checkpoint's (`robofft info`).
+    #[arg(long)]
+    delta_actions: Option<bool>,
 }
 
 fn parse_tasks(s: &str) -> Result<Vec<usize>> {
@@ -73,7 +77,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
         Some(t) => parse_tasks(t)?,
         None => (0..suite.num_tasks()).collect(),
     };
-    let policy = resolve_policy(&args.checkpoint, &args.revision, 0, &dev)?;
+    let mut policy = resolve_policy(&args.checkpoint, &args.revision, 0, &dev)?;
+    if let Some(d) = args.delta_actions {
+        policy.io.delta_action_mask = if d { robofft_model::checkpoint::libero_delta_mask() } else { vec![] };
+    }
+    println!("{}: {}; delta mask {:?}", policy.source, policy.io_report, policy.io.delta_action_mask);
     ensure!(
         policy.cfg().action_dim >= 7 && policy.cfg().num_cameras >= 2,
         "{}: LIBERO needs ≥ 7 action dims and ≥ 2 cameras, the model has {} and {}",

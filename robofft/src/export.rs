@@ -87,6 +87,7 @@ pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, d
             layout,
             dtype,
             tokenizer_json: tokenizer.as_deref(),
+            io: Some(&ck.io.settings()),
             norm_stats: ck.norm_stats.as_ref().map(|(_, s)| s),
             asset_id: "robofft",
             n_action_steps,

@@ -181,6 +181,7 @@ fn info(dir: &std::path::Path) -> Result<()> {
         Some((p, s)) => println!("norm stats      {} (state {}, actions {})", p.display(), s.state.dim(), s.actions.dim()),
         None => println!("norm stats      none"),
     }
+    println!("conventions     {}", ck.io.why);
     Ok(())
 }
 

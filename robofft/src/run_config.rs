@@ -37,6 +37,26 @@ pub struct PolicySection {
     /// Hub revision (branch, tag or commit).
     #[serde(default = "default_revision")]
     pub revision: String,
+    /// Overrides the checkpoint's normalisation: `zscore` (π0) or `quantile` (π0.5).
+    #[serde(default)]
+    pub normalization: Option<robofft_model::norm_stats::NormMode>,
+    /// Overrides the checkpoint's action convention: `true` = openpi's `extra_delta_transform` (the first 6
+    /// action dims relative to the state, as RLinf's and openpi's `pi0_libero` were trained), `false` =
+    /// absolute actions. Default: what the checkpoint says (`robofft info` shows it).
+    #[serde(default)]
+    pub delta_actions: Option<bool>,
+}
+
+impl PolicySection {
+    /// Applies the overrides to a loaded policy's I/O.
+    pub fn apply(&self, io: &mut robofft_rl::policy_io::PolicyIo) {
+        if let Some(n) = self.normalization {
+            io.norm_mode = n;
+        }
+        if let Some(d) = self.delta_actions {
+            io.delta_action_mask = if d { robofft_model::checkpoint::libero_delta_mask() } else { vec![] };
+        }
+    }
 }
 
 fn default_revision() -> String {

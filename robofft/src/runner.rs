@@ -117,7 +117,8 @@ impl Run {
     /// The start policy, the environments and the trainer of the run in `rd`, on `cfg.run.device`.
     pub fn open(cfg: RunConfig, rd: RunDir) -> Result<Self> {
         let device = crate::device::parse(&cfg.run.device)?;
-        let start = start_policy(&cfg, &rd, &device)?;
+        let mut start = start_policy(&cfg, &rd, &device)?;
+        cfg.policy.apply(&mut start.io);
         println!(
             "[finetune] run {} — policy {}, {:?} on {:?} with {} envs, {} iterations, {}",
             rd.root.display(),
@@ -128,6 +129,7 @@ impl Run {
             cfg.rl.iterations,
             cfg.run.device
         );
+        println!("[finetune] {}", start.io_report);
         let envs = make_env(&cfg, start.cfg())?;
         let mut trainer = Trainer::new(cfg.rl.clone(), start.cfg(), start.params.clone(), &device)?;
         let update_bar = crate::progress::steps_bar(0, "update");

@@ -311,3 +311,75 @@ fn libero_smoke_config_runs_finetuning_end_to_end() {
     assert!(run.join("eval/iteration_000002/eval_info.json").exists());
     assert!(run.join("checkpoints/000002/pretrained_model/model.safetensors").exists());
 }
+
+/// openpi's `pi0_libero` convention (`extra_delta_transform`): the model's first 6 action dims are relative
+/// to the state. A checkpoint whose norm stats are openpi's LIBERO asset (`physical-intelligence/libero`) is
+/// driven with the state added back, as openpi's output chain (`Unnormalize` → `AbsoluteActions` → first 7
+/// dims) does; with the convention turned off the same model output sends LIBERO other actions, which move
+/// the arm elsewhere.
+#[test]
+fn delta_actions_follow_openpi_pi0_libero_on_real_libero() {
+    use candle_core::{Device, Tensor};
+    use robofft_model::norm_stats::{NormMode, NormStats, Stats};
+    use robofft_rl::loaded_policy::LoadedPolicy;
+
+    // A tiny π0 checkpoint laid out as openpi's LIBERO export: norm stats under physical-intelligence/libero.
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("ck");
+    ok(&robofft(&["init", "--out", ck.to_str().unwrap(), "--layout", "openpi"]));
+    std::fs::remove_file(ck.join("robofft_io.json")).unwrap();
+    std::fs::remove_dir_all(ck.join("assets")).unwrap();
+    let stats = NormStats {
+        state: Stats { mean: vec![0.0; 8], std: vec![1.0; 8], q01: None, q99: None },
+        actions: Stats { mean: vec![0.01, -0.02, 0.03, 0.0, 0.0, 0.0, 0.0, 0.0], std: vec![0.5; 8], q01: None, q99: None },
+    };
+    std::fs::create_dir_all(ck.join("physical-intelligence/libero")).unwrap();
+    stats.to_openpi_json(&ck.join("physical-intelligence/libero/norm_stats.json")).unwrap();
+    let info = ok(&robofft(&["info", ck.to_str().unwrap()]));
+    assert!(info.contains("delta actions: dims 0,1,2,3,4,5 relative to the state") && info.contains("pi0_libero"), "{info}");
+    let policy = LoadedPolicy::from_dir(&ck, &Device::Cpu).unwrap();
+    assert_eq!(policy.io.delta_action_mask, vec![true, true, true, true, true, true, false]);
+
+    let mut env = LiberoEnv::new(config(Suite::Spatial, 1, 1)).unwrap();
+    let obs = env.reset(0, 0).unwrap();
+    let s = obs.state.clone();
+    // What LIBERO should receive: a small move along +x, gripper open.
+    let wanted = [0.5f32, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
+    // The model output a pi0_libero model gives for it: DeltaActions, then Normalize (openpi's input chain).
+    let mut model = vec![0f32; 5 * 8];
+    for h in 0..5 {
+        for d in 0..8 {
+            let target = if d < 7 { wanted[d] } else { 0.0 };
+            let delta = if d < 6 { target - s[d] } else { target };
+            model[h * 8 + d] = (delta - stats.actions.mean[d]) / (stats.actions.std[d] + 1e-6);
+        }
+    }
+    let chunk = Tensor::from_vec(model, (1, 5, 8), &Device::Cpu).unwrap();
+    let plan = policy.io.env_actions(&chunk, &[&s], 5, 7).unwrap();
+    // openpi's output chain, written out: x·(std + 1e-6) + mean, + state on the masked dims, first 7.
+    for a in &plan[0] {
+        for (d, (&got, &w)) in a.iter().zip(&wanted).enumerate() {
+            assert!((got - w).abs() < 1e-4, "dim {d}: {got} vs {w}");
+        }
+    }
+    let mut absolute = LoadedPolicy::from_dir(&ck, &Device::Cpu).unwrap().io;
+    absolute.delta_action_mask = vec![];
+    assert_eq!(absolute.norm_mode, NormMode::Zscore);
+    let wrong = absolute.env_actions(&chunk, &[&s], 5, 7).unwrap();
+    assert!(wrong[0][0].iter().zip(&wanted).any(|(g, w)| (g - w).abs() > 0.05), "without the convention the env gets other actions: {:?}", wrong[0][0]);
+
+    // On LIBERO: the right convention moves the end effector along +x; the wrong one does not.
+    let x0 = obs.state[0];
+    let step_all = |env: &mut LiberoEnv, actions: &[Vec<f32>]| {
+        let mut last = None;
+        for a in actions {
+            last = Some(env.step(&[0], std::slice::from_ref(a)).unwrap().remove(0).0);
+        }
+        last.unwrap()
+    };
+    let moved = step_all(&mut env, &plan[0]).state[0] - x0;
+    env.reset(0, 0).unwrap();
+    let moved_wrong = step_all(&mut env, &wrong[0]).state[0] - x0;
+    assert!(moved > 0.005, "the EEF moves along +x with openpi's convention: {moved}");
+    assert!((moved - moved_wrong).abs() > 0.003, "the wrong convention moves it elsewhere: {moved} vs {moved_wrong}");
+}

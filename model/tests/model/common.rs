@@ -8,7 +8,7 @@ pub use robofft_model::checkpoint::Checkpoint;
 pub use robofft_model::config::Pi0Config;
 pub use robofft_model::flow::{flow_matching_loss, gaussian, sample_actions, time_grid, Sampler};
 pub use robofft_model::init::{init_checkpoint, random_weights};
-pub use robofft_model::norm_stats::{delta_to_absolute, NormStats, Stats};
+pub use robofft_model::norm_stats::{delta_to_absolute, NormMode, NormStats, Stats};
 pub use robofft_model::pi0::repeat_rows;
 pub use robofft_model::preprocess::{resize_with_pad, to_model_input, RgbImage};
 pub use robofft_model::tokenizer::{tiny_tokenizer_json, PromptTokenizer};

@@ -46,10 +46,32 @@ fn image_preprocessing() -> R<()> {
 #[test]
 fn norm_stats_and_absolute_actions() -> R<()> {
     let s = Stats { mean: vec![1.0, -2.0], std: vec![2.0, 0.5], q01: None, q99: None };
-    let z = s.normalize_padded(&[3.0, -1.0], 4)?;
+    let z = s.normalize_padded(&[3.0, -1.0], 4, NormMode::Zscore)?;
     assert!((z[0] - 2.0 / (2.0 + 1e-6)).abs() < 1e-6 && (z[1] - 1.0 / (0.5 + 1e-6)).abs() < 1e-6 && z[2] == 0.0 && z[3] == 0.0);
-    let back = s.unnormalize(&z[..2]);
+    let back = s.unnormalize(&z[..2], NormMode::Zscore)?;
     assert!((back[0] - 3.0).abs() < 1e-5 && (back[1] + 1.0).abs() < 1e-5);
+    // openpi's rules: stats longer than the value are cut to it (32-wide stats of an 8-D LIBERO state)…
+    let wide = Stats { mean: (0..32).map(|i| i as f32).collect(), std: vec![2.0; 32], q01: Some(vec![-4.0; 32]), q99: Some(vec![4.0; 32]) };
+    let z = wide.normalize_padded(&[1.0; 8], 32, NormMode::Zscore)?;
+    assert_eq!(z.len(), 32);
+    for (i, v) in z.iter().enumerate() {
+        let want = if i < 8 { (1.0 - i as f32) / (2.0 + 1e-6) } else { 0.0 };
+        assert!((v - want).abs() < 1e-6, "dim {i}: {v} vs {want}");
+    }
+    // … and a value wider than the stats unnormalises its extra dims as mean 0 / std 1 (z-score) or
+    // unchanged (quantile).
+    let narrow = Stats { mean: vec![1.0; 2], std: vec![3.0; 2], q01: Some(vec![0.0; 2]), q99: Some(vec![10.0; 2]) };
+    let u = narrow.unnormalize(&[1.0, -1.0, 0.5, 2.0], NormMode::Zscore)?;
+    assert_eq!(u, vec![1.0 * (3.0 + 1e-6) + 1.0, -1.0 * (3.0 + 1e-6) + 1.0, 0.5 * (1.0 + 1e-6), 2.0 * (1.0 + 1e-6)]);
+    let q = narrow.normalize(&[5.0, 0.0], NormMode::Quantile)?;
+    assert!((q[0] - (5.0 / (10.0 + 1e-6) * 2.0 - 1.0)).abs() < 1e-6 && (q[1] + 1.0).abs() < 1e-6);
+    let u = narrow.unnormalize(&[q[0], q[1], 0.25], NormMode::Quantile)?;
+    assert!((u[0] - 5.0).abs() < 1e-5 && u[1].abs() < 1e-5 && u[2] == 0.25, "{u:?}");
+    // Too-narrow stats and missing quantiles are errors that say what to do.
+    let e = narrow.normalize(&[0.0; 3], NormMode::Zscore).unwrap_err().to_string();
+    assert!(e.contains("3 dims does not fit norm stats of 2 dims"), "{e}");
+    let e = s.normalize(&[0.0; 2], NormMode::Quantile).unwrap_err().to_string();
+    assert!(e.contains("no q01/q99"), "{e}");
     let mut actions = vec![0.1, 0.2, 0.5, 1.0, 1.0, 1.0];
     delta_to_absolute(&mut actions, 3, &[10.0, 20.0, 30.0], &[true, true, false]);
     assert_eq!(actions, vec![10.1, 20.2, 0.5, 11.0, 21.0, 1.0]);
