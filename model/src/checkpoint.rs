@@ -16,6 +16,7 @@ pub struct Checkpoint {
     pub dir: PathBuf,
     pub config: Pi0Config,
     pub weights_path: PathBuf,
+    /// The tokenizer beside the weights (`tokenizer.json`, `paligemma_tokenizer.model`, `tokenizer.model`).
     pub tokenizer_path: Option<PathBuf>,
     pub norm_stats: Option<(PathBuf, NormStats)>,
     /// How states and actions map to the environment, with the reason for each choice.
@@ -153,7 +154,42 @@ fn find_norm_stats(dir: &Path) -> Result<Option<(PathBuf, NormStats)>> {
     Ok(None)
 }
 
+/// Where openpi and RLinf keep PaliGemma's SentencePiece model when it is not beside the weights
+/// (`~/.cache/openpi/paligemma_tokenizer.model`; `$OPENPI_DATA_HOME` moves openpi's cache).
+pub fn openpi_cache_tokenizer() -> Option<PathBuf> {
+    let home = std::env::var_os("OPENPI_DATA_HOME").map(PathBuf::from).or_else(|| std::env::var_os("HOME").map(|h| PathBuf::from(h).join(".cache/openpi")))?;
+    Some(home.join("paligemma_tokenizer.model"))
+}
+
 impl Checkpoint {
+    /// The tokenizer to use: `explicit` when given, else the one beside the weights, else openpi's cache.
+    /// The error says every place looked.
+    pub fn find_tokenizer(&self, explicit: Option<&Path>) -> Result<PathBuf> {
+        if let Some(p) = explicit {
+            return if p.is_file() {
+                Ok(p.to_path_buf())
+            } else {
+                Err(Error::Io { path: p.into(), io: std::io::Error::new(std::io::ErrorKind::NotFound, "tokenizer not found") })
+            };
+        }
+        if let Some(p) = &self.tokenizer_path {
+            return Ok(p.clone());
+        }
+        let cache = openpi_cache_tokenizer();
+        if let Some(c) = cache.as_ref().filter(|c| c.is_file()) {
+            return Ok(c.clone());
+        }
+        let looked: Vec<String> =
+            crate::tokenizer::TOKENIZER_FILES.iter().map(|n| self.dir.join(n).display().to_string()).chain(cache.map(|c| c.display().to_string())).collect();
+        Err(Error::Tokenizer {
+            path: self.dir.clone(),
+            msg: format!(
+                "no prompt tokenizer found (looked for {}); PaliGemma's is `paligemma_tokenizer.model` (openpi's assets, RLinf's RLinf/openpi_tokenizer) or google/paligemma-3b-pt-224's tokenizer.json — put it beside the weights or set policy.tokenizer",
+                looked.join(", ")
+            ),
+        })
+    }
+
     pub fn open(dir: &Path) -> Result<Self> {
         if !dir.is_dir() {
             return Err(Error::Io { path: dir.into(), io: std::io::Error::new(std::io::ErrorKind::NotFound, "checkpoint directory not found") });
@@ -167,10 +203,10 @@ impl Checkpoint {
         if !weights_path.is_file() {
             return Err(Error::Io { path: weights_path, io: std::io::Error::new(std::io::ErrorKind::NotFound, "model weights not found") });
         }
-        let tok = dir.join("tokenizer.json");
+        let tok = crate::tokenizer::TOKENIZER_FILES.iter().map(|n| dir.join(n)).find(|p| p.is_file());
         let norm_stats = find_norm_stats(dir)?;
         let io = ResolvedIo::resolve(dir, norm_stats.as_ref().map(|(p, _)| p.as_path()))?;
-        Ok(Self { dir: dir.into(), config, weights_path, tokenizer_path: tok.is_file().then_some(tok), norm_stats, io })
+        Ok(Self { dir: dir.into(), config, weights_path, tokenizer_path: tok, norm_stats, io })
     }
 
     /// Validates the weights against the config from the file header only.
@@ -196,7 +232,8 @@ pub struct CheckpointFiles<'a> {
     pub tensors: &'a HashMap<String, Tensor>,
     pub layout: Layout,
     pub dtype: DType,
-    pub tokenizer_json: Option<&'a [u8]>,
+    /// (file name, bytes): `tokenizer.json` or `paligemma_tokenizer.model`.
+    pub tokenizer: Option<(&'a str, &'a [u8])>,
     /// Written as `robofft_io.json`, so the conventions travel with the weights.
     pub io: Option<&'a IoSettings>,
     pub norm_stats: Option<&'a NormStats>,
@@ -260,8 +297,8 @@ fn write_checkpoint_files(dir: &Path, files: &CheckpointFiles) -> Result<()> {
     if let Some(io) = files.io {
         write_atomic(&dir.join(IO_FILE), serde_json::to_string_pretty(io).expect("serialisable").as_bytes())?;
     }
-    if let Some(tok) = files.tokenizer_json {
-        write_atomic(&dir.join("tokenizer.json"), tok)?;
+    if let Some((name, tok)) = files.tokenizer {
+        write_atomic(&dir.join(name), tok)?;
     }
     if let Some(ns) = files.norm_stats {
         let d = dir.join("assets").join(files.asset_id);

@@ -58,7 +58,7 @@ pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout) -
             tensors: &tensors,
             layout,
             dtype: DType::F32,
-            tokenizer_json: Some(tok.json_bytes()),
+            tokenizer: Some((tok.file_name(), tok.file_bytes())),
             io: Some(&crate::checkpoint::IoSettings { normalization: Some(crate::norm_stats::NormMode::Zscore), delta_action_mask: Some(vec![]) }),
             norm_stats: Some(&stats),
             asset_id: "robofft/random",

@@ -15,6 +15,7 @@ pub mod norm_stats;
 pub mod params;
 pub mod pi0;
 pub mod preprocess;
+pub mod sentencepiece;
 pub mod siglip;
 pub mod tokenizer;
 pub mod weights;

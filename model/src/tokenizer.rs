@@ -1,18 +1,28 @@
 //! Prompt tokenisation with openpi's rules (`models/tokenizer.py`): clean the text (strip, `_`→space,
 //! newline→space), `[BOS] + encode(text) + encode("\n")`, truncate or right-pad with id 0 to the prompt
-//! length, with a mask of the real tokens. Works with any HF `tokenizer.json` (PaliGemma's in real use).
+//! length, with a mask of the real tokens. Reads an HF `tokenizer.json` or a SentencePiece model
+//! (`paligemma_tokenizer.model`, what openpi and RLinf use) directly.
 
 use crate::error::{Error, Result};
+use crate::sentencepiece::SentencePiece;
 use std::path::{Path, PathBuf};
 use tokenizers::Tokenizer;
 
+enum Backend {
+    Json(Box<Tokenizer>),
+    SentencePiece(SentencePiece),
+}
+
 pub struct PromptTokenizer {
-    tokenizer: Tokenizer,
+    backend: Backend,
     bos_id: u32,
     path: PathBuf,
-    /// The `tokenizer.json` it was read from, byte for byte: written beside weights trained with it.
-    json: Vec<u8>,
+    /// The file it was read from, byte for byte: written beside weights trained with it.
+    bytes: Vec<u8>,
 }
+
+/// The names a tokenizer file has beside the weights: HF's and openpi's.
+pub const TOKENIZER_FILES: [&str; 3] = ["tokenizer.json", "paligemma_tokenizer.model", "tokenizer.model"];
 
 pub fn clean_prompt(text: &str) -> String {
     text.trim().replace(['_', '\n'], " ")
@@ -24,11 +34,47 @@ impl PromptTokenizer {
         Self::from_bytes(&bytes, path)
     }
 
-    /// From the contents of a `tokenizer.json` (`origin` names it in errors).
+    /// From the contents of a `tokenizer.json` or a SentencePiece model (told apart by their first byte: JSON
+    /// opens with `{`, a serialised `ModelProto` with its pieces field); `origin` names it in errors.
     pub fn from_bytes(bytes: &[u8], origin: &Path) -> Result<Self> {
-        let tokenizer = Tokenizer::from_bytes(bytes).map_err(|e| Error::Tokenizer { path: origin.into(), msg: e.to_string() })?;
-        let bos_id = tokenizer.token_to_id("<bos>").ok_or_else(|| Error::Tokenizer { path: origin.into(), msg: "has no `<bos>` token".into() })?;
-        Ok(Self { tokenizer, bos_id, path: origin.into(), json: bytes.to_vec() })
+        let json = bytes.iter().find(|b| !b.is_ascii_whitespace()) == Some(&b'{');
+        let backend = if json {
+            Backend::Json(Box::new(Tokenizer::from_bytes(bytes).map_err(|e| Error::Tokenizer { path: origin.into(), msg: e.to_string() })?))
+        } else {
+            Backend::SentencePiece(SentencePiece::from_bytes(bytes, origin)?)
+        };
+        let bos_id = match &backend {
+            Backend::Json(t) => t.token_to_id("<bos>"),
+            Backend::SentencePiece(sp) => sp.bos_id(),
+        }
+        .ok_or_else(|| Error::Tokenizer { path: origin.into(), msg: "has no `<bos>` token".into() })?;
+        Ok(Self { backend, bos_id, path: origin.into(), bytes: bytes.to_vec() })
+    }
+
+    /// The file name this tokenizer is written under beside weights.
+    pub fn file_name(&self) -> &'static str {
+        match self.backend {
+            Backend::Json(_) => "tokenizer.json",
+            Backend::SentencePiece(_) => "paligemma_tokenizer.model",
+        }
+    }
+
+    /// Where it was read from.
+    pub fn path(&self) -> &Path {
+        &self.path
+    }
+
+    /// The piece of an id (for display).
+    pub fn piece(&self, id: u32) -> Option<String> {
+        match &self.backend {
+            Backend::Json(t) => t.id_to_token(id),
+            Backend::SentencePiece(sp) => sp.id_to_piece(id).map(str::to_string),
+        }
+    }
+
+    /// Ids of `text` as the tokenizer alone gives them (no BOS, no cleaning).
+    pub fn encode_text(&self, text: &str) -> Result<Vec<u32>> {
+        self.encode_plain(text)
     }
 
     /// The built-in tiny tokenizer (see [`tiny_tokenizer_json`]) for a model with `vocab_size` ids.
@@ -37,18 +83,26 @@ impl PromptTokenizer {
         Self::from_bytes(&json, Path::new("<built-in tiny tokenizer>"))
     }
 
-    /// The `tokenizer.json` bytes this tokenizer was built from.
-    pub fn json_bytes(&self) -> &[u8] {
-        &self.json
+    /// The bytes of the file this tokenizer was built from.
+    pub fn file_bytes(&self) -> &[u8] {
+        &self.bytes
     }
 
     pub fn vocab_size(&self) -> usize {
-        self.tokenizer.get_vocab_size(true)
+        match &self.backend {
+            Backend::Json(t) => t.get_vocab_size(true),
+            Backend::SentencePiece(sp) => sp.vocab_size(),
+        }
     }
 
     fn encode_plain(&self, text: &str) -> Result<Vec<u32>> {
-        let enc = self.tokenizer.encode(text, false).map_err(|e| Error::Tokenizer { path: self.path.clone(), msg: e.to_string() })?;
-        Ok(enc.get_ids().to_vec())
+        match &self.backend {
+            Backend::Json(t) => {
+                let enc = t.encode(text, false).map_err(|e| Error::Tokenizer { path: self.path.clone(), msg: e.to_string() })?;
+                Ok(enc.get_ids().to_vec())
+            }
+            Backend::SentencePiece(sp) => sp.encode(text),
+        }
     }
 
     /// Token ids (length `max_len`) and the mask of real tokens. Returns also whether it truncated.

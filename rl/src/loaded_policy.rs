@@ -28,15 +28,18 @@ impl LoadedPolicy {
         &self.io.cfg
     }
 
-    /// A checkpoint directory (robofft, lerobot or openpi-converted): weights, `tokenizer.json`, norm stats.
+    /// A checkpoint directory (robofft, lerobot or openpi-converted): weights, tokenizer, norm stats.
     /// The directory is opened once.
     pub fn from_dir(dir: &Path, device: &Device) -> Result<Self> {
+        Self::from_dir_with(dir, None, device)
+    }
+
+    /// [`LoadedPolicy::from_dir`] with an explicit tokenizer file (`policy.tokenizer`); without one the
+    /// tokenizer beside the weights, else openpi's cache (`~/.cache/openpi/paligemma_tokenizer.model`).
+    pub fn from_dir_with(dir: &Path, tokenizer: Option<&Path>, device: &Device) -> Result<Self> {
         let ck = Checkpoint::open(dir)?;
-        let tok_path = ck
-            .tokenizer_path
-            .as_deref()
-            .with_context(|| format!("{} has no tokenizer.json (the prompt tokenizer π0 needs; PaliGemma's is google/paligemma-3b-pt-224's)", dir.display()))?;
-        let tokenizer = PromptTokenizer::from_file(tok_path)?;
+        let tok_path = ck.find_tokenizer(tokenizer)?;
+        let tokenizer = PromptTokenizer::from_file(&tok_path)?;
         let (_, norm) = ck.norm_stats.clone().with_context(|| {
             format!(
                 "{} has no norm stats (assets/<id>/norm_stats.json as openpi writes them, or lerobot's normaliser safetensors); compute them on the finetuning data first",
@@ -48,7 +51,12 @@ impl LoadedPolicy {
         io.norm_mode = ck.io.normalization;
         io.delta_action_mask = ck.io.delta_action_mask.clone();
         let norm_path = ck.norm_stats.as_ref().map(|(p, _)| p.display().to_string()).unwrap_or_default();
-        Ok(Self { params, io, source: dir.display().to_string(), io_report: format!("norm stats {norm_path}; {}", ck.io.why) })
+        Ok(Self {
+            params,
+            io,
+            source: dir.display().to_string(),
+            io_report: format!("tokenizer {}; norm stats {norm_path}; {}", tok_path.display(), ck.io.why),
+        })
     }
 
     /// Random weights for `cfg` with the built-in tiny tokenizer; `norm` defaults to the neutral stats.
@@ -80,7 +88,7 @@ impl LoadedPolicy {
                 tensors: &tensors,
                 layout,
                 dtype,
-                tokenizer_json: Some(self.io.tokenizer.json_bytes()),
+                tokenizer: Some((self.io.tokenizer.file_name(), self.io.tokenizer.file_bytes())),
                 io: Some(&IoSettings { normalization: Some(self.io.norm_mode), delta_action_mask: Some(self.io.delta_action_mask.clone()) }),
                 norm_stats: Some(&self.io.norm),
                 asset_id,

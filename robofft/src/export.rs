@@ -71,7 +71,10 @@ pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, d
     let ck = Checkpoint::open(&src)?;
     let loaded = ck.load_weights(&Device::Cpu)?;
     let tokenizer = match &ck.tokenizer_path {
-        Some(p) => Some(std::fs::read(p).with_context(|| format!("reading {}", p.display()))?),
+        Some(p) => {
+            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "tokenizer.json".into());
+            Some((name, std::fs::read(p).with_context(|| format!("reading {}", p.display()))?))
+        }
         None => None,
     };
     let n_action_steps =
@@ -86,7 +89,7 @@ pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, d
             tensors: &loaded.tensors,
             layout,
             dtype,
-            tokenizer_json: tokenizer.as_deref(),
+            tokenizer: tokenizer.as_ref().map(|(n, b)| (n.as_str(), b.as_slice())),
             io: Some(&ck.io.settings()),
             norm_stats: ck.norm_stats.as_ref().map(|(_, s)| s),
             asset_id: "robofft",

@@ -18,6 +18,7 @@ mod run_dir;
 mod runner;
 mod sample;
 mod scratch;
+mod tokenize;
 mod video;
 
 use anyhow::{bail, Context, Result};
@@ -63,6 +64,8 @@ enum Command {
     },
     /// Batch inference on pre-processed tensors from a safetensors file.
     Sample(sample::SampleArgs),
+    /// Show what the policy's tokenizer makes of a text: ids, pieces, and the exact π0 prompt.
+    Tokenize(tokenize::TokenizeArgs),
     /// Benchmarks, printed as ratios measured side by side in one run.
     Bench(bench::BenchArgs),
     /// The embedded default: finetune the compiled-in BC policy of the built-in task (`builtin:arena_bc`)
@@ -126,6 +129,7 @@ fn run() -> Result<()> {
         }
         Command::Info { checkpoint, revision } => info(&policy::resolve_checkpoint_dir(&checkpoint, &revision)?),
         Command::Sample(args) => sample::run(args),
+        Command::Tokenize(args) => tokenize::run(args),
         Command::Bench(args) => bench::run(args),
         Command::Quickstart(args) => quickstart::run(args),
         Command::Finetune(args) => finetune::run(args),
@@ -173,9 +177,9 @@ fn info(dir: &std::path::Path) -> Result<()> {
     for (block, n) in counts {
         println!("  {block:<30} {:>10}", human(n));
     }
-    match &ck.tokenizer_path {
-        Some(p) => println!("tokenizer       {}", p.display()),
-        None => println!("tokenizer       none (pass --tokenizer when prompts are given as text)"),
+    match ck.find_tokenizer(None) {
+        Ok(p) => println!("tokenizer       {}", p.display()),
+        Err(e) => println!("tokenizer       none: {e}"),
     }
     match &ck.norm_stats {
         Some((p, s)) => println!("norm stats      {} (state {}, actions {})", p.display(), s.state.dim(), s.actions.dim()),

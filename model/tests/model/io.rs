@@ -62,7 +62,8 @@ fn norm_stats_and_absolute_actions() -> R<()> {
     // unchanged (quantile).
     let narrow = Stats { mean: vec![1.0; 2], std: vec![3.0; 2], q01: Some(vec![0.0; 2]), q99: Some(vec![10.0; 2]) };
     let u = narrow.unnormalize(&[1.0, -1.0, 0.5, 2.0], NormMode::Zscore)?;
-    assert_eq!(u, vec![1.0 * (3.0 + 1e-6) + 1.0, -1.0 * (3.0 + 1e-6) + 1.0, 0.5 * (1.0 + 1e-6), 2.0 * (1.0 + 1e-6)]);
+    let (x, y) = (1.0f32, -1.0f32);
+    assert_eq!(u, vec![x * (3.0 + 1e-6) + 1.0, y * (3.0 + 1e-6) + 1.0, 0.5 * (1.0 + 1e-6), 2.0 * (1.0 + 1e-6)]);
     let q = narrow.normalize(&[5.0, 0.0], NormMode::Quantile)?;
     assert!((q[0] - (5.0 / (10.0 + 1e-6) * 2.0 - 1.0)).abs() < 1e-6 && (q[1] + 1.0).abs() < 1e-6);
     let u = narrow.unnormalize(&[q[0], q[1], 0.25], NormMode::Quantile)?;

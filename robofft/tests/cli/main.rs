@@ -6,3 +6,4 @@ mod common;
 mod faults;
 mod runs;
 mod sample;
+mod tokenizer;
