@@ -88,7 +88,13 @@ pub fn run(args: SampleArgs) -> Result<()> {
     }
     let b = tokens.dim(0)?;
     let per_obs = model.cfg.inference_bytes_per_observation();
-    if let Some(avail) = robofft_libero_bridge::pool::available_memory_gib() {
+    // `ROBOFFT_MEMORY_GIB` caps what robofft may plan to use (a shared machine, a container limit).
+    let cap = std::env::var("ROBOFFT_MEMORY_GIB").ok().and_then(|v| v.trim().parse::<f64>().ok());
+    let avail = match (robofft_libero_bridge::pool::available_memory_gib(), cap) {
+        (Some(a), Some(c)) => Some(a.min(c)),
+        (a, c) => a.or(c),
+    };
+    if let Some(avail) = avail {
         let need = per_obs * b as f64 / f64::from(1u32 << 30);
         if need > avail {
             let fits = ((avail * f64::from(1u32 << 30)) / per_obs).floor() as usize;

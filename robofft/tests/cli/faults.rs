@@ -225,6 +225,14 @@ fn non_finite_updates_stop_the_run_and_nothing_non_finite_is_saved() {
     let dir = tempfile::tempdir().unwrap();
     let quick = workspace_root().join("configs/quickstart.toml");
     let run = dir.path().join("run");
+    // What a killed process left in $TMPDIR (named after its pid, which is gone) is removed by the next run.
+    let tmp = tempfile::tempdir().unwrap();
+    let dead = Command::new("true").spawn().unwrap();
+    let pid = dead.id();
+    let mut dead = dead;
+    dead.wait().unwrap();
+    let stale = tmp.path().join(format!("robofft-arena_bc-{pid}"));
+    std::fs::create_dir_all(stale.join("assets")).unwrap();
     let mut args = vec!["finetune", "--config", quick.to_str().unwrap(), "--run-dir", run.to_str().unwrap()];
     for s in [
         "rl.optim.actor_lr=1e30",
@@ -238,7 +246,8 @@ fn non_finite_updates_stop_the_run_and_nothing_non_finite_is_saved() {
     ] {
         args.extend(["--set", s]);
     }
-    let out = robofft(&args);
+    let out = Command::new(env!("CARGO_BIN_EXE_robofft")).args(&args).env("TMPDIR", tmp.path()).output().unwrap();
+    assert!(!stale.exists(), "the dead process's scratch directory is removed");
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("skipped an optimiser step") && err.contains("3 optimiser steps in a row had a non-finite loss"), "{err}");

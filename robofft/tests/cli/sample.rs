@@ -100,6 +100,15 @@ fn sample_reports_bad_inputs() {
     }
     candle_core::safetensors::save(&m, &good).unwrap();
     refused(&[], "B ≥ 1");
+    // A batch that cannot fit in memory is refused before any work, with the largest that would.
+    candle_core::safetensors::save(&write_inputs(&good, false), &good).unwrap();
+    let out = Command::new(env!("CARGO_BIN_EXE_robofft"))
+        .args(["sample", "--checkpoint", c, "--inputs", g, "--out", o])
+        .env("ROBOFFT_MEMORY_GIB", "0.0000001")
+        .output()
+        .unwrap();
+    let e = err_of(&out);
+    assert!(e.contains("a batch of 2 observations needs about") && e.contains("at most about 0 per call"), "{e}");
     // An existing --out is kept unless --force.
     std::fs::write(&out_file, b"keep me").unwrap();
     let out = robofft(&["sample", "--checkpoint", c, "--inputs", inputs.to_str().unwrap(), "--out", o]);
