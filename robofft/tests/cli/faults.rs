@@ -54,12 +54,21 @@ fn resume_never_goes_back_nor_mixes_runs() {
     ok(&robofft(&small_run_args(a.to_str().unwrap(), q)));
     let done = final_files(&a, 4);
 
-    // 1. No `last` link: resume finds iteration 4 by scanning and has nothing left to do.
+    // 1. No `last` link: resume finds iteration 4 by scanning and has nothing left to do. What a killed
+    // process left half-written (a checkpoint temp dir, the link's temp file, an atomic write's temp file) is
+    // removed and named.
     let b = dir.path().join("b");
     copy_dir(&a, &b);
     std::fs::remove_file(b.join("checkpoints/last")).unwrap();
+    let leftovers = [b.join("checkpoints/.tmp-000005"), b.join("checkpoints/.last.tmp"), b.join("metrics.jsonl.tmp4242")];
+    std::fs::create_dir_all(&leftovers[0]).unwrap();
+    std::fs::write(&leftovers[1], "x").unwrap();
+    std::fs::write(&leftovers[2], "x").unwrap();
     let out = ok(&robofft(&["finetune", "--resume", b.to_str().unwrap()]));
     assert!(out.contains("resumed from") && out.contains("iteration 4"), "{out}");
+    for l in &leftovers {
+        assert!(!l.exists() && out.contains(&format!("removed {}", l.display())), "{}: {out}", l.display());
+    }
     assert_eq!(final_files(&b, 4), done);
     assert_eq!(iterations(&b), vec![1, 2, 3, 4]);
 
