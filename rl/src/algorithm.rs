@@ -82,6 +82,13 @@ pub struct Models<'a> {
 }
 
 impl Models<'_> {
+    /// θ's prefix cache for a micro-batch: with the VLM frozen (expert scope) it has no graph, and θ_old and
+    /// θ_ref reuse it; in full scope it keeps θ's graph.
+    pub fn theta_cache(&self, obs: &Observation) -> Result<PrefixCache> {
+        let cache = self.theta.prefix_cache(obs)?;
+        Ok(if self.scope == TrainScope::Expert { cache.detach() } else { cache })
+    }
+
     /// The prefix cache of a frozen model (θ_old, θ_ref): with the VLM frozen it is θ's own, detached;
     /// otherwise that model's own prefix, without a graph.
     pub fn frozen_cache(&self, model: &Pi0, theta_cache: &PrefixCache, obs: &Observation) -> Result<PrefixCache> {

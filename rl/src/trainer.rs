@@ -336,10 +336,9 @@ impl Trainer {
         let dev = self.device.clone();
         let m = &self.model;
         let mb = MicroBatch::from_samples(batch, io, env_dims, &dev)?;
-        // With the VLM frozen the prefix is the same for θ, θ_old and θ_ref: computed once, without a graph.
-        let cache = m.prefix_cache(&mb.obs)?;
-        let cache = if cfg.train_scope == TrainScope::Expert { cache.detach() } else { cache };
         let models = Models { theta: m, old, reference: &self.reference, noise_head: self.noise_head.as_ref(), theta_is_old, scope: cfg.train_scope };
+        // With the VLM frozen the prefix is the same for θ, θ_old and θ_ref: computed once, without a graph.
+        let cache = models.theta_cache(&mb.obs)?;
         let PolicyLoss { loss: policy_loss, stats, mut extra } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, &mut self.rng)?;
         extra.push((key::POLICY_LOSS.into(), policy_loss.to_scalar::<f32>()? as f64));
         // Critic on detached expert features of the current θ.

@@ -85,11 +85,10 @@ impl UpdateBench {
             sde_steps,
             env_dims: self.env_dims,
         };
-        // Expert scope: the frozen prefix once, without a graph; full scope: θ's prefix keeps its graph.
-        let cache = self.model.prefix_cache(&mb.obs)?;
-        let cache = if self.scope == TrainScope::Expert { cache.detach() } else { cache };
         let models =
             Models { theta: &self.model, old: &self.reference, reference: &self.reference, noise_head: Some(&self.head), theta_is_old, scope: self.scope };
+        // Expert scope: the frozen prefix once, without a graph; full scope: θ's prefix keeps its graph.
+        let cache = models.theta_cache(&mb.obs)?;
         objective(rl.algorithm).policy_loss(rl, &models, &cache, &mb, rng)?.loss.backward()?;
         Ok(())
     }
