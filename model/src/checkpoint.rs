@@ -48,6 +48,15 @@ pub struct ResolvedIo {
     pub why: String,
 }
 
+/// The mask of a `delta_actions = true|false` setting: openpi's LIBERO mask, or none.
+pub fn delta_mask(on: bool) -> Vec<bool> {
+    if on {
+        libero_delta_mask()
+    } else {
+        vec![]
+    }
+}
+
 /// openpi's `make_bool_mask(6, -1)`: the 6 EEF dims relative, the gripper absolute.
 pub fn libero_delta_mask() -> Vec<bool> {
     let mut m = vec![true; 6];

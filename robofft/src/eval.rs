@@ -64,6 +64,9 @@ pub struct EvalArgs {
     /// `pi0_libero`), false = absolute. Default: the checkpoint's (`robofft info`).
     #[arg(long)]
     delta_actions: Option<bool>,
+    /// A tokenizer file instead of the checkpoint's (`tokenizer.json` or a SentencePiece `.model`).
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
 }
 
 fn parse_tasks(s: &str) -> Result<Vec<usize>> {
@@ -77,9 +80,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         Some(t) => parse_tasks(t)?,
         None => (0..suite.num_tasks()).collect(),
     };
-    let mut policy = resolve_policy(&args.checkpoint, &args.revision, 0, &dev)?;
+    let mut policy = resolve_policy(&args.checkpoint, &args.revision, args.tokenizer.as_deref(), 0, &dev)?;
     if let Some(d) = args.delta_actions {
-        policy.io.delta_action_mask = if d { robofft_model::checkpoint::libero_delta_mask() } else { vec![] };
+        policy.io.delta_action_mask = robofft_model::checkpoint::delta_mask(d);
     }
     println!("{}: {}; delta mask {:?}", policy.source, policy.io_report, policy.io.delta_action_mask);
     ensure!(

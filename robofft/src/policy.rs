@@ -31,8 +31,9 @@ fn builtin_arena_bc(device: &Device) -> Result<LoadedPolicy> {
     Ok(LoadedPolicy { source: "builtin:arena_bc (checkpoints/arena_bc)".into(), ..loaded? })
 }
 
-/// A checkpoint directory, a hub id, `builtin:tiny` (random weights from `seed`) or `builtin:arena_bc`.
-pub fn resolve_policy(spec: &str, revision: &str, seed: u64, device: &Device) -> Result<LoadedPolicy> {
+/// A checkpoint directory, a hub id, `builtin:tiny` (random weights from `seed`) or `builtin:arena_bc`;
+/// `tokenizer` replaces the checkpoint's tokenizer file (`policy.tokenizer`, `eval --tokenizer`).
+pub fn resolve_policy(spec: &str, revision: &str, tokenizer: Option<&Path>, seed: u64, device: &Device) -> Result<LoadedPolicy> {
     match spec {
         "builtin:tiny" => return Ok(LoadedPolicy { source: "builtin:tiny".into(), ..LoadedPolicy::random(Pi0Config::tiny(), seed, None, device)? }),
         "builtin:arena_bc" => return builtin_arena_bc(device),
@@ -40,7 +41,7 @@ pub fn resolve_policy(spec: &str, revision: &str, seed: u64, device: &Device) ->
         _ => {}
     }
     let dir = resolve_checkpoint_dir(spec, revision)?;
-    LoadedPolicy::from_dir(&dir, device)
+    LoadedPolicy::from_dir_with(&dir, tokenizer, device)
 }
 
 /// The HF hub cache root: `$HF_HUB_CACHE`, `$HUGGINGFACE_HUB_CACHE`, `$HF_HOME/hub`, `$XDG_CACHE_HOME/huggingface/hub`,

@@ -45,6 +45,10 @@ pub struct PolicySection {
     /// absolute actions. Default: what the checkpoint says (`robofft info` shows it).
     #[serde(default)]
     pub delta_actions: Option<bool>,
+    /// A tokenizer file to use instead of the checkpoint's (`tokenizer.json` or PaliGemma's
+    /// `paligemma_tokenizer.model`); default: beside the weights, else `~/.cache/openpi/`.
+    #[serde(default)]
+    pub tokenizer: Option<PathBuf>,
 }
 
 impl PolicySection {
@@ -54,7 +58,7 @@ impl PolicySection {
             io.norm_mode = n;
         }
         if let Some(d) = self.delta_actions {
-            io.delta_action_mask = if d { robofft_model::checkpoint::libero_delta_mask() } else { vec![] };
+            io.delta_action_mask = robofft_model::checkpoint::delta_mask(d);
         }
     }
 }

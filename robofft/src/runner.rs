@@ -59,7 +59,7 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPoli
         println!("[pretrain] loss {:.3} → {:.3} in {:.0} s", curve[0], curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
         Some(LoadedPolicy { source: "builtin:tiny + behaviour cloning".into(), ..pre })
     } else if cfg.policy.checkpoint == "builtin:tiny" {
-        Some(resolve_policy("builtin:tiny", "", cfg.rl.seed, dev)?)
+        Some(resolve_policy("builtin:tiny", "", None, cfg.rl.seed, dev)?)
     } else {
         None
     };
@@ -69,7 +69,7 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPoli
             p.write(&init_dir, &p.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
             Ok(p)
         }
-        None => resolve_policy(&cfg.policy.checkpoint, &cfg.policy.revision, cfg.rl.seed, dev),
+        None => resolve_policy(&cfg.policy.checkpoint, &cfg.policy.revision, cfg.policy.tokenizer.as_deref(), cfg.rl.seed, dev),
     }
 }
 

@@ -73,6 +73,25 @@ fn sentencepiece_ids_equal_the_sentencepiece_package() {
             .unwrap(),
     );
     assert!(e.contains("no prompt tokenizer found") && e.contains("tokenizer.json") && e.contains(".cache/openpi/paligemma_tokenizer.model"), "{e}");
+    // An explicit `policy.tokenizer` is what a run uses.
+    let quick = workspace_root().join("configs/quickstart.toml");
+    let run = dir.path().join("run");
+    let tok = dir.path().join("bpe.model");
+    let (ck_set, tok_set) = (format!("policy.checkpoint={}", ck.display()), format!("policy.tokenizer={}", tok.display()));
+    let mut args = vec!["finetune", "--config", quick.to_str().unwrap(), "--run-dir", run.to_str().unwrap(), "--set", &ck_set, "--set", &tok_set];
+    for s in [
+        "rl.iterations=1",
+        "rl.rollout.num_envs=2",
+        "rl.rollout.episodes_per_env=1",
+        "rl.ppo.minibatch_size=4",
+        "rl.ppo.micro_batch_size=4",
+        "eval.every=0",
+        "eval.episodes=2",
+    ] {
+        args.extend(["--set", s]);
+    }
+    let out = ok(&robofft(&args));
+    assert!(out.contains(&format!("tokenizer {}", tok.display())), "{out}");
     // …and finds openpi's cache, as RLinf users have it.
     std::fs::create_dir_all(dir.path().join(".cache/openpi")).unwrap();
     std::fs::copy(dir.path().join("bpe.model"), dir.path().join(".cache/openpi/paligemma_tokenizer.model")).unwrap();
