@@ -67,8 +67,9 @@ pub fn libero_delta_mask() -> Vec<bool> {
 impl ResolvedIo {
     /// `robofft_io.json` when present; otherwise the source's convention: openpi's and RLinf's π0 LIBERO
     /// checkpoints (norm stats under `physical-intelligence/libero`, openpi's `pi0_libero` asset) were trained
-    /// with `extra_delta_transform`, every other source (lerobot, robofft) with absolute actions.
-    pub fn resolve(dir: &Path, norm_stats: Option<&Path>) -> Result<Self> {
+    /// with `extra_delta_transform`, their π0.5 ones (`pi05_libero`) and every other source (lerobot, robofft)
+    /// with absolute actions; z-scores for π0, quantiles for π0.5 (openpi's `use_quantile_norm`).
+    pub fn resolve(dir: &Path, norm_stats: Option<&Path>, cfg: &Pi0Config) -> Result<Self> {
         let file = dir.join(IO_FILE);
         let set: Option<IoSettings> = if file.is_file() {
             let text = std::fs::read_to_string(&file).map_err(io_err(&file))?;
@@ -82,12 +83,15 @@ impl ResolvedIo {
         });
         let (delta, why_delta) = match set.as_ref().and_then(|s| s.delta_action_mask.clone()) {
             Some(m) => (m, format!("from {IO_FILE}")),
-            None if openpi_libero => (libero_delta_mask(), "openpi's pi0_libero convention (its norm stats are physical-intelligence/libero's)".into()),
+            None if openpi_libero && !cfg.pi05 => {
+                (libero_delta_mask(), "openpi's pi0_libero convention (its norm stats are physical-intelligence/libero's)".into())
+            }
+            None if openpi_libero => (vec![], "openpi's pi05_libero convention (extra_delta_transform off)".into()),
             None => (vec![], "absolute actions (no robofft_io.json, not an openpi LIBERO asset)".into()),
         };
         let (norm, why_norm) = match set.as_ref().and_then(|s| s.normalization) {
             Some(n) => (n, format!("from {IO_FILE}")),
-            None => (NormMode::Zscore, "π0's default".into()),
+            None => (NormMode::default_for(cfg), format!("{}'s default", cfg.variant_name())),
         };
         let why = format!("normalisation {} ({why_norm}); delta actions: {} ({why_delta})", norm.name(), mask_name(&delta));
         Ok(Self { normalization: norm, delta_action_mask: delta, why })
@@ -214,7 +218,7 @@ impl Checkpoint {
         }
         let tok = crate::tokenizer::TOKENIZER_FILES.iter().map(|n| dir.join(n)).find(|p| p.is_file());
         let norm_stats = find_norm_stats(dir)?;
-        let io = ResolvedIo::resolve(dir, norm_stats.as_ref().map(|(p, _)| p.as_path()))?;
+        let io = ResolvedIo::resolve(dir, norm_stats.as_ref().map(|(p, _)| p.as_path()), &config)?;
         Ok(Self { dir: dir.into(), config, weights_path, tokenizer_path: tok, norm_stats, io })
     }
 

@@ -1,9 +1,11 @@
-//! Every size of π0 as a config field. Presets: `pi0` (the real 3.3B model), `mid` (1/8 of π0's widths at the
-//! same depths, for benchmarks) and `tiny` (same architecture, a few hundred thousand parameters, for tests).
+//! Every size of π0 and π0.5 as a config field. Presets: `pi0` and `pi05` (the real 3.3B models), `mid` (1/8 of
+//! π0's widths at the same depths, for benchmarks), `tiny` and `tiny-pi05` (the same architectures at a few
+//! hundred thousand parameters, for tests).
 //!
 //! Sizes come from a robofft architecture file, or from a checkpoint's `config.json` in openpi's
-//! (`paligemma_variant`, `action_expert_variant`, `action_dim`, `action_horizon`) or lerobot's
-//! (`type: "pi0"`, `chunk_size`, `max_action_dim`, `max_state_dim`, `tokenizer_max_length`) form.
+//! (`pi05`, `paligemma_variant`, `action_expert_variant`, `action_dim`, `action_horizon`, `max_token_len`,
+//! `discrete_state_input`) or lerobot's (`type: "pi0" | "pi05"`, `chunk_size`, `max_action_dim`,
+//! `max_state_dim`, `tokenizer_max_length`) form.
 
 use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
@@ -56,6 +58,13 @@ pub struct Pi0Config {
     pub num_cameras: usize,
     #[serde(default = "default_rope_theta")]
     pub rope_theta: f64,
+    /// π0.5 (openpi `pi05`): no state token; flow time conditions the action expert through adaRMSNorm.
+    #[serde(default)]
+    pub pi05: bool,
+    /// π0.5 only: the normalised state goes into the prompt as 256-bin integers (openpi
+    /// `discrete_state_input`; its `pi05_libero` sets it false, and then the model sees no state at all).
+    #[serde(default)]
+    pub discrete_state_input: bool,
 }
 
 fn default_ln_eps() -> f64 {
@@ -116,7 +125,15 @@ impl Pi0Config {
             max_token_len: 48,
             num_cameras: 3,
             rope_theta: 10_000.0,
+            pi05: false,
+            discrete_state_input: false,
         }
+    }
+
+    /// The real π0.5 (openpi `Pi0Config(pi05=True)`): π0's backbones, a 200-token prompt with the discrete
+    /// state in it. openpi's `pi05_libero` is this with `action_horizon` 10 and `discrete_state_input` off.
+    pub fn pi05() -> Self {
+        Self { max_token_len: 200, pi05: true, discrete_state_input: true, ..Self::pi0() }
     }
 
     /// About 1/8 of π0's widths at π0's depths and token counts: the benchmark's mid-size model.
@@ -132,6 +149,8 @@ impl Pi0Config {
             max_token_len: 48,
             num_cameras: 3,
             rope_theta: 10_000.0,
+            pi05: false,
+            discrete_state_input: false,
         }
     }
 
@@ -148,19 +167,37 @@ impl Pi0Config {
             max_token_len: 16,
             num_cameras: 3,
             rope_theta: 10_000.0,
+            pi05: false,
+            discrete_state_input: false,
         }
+    }
+
+    /// The tiny sizes with π0.5's architecture, as `pi05_libero` uses it (no discrete state).
+    pub fn tiny_pi05() -> Self {
+        Self { pi05: true, ..Self::tiny() }
     }
 
     pub fn preset(name: &str) -> Option<Self> {
         match name {
             "pi0" => Some(Self::pi0()),
+            "pi05" => Some(Self::pi05()),
             "mid" => Some(Self::mid()),
             "tiny" => Some(Self::tiny()),
+            "tiny-pi05" => Some(Self::tiny_pi05()),
             _ => None,
         }
     }
 
-    pub const PRESETS: &'static [&'static str] = &["pi0", "mid", "tiny"];
+    pub const PRESETS: &'static [&'static str] = &["pi0", "pi05", "mid", "tiny", "tiny-pi05"];
+
+    /// "π0" or "π0.5".
+    pub fn variant_name(&self) -> &'static str {
+        if self.pi05 {
+            "π0.5"
+        } else {
+            "π0"
+        }
+    }
 
     pub fn tokens_per_image(&self) -> usize {
         self.vision.num_patches()
@@ -168,9 +205,9 @@ impl Pi0Config {
     pub fn prefix_len(&self) -> usize {
         self.num_cameras * self.tokens_per_image() + self.max_token_len
     }
-    /// One state token followed by the action tokens.
+    /// π0: one state token followed by the action tokens; π0.5: the action tokens alone.
     pub fn suffix_len(&self) -> usize {
-        1 + self.action_horizon
+        usize::from(!self.pi05) + self.action_horizon
     }
 
     /// A generous estimate of the activation memory one observation needs during inference (bytes, f32):
@@ -241,6 +278,9 @@ impl Pi0Config {
         if e.width % 2 != 0 {
             bad.push(format!("action_expert.width {} must be even for the sin/cos time embedding", e.width));
         }
+        if self.discrete_state_input && !self.pi05 {
+            bad.push("discrete_state_input needs pi05: π0 reads the state through its state token".into());
+        }
         if bad.is_empty() {
             Ok(())
         } else {
@@ -284,14 +324,33 @@ impl Pi0Config {
             cfg.validate()?;
             return Ok(cfg);
         }
-        if let Some(t) = obj.get("type").and_then(|t| t.as_str()) {
-            if t != "pi0" {
-                return Err(format!("policy type `{t}` is not supported: robofft implements π0 (`type: \"pi0\"`)"));
+        // lerobot names the policy with `type`; openpi's config has a `pi05` flag.
+        let lerobot_pi05 = match obj.get("type").map(|t| t.as_str()) {
+            None => None,
+            Some(Some("pi0")) => Some(false),
+            Some(Some("pi05")) => Some(true),
+            Some(t) => {
+                return Err(format!(
+                    "policy type {} is not supported: robofft implements π0 and π0.5 (`type`: \"pi0\" or \"pi05\")",
+                    t.map_or("(not a string)".to_string(), |t| format!("`{t}`"))
+                ))
+            }
+        };
+        let openpi_pi05 = match obj.get("pi05") {
+            None => None,
+            Some(v) => Some(v.as_bool().ok_or_else(|| format!("`pi05` must be true or false, found {v}"))?),
+        };
+        if let (Some(a), Some(b)) = (lerobot_pi05, openpi_pi05) {
+            if a != b {
+                return Err(format!("`type` says {} but `pi05` is {b}", if a { "pi05" } else { "pi0" }));
             }
         }
-        if obj.get("pi05").and_then(|v| v.as_bool()) == Some(true) {
-            return Err("π0.5 checkpoints (`pi05: true`) are not supported: robofft implements π0".into());
-        }
+        let pi05 = lerobot_pi05.or(openpi_pi05).unwrap_or(false);
+        let discrete_state_input = match obj.get("discrete_state_input") {
+            // openpi's default is `pi05`; lerobot's PI05 always writes the state into the prompt.
+            None => pi05,
+            Some(v) => v.as_bool().ok_or_else(|| format!("`discrete_state_input` must be true or false, found {v}"))?,
+        };
         let variant = |key: &str, default: &str| -> std::result::Result<GemmaConfig, String> {
             let name = obj.get(key).and_then(|v| v.as_str()).unwrap_or(default);
             GemmaConfig::from_variant(name).ok_or_else(|| format!("`{key}` = `{name}` is not a known variant (gemma_2b, gemma_300m, their _lora forms, dummy)"))
@@ -304,7 +363,7 @@ impl Pi0Config {
             }
             Ok(default)
         };
-        let base = Self::pi0();
+        let base = if pi05 { Self::pi05() } else { Self::pi0() };
         let action_dim = usize_of(&["action_dim", "max_action_dim"], base.action_dim)?;
         let cfg = Self {
             paligemma: variant("paligemma_variant", "gemma_2b")?,
@@ -313,14 +372,16 @@ impl Pi0Config {
             state_dim: usize_of(&["max_state_dim"], action_dim)?,
             action_horizon: usize_of(&["action_horizon", "chunk_size"], base.action_horizon)?,
             max_token_len: usize_of(&["max_token_len", "tokenizer_max_length"], base.max_token_len)?,
+            discrete_state_input,
             ..base
         };
         cfg.validate()?;
         Ok(cfg)
     }
 
-    /// The checkpoint `config.json` robofft writes: a lerobot `PI0Config` (draccus rejects unknown keys, so
-    /// nothing else goes in), with π0's camera names and the features lerobot needs to build its processors.
+    /// The checkpoint `config.json` robofft writes: a lerobot `PI0Config` / `PI05Config` (draccus rejects
+    /// unknown keys, so nothing else goes in), with π0's camera names and the features lerobot needs to build
+    /// its processors.
     pub fn to_checkpoint_json(&self, n_action_steps: usize) -> serde_json::Value {
         let s = self.vision.image_size;
         let mut input = serde_json::Map::new();
@@ -329,7 +390,7 @@ impl Pi0Config {
         }
         input.insert("observation.state".into(), serde_json::json!({"type": "STATE", "shape": [self.state_dim]}));
         serde_json::json!({
-            "type": "pi0",
+            "type": if self.pi05 { "pi05" } else { "pi0" },
             "n_obs_steps": 1,
             "input_features": input,
             "output_features": {"action": {"type": "ACTION", "shape": [self.action_dim]}},
@@ -345,15 +406,16 @@ impl Pi0Config {
         })
     }
 
-    /// The full architecture for `robofft_architecture.json`, when it is not the real π0's (which lerobot and
-    /// openpi build from the variant names in `config.json`).
+    /// The full architecture for `robofft_architecture.json`, when it is not the real π0's or π0.5's (which
+    /// lerobot and openpi build from the variant names in `config.json`), or when `config.json` cannot say it
+    /// (lerobot's `PI05Config` always puts the discrete state in the prompt: a π0.5 without it needs the file).
     pub fn architecture_json(&self) -> Option<serde_json::Value> {
         let standard = Self {
             action_horizon: self.action_horizon,
             max_token_len: self.max_token_len,
             action_dim: self.action_dim,
             state_dim: self.state_dim,
-            ..Self::pi0()
+            ..if self.pi05 { Self::pi05() } else { Self::pi0() }
         };
         (*self != standard).then(|| serde_json::to_value(self).expect("config serialises"))
     }

@@ -59,7 +59,7 @@ pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout) -
             layout,
             dtype: DType::F32,
             tokenizer: Some((tok.file_name(), tok.file_bytes())),
-            io: Some(&crate::checkpoint::IoSettings { normalization: Some(crate::norm_stats::NormMode::Zscore), delta_action_mask: Some(vec![]) }),
+            io: Some(&crate::checkpoint::IoSettings { normalization: Some(crate::norm_stats::NormMode::default_for(cfg)), delta_action_mask: Some(vec![]) }),
             norm_stats: Some(&stats),
             asset_id: "robofft/random",
             n_action_steps: cfg.action_horizon.min(5),

@@ -60,6 +60,28 @@ impl Module for GemmaRmsNorm {
     }
 }
 
+/// π0.5's adaptive RMSNorm (openpi `gemma.py` `RMSNorm` with a `cond`): `Dense(cond)` gives a per-row
+/// `scale, shift, gate`; the output is `x̂·(1 + scale) + shift` with `x̂ = x · rsqrt(mean(x²) + eps)` (no learned
+/// weight of its own), and `gate` multiplies the residual branch this norm feeds.
+#[derive(Debug, Clone)]
+pub struct AdaRmsNorm {
+    /// `cond_dim → 3·width`, output ordered `[scale | shift | gate]`.
+    pub dense: Linear,
+    pub eps: f64,
+}
+
+impl AdaRmsNorm {
+    /// x [B, T, D], cond [B, cond_dim] → (normed [B, T, D], gate [B, 1, D]).
+    pub fn forward(&self, x: &Tensor, cond: &Tensor) -> Result<(Tensor, Tensor)> {
+        let d = x.dim(D::Minus1)?;
+        let modulation = self.dense.forward(cond)?.unsqueeze(1)?; // [B, 1, 3D]
+        let (scale, shift, gate) = (modulation.narrow(2, 0, d)?, modulation.narrow(2, d, d)?, modulation.narrow(2, 2 * d, d)?);
+        let ms = x.sqr()?.mean_keepdim(D::Minus1)?;
+        let normed = x.broadcast_div(&(ms + self.eps)?.sqrt()?)?;
+        Ok((normed.broadcast_mul(&(scale + 1.0)?)?.broadcast_add(&shift)?, gate))
+    }
+}
+
 /// LayerNorm with bias (SigLIP).
 #[derive(Debug, Clone)]
 pub struct LayerNorm {

@@ -46,6 +46,15 @@ pub enum NormMode {
 }
 
 impl NormMode {
+    /// openpi's `use_quantile_norm = model_type != PI0`.
+    pub fn default_for(cfg: &crate::config::Pi0Config) -> Self {
+        if cfg.pi05 {
+            NormMode::Quantile
+        } else {
+            NormMode::Zscore
+        }
+    }
+
     pub fn name(self) -> &'static str {
         match self {
             NormMode::Zscore => "zscore",

@@ -1,9 +1,14 @@
-//! π0: images + prompt (prefix, PaliGemma) and state + noisy action chunk (suffix, action expert), one shared
-//! attention per layer under big_vision's block mask, flow-matching velocity out.
+//! π0 and π0.5: images + prompt (prefix, PaliGemma) and the noisy action chunk (suffix, action expert), one
+//! shared attention per layer under big_vision's block mask, flow-matching velocity out.
 //!
 //! Conventions (openpi `models/pi0.py`): t = 1 is noise and t = 0 is data; `x_t = t·ε + (1−t)·a`, target
 //! `u = ε − a`. Image tokens are unscaled, text embeddings are multiplied by √width. Positions are
-//! `cumsum(pad) − 1`. Suffix = [state token (ar=1), action tokens (ar=1 for the first, then 0)].
+//! `cumsum(pad) − 1`. The two variants differ only in how state and flow time enter the suffix:
+//! - π0: suffix = [state token (ar=1), action tokens (ar=1 for the first, then 0)], each action token mixing
+//!   `action_in_proj(x_t)` with the time embedding through a swish MLP;
+//! - π0.5: suffix = action tokens alone, `action_in_proj(x_t)`; the time embedding goes through its own swish
+//!   MLP to `cond`, which drives adaRMSNorm (scale, shift, residual gate) in every action-expert norm. The
+//!   state, when the model sees it at all, is in the prompt as text (`discrete_state_input`).
 //!
 //! Two ways to get a velocity, which agree to float precision because the prefix never attends to the suffix:
 //! - [`Pi0::velocity_joint`]: one forward over prefix + suffix (openpi's `compute_loss`);
@@ -109,6 +114,16 @@ pub struct Embedded {
     pub embs: Tensor,
     pub pad: Vec<Vec<bool>>,
     pub ar: Vec<bool>,
+    /// π0.5's suffix: the adaRMSNorm condition [B, expert width] (one row per suffix row).
+    pub cond: Option<Tensor>,
+}
+
+/// How state and flow time enter the action expert: the one place π0 and π0.5 differ.
+enum SuffixConditioning {
+    /// π0: a state token, and time mixed into every action token.
+    StateTokenAndTimeMix { state_proj: Linear, action_time_mlp_in: Linear, action_time_mlp_out: Linear },
+    /// π0.5: time through adaRMSNorm (`cond`), no state token.
+    AdaRms { time_mlp_in: Linear, time_mlp_out: Linear },
 }
 
 /// Post-RoPE K/V of every prefix layer, plus the prefix padding they were computed under.
@@ -148,10 +163,8 @@ pub struct Pi0 {
     embed_tokens: Tensor,
     paligemma: GemmaStack,
     expert: GemmaStack,
-    state_proj: Linear,
+    conditioning: SuffixConditioning,
     action_in_proj: Linear,
-    action_time_mlp_in: Linear,
-    action_time_mlp_out: Linear,
     action_out_proj: Linear,
     device: Device,
 }
@@ -180,16 +193,23 @@ impl Pi0 {
         cfg.validate().map_err(|msg| Error::Input(format!("architecture: {msg}")))?;
         let root = p.root();
         let (d0, d1) = (cfg.paligemma.width, cfg.action_expert.width);
+        let conditioning = if cfg.pi05 {
+            SuffixConditioning::AdaRms { time_mlp_in: root.linear("time_mlp_in", d1, d1, true)?, time_mlp_out: root.linear("time_mlp_out", d1, d1, true)? }
+        } else {
+            SuffixConditioning::StateTokenAndTimeMix {
+                state_proj: root.linear("state_proj", cfg.state_dim, d1, true)?,
+                action_time_mlp_in: root.linear("action_time_mlp_in", 2 * d1, d1, true)?,
+                action_time_mlp_out: root.linear("action_time_mlp_out", d1, d1, true)?,
+            }
+        };
         Ok(Self {
             cfg: cfg.clone(),
             vision: VisionTower::new(&cfg.vision, &root.pp(VT), &root.pp(PROJECTOR), d0)?,
             embed_tokens: root.get(EMBED, &[cfg.vocab_size, d0])?,
-            paligemma: GemmaStack::new(&cfg.paligemma, &root.pp(LM))?,
-            expert: GemmaStack::new(&cfg.action_expert, &root.pp(EXPERT))?,
-            state_proj: root.linear("state_proj", cfg.state_dim, d1, true)?,
+            paligemma: GemmaStack::new(&cfg.paligemma, &root.pp(LM), None)?,
+            expert: GemmaStack::new(&cfg.action_expert, &root.pp(EXPERT), cfg.pi05.then_some(d1))?,
+            conditioning,
             action_in_proj: root.linear("action_in_proj", cfg.action_dim, d1, true)?,
-            action_time_mlp_in: root.linear("action_time_mlp_in", 2 * d1, d1, true)?,
-            action_time_mlp_out: root.linear("action_time_mlp_out", d1, d1, true)?,
             action_out_proj: root.linear("action_out_proj", d1, cfg.action_dim, true)?,
             device: device.clone(),
         })
@@ -230,24 +250,34 @@ impl Pi0 {
         }
         let embs = Tensor::cat(&parts, 1)?;
         let ar = vec![false; embs.dim(1)?];
-        Ok(Embedded { embs, pad, ar })
+        Ok(Embedded { embs, pad, ar, cond: None })
     }
 
-    /// State token + action tokens with the time embedding mixed in: `[action_emb, time_emb]` → swish MLP.
-    /// state [B, state_dim], x_t [B, horizon, action_dim], t [B].
+    /// The suffix for noisy chunks x_t [B, horizon, action_dim] at times t [B]; state [B, state_dim] (read by
+    /// π0 only). π0: state token + action tokens mixed with the time embedding (`[action_emb, time_emb]` →
+    /// swish MLP). π0.5: the action embeddings alone, and `cond = swish(MLP(time_emb))` for adaRMSNorm.
     pub fn embed_suffix(&self, state: &Tensor, x_t: &Tensor, t: &[f32]) -> Result<Embedded> {
         let (b, h, _) = x_t.dims3()?;
         let d = self.cfg.action_expert.width;
-        let state_tok = self.state_proj.forward(state)?.unsqueeze(1)?;
         let action_emb = self.action_in_proj.forward(x_t)?;
-        let time_emb = posemb_sincos(t, d, 4e-3, 4.0, &self.device)?.unsqueeze(1)?.broadcast_as((b, h, d))?;
-        let mixed = Tensor::cat(&[action_emb, time_emb.contiguous()?], D::Minus1)?;
-        let mixed = candle_nn::ops::silu(&self.action_time_mlp_in.forward(&mixed)?)?;
-        let action_tok = self.action_time_mlp_out.forward(&mixed)?;
-        let embs = Tensor::cat(&[state_tok, action_tok], 1)?;
-        let mut ar = vec![true, true];
+        let time_emb = posemb_sincos(t, d, 4e-3, 4.0, &self.device)?;
+        // The first action token opens a block the prefix (and π0's state token) cannot see.
+        let mut ar = vec![true];
         ar.extend(std::iter::repeat_n(false, h - 1));
-        Ok(Embedded { embs, pad: vec![vec![true; 1 + h]; b], ar })
+        match &self.conditioning {
+            SuffixConditioning::StateTokenAndTimeMix { state_proj, action_time_mlp_in, action_time_mlp_out } => {
+                let state_tok = state_proj.forward(state)?.unsqueeze(1)?;
+                let time_emb = time_emb.unsqueeze(1)?.broadcast_as((b, h, d))?.contiguous()?;
+                let mixed = Tensor::cat(&[action_emb, time_emb], D::Minus1)?;
+                let action_tok = action_time_mlp_out.forward(&candle_nn::ops::silu(&action_time_mlp_in.forward(&mixed)?)?)?;
+                ar.insert(0, true);
+                Ok(Embedded { embs: Tensor::cat(&[state_tok, action_tok], 1)?, pad: vec![vec![true; 1 + h]; b], ar, cond: None })
+            }
+            SuffixConditioning::AdaRms { time_mlp_in, time_mlp_out } => {
+                let cond = candle_nn::ops::silu(&time_mlp_out.forward(&candle_nn::ops::silu(&time_mlp_in.forward(&time_emb)?)?)?)?;
+                Ok(Embedded { embs: action_emb, pad: vec![vec![true; h]; b], ar, cond: Some(cond) })
+            }
+        }
     }
 
     fn rope(&self, positions: &[Vec<i64>]) -> candle_core::Result<Rope> {
@@ -266,7 +296,7 @@ impl Pi0 {
         let depth = self.paligemma.layers.len();
         for (i, layer) in self.paligemma.layers.iter().enumerate() {
             if i + 1 == depth {
-                let qkv = layer.qkv(&x, &rope)?;
+                let qkv = layer.qkv(&x, &rope, None)?;
                 layers.push(LayerCache { k: qkv.k, v: qkv.v });
             } else {
                 let (next, cache) = prefix_layer(layer, &x, &rope, &mask)?;
@@ -295,19 +325,19 @@ impl Pi0 {
             return Err(Error::Input(format!("suffix batch {bs} (t: {}) must be a multiple of the prefix batch {bp}", t.len())));
         }
         let n = bs / bp;
-        let state = repeat_rows(state, n)?;
+        let state = if self.cfg.pi05 { state.clone() } else { repeat_rows(state, n)? };
         let suffix = self.embed_suffix(&state, x_t, t)?;
         let (mask, rope) = self.suffix_geometry(cache, n, &suffix)?;
         let mut x = suffix.embs;
         for (layer, lc) in self.expert.layers.iter().zip(&cache.layers) {
-            x = suffix_layer(layer, &x, &rope, lc, &mask)?;
+            x = suffix_layer(layer, &x, suffix.cond.as_ref(), &rope, lc, &mask)?;
         }
-        self.action_head(&x)
+        self.action_head(&x, suffix.cond.as_ref())
     }
 
-    fn action_head(&self, suffix_out: &Tensor) -> Result<SuffixOutput> {
+    fn action_head(&self, suffix_out: &Tensor, cond: Option<&Tensor>) -> Result<SuffixOutput> {
         let h = self.cfg.action_horizon;
-        let out = self.expert.norm.forward(suffix_out)?;
+        let (out, _) = self.expert.norm.forward(suffix_out, cond)?;
         let action_hidden = out.narrow(1, out.dim(1)? - h, h)?;
         let velocity = self.action_out_proj.forward(&action_hidden)?;
         Ok(SuffixOutput { velocity, action_hidden })
@@ -324,10 +354,10 @@ impl Pi0 {
         let rope = self.rope(&positions)?;
         let (mut x0, mut x1) = (prefix.embs, suffix.embs);
         for (l0, l1) in self.paligemma.layers.iter().zip(&self.expert.layers) {
-            let [y0, y1] = shared_layer([Some(l0), Some(l1)], [Some(&x0), Some(&x1)], &rope, &mask)?;
+            let [y0, y1] = shared_layer([Some(l0), Some(l1)], [Some(&x0), Some(&x1)], [None, suffix.cond.as_ref()], &rope, &mask)?;
             x0 = y0.expect("prefix output");
             x1 = y1.expect("suffix output");
         }
-        self.action_head(&x1)
+        self.action_head(&x1, suffix.cond.as_ref())
     }
 }

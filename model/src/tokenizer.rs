@@ -1,6 +1,7 @@
 //! Prompt tokenisation with openpi's rules (`models/tokenizer.py`): clean the text (strip, `_`→space,
-//! newline→space), `[BOS] + encode(text) + encode("\n")`, truncate or right-pad with id 0 to the prompt
-//! length, with a mask of the real tokens. Reads an HF `tokenizer.json` or a SentencePiece model
+//! newline→space), `[BOS] + encode(text) + encode("\n")` (π0, and π0.5 without discrete state), or π0.5's
+//! `[BOS] + encode("Task: {text}, State: {bins};\nAction: ")` with the normalised state as 256-bin integers;
+//! truncate or right-pad with id 0 to the prompt length, with a mask of the real tokens. Reads an HF `tokenizer.json` or a SentencePiece model
 //! (`paligemma_tokenizer.model`, what openpi and RLinf use) directly.
 
 use crate::error::{Error, Result};
@@ -110,13 +111,40 @@ impl PromptTokenizer {
         let mut ids = vec![self.bos_id];
         ids.extend(self.encode_plain(&clean_prompt(prompt))?);
         ids.extend(self.encode_plain("\n")?);
-        let truncated = ids.len() > max_len;
-        ids.truncate(max_len);
-        let n = ids.len();
-        ids.resize(max_len, 0);
-        let mask = (0..max_len).map(|i| i < n).collect();
-        Ok((ids, mask, truncated))
+        Ok(pad_prompt(ids, max_len))
     }
+
+    /// π0.5's prompt with the discrete state (`discrete_state_input`): `normalized_state` is the state after
+    /// normalisation and before padding, as openpi's `TokenizePrompt` sees it.
+    pub fn encode_with_state(&self, prompt: &str, normalized_state: &[f32], max_len: usize) -> Result<(Vec<u32>, Vec<bool>, bool)> {
+        let mut ids = vec![self.bos_id];
+        ids.extend(self.encode_plain(&state_prompt(prompt, normalized_state))?);
+        Ok(pad_prompt(ids, max_len))
+    }
+}
+
+/// openpi's `np.digitize(state, np.linspace(-1, 1, 257)[:-1]) - 1`: the number of the 256 left bin edges
+/// −1, −1 + 2/256, … at or below the value, minus one (−1 below −1, 255 at or above 1 − 2/256).
+pub fn state_bin(x: f32) -> i32 {
+    let x = x as f64;
+    // The edges −1 + k/128 are exact in f64, as numpy computes them.
+    (0..256).take_while(|&k| -1.0 + k as f64 / 128.0 <= x).count() as i32 - 1
+}
+
+/// The text of π0.5's discrete-state prompt (before `[BOS]`).
+pub fn state_prompt(prompt: &str, normalized_state: &[f32]) -> String {
+    let bins: Vec<String> = normalized_state.iter().map(|&x| state_bin(x).to_string()).collect();
+    format!("Task: {}, State: {};\nAction: ", clean_prompt(prompt), bins.join(" "))
+}
+
+/// Truncates or right-pads with id 0 to `max_len`: (ids, mask of real tokens, whether it truncated).
+fn pad_prompt(mut ids: Vec<u32>, max_len: usize) -> (Vec<u32>, Vec<bool>, bool) {
+    let truncated = ids.len() > max_len;
+    ids.truncate(max_len);
+    let n = ids.len();
+    ids.resize(max_len, 0);
+    let mask = (0..max_len).map(|i| i < n).collect();
+    (ids, mask, truncated)
 }
 
 /// Words of LIBERO's instructions and of the built-in task, given whole-word pieces in the tiny vocabulary.

@@ -78,8 +78,8 @@ const LEGACY_PREFIXES: [(&str, &str); 4] = [
     ("paligemma_with_expert.paligemma.multi_modal_projector.", "paligemma_with_expert.paligemma.model.multi_modal_projector."),
 ];
 
-/// What a stored name means. `None`: accepted and ignored.
-fn canonical_name(raw: &str) -> (Option<String>, Option<Layout>) {
+/// What a stored name means. `None`: accepted and ignored. `pi05`: the time MLP's names are π0.5's own.
+fn canonical_name(raw: &str, pi05: bool) -> (Option<String>, Option<Layout>) {
     let (name, mut layout) = match raw.strip_prefix("model.") {
         Some(rest) => (rest, Some(Layout::Lerobot)),
         None => (raw, None),
@@ -98,9 +98,11 @@ fn canonical_name(raw: &str) -> (Option<String>, Option<Layout>) {
         return (Some(EMBED.to_string()), layout);
     }
     // π0 files that carry π0.5's names for the time MLP (lerobot's `_fix_pytorch_state_dict_keys` does the same).
-    for (old, new) in [("time_mlp_in.", "action_time_mlp_in."), ("time_mlp_out.", "action_time_mlp_out.")] {
-        if let Some(rest) = name.strip_prefix(old) {
-            name = format!("{new}{rest}");
+    if !pi05 {
+        for (old, new) in [("time_mlp_in.", "action_time_mlp_in."), ("time_mlp_out.", "action_time_mlp_out.")] {
+            if let Some(rest) = name.strip_prefix(old) {
+                name = format!("{new}{rest}");
+            }
         }
     }
     (Some(name), layout)
@@ -140,7 +142,7 @@ fn validate(path: &Path, st: &safetensors::SafeTensors, cfg: &Pi0Config) -> Resu
     let mut unexpected = Vec::new();
     let mut layout = None;
     for raw in st.names() {
-        let (canon, lay) = canonical_name(raw);
+        let (canon, lay) = canonical_name(raw, cfg.pi05);
         if layout.is_none() || lay == Some(Layout::LerobotLegacy) {
             layout = lay.or(layout);
         }
@@ -179,9 +181,16 @@ fn validate(path: &Path, st: &safetensors::SafeTensors, cfg: &Pi0Config) -> Resu
     if !(missing.is_empty() && unexpected.is_empty() && wrong_shape.is_empty()) {
         let (v, g, e) = (&cfg.vision, &cfg.paligemma, &cfg.action_expert);
         let mut report = format!(
-            "the architecture assumed (from config.json / robofft_architecture.json): SigLIP width {} depth {}, prefix Gemma width {} depth {}, action expert width {} depth {}, vocab {}, state {}, actions {}×{}; {} tensors expected, the file has {}.\n",
-            v.width, v.depth, g.width, g.depth, e.width, e.depth, cfg.vocab_size, cfg.state_dim, cfg.action_horizon, cfg.action_dim, expected.len(), st.len()
+            "the architecture assumed (from config.json / robofft_architecture.json): {}, SigLIP width {} depth {}, prefix Gemma width {} depth {}, action expert width {} depth {}, vocab {}, state {}, actions {}×{}; {} tensors expected, the file has {}.\n",
+            cfg.variant_name(), v.width, v.depth, g.width, g.depth, e.width, e.depth, cfg.vocab_size, cfg.state_dim, cfg.action_horizon, cfg.action_dim, expected.len(), st.len()
         );
+        // π0 and π0.5 differ in a handful of names: say which one the file holds when the config says the other.
+        let file_is_pi05 = st.names().iter().any(|n| n.contains("layernorm.dense.") || n.ends_with("norm.dense.weight"));
+        let file_is_pi0 = st.names().iter().any(|n| n.ends_with("state_proj.weight"));
+        if file_is_pi05 != file_is_pi0 && file_is_pi05 != cfg.pi05 {
+            let (file, said) = if file_is_pi05 { ("π0.5", "π0") } else { ("π0", "π0.5") };
+            report.push_str(&format!("The file holds {file} weights (adaRMSNorm `…layernorm.dense` / `state_proj` names) but the config describes {said}: use the config.json the weights came with (openpi `pi05`, lerobot `type`).\n"));
+        }
         if missing.len() + wrong_shape.len() > expected.len() / 2 {
             report.push_str("Most tensors disagree: the weights are probably of another size or model. Put the right robofft_architecture.json beside config.json (robofft writes one for every non-standard size), or use the config.json the weights were saved with.\n");
         }

@@ -1,5 +1,6 @@
-//! The policy's side of the environment boundary: environment observations → π0 inputs (images resized
-//! and scaled to [−1, 1], prompt tokens, normalised padded state), and model-space action chunks →
+//! The policy's side of the environment boundary: environment observations → π0 / π0.5 inputs (images
+//! resized and scaled to [−1, 1], prompt tokens — with π0.5's discrete state in them when the model takes it
+//! — normalised padded state), and model-space action chunks →
 //! environment actions (unnormalised, cut to the environment's action width and executed steps).
 
 use anyhow::{ensure, Result};
@@ -28,10 +29,17 @@ type PromptTokens = (Vec<u32>, Vec<bool>);
 
 impl PolicyIo {
     pub fn new(cfg: Pi0Config, tokenizer: PromptTokenizer, norm: NormStats) -> Self {
-        Self { cfg, tokenizer, norm, norm_mode: NormMode::Zscore, delta_action_mask: vec![], prompt_cache: Mutex::new(HashMap::new()) }
+        let norm_mode = NormMode::default_for(&cfg);
+        Self { cfg, tokenizer, norm, norm_mode, delta_action_mask: vec![], prompt_cache: Mutex::new(HashMap::new()) }
     }
 
-    fn tokens(&self, prompt: &str) -> Result<(Vec<u32>, Vec<bool>)> {
+    /// The prompt's tokens; π0.5 with `discrete_state_input` writes the normalised (unpadded) state into it,
+    /// so those prompts are not cached.
+    fn tokens(&self, prompt: &str, normalized_state: &[f32]) -> Result<(Vec<u32>, Vec<bool>)> {
+        if self.cfg.discrete_state_input {
+            let (ids, mask, _) = self.tokenizer.encode_with_state(prompt, normalized_state, self.cfg.max_token_len)?;
+            return Ok((ids, mask));
+        }
         let mut cache = self.prompt_cache.lock().expect("prompt cache");
         if let Some(t) = cache.get(prompt) {
             return Ok(t.clone());
@@ -56,10 +64,11 @@ impl PolicyIo {
                 images.extend(to_model_input(img, s));
             }
             image_masks.push(o.image_masks.clone());
-            let (ids, mask) = self.tokens(&o.prompt)?;
+            let mut normalized = self.norm.state.normalize_padded(&o.state, cfg.state_dim, self.norm_mode)?;
+            let (ids, mask) = self.tokens(&o.prompt, &normalized[..o.state.len()])?;
             tokens.extend(ids);
             token_masks.push(mask);
-            state.extend(self.norm.state.normalize_padded(&o.state, cfg.state_dim, self.norm_mode)?);
+            state.append(&mut normalized);
         }
         Ok(Observation {
             images: Tensor::from_vec(images, (b, cfg.num_cameras, 3, s, s), device)?,

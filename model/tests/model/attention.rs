@@ -41,7 +41,14 @@ fn positions_skip_padding() {
 
 #[test]
 fn cached_velocity_equals_joint_forward() -> R<()> {
-    let cfg = tiny();
+    for cfg in variants() {
+        cached_velocity_equals_joint_forward_for(&cfg)?;
+    }
+    Ok(())
+}
+
+fn cached_velocity_equals_joint_forward_for(cfg: &Pi0Config) -> R<()> {
+    let cfg = cfg.clone();
     let (m, _) = model(&cfg, 1)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(3);
     let obs = observation(&cfg, &mut rng)?;
@@ -51,16 +58,29 @@ fn cached_velocity_equals_joint_forward() -> R<()> {
     let cache = m.prefix_cache(&obs)?;
     let cached = m.velocity(&cache, &obs.state, &x_t, &t)?.velocity;
     let d = max_abs_diff(&joint, &cached)?;
-    assert!(d < 1e-5, "cached vs joint velocity differ by {d}");
+    assert!(d < 1e-5, "{}: cached vs joint velocity differ by {d}", cfg.variant_name());
     let scale = joint.abs()?.mean_all()?.to_scalar::<f32>()?;
-    assert!(scale > 0.1, "velocity is degenerate (mean |v| = {scale})");
+    assert!(scale > 0.1, "{}: velocity is degenerate (mean |v| = {scale})", cfg.variant_name());
+    // Flow time reaches the velocity (π0 through the action tokens, π0.5 through adaRMSNorm).
+    let other_t = m.velocity(&cache, &obs.state, &x_t, &[0.3, 0.9])?.velocity;
+    assert!(max_abs_diff(&other_t, &cached)? > 1e-3, "{}: velocity ignores t", cfg.variant_name());
+    // π0 reads the continuous state; π0.5 never does (its state, if any, is in the prompt).
+    let other_state = (&obs.state + 1.0)?;
+    let moved = max_abs_diff(&m.velocity(&cache, &other_state, &x_t, &t)?.velocity, &cached)?;
+    assert_eq!(moved > 1e-3, !cfg.pi05, "{}: state changed the velocity by {moved}", cfg.variant_name());
     Ok(())
 }
 
 #[test]
 fn n_suffix_rows_per_cached_prefix_equal_repeated_observations() -> R<()> {
-    let cfg = tiny();
-    let (m, _) = model(&cfg, 2)?;
+    for cfg in variants() {
+        n_suffix_rows_for(&cfg)?;
+    }
+    Ok(())
+}
+
+fn n_suffix_rows_for(cfg: &Pi0Config) -> R<()> {
+    let (m, _) = model(cfg, 2)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(4);
     let obs = observation(&cfg, &mut rng)?;
     let n = 3;
@@ -72,7 +92,7 @@ fn n_suffix_rows_per_cached_prefix_equal_repeated_observations() -> R<()> {
     let rep = obs.repeat_rows(n)?;
     let joint = m.velocity_joint(&rep, &x_t, &t)?.velocity;
     let d = max_abs_diff(&fast, &joint)?;
-    assert!(d < 1e-5, "N rows per prefix vs repeated joint: {d}");
+    assert!(d < 1e-5, "{}: N rows per prefix vs repeated joint: {d}", cfg.variant_name());
     // The rows really differ (so the comparison is not vacuous).
     assert!(max_abs_diff(&fast.narrow(0, 0, 1)?, &fast.narrow(0, 1, 1)?)? > 1e-3);
     Ok(())
@@ -130,7 +150,14 @@ fn fused_kernels_equal_the_composed_ops_with_gradients() -> R<()> {
 fn dropping_a_camera_masked_everywhere_changes_nothing() -> R<()> {
     // Row 1 alone drops the left-wrist camera (masked everywhere); in the batch of two it is kept
     // (row 0 has it) but masked for row 1. Both must give row 1 the same velocity.
-    let cfg = tiny();
+    for cfg in variants() {
+        dropping_a_masked_camera_for(&cfg)?;
+    }
+    Ok(())
+}
+
+fn dropping_a_masked_camera_for(cfg: &Pi0Config) -> R<()> {
+    let cfg = cfg.clone();
     let (m, _) = model(&cfg, 5)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(6);
     let obs = observation(&cfg, &mut rng)?;

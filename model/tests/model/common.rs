@@ -26,6 +26,11 @@ pub fn tiny() -> Pi0Config {
     Pi0Config::tiny()
 }
 
+/// The tiny π0 and the tiny π0.5: every architecture test runs on both.
+pub fn variants() -> [Pi0Config; 2] {
+    [Pi0Config::tiny(), Pi0Config::tiny_pi05()]
+}
+
 /// Two observations with different prompt lengths; row 1 has its wrist camera masked too.
 pub fn observation(cfg: &Pi0Config, rng: &mut impl Rng) -> R<Observation> {
     let b = 2;

@@ -22,7 +22,14 @@ fn check_direction(var: &Var, grad: &Tensor, loss_fn: &dyn Fn() -> R<f64>, rng: 
 
 #[test]
 fn gradients_of_every_block_match_finite_differences() -> R<()> {
-    let cfg = tiny();
+    for cfg in variants() {
+        gradients_match_finite_differences_for(&cfg)?;
+    }
+    Ok(())
+}
+
+fn gradients_match_finite_differences_for(cfg: &Pi0Config) -> R<()> {
+    let cfg = cfg.clone();
     let mut params = Params::new(random_weights(&cfg, 7, &dev())?);
     let vars = params.make_trainable(|_| true)?;
     let m = Pi0::new(&cfg, &params, &dev())?;
@@ -39,7 +46,7 @@ fn gradients_of_every_block_match_finite_differences() -> R<()> {
     };
     let grads = loss()?.backward()?;
     let eval = || -> R<f64> { Ok(loss()?.to_dtype(DType::F64)?.to_scalar::<f64>()?) };
-    let blocks = [
+    let mut blocks = vec![
         "vision_tower.vision_model.embeddings.patch_embedding.weight",
         "vision_tower.vision_model.embeddings.patch_embedding.bias",
         "vision_tower.vision_model.embeddings.position_embedding.weight",
@@ -60,7 +67,6 @@ fn gradients_of_every_block_match_finite_differences() -> R<()> {
         "language_model.layers.0.mlp.up_proj.weight",
         "language_model.layers.0.mlp.down_proj.weight",
         "language_model.layers.0.post_attention_layernorm.weight",
-        "gemma_expert.model.layers.0.input_layernorm.weight",
         "gemma_expert.model.layers.0.self_attn.q_proj.weight",
         "gemma_expert.model.layers.1.self_attn.k_proj.weight",
         "gemma_expert.model.layers.1.self_attn.v_proj.weight",
@@ -68,17 +74,36 @@ fn gradients_of_every_block_match_finite_differences() -> R<()> {
         "gemma_expert.model.layers.1.mlp.gate_proj.weight",
         "gemma_expert.model.layers.1.mlp.up_proj.weight",
         "gemma_expert.model.layers.1.mlp.down_proj.weight",
-        "gemma_expert.model.layers.1.post_attention_layernorm.weight",
-        "gemma_expert.model.norm.weight",
-        "state_proj.weight",
         "action_in_proj.bias",
-        "action_time_mlp_in.weight",
-        "action_time_mlp_out.weight",
         "action_out_proj.weight",
         "action_out_proj.bias",
     ];
+    if cfg.pi05 {
+        // adaRMSNorm's modulation (scale, shift and the residual gate) in every expert norm, and the time MLP.
+        blocks.extend([
+            "gemma_expert.model.layers.0.input_layernorm.dense.weight",
+            "gemma_expert.model.layers.0.input_layernorm.dense.bias",
+            "gemma_expert.model.layers.1.post_attention_layernorm.dense.weight",
+            "gemma_expert.model.layers.1.post_attention_layernorm.dense.bias",
+            "gemma_expert.model.norm.dense.weight",
+            "gemma_expert.model.norm.dense.bias",
+            "time_mlp_in.weight",
+            "time_mlp_in.bias",
+            "time_mlp_out.weight",
+            "time_mlp_out.bias",
+        ]);
+    } else {
+        blocks.extend([
+            "gemma_expert.model.layers.0.input_layernorm.weight",
+            "gemma_expert.model.layers.1.post_attention_layernorm.weight",
+            "gemma_expert.model.norm.weight",
+            "state_proj.weight",
+            "action_time_mlp_in.weight",
+            "action_time_mlp_out.weight",
+        ]);
+    }
     let mut checked = 0;
-    for suffix in blocks {
+    for &suffix in &blocks {
         let (name, var) = vars.iter().find(|(n, _)| n.ends_with(suffix)).unwrap_or_else(|| panic!("no parameter ends with {suffix}"));
         let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient recorded"));
         check_direction(var, g, &eval, &mut rng, name)?;
@@ -93,7 +118,14 @@ fn gradients_of_every_block_match_finite_differences() -> R<()> {
 
 #[test]
 fn frozen_prefix_gives_the_same_expert_gradients_as_the_joint_forward() -> R<()> {
-    let cfg = tiny();
+    for cfg in variants() {
+        frozen_prefix_gradients_for(&cfg)?;
+    }
+    Ok(())
+}
+
+fn frozen_prefix_gradients_for(cfg: &Pi0Config) -> R<()> {
+    let cfg = cfg.clone();
     let mut params = Params::new(random_weights(&cfg, 9, &dev())?);
     let vars = params.make_trainable(is_action_expert_param)?;
     assert!(vars.iter().all(|(n, _)| n.starts_with("paligemma_with_expert.gemma_expert") || !n.starts_with("paligemma")));

@@ -2,7 +2,14 @@ use super::common::*;
 
 #[test]
 fn save_load_round_trip_is_bit_exact_in_every_layout() -> R<()> {
-    let cfg = tiny();
+    for cfg in variants() {
+        round_trip_for(&cfg)?;
+    }
+    Ok(())
+}
+
+fn round_trip_for(cfg: &Pi0Config) -> R<()> {
+    let cfg = cfg.clone();
     let tensors = random_weights(&cfg, 11, &dev())?;
     let dir = tempfile::tempdir()?;
     for layout in [Layout::OpenpiConverted, Layout::Lerobot, Layout::LerobotLegacy] {
@@ -138,12 +145,13 @@ fn tied_embedding_and_expert_lm_head_conventions() -> R<()> {
 #[test]
 fn every_expected_tensor_is_used_by_the_model() -> R<()> {
     // A parameter the loader demands but the model never reads would make "0 missing keys" meaningless.
-    let cfg = tiny();
-    let all = random_weights(&cfg, 14, &dev())?;
-    for name in expected_tensors(&cfg)?.keys() {
-        let mut t = all.clone();
-        t.remove(name);
-        assert!(Pi0::new(&cfg, &Params::new(t), &dev()).is_err(), "{name} is never read by Pi0::new");
+    for cfg in variants() {
+        let all = random_weights(&cfg, 14, &dev())?;
+        for name in expected_tensors(&cfg)?.keys() {
+            let mut t = all.clone();
+            t.remove(name);
+            assert!(Pi0::new(&cfg, &Params::new(t), &dev()).is_err(), "{name} is never read by Pi0::new");
+        }
     }
     Ok(())
 }
@@ -151,10 +159,12 @@ fn every_expected_tensor_is_used_by_the_model() -> R<()> {
 /// The tensor table is derived from the constructors; these counts pin it from outside: the real π0 is the
 /// 776 tensors and 3 238 048 528 parameters that lerobot's `PI0Policy` loads strictly (`scripts/bench_lerobot.sh
 /// pi0` loads robofft's random π0 into it), and the table equalled the hand-written one it replaced for the
-/// tiny, mid and π0 presets.
+/// tiny, mid and π0 presets. π0.5 is π0 without `state_proj` and the action-time MLP, with the d×d time MLP and
+/// a `Dense(d → 3d)` in place of each of the expert's 37 norm weights (d = 1024): 811 tensors, 3 353 433 872
+/// parameters, what lerobot's `PI05Policy` loads strictly.
 #[test]
 fn the_tensor_table_has_the_real_pi0_counts() -> R<()> {
-    for (name, tensors, params) in [("tiny", 88, 225_352usize), ("mid", 776, 50_928_190), ("pi0", 776, 3_238_048_528)] {
+    for (name, tensors, params) in [("tiny", 88, 225_352usize), ("mid", 776, 50_928_190), ("pi0", 776, 3_238_048_528), ("pi05", 811, 3_353_433_872)] {
         let table = expected_tensors(&Pi0Config::preset(name).unwrap())?;
         let n: usize = table.values().map(|s| s.iter().product::<usize>()).sum();
         assert_eq!((table.len(), n), (tensors, params), "{name}");
@@ -171,8 +181,30 @@ fn checkpoint_configs_map_to_the_real_sizes() -> R<()> {
     assert_eq!(Pi0Config::from_checkpoint_json(&lerobot)?, Pi0Config::pi0());
     let lora = serde_json::json!({"paligemma_variant": "gemma_2b_lora", "action_expert_variant": "gemma_300m_lora", "action_horizon": 10});
     assert_eq!(Pi0Config::from_checkpoint_json(&lora)?.action_horizon, 10);
-    let e = Pi0Config::from_checkpoint_json(&serde_json::json!({"type": "pi05"})).unwrap_err();
-    assert!(e.contains("pi05"), "{e}");
+    // π0.5: openpi's `pi05: true` (discrete state by default, `pi05_libero` turns it off) and lerobot's
+    // `type: pi05` (always the discrete state in the prompt).
+    let openpi05 =
+        serde_json::json!({"pi05": true, "action_dim": 32, "action_horizon": 50, "paligemma_variant": "gemma_2b", "action_expert_variant": "gemma_300m"});
+    assert_eq!(Pi0Config::from_checkpoint_json(&openpi05)?, Pi0Config::pi05());
+    let libero05 = serde_json::json!({"pi05": true, "action_horizon": 10, "discrete_state_input": false});
+    let c = Pi0Config::from_checkpoint_json(&libero05)?;
+    assert!(c.pi05 && !c.discrete_state_input && c.action_horizon == 10 && c.max_token_len == 200);
+    let lerobot05 = serde_json::json!({"type": "pi05", "chunk_size": 50, "max_state_dim": 32, "max_action_dim": 32, "tokenizer_max_length": 200});
+    assert_eq!(Pi0Config::from_checkpoint_json(&lerobot05)?, Pi0Config::pi05());
+    assert!(Pi0Config::pi05().architecture_json().is_none() && Pi0Config::tiny_pi05().architecture_json().is_some());
+    // A π0.5 without the discrete state cannot be said in lerobot's config: it needs the architecture file.
+    let no_state = Pi0Config { discrete_state_input: false, ..Pi0Config::pi05() };
+    assert!(no_state.architecture_json().is_some());
+    assert_eq!(Pi0Config::pi05().to_checkpoint_json(10)["type"], "pi05");
+    for (bad, says) in [
+        (serde_json::json!({"type": "pi0_fast"}), "pi0_fast"),
+        (serde_json::json!({"type": "pi0", "pi05": true}), "pi05"),
+        (serde_json::json!({"pi05": "yes"}), "pi05"),
+        (serde_json::json!({"discrete_state_input": true}), "discrete_state_input"),
+    ] {
+        let e = Pi0Config::from_checkpoint_json(&bad).unwrap_err();
+        assert!(e.contains(says), "{bad}: {e}");
+    }
     let e = Pi0Config::from_checkpoint_json(&serde_json::json!({"paligemma_variant": "gemma_7b"})).unwrap_err();
     assert!(e.contains("gemma_7b"), "{e}");
     let e = Pi0Config::from_checkpoint_json(&serde_json::json!({"chunk_size": "fifty"})).unwrap_err();
