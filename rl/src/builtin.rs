@@ -28,11 +28,12 @@ pub fn pretrain_builtin(model_cfg: &Pi0Config, demo: &Demonstrator, demos: usize
     pretrain_builtin_with_progress(model_cfg, None, demo, demos, pcfg, device, &|_, _| {})
 }
 
-/// `pretrain_builtin` with a callback after every BC step. With `init`, behaviour cloning continues from that
-/// checkpoint (its weights, tokenizer and norm stats: the model's normalised action space must not move
-/// under it), as an SFT run continues from a pretrained base; otherwise it starts from random weights and
-/// computes the norm stats on the demonstrations.
-/// `model_cfg` is the architecture to build from random weights; with `init`, `init`'s own.
+/// `pretrain_builtin` with a callback after every BC step. With `init` of the same architecture, behaviour
+/// cloning continues from that checkpoint (its weights, tokenizer and norm stats: the model's normalised
+/// action space must not move under it), as an SFT run continues from a pretrained base; with `init` of the
+/// other variant (π0 ↔ π0.5, same sizes), its shared weights and tokenizer are carried over
+/// ([`LoadedPolicy::transplant`]) with norm stats from the demonstrations; without `init` it starts from
+/// random weights and the demonstrations' norm stats.
 pub fn pretrain_builtin_with_progress(
     model_cfg: &Pi0Config,
     init: Option<LoadedPolicy>,
@@ -42,15 +43,14 @@ pub fn pretrain_builtin_with_progress(
     device: &Device,
     on_step: &dyn Fn(usize, f32),
 ) -> Result<BcResult> {
-    let model_cfg = init.as_ref().map_or(model_cfg, |p| p.cfg()).clone();
+    let model_cfg = model_cfg.clone();
     let arena = arena_config(&model_cfg);
     let data = collect_demos(&arena, demo, demos, 0, model_cfg.action_horizon, pcfg.seed);
+    let demo_norm = || norm_stats_from_demos(&data, data[0].obs.state.len(), 2);
     let start = match init {
-        Some(p) => p,
-        None => {
-            let norm = norm_stats_from_demos(&data, data[0].obs.state.len(), 2);
-            LoadedPolicy::random(model_cfg.clone(), pcfg.seed, Some(norm), device)?
-        }
+        Some(p) if *p.cfg() == model_cfg => p,
+        Some(p) => p.transplant(model_cfg.clone(), demo_norm(), pcfg.seed, device)?.0,
+        None => LoadedPolicy::random(model_cfg.clone(), pcfg.seed, Some(demo_norm()), device)?,
     };
     let (params, bc_curve) = pretrain(&model_cfg, start.params.clone(), &start.io, &data, 2, pcfg, device, on_step)?;
     let source = format!("{} + behaviour cloning", start.source);

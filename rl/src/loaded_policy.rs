@@ -7,7 +7,7 @@ use anyhow::{Context, Result};
 use candle_core::{DType, Device};
 use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles, IoSettings};
 use robofft_model::init::random_weights;
-use robofft_model::norm_stats::NormStats;
+use robofft_model::norm_stats::{NormMode, NormStats};
 use robofft_model::tokenizer::PromptTokenizer;
 use robofft_model::weights::Layout;
 use robofft_model::{Params, Pi0Config};
@@ -66,10 +66,38 @@ impl LoadedPolicy {
         let params = Params::new(random_weights(&cfg, seed, device)?);
         Ok(Self {
             params,
+            io_report: format!("built-in tokenizer and norm stats; normalisation {}, absolute actions", NormMode::default_for(&cfg).name()),
             io: PolicyIo::new(cfg, tokenizer, norm),
             source: "random weights".into(),
-            io_report: "built-in tokenizer and norm stats; normalisation zscore, absolute actions".into(),
         })
+    }
+
+    /// This policy's weights carried into the other variant of the same sizes (π0 → π0.5 or back, as openpi
+    /// starts π0.5 from PaliGemma's weights): every tensor whose name and shape both have is kept, the rest
+    /// (π0.5's time MLP and adaRMSNorm modulations) are random from `seed`. The tokenizer is kept; `norm`
+    /// replaces the norm stats (the new expert learns a new action space), normalised as `cfg`'s variant does.
+    /// Returns the new policy and how many tensors were kept and made fresh.
+    pub fn transplant(self, cfg: Pi0Config, norm: NormStats, seed: u64, device: &Device) -> Result<(Self, usize, usize)> {
+        let same_sizes = Pi0Config { pi05: cfg.pi05, discrete_state_input: cfg.discrete_state_input, ..self.cfg().clone() };
+        anyhow::ensure!(
+            same_sizes == cfg,
+            "cannot carry {} weights into this architecture: only π0 ↔ π0.5 of the same sizes share their tensors",
+            self.cfg().variant_name()
+        );
+        let old = self.params.snapshot()?.into_tensors();
+        let mut tensors = random_weights(&cfg, seed, device)?;
+        let mut kept = 0;
+        for (name, t) in tensors.iter_mut() {
+            if let Some(o) = old.get(name).filter(|o| o.dims() == t.dims()) {
+                *t = o.clone();
+                kept += 1;
+            }
+        }
+        let fresh = tensors.len() - kept;
+        let source = format!("{} carried into {} ({kept} tensors kept, {fresh} fresh)", self.source, cfg.variant_name());
+        let io_report = format!("tokenizer kept; norm stats replaced; normalisation {}, absolute actions", NormMode::default_for(&cfg).name());
+        let policy = Self { params: Params::new(tensors), io: PolicyIo::new(cfg, self.io.tokenizer, norm), source, io_report };
+        Ok((policy, kept, fresh))
     }
 
     /// The same I/O with other weights (a finetuned or behaviour-cloned policy of this one).

@@ -54,20 +54,36 @@ pub fn collect_demos(arena_cfg: &ArenaConfig, demo: &Demonstrator, episodes: usi
     out
 }
 
+/// Mean, std and the 1 % / 99 % quantiles (what openpi's `compute_norm_stats` writes, π0.5 normalises with
+/// the quantiles), exact over the rows: numpy's linear-interpolation quantile.
 fn stats(rows: impl Iterator<Item = Vec<f32>>, dim: usize) -> Stats {
-    let mut n = 0f64;
-    let mut sum = vec![0f64; dim];
-    let mut sq = vec![0f64; dim];
+    let mut cols: Vec<Vec<f64>> = vec![Vec::new(); dim];
     for r in rows {
-        n += 1.0;
-        for d in 0..dim {
-            sum[d] += r[d] as f64;
-            sq[d] += (r[d] as f64).powi(2);
+        for (d, col) in cols.iter_mut().enumerate() {
+            col.push(r[d] as f64);
         }
     }
-    let mean: Vec<f64> = sum.iter().map(|s| s / n.max(1.0)).collect();
-    let std: Vec<f32> = sq.iter().zip(&mean).map(|(s, m)| ((s / n.max(1.0) - m * m).max(0.0)).sqrt() as f32).collect();
-    Stats { mean: mean.iter().map(|&m| m as f32).collect(), std, q01: None, q99: None }
+    let mut mean = Vec::with_capacity(dim);
+    let mut std = Vec::with_capacity(dim);
+    let (mut q01, mut q99) = (Vec::with_capacity(dim), Vec::with_capacity(dim));
+    for col in &mut cols {
+        let n = col.len().max(1) as f64;
+        let m = col.iter().sum::<f64>() / n;
+        mean.push(m as f32);
+        std.push((col.iter().map(|x| (x - m).powi(2)).sum::<f64>() / n).sqrt() as f32);
+        col.sort_by(f64::total_cmp);
+        let quantile = |q: f64| -> f32 {
+            if col.is_empty() {
+                return 0.0;
+            }
+            let pos = q * (col.len() - 1) as f64;
+            let (lo, hi) = (pos.floor() as usize, pos.ceil() as usize);
+            (col[lo] + (col[hi] - col[lo]) * (pos - lo as f64)) as f32
+        };
+        q01.push(quantile(0.01));
+        q99.push(quantile(0.99));
+    }
+    Stats { mean, std, q01: Some(q01), q99: Some(q99) }
 }
 
 pub fn norm_stats_from_demos(demos: &[DemoSample], state_dim: usize, action_dim: usize) -> NormStats {

@@ -39,7 +39,7 @@ struct Cli {
 enum Command {
     /// Write a random-weight checkpoint (config, model.safetensors, tokenizer.json, neutral norm stats).
     Init {
-        /// Architecture preset: pi0 (3.3B), mid (1/8 widths), tiny (tests).
+        /// Architecture preset: pi0 or pi05 (3.3B π0 / π0.5), mid (1/8 of π0's widths), tiny or tiny-pi05 (tests).
         #[arg(long, default_value = "tiny")]
         preset: String,
         /// A robofft architecture JSON file instead of a preset.
@@ -146,6 +146,7 @@ fn info(dir: &std::path::Path) -> Result<()> {
     // The header is enough: a 3.3B checkpoint is described without reading 13 GB.
     let loaded = ck.inspect_weights()?;
     println!("checkpoint      {}", dir.display());
+    println!("model           {}", cfg.variant_name());
     println!("weights         {} ({} layout)", ck.weights_path.display(), loaded.layout.name());
     let dtypes: Vec<String> = loaded.stored_dtypes.iter().map(|(d, n)| format!("{d} ×{n}")).collect();
     println!("stored dtype    {}", dtypes.join(", "));
@@ -171,6 +172,14 @@ fn info(dir: &std::path::Path) -> Result<()> {
         cfg.num_cameras, cfg.max_token_len, cfg.vocab_size, cfg.state_dim, cfg.action_horizon, cfg.action_dim
     );
     println!("sequence        prefix {} tokens, suffix {} tokens", cfg.prefix_len(), cfg.suffix_len());
+    if cfg.pi05 {
+        println!(
+            "time, state     adaRMSNorm in the action expert (time MLP → scale/shift/gate); state {}",
+            if cfg.discrete_state_input { "as 256-bin integers in the prompt" } else { "not read (discrete_state_input off, as pi05_libero)" }
+        );
+    } else {
+        println!("time, state     action tokens mixed with the time embedding; state token from state_proj");
+    }
     let counts = weights::parameter_counts(cfg)?;
     let total: usize = counts.iter().map(|(_, n)| n).sum();
     println!("parameters      {} total", human(total));

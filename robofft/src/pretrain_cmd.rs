@@ -19,9 +19,13 @@ pub struct PretrainArgs {
     #[arg(long)]
     out: PathBuf,
     /// Continue behaviour cloning from this checkpoint (weights, tokenizer and norm stats kept) instead of
-    /// random weights.
+    /// random weights. With a --preset of the other variant (π0 ↔ π0.5, same sizes) its shared weights and
+    /// tokenizer are carried over and the rest starts fresh.
     #[arg(long)]
     init: Option<PathBuf>,
+    /// Architecture: tiny or tiny-pi05 (default: --init's, else tiny).
+    #[arg(long)]
+    preset: Option<String>,
     #[arg(long, default_value_t = 3000)]
     steps: usize,
     #[arg(long, default_value_t = 300)]
@@ -87,7 +91,17 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let demo = Demonstrator { p_hesitant: a.p_hesitant, hesitant_speed: a.hesitant_speed, hesitant_wait: a.hesitant_wait, ..Default::default() };
     let bar = crate::progress::steps_bar(a.steps as u64, "BC");
-    let (pre, curve) = pretrain_builtin_with_progress(&Pi0Config::tiny(), init, &demo, a.demos, &pcfg, &dev, &|s, loss| {
+    let model_cfg = match (&a.preset, &init) {
+        (Some(p), _) => Pi0Config::preset(p).with_context(|| format!("--preset `{p}` is not one of {:?}", Pi0Config::PRESETS))?,
+        (None, Some(init)) => init.cfg().clone(),
+        (None, None) => Pi0Config::tiny(),
+    };
+    if let Some(init) = &init {
+        if *init.cfg() != model_cfg {
+            println!("carrying {} into {}: shared tensors kept, the rest random; norm stats from the demonstrations", init.cfg().variant_name(), model_cfg.variant_name());
+        }
+    }
+    let (pre, curve) = pretrain_builtin_with_progress(&model_cfg, init, &demo, a.demos, &pcfg, &dev, &|s, loss| {
         bar.set_position(s as u64);
         bar.set_message(format!("loss {loss:.3}"));
     })?;

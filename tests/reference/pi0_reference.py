@@ -1,6 +1,9 @@
 #!/usr/bin/env python3
-"""Independent float64 re-derivation of the pi0 forward pass, written from the published spec (openpi
-models/pi0.py conventions as summarised in shared/docs/pi0.md), not from robofft's Rust code.
+"""Independent float64 re-derivation of the pi0 and pi0.5 forward passes, written from the published spec
+(openpi models/pi0.py and gemma.py conventions as summarised in shared/docs/pi0.md and real_checkpoints.md),
+not from robofft's Rust code. pi0.5 (architecture "pi05": true): no state token, action tokens are
+action_in_proj(x_t) alone, and cond = swish(time_mlp_out(swish(time_mlp_in(posemb(t))))) modulates every
+action-expert norm (adaRMSNorm: x_hat*(1+scale)+shift, residual x + gate*y).
 
 Deliberately different choices from robofft, so that agreement means something:
   * one joint forward over prefix + suffix for every velocity (no KV cache), masked cameras kept;
@@ -86,6 +89,16 @@ def rms_norm(x, w, eps):
     return x / np.sqrt((x * x).mean(-1, keepdims=True) + eps) * (1.0 + w)
 
 
+def expert_norm(W, name, x, eps, cond):
+    """Plain Gemma RMSNorm (gate None), or adaRMSNorm from `cond` when the weights have `<name>.dense`."""
+    if cond is None:
+        return rms_norm(x, W[name + ".weight"], eps), None
+    mod = W[name + ".dense.weight"] @ cond + W[name + ".dense.bias"]
+    scale, shift, gate = np.split(mod, 3)
+    x_hat = x / np.sqrt((x * x).mean(-1, keepdims=True) + eps)
+    return x_hat * (1.0 + scale) + shift, gate
+
+
 def softmax(x):
     x = x - x.max(-1, keepdims=True)
     e = np.exp(x)
@@ -155,16 +168,25 @@ def velocity(W, cfg, obs, b, x_t, t):
     pad += list(obs["token_masks"][b] > 0.5)
     prefix = np.concatenate(parts)
     tp = len(pad)
-    # Suffix: state token, then actions mixed with the time embedding.
     h = cfg["action_horizon"]
-    state_tok = lin("state_proj", obs["state"][b])[None]
+    swish = lambda y: y / (1.0 + np.exp(-y))
     a = lin("action_in_proj", x_t)
-    temb = np.broadcast_to(posemb(t, ex["width"]), (h, ex["width"]))
-    mix = lin("action_time_mlp_in", np.concatenate([a, temb], -1))
-    mix = mix / (1.0 + np.exp(-mix))
-    suffix = np.concatenate([state_tok, lin("action_time_mlp_out", mix)])
-    pad += [True] * (1 + h)
-    ar = [0] * tp + [1, 1] + [0] * (h - 1)
+    if cfg.get("pi05", False):
+        # Suffix: the action tokens alone; time becomes the adaRMSNorm condition.
+        cond = swish(lin("time_mlp_out", swish(lin("time_mlp_in", posemb(t, ex["width"])))))
+        suffix = a
+        pad += [True] * h
+        ar = [0] * tp + [1] + [0] * (h - 1)
+    else:
+        # Suffix: state token, then actions mixed with the time embedding.
+        cond = None
+        state_tok = lin("state_proj", obs["state"][b])[None]
+        temb = np.broadcast_to(posemb(t, ex["width"]), (h, ex["width"]))
+        mix = swish(lin("action_time_mlp_in", np.concatenate([a, temb], -1)))
+        suffix = np.concatenate([state_tok, lin("action_time_mlp_out", mix)])
+        pad += [True] * (1 + h)
+        ar = [0] * tp + [1, 1] + [0] * (h - 1)
+    conds = [None, cond]
     pad = np.array(pad)
     cum = np.cumsum(ar)
     n = len(pad)
@@ -174,11 +196,11 @@ def velocity(W, cfg, obs, b, x_t, t):
     xs = [prefix, suffix]
     roots, cfgs = [lm, em], [pg, ex]
     for layer in range(pg["depth"]):
-        qs, ks, vs, hs = [], [], [], []
+        qs, ks, vs, gates = [], [], [], []
         for e in range(2):
             pre = f"{roots[e]}layers.{layer}."
-            hh = rms_norm(xs[e], W[pre + "input_layernorm.weight"], cfgs[e]["rms_norm_eps"])
-            hs.append(hh)
+            hh, g = expert_norm(W, pre + "input_layernorm", xs[e], cfgs[e]["rms_norm_eps"], conds[e])
+            gates.append(g)
             qs.append((hh @ W[pre + "self_attn.q_proj.weight"].T).reshape(-1, heads, hd))
             ks.append((hh @ W[pre + "self_attn.k_proj.weight"].T).reshape(-1, kvh, hd))
             vs.append((hh @ W[pre + "self_attn.v_proj.weight"].T).reshape(-1, kvh, hd))
@@ -191,15 +213,16 @@ def velocity(W, cfg, obs, b, x_t, t):
         att = softmax(np.where(mask[None], logits, MASK_VALUE))
         o = np.einsum("hts,shd->thd", att, v).reshape(n, heads * hd)
         outs = [o[:tp], o[tp:]]
+        gated = lambda x, y, g: x + y if g is None else x + g * y
         for e in range(2):
             pre = f"{roots[e]}layers.{layer}."
-            x = xs[e] + outs[e] @ W[pre + "self_attn.o_proj.weight"].T
-            hh = rms_norm(x, W[pre + "post_attention_layernorm.weight"], cfgs[e]["rms_norm_eps"])
-            gate = gelu_tanh(hh @ W[pre + "mlp.gate_proj.weight"].T)
+            x = gated(xs[e], outs[e] @ W[pre + "self_attn.o_proj.weight"].T, gates[e])
+            hh, g = expert_norm(W, pre + "post_attention_layernorm", x, cfgs[e]["rms_norm_eps"], conds[e])
+            act = gelu_tanh(hh @ W[pre + "mlp.gate_proj.weight"].T)
             up = hh @ W[pre + "mlp.up_proj.weight"].T
-            xs[e] = x + (gate * up) @ W[pre + "mlp.down_proj.weight"].T
-    out = rms_norm(xs[1], W[em + "norm.weight"], ex["rms_norm_eps"])[-h:]
-    return lin("action_out_proj", out)
+            xs[e] = gated(x, (act * up) @ W[pre + "mlp.down_proj.weight"].T, g)
+    out, _ = expert_norm(W, em + "norm", xs[1], ex["rms_norm_eps"], cond)
+    return lin("action_out_proj", out[-h:])
 
 
 def main():

@@ -3,27 +3,30 @@ use super::common::*;
 #[test]
 fn init_info_sample_and_numpy_reference_parity() {
     let dir = tempfile::tempdir().unwrap();
-    for layout in ["lerobot", "openpi"] {
-        let ck = dir.path().join(format!("tiny-{layout}"));
+    // π0 and π0.5 (the reference derives π0.5's adaRMSNorm expert independently), in two layouts each.
+    let cases = [("tiny", "lerobot", "225.4k", 88), ("tiny", "openpi", "225.4k", 88), ("tiny-pi05", "lerobot", "239.7k", 91), ("tiny-pi05", "openpi", "239.7k", 91)];
+    for (preset, layout, n_params, n_tensors) in cases {
+        let ck = dir.path().join(format!("{preset}-{layout}"));
         let ck_s = ck.to_str().unwrap();
-        ok(&robofft(&["init", "--preset", "tiny", "--out", ck_s, "--seed", "3", "--layout", layout]));
-        let again = robofft(&["init", "--preset", "tiny", "--out", ck_s]);
+        ok(&robofft(&["init", "--preset", preset, "--out", ck_s, "--seed", "3", "--layout", layout]));
+        let again = robofft(&["init", "--preset", preset, "--out", ck_s]);
         assert!(!again.status.success() && String::from_utf8_lossy(&again.stderr).contains("--force"));
 
         let info = ok(&robofft(&["info", ck_s]));
         let want_layout = if layout == "openpi" { "(openpi-converted layout)" } else { "(lerobot layout)" };
         assert!(info.contains(want_layout), "{info}");
-        assert!(info.contains("parameters      225.4k total") && info.contains("f32 ×88"), "{info}");
+        assert!(info.contains(&format!("parameters      {n_params} total")) && info.contains(&format!("f32 ×{n_tensors}")), "{info}");
+        assert!(info.contains(if preset == "tiny" { "model           π0\n" } else { "model           π0.5\n" }), "{info}");
 
         let inputs = dir.path().join("inputs.safetensors");
         write_inputs(&inputs, true);
-        let out = dir.path().join(format!("out-{layout}.safetensors"));
+        let out = dir.path().join(format!("out-{preset}-{layout}.safetensors"));
         ok(&robofft(&["sample", "--checkpoint", ck_s, "--inputs", inputs.to_str().unwrap(), "--out", out.to_str().unwrap()]));
         let got = candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
         assert_eq!(got["actions"].dims(), &[2, 5, 8]);
         assert_eq!(got["velocity"].dims(), &[2, 5, 8]);
 
-        let reference = dir.path().join(format!("ref-{layout}.safetensors"));
+        let reference = dir.path().join(format!("ref-{preset}-{layout}.safetensors"));
         let script = workspace_root().join("tests/reference/pi0_reference.py");
         let status = Command::new(reference_python())
             .args([script.to_str().unwrap(), ck_s, inputs.to_str().unwrap(), reference.to_str().unwrap()])
@@ -34,7 +37,7 @@ fn init_info_sample_and_numpy_reference_parity() {
         let dv = max_abs_diff(&got["velocity"], &want["velocity"]);
         let da = max_abs_diff(&got["actions"], &want["actions"]);
         let scale = want["actions"].abs().unwrap().mean_all().unwrap().to_scalar::<f64>().unwrap();
-        println!("{layout}: |Δvelocity|max = {dv:.2e}, |Δactions|max = {da:.2e} (mean |action| {scale:.3})");
+        println!("{preset} {layout}: |Δvelocity|max = {dv:.2e}, |Δactions|max = {da:.2e} (mean |action| {scale:.3})");
         assert!(dv < 1e-4, "velocity differs from the float64 reference by {dv}");
         assert!(da < 1e-4, "10-step ODE actions differ from the float64 reference by {da}");
         assert!(scale > 0.05, "degenerate actions");
