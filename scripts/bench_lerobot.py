@@ -1,5 +1,6 @@
-"""lerobot 0.6.1's PyTorch π0 on a checkpoint robofft exported (lerobot layout): strict load, parity of the
-sampled actions for the same noise, and the timings `robofft bench checkpoint` reports for robofft.
+"""lerobot 0.6.1's PyTorch π0 (`PI0Policy`) or π0.5 (`PI05Policy`, for `type: pi05`) on a checkpoint robofft
+exported (lerobot layout): strict load, parity of the sampled actions for the same noise, and the timings
+`robofft bench checkpoint` reports for robofft.
 
 Run by scripts/bench_lerobot.sh inside .venv-lerobot (Python 3.12), never by CI:
   bench_lerobot.py inputs  --checkpoint DIR --out IN.safetensors      # parity inputs (robofft `sample` format)
@@ -28,9 +29,17 @@ def load_arch(ck):
     return json.load(open(path)) if os.path.exists(path) else None
 
 
-def patch_sizes(arch):
-    import lerobot.policies.pi0.modeling_pi0 as mp
+def modeling(ck):
+    """lerobot's modeling module for the checkpoint's policy type, and whether it is π0.5."""
+    pi05 = json.load(open(os.path.join(ck, "config.json"))).get("type") == "pi05"
+    if pi05:
+        import lerobot.policies.pi05.modeling_pi05 as mp
+    else:
+        import lerobot.policies.pi0.modeling_pi0 as mp
+    return mp, pi05
 
+
+def patch_sizes(mp, arch):
     pg, ex, vis, vocab = arch["paligemma"], arch["action_expert"], arch["vision"], arch["vocab_size"]
     if pg["num_heads"] != 8 or ex["num_heads"] != 8:
         sys.exit("lerobot's π0 assumes 8 attention heads; this architecture has other counts")
@@ -60,18 +69,18 @@ def patch_sizes(arch):
 
 
 def build_policy(ck, train_expert_only=False):
-    """PI0Policy from robofft's config.json, weights loaded strictly from model.safetensors."""
+    """PI0Policy / PI05Policy from robofft's config.json, weights loaded strictly from model.safetensors."""
     from safetensors import safe_open
 
-    import lerobot.policies.pi0.modeling_pi0 as mp
     from lerobot.configs.policies import PreTrainedConfig
 
+    mp, pi05 = modeling(ck)
     arch = load_arch(ck)
     if arch is not None:
-        patch_sizes(arch)
+        patch_sizes(mp, arch)
     cfg = PreTrainedConfig.from_pretrained(ck)  # lerobot's own parser: rejects unknown keys
     cfg.device, cfg.dtype, cfg.train_expert_only = "cpu", "float32", train_expert_only
-    policy = mp.PI0Policy(cfg)
+    policy = mp.PI05Policy(cfg) if pi05 else mp.PI0Policy(cfg)
     # load_state_dict semantics (strict: every key once, no stranger), but streamed tensor by tensor through
     # lerobot's own key fix-ups: the real size would otherwise hold its 13 GB of f32 weights twice.
     target = policy.state_dict()
@@ -88,7 +97,9 @@ def build_policy(ck, train_expert_only=False):
     missing = [k for k in target if k not in seen]
     if missing or unexpected:
         sys.exit(f"robofft's weights do not load strictly: missing {missing}, unexpected {unexpected}")
-    return policy, cfg, arch
+    n = sum(t.numel() for t in target.values())
+    print(f"lerobot {type(policy).__name__}: {len(target)} tensors, {n} parameters, loaded strictly", file=sys.stderr)
+    return policy, cfg, arch, pi05
 
 
 def sizes(cfg, arch):
@@ -117,8 +128,24 @@ def cmd_inputs(a):
         "token_masks": torch.tensor([[1] * min(6, L) + [0] * (L - min(6, L)), [1] * min(12, L) + [0] * (L - min(12, L))], dtype=torch.uint8),
         "state": torch.randn(b, S, generator=g),
         "noise": torch.randn(b, H, A, generator=g),
+        # One velocity evaluation at a noisy chunk and two times (robofft `sample` writes `velocity` for them).
+        "x_t": torch.randn(b, H, A, generator=g),
+        "time": torch.tensor([0.73, 0.21]),
     }
     save_file(x, a.out)
+
+
+def lerobot_velocity(model, pi05, imgs, masks, tokens, tmask, state, x_t, time):
+    """v(x_t, t) through lerobot's own prefix pass and `denoise_step`, as its `sample_actions` calls them."""
+    from lerobot.policies.common.vla_utils import make_att_2d_masks, prepare_attention_masks_4d
+
+    embs, pad, att = model.embed_prefix(imgs, masks, tokens, tmask)
+    mask4d = prepare_attention_masks_4d(make_att_2d_masks(pad, att))
+    model.paligemma_with_expert.paligemma.model.language_model.config._attn_implementation = "eager"
+    _, kv = model.paligemma_with_expert.forward(attention_mask=mask4d, position_ids=torch.cumsum(pad, dim=1) - 1, past_key_values=None, inputs_embeds=[embs, None], use_cache=True)
+    if pi05:
+        return model.denoise_step(prefix_pad_masks=pad, past_key_values=kv, x_t=x_t, timestep=time)
+    return model.denoise_step(state=state, prefix_pad_masks=pad, past_key_values=kv, x_t=x_t, timestep=time)
 
 
 def median_s(fn, reps):
@@ -136,7 +163,9 @@ def cmd_run(a):
 
     torch.set_num_threads(a.threads)
     torch.manual_seed(0)
-    policy, cfg, arch = build_policy(a.checkpoint, train_expert_only=True)
+    policy, cfg, arch, pi05 = build_policy(a.checkpoint, train_expert_only=True)
+    # π0.5 reads no continuous state (its state, when it has one, is prompt text): the calls take none.
+    with_state = (lambda s: ()) if pi05 else (lambda s: (s,))
     model = policy.model
     model.eval()
     x = load_file(a.inputs)
@@ -144,8 +173,9 @@ def cmd_run(a):
     imgs = [x["images"][:, i].float() for i in range(n)]
     masks = [x["image_masks"][:, i] > 0 for i in range(n)]
     with torch.no_grad():
-        actions = model.sample_actions(imgs, masks, x["tokens"].long(), x["token_masks"] > 0, x["state"].float(), noise=x["noise"].float(), num_steps=10)
-    save_file({"actions": actions.contiguous()}, a.out)
+        actions = model.sample_actions(imgs, masks, x["tokens"].long(), x["token_masks"] > 0, *with_state(x["state"].float()), noise=x["noise"].float(), num_steps=10)
+        velocity = lerobot_velocity(model, pi05, imgs, masks, x["tokens"].long(), x["token_masks"] > 0, x["state"].float(), x["x_t"].float(), x["time"].float())
+    save_file({"actions": actions.contiguous(), "velocity": velocity.contiguous()}, a.out)
 
     # Timings at --batch on random inputs of the same shapes (LIBERO's camera layout: the third one absent).
     s, n, L, vocab, S, H, A = sizes(cfg, arch)
@@ -158,14 +188,14 @@ def cmd_run(a):
     state = torch.randn(b, S, generator=g)
     noise = torch.randn(b, H, A, generator=g)
     with torch.no_grad():
-        sample_s = median_s(lambda: model.sample_actions(imgs, masks, tokens, tmask, state, noise=noise, num_steps=10), a.reps)
+        sample_s = median_s(lambda: model.sample_actions(imgs, masks, tokens, tmask, *with_state(state), noise=noise, num_steps=10), a.reps)
     model.train()
     acts = torch.randn(b, H, A, generator=g)
     t = torch.rand(b, generator=g)
 
     def step():
         model.zero_grad(set_to_none=True)
-        model.forward(imgs, masks, tokens, tmask, state, acts, noise, t).mean().backward()
+        model.forward(imgs, masks, tokens, tmask, *with_state(state), acts, noise, t).mean().backward()
 
     loss_s = median_s(step, a.reps)
     frozen = [k for k, p in model.named_parameters() if "paligemma_with_expert.paligemma." in k and p.grad is not None]
@@ -179,19 +209,21 @@ def cmd_compare(a):
     from safetensors.torch import load_file
 
     d = a.dir
-    ours = load_file(os.path.join(d, "robofft_out.safetensors"))["actions"]
-    theirs = load_file(os.path.join(d, "lerobot_out.safetensors"))["actions"]
+    ours_all = load_file(os.path.join(d, "robofft_out.safetensors"))
+    theirs_all = load_file(os.path.join(d, "lerobot_out.safetensors"))
+    ours, theirs = ours_all["actions"], theirs_all["actions"]
     diff = (ours - theirs).abs().max().item()
     scale = theirs.abs().mean().item()
+    dv = (ours_all["velocity"] - theirs_all["velocity"]).abs().max().item()
     r = json.load(open(os.path.join(d, "robofft.json")))
     l = json.load(open(os.path.join(d, "lerobot.json")))
-    print(f"[{os.path.basename(d)}] same weights, same noise: actions max |robofft − lerobot| = {diff:.2e} (mean |a| {scale:.3f})")
+    print(f"[{os.path.basename(d)}] same weights, same noise: 10-step actions max |robofft − lerobot| = {diff:.2e} (mean |a| {scale:.3f}), velocity at (x_t, t) {dv:.2e}")
     print(f"  batch {r['batch']}, {r['threads']} threads (lerobot {l['threads']}), f32 CPU, median")
     for key, what in [("sample_ms", "10-step chunk sampling"), ("loss_fwd_bwd_ms", "expert-only loss fwd+bwd"), ("peak_rss_mib", "peak RSS (MiB)")]:
         unit = "" if key.endswith("mib") else " ms"
         print(f"  {what:<28} robofft {r[key]:>10.1f}{unit}   lerobot {l[key]:>10.1f}{unit}   robofft/lerobot = {r[key] / l[key]:.2f}")
-    if not diff <= 1e-3 * max(1.0, scale):
-        sys.exit(f"parity failed: {diff}")
+    if not (diff <= 1e-3 * max(1.0, scale) and dv <= 1e-3 * max(1.0, scale)):
+        sys.exit(f"parity failed: actions {diff}, velocity {dv}")
 
 
 def main():

@@ -3,7 +3,8 @@
 # lerobot loads them strictly): parity of the actions for the same noise, chunk-sampling time, one expert-only
 # loss forward+backward, peak RSS — same batch, same thread count, f32 CPU.
 #   bash scripts/bench_lerobot.sh            # tiny (a few minutes, most of it the venv)
-#   bash scripts/bench_lerobot.sh tiny pi0   # + the real π0 size with random weights (~22 GB RAM, ~20 min)
+#   bash scripts/bench_lerobot.sh tiny-pi05  # π0.5 against lerobot's PI05Policy
+#   bash scripts/bench_lerobot.sh tiny pi0   # + the real π0 size with random weights (~22 GB RAM, ~20 min); pi05 likewise
 # Installs lerobot into .venv-lerobot (Python 3.12 from pyenv, pinned by scripts/lerobot-requirements.lock,
 # ~5 GB: PyPI's torch wheel brings CUDA libraries). Not part of CI.
 set -euo pipefail
@@ -31,7 +32,7 @@ for size in "${@:-tiny}"; do
   d=target/bench_lerobot/$size
   [ -f "$d/model.safetensors" ] || "$BIN" init --preset "$size" --layout lerobot --out "$d" --force >/dev/null
   $PY inputs --checkpoint "$d" --out "$d/inputs.safetensors"
-  "$BIN" sample --checkpoint "$d" --inputs "$d/inputs.safetensors" --out "$d/robofft_out.safetensors" >/dev/null
+  "$BIN" sample --checkpoint "$d" --inputs "$d/inputs.safetensors" --out "$d/robofft_out.safetensors" --force >/dev/null
   $PY run --checkpoint "$d" --inputs "$d/inputs.safetensors" --out "$d/lerobot_out.safetensors" --threads "$THREADS" --batch 1 --reps "$REPS" > "$d/lerobot.json"
   "$BIN" bench checkpoint --checkpoint "$d" --batch 1 --reps "$REPS" > "$d/robofft.json"
   $PY compare --dir "$d"

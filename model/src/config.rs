@@ -172,9 +172,10 @@ impl Pi0Config {
         }
     }
 
-    /// The tiny sizes with π0.5's architecture, as `pi05_libero` uses it (no discrete state).
+    /// The tiny sizes with π0.5's architecture in openpi's default form: the discrete state in the prompt
+    /// (hence the longer prompt: the state's bins take about twenty tiny-vocabulary tokens).
     pub fn tiny_pi05() -> Self {
-        Self { pi05: true, ..Self::tiny() }
+        Self { pi05: true, discrete_state_input: true, max_token_len: 48, ..Self::tiny() }
     }
 
     pub fn preset(name: &str) -> Option<Self> {

@@ -78,7 +78,8 @@ impl LoadedPolicy {
     /// replaces the norm stats (the new expert learns a new action space), normalised as `cfg`'s variant does.
     /// Returns the new policy and how many tensors were kept and made fresh.
     pub fn transplant(self, cfg: Pi0Config, norm: NormStats, seed: u64, device: &Device) -> Result<(Self, usize, usize)> {
-        let same_sizes = Pi0Config { pi05: cfg.pi05, discrete_state_input: cfg.discrete_state_input, ..self.cfg().clone() };
+        // The prompt length holds no tensor: the discrete state needs a longer one.
+        let same_sizes = Pi0Config { pi05: cfg.pi05, discrete_state_input: cfg.discrete_state_input, max_token_len: cfg.max_token_len, ..self.cfg().clone() };
         anyhow::ensure!(
             same_sizes == cfg,
             "cannot carry {} weights into this architecture: only π0 ↔ π0.5 of the same sizes share their tensors",

@@ -371,4 +371,22 @@ mod tests {
         let again = RunConfig::parse(&cfg.to_resolved_toml().unwrap(), &[]).unwrap();
         assert_eq!(toml::to_string(&again).unwrap(), toml::to_string(&cfg).unwrap());
     }
+
+    #[test]
+    fn every_shipped_config_parses_and_the_pi05_ones_take_rlinfs_rollout() {
+        let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs");
+        let mut n = 0;
+        for entry in std::fs::read_dir(&dir).unwrap() {
+            let path = entry.unwrap().path();
+            if path.extension().is_some_and(|e| e == "toml") {
+                let cfg = RunConfig::load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+                n += 1;
+                if path.file_stem().unwrap().to_string_lossy().ends_with("_pi05") {
+                    // RLinf libero_*_ppo_openpi_pi05: 3 denoising steps, 5 actions per chunk, 1 update epoch.
+                    assert_eq!((cfg.rl.rollout.denoise_steps, cfg.rl.rollout.replan_steps, cfg.rl.ppo.update_epochs), (3, 5, 1), "{}", path.display());
+                }
+            }
+        }
+        assert!(n >= 10, "{n} configs");
+    }
 }
