@@ -77,10 +77,7 @@ impl ResolvedIo {
         } else {
             None
         };
-        let openpi_libero = norm_stats.is_some_and(|p| {
-            let s = p.to_string_lossy();
-            s.contains("physical-intelligence/libero")
-        });
+        let openpi_libero = norm_stats.is_some_and(is_openpi_libero_asset);
         let (delta, why_delta) = match set.as_ref().and_then(|s| s.delta_action_mask.clone()) {
             Some(m) => (m, format!("from {IO_FILE}")),
             None if openpi_libero && !cfg.pi05 => {
@@ -100,6 +97,11 @@ impl ResolvedIo {
     pub fn settings(&self) -> IoSettings {
         IoSettings { normalization: Some(self.normalization), delta_action_mask: Some(self.delta_action_mask.clone()) }
     }
+}
+
+/// Norm stats of openpi's LIBERO asset (`physical-intelligence/libero`): openpi's and RLinf's LIBERO checkpoints.
+fn is_openpi_libero_asset(norm_stats: &Path) -> bool {
+    norm_stats.to_string_lossy().contains("physical-intelligence/libero")
 }
 
 /// `dims 0–5 relative to the state` or `none`.
@@ -211,15 +213,56 @@ impl Checkpoint {
         if !config_path.is_file() {
             return Err(Error::Config { path: config_path, msg: "missing: a checkpoint directory needs config.json next to model.safetensors".into() });
         }
-        let config = Pi0Config::from_checkpoint_config(&config_path)?;
+        let mut config = Pi0Config::from_checkpoint_config(&config_path)?;
         let weights_path = dir.join("model.safetensors");
         if !weights_path.is_file() {
             return Err(Error::Io { path: weights_path, io: std::io::Error::new(std::io::ErrorKind::NotFound, "model weights not found") });
         }
         let tok = crate::tokenizer::TOKENIZER_FILES.iter().map(|n| dir.join(n)).find(|p| p.is_file());
         let norm_stats = find_norm_stats(dir)?;
-        let io = ResolvedIo::resolve(dir, norm_stats.as_ref().map(|(p, _)| p.as_path()), &config)?;
+        let openpi_libero = norm_stats.as_ref().is_some_and(|(p, _)| is_openpi_libero_asset(p));
+        let mut detected = None;
+        if !Self::config_names_variant(&config_path)? && weights::holds_pi05(&weights_path)? {
+            // openpi's JAX→PyTorch converter (and so RLinf's SFT checkpoints) writes no `pi05` flag: the weights say
+            // it. Its π0.5 defaults are `Pi0Config(pi05=True)`'s; `pi05_libero` turns the discrete state off.
+            if config_path.with_file_name(crate::config::ARCH_FILE).is_file() {
+                // An architecture file from before π0.5 joined: its sizes stand.
+                (config.pi05, config.discrete_state_input) = (true, !openpi_libero);
+            } else {
+                let text = std::fs::read_to_string(&config_path).map_err(io_err(&config_path))?;
+                let mut value: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config { path: config_path.clone(), msg: e.to_string() })?;
+                value["pi05"] = serde_json::Value::Bool(true);
+                if openpi_libero {
+                    value["discrete_state_input"] = serde_json::Value::Bool(false);
+                }
+                config = Pi0Config::from_checkpoint_json(&value).map_err(|msg| Error::Config { path: config_path.clone(), msg })?;
+            }
+            detected = Some(format!(
+                "π0.5 from the weights' adaRMSNorm names (config.json has no `pi05`/`type`), discrete state {}",
+                if config.discrete_state_input { "on (openpi's default)" } else { "off (pi05_libero: LIBERO norm stats)" }
+            ));
+        }
+        let mut io = ResolvedIo::resolve(dir, norm_stats.as_ref().map(|(p, _)| p.as_path()), &config)?;
+        if let Some(d) = detected {
+            io.why = format!("{d}; {}", io.why);
+        }
         Ok(Self { dir: dir.into(), config, weights_path, tokenizer_path: tok, norm_stats, io })
+    }
+
+    /// Whether the checkpoint says π0 or π0.5 itself: lerobot's `type`, openpi's `pi05`, robofft's
+    /// architecture (file or key).
+    fn config_names_variant(config_path: &Path) -> Result<bool> {
+        let read = |path: &Path| -> Result<serde_json::Value> {
+            let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+            serde_json::from_str(&text).map_err(|e| Error::Config { path: path.into(), msg: e.to_string() })
+        };
+        let arch = config_path.with_file_name(crate::config::ARCH_FILE);
+        if arch.is_file() {
+            // Architecture files from before π0.5 have no `pi05` key.
+            return Ok(read(&arch)?.get("pi05").is_some());
+        }
+        let value = read(config_path)?;
+        Ok(["type", "pi05"].iter().any(|k| value.get(k).is_some()) || value.get(crate::config::ARCH_KEY).is_some_and(|a| a.get("pi05").is_some()))
     }
 
     /// Validates the weights against the config from the file header only.

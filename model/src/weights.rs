@@ -220,6 +220,13 @@ fn map_file(path: &Path) -> Result<memmap2::Mmap> {
     unsafe { memmap2::Mmap::map(&file) }.map_err(io_err(path))
 }
 
+/// Whether a weights file holds π0.5 (adaRMSNorm modulations in the action expert's norms), from its header.
+pub fn holds_pi05(path: &Path) -> Result<bool> {
+    let mmap = map_file(path)?;
+    let st = safetensors::SafeTensors::deserialize(&mmap).map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })?;
+    Ok(st.names().iter().any(|n| n.contains("gemma_expert.model.") && n.ends_with("norm.dense.weight")))
+}
+
 /// Checks `model.safetensors` against `cfg` from its header alone (no tensor is read): every missing and
 /// unexpected key and every wrong shape in one error.
 pub fn inspect(path: &Path, cfg: &Pi0Config) -> Result<WeightsHeader> {

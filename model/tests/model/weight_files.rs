@@ -254,3 +254,44 @@ fn init_writes_a_checkpoint_that_loads_back() -> R<()> {
     assert!(e.contains("config.json"), "{e}");
     Ok(())
 }
+
+/// openpi's JAX→PyTorch converter (what RLinf's π0.5 SFT checkpoints come from) writes a config.json with no
+/// `pi05` flag and the norm stats under `physical-intelligence/libero`: the weights' adaRMSNorm names say
+/// π0.5, and the LIBERO asset says `pi05_libero` (no discrete state, no delta actions, quantile norm).
+#[test]
+fn an_openpi_converted_pi05_is_recognised_from_its_weights() -> R<()> {
+    let dir = tempfile::tempdir()?;
+    let d = dir.path();
+    let cfg = Pi0Config::tiny_pi05();
+    init_checkpoint(d, &cfg, 2, Layout::OpenpiConverted)?;
+    // As the converter leaves it: its own config.json, an architecture file from before π0.5 (the tiny sizes
+    // need one), the asset where openpi's LIBERO configs put the stats, no robofft_io.json.
+    let openpi = serde_json::json!({"action_dim": 8, "action_horizon": 5, "paligemma_variant": "gemma_2b", "action_expert_variant": "gemma_300m", "precision": "float32"});
+    std::fs::write(d.join("config.json"), openpi.to_string())?;
+    let arch_path = d.join(robofft_model::config::ARCH_FILE);
+    let mut arch: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&arch_path)?)?;
+    arch.as_object_mut().unwrap().retain(|k, _| k != "pi05" && k != "discrete_state_input");
+    std::fs::write(&arch_path, arch.to_string())?;
+    std::fs::remove_file(d.join("robofft_io.json"))?;
+    let libero = d.join("assets/physical-intelligence/libero");
+    std::fs::create_dir_all(&libero)?;
+    std::fs::rename(d.join("assets/robofft/random/norm_stats.json"), libero.join("norm_stats.json"))?;
+    let ck = Checkpoint::open(d)?;
+    assert!(ck.config.pi05 && !ck.config.discrete_state_input, "{:?}", ck.config);
+    assert_eq!((ck.io.normalization, ck.io.delta_action_mask.clone()), (NormMode::Quantile, vec![]));
+    assert!(ck.io.why.contains("π0.5 from the weights") && ck.io.why.contains("pi05_libero"), "{}", ck.io.why);
+    ck.load_model(&dev())?;
+    // A π0 converted the same way stays π0 (with openpi's pi0_libero delta actions).
+    let d0 = dir.path().join("pi0");
+    init_checkpoint(&d0, &tiny(), 2, Layout::OpenpiConverted)?;
+    std::fs::remove_file(d0.join("robofft_io.json"))?;
+    let ck0 = Checkpoint::open(&d0)?;
+    assert!(!ck0.config.pi05);
+    // A config that says π0 over π0.5 weights: the error says which the file holds.
+    let mut lie = arch.clone();
+    lie["pi05"] = serde_json::Value::Bool(false);
+    std::fs::write(&arch_path, lie.to_string())?;
+    let e = Checkpoint::open(d)?.load_model(&dev()).err().expect("must fail").to_string();
+    assert!(e.contains("holds π0.5 weights") && e.contains("describes π0"), "{e}");
+    Ok(())
+}

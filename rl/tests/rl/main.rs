@@ -1,6 +1,7 @@
 //! RL core tests: the surrogate's identities and gradient, PPO clipping, GAE, the π_RL kernels against
 //! closed forms, the optimiser, the critic loss, and the built-in task.
 
+mod algorithms;
 mod arena;
 mod common;
 mod pi_rl;

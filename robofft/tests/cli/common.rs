@@ -32,9 +32,14 @@ pub fn reference_python() -> PathBuf {
 }
 
 pub fn write_inputs(path: &Path, with_velocity: bool) -> HashMap<String, Tensor> {
+    write_inputs_for(path, with_velocity, 16)
+}
+
+/// [`write_inputs`] for a prompt of `l` tokens (tiny: 16, tiny-pi05: 48).
+pub fn write_inputs_for(path: &Path, with_velocity: bool, l: usize) -> HashMap<String, Tensor> {
     let dev = Device::Cpu;
     let mut rng = rand::rngs::StdRng::seed_from_u64(42);
-    let (b, cams, s, l, sd, h, a) = (2, 3, 56, 16, 8, 5, 8);
+    let (b, cams, s, sd, h, a) = (2, 3, 56, 8, 5, 8);
     let mut m = HashMap::new();
     m.insert("images".into(), gaussian(&mut rng, &[b, cams, 3, s, s], &dev).unwrap().tanh().unwrap());
     m.insert("image_masks".into(), Tensor::new(&[[1u8, 1, 0], [1, 0, 0]], &dev).unwrap());

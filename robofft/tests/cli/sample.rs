@@ -19,7 +19,7 @@ fn init_info_sample_and_numpy_reference_parity() {
         assert!(info.contains(if preset == "tiny" { "model           π0\n" } else { "model           π0.5\n" }), "{info}");
 
         let inputs = dir.path().join("inputs.safetensors");
-        write_inputs(&inputs, true);
+        write_inputs_for(&inputs, true, if preset == "tiny" { 16 } else { 48 });
         let out = dir.path().join(format!("out-{preset}-{layout}.safetensors"));
         ok(&robofft(&["sample", "--checkpoint", ck_s, "--inputs", inputs.to_str().unwrap(), "--out", out.to_str().unwrap()]));
         let got = candle_core::safetensors::load(&out, &Device::Cpu).unwrap();
