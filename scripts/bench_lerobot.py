@@ -226,9 +226,45 @@ def cmd_compare(a):
         sys.exit(f"parity failed: actions {diff}, velocity {dv}")
 
 
+def cmd_check(a):
+    """A converted checkpoint as a lerobot user loads it: the policy strictly, both processor pipelines, and
+    the preprocessor run on one raw observation; prints the normalised state and, for π0.5, the prompt
+    lerobot builds from it (robofft's `tokenize --state` prints its own for comparison)."""
+    import lerobot.processor.tokenizer_processor as tp
+    from lerobot.processor import PolicyProcessorPipeline
+    from lerobot.lerobot_types import TransitionKey
+    from lerobot.processor.converters import create_transition
+    from transformers import PreTrainedTokenizerFast
+
+    # PaliGemma's tokenizer is gated on the hub: the checkpoint's own tokenizer.json stands in for it.
+    tp.AutoTokenizer.from_pretrained = staticmethod(lambda name, **k: PreTrainedTokenizerFast(tokenizer_file=os.path.join(a.checkpoint, "tokenizer.json")))
+    policy, cfg, arch, pi05 = build_policy(a.checkpoint)
+    pre = PolicyProcessorPipeline.from_pretrained(a.checkpoint, config_filename="policy_preprocessor.json")
+    post = PolicyProcessorPipeline.from_pretrained(a.checkpoint, config_filename="policy_postprocessor.json")
+    state = torch.tensor([[float(x) for x in a.state.split(",")]])
+    s = cfg.image_resolution[0]
+    obs = {f"observation.images.{c}": torch.zeros(3, s, s) for c in ["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"]}
+    obs["observation.state"] = state[0]
+    t = create_transition(observation=obs, complementary_data={"task": a.task})
+    prompt = None
+    for step in pre.steps:
+        if type(step).__name__ == "TokenizerProcessorStep":
+            continue  # the prompt text is what is compared; the stand-in tokenizer's ids are not
+        t = step(t)
+        if type(step).__name__ == "Pi05PrepareStateTokenizerProcessorStep":
+            prompt = t[TransitionKey.COMPLEMENTARY_DATA]["task"][0]
+        if type(step).__name__ == "NormalizerProcessorStep":
+            normalized = t[TransitionKey.OBSERVATION]["observation.state"]
+    print(json.dumps({"policy": type(policy).__name__, "pre_steps": len(pre.steps), "post_steps": len(post.steps), "normalized_state": normalized.flatten().tolist(), "prompt": prompt}))
+
+
 def main():
     p = argparse.ArgumentParser()
     sub = p.add_subparsers(dest="cmd", required=True)
+    k = sub.add_parser("check")
+    k.add_argument("--checkpoint", required=True)
+    k.add_argument("--state", required=True)
+    k.add_argument("--task", default="pick up the black bowl")
     i = sub.add_parser("inputs")
     i.add_argument("--checkpoint", required=True)
     i.add_argument("--out", required=True)
@@ -242,7 +278,7 @@ def main():
     c = sub.add_parser("compare")
     c.add_argument("--dir", required=True)
     a = p.parse_args()
-    {"inputs": cmd_inputs, "run": cmd_run, "compare": cmd_compare}[a.cmd](a)
+    {"check": cmd_check, "inputs": cmd_inputs, "run": cmd_run, "compare": cmd_compare}[a.cmd](a)
 
 
 if __name__ == "__main__":

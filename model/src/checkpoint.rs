@@ -360,6 +360,11 @@ fn write_checkpoint_files(dir: &Path, files: &CheckpointFiles) -> Result<()> {
         let d = dir.join("assets").join(files.asset_id);
         std::fs::create_dir_all(&d).map_err(io_err(&d))?;
         ns.to_openpi_json(&d.join("norm_stats.json"))?;
+        if matches!(files.layout, Layout::Lerobot | Layout::LerobotLegacy) {
+            let mode = files.io.and_then(|io| io.normalization).unwrap_or_else(|| NormMode::default_for(files.config));
+            let mask = files.io.and_then(|io| io.delta_action_mask.clone()).unwrap_or_default();
+            crate::lerobot_processor::write(dir, files.config, ns, mode, &mask)?;
+        }
     }
     Ok(())
 }

@@ -11,6 +11,7 @@ pub mod gemma;
 pub mod init;
 pub mod kernels;
 pub mod layers;
+pub mod lerobot_processor;
 pub mod norm_stats;
 pub mod params;
 pub mod pi0;

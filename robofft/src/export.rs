@@ -4,8 +4,7 @@
 
 use crate::run_dir::RunDir;
 use anyhow::{bail, Context, Result};
-use candle_core::{DType, Device};
-use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles};
+use candle_core::DType;
 use robofft_model::weights::Layout;
 use std::path::{Path, PathBuf};
 
@@ -31,11 +30,7 @@ pub struct ExportArgs {
 
 pub fn run(a: ExportArgs) -> Result<()> {
     let layout = Layout::parse(&a.layout).with_context(|| format!("unknown layout `{}`; choose lerobot or openpi", a.layout))?;
-    let dtype = match a.dtype.as_str() {
-        "f32" => DType::F32,
-        "bf16" => DType::BF16,
-        d => bail!("unknown dtype `{d}`; choose f32 or bf16"),
-    };
+    let dtype = crate::convert::parse_dtype(&a.dtype)?;
     check_out_dir(&a.out, a.force)?;
     let it = export_run(&a.run, a.step, &a.out, layout, dtype)?;
     println!("exported iteration {it} of {} → {} ({} layout, {})", a.run.display(), a.out.display(), layout.name(), a.dtype);
@@ -67,35 +62,6 @@ pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, d
     }
     let rd = RunDir { root: run.to_path_buf() };
     let (it, dir) = rd.find_checkpoint(step)?;
-    let src = dir.join("pretrained_model");
-    let ck = Checkpoint::open(&src)?;
-    let loaded = ck.load_weights(&Device::Cpu)?;
-    let tokenizer = match &ck.tokenizer_path {
-        Some(p) => {
-            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "tokenizer.json".into());
-            Some((name, std::fs::read(p).with_context(|| format!("reading {}", p.display()))?))
-        }
-        None => None,
-    };
-    let n_action_steps =
-        serde_json::from_slice::<serde_json::Value>(&std::fs::read(src.join("config.json"))?)?.get("n_action_steps").and_then(|v| v.as_u64()).unwrap_or(5)
-            as usize;
-    // Atomic: a failure (a full disk) leaves no half export, and an existing `out` (--force) is replaced only
-    // once the new one is complete.
-    write_checkpoint_dir(
-        out,
-        &CheckpointFiles {
-            config: &ck.config,
-            tensors: &loaded.tensors,
-            layout,
-            dtype,
-            tokenizer: tokenizer.as_ref().map(|(n, b)| (n.as_str(), b.as_slice())),
-            io: Some(&ck.io.settings()),
-            norm_stats: ck.norm_stats.as_ref().map(|(_, s)| s),
-            asset_id: "robofft",
-            n_action_steps,
-        },
-    )
-    .with_context(|| format!("exporting to {}", out.display()))?;
+    crate::convert::convert_dir(&dir.join("pretrained_model"), out, layout, dtype, None).with_context(|| format!("exporting to {}", out.display()))?;
     Ok(it)
 }

@@ -4,6 +4,7 @@ mod bench;
 mod bench_libero;
 mod bench_memory;
 mod bench_update;
+mod convert;
 mod device;
 mod eval;
 mod export;
@@ -77,6 +78,8 @@ enum Command {
     Eval(eval::EvalArgs),
     /// Export a run's checkpoint as a lerobot/openpi-layout checkpoint directory.
     Export(export::ExportArgs),
+    /// Rewrite any checkpoint (π0 or π0.5; openpi, RLinf, lerobot, robofft) in lerobot's or openpi's form.
+    Convert(convert::ConvertArgs),
     /// Behaviour-clone the tiny π0 on the built-in task's demonstrations and write the checkpoint.
     Pretrain(pretrain_cmd::PretrainArgs),
     /// Internal: a LIBERO worker process (started by robofft itself; speaks the bridge protocol on stdio).
@@ -135,6 +138,7 @@ fn run() -> Result<()> {
         Command::Finetune(args) => finetune::run(args),
         Command::Eval(args) => eval::run(args),
         Command::Export(args) => export::run(args),
+        Command::Convert(args) => convert::run(args),
         Command::Pretrain(args) => pretrain_cmd::run(args),
         Command::LiberoWorker => robofft_libero_bridge::worker::run(),
     }

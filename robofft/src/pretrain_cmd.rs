@@ -98,7 +98,11 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     };
     if let Some(init) = &init {
         if *init.cfg() != model_cfg {
-            println!("carrying {} into {}: shared tensors kept, the rest random; norm stats from the demonstrations", init.cfg().variant_name(), model_cfg.variant_name());
+            println!(
+                "carrying {} into {}: shared tensors kept, the rest random; norm stats from the demonstrations",
+                init.cfg().variant_name(),
+                model_cfg.variant_name()
+            );
         }
     }
     let (pre, curve) = pretrain_builtin_with_progress(&model_cfg, init, &demo, a.demos, &pcfg, &dev, &|s, loss| {

@@ -62,7 +62,12 @@ pub fn run(a: TokenizeArgs) -> Result<()> {
     println!("ids         {ids:?}");
     println!("pieces      {pieces:?}");
     let mark = |form: &str| if form == used { "  ← this policy's form" } else { "" };
-    println!("π0 prompt   <bos> + {:?} + \"\\n\", {real} of {max_len} tokens{}{}", clean_prompt(&a.text), if truncated { " (truncated)" } else { "" }, mark("pi0"));
+    println!(
+        "π0 prompt   <bos> + {:?} + \"\\n\", {real} of {max_len} tokens{}{}",
+        clean_prompt(&a.text),
+        if truncated { " (truncated)" } else { "" },
+        mark("pi0")
+    );
     println!("            {:?}", &prompt_ids[..real]);
     println!(
         "π0.5 prompt <bos> + {text05:?}, {real05} of {max_len} tokens{}{}{}",

@@ -26,7 +26,10 @@ fn every_algorithm_updates_pi0_and_pi05_through_the_trainer() -> R<()> {
             assert!(m.values().all(|v| v.is_finite()), "{what}: non-finite metrics {m:?}");
             let after = trainer.params.snapshot()?.into_tensors();
             let moved = |pred: &dyn Fn(&str) -> bool| {
-                before.iter().filter(|(k, _)| pred(k)).any(|(k, t)| (t - &after[k]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0)
+                before
+                    .iter()
+                    .filter(|(k, _)| pred(k))
+                    .any(|(k, t)| (t - &after[k]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap() > 0.0)
             };
             assert!(moved(&|k| is_action_expert_param(k)), "{what}: the action expert did not move");
             assert!(!moved(&|k| !is_action_expert_param(k)), "{what}: the frozen VLM moved");

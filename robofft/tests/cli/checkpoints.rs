@@ -110,3 +110,65 @@ fn checkpoint_errors_are_short_and_say_what_to_do() {
     let e = err_of(&robofft(&["info", ck.to_str().unwrap()]));
     assert_eq!(e.matches("model weights not found").count(), 1, "{e}");
 }
+
+/// `robofft convert` between the layouts, for π0 and π0.5: the actions `robofft sample` gives are the same
+/// bits before and after a lerobot → openpi → lerobot round trip (f32), the conventions travel (an RLinf-style
+/// LIBERO asset keeps its id, so the delta convention still applies), and lerobot's processor files are
+/// written for the lerobot layout. (lerobot 0.6.1 loading the results strictly: `scripts/bench_lerobot.py check`.)
+#[test]
+fn convert_round_trips_pi0_and_pi05_with_identical_actions() {
+    let dir = tempfile::tempdir().unwrap();
+    for (preset, l) in [("tiny", 16), ("tiny-pi05", 48)] {
+        let src = dir.path().join(preset);
+        let (a, b) = (dir.path().join(format!("{preset}-openpi")), dir.path().join(format!("{preset}-lerobot")));
+        ok(&robofft(&["init", "--preset", preset, "--out", src.to_str().unwrap(), "--seed", "5"]));
+        let inputs = dir.path().join(format!("{preset}-inputs.safetensors"));
+        write_inputs_for(&inputs, true, l);
+        let sample = |ck: &Path| {
+            let out = dir.path().join(format!("{}-out.safetensors", ck.file_name().unwrap().to_string_lossy()));
+            ok(&robofft(&["sample", "--checkpoint", ck.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", out.to_str().unwrap()]));
+            candle_core::safetensors::load(&out, &Device::Cpu).unwrap()
+        };
+        let before = sample(&src);
+        let said = ok(&robofft(&["convert", src.to_str().unwrap(), a.to_str().unwrap(), "--layout", "openpi"]));
+        assert!(said.contains("openpi-converted layout"), "{said}");
+        ok(&robofft(&["convert", a.to_str().unwrap(), b.to_str().unwrap(), "--layout", "lerobot"]));
+        for ck in [&a, &b] {
+            let after = sample(ck);
+            for k in ["actions", "velocity"] {
+                assert_eq!(max_abs_diff(&before[k], &after[k]), 0.0, "{preset}: {k} changed through {}", ck.display());
+            }
+            let info = ok(&robofft(&["info", ck.to_str().unwrap()]));
+            assert!(info.contains(if preset == "tiny" { "model           π0\n" } else { "model           π0.5\n" }), "{info}");
+        }
+        for f in ["policy_preprocessor.json", "policy_postprocessor.json", "tokenizer.json", "robofft_io.json"] {
+            assert!(b.join(f).is_file(), "{preset}: {f} missing from the lerobot conversion");
+        }
+        assert!(!a.join("policy_preprocessor.json").exists(), "openpi's layout has no lerobot processors");
+        let pre = std::fs::read_to_string(b.join("policy_preprocessor.json")).unwrap();
+        assert!(pre.contains(if preset == "tiny" { "MEAN_STD" } else { "QUANTILES" }) && pre.contains("pi05_prepare_state") == (preset != "tiny"), "{pre}");
+    }
+    // An RLinf-style π0 LIBERO checkpoint: norm stats under physical-intelligence/libero, no robofft_io.json.
+    let rlinf = dir.path().join("rlinf");
+    ok(&robofft(&["init", "--preset", "tiny", "--out", rlinf.to_str().unwrap(), "--layout", "openpi"]));
+    std::fs::remove_file(rlinf.join("robofft_io.json")).unwrap();
+    std::fs::create_dir_all(rlinf.join("physical-intelligence/libero")).unwrap();
+    std::fs::rename(rlinf.join("assets/robofft/random/norm_stats.json"), rlinf.join("physical-intelligence/libero/norm_stats.json")).unwrap();
+    let out = dir.path().join("rlinf-lerobot");
+    ok(&robofft(&["convert", rlinf.to_str().unwrap(), out.to_str().unwrap(), "--layout", "lerobot"]));
+    assert!(out.join("assets/physical-intelligence/libero/norm_stats.json").is_file());
+    let io = std::fs::read_to_string(out.join("robofft_io.json")).unwrap();
+    assert!(io.contains("true"), "the pi0_libero delta mask travels: {io}");
+    let pre = std::fs::read_to_string(out.join("policy_preprocessor.json")).unwrap();
+    assert!(
+        pre.contains("\"enabled\": true") && pre.contains("joint_5") && pre.contains("absolute_6"),
+        "lerobot's relative-action step carries the mask: {pre}"
+    );
+    // Refusals name the problem.
+    let e = robofft(&["convert", out.to_str().unwrap(), out.to_str().unwrap(), "--layout", "openpi", "--force"]);
+    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("is the input"));
+    let e = robofft(&["convert", out.to_str().unwrap(), dir.path().join("x").to_str().unwrap(), "--layout", "jax"]);
+    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("`jax` is not one of lerobot, openpi"));
+    let e = robofft(&["convert", out.to_str().unwrap(), rlinf.to_str().unwrap(), "--layout", "openpi"]);
+    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("--force"));
+}

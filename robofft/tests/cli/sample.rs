@@ -4,7 +4,8 @@ use super::common::*;
 fn init_info_sample_and_numpy_reference_parity() {
     let dir = tempfile::tempdir().unwrap();
     // π0 and π0.5 (the reference derives π0.5's adaRMSNorm expert independently), in two layouts each.
-    let cases = [("tiny", "lerobot", "225.4k", 88), ("tiny", "openpi", "225.4k", 88), ("tiny-pi05", "lerobot", "239.7k", 91), ("tiny-pi05", "openpi", "239.7k", 91)];
+    let cases =
+        [("tiny", "lerobot", "225.4k", 88), ("tiny", "openpi", "225.4k", 88), ("tiny-pi05", "lerobot", "239.7k", 91), ("tiny-pi05", "openpi", "239.7k", 91)];
     for (preset, layout, n_params, n_tensors) in cases {
         let ck = dir.path().join(format!("{preset}-{layout}"));
         let ck_s = ck.to_str().unwrap();

@@ -1,0 +1,107 @@
+//! `robofft convert IN OUT --layout openpi|lerobot`: any checkpoint robofft reads (openpi-converted, RLinf,
+//! lerobot, robofft; π0 or π0.5) rewritten in one ecosystem's form, with what that ecosystem needs beside the
+//! weights: the tokenizer, the norm stats as openpi's `assets/<id>/norm_stats.json` (the source's asset id kept,
+//! so openpi's LIBERO conventions still apply), lerobot's processor files for the lerobot layout, the config,
+//! and `robofft_io.json` with the conventions in force. `robofft export` writes a run's checkpoint the same way.
+
+use anyhow::{bail, Context, Result};
+use candle_core::{DType, Device};
+use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles};
+use robofft_model::weights::Layout;
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args)]
+pub struct ConvertArgs {
+    /// The checkpoint directory to read.
+    input: PathBuf,
+    /// The directory to write (replaced only with --force, and only if it holds a checkpoint).
+    out: PathBuf,
+    /// lerobot (`model.`-prefixed keys, processor files) or openpi (openpi-converted keys).
+    #[arg(long)]
+    layout: String,
+    /// f32, bf16 (openpi's released weights) or f16.
+    #[arg(long, default_value = "f32")]
+    dtype: String,
+    /// A tokenizer file to ship instead of the one the source has (or lacks, as RLinf's checkpoints do).
+    #[arg(long)]
+    tokenizer: Option<PathBuf>,
+    #[arg(long)]
+    force: bool,
+}
+
+pub fn parse_dtype(s: &str) -> Result<DType> {
+    Ok(match s {
+        "f32" => DType::F32,
+        "bf16" => DType::BF16,
+        "f16" => DType::F16,
+        d => bail!("--dtype `{d}` is not one of f32, bf16, f16"),
+    })
+}
+
+pub fn run(a: ConvertArgs) -> Result<()> {
+    let layout = Layout::parse(&a.layout).with_context(|| format!("--layout `{}` is not one of lerobot, openpi", a.layout))?;
+    let dtype = parse_dtype(&a.dtype)?;
+    if a.input.canonicalize().ok().is_some_and(|i| a.out.canonicalize().ok() == Some(i)) {
+        bail!("the output {} is the input; write the conversion elsewhere", a.out.display());
+    }
+    crate::export::check_out_dir(&a.out, a.force)?;
+    let summary = convert_dir(&a.input, &a.out, layout, dtype, a.tokenizer.as_deref())?;
+    println!("{summary}");
+    Ok(())
+}
+
+/// The openpi asset id the source's norm stats live under (`assets/<id>/…` or RLinf's `<org>/<dataset>/…`).
+fn asset_id(dir: &Path, stats: &Path) -> Option<String> {
+    let rel = stats.strip_prefix(dir).ok()?.parent()?;
+    let rel = rel.strip_prefix("assets").unwrap_or(rel);
+    let id = rel.to_string_lossy().replace('\\', "/");
+    (!id.is_empty()).then_some(id)
+}
+
+/// Reads the checkpoint in `src` and writes it to `out` in `layout`; returns a one-line summary.
+pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokenizer: Option<&Path>) -> Result<String> {
+    let ck = Checkpoint::open(src).with_context(|| format!("reading {}", src.display()))?;
+    let loaded = ck.load_weights(&Device::Cpu)?;
+    // A checkpoint without its tokenizer (RLinf's) gets the one robofft would use for it.
+    let tok_path = match tokenizer {
+        Some(p) => Some(p.to_path_buf()),
+        None => ck.find_tokenizer(None).ok(),
+    };
+    let tok = match &tok_path {
+        Some(p) => {
+            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "tokenizer.json".into());
+            Some((name, std::fs::read(p).with_context(|| format!("reading {}", p.display()))?))
+        }
+        None => None,
+    };
+    let config_json: serde_json::Value = serde_json::from_slice(&std::fs::read(src.join("config.json"))?).unwrap_or_default();
+    let n_action_steps = config_json.get("n_action_steps").and_then(|v| v.as_u64()).map_or(ck.config.action_horizon.min(5), |n| n as usize);
+    let asset = ck.norm_stats.as_ref().and_then(|(p, _)| asset_id(src, p)).filter(|id| !id.starts_with("policy_")).unwrap_or_else(|| "robofft".into());
+    write_checkpoint_dir(
+        out,
+        &CheckpointFiles {
+            config: &ck.config,
+            tensors: &loaded.tensors,
+            layout,
+            dtype,
+            tokenizer: tok.as_ref().map(|(n, b)| (n.as_str(), b.as_slice())),
+            io: Some(&ck.io.settings()),
+            norm_stats: ck.norm_stats.as_ref().map(|(_, s)| s),
+            asset_id: &asset,
+            n_action_steps,
+        },
+    )
+    .with_context(|| format!("writing {}", out.display()))?;
+    let what = |o: Option<&PathBuf>| o.map_or("none".to_string(), |p| p.display().to_string());
+    Ok(format!(
+        "{} {} ({} layout) → {} ({} layout, {dtype:?}); tokenizer {}, norm stats {} (asset `{asset}`), {}",
+        ck.config.variant_name(),
+        src.display(),
+        loaded.layout.name(),
+        out.display(),
+        layout.name(),
+        what(tok_path.as_ref()),
+        what(ck.norm_stats.as_ref().map(|(p, _)| p)),
+        ck.io.why
+    ))
+}
