@@ -82,7 +82,7 @@ fn n_suffix_rows_per_cached_prefix_equal_repeated_observations() -> R<()> {
 fn n_suffix_rows_for(cfg: &Pi0Config) -> R<()> {
     let (m, _) = model(cfg, 2)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(4);
-    let obs = observation(&cfg, &mut rng)?;
+    let obs = observation(cfg, &mut rng)?;
     let n = 3;
     let x_t = gaussian(&mut rng, &[2 * n, cfg.action_horizon, cfg.action_dim], &dev())?;
     let t: Vec<f32> = (0..2 * n).map(|i| 0.1 + 0.15 * i as f32).collect();
