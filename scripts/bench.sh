@@ -1,7 +1,7 @@
 #!/usr/bin/env bash
 # Regenerates BENCHMARKS.md: every figure comes from one robofft run, ratios measured side by side.
 #   bash scripts/bench.sh                      # ~30 min on 2 cores (+ the lerobot venv the first time)
-#   LEROBOT_SIZES="tiny pi0" bash scripts/bench.sh   # + the real π0 size against lerobot (~22 GB RAM, ~15 min)
+#   LEROBOT_SIZES="tiny tiny-pi05 pi0 pi05" bash scripts/bench.sh   # + the real sizes against lerobot (~23 GB RAM, ~15 min each)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release -q
@@ -35,10 +35,10 @@ out=BENCHMARKS.md
   "$BIN" bench memory --presets tiny,mid --batch 4
   echo '```'
   echo
-  echo '## Against lerobot 0.6.1 (PyTorch π0): same weights, same noise, same batch and threads'
+  echo '## Against lerobot 0.6.1 (PyTorch π0 and π0.5): same weights, same noise, same batch and threads'
   echo
   echo '```'
-  REPS=1 bash scripts/bench_lerobot.sh ${LEROBOT_SIZES:-tiny} 2>/dev/null
+  REPS=1 bash scripts/bench_lerobot.sh ${LEROBOT_SIZES:-tiny tiny-pi05} 2>/dev/null
   echo '```'
   echo
   echo '## LIBERO: env steps/s for 1 and 2 worker processes, bridge overhead'

@@ -3,7 +3,9 @@
 //! - from a 3 000-step behaviour-cloned start made from random weights (~30 %), RoboFFT improves it;
 //! - from the behaviour-cloned checkpoint `checkpoints/arena_bc` (~44 %: BC on demonstrations that dawdle in
 //!   80 % of their episodes; the command is in its README), RoboFFT (two seeds) reaches ≥ 90 % within 60
-//!   iterations, and π_RL Flow-SDE improves on the same budget.
+//!   iterations, and π_RL Flow-SDE improves on the same budget;
+//! - from `checkpoints/arena_bc_pi05`, the tiny π0.5 behaviour-cloned the same way, RoboFFT lifts it on the same
+//!   budget by at least π0's margin.
 
 use candle_core::Device;
 use robofft_model::{Pi0, Pi0Config};
@@ -79,4 +81,17 @@ fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent() {
     }
     assert!(mean >= 0.90, "RoboFFT mean {mean} below 90 % (from {bc})");
     assert!(flow_sde >= bc + 0.15, "π_RL Flow-SDE did not improve clearly: {bc} → {flow_sde}");
+
+    // π0.5 (adaRMSNorm expert, discrete state in the prompt) from its own BC start, same preset and budget.
+    let pre05 = LoadedPolicy::from_dir(Path::new(BC_START_PI05), &dev).unwrap();
+    assert!(pre05.cfg().pi05 && pre05.cfg().discrete_state_input);
+    let bc05 = eval_success(&Pi0::new(pre05.cfg(), &pre05.params, &dev).unwrap(), &pre05.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
+    println!("π0.5 BC start (checkpoints/arena_bc_pi05): {:.1}%", bc05 * 100.0);
+    assert!((0.2..=0.6).contains(&bc05), "checkpoints/arena_bc_pi05 should start at 20–60 % as its README records: {bc05}");
+    let robofft05 = run(&pre05, RlConfig { iterations, ..RlConfig::arena_robofft() }, 0, &dev);
+    let (margin0, margin05) = (mean - bc, robofft05 - bc05);
+    println!("RoboFFT lift: π0 {:+.1} points (mean of 2 seeds), π0.5 {:+.1} points", margin0 * 100.0, margin05 * 100.0);
+    assert!(margin05 >= margin0, "RoboFFT lifted π0.5 by {margin05:.3} ({bc05} → {robofft05}), less than π0's {margin0:.3}");
 }
+
+const BC_START_PI05: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc_pi05");
