@@ -274,24 +274,25 @@ impl Run {
             rec[k] = json!(v);
         }
         self.rd.append_metrics(&rec)?;
-        let g = |k: &str| m.get(k).copied().unwrap_or(f64::NAN);
+        // A metric the algorithm does not produce (KL(ref) without a reference, the ratio for DRWR) shows as "–".
+        let g = |k: &str, digits: usize| m.get(k).map_or_else(|| "–".to_string(), |v| format!("{v:.digits$}"));
         let eval = eval.iter().find(|(k, _)| k == key::EVAL_SUCCESS).map(|(_, s)| format!("  eval {:.1}%", 100.0 * s)).unwrap_or_default();
         println!(
-            "[it {it:>4}/{}] success {:.2}  len {:.0}  ratio {:.3} [{:.2}, {:.2}]  clip {:.2}  KL(ref) {:.4}  KL(old) {:.4}  loss π {:.4} V {:.4}  EV {:.2}  {:.1}s + {:.1}s{eval}",
+            "[it {it:>4}/{}] success {}  len {}  ratio {} [{}, {}]  clip {}  KL(ref) {}  KL(old) {}  loss π {} V {}  EV {}  {}s + {}s{eval}",
             self.cfg.rl.iterations,
-            g(key::ENV_SUCCESS),
-            g(key::ENV_EPISODE_LEN),
-            g(key::RATIO),
-            g(key::RATIO_MIN),
-            g(key::RATIO_MAX),
-            g(key::CLIP_FRACTION),
-            g(key::KL_REF),
-            g(key::APPROX_KL),
-            g(key::POLICY_LOSS),
-            g(key::VALUE_LOSS),
-            g(key::EXPLAINED_VARIANCE),
-            g(key::TIME_ROLLOUT),
-            g(key::TIME_UPDATE),
+            g(key::ENV_SUCCESS, 2),
+            g(key::ENV_EPISODE_LEN, 0),
+            g(key::RATIO, 3),
+            g(key::RATIO_MIN, 2),
+            g(key::RATIO_MAX, 2),
+            g(key::CLIP_FRACTION, 2),
+            g(key::KL_REF, 4),
+            g(key::APPROX_KL, 4),
+            g(key::POLICY_LOSS, 4),
+            g(key::VALUE_LOSS, 4),
+            g(key::EXPLAINED_VARIANCE, 2),
+            g(key::TIME_ROLLOUT, 1),
+            g(key::TIME_UPDATE, 1),
         );
         Ok(())
     }
