@@ -7,6 +7,7 @@ use crate::error::{io_err, Error, Result};
 use crate::norm_stats::{NormMode, NormStats};
 use crate::params::Params;
 use crate::pi0::Pi0;
+use crate::delta::{self, BaseRef};
 use crate::weights::{self, Layout, LoadedWeights};
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
@@ -15,7 +16,10 @@ use std::path::{Path, PathBuf};
 pub struct Checkpoint {
     pub dir: PathBuf,
     pub config: Pi0Config,
+    /// `model.safetensors`, or for a run checkpoint that holds only what it trained, the base weights file.
     pub weights_path: PathBuf,
+    /// A run checkpoint's `trained.safetensors` and the base it applies to (see `delta`).
+    pub trained: Option<(PathBuf, BaseRef)>,
     /// The tokenizer beside the weights (`tokenizer.json`, `paligemma_tokenizer.model`, `tokenizer.model`).
     pub tokenizer_path: Option<PathBuf>,
     pub norm_stats: Option<(PathBuf, NormStats)>,
@@ -214,7 +218,16 @@ impl Checkpoint {
             return Err(Error::Config { path: config_path, msg: "missing: a checkpoint directory needs config.json next to model.safetensors".into() });
         }
         let mut config = Pi0Config::from_checkpoint_config(&config_path)?;
-        let weights_path = dir.join("model.safetensors");
+        let mut weights_path = dir.join("model.safetensors");
+        let mut trained = None;
+        if !weights_path.is_file() && dir.join(delta::BASE_FILE).is_file() {
+            let base = BaseRef::read(dir)?;
+            if !base.weights.is_file() {
+                base.verify(dir)?;
+            }
+            weights_path = base.weights.clone();
+            trained = Some((dir.join(delta::TRAINED_FILE), base));
+        }
         if !weights_path.is_file() {
             return Err(Error::Io { path: weights_path, io: std::io::Error::new(std::io::ErrorKind::NotFound, "model weights not found") });
         }
@@ -246,7 +259,7 @@ impl Checkpoint {
         if let Some(d) = detected {
             io.why = format!("{d}; {}", io.why);
         }
-        Ok(Self { dir: dir.into(), config, weights_path, tokenizer_path: tok, norm_stats, io })
+        Ok(Self { dir: dir.into(), config, weights_path, trained, tokenizer_path: tok, norm_stats, io })
     }
 
     /// Whether the checkpoint says π0 or π0.5 itself: lerobot's `type`, openpi's `pi05`, robofft's
@@ -270,8 +283,29 @@ impl Checkpoint {
         weights::inspect(&self.weights_path, &self.config)
     }
 
+    /// The weights by canonical name; for a run checkpoint, the base's with the trained tensors in their place
+    /// (after checking the base is the file the run trained from).
     pub fn load_weights(&self, device: &Device) -> Result<LoadedWeights> {
-        weights::load(&self.weights_path, &self.config, device)
+        let Some((path, base)) = &self.trained else { return weights::load(&self.weights_path, &self.config, device) };
+        base.verify(&self.dir)?;
+        let trained = self.load_trained(path, device)?;
+        let mut loaded = weights::load(&self.weights_path, &self.config, device)?;
+        loaded.overlaid = trained.keys().cloned().collect();
+        loaded.overlaid.sort();
+        loaded.tensors.extend(trained);
+        Ok(loaded)
+    }
+
+    /// A run checkpoint's trained tensors alone (empty for a full checkpoint), without reading the base.
+    pub fn trained_tensors(&self, device: &Device) -> Result<HashMap<String, Tensor>> {
+        match &self.trained {
+            Some((path, _)) => self.load_trained(path, device),
+            None => Ok(HashMap::new()),
+        }
+    }
+
+    fn load_trained(&self, path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
+        delta::read_trained(path, &weights::expected_tensors(&self.config)?, device)
     }
 
     pub fn load_model(&self, device: &Device) -> Result<(Pi0, Params, LoadedWeights)> {
@@ -282,10 +316,20 @@ impl Checkpoint {
     }
 }
 
+/// Where the weights of a checkpoint directory being written come from.
+pub enum WeightsOut<'a> {
+    /// Every tensor, in memory.
+    Tensors(&'a HashMap<String, Tensor>),
+    /// A weights file with some tensors replaced, streamed from the file into `model.safetensors`.
+    Merged { base: &'a Path, overlay: &'a HashMap<String, Tensor> },
+    /// Only the tensors that differ from `base` (`trained.safetensors` + `base_weights.json`): a run checkpoint.
+    Delta { base: &'a BaseRef, trained: &'a HashMap<String, Tensor> },
+}
+
 /// What to put beside the weights when writing a checkpoint directory.
 pub struct CheckpointFiles<'a> {
     pub config: &'a Pi0Config,
-    pub tensors: &'a HashMap<String, Tensor>,
+    pub weights: WeightsOut<'a>,
     pub layout: Layout,
     pub dtype: DType,
     /// (file name, bytes): `tokenizer.json` or `paligemma_tokenizer.model`.
@@ -341,7 +385,15 @@ pub fn write_checkpoint_dir(dir: &Path, files: &CheckpointFiles) -> Result<()> {
 
 fn write_checkpoint_files(dir: &Path, files: &CheckpointFiles) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
-    weights::save(files.tensors, &dir.join("model.safetensors"), files.layout, files.dtype)?;
+    match &files.weights {
+        WeightsOut::Tensors(t) => weights::save(t, &dir.join("model.safetensors"), files.layout, files.dtype)?,
+        WeightsOut::Merged { base, overlay } => weights::save_merged(base, files.config, overlay, &dir.join("model.safetensors"), files.layout, files.dtype)?,
+        WeightsOut::Delta { base, trained } => {
+            // Canonical names and f32: these are master weights, read back only by robofft.
+            weights::save(trained, &dir.join(delta::TRAINED_FILE), Layout::OpenpiConverted, DType::F32)?;
+            base.write(dir)?;
+        }
+    }
     let cfg = serde_json::to_string_pretty(&files.config.to_checkpoint_json(files.n_action_steps)).expect("serialisable");
     let arch_path = dir.join(crate::config::ARCH_FILE);
     match files.config.architecture_json() {

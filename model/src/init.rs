@@ -1,7 +1,7 @@
 //! Random weights for any architecture, and `robofft init`'s checkpoint: config, lerobot-layout weights,
 //! a tokenizer the project builds itself, and neutral norm stats.
 
-use crate::checkpoint::{write_checkpoint_dir, CheckpointFiles};
+use crate::checkpoint::{write_checkpoint_dir, CheckpointFiles, WeightsOut};
 use crate::config::Pi0Config;
 use crate::error::Result;
 use crate::norm_stats::NormStats;
@@ -55,7 +55,7 @@ pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout) -
         dir,
         &CheckpointFiles {
             config: cfg,
-            tensors: &tensors,
+            weights: WeightsOut::Tensors(&tensors),
             layout,
             dtype: DType::F32,
             tokenizer: Some((tok.file_name(), tok.file_bytes())),

@@ -115,6 +115,8 @@ pub struct LoadedWeights {
     /// dtypes found in the file header, with counts.
     pub stored_dtypes: BTreeMap<String, usize>,
     pub path: PathBuf,
+    /// Tensors that came from a run checkpoint's `trained.safetensors` instead of `path` (sorted).
+    pub overlaid: Vec<String>,
 }
 
 fn st_dtype_to_candle(d: safetensors::Dtype) -> Option<DType> {
@@ -252,15 +254,8 @@ pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeigh
             non_finite.push(raw.clone());
         }
         tensors.insert(canon.clone(), t.to_device(device)?);
-        // The bytes are copied: drop their mapped pages from this process (they stay in the page cache), so
-        // loading a 13 GB f32 π0 peaks at the tensors plus one tensor's pages, not tensors plus the file.
-        #[cfg(unix)]
-        {
-            let offset = view.data().as_ptr() as usize - mmap.as_ptr() as usize;
-            // SAFETY: a read-only file mapping; DONTNEED only unmaps the pages, a later read refaults them from
-            // the file, and nothing reads this range again.
-            let _ = unsafe { mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, offset, view.data().len()) };
-        }
+        // The bytes are copied: loading a 13 GB f32 π0 peaks at the tensors plus one tensor's pages.
+        release_pages(&mmap, view.data());
     }
     if !non_finite.is_empty() {
         non_finite.sort();
@@ -268,7 +263,7 @@ pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeigh
         let more = if non_finite.len() > 5 { format!(" and {} more", non_finite.len() - 5) } else { String::new() };
         return Err(Error::Input(format!("{}: {} tensors hold NaN or ±inf: {}{more}", path.display(), non_finite.len(), shown.join(", "))));
     }
-    Ok(LoadedWeights { tensors, layout: header.layout, stored_dtypes: header.stored_dtypes, path: path.into() })
+    Ok(LoadedWeights { tensors, layout: header.layout, stored_dtypes: header.stored_dtypes, path: path.into(), overlaid: vec![] })
 }
 
 /// Stored name of a canonical tensor in `layout`.
@@ -290,33 +285,92 @@ pub fn stored_name(canonical: &str, layout: Layout) -> String {
     }
 }
 
-/// Writes canonical tensors as `model.safetensors` in `layout`, atomically (temp file + rename).
-/// Tensors are serialised one at a time, so a 3.3B-parameter model needs no second copy in memory.
-pub fn save(tensors: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtype: DType) -> Result<()> {
-    let (st_dtype, width) = match dtype {
-        DType::F32 => ("F32", 4usize),
+/// One tensor to write: in memory, still in a mapped safetensors file (written without ever being loaded), or
+/// zeros (never allocated).
+pub enum Source<'a> {
+    Tensor(&'a Tensor),
+    Stored(safetensors::tensor::TensorView<'a>),
+    Zeros(Vec<usize>),
+}
+
+impl Source<'_> {
+    fn shape(&self) -> Vec<usize> {
+        match self {
+            Source::Tensor(t) => t.dims().to_vec(),
+            Source::Stored(v) => v.shape().to_vec(),
+            Source::Zeros(s) => s.clone(),
+        }
+    }
+}
+
+/// Elements converted and written at a time: the only buffers a save allocates are this many elements' worth.
+const CHUNK: usize = 1 << 22;
+
+fn dtype_width(dtype: DType) -> Result<(&'static str, usize)> {
+    Ok(match dtype {
+        DType::F32 => ("F32", 4),
         DType::BF16 => ("BF16", 2),
         DType::F16 => ("F16", 2),
         other => return Err(Error::Input(format!("cannot save weights as {other:?}; use f32, bf16 or f16"))),
-    };
-    let mut named: Vec<(String, &Tensor)> = tensors.iter().map(|(k, t)| (stored_name(k, layout), t)).collect();
-    // lerobot's PI0Policy has a (never used) lm_head on the expert and loads strictly: write it as zeros.
-    let expert_lm_head;
-    if matches!(layout, Layout::Lerobot | Layout::LerobotLegacy) {
-        let (embed, proj) = (tensors.get(EMBED), tensors.get("action_in_proj.weight"));
-        if let (Some(embed), Some(proj)) = (embed, proj) {
-            expert_lm_head = Tensor::zeros((embed.dim(0)?, proj.dim(0)?), DType::F32, &Device::Cpu)?;
-            named.push((stored_name(EXPERT_LM_HEAD, layout), &expert_lm_head));
+    })
+}
+
+/// Writes canonical tensors as `model.safetensors` in `layout`, atomically (temp file + rename).
+pub fn save(tensors: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtype: DType) -> Result<()> {
+    let sources = tensors.iter().map(|(k, t)| (k.clone(), Source::Tensor(t))).collect();
+    save_sources(sources, path, layout, dtype, None)
+}
+
+/// The weights of `base` (a weights file of `cfg`) with `overlay`'s tensors in place of theirs, written to `path`
+/// in `layout`: the base's tensors go from its mapping to the new file a chunk at a time, so merging a 3.3B
+/// model costs no more memory than the overlay already holds.
+pub fn save_merged(base: &Path, cfg: &Pi0Config, overlay: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtype: DType) -> Result<()> {
+    let mmap = map_file(base)?;
+    let st = safetensors::SafeTensors::deserialize(&mmap).map_err(|e| Error::Safetensors { path: base.into(), msg: e.to_string() })?;
+    let header = validate(base, &st, cfg)?;
+    if let Some(stray) = overlay.keys().find(|k| !header.names.contains_key(*k)) {
+        return Err(Error::Input(format!("cannot merge `{stray}` into {}: the architecture has no such tensor", base.display())));
+    }
+    let mut sources = Vec::with_capacity(header.names.len());
+    for (canon, raw) in &header.names {
+        let src = match overlay.get(canon) {
+            Some(t) => Source::Tensor(t),
+            None => Source::Stored(st.tensor(raw).map_err(|e| Error::Safetensors { path: base.into(), msg: format!("{raw}: {e}") })?),
+        };
+        sources.push((canon.clone(), src));
+    }
+    save_sources(sources, path, layout, dtype, Some(&mmap))
+}
+
+/// Writes `(canonical name, source)` pairs as a safetensors file in `layout`, atomically, a chunk at a time;
+/// `mapping` is the file the `Stored` sources are views of.
+pub fn save_sources(sources: Vec<(String, Source)>, path: &Path, layout: Layout, dtype: DType, mapping: Option<&memmap2::Mmap>) -> Result<()> {
+    let (st_dtype, width) = dtype_width(dtype)?;
+    let mut named: Vec<(String, Source)> = Vec::with_capacity(sources.len() + 1);
+    let (mut embed_rows, mut expert_width) = (None, None);
+    for (canon, src) in sources {
+        let shape = src.shape();
+        if canon == EMBED {
+            embed_rows = shape.first().copied();
         }
+        if canon == "action_in_proj.weight" {
+            expert_width = shape.first().copied();
+        }
+        named.push((stored_name(&canon, layout), src));
+    }
+    // lerobot's PI0Policy has a (never used) lm_head on the expert and loads strictly: write it as zeros.
+    if let (true, Some(rows), Some(width)) = (matches!(layout, Layout::Lerobot | Layout::LerobotLegacy), embed_rows, expert_width) {
+        named.push((stored_name(EXPERT_LM_HEAD, layout), Source::Zeros(vec![rows, width])));
     }
     named.sort_by(|a, b| a.0.cmp(&b.0));
     // Header: name → dtype, shape, byte range in the data section (the safetensors format).
     let mut header = serde_json::Map::new();
     header.insert("__metadata__".into(), serde_json::json!({"format": "pt"}));
     let mut offset = 0usize;
-    for (name, t) in &named {
-        let n = t.elem_count() * width;
-        header.insert(name.clone(), serde_json::json!({"dtype": st_dtype, "shape": t.dims(), "data_offsets": [offset, offset + n]}));
+    for (name, src) in &named {
+        let shape = src.shape();
+        let n = shape.iter().product::<usize>() * width;
+        header.insert(name.clone(), serde_json::json!({"dtype": st_dtype, "shape": shape, "data_offsets": [offset, offset + n]}));
         offset += n;
     }
     let mut header_bytes = serde_json::to_vec(&serde_json::Value::Object(header)).expect("serialisable");
@@ -328,12 +382,14 @@ pub fn save(tensors: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtyp
     let write = || -> Result<()> {
         use std::io::Write;
         let file = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
-        let mut w = std::io::BufWriter::new(file);
+        let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
         w.write_all(&(header_bytes.len() as u64).to_le_bytes()).map_err(io_err(&tmp))?;
         w.write_all(&header_bytes).map_err(io_err(&tmp))?;
-        for (_, t) in &named {
-            let t = t.to_dtype(dtype)?.to_device(&Device::Cpu)?.contiguous()?;
-            w.write_all(&tensor_bytes(&t)?).map_err(io_err(&tmp))?;
+        for (name, src) in &named {
+            write_source(&mut w, name, src, dtype, mapping).map_err(|e| match e {
+                Error::Io { io, .. } => Error::Io { path: tmp.clone(), io },
+                e => e,
+            })?;
         }
         w.into_inner().map_err(|e| Error::Io { path: tmp.clone(), io: e.into_error() })?.sync_all().map_err(io_err(&tmp))
     };
@@ -343,6 +399,66 @@ pub fn save(tensors: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtyp
     }
     std::fs::rename(&tmp, path).map_err(io_err(path))?;
     Ok(())
+}
+
+/// Writes one source as little-endian `dtype`, converting at most [`CHUNK`] elements at a time.
+fn write_source(w: &mut impl std::io::Write, name: &str, src: &Source, dtype: DType, mapping: Option<&memmap2::Mmap>) -> Result<()> {
+    let io = |e: std::io::Error| Error::Io { path: PathBuf::new(), io: e };
+    match src {
+        Source::Zeros(shape) => {
+            let total = shape.iter().product::<usize>() * dtype_width(dtype)?.1;
+            let zeros = vec![0u8; total.min(CHUNK * 4)];
+            let mut left = total;
+            while left > 0 {
+                let n = left.min(zeros.len());
+                w.write_all(&zeros[..n]).map_err(io)?;
+                left -= n;
+            }
+        }
+        Source::Tensor(t) => {
+            let flat = t.flatten_all()?;
+            let n = flat.elem_count();
+            let mut start = 0;
+            while start < n {
+                let len = CHUNK.min(n - start);
+                let part = flat.narrow(0, start, len)?.to_device(&Device::Cpu)?.to_dtype(dtype)?;
+                w.write_all(&tensor_bytes(&part)?).map_err(io)?;
+                start += len;
+            }
+        }
+        Source::Stored(view) => {
+            let from = st_dtype_to_candle(view.dtype()).ok_or_else(|| Error::Input(format!("cannot convert stored {:?}", view.dtype())))?;
+            let data = view.data();
+            for part in data.chunks(CHUNK * from.size_in_bytes()) {
+                let t = Tensor::from_raw_buffer(part, from, &[part.len() / from.size_in_bytes()], &Device::Cpu)?;
+                // A loaded model is checked for NaN; a streamed one is checked here, so none is ever written.
+                if !crate::params::all_finite(&t)? {
+                    return Err(Error::Input(format!("stored tensor `{name}` holds NaN or ±inf; not written")));
+                }
+                if from == dtype {
+                    w.write_all(part).map_err(io)?;
+                } else {
+                    w.write_all(&tensor_bytes(&t.to_dtype(dtype)?)?).map_err(io)?;
+                }
+            }
+            if let Some(m) = mapping {
+                release_pages(m, data);
+            }
+        }
+    }
+    Ok(())
+}
+
+/// Drops the mapped pages of `data` (a slice of `mmap`) from this process: they stay in the page cache, but
+/// streaming a whole file through its mapping then costs one tensor's pages, not the file.
+pub(crate) fn release_pages(mmap: &memmap2::Mmap, data: &[u8]) {
+    #[cfg(unix)]
+    {
+        let offset = data.as_ptr() as usize - mmap.as_ptr() as usize;
+        // SAFETY: a read-only file mapping; DONTNEED only unmaps the pages, a later read refaults them from the
+        // file, and nothing reads this range again.
+        let _ = unsafe { mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, offset, data.len()) };
+    }
 }
 
 pub(crate) fn tmp_path(path: &Path) -> PathBuf {

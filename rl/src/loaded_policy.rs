@@ -5,7 +5,8 @@
 use crate::policy_io::PolicyIo;
 use anyhow::{Context, Result};
 use candle_core::{DType, Device};
-use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles, IoSettings};
+use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles, IoSettings, WeightsOut};
+use robofft_model::delta::BaseRef;
 use robofft_model::init::random_weights;
 use robofft_model::norm_stats::{NormMode, NormStats};
 use robofft_model::tokenizer::PromptTokenizer;
@@ -21,6 +22,11 @@ pub struct LoadedPolicy {
     pub source: String,
     /// Which norm stats file and I/O conventions are in force, and why (for logs and `robofft info`).
     pub io_report: String,
+    /// The weights file the tensors came from (the base of a run checkpoint); `None` when made in memory.
+    pub base_weights: Option<std::path::PathBuf>,
+    /// Tensors that differ from `base_weights` (a run checkpoint's trained ones): a run started from this policy
+    /// must keep them in its own checkpoints.
+    pub overlaid: Vec<String>,
 }
 
 impl LoadedPolicy {
@@ -46,7 +52,9 @@ impl LoadedPolicy {
                 dir.display()
             )
         })?;
-        let params = Params::new(ck.load_weights(device)?.tensors);
+        let loaded = ck.load_weights(device)?;
+        let overlaid = loaded.overlaid;
+        let params = Params::new(loaded.tensors);
         let mut io = PolicyIo::new(ck.config.clone(), tokenizer, norm);
         io.norm_mode = ck.io.normalization;
         io.delta_action_mask = ck.io.delta_action_mask.clone();
@@ -56,6 +64,8 @@ impl LoadedPolicy {
             io,
             source: dir.display().to_string(),
             io_report: format!("tokenizer {}; norm stats {norm_path}; {}", tok_path.display(), ck.io.why),
+            base_weights: Some(ck.weights_path.clone()),
+            overlaid,
         })
     }
 
@@ -69,6 +79,8 @@ impl LoadedPolicy {
             io_report: format!("built-in tokenizer and norm stats; normalisation {}, absolute actions", NormMode::default_for(&cfg).name()),
             io: PolicyIo::new(cfg, tokenizer, norm),
             source: "random weights".into(),
+            base_weights: None,
+            overlaid: vec![],
         })
     }
 
@@ -97,24 +109,39 @@ impl LoadedPolicy {
         let fresh = tensors.len() - kept;
         let source = format!("{} carried into {} ({kept} tensors kept, {fresh} fresh)", self.source, cfg.variant_name());
         let io_report = format!("tokenizer kept; norm stats replaced; normalisation {}, absolute actions", NormMode::default_for(&cfg).name());
-        let policy = Self { params: Params::new(tensors), io: PolicyIo::new(cfg, self.io.tokenizer, norm), source, io_report };
+        let policy = Self { params: Params::new(tensors), io: PolicyIo::new(cfg, self.io.tokenizer, norm), source, io_report, base_weights: None, overlaid: vec![] };
         Ok((policy, kept, fresh))
     }
 
     /// The same I/O with other weights (a finetuned or behaviour-cloned policy of this one).
     pub fn with_params(self, params: Params, source: impl Into<String>) -> Self {
-        Self { params, source: source.into(), ..self }
+        Self { params, source: source.into(), base_weights: None, overlaid: vec![], ..self }
     }
 
-    /// Writes `params` (the current constants of this policy's weights) with this policy's tokenizer and norm
+    /// Writes `params` (the current values of this policy's weights) with this policy's tokenizer and norm
     /// stats as an inference checkpoint directory.
     pub fn write(&self, dir: &Path, params: &Params, layout: Layout, dtype: DType, asset_id: &str, n_action_steps: usize) -> Result<()> {
-        let tensors = params.snapshot()?.into_tensors();
+        // A trainable tensor's values are read where they are: no snapshot copy of the model.
+        self.write_weights(dir, WeightsOut::Tensors(params.tensors()), layout, dtype, asset_id, n_action_steps)
+    }
+
+    /// A run checkpoint of this policy: the tensors named in `changed` (what the run trains, plus what this
+    /// policy already holds apart from its base) and a reference to `base`, the file every other tensor is in.
+    pub fn write_delta(&self, dir: &Path, params: &Params, changed: &[String], base: &BaseRef, n_action_steps: usize) -> Result<()> {
+        let mut trained = std::collections::HashMap::with_capacity(changed.len());
+        for name in changed.iter().chain(&self.overlaid) {
+            let t = params.tensors().get(name).with_context(|| format!("no tensor `{name}` to save"))?;
+            trained.insert(name.clone(), t.clone());
+        }
+        self.write_weights(dir, WeightsOut::Delta { base, trained: &trained }, Layout::OpenpiConverted, DType::F32, "robofft", n_action_steps)
+    }
+
+    fn write_weights(&self, dir: &Path, weights: WeightsOut, layout: Layout, dtype: DType, asset_id: &str, n_action_steps: usize) -> Result<()> {
         write_checkpoint_dir(
             dir,
             &CheckpointFiles {
                 config: self.cfg(),
-                tensors: &tensors,
+                weights,
                 layout,
                 dtype,
                 tokenizer: Some((self.io.tokenizer.file_name(), self.io.tokenizer.file_bytes())),

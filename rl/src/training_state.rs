@@ -1,7 +1,9 @@
-//! Everything a run needs to continue exactly where it stopped, apart from the inference weights: the
-//! trainable tensors, both optimisers' moments and step counts, the value (and noise) head, the iteration and
-//! the episode counter. Random streams are derived from (seed, iteration), so no RNG state is stored.
-//! Saved as `state.safetensors` (tensors, f32) + `state.json` (counters).
+//! Everything a run needs to continue exactly where it stopped, apart from the policy's weights: both
+//! optimisers' moments and step counts, the value (and noise) head, the iteration and the episode counter.
+//! Random streams are derived from (seed, iteration), so no RNG state is stored. Saved as `state.safetensors`
+//! (tensors, f32) + `state.json` (counters). The trainable tensors themselves are saved once, with the policy
+//! (a run checkpoint's `pretrained_model/trained.safetensors`), and restored with [`Trainer::set_actor_tensors`];
+//! states written before that kept them here as `actor.*`, which loading still accepts.
 
 use crate::optim::AdamW;
 use crate::trainer::Trainer;
@@ -50,9 +52,6 @@ impl Trainer {
     /// The state tensors and counters of this trainer.
     pub fn training_state(&self, env_steps: u64) -> (Vec<(String, Tensor)>, TrainingCounters) {
         let mut t: Vec<(String, Tensor)> = Vec::new();
-        for (name, v) in &self.actor_vars {
-            t.push((format!("actor.{name}"), v.as_tensor().clone()));
-        }
         for (name, v) in &self.value_head.mlp.vars {
             t.push((format!("heads.{name}"), v.as_tensor().clone()));
         }
@@ -101,7 +100,9 @@ impl Trainer {
             }
             Ok(())
         };
-        set("actor", &self.actor_vars)?;
+        if self.actor_vars.iter().any(|(name, _)| t.contains_key(&format!("actor.{name}"))) {
+            set("actor", &self.actor_vars)?;
+        }
         set("heads", &self.value_head.mlp.vars)?;
         if let Some(nh) = &self.noise_head {
             set("heads", &nh.mlp.vars)?;
@@ -113,5 +114,18 @@ impl Trainer {
         self.iteration = c.iteration;
         self.set_episode_counter(c.episode_counter);
         Ok(c)
+    }
+
+    /// Sets every trainable tensor from `tensors` (canonical names; extra entries are ignored): what a resume
+    /// reads from the checkpoint's policy.
+    pub fn set_actor_tensors(&mut self, tensors: &HashMap<String, Tensor>, from: &Path) -> Result<()> {
+        for (name, v) in &self.actor_vars {
+            let x = tensors.get(name).with_context(|| format!("{} lacks the trainable tensor `{name}` (was it written by another config or train scope?)", from.display()))?;
+            if x.dims() != v.as_tensor().dims() {
+                bail!("{}: `{name}` has shape {:?}, the model expects {:?}", from.display(), x.dims(), v.as_tensor().dims());
+            }
+            v.set(x)?;
+        }
+        Ok(())
     }
 }

@@ -18,6 +18,11 @@ pub fn status_kb(field: &str) -> Result<u64> {
     Ok(line.split_whitespace().nth(1).context("malformed status line")?.parse()?)
 }
 
+/// Resets this process's peak resident set (VmHWM) to its current size (Linux ≥ 4.0).
+pub fn reset_peak() -> Result<()> {
+    std::fs::write("/proc/self/clear_refs", "5").context("resetting the peak RSS (/proc/self/clear_refs)")
+}
+
 /// One case, run in this (child) process: prints `setup_kb peak_kb`. Cases: `flow_sde`, `robofft<N_mc>`
 /// (the paper's VLA settings), each the trainer's own objective with a separate θ_old pass.
 pub fn run_case(preset: &str, scope: &str, case: &str, batch: usize) -> Result<()> {
@@ -43,7 +48,7 @@ pub fn run_case(preset: &str, scope: &str, case: &str, batch: usize) -> Result<(
     let bench = UpdateBench::new(&cfg, batch, scope, &mut rng, &device)?;
     let rl = bench.config(rl);
     let setup = status_kb("VmRSS:")?;
-    std::fs::write("/proc/self/clear_refs", "5").context("resetting the peak RSS (/proc/self/clear_refs)")?;
+    reset_peak()?;
     bench.step(&rl, false, &mut rng)?;
     println!("{setup} {}", status_kb("VmHWM:")?);
     Ok(())

@@ -6,7 +6,7 @@
 
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
-use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles};
+use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles, WeightsOut};
 use robofft_model::weights::Layout;
 use std::path::{Path, PathBuf};
 
@@ -61,7 +61,13 @@ fn asset_id(dir: &Path, stats: &Path) -> Option<String> {
 /// Reads the checkpoint in `src` and writes it to `out` in `layout`; returns a one-line summary.
 pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokenizer: Option<&Path>) -> Result<String> {
     let ck = Checkpoint::open(src).with_context(|| format!("reading {}", src.display()))?;
-    let loaded = ck.load_weights(&Device::Cpu)?;
+    // Streamed from the source file (a run checkpoint: its base, with the trained tensors put in): never the
+    // whole model in memory.
+    if let Some((_, base)) = &ck.trained {
+        base.verify(src)?;
+    }
+    let overlay = ck.trained_tensors(&Device::Cpu)?;
+    let header = ck.inspect_weights()?;
     // A checkpoint without its tokenizer (RLinf's) gets the one robofft would use for it.
     let tok_path = match tokenizer {
         Some(p) => Some(p.to_path_buf()),
@@ -81,7 +87,7 @@ pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokeniz
         out,
         &CheckpointFiles {
             config: &ck.config,
-            tensors: &loaded.tensors,
+            weights: WeightsOut::Merged { base: &ck.weights_path, overlay: &overlay },
             layout,
             dtype,
             tokenizer: tok.as_ref().map(|(n, b)| (n.as_str(), b.as_slice())),
@@ -93,11 +99,14 @@ pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokeniz
     )
     .with_context(|| format!("writing {}", out.display()))?;
     let what = |o: Option<&PathBuf>| o.map_or("none".to_string(), |p| p.display().to_string());
+    let from = match &ck.trained {
+        Some((_, base)) => format!("{} trained tensors over {}, {} layout", overlay.len(), base.weights.display(), header.layout.name()),
+        None => format!("{} layout", header.layout.name()),
+    };
     Ok(format!(
-        "{} {} ({} layout) → {} ({} layout, {dtype:?}); tokenizer {}, norm stats {} (asset `{asset}`), {}",
+        "{} {} ({from}) → {} ({} layout, {dtype:?}); tokenizer {}, norm stats {} (asset `{asset}`), {}",
         ck.config.variant_name(),
         src.display(),
-        loaded.layout.name(),
         out.display(),
         layout.name(),
         what(tok_path.as_ref()),

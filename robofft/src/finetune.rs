@@ -76,9 +76,15 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
                     r.with_context(|| format!("removing {} (--overwrite)", p.display()))?;
                 }
             }
+            // An initial policy that is a copy of a built-in one costs nothing to make again; a behaviour-cloned one is work.
+            let copied_start = cfg.pretrain.is_none();
             let result = run_in(cfg, rd, false, lock);
             // A run that failed before it produced anything leaves no empty directory behind.
-            let nothing_made = |p: &PathBuf| p.ends_with("config.toml") || (p.ends_with("metrics.jsonl") && std::fs::metadata(p).is_ok_and(|m| m.len() == 0));
+            let nothing_made = |p: &PathBuf| {
+                p.ends_with("config.toml")
+                    || (p.ends_with("metrics.jsonl") && std::fs::metadata(p).is_ok_and(|m| m.len() == 0))
+                    || (copied_start && p.ends_with("initial_policy"))
+            };
             if result.is_err() && !existed && run_contents(&root).is_ok_and(|c| c.iter().all(nothing_made)) {
                 let _ = std::fs::remove_dir_all(&root);
             }

@@ -28,7 +28,8 @@ fn builtin_arena_bc(device: &Device) -> Result<LoadedPolicy> {
     }
     let loaded = LoadedPolicy::from_dir(&dir, device);
     let _ = std::fs::remove_dir_all(&dir);
-    Ok(LoadedPolicy { source: "builtin:arena_bc (checkpoints/arena_bc)".into(), ..loaded? })
+    // Its files are gone: the policy lives in memory, like one made by behaviour cloning.
+    Ok(LoadedPolicy { source: "builtin:arena_bc (checkpoints/arena_bc)".into(), base_weights: None, ..loaded? })
 }
 
 /// A checkpoint directory, a hub id, `builtin:tiny` (random weights from `seed`) or `builtin:arena_bc`;

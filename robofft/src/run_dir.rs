@@ -4,7 +4,7 @@
 //!   config.toml                 resolved config (what --resume reads)
 //!   metrics.jsonl               one JSON object per iteration (env/…, train/…, eval/…, time/…)
 //!   initial_policy/             the policy RL starts from when the run made it (builtin or BC-pretrained)
-//!   checkpoints/<iteration:06>/pretrained_model/   inference weights + config + tokenizer + norm stats
+//!   checkpoints/<iteration:06>/pretrained_model/   the trained tensors + a reference to the base weights + config + tokenizer + norm stats
 //!                              training_state/     optimiser moments, heads, counters
 //!   checkpoints/last -> <iteration:06>
 //!   eval/iteration_<N>/eval_info.json, videos/iteration_<N>/<suite>_<task>/…, plots/*.png
@@ -259,8 +259,15 @@ fn is_atomic_temp(name: &str) -> bool {
 /// training state's tensors and counters, and that the counters are this iteration's.
 pub fn verify_checkpoint(dir: &Path, iteration: usize) -> Result<()> {
     let pm = dir.join("pretrained_model");
-    let ck = robofft_model::checkpoint::Checkpoint::open(&pm)?;
-    ck.inspect_weights()?;
+    if pm.join(robofft_model::delta::BASE_FILE).is_file() {
+        // What the run trained; the base is the run's to check (a missing or changed base is the start
+        // policy's problem, not this checkpoint's, and must not get it set aside).
+        robofft_model::delta::BaseRef::read(&pm)?;
+        check_safetensors_size(&pm.join(robofft_model::delta::TRAINED_FILE))?;
+    } else {
+        let ck = robofft_model::checkpoint::Checkpoint::open(&pm)?;
+        ck.inspect_weights()?;
+    }
     let ts = dir.join("training_state");
     let jp = ts.join("state.json");
     let c: robofft_rl::training_state::TrainingCounters = serde_json::from_slice(&std::fs::read(&jp).with_context(|| format!("reading {}", jp.display()))?)

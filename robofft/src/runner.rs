@@ -12,6 +12,8 @@ use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use robofft_env::VecEnv;
 use robofft_libero_bridge::{LiberoConfig, LiberoEnv, StepLimit};
+use robofft_model::checkpoint::Checkpoint;
+use robofft_model::delta::BaseRef;
 use robofft_model::weights::Layout;
 use robofft_model::Pi0Config;
 use robofft_rl::arena::{Arena, Demonstrator};
@@ -63,14 +65,17 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPoli
     } else {
         None
     };
-    match made {
-        Some(p) => {
-            // Written atomically: a resume finds the whole initial policy or none.
-            p.write(&init_dir, &p.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
-            Ok(p)
-        }
-        None => resolve_policy(&cfg.policy.checkpoint, &cfg.policy.revision, cfg.policy.tokenizer.as_deref(), cfg.rl.seed, dev),
+    let mut policy = match made {
+        Some(p) => p,
+        None => resolve_policy(&cfg.policy.checkpoint, &cfg.policy.revision, cfg.policy.tokenizer.as_deref(), cfg.rl.seed, dev)?,
+    };
+    if policy.base_weights.is_none() {
+        // Made in memory (or compiled in): written once, atomically, so a resume finds the whole initial policy
+        // or none, and the run's checkpoints have a file to refer to for the tensors they do not train.
+        policy.write(&init_dir, &policy.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
+        policy.base_weights = Some(init_dir.join("model.safetensors"));
     }
+    Ok(policy)
 }
 
 fn make_env(cfg: &RunConfig, model_cfg: &Pi0Config) -> Result<Envs> {
@@ -102,6 +107,9 @@ pub struct Run {
     /// Environment steps of the run so far (the x-axis of its curves).
     pub env_steps: u64,
     rollout_bar: crate::progress::Progress,
+    /// The file of the start policy's weights and its content hash: what every checkpoint refers to for the
+    /// tensors the run does not train.
+    pub base: BaseRef,
 }
 
 /// How a run ended.
@@ -130,6 +138,10 @@ impl Run {
             cfg.run.device
         );
         println!("[finetune] {}", start.io_report);
+        let base_path = start.base_weights.clone().context("the start policy has no weights file")?;
+        let t0 = std::time::Instant::now();
+        let base = BaseRef::of(&base_path)?;
+        println!("[finetune] base weights {} ({:.2} GB, blake3 {}…, hashed in {:.1} s)", base.weights.display(), base.bytes as f64 / 1e9, &base.blake3[..16], t0.elapsed().as_secs_f64());
         let envs = make_env(&cfg, start.cfg())?;
         let mut trainer = Trainer::new(cfg.rl.clone(), start.cfg(), start.params.clone(), &device)?;
         let update_bar = crate::progress::steps_bar(0, "update");
@@ -146,7 +158,7 @@ impl Run {
             bar.set_length(planned as u64);
             bar.set_position(done as u64);
         }));
-        Ok(Self { cfg, rd, start, trainer, envs, device, env_steps: 0, rollout_bar })
+        Ok(Self { cfg, rd, start, trainer, envs, device, env_steps: 0, rollout_bar, base })
     }
 
     /// With `resume`, continues from the newest checkpoint that verifies (training state, env steps,
@@ -178,6 +190,7 @@ impl Run {
                             }
                         )
                     })?;
+                    self.restore_trained(&dir.join("pretrained_model"))?;
                     self.env_steps = c.env_steps;
                     self.rd.truncate_metrics(Some(c.iteration))?;
                     println!("[finetune] resumed from {} (iteration {it}, {} env steps)", dir.display(), self.env_steps);
@@ -297,6 +310,42 @@ impl Run {
         Ok(())
     }
 
+    /// Puts a checkpoint's trained tensors into the trainer, after checking they were trained from this run's
+    /// base weights.
+    fn restore_trained(&mut self, policy_dir: &std::path::Path) -> Result<()> {
+        let ck = Checkpoint::open(policy_dir)?;
+        let tensors = match &ck.trained {
+            Some((_, recorded)) => {
+                if (recorded.bytes, &recorded.blake3) != (self.base.bytes, &self.base.blake3) {
+                    bail!(
+                        "{} was trained from {} ({} bytes, blake3 {}…), but this run's start policy is now {} ({} bytes, blake3 {}…): the base weights changed. Restore them, or start a new run",
+                        policy_dir.display(),
+                        recorded.weights.display(),
+                        recorded.bytes,
+                        &recorded.blake3[..16],
+                        self.base.weights.display(),
+                        self.base.bytes,
+                        &self.base.blake3[..16]
+                    );
+                }
+                ck.trained_tensors(&self.device)?
+            }
+            // A checkpoint written with the whole model (before run checkpoints held only what changed).
+            None => ck.load_weights(&self.device)?.tensors,
+        };
+        self.trainer.set_actor_tensors(&tensors, policy_dir)
+    }
+
+    /// The base reference a checkpoint records: a base inside the run directory (`initial_policy/`) by a path
+    /// relative to `checkpoints/<iteration>/pretrained_model`, so the run directory can be moved whole.
+    fn base_for_checkpoints(&self) -> BaseRef {
+        let root = std::fs::canonicalize(&self.rd.root).unwrap_or_else(|_| self.rd.root.clone());
+        match self.base.weights.strip_prefix(&root) {
+            Ok(inside) => BaseRef { weights: std::path::Path::new("../../..").join(inside), ..self.base.clone() },
+            Err(_) => self.base.clone(),
+        }
+    }
+
     /// Saves the current iteration atomically (inference weights + training state), prunes old ones,
     /// redraws the plots. Returns the checkpoint directory.
     pub fn checkpoint(&self) -> Result<std::path::PathBuf> {
@@ -311,7 +360,10 @@ impl Run {
             );
         }
         let dir = self.rd.save_checkpoint(trainer.iteration, |tmp| {
-            start.write(&tmp.join("pretrained_model"), &trainer.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
+            // The policy as what changed (the trainable tensors) over the base file: a 3.3B π0 with its VLM
+            // frozen saves its 0.3B expert, streamed tensor by tensor, not the whole model.
+            let trainable: Vec<String> = trainer.actor_vars.iter().map(|(n, _)| n.clone()).collect();
+            start.write_delta(&tmp.join("pretrained_model"), &trainer.params, &trainable, &self.base_for_checkpoints(), cfg.rl.rollout.replan_steps)?;
             trainer.save_training_state(&tmp.join("training_state"), self.env_steps)?;
             Ok(())
         })?;
@@ -334,7 +386,22 @@ impl Run {
             let eval = if !stopping && every > 0 && (it.is_multiple_of(every) || last) || (last && every == 0) { self.evaluate(it)? } else { vec![] };
             self.record(&m, &eval)?;
             if it.is_multiple_of(self.cfg.run.save_every) || last || stopping {
+                // The save's own peak, beside the iteration's: a save must never be what runs out of memory.
+                let iteration_peak = crate::bench_memory::status_kb("VmHWM:").ok();
+                let reset = crate::bench_memory::reset_peak().is_ok();
+                let t0 = std::time::Instant::now();
                 let dir = self.checkpoint()?;
+                let save_peak = crate::bench_memory::status_kb("VmHWM:").ok().filter(|_| reset);
+                let gb = |kb: Option<u64>| kb.map_or("?".to_string(), |kb| format!("{:.2} GB", kb as f64 / 1e6));
+                println!(
+                    "[finetune] saved {} ({:.1} MB) in {:.1} s; peak RSS while saving {}, in the iteration before {}",
+                    dir.display(),
+                    dir_bytes(&dir) as f64 / 1e6,
+                    t0.elapsed().as_secs_f64(),
+                    gb(save_peak),
+                    gb(iteration_peak)
+                );
+                let _ = crate::bench_memory::reset_peak();
                 if stopping {
                     println!("[finetune] interrupted: saved {}; continue with `robofft finetune --resume {}`", dir.display(), self.rd.root.display());
                     return Ok(Ended::Stopped);
@@ -344,6 +411,19 @@ impl Run {
         summary(&self.rd)?;
         Ok(Ended::Done)
     }
+}
+
+/// Bytes of the files under `dir`.
+fn dir_bytes(dir: &std::path::Path) -> u64 {
+    let Ok(entries) = std::fs::read_dir(dir) else { return 0 };
+    entries
+        .filter_map(|e| e.ok())
+        .map(|e| match e.file_type() {
+            Ok(t) if t.is_dir() => dir_bytes(&e.path()),
+            Ok(t) if t.is_file() => e.metadata().map_or(0, |m| m.len()),
+            _ => 0,
+        })
+        .sum()
 }
 
 /// Before/after table from the metrics file.

@@ -309,7 +309,7 @@ fn libero_smoke_config_runs_finetuning_end_to_end() {
     let videos: Vec<_> = std::fs::read_dir(run.join("videos/iteration_000002/libero_spatial_0")).unwrap().collect();
     assert_eq!(videos.len(), 1);
     assert!(run.join("eval/iteration_000002/eval_info.json").exists());
-    assert!(run.join("checkpoints/000002/pretrained_model/model.safetensors").exists());
+    assert!(run.join("checkpoints/000002/pretrained_model/trained.safetensors").exists());
 }
 
 /// openpi's `pi0_libero` convention (`extra_delta_transform`): the model's first 6 action dims are relative

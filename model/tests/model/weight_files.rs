@@ -295,3 +295,83 @@ fn an_openpi_converted_pi05_is_recognised_from_its_weights() -> R<()> {
     assert!(e.contains("holds π0.5 weights") && e.contains("describes π0"), "{e}");
     Ok(())
 }
+
+/// A run checkpoint holds only what changed (`trained.safetensors` + `base_weights.json`): it loads as the
+/// base with those tensors in place; a changed or missing base is refused, naming the file. Merging streams
+/// the base from its mapping and writes exactly the bytes a save of the merged tensors in memory writes.
+#[test]
+fn delta_checkpoints_load_over_their_base_and_merge_to_the_same_bytes() -> R<()> {
+    use robofft_model::checkpoint::{write_checkpoint_dir, CheckpointFiles, WeightsOut};
+    use robofft_model::delta::BaseRef;
+    for cfg in variants() {
+        let dir = tempfile::tempdir()?;
+        let base_dir = dir.path().join("base");
+        init_checkpoint(&base_dir, &cfg, 3, Layout::Lerobot)?;
+        let base_file = base_dir.join("model.safetensors");
+        let base = BaseRef::of(&base_file)?;
+        let full = weights::load(&base_file, &cfg, &dev())?.tensors;
+        // "Trained": the action expert's tensors, changed.
+        let mut trained = HashMap::new();
+        for (k, t) in full.iter().filter(|(k, _)| is_action_expert_param(k)) {
+            trained.insert(k.clone(), (t + 0.25)?);
+        }
+        let norm = NormStats::neutral(cfg.state_dim, cfg.action_dim);
+        let files = |weights| CheckpointFiles {
+            config: &cfg,
+            weights,
+            layout: Layout::OpenpiConverted,
+            dtype: DType::F32,
+            tokenizer: None,
+            io: None,
+            norm_stats: Some(&norm),
+            asset_id: "robofft",
+            n_action_steps: 5,
+        };
+        let delta = dir.path().join("delta");
+        write_checkpoint_dir(&delta, &files(WeightsOut::Delta { base: &base, trained: &trained }))?;
+        assert!(!delta.join("model.safetensors").exists());
+        let ck = Checkpoint::open(&delta)?;
+        let loaded = ck.load_weights(&dev())?;
+        assert_eq!(loaded.overlaid.len(), trained.len());
+        let mut merged = full.clone();
+        merged.extend(trained.clone());
+        for (k, t) in &merged {
+            assert_eq!(bits(t), bits(&loaded.tensors[k]), "{k}");
+        }
+        // Streamed merge == in-memory save, byte for byte, in both layouts and in bf16.
+        for (layout, dtype) in [(Layout::Lerobot, DType::F32), (Layout::OpenpiConverted, DType::BF16)] {
+            let (a, b) = (dir.path().join("a.safetensors"), dir.path().join("b.safetensors"));
+            weights::save_merged(&base_file, &cfg, &trained, &a, layout, dtype)?;
+            weights::save(&merged, &b, layout, dtype)?;
+            assert!(std::fs::read(&a)? == std::fs::read(&b)?, "{} {dtype:?}", layout.name());
+        }
+        // A bf16 base streamed into f32: the same values widened.
+        let bf = dir.path().join("bf16.safetensors");
+        weights::save(&full, &bf, Layout::Lerobot, DType::BF16)?;
+        let (a, b) = (dir.path().join("a32.safetensors"), dir.path().join("b32.safetensors"));
+        weights::save_merged(&bf, &cfg, &HashMap::new(), &a, Layout::Lerobot, DType::F32)?;
+        weights::save(&weights::load(&bf, &cfg, &dev())?.tensors, &b, Layout::Lerobot, DType::F32)?;
+        assert!(std::fs::read(&a)? == std::fs::read(&b)?);
+
+        // The base edited after the checkpoint: refused with both hashes; missing: named.
+        let bytes = std::fs::read(&base_file)?;
+        let mut edited = bytes.clone();
+        let n = edited.len();
+        edited[n - 1] ^= 1;
+        std::fs::write(&base_file, &edited)?;
+        let e = Checkpoint::open(&delta)?.load_weights(&dev()).err().expect("a changed base must be refused").to_string();
+        assert!(e.contains("changed since this checkpoint was written") && e.contains(&base.blake3[..16]), "{e}");
+        std::fs::remove_file(&base_file)?;
+        let e = Checkpoint::open(&delta).err().expect("a missing base must be refused").to_string();
+        assert!(e.contains("are missing") && e.contains("base/model.safetensors"), "{e}");
+        std::fs::write(&base_file, &bytes)?;
+        assert!(Checkpoint::open(&delta)?.load_weights(&dev()).is_ok());
+        // A trained tensor the architecture does not have.
+        let mut stray = trained.clone();
+        stray.insert("no.such.weight".into(), Tensor::zeros(3, DType::F32, &dev())?);
+        write_checkpoint_dir(&delta, &files(WeightsOut::Delta { base: &base, trained: &stray }))?;
+        let e = Checkpoint::open(&delta)?.load_weights(&dev()).err().expect("stray tensor").to_string();
+        assert!(e.contains("`no.such.weight` is not a tensor of this architecture"), "{e}");
+    }
+    Ok(())
+}

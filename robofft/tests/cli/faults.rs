@@ -20,7 +20,7 @@ fn metrics_without_times(run: &Path) -> Vec<serde_json::Value> {
 }
 
 fn final_files(run: &Path, it: usize) -> Vec<Vec<u8>> {
-    ["pretrained_model/model.safetensors", "training_state/state.safetensors"]
+    ["pretrained_model/trained.safetensors", "training_state/state.safetensors"]
         .iter()
         .map(|f| std::fs::read(run.join(format!("checkpoints/{it:06}/{f}"))).unwrap())
         .collect()
@@ -73,7 +73,7 @@ fn resume_never_goes_back_nor_mixes_runs() {
     assert_eq!(iterations(&b), vec![1, 2, 3, 4]);
 
     // 4. A truncated latest weights file: set aside, resumed from iteration 3, iteration 4 re-done exactly.
-    let w = b.join("checkpoints/000004/pretrained_model/model.safetensors");
+    let w = b.join("checkpoints/000004/pretrained_model/trained.safetensors");
     let bytes = std::fs::read(&w).unwrap();
     std::fs::write(&w, &bytes[..bytes.len() / 2]).unwrap();
     let out = ok(&robofft(&["finetune", "--resume", b.to_str().unwrap()]));
@@ -261,7 +261,7 @@ fn non_finite_updates_stop_the_run_and_nothing_non_finite_is_saved() {
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("skipped an optimiser step") && err.contains("3 optimiser steps in a row had a non-finite loss"), "{err}");
     for e in std::fs::read_dir(run.join("checkpoints")).into_iter().flatten().filter_map(|e| e.ok()) {
-        let w = e.path().join("pretrained_model/model.safetensors");
+        let w = e.path().join("pretrained_model/trained.safetensors");
         if w.exists() {
             let t = candle_core::safetensors::load(&w, &Device::Cpu).unwrap();
             assert!(

@@ -99,7 +99,7 @@ fn finetune_resumes_exactly_after_a_kill_and_exports_round_trip() {
     assert!(out.contains("resumed from"), "{out}");
 
     // Same final weights and training state as the run that was never interrupted, bit for bit.
-    for f in ["checkpoints/000004/pretrained_model/model.safetensors", "checkpoints/000004/training_state/state.safetensors"] {
+    for f in ["checkpoints/000004/pretrained_model/trained.safetensors", "checkpoints/000004/training_state/state.safetensors"] {
         assert!(std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap(), "{f} differs between the interrupted and the straight run");
     }
     let iters: Vec<u64> = metric_series(&b, "env/success_once").iter().map(|p| p.0).collect();
@@ -135,6 +135,36 @@ fn finetune_resumes_exactly_after_a_kill_and_exports_round_trip() {
     let e2 = dir.path().join("export-2");
     ok(&robofft(&["export", "--run", b_s, "--step", "2", "--out", e2.to_str().unwrap()]));
     assert!(err_of(&robofft(&["export", "--run", b_s, "--step", "9", "--out", e2.to_str().unwrap(), "--force"])).contains("iteration 9"));
+
+    // A checkpoint holds what the run trained (the expert scope: the action expert and projections) and a
+    // reference to the base weights, not a copy of the model.
+    let pm = b.join("checkpoints/000004/pretrained_model");
+    assert!(!pm.join("model.safetensors").exists());
+    let base_bytes = std::fs::metadata(b.join("initial_policy/model.safetensors")).unwrap().len();
+    let trained = candle_core::safetensors::load(pm.join("trained.safetensors"), &Device::Cpu).unwrap();
+    assert!(trained.keys().all(|k| !k.starts_with("paligemma_with_expert.paligemma.")), "the frozen VLM is not saved");
+    let trained_bytes = std::fs::metadata(pm.join("trained.safetensors")).unwrap().len();
+    assert!(trained_bytes * 2 < base_bytes, "trained {trained_bytes} bytes of a {base_bytes}-byte model");
+    let base: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(pm.join("base_weights.json")).unwrap()).unwrap();
+    assert_eq!(base["bytes"].as_u64(), Some(base_bytes));
+    // The base changed under the run: resume and sampling both refuse, naming the file; restored, both work.
+    let w = b.join("initial_policy/model.safetensors");
+    let original = std::fs::read(&w).unwrap();
+    let mut edited = original.clone();
+    let last = edited.len() - 1;
+    edited[last] ^= 1; // the high byte of the last float: its value doubled or halved, still finite
+    std::fs::write(&w, &edited).unwrap();
+    let e = err_of(&robofft(&["finetune", "--resume", b_s, "--set", "rl.iterations=5"]));
+    assert!(e.contains("the base weights changed") && e.contains("initial_policy/model.safetensors"), "{e}");
+    let inputs_s = inputs.to_str().unwrap();
+    let o = dir.path().join("o-x.safetensors");
+    let e = err_of(&robofft(&["sample", "--checkpoint", pm.to_str().unwrap(), "--inputs", inputs_s, "--out", o.to_str().unwrap()]));
+    assert!(e.contains("changed since this checkpoint was written"), "{e}");
+    std::fs::remove_file(&w).unwrap();
+    let e = err_of(&robofft(&["sample", "--checkpoint", pm.to_str().unwrap(), "--inputs", inputs_s, "--out", o.to_str().unwrap()]));
+    assert!(e.contains("are missing") && e.contains("initial_policy/model.safetensors"), "{e}");
+    std::fs::write(&w, &original).unwrap();
+    assert_eq!(max_abs_diff(&reference["actions"], &sample(&pm, &o)["actions"]), 0.0);
 }
 
 #[test]
