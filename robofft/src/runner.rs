@@ -388,16 +388,18 @@ impl Run {
             if it.is_multiple_of(self.cfg.run.save_every) || last || stopping {
                 // The save's own peak, beside the iteration's: a save must never be what runs out of memory.
                 let iteration_peak = crate::bench_memory::status_kb("VmHWM:").ok();
+                let before = crate::bench_memory::status_kb("VmRSS:").ok();
                 let reset = crate::bench_memory::reset_peak().is_ok();
                 let t0 = std::time::Instant::now();
                 let dir = self.checkpoint()?;
                 let save_peak = crate::bench_memory::status_kb("VmHWM:").ok().filter(|_| reset);
                 let gb = |kb: Option<u64>| kb.map_or("?".to_string(), |kb| format!("{:.2} GB", kb as f64 / 1e6));
                 println!(
-                    "[finetune] saved {} ({:.1} MB) in {:.1} s; peak RSS while saving {}, in the iteration before {}",
+                    "[finetune] saved {} ({:.1} MB) in {:.1} s; RSS {} before the save, peak {} while saving, peak {} in the iterations before",
                     dir.display(),
                     dir_bytes(&dir) as f64 / 1e6,
                     t0.elapsed().as_secs_f64(),
+                    gb(before),
                     gb(save_peak),
                     gb(iteration_peak)
                 );
