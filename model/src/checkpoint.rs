@@ -3,11 +3,11 @@
 //! or lerobot's `policy_preprocessor_step_*_normalizer_processor.safetensors`.
 
 use crate::config::Pi0Config;
+use crate::delta::{self, BaseRef};
 use crate::error::{io_err, Error, Result};
 use crate::norm_stats::{NormMode, NormStats};
 use crate::params::Params;
 use crate::pi0::Pi0;
-use crate::delta::{self, BaseRef};
 use crate::weights::{self, Layout, LoadedWeights};
 use candle_core::{DType, Device, Tensor};
 use std::collections::HashMap;
@@ -286,10 +286,18 @@ impl Checkpoint {
     /// The weights by canonical name; for a run checkpoint, the base's with the trained tensors in their place
     /// (after checking the base is the file the run trained from).
     pub fn load_weights(&self, device: &Device) -> Result<LoadedWeights> {
-        let Some((path, base)) = &self.trained else { return weights::load(&self.weights_path, &self.config, device) };
+        self.load_weights_stored(device, &|_, _| DType::F32)
+    }
+
+    /// [`Checkpoint::load_weights`] keeping each tensor in `storage(name, shape)` (see `weights::Precision`).
+    pub fn load_weights_stored(&self, device: &Device, storage: &dyn Fn(&str, &[usize]) -> DType) -> Result<LoadedWeights> {
+        let Some((path, base)) = &self.trained else { return weights::load_stored(&self.weights_path, &self.config, device, storage) };
         base.verify(&self.dir)?;
-        let trained = self.load_trained(path, device)?;
-        let mut loaded = weights::load(&self.weights_path, &self.config, device)?;
+        let mut trained = self.load_trained(path, device)?;
+        for (name, t) in trained.iter_mut() {
+            *t = t.to_dtype(storage(name, t.dims()))?;
+        }
+        let mut loaded = weights::load_stored(&self.weights_path, &self.config, device, storage)?;
         loaded.overlaid = trained.keys().cloned().collect();
         loaded.overlaid.sort();
         loaded.tensors.extend(trained);

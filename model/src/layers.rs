@@ -31,7 +31,10 @@ impl Module for Linear {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows = x.elem_count() / in_dim;
-        let y = x.reshape((rows, in_dim))?.matmul(&self.weight.t()?)?;
+        // A frozen weight may be stored in bf16 (half the memory); the product runs in the input's dtype, one
+        // widened weight at a time.
+        let w = self.weight.to_dtype(x.dtype())?;
+        let y = x.reshape((rows, in_dim))?.matmul(&w.t()?)?;
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
             None => y,

@@ -77,11 +77,24 @@ impl Params {
         names.sort();
         let mut vars = Vec::with_capacity(names.len());
         for name in names {
-            let var = Var::from_tensor(&self.tensors[&name])?;
+            // Master weights in f32 whatever the stored precision.
+            let var = Var::from_tensor(&self.tensors[&name].to_dtype(DType::F32)?)?;
             self.tensors.insert(name.clone(), var.as_tensor().clone());
             vars.push((name, var));
         }
         Ok(vars)
+    }
+
+    /// Keeps every tensor in `storage(name, shape)`, converting one tensor at a time (a policy made in memory
+    /// gets the precision a loaded one gets from `weights::load_stored`).
+    pub fn store_as(&mut self, storage: &dyn Fn(&str, &[usize]) -> DType) -> Result<()> {
+        for (name, t) in self.tensors.iter_mut() {
+            let want = storage(name, t.dims());
+            if t.dtype() != want && !t.is_variable() {
+                *t = t.to_dtype(want)?;
+            }
+        }
+        Ok(())
     }
 
     /// A copy whose trainable tensors are frozen snapshots (θ_old, θ_ref); frozen tensors are shared, not copied.

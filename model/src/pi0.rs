@@ -24,7 +24,7 @@ use crate::layers::Linear;
 use crate::params::Params;
 use crate::siglip::VisionTower;
 use crate::weights::{EMBED, EXPERT, LM, PROJECTOR, VT};
-use candle_core::{Device, Module, Tensor, D};
+use candle_core::{DType, Device, Module, Tensor, D};
 
 /// A batch of pre-processed observations.
 #[derive(Debug, Clone)]
@@ -243,7 +243,8 @@ impl Pi0 {
         }
         let l = self.cfg.max_token_len;
         let ids = obs.tokens.flatten_all()?;
-        let text = self.embed_tokens.index_select(&ids, 0)?.reshape((b, l, self.cfg.paligemma.width))?;
+        // Rows of a (possibly bf16-stored) embedding, widened to f32.
+        let text = self.embed_tokens.index_select(&ids, 0)?.to_dtype(DType::F32)?.reshape((b, l, self.cfg.paligemma.width))?;
         parts.push((text * (self.cfg.paligemma.width as f64).sqrt())?);
         for (row, masks) in pad.iter_mut().zip(&obs.token_masks) {
             row.extend_from_slice(masks);

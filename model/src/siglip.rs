@@ -92,7 +92,8 @@ impl VisionTower {
         let patches = images.reshape((b, c, gh, p, gw, p))?.permute((0, 2, 4, 1, 3, 5))?.contiguous()?.reshape((b, gh * gw, c * p * p))?;
         let d = self.patch_weight.dim(0)?;
         let kernel = Linear::new(self.patch_weight.reshape((d, c * p * p))?, Some(self.patch_bias.clone()));
-        let mut x = kernel.forward(&patches)?.broadcast_add(&self.position_embedding)?;
+        let mut x = kernel.forward(&patches)?;
+        x = x.broadcast_add(&self.position_embedding.to_dtype(x.dtype())?)?;
         for layer in &self.layers {
             x = layer.forward(&x)?;
         }

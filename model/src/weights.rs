@@ -237,8 +237,50 @@ pub fn inspect(path: &Path, cfg: &Pi0Config) -> Result<WeightsHeader> {
     validate(path, &st, cfg)
 }
 
+/// How the weights are kept in memory: all in f32, or the frozen matrices in bf16 as openpi keeps them.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, serde::Serialize, serde::Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    #[default]
+    F32,
+    Bf16,
+}
+
+impl Precision {
+    pub fn parse(s: &str) -> Option<Self> {
+        match s {
+            "f32" => Some(Precision::F32),
+            "bf16" => Some(Precision::Bf16),
+            _ => None,
+        }
+    }
+    pub fn name(self) -> &'static str {
+        match self {
+            Precision::F32 => "f32",
+            Precision::Bf16 => "bf16",
+        }
+    }
+
+    /// The dtype tensor `name` of `shape` is kept in: f32 for what `trainable` selects (master weights for
+    /// the optimiser) and for every vector (norm scales, biases, adaRMS offsets: tiny and precision-sensitive);
+    /// under `Bf16`, bf16 for the frozen matrices — 90 % of π0's bytes with the expert scope. Compute stays in
+    /// f32: each product widens its weight (`Linear`).
+    pub fn storage(self, name: &str, shape: &[usize], trainable: &dyn Fn(&str) -> bool) -> DType {
+        match self {
+            Precision::Bf16 if shape.len() >= 2 && !trainable(name) => DType::BF16,
+            _ => DType::F32,
+        }
+    }
+}
+
 /// Loads and validates `model.safetensors` against `cfg`, converting every tensor to f32 on `device`.
 pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeights> {
+    load_stored(path, cfg, device, &|_, _| DType::F32)
+}
+
+/// [`load`] keeping each tensor in `storage(canonical name, shape)`: converted straight from the file, so a
+/// bf16 π0 never holds its f32 copy.
+pub fn load_stored(path: &Path, cfg: &Pi0Config, device: &Device, storage: &dyn Fn(&str, &[usize]) -> DType) -> Result<LoadedWeights> {
     let mmap = map_file(path)?;
     let st = safetensors::SafeTensors::deserialize(&mmap).map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })?;
     let header = validate(path, &st, cfg)?;
@@ -248,8 +290,8 @@ pub fn load(path: &Path, cfg: &Pi0Config, device: &Device) -> Result<LoadedWeigh
         let view = st.tensor(raw).map_err(|e| Error::Safetensors { path: path.into(), msg: format!("{raw}: {e}") })?;
         let dtype = st_dtype_to_candle(view.dtype()).expect("validated");
         let t = Tensor::from_raw_buffer(view.data(), dtype, view.shape(), &Device::Cpu)?;
-        // f32 on CPU: candle's CPU bf16 matmul widens on every call and is slower than f32.
-        let t = t.to_dtype(DType::F32)?;
+        // f32 unless asked otherwise: candle's CPU bf16 matmul widens on every call and is slower than f32.
+        let t = t.to_dtype(storage(canon, view.shape()))?;
         if !crate::params::all_finite(&t)? {
             non_finite.push(raw.clone());
         }

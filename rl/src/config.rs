@@ -58,6 +58,16 @@ pub enum TrainScope {
     Full,
 }
 
+impl TrainScope {
+    /// Whether the scope trains tensor `name` (canonical).
+    pub fn trains(self, name: &str) -> bool {
+        match self {
+            TrainScope::Expert => robofft_model::weights::is_action_expert_param(name),
+            TrainScope::Full => true,
+        }
+    }
+}
+
 /// Every RL hyperparameter (CleanRL style: one value, one place), in the TOML tables of `[rl]`: the top level
 /// names the algorithm and the run, each section one part of the loop.
 #[derive(Debug, Clone, Serialize, Deserialize)]

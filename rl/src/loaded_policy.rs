@@ -43,6 +43,11 @@ impl LoadedPolicy {
     /// [`LoadedPolicy::from_dir`] with an explicit tokenizer file (`policy.tokenizer`); without one the
     /// tokenizer beside the weights, else openpi's cache (`~/.cache/openpi/paligemma_tokenizer.model`).
     pub fn from_dir_with(dir: &Path, tokenizer: Option<&Path>, device: &Device) -> Result<Self> {
+        Self::from_dir_stored(dir, tokenizer, device, &|_, _| DType::F32)
+    }
+
+    /// [`LoadedPolicy::from_dir_with`] keeping each tensor in `storage(name, shape)` (`Precision::storage`).
+    pub fn from_dir_stored(dir: &Path, tokenizer: Option<&Path>, device: &Device, storage: &dyn Fn(&str, &[usize]) -> DType) -> Result<Self> {
         let ck = Checkpoint::open(dir)?;
         let tok_path = ck.find_tokenizer(tokenizer)?;
         let tokenizer = PromptTokenizer::from_file(&tok_path)?;
@@ -52,7 +57,7 @@ impl LoadedPolicy {
                 dir.display()
             )
         })?;
-        let loaded = ck.load_weights(device)?;
+        let loaded = ck.load_weights_stored(device, storage)?;
         let overlaid = loaded.overlaid;
         let params = Params::new(loaded.tensors);
         let mut io = PolicyIo::new(ck.config.clone(), tokenizer, norm);
@@ -109,7 +114,8 @@ impl LoadedPolicy {
         let fresh = tensors.len() - kept;
         let source = format!("{} carried into {} ({kept} tensors kept, {fresh} fresh)", self.source, cfg.variant_name());
         let io_report = format!("tokenizer kept; norm stats replaced; normalisation {}, absolute actions", NormMode::default_for(&cfg).name());
-        let policy = Self { params: Params::new(tensors), io: PolicyIo::new(cfg, self.io.tokenizer, norm), source, io_report, base_weights: None, overlaid: vec![] };
+        let policy =
+            Self { params: Params::new(tensors), io: PolicyIo::new(cfg, self.io.tokenizer, norm), source, io_report, base_weights: None, overlaid: vec![] };
         Ok((policy, kept, fresh))
     }
 

@@ -3,7 +3,7 @@
 //! only the per-sample log-ratio (and its extra terms) differs between RoboFFT and the π_RL baselines.
 
 use crate::algorithm::{objective, MicroBatch, Models, PolicyLoss};
-use crate::config::{RlConfig, TrainScope};
+use crate::config::RlConfig;
 use crate::critic::{value_features, value_loss, ValueHead};
 use crate::gae::{explained_variance, normalize};
 use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
@@ -16,7 +16,6 @@ use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use robofft_env::VecEnv;
-use robofft_model::weights::is_action_expert_param;
 use robofft_model::{Params, Pi0};
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -101,10 +100,8 @@ impl Trainer {
             anyhow::bail!("rl.rollout.replan_steps = {} is out of range (1 to the model's action horizon, {})", cfg.rollout.replan_steps, pcfg.action_horizon);
         }
         let reference_params = params.clone();
-        let actor_vars = match cfg.train_scope {
-            TrainScope::Expert => params.make_trainable(is_action_expert_param)?,
-            TrainScope::Full => params.make_trainable(|_| true)?,
-        };
+        let scope = cfg.train_scope;
+        let actor_vars = params.make_trainable(|name| scope.trains(name))?;
         let model = Pi0::new(pcfg, &params, device)?;
         let reference = Pi0::new(pcfg, &reference_params, device)?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);

@@ -120,7 +120,9 @@ impl Trainer {
     /// reads from the checkpoint's policy.
     pub fn set_actor_tensors(&mut self, tensors: &HashMap<String, Tensor>, from: &Path) -> Result<()> {
         for (name, v) in &self.actor_vars {
-            let x = tensors.get(name).with_context(|| format!("{} lacks the trainable tensor `{name}` (was it written by another config or train scope?)", from.display()))?;
+            let x = tensors
+                .get(name)
+                .with_context(|| format!("{} lacks the trainable tensor `{name}` (was it written by another config or train scope?)", from.display()))?;
             if x.dims() != v.as_tensor().dims() {
                 bail!("{}: `{name}` has shape {:?}, the model expects {:?}", from.display(), x.dims(), v.as_tensor().dims());
             }

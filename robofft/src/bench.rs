@@ -15,8 +15,8 @@ use std::time::Instant;
 #[derive(clap::Args)]
 pub struct BenchArgs {
     /// What to measure: `model` (sampling, FM loss), `rl` (policy-update cost per chunk sample), `memory`
-    /// (peak RSS of an update per scope and size, projection for π0) or `libero` (env steps/s for 1 and 2
-    /// workers, bridge overhead).
+    /// (peak RSS of an update per scope and size, projection for π0), `precision` (bf16-stored frozen weights
+    /// against f32: actions, loss, gradients, bytes) or `libero` (env steps/s for 1 and 2 workers, bridge overhead).
     #[arg(default_value = "model")]
     what: String,
     /// Comma-separated presets.
@@ -109,6 +109,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let dir = args.checkpoint.as_deref().ok_or_else(|| anyhow::anyhow!("bench checkpoint needs --checkpoint DIR"))?;
         return bench_checkpoint(dir, &args, &device);
     }
+    if args.what == "precision" {
+        return crate::bench_precision::run(&args.presets, args.batch, &device);
+    }
     if args.what == "memory" {
         return crate::bench_memory::run(&args.presets, args.batch);
     }
@@ -129,7 +132,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         });
     }
     if args.what != "model" {
-        bail!("unknown benchmark `{}`; available: model, rl, memory, checkpoint, libero", args.what);
+        bail!("unknown benchmark `{}`; available: model, rl, memory, precision, checkpoint, libero", args.what);
     }
     println!(
         "robofft bench model — batch {}, f32 {}, {} threads, median of {} reps",

@@ -25,6 +25,9 @@ pub struct EvalArgs {
     /// Checkpoint directory or Hugging Face hub id.
     #[arg(long)]
     checkpoint: String,
+    /// `f32`, or `bf16`: the weights' matrices kept in bf16 (half the memory; compute stays f32).
+    #[arg(long, default_value = "f32")]
+    precision: String,
     #[arg(long, default_value = "main")]
     revision: String,
     /// libero_spatial | libero_object | libero_goal | libero_10 | libero_90
@@ -80,7 +83,8 @@ pub fn run(args: EvalArgs) -> Result<()> {
         Some(t) => parse_tasks(t)?,
         None => (0..suite.num_tasks()).collect(),
     };
-    let mut policy = resolve_policy(&args.checkpoint, &args.revision, args.tokenizer.as_deref(), 0, &dev)?;
+    let precision = crate::policy::parse_precision(&args.precision)?;
+    let mut policy = resolve_policy(&args.checkpoint, &args.revision, args.tokenizer.as_deref(), 0, &dev, &|n, s| precision.storage(n, s, &|_| false))?;
     if let Some(d) = args.delta_actions {
         policy.io.delta_action_mask = robofft_model::checkpoint::delta_mask(d);
     }

@@ -3,6 +3,7 @@
 mod bench;
 mod bench_libero;
 mod bench_memory;
+mod bench_precision;
 mod bench_update;
 mod convert;
 mod device;

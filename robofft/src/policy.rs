@@ -3,7 +3,7 @@
 //! Each resolves to one `LoadedPolicy` (weights, architecture, tokenizer, norm stats).
 
 use anyhow::{bail, Context, Result};
-use candle_core::Device;
+use candle_core::{DType, Device};
 use robofft_model::Pi0Config;
 use robofft_rl::loaded_policy::LoadedPolicy;
 use std::path::{Path, PathBuf};
@@ -34,15 +34,31 @@ fn builtin_arena_bc(device: &Device) -> Result<LoadedPolicy> {
 
 /// A checkpoint directory, a hub id, `builtin:tiny` (random weights from `seed`) or `builtin:arena_bc`;
 /// `tokenizer` replaces the checkpoint's tokenizer file (`policy.tokenizer`, `eval --tokenizer`).
-pub fn resolve_policy(spec: &str, revision: &str, tokenizer: Option<&Path>, seed: u64, device: &Device) -> Result<LoadedPolicy> {
-    match spec {
-        "builtin:tiny" => return Ok(LoadedPolicy { source: "builtin:tiny".into(), ..LoadedPolicy::random(Pi0Config::tiny(), seed, None, device)? }),
-        "builtin:arena_bc" => return builtin_arena_bc(device),
+/// Each tensor is kept in `storage(name, shape)` (`Precision::storage`).
+pub fn resolve_policy(
+    spec: &str,
+    revision: &str,
+    tokenizer: Option<&Path>,
+    seed: u64,
+    device: &Device,
+    storage: &dyn Fn(&str, &[usize]) -> DType,
+) -> Result<LoadedPolicy> {
+    let mut builtin = match spec {
+        "builtin:tiny" => LoadedPolicy { source: "builtin:tiny".into(), ..LoadedPolicy::random(Pi0Config::tiny(), seed, None, device)? },
+        "builtin:arena_bc" => builtin_arena_bc(device)?,
         _ if spec.starts_with("builtin:") => bail!("unknown built-in policy `{spec}` (there are builtin:tiny and builtin:arena_bc)"),
-        _ => {}
-    }
-    let dir = resolve_checkpoint_dir(spec, revision)?;
-    LoadedPolicy::from_dir_with(&dir, tokenizer, device)
+        _ => {
+            let dir = resolve_checkpoint_dir(spec, revision)?;
+            return LoadedPolicy::from_dir_stored(&dir, tokenizer, device, storage);
+        }
+    };
+    builtin.params.store_as(storage)?;
+    Ok(builtin)
+}
+
+/// `--precision f32|bf16`.
+pub fn parse_precision(s: &str) -> Result<robofft_model::weights::Precision> {
+    robofft_model::weights::Precision::parse(s).with_context(|| format!("--precision `{s}` is not one of f32, bf16"))
 }
 
 /// The HF hub cache root: `$HF_HUB_CACHE`, `$HUGGINGFACE_HUB_CACHE`, `$HF_HOME/hub`, `$XDG_CACHE_HOME/huggingface/hub`,

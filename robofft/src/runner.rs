@@ -41,9 +41,11 @@ impl Envs {
 /// Builds the policy RL starts from, writing it to `initial_policy/` when the run made it (so a resume
 /// neither re-pretrains nor depends on a random seed).
 fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPolicy> {
+    let scope = cfg.rl.train_scope;
+    let storage = |name: &str, shape: &[usize]| cfg.policy.precision.storage(name, shape, &|n| scope.trains(n));
     let init_dir = rd.root.join("initial_policy");
     if init_dir.join("model.safetensors").is_file() {
-        return LoadedPolicy::from_dir(&init_dir, dev);
+        return LoadedPolicy::from_dir_stored(&init_dir, None, dev, &storage);
     }
     let made = if let Some(p) = &cfg.pretrain {
         if cfg.policy.checkpoint != "builtin:tiny" {
@@ -61,14 +63,15 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPoli
         println!("[pretrain] loss {:.3} → {:.3} in {:.0} s", curve[0], curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
         Some(LoadedPolicy { source: "builtin:tiny + behaviour cloning".into(), ..pre })
     } else if cfg.policy.checkpoint == "builtin:tiny" {
-        Some(resolve_policy("builtin:tiny", "", None, cfg.rl.seed, dev)?)
+        Some(resolve_policy("builtin:tiny", "", None, cfg.rl.seed, dev, &storage)?)
     } else {
         None
     };
     let mut policy = match made {
         Some(p) => p,
-        None => resolve_policy(&cfg.policy.checkpoint, &cfg.policy.revision, cfg.policy.tokenizer.as_deref(), cfg.rl.seed, dev)?,
+        None => resolve_policy(&cfg.policy.checkpoint, &cfg.policy.revision, cfg.policy.tokenizer.as_deref(), cfg.rl.seed, dev, &storage)?,
     };
+    policy.params.store_as(&storage)?;
     if policy.base_weights.is_none() {
         // Made in memory (or compiled in): written once, atomically, so a resume finds the whole initial policy
         // or none, and the run's checkpoints have a file to refer to for the tensors they do not train.
@@ -141,7 +144,13 @@ impl Run {
         let base_path = start.base_weights.clone().context("the start policy has no weights file")?;
         let t0 = std::time::Instant::now();
         let base = BaseRef::of(&base_path)?;
-        println!("[finetune] base weights {} ({:.2} GB, blake3 {}…, hashed in {:.1} s)", base.weights.display(), base.bytes as f64 / 1e9, &base.blake3[..16], t0.elapsed().as_secs_f64());
+        println!(
+            "[finetune] base weights {} ({:.2} GB, blake3 {}…, hashed in {:.1} s)",
+            base.weights.display(),
+            base.bytes as f64 / 1e9,
+            &base.blake3[..16],
+            t0.elapsed().as_secs_f64()
+        );
         let envs = make_env(&cfg, start.cfg())?;
         let mut trainer = Trainer::new(cfg.rl.clone(), start.cfg(), start.params.clone(), &device)?;
         let update_bar = crate::progress::steps_bar(0, "update");

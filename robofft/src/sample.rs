@@ -18,6 +18,9 @@ pub struct SampleArgs {
     device: String,
     #[arg(long)]
     checkpoint: PathBuf,
+    /// `f32`, or `bf16`: the weights' matrices kept in bf16 (half the memory; compute stays f32).
+    #[arg(long, default_value = "f32")]
+    precision: String,
     #[arg(long)]
     inputs: PathBuf,
     #[arg(long)]
@@ -67,8 +70,10 @@ pub fn run(args: SampleArgs) -> Result<()> {
         bail!("--eta = {} is out of range (≥ 0, finite)", args.eta);
     }
     let device = crate::device::parse(&args.device)?;
+    let precision = crate::policy::parse_precision(&args.precision)?;
     let ck = Checkpoint::open(&args.checkpoint)?;
-    let (model, _params, _) = ck.load_model(&device)?;
+    let params = robofft_model::Params::new(ck.load_weights_stored(&device, &|n, s| precision.storage(n, s, &|_| false))?.tensors);
+    let model = robofft_model::Pi0::new(&ck.config, &params, &device)?;
     let inputs = candle_core::safetensors::load(&args.inputs, &device).with_context(|| format!("reading {}", args.inputs.display()))?;
     let p = &args.inputs;
     for (k, t) in &inputs {

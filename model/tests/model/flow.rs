@@ -75,3 +75,61 @@ fn flow_matching_loss_matches_its_definition() -> R<()> {
     assert!(matches!(bad, Err(Error::Input(_))));
     Ok(())
 }
+
+/// `Precision::Bf16` keeps the frozen matrices in bf16 and everything trainable (and every vector) in f32;
+/// the model runs on it unchanged (each product widens its weight), the trainable expert still gets its
+/// gradient, and the results stay within what bf16's 8-bit significand (relative rounding ≤ 2⁻⁹ per weight)
+/// allows. Tolerances: about 4× the deviations measured here (below).
+#[test]
+fn bf16_frozen_weights_run_train_and_stay_close_to_f32() -> R<()> {
+    use robofft_model::weights::Precision;
+    for cfg in variants() {
+        let tensors = random_weights(&cfg, 5, &dev())?;
+        let run = |precision: Precision| -> R<(Tensor, f32, Vec<f32>, Params)> {
+            let mut params = Params::new(tensors.clone());
+            params.store_as(&|n, s| precision.storage(n, s, &is_action_expert_param))?;
+            let vars = params.make_trainable(is_action_expert_param)?;
+            let model = Pi0::new(&cfg, &params, &dev())?;
+            let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+            let obs = observation(&cfg, &mut rng)?;
+            let noise = gaussian(&mut rng, &[2, cfg.action_horizon, cfg.action_dim], &dev())?;
+            let chunk = gaussian(&mut rng, &[2, cfg.action_horizon, cfg.action_dim], &dev())?;
+            let eps = gaussian(&mut rng, &[8, cfg.action_horizon, cfg.action_dim], &dev())?;
+            let t: Vec<f32> = (0..8).map(|i| 0.1 + 0.1 * i as f32).collect();
+            let actions = sample_actions(&model, &obs, &noise, Sampler::Ode { steps: 10 }, &mut rng)?.actions;
+            let cache = model.prefix_cache(&obs)?.detach();
+            let loss = flow_matching_loss(&model, &cache, &obs.state, &chunk, &t, &eps, None)?.per_sample.mean_all()?;
+            let grads = loss.backward()?;
+            let mut g = Vec::new();
+            for (name, v) in &vars {
+                let gv = grads.get(v.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient under {precision:?}"));
+                g.extend(gv.flatten_all()?.to_vec1::<f32>()?);
+            }
+            Ok((actions, loss.to_scalar::<f32>()?, g, params))
+        };
+        let (a32, l32, g32, _) = run(Precision::F32)?;
+        let (a16, l16, g16, p16) = run(Precision::Bf16)?;
+        for (name, t) in p16.tensors() {
+            let want = if t.dims().len() >= 2 && !is_action_expert_param(name) { DType::BF16 } else { DType::F32 };
+            assert_eq!(t.dtype(), want, "{name} {:?}", t.dims());
+        }
+        let da = max_abs_diff(&a32, &a16)?;
+        let dl = ((l32 - l16) / l32).abs();
+        let dot: f64 = g32.iter().zip(&g16).map(|(&x, &y)| x as f64 * y as f64).sum();
+        let n = |v: &[f32]| v.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
+        let rel: f64 = n(&g32.iter().zip(&g16).map(|(x, y)| x - y).collect::<Vec<_>>()) / n(&g32);
+        println!("{}: max|Δa| {da:.2e}, |ΔL|/L {dl:.2e}, ‖Δg‖/‖g‖ {rel:.2e}, cos {:.6}", cfg.variant_name(), dot / (n(&g32) * n(&g16)));
+        assert!(da > 0.0, "bf16 storage changed nothing: were the weights converted?");
+        assert!(da < TOL_ACTIONS, "{}: actions moved by {da}", cfg.variant_name());
+        assert!(dl < TOL_LOSS, "{}: loss moved by {dl} (relative)", cfg.variant_name());
+        assert!(rel < TOL_GRAD, "{}: gradient moved by {rel} (relative L2)", cfg.variant_name());
+    }
+    Ok(())
+}
+
+// Measured by this test (its printout), random tiny weights: max|Δa| 1.1e-2 (π0) / 1.2e-3 (π0.5) on actions of
+// order 1, |ΔL|/L 5.5e-4 / 8.8e-5, ‖Δg‖/‖g‖ 8.8e-3 / 2.1e-3 (cosine ≥ 0.99996). Each bound is about 4× the
+// larger of the two.
+const TOL_ACTIONS: f32 = 0.05;
+const TOL_LOSS: f32 = 2.5e-3;
+const TOL_GRAD: f64 = 0.04;
