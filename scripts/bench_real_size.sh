@@ -39,8 +39,7 @@ phase finetune "$BIN" finetune --config configs/libero_smoke.toml --run-dir "$W/
 phase resume "$BIN" finetune --resume "$W/run" --set rl.iterations=2
 phase export "$BIN" export --run "$W/run" --out "$W/export" --layout lerobot
 # Inputs for `sample`: the model's own shapes, numpy only (safetensors written by hand).
-[ "$started" = 1 ] || { echo "FROM=$FROM is not a phase" >&2; exit 1; }
-.venv-ref/bin/python - "$W/export" "$W/inputs.safetensors" <<'PY'
+[ -f "$W/inputs.safetensors" ] || .venv-ref/bin/python - "$W/export" "$W/inputs.safetensors" <<'PY'
 import json, os, sys
 import numpy as np
 ck, out = sys.argv[1], sys.argv[2]
@@ -69,6 +68,7 @@ with open(out, "wb") as f:
 PY
 phase sample_export "$BIN" sample --precision "$PRECISION" --checkpoint "$W/export" --inputs "$W/inputs.safetensors" --out "$W/out_export.safetensors"
 phase sample_run "$BIN" sample --precision "$PRECISION" --checkpoint "$W/run/checkpoints/last/pretrained_model" --inputs "$W/inputs.safetensors" --out "$W/out_run.safetensors"
+[ "$started" = 1 ] || { echo "FROM=$FROM is not a phase" >&2; exit 1; }
 fi
 cmp -s "$W/out_export.safetensors" "$W/out_run.safetensors" && same="identical" || same="DIFFERENT"
 

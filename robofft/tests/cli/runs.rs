@@ -190,3 +190,35 @@ fn ctrl_c_saves_a_checkpoint_and_exits_cleanly() {
     assert!((1..50).contains(&last), "a checkpoint of the interrupted iteration, not of the end: {last}");
     assert!(run.join(format!("checkpoints/{last:06}/training_state/state.json")).exists());
 }
+
+/// `policy.precision = "bf16"`: a run keeps its frozen matrices in bf16 yet saves f32 trainable tensors,
+/// resumes to the same end as an uninterrupted bf16 run, and `sample --precision bf16` reads its checkpoint.
+#[test]
+fn a_bf16_run_trains_saves_f32_masters_and_resumes() {
+    let dir = tempfile::tempdir().unwrap();
+    let quick = workspace_root().join("configs/quickstart.toml");
+    let q = quick.to_str().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let mut args_a = small_run_args(a.to_str().unwrap(), q);
+    args_a.extend(["--set", "policy.precision=bf16"]);
+    let out = ok(&robofft(&args_a));
+    assert!(out.contains("held-out success") || out.contains("done"), "{out}");
+    let pm = a.join("checkpoints/000004/pretrained_model");
+    let trained = candle_core::safetensors::load(pm.join("trained.safetensors"), &Device::Cpu).unwrap();
+    assert!(!trained.is_empty() && trained.values().all(|t| t.dtype() == candle_core::DType::F32), "f32 master weights");
+    assert!(std::fs::read_to_string(a.join("config.toml")).unwrap().contains("precision = \"bf16\""));
+    // B: 2 iterations, then resumed to 4: the same final tensors as A.
+    let mut args_b = small_run_args(b.to_str().unwrap(), q);
+    args_b.extend(["--set", "policy.precision=bf16", "--set", "rl.iterations=2"]);
+    ok(&robofft(&args_b));
+    ok(&robofft(&["finetune", "--resume", b.to_str().unwrap(), "--set", "rl.iterations=4"]));
+    let f = "checkpoints/000004/pretrained_model/trained.safetensors";
+    assert!(std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap(), "the resumed bf16 run ends where the straight one does");
+    let inputs = dir.path().join("in.safetensors");
+    write_inputs(&inputs, false);
+    let o = dir.path().join("o.safetensors");
+    ok(&robofft(&["sample", "--precision", "bf16", "--checkpoint", pm.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", o.to_str().unwrap()]));
+    let o2 = dir.path().join("o2.safetensors");
+    let e = err_of(&robofft(&["sample", "--precision", "f16", "--checkpoint", pm.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", o2.to_str().unwrap()]));
+    assert!(e.contains("--precision `f16` is not one of f32, bf16"), "{e}");
+}
