@@ -2,6 +2,7 @@
 # Regenerates BENCHMARKS.md: every figure comes from one robofft run, ratios measured side by side.
 #   bash scripts/bench.sh                      # ~30 min on 2 cores (+ the lerobot venv the first time)
 #   LEROBOT_SIZES="tiny tiny-pi05 pi0 pi05" bash scripts/bench.sh   # + the real sizes against lerobot (~23 GB RAM, ~15 min each)
+#   REAL_SIZE=1 bash scripts/bench.sh          # + the real π0 end to end (f32 and bf16) and its precision figures (~40 min, 21 GB)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release -q
@@ -35,6 +36,20 @@ out=BENCHMARKS.md
   "$BIN" bench memory --presets tiny,mid --batch 4
   echo '```'
   echo
+  echo '## Precision: bf16-stored frozen weights against f32'
+  echo
+  echo '```'
+  "$BIN" bench precision --presets tiny,tiny-pi05,mid${REAL_SIZE:+,pi0}
+  echo '```'
+  echo
+  if [ -n "${REAL_SIZE:-}" ]; then
+    echo '## Real size end to end on this CPU: LIBERO iteration, checkpoint, resume, export, sample'
+    echo
+    bash scripts/bench_real_size.sh pi0 2>/dev/null
+    echo
+    PRECISION=bf16 bash scripts/bench_real_size.sh pi0 2>/dev/null
+    echo
+  fi
   echo '## Against lerobot 0.6.1 (PyTorch π0 and π0.5): same weights, same noise, same batch and threads'
   echo
   echo '```'

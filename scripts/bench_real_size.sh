@@ -3,7 +3,7 @@
 # f32) → one RoboFFT iteration on real LIBERO (1 env, expert scope) → checkpoint → resume for one more →
 # export (lerobot layout) → `robofft sample` on the export and on the run's own checkpoint (the same actions).
 # Prints each phase's wall time and peak RSS (/usr/bin/time), and the save's own peak as `finetune` reports it.
-#   bash scripts/bench_real_size.sh [pi0|pi05] [WORKDIR]     (about 15 minutes and 21 GB for pi0 on 2 cores)
+#   bash scripts/bench_real_size.sh [pi0|pi05] [WORKDIR]     (pi0 on 2 cores: about 15 minutes, 21 GB of memory, 35 GB of disk)
 #   PRECISION=bf16 bash scripts/bench_real_size.sh              (frozen weights kept in bf16: policy.precision)
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -79,7 +79,7 @@ for p in init finetune resume export sample_export sample_run; do
   read -r secs kb < "$W/time.$p"
   note=""
   case $p in
-    finetune|resume) note=$(grep -o "saved .* in the iterations\? before.*" "$W/log.$p" | tail -1 | sed 's/^saved [^ ]* //' || true) ;;
+    finetune|resume) note=$(grep -o "saved .* in the iterations\? before.*" "$W/log.$p" | tail -1 | sed 's/^saved [^ ]* (\([0-9.]* MB\))/checkpoint \1,/' || true) ;;
     export) note="$(du -sb "$W/export/model.safetensors" | awk '{printf "%.2f GB written", $1/1e9}')" ;;
     sample_run) note="the run's checkpoint (base + trained): actions $same to the export's" ;;
   esac
