@@ -219,6 +219,16 @@ fn a_bf16_run_trains_saves_f32_masters_and_resumes() {
     let o = dir.path().join("o.safetensors");
     ok(&robofft(&["sample", "--precision", "bf16", "--checkpoint", pm.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", o.to_str().unwrap()]));
     let o2 = dir.path().join("o2.safetensors");
-    let e = err_of(&robofft(&["sample", "--precision", "f16", "--checkpoint", pm.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", o2.to_str().unwrap()]));
+    let e = err_of(&robofft(&[
+        "sample",
+        "--precision",
+        "f16",
+        "--checkpoint",
+        pm.to_str().unwrap(),
+        "--inputs",
+        inputs.to_str().unwrap(),
+        "--out",
+        o2.to_str().unwrap(),
+    ]));
     assert!(e.contains("--precision `f16` is not one of f32, bf16"), "{e}");
 }
