@@ -155,6 +155,15 @@ fn info(dir: &std::path::Path) -> Result<()> {
     println!("weights         {} ({} layout)", ck.weights_path.display(), loaded.layout.name());
     let dtypes: Vec<String> = loaded.stored_dtypes.iter().map(|(d, n)| format!("{d} ×{n}")).collect();
     println!("stored dtype    {}", dtypes.join(", "));
+    if let Some((trained, base)) = &ck.trained {
+        // A run checkpoint: what it trained, over which base (checked by hash when loaded, not here).
+        println!(
+            "run checkpoint  the trained tensors in {} over the base weights above ({:.2} GB, blake3 {}…); `robofft export` writes them as one file",
+            trained.display(),
+            base.bytes as f64 / 1e9,
+            &base.blake3[..16.min(base.blake3.len())]
+        );
+    }
     let v = &cfg.vision;
     println!(
         "vision          SigLIP {}px patch {} → {} tokens/image, width {}, depth {}, {} heads, mlp {}",

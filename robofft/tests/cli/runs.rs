@@ -147,6 +147,8 @@ fn finetune_resumes_exactly_after_a_kill_and_exports_round_trip() {
     assert!(trained_bytes * 2 < base_bytes, "trained {trained_bytes} bytes of a {base_bytes}-byte model");
     let base: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(pm.join("base_weights.json")).unwrap()).unwrap();
     assert_eq!(base["bytes"].as_u64(), Some(base_bytes));
+    let info = ok(&robofft(&["info", pm.to_str().unwrap()]));
+    assert!(info.contains("run checkpoint") && info.contains("initial_policy/model.safetensors"), "{info}");
     // The base changed under the run: resume and sampling both refuse, naming the file; restored, both work.
     let w = b.join("initial_policy/model.safetensors");
     let original = std::fs::read(&w).unwrap();
