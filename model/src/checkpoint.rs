@@ -20,6 +20,8 @@ pub struct Checkpoint {
     pub weights_path: PathBuf,
     /// A run checkpoint's `trained.safetensors` and the base it applies to (see `delta`).
     pub trained: Option<(PathBuf, BaseRef)>,
+    /// α of the LoRA adapters among the trained tensors (`lora.json`), for a run trained in LoRA scope.
+    pub lora: Option<crate::lora::LoraFile>,
     /// The tokenizer beside the weights (`tokenizer.json`, `paligemma_tokenizer.model`, `tokenizer.model`).
     pub tokenizer_path: Option<PathBuf>,
     pub norm_stats: Option<(PathBuf, NormStats)>,
@@ -228,6 +230,7 @@ impl Checkpoint {
             weights_path = base.weights.clone();
             trained = Some((dir.join(delta::TRAINED_FILE), base));
         }
+        let lora = crate::lora::LoraFile::read(dir)?;
         if !weights_path.is_file() {
             return Err(Error::Io { path: weights_path, io: std::io::Error::new(std::io::ErrorKind::NotFound, "model weights not found") });
         }
@@ -259,7 +262,7 @@ impl Checkpoint {
         if let Some(d) = detected {
             io.why = format!("{d}; {}", io.why);
         }
-        Ok(Self { dir: dir.into(), config, weights_path, trained, tokenizer_path: tok, norm_stats, io })
+        Ok(Self { dir: dir.into(), config, weights_path, trained, lora, tokenizer_path: tok, norm_stats, io })
     }
 
     /// Whether the checkpoint says π0 or π0.5 itself: lerobot's `type`, openpi's `pi05`, robofft's
@@ -293,11 +296,23 @@ impl Checkpoint {
     pub fn load_weights_stored(&self, device: &Device, storage: &dyn Fn(&str, &[usize]) -> DType) -> Result<LoadedWeights> {
         let Some((path, base)) = &self.trained else { return weights::load_stored(&self.weights_path, &self.config, device, storage) };
         base.verify(&self.dir)?;
-        let mut trained = self.load_trained(path, device)?;
+        let (mut trained, adapters) = crate::lora::split(self.load_trained(path, device)?)?;
         for (name, t) in trained.iter_mut() {
             *t = t.to_dtype(storage(name, t.dims()))?;
         }
         let mut loaded = weights::load_stored(&self.weights_path, &self.config, device, storage)?;
+        // LoRA adapters are merged into their weights for inference: the model then runs at the base's cost.
+        if !adapters.is_empty() {
+            let alpha =
+                self.lora.ok_or_else(|| Error::Input(format!("{}: LoRA adapters without {} (their α)", self.dir.display(), crate::lora::LORA_FILE)))?.alpha;
+            for (w, (a, b)) in adapters {
+                let base_w =
+                    trained.get(&w).or_else(|| loaded.tensors.get(&w)).ok_or_else(|| Error::Input(format!("no weight `{w}` to merge its adapter into")))?;
+                let rank = crate::lora::check_pair(&w, base_w.dims(), a.dims(), b.dims())?;
+                let m = crate::lora::merged(base_w, &a, &b, crate::lora::scale(alpha, rank))?;
+                trained.insert(w, m);
+            }
+        }
         loaded.overlaid = trained.keys().cloned().collect();
         loaded.overlaid.sort();
         loaded.tensors.extend(trained);
@@ -329,9 +344,11 @@ pub enum WeightsOut<'a> {
     /// Every tensor, in memory.
     Tensors(&'a HashMap<String, Tensor>),
     /// A weights file with some tensors replaced, streamed from the file into `model.safetensors`.
-    Merged { base: &'a Path, overlay: &'a HashMap<String, Tensor> },
+    /// `lora`: α when `overlay` holds LoRA adapters, merged into their weights as they stream.
+    Merged { base: &'a Path, overlay: &'a HashMap<String, Tensor>, lora: Option<f64> },
     /// Only the tensors that differ from `base` (`trained.safetensors` + `base_weights.json`): a run checkpoint.
-    Delta { base: &'a BaseRef, trained: &'a HashMap<String, Tensor> },
+    /// `lora`: α when `trained` holds LoRA adapters (written as `lora.json`).
+    Delta { base: &'a BaseRef, trained: &'a HashMap<String, Tensor>, lora: Option<f64> },
 }
 
 /// What to put beside the weights when writing a checkpoint directory.
@@ -395,11 +412,17 @@ fn write_checkpoint_files(dir: &Path, files: &CheckpointFiles) -> Result<()> {
     std::fs::create_dir_all(dir).map_err(io_err(dir))?;
     match &files.weights {
         WeightsOut::Tensors(t) => weights::save(t, &dir.join("model.safetensors"), files.layout, files.dtype)?,
-        WeightsOut::Merged { base, overlay } => weights::save_merged(base, files.config, overlay, &dir.join("model.safetensors"), files.layout, files.dtype)?,
-        WeightsOut::Delta { base, trained } => {
+        WeightsOut::Merged { base, overlay, lora } => {
+            weights::save_merged(base, files.config, overlay, *lora, &dir.join("model.safetensors"), files.layout, files.dtype)?
+        }
+        WeightsOut::Delta { base, trained, lora } => {
             // Canonical names and f32: these are master weights, read back only by robofft.
             weights::save(trained, &dir.join(delta::TRAINED_FILE), Layout::OpenpiConverted, DType::F32)?;
             base.write(dir)?;
+            if let Some(alpha) = lora {
+                let json = serde_json::to_string_pretty(&crate::lora::LoraFile { alpha: *alpha }).expect("serialisable");
+                write_atomic(&dir.join(crate::lora::LORA_FILE), json.as_bytes())?;
+            }
         }
     }
     let cfg = serde_json::to_string_pretty(&files.config.to_checkpoint_json(files.n_action_steps)).expect("serialisable");

@@ -98,9 +98,20 @@ pub fn read_trained(path: &Path, expected: &std::collections::BTreeMap<String, V
     let t = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })?;
     let mut out = HashMap::with_capacity(t.len());
     for (name, x) in t {
-        let want = expected.get(&name).ok_or_else(|| Error::Input(format!("{}: `{name}` is not a tensor of this architecture", path.display())))?;
-        if x.dims() != want.as_slice() {
-            return Err(Error::Input(format!("{}: `{name}` has shape {:?}, the architecture expects {want:?}", path.display(), x.dims())));
+        // A LoRA adapter is checked against the weight it adapts (its rank is the file's choice).
+        if let Some(w) = crate::lora::adapted_weight(&name) {
+            let shape = expected
+                .get(&w)
+                .ok_or_else(|| Error::Input(format!("{}: `{name}` adapts `{w}`, which is not a tensor of this architecture", path.display())))?;
+            let fits = x.rank() == 2 && shape.len() == 2 && if name.ends_with(".lora_A") { x.dims()[1] == shape[1] } else { x.dims()[0] == shape[0] };
+            if !fits {
+                return Err(Error::Input(format!("{}: `{name}` has shape {:?}, which does not adapt `{w}` {shape:?}", path.display(), x.dims())));
+            }
+        } else {
+            let want = expected.get(&name).ok_or_else(|| Error::Input(format!("{}: `{name}` is not a tensor of this architecture", path.display())))?;
+            if x.dims() != want.as_slice() {
+                return Err(Error::Input(format!("{}: `{name}` has shape {:?}, the architecture expects {want:?}", path.display(), x.dims())));
+            }
         }
         if !crate::params::all_finite(&x)? {
             return Err(Error::Input(format!("{}: `{name}` holds NaN or ±inf", path.display())));

@@ -15,11 +15,13 @@ fn needs_grad(ts: &[&Tensor]) -> bool {
 pub struct Linear {
     pub weight: Tensor,
     pub bias: Option<Tensor>,
+    /// A LoRA adapter (`lora.rs`): `A` [r, in], `B` [out, r] and α / r, added as `scale · B (A x)`.
+    pub lora: Option<(Tensor, Tensor, f64)>,
 }
 
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias }
+        Self { weight, bias, lora: None }
     }
     pub fn out_dim(&self) -> usize {
         self.weight.dims()[0]
@@ -37,6 +39,14 @@ impl Module for Linear {
         let y = x.reshape((rows, in_dim))?.matmul(&w.t()?)?;
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
+            None => y,
+        };
+        // The low-rank path costs r·(in + out) per row instead of a merged in·out weight per step.
+        let y = match &self.lora {
+            Some((a, b, scale)) => {
+                let x2 = x.reshape((rows, in_dim))?;
+                (y + (x2.matmul(&a.t()?)?.matmul(&b.t()?)? * *scale)?)?
+            }
             None => y,
         };
         let mut out_dims = dims.to_vec();

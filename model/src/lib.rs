@@ -13,6 +13,7 @@ pub mod init;
 pub mod kernels;
 pub mod layers;
 pub mod lerobot_processor;
+pub mod lora;
 pub mod norm_stats;
 pub mod params;
 pub mod pi0;

@@ -28,16 +28,18 @@ pub struct Params {
     /// Set on a recording store: every requested (name, shape) lands here, and `get` returns a zero-cost
     /// broadcast placeholder instead of a stored tensor.
     recorded: Option<Arc<Mutex<Shapes>>>,
+    /// α of the LoRA adapters the store holds (`lora.rs`); unused without adapters.
+    lora_alpha: Option<f64>,
 }
 
 impl Params {
     pub fn new(tensors: HashMap<String, Tensor>) -> Self {
-        Self { tensors, recorded: None }
+        Self { tensors, recorded: None, lora_alpha: None }
     }
 
     /// A store that holds nothing and records what a model built from it asks for.
     pub fn recorder() -> Self {
-        Self { tensors: HashMap::new(), recorded: Some(Arc::default()) }
+        Self { tensors: HashMap::new(), recorded: Some(Arc::default()), lora_alpha: None }
     }
 
     /// What a recording store was asked for: canonical name → shape.
@@ -61,6 +63,16 @@ impl Params {
             return Err(candle_core::Error::Msg(format!("parameter `{name}` has shape {:?}, the architecture expects {shape:?}", t.dims())));
         }
         Ok(t.clone())
+    }
+
+    /// Adds LoRA adapters (`lora::init`'s tensors) with their α; the model built afterwards runs them.
+    pub fn add_lora(&mut self, adapters: HashMap<String, Tensor>, alpha: f64) {
+        self.tensors.extend(adapters);
+        self.lora_alpha = Some(alpha);
+    }
+
+    pub fn lora_alpha(&self) -> Option<f64> {
+        self.lora_alpha
     }
 
     pub fn tensors(&self) -> &HashMap<String, Tensor> {
@@ -104,7 +116,7 @@ impl Params {
             let t = if t.is_variable() { t.detach().copy()? } else { t.clone() };
             tensors.insert(k.clone(), t);
         }
-        Ok(Self { tensors, recorded: self.recorded.clone() })
+        Ok(Self { tensors, recorded: self.recorded.clone(), lora_alpha: self.lora_alpha })
     }
 }
 
@@ -139,7 +151,12 @@ impl ParamView<'_> {
     pub fn linear(&self, name: &str, in_dim: usize, out_dim: usize, bias: bool) -> Result<Linear> {
         let p = self.pp(name);
         let b = if bias { Some(p.get("bias", &[out_dim])?) } else { None };
-        Ok(Linear::new(p.get("weight", &[out_dim, in_dim])?, b))
+        let mut lin = Linear::new(p.get("weight", &[out_dim, in_dim])?, b);
+        if let (Some(a), Some(alpha)) = (self.params.tensors.get(&p.full("lora_A")), self.params.lora_alpha) {
+            let rank = a.dim(0)?;
+            lin.lora = Some((p.get("lora_A", &[rank, in_dim])?, p.get("lora_B", &[out_dim, rank])?, crate::lora::scale(alpha, rank)));
+        }
+        Ok(lin)
     }
 
     pub fn rms_norm(&self, name: &str, dim: usize, eps: f64) -> Result<GemmaRmsNorm> {

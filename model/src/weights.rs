@@ -333,6 +333,20 @@ pub enum Source<'a> {
     Tensor(&'a Tensor),
     Stored(safetensors::tensor::TensorView<'a>),
     Zeros(Vec<usize>),
+    /// A weight with its LoRA adapter merged in (`W + scale · B A`), computed when it is written: one weight
+    /// at a time in memory.
+    Adapted {
+        base: AdaptedBase<'a>,
+        a: &'a Tensor,
+        b: &'a Tensor,
+        scale: f64,
+    },
+}
+
+/// Where an adapted weight's `W` is.
+pub enum AdaptedBase<'a> {
+    Tensor(&'a Tensor),
+    Stored(safetensors::tensor::TensorView<'a>),
 }
 
 impl Source<'_> {
@@ -341,6 +355,8 @@ impl Source<'_> {
             Source::Tensor(t) => t.dims().to_vec(),
             Source::Stored(v) => v.shape().to_vec(),
             Source::Zeros(s) => s.clone(),
+            Source::Adapted { base: AdaptedBase::Tensor(t), .. } => t.dims().to_vec(),
+            Source::Adapted { base: AdaptedBase::Stored(v), .. } => v.shape().to_vec(),
         }
     }
 }
@@ -366,18 +382,42 @@ pub fn save(tensors: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtyp
 /// The weights of `base` (a weights file of `cfg`) with `overlay`'s tensors in place of theirs, written to `path`
 /// in `layout`: the base's tensors go from its mapping to the new file a chunk at a time, so merging a 3.3B
 /// model costs no more memory than the overlay already holds.
-pub fn save_merged(base: &Path, cfg: &Pi0Config, overlay: &HashMap<String, Tensor>, path: &Path, layout: Layout, dtype: DType) -> Result<()> {
+pub fn save_merged(
+    base: &Path,
+    cfg: &Pi0Config,
+    overlay: &HashMap<String, Tensor>,
+    lora_alpha: Option<f64>,
+    path: &Path,
+    layout: Layout,
+    dtype: DType,
+) -> Result<()> {
     let mmap = map_file(base)?;
     let st = safetensors::SafeTensors::deserialize(&mmap).map_err(|e| Error::Safetensors { path: base.into(), msg: e.to_string() })?;
     let header = validate(base, &st, cfg)?;
-    if let Some(stray) = overlay.keys().find(|k| !header.names.contains_key(*k)) {
+    let (plain, adapters) = crate::lora::split(overlay.clone())?;
+    if let Some(stray) = plain.keys().chain(adapters.keys()).find(|k| !header.names.contains_key(*k)) {
         return Err(Error::Input(format!("cannot merge `{stray}` into {}: the architecture has no such tensor", base.display())));
     }
+    let alpha = match (adapters.is_empty(), lora_alpha) {
+        (true, _) => 1.0,
+        (false, Some(a)) => a,
+        (false, None) => return Err(Error::Input("LoRA adapters to merge without their α".into())),
+    };
     let mut sources = Vec::with_capacity(header.names.len());
     for (canon, raw) in &header.names {
-        let src = match overlay.get(canon) {
-            Some(t) => Source::Tensor(t),
-            None => Source::Stored(st.tensor(raw).map_err(|e| Error::Safetensors { path: base.into(), msg: format!("{raw}: {e}") })?),
+        let stored = || st.tensor(raw).map_err(|e| Error::Safetensors { path: base.into(), msg: format!("{raw}: {e}") });
+        let src = match (plain.get(canon), adapters.get(canon)) {
+            (Some(t), None) => Source::Tensor(t),
+            (None, None) => Source::Stored(stored()?),
+            (w, Some((a, b))) => {
+                let shape: Vec<usize> = w.map(|t| t.dims().to_vec()).unwrap_or(stored()?.shape().to_vec());
+                let rank = crate::lora::check_pair(canon, &shape, a.dims(), b.dims())?;
+                let base_w = match w {
+                    Some(t) => AdaptedBase::Tensor(t),
+                    None => AdaptedBase::Stored(stored()?),
+                };
+                Source::Adapted { base: base_w, a, b, scale: crate::lora::scale(alpha, rank) }
+            }
         };
         sources.push((canon.clone(), src));
     }
@@ -467,6 +507,24 @@ fn write_source(w: &mut impl std::io::Write, name: &str, src: &Source, dtype: DT
                 w.write_all(&tensor_bytes(&part)?).map_err(io)?;
                 start += len;
             }
+        }
+        Source::Adapted { base, a, b, scale } => {
+            let weight = match base {
+                AdaptedBase::Tensor(t) => (*t).clone(),
+                AdaptedBase::Stored(view) => {
+                    let from = st_dtype_to_candle(view.dtype()).ok_or_else(|| Error::Input(format!("cannot convert stored {:?}", view.dtype())))?;
+                    let t = Tensor::from_raw_buffer(view.data(), from, view.shape(), &Device::Cpu)?;
+                    if let Some(m) = mapping {
+                        release_pages(m, view.data());
+                    }
+                    t
+                }
+            };
+            let merged = crate::lora::merged(&weight.to_device(&Device::Cpu)?, &a.to_device(&Device::Cpu)?, &b.to_device(&Device::Cpu)?, *scale)?;
+            if !crate::params::all_finite(&merged)? {
+                return Err(Error::Input(format!("`{name}` with its LoRA adapter merged holds NaN or ±inf; not written")));
+            }
+            write_source(w, name, &Source::Tensor(&merged), dtype, None)?;
         }
         Source::Stored(view) => {
             let from = st_dtype_to_candle(view.dtype()).ok_or_else(|| Error::Input(format!("cannot convert stored {:?}", view.dtype())))?;

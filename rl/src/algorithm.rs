@@ -4,7 +4,7 @@
 //! `robofft bench rl` all go through it, so a benchmark times exactly the loss the trainer optimises.
 
 use crate::algorithms::{drwr::Drwr, flow_noise::FlowNoise, flow_sde::FlowSde, surrogate_ppo::SurrogatePpo};
-use crate::config::{Algorithm, RlConfig, TrainScope};
+use crate::config::{Algorithm, RlConfig};
 use crate::pi_rl::NoiseHead;
 use crate::policy_io::PolicyIo;
 use crate::ppo::RatioStats;
@@ -78,24 +78,22 @@ pub struct Models<'a> {
     pub noise_head: Option<&'a NoiseHead>,
     /// Until θ takes its first optimiser step of the iteration it *is* θ_old: no separate θ_old pass.
     pub theta_is_old: bool,
-    pub scope: TrainScope,
+    /// Whether the update trains something in the prefix (`RlConfig::prefix_trains`).
+    pub prefix_trains: bool,
 }
 
 impl Models<'_> {
-    /// θ's prefix cache for a micro-batch: with the VLM frozen (expert scope) it has no graph, and θ_old and
-    /// θ_ref reuse it; in full scope it keeps θ's graph.
+    /// θ's prefix cache for a micro-batch: with the VLM frozen (expert scope, LoRA on the action expert only)
+    /// it has no graph, and θ_old and θ_ref reuse it; when the prefix trains it keeps θ's graph.
     pub fn theta_cache(&self, obs: &Observation) -> Result<PrefixCache> {
         let cache = self.theta.prefix_cache(obs)?;
-        Ok(if self.scope == TrainScope::Expert { cache.detach() } else { cache })
+        Ok(if self.prefix_trains { cache } else { cache.detach() })
     }
 
     /// The prefix cache of a frozen model (θ_old, θ_ref): with the VLM frozen it is θ's own, detached;
     /// otherwise that model's own prefix, without a graph.
     pub fn frozen_cache(&self, model: &Pi0, theta_cache: &PrefixCache, obs: &Observation) -> Result<PrefixCache> {
-        Ok(match self.scope {
-            TrainScope::Expert => theta_cache.clone(),
-            TrainScope::Full => model.prefix_cache(obs)?.detach(),
-        })
+        Ok(if self.prefix_trains { model.prefix_cache(obs)?.detach() } else { theta_cache.clone() })
     }
 }
 

@@ -56,6 +56,9 @@ pub enum TrainScope {
     Expert,
     /// Every parameter.
     Full,
+    /// LoRA adapters on the Gemma linears of `[rl.lora]`'s experts, plus the small projections outside
+    /// both Gemma stacks (action in/out, state, time MLPs); every base weight frozen (openpi's `*_lora` variants).
+    Lora,
 }
 
 impl TrainScope {
@@ -64,7 +67,88 @@ impl TrainScope {
         match self {
             TrainScope::Expert => robofft_model::weights::is_action_expert_param(name),
             TrainScope::Full => true,
+            TrainScope::Lora => robofft_model::lora::adapted_weight(name).is_some() || !name.starts_with("paligemma_with_expert."),
         }
+    }
+}
+
+/// `[rl.lora]`: the adapters of `train_scope = "lora"`. The defaults are openpi's `gemma_2b_lora` and
+/// `gemma_300m_lora`: rank 16, α 16, all seven linears of every layer, in both experts.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoraConfig {
+    /// Rank r of each adapter.
+    pub rank: usize,
+    /// α: the update is scaled by α / r.
+    pub alpha: f64,
+    /// Dropout on the adapters' input. Only 0 is accepted: the ratio of θ to θ_old is taken on shared (t, ε),
+    /// and dropout noise on θ's side alone would bias it (and unseeded masks would break exact resume).
+    pub dropout: f64,
+    /// Which linears get adapters: any of q_proj, k_proj, v_proj, o_proj, gate_proj, up_proj, down_proj.
+    pub targets: Vec<String>,
+    /// In which Gemma stacks: "prefix" (the PaliGemma LLM) and/or "action" (the action expert).
+    pub experts: Vec<String>,
+}
+
+impl Default for LoraConfig {
+    fn default() -> Self {
+        Self {
+            rank: 16,
+            alpha: 16.0,
+            dropout: 0.0,
+            targets: robofft_model::lora::TARGETS.iter().map(|s| s.to_string()).collect(),
+            experts: vec!["prefix".into(), "action".into()],
+        }
+    }
+}
+
+impl LoraConfig {
+    /// Whether the adapters reach the prefix expert (its KV cache then carries θ's graph).
+    pub fn adapts_prefix(&self) -> bool {
+        self.experts.iter().any(|e| e == "prefix")
+    }
+
+    /// The weights (canonical name, [out, in]) that get adapters in `cfg`.
+    pub fn target_weights(&self, cfg: &robofft_model::Pi0Config) -> robofft_model::Result<Vec<(String, Vec<usize>)>> {
+        use robofft_model::lora::{gemma_linear, Stack};
+        let wanted = |stack: Stack| self.experts.iter().any(|e| (e == "prefix" && stack == Stack::Prefix) || (e == "action" && stack == Stack::Action));
+        Ok(robofft_model::weights::expected_tensors(cfg)?
+            .into_iter()
+            .filter(|(name, _)| gemma_linear(name).is_some_and(|(stack, module)| wanted(stack) && self.targets.iter().any(|t| t == module)))
+            .collect())
+    }
+
+    fn problems(&self) -> Vec<String> {
+        let mut bad = Vec::new();
+        if self.rank < 1 {
+            bad.push(format!("rl.lora.rank = {} is out of range (≥ 1)", self.rank));
+        }
+        if !(self.alpha > 0.0 && self.alpha.is_finite()) {
+            bad.push(format!("rl.lora.alpha = {} is out of range (> 0)", self.alpha));
+        }
+        if self.dropout != 0.0 {
+            bad.push(format!(
+                "rl.lora.dropout = {} is not supported (only 0): dropout on θ's side of the θ/θ_old ratio biases it, and its unseeded masks would break exact resume",
+                self.dropout
+            ));
+        }
+        if self.targets.is_empty() {
+            bad.push("rl.lora.targets is empty (any of q_proj, k_proj, v_proj, o_proj, gate_proj, up_proj, down_proj)".into());
+        }
+        for t in &self.targets {
+            if !robofft_model::lora::TARGETS.contains(&t.as_str()) {
+                bad.push(format!("rl.lora.targets: `{t}` is not a Gemma linear (q_proj, k_proj, v_proj, o_proj, gate_proj, up_proj, down_proj)"));
+            }
+        }
+        if self.experts.is_empty() {
+            bad.push("rl.lora.experts is empty (\"prefix\" and/or \"action\")".into());
+        }
+        for e in &self.experts {
+            if e != "prefix" && e != "action" {
+                bad.push(format!("rl.lora.experts: `{e}` is neither \"prefix\" nor \"action\""));
+            }
+        }
+        bad
     }
 }
 
@@ -86,6 +170,9 @@ pub struct RlConfig {
     pub ppo: PpoConfig,
     pub pi_rl: PiRlConfig,
     pub drwr: DrwrConfig,
+    /// Used only with `train_scope = "lora"`.
+    #[serde(default)]
+    pub lora: LoraConfig,
     pub critic: CriticConfig,
     pub optim: OptimConfig,
 }
@@ -283,6 +370,7 @@ impl RlConfig {
             ppo: PpoConfig { clip_low: 0.05, clip_high: 0.05, beta_neg: 1.0, update_epochs: 4, minibatch_size: 2048, micro_batch_size: 128, target_kl: None },
             pi_rl: PiRlConfig { entropy_bonus: 0.0, noise_std_range: [0.08, 0.16] },
             drwr: DrwrConfig { temperature: 1.0 },
+            lora: LoraConfig::default(),
             critic: CriticConfig { gamma: 0.99, gae_lambda: 0.95, hidden: vec![512, 256, 128], value_clip: 0.2, huber_delta: 10.0 },
             optim: OptimConfig {
                 actor_lr: 5e-6,
@@ -358,6 +446,16 @@ impl RlConfig {
         c.algorithm = Algorithm::FlowSde;
         (c.ppo.clip_low, c.ppo.clip_high, c.surrogate.kl_beta) = (0.2, 0.2, 0.0);
         c
+    }
+
+    /// Whether the update trains anything in the prefix (the VLM): θ's prefix cache then keeps its graph and
+    /// θ_old/θ_ref need their own.
+    pub fn prefix_trains(&self) -> bool {
+        match self.train_scope {
+            TrainScope::Expert => false,
+            TrainScope::Full => true,
+            TrainScope::Lora => self.lora.adapts_prefix(),
+        }
     }
 
     pub fn preset(name: &str) -> Option<Self> {
@@ -436,6 +534,9 @@ impl RlConfig {
         check("optim.lr_min_ratio", &o.lr_min_ratio, (0.0..=1.0).contains(&o.lr_min_ratio), "[0, 1]");
         check("optim.max_nonfinite_updates", &o.max_nonfinite_updates, o.max_nonfinite_updates >= 1, "≥ 1");
         bad.extend(crate::algorithm::objective(self.algorithm).check(self));
+        if self.train_scope == TrainScope::Lora {
+            bad.extend(self.lora.problems());
+        }
         if bad.is_empty() {
             Ok(())
         } else {

@@ -139,7 +139,8 @@ impl LoadedPolicy {
             let t = params.tensors().get(name).with_context(|| format!("no tensor `{name}` to save"))?;
             trained.insert(name.clone(), t.clone());
         }
-        self.write_weights(dir, WeightsOut::Delta { base, trained: &trained }, Layout::OpenpiConverted, DType::F32, "robofft", n_action_steps)
+        let lora = params.lora_alpha().filter(|_| trained.keys().any(|n| robofft_model::lora::adapted_weight(n).is_some()));
+        self.write_weights(dir, WeightsOut::Delta { base, trained: &trained, lora }, Layout::OpenpiConverted, DType::F32, "robofft", n_action_steps)
     }
 
     fn write_weights(&self, dir: &Path, weights: WeightsOut, layout: Layout, dtype: DType, asset_id: &str, n_action_steps: usize) -> Result<()> {

@@ -101,6 +101,11 @@ impl Trainer {
         }
         let reference_params = params.clone();
         let scope = cfg.train_scope;
+        if scope == crate::config::TrainScope::Lora {
+            // θ = base + adapters with B = 0: it starts exactly at θ_ref, which shares the base and has none.
+            let adapters = robofft_model::lora::init(&cfg.lora.target_weights(pcfg)?, cfg.lora.rank, cfg.seed ^ 0x4c6f5241, device)?;
+            params.add_lora(adapters, cfg.lora.alpha);
+        }
         let actor_vars = params.make_trainable(|name| scope.trains(name))?;
         let model = Pi0::new(pcfg, &params, device)?;
         let reference = Pi0::new(pcfg, &reference_params, device)?;
@@ -333,7 +338,8 @@ impl Trainer {
         let dev = self.device.clone();
         let m = &self.model;
         let mb = MicroBatch::from_samples(batch, io, env_dims, &dev)?;
-        let models = Models { theta: m, old, reference: &self.reference, noise_head: self.noise_head.as_ref(), theta_is_old, scope: cfg.train_scope };
+        let models =
+            Models { theta: m, old, reference: &self.reference, noise_head: self.noise_head.as_ref(), theta_is_old, prefix_trains: cfg.prefix_trains() };
         // With the VLM frozen the prefix is the same for θ, θ_old and θ_ref: computed once, without a graph.
         let cache = models.theta_cache(&mb.obs)?;
         let PolicyLoss { loss: policy_loss, stats, mut extra } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, &mut self.rng)?;

@@ -33,6 +33,7 @@ pub fn run_case(preset: &str, scope: &str, case: &str, batch: usize) -> Result<(
     let scope = match scope {
         "expert" => TrainScope::Expert,
         "full" => TrainScope::Full,
+        "lora" => TrainScope::Lora,
         _ => bail!("unknown scope `{scope}`"),
     };
     let rl = match case {
@@ -86,7 +87,7 @@ pub fn run(presets: &str, batch: usize) -> Result<()> {
     println!("  {:<8} {:<7} {:<12} {:>12} {:>12} {:>14}", "model", "scope", "update", "setup MiB", "peak MiB", "update MiB");
     let mut mid_rows = None;
     for preset in presets.split(',').map(str::trim) {
-        for scope in ["expert", "full"] {
+        for scope in ["expert", "lora", "full"] {
             let mut got = Vec::new();
             for case in ["flow_sde", "robofft1", "robofft8"] {
                 let (setup, peak) = child(preset, scope, case, batch)?;

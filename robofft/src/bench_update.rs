@@ -7,7 +7,6 @@ use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
 use robofft_model::flow::gaussian;
 use robofft_model::init::random_weights;
-use robofft_model::weights::is_action_expert_param;
 use robofft_model::{Observation, Params, Pi0, Pi0Config};
 use robofft_rl::algorithm::{objective, MicroBatch, Models};
 use robofft_rl::config::{Algorithm, RlConfig, TrainScope};
@@ -37,10 +36,11 @@ impl UpdateBench {
         let base = Params::new(random_weights(cfg, 0, device)?);
         let reference = Pi0::new(cfg, &base, device)?;
         let mut params = base.snapshot()?;
-        match scope {
-            TrainScope::Expert => params.make_trainable(is_action_expert_param)?,
-            TrainScope::Full => params.make_trainable(|_| true)?,
-        };
+        if scope == TrainScope::Lora {
+            let l = robofft_rl::config::LoraConfig::default();
+            params.add_lora(robofft_model::lora::init(&l.target_weights(cfg)?, l.rank, 0, device)?, l.alpha);
+        }
+        params.make_trainable(|n| scope.trains(n))?;
         let model = Pi0::new(cfg, &params, device)?;
         let obs = crate::bench::random_observation(cfg, batch, rng, device)?;
         let (h, a) = (cfg.action_horizon, cfg.action_dim);
@@ -85,9 +85,15 @@ impl UpdateBench {
             sde_steps,
             env_dims: self.env_dims,
         };
-        let models =
-            Models { theta: &self.model, old: &self.reference, reference: &self.reference, noise_head: Some(&self.head), theta_is_old, scope: self.scope };
-        // Expert scope: the frozen prefix once, without a graph; full scope: θ's prefix keeps its graph.
+        let models = Models {
+            theta: &self.model,
+            old: &self.reference,
+            reference: &self.reference,
+            noise_head: Some(&self.head),
+            theta_is_old,
+            prefix_trains: self.config(rl.clone()).prefix_trains(),
+        };
+        // A frozen prefix once, without a graph; a training one (full, LoRA on the prefix) keeps θ's graph.
         let cache = models.theta_cache(&mb.obs)?;
         objective(rl.algorithm).policy_loss(rl, &models, &cache, &mb, rng)?.loss.backward()?;
         Ok(())

@@ -87,7 +87,7 @@ pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokeniz
         out,
         &CheckpointFiles {
             config: &ck.config,
-            weights: WeightsOut::Merged { base: &ck.weights_path, overlay: &overlay },
+            weights: WeightsOut::Merged { base: &ck.weights_path, overlay: &overlay, lora: ck.lora.map(|l| l.alpha) },
             layout,
             dtype,
             tokenizer: tok.as_ref().map(|(n, b)| (n.as_str(), b.as_slice())),

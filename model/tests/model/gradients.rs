@@ -146,3 +146,78 @@ fn frozen_prefix_gradients_for(cfg: &Pi0Config) -> R<()> {
     }
     Ok(())
 }
+
+/// LoRA (`lora.rs`): with `B = 0` an adapted model is its base exactly; with adapters trained away from zero,
+/// the adapted forward equals the forward of the merged weights (`W + α/r · B A`), and the gradients of both
+/// halves of an adapter in each expert, each target kind, match finite differences. The base stays frozen.
+#[test]
+fn lora_adapters_start_at_the_base_merge_exactly_and_have_finite_difference_gradients() -> R<()> {
+    use robofft_model::lora;
+    for cfg in variants() {
+        let base = random_weights(&cfg, 7, &dev())?;
+        let targets: Vec<(String, Vec<usize>)> =
+            robofft_model::weights::expected_tensors(&cfg)?.into_iter().filter(|(n, _)| lora::gemma_linear(n).is_some()).collect();
+        assert_eq!(targets.len(), 7 * (cfg.paligemma.depth + cfg.action_expert.depth), "seven linears per layer in both stacks");
+        let (rank, alpha) = (4, 8.0);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(8);
+        let obs = observation(&cfg, &mut rng)?;
+        let actions = gaussian(&mut rng, &[2, cfg.action_horizon, cfg.action_dim], &dev())?;
+        let t = vec![0.9f32, 0.3, 0.6, 0.05];
+        let noise = gaussian(&mut rng, &[4, cfg.action_horizon, cfg.action_dim], &dev())?;
+        let loss_of = |m: &Pi0| -> R<Tensor> {
+            let cache = m.prefix_cache(&obs)?;
+            Ok(flow_matching_loss(m, &cache, &obs.state, &actions, &t, &noise, None)?.per_sample.sum_all()?)
+        };
+        let scalar = |t: Tensor| -> R<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?) };
+        let plain = scalar(loss_of(&Pi0::new(&cfg, &Params::new(base.clone()), &dev())?)?)?;
+
+        // Fresh adapters (B = 0): the same loss to the last bit.
+        let fresh = lora::init(&targets, rank, 3, &dev())?;
+        let mut p = Params::new(base.clone());
+        p.add_lora(fresh.clone(), alpha);
+        assert_eq!(scalar(loss_of(&Pi0::new(&cfg, &p, &dev())?)?)?, plain, "{}: fresh adapters change the model", cfg.variant_name());
+
+        // Adapters away from zero: B random as after training.
+        let mut adapters = fresh;
+        let mut b_names: Vec<String> = adapters.keys().filter(|n| n.ends_with(".lora_B")).cloned().collect();
+        b_names.sort();
+        for name in b_names {
+            let dims = adapters[&name].dims().to_vec();
+            adapters.insert(name, (gaussian(&mut rng, &dims, &dev())? * 0.3)?);
+        }
+        let mut p = Params::new(base.clone());
+        p.add_lora(adapters.clone(), alpha);
+        let vars = p.make_trainable(|n| lora::adapted_weight(n).is_some())?;
+        assert_eq!(vars.len(), 2 * targets.len(), "only the adapters train");
+        let m = Pi0::new(&cfg, &p, &dev())?;
+        let adapted = scalar(loss_of(&m)?)?;
+        assert!((adapted - plain).abs() > 1e-3 * plain.abs(), "{}: adapters with B ≠ 0 should move the loss", cfg.variant_name());
+        let mut merged = base.clone();
+        for (w, (a, b)) in lora::split(adapters.clone())?.1 {
+            merged.insert(w.clone(), lora::merged(&base[&w], &a, &b, lora::scale(alpha, rank))?);
+        }
+        let merged_loss = scalar(loss_of(&Pi0::new(&cfg, &Params::new(merged), &dev())?)?)?;
+        // f32: the low-rank path and the merged product round differently; relative 1e-5 of a loss of O(1).
+        assert!((adapted - merged_loss).abs() <= 1e-5 * plain.abs().max(1.0), "{}: adapted {adapted} vs merged {merged_loss}", cfg.variant_name());
+
+        let grads = loss_of(&m)?.backward()?;
+        let eval = || -> R<f64> { scalar(loss_of(&m)?) };
+        let probe = [
+            "paligemma_with_expert.paligemma.model.language_model.layers.0.self_attn.q_proj",
+            "paligemma_with_expert.paligemma.model.language_model.layers.0.mlp.down_proj",
+            "paligemma_with_expert.gemma_expert.model.layers.1.self_attn.v_proj",
+            "paligemma_with_expert.gemma_expert.model.layers.0.self_attn.o_proj",
+            "paligemma_with_expert.gemma_expert.model.layers.1.mlp.gate_proj",
+            "paligemma_with_expert.gemma_expert.model.layers.0.mlp.up_proj",
+        ];
+        for path in probe {
+            for half in ["lora_A", "lora_B"] {
+                let name = format!("{path}.{half}");
+                let (_, var) = vars.iter().find(|(n, _)| *n == name).unwrap_or_else(|| panic!("no adapter {name}"));
+                let g = grads.get(var.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient"));
+                check_direction(var, g, &eval, &mut rng, &name)?;
+            }
+        }
+    }
+    Ok(())
+}

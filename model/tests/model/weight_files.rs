@@ -328,7 +328,7 @@ fn delta_checkpoints_load_over_their_base_and_merge_to_the_same_bytes() -> R<()>
             n_action_steps: 5,
         };
         let delta = dir.path().join("delta");
-        write_checkpoint_dir(&delta, &files(WeightsOut::Delta { base: &base, trained: &trained }))?;
+        write_checkpoint_dir(&delta, &files(WeightsOut::Delta { base: &base, trained: &trained, lora: None }))?;
         assert!(!delta.join("model.safetensors").exists());
         let ck = Checkpoint::open(&delta)?;
         let loaded = ck.load_weights(&dev())?;
@@ -341,7 +341,7 @@ fn delta_checkpoints_load_over_their_base_and_merge_to_the_same_bytes() -> R<()>
         // Streamed merge == in-memory save, byte for byte, in both layouts and in bf16.
         for (layout, dtype) in [(Layout::Lerobot, DType::F32), (Layout::OpenpiConverted, DType::BF16)] {
             let (a, b) = (dir.path().join("a.safetensors"), dir.path().join("b.safetensors"));
-            weights::save_merged(&base_file, &cfg, &trained, &a, layout, dtype)?;
+            weights::save_merged(&base_file, &cfg, &trained, None, &a, layout, dtype)?;
             weights::save(&merged, &b, layout, dtype)?;
             assert!(std::fs::read(&a)? == std::fs::read(&b)?, "{} {dtype:?}", layout.name());
         }
@@ -349,7 +349,7 @@ fn delta_checkpoints_load_over_their_base_and_merge_to_the_same_bytes() -> R<()>
         let bf = dir.path().join("bf16.safetensors");
         weights::save(&full, &bf, Layout::Lerobot, DType::BF16)?;
         let (a, b) = (dir.path().join("a32.safetensors"), dir.path().join("b32.safetensors"));
-        weights::save_merged(&bf, &cfg, &HashMap::new(), &a, Layout::Lerobot, DType::F32)?;
+        weights::save_merged(&bf, &cfg, &HashMap::new(), None, &a, Layout::Lerobot, DType::F32)?;
         weights::save(&weights::load(&bf, &cfg, &dev())?.tensors, &b, Layout::Lerobot, DType::F32)?;
         assert!(std::fs::read(&a)? == std::fs::read(&b)?);
 
@@ -369,7 +369,7 @@ fn delta_checkpoints_load_over_their_base_and_merge_to_the_same_bytes() -> R<()>
         // A trained tensor the architecture does not have.
         let mut stray = trained.clone();
         stray.insert("no.such.weight".into(), Tensor::zeros(3, DType::F32, &dev())?);
-        write_checkpoint_dir(&delta, &files(WeightsOut::Delta { base: &base, trained: &stray }))?;
+        write_checkpoint_dir(&delta, &files(WeightsOut::Delta { base: &base, trained: &stray, lora: None }))?;
         let e = Checkpoint::open(&delta)?.load_weights(&dev()).err().expect("stray tensor").to_string();
         assert!(e.contains("`no.such.weight` is not a tensor of this architecture"), "{e}");
     }

@@ -40,3 +40,46 @@ fn every_algorithm_updates_pi0_and_pi05_through_the_trainer() -> R<()> {
     }
     Ok(())
 }
+
+/// LoRA scope through the whole trainer, for a likelihood-ratio algorithm (Flow-SDE: θ_old/θ_ref's own prefix
+/// passes) and RoboFFT, with adapters on the prefix only and on both stacks: every base weight stays as it
+/// was (θ_ref shares it, no copy trains), the adapters and the small projections move.
+#[test]
+fn lora_scope_trains_adapters_and_projections_only() -> R<()> {
+    use robofft_rl::config::TrainScope;
+    let model_cfg = Pi0Config::tiny();
+    for (preset, experts) in [("pi_rl_flow_sde", vec!["prefix"]), ("robofft", vec!["prefix", "action"])] {
+        let mut rl = RlConfig::preset(preset).unwrap();
+        rl.train_scope = TrainScope::Lora;
+        (rl.lora.rank, rl.lora.alpha) = (4, 8.0);
+        rl.lora.experts = experts.iter().map(|s| s.to_string()).collect();
+        (rl.rollout.num_envs, rl.rollout.episodes_per_env, rl.rollout.denoise_steps) = (4, 1, 3);
+        (rl.ppo.update_epochs, rl.ppo.minibatch_size, rl.ppo.micro_batch_size) = (2, 16, 8);
+        rl.surrogate.n_mc = 2;
+        (rl.optim.actor_lr, rl.optim.value_lr) = (1e-3, 1e-3);
+        rl.critic.hidden = vec![16];
+        rl.validate()?;
+        let start = LoadedPolicy::random(model_cfg.clone(), 3, None, &dev())?;
+        let before = start.params.snapshot()?.into_tensors();
+        let mut env = Arena::new(arena_config(&model_cfg), rl.rollout.num_envs);
+        let mut trainer = Trainer::new(rl, &model_cfg, start.params.clone(), &dev())?;
+        let n_adapters = trainer.actor_vars.iter().filter(|(n, _)| n.contains(".lora_")).count();
+        assert_eq!(n_adapters, 2 * 7 * 2 * experts.len(), "{preset}: two halves × seven linears × two layers per stack");
+        let m = trainer.iterate(&start.io, &mut env)?;
+        assert!(m.values().all(|v| v.is_finite()), "{preset}: non-finite metrics {m:?}");
+        let after = trainer.params.snapshot()?.into_tensors();
+        for (k, t) in &before {
+            let d = (t - &after[k])?.abs()?.max_all()?.to_scalar::<f32>()?;
+            let trains = !k.starts_with("paligemma_with_expert.");
+            assert!(trains || d == 0.0, "{preset}: base weight {k} moved by {d}");
+        }
+        let b_moved = trainer
+            .actor_vars
+            .iter()
+            .filter(|(n, _)| n.ends_with(".lora_B"))
+            .any(|(_, v)| v.as_tensor().abs().and_then(|t| t.max_all()).and_then(|t| t.to_scalar::<f32>()).is_ok_and(|x| x > 0.0));
+        assert!(b_moved, "{preset}: no adapter left zero");
+        assert!(trainer.actor_vars.iter().any(|(n, _)| n == "action_out_proj.weight"), "{preset}: the projections train");
+    }
+    Ok(())
+}

@@ -234,3 +234,67 @@ fn a_bf16_run_trains_saves_f32_masters_and_resumes() {
     ]));
     assert!(e.contains("--precision `f16` is not one of f32, bf16"), "{e}");
 }
+
+/// `train_scope = "lora"`: the checkpoint holds the adapters (rank and α as configured) and the small
+/// projections, never a base weight; a resumed run ends where a straight one does; the export merges the
+/// adapters (no LoRA tensor in the file) and samples the same actions as the run's checkpoint; bad LoRA
+/// settings are refused by key.
+#[test]
+fn a_lora_run_saves_adapters_only_resumes_exactly_and_exports_merged() {
+    let dir = tempfile::tempdir().unwrap();
+    let quick = workspace_root().join("configs/quickstart.toml");
+    let q = quick.to_str().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let lora = ["--set", "rl.train_scope=lora", "--set", "rl.lora.rank=4", "--set", "rl.lora.alpha=8"];
+    let mut args_a = small_run_args(a.to_str().unwrap(), q);
+    args_a.extend(lora);
+    ok(&robofft(&args_a));
+    let pm = a.join("checkpoints/000004/pretrained_model");
+    let trained = candle_core::safetensors::load(pm.join("trained.safetensors"), &Device::Cpu).unwrap();
+    let adapters: Vec<&String> = trained.keys().filter(|k| k.ends_with(".lora_A") || k.ends_with(".lora_B")).collect();
+    // Tiny: 2 + 2 layers × 7 linears, two halves each.
+    assert_eq!(adapters.len(), 2 * 7 * 4, "{:?}", trained.keys().collect::<Vec<_>>());
+    assert!(trained.iter().filter(|(k, _)| k.ends_with(".lora_A")).all(|(_, t)| t.dims()[0] == 4), "rank 4");
+    assert!(trained.keys().all(|k| k.contains(".lora_") || !k.starts_with("paligemma_with_expert.")), "no base weight saved: {:?}", trained.keys());
+    assert!(trained.keys().any(|k| k == "action_out_proj.weight"), "the projections train too");
+    let lj: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(pm.join("lora.json")).unwrap()).unwrap();
+    assert_eq!(lj["alpha"].as_f64(), Some(8.0));
+    let moved = trained.iter().filter(|(k, _)| k.ends_with(".lora_B")).any(|(_, t)| t.abs().unwrap().sum_all().unwrap().to_scalar::<f32>().unwrap() > 0.0);
+    assert!(moved, "B starts at zero and must have trained");
+
+    let mut args_b = small_run_args(b.to_str().unwrap(), q);
+    args_b.extend(lora);
+    args_b.extend(["--set", "rl.iterations=2"]);
+    ok(&robofft(&args_b));
+    ok(&robofft(&["finetune", "--resume", b.to_str().unwrap(), "--set", "rl.iterations=4"]));
+    let f = "checkpoints/000004/pretrained_model/trained.safetensors";
+    assert!(std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap(), "the resumed LoRA run ends where the straight one does");
+
+    let e = dir.path().join("export");
+    ok(&robofft(&["export", "--run", a.to_str().unwrap(), "--out", e.to_str().unwrap(), "--layout", "lerobot"]));
+    let exported = candle_core::safetensors::load(e.join("model.safetensors"), &Device::Cpu).unwrap();
+    assert!(exported.keys().all(|k| !k.contains("lora")), "the export is a plain checkpoint");
+    let inputs = dir.path().join("in.safetensors");
+    write_inputs(&inputs, false);
+    let (o1, o2) = (dir.path().join("o1.safetensors"), dir.path().join("o2.safetensors"));
+    ok(&robofft(&["sample", "--checkpoint", pm.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", o1.to_str().unwrap()]));
+    ok(&robofft(&["sample", "--checkpoint", e.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", o2.to_str().unwrap()]));
+    let (x1, x2) = (candle_core::safetensors::load(&o1, &Device::Cpu).unwrap(), candle_core::safetensors::load(&o2, &Device::Cpu).unwrap());
+    let d = (&x1["actions"] - &x2["actions"]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    // Both merge W + α/r·B A in f32 the same way (at load, and while exporting): identical.
+    assert_eq!(d, 0.0, "export vs run checkpoint actions differ by {d}");
+
+    for (set, want) in [
+        ("rl.lora.rank=0", "rl.lora.rank = 0 is out of range"),
+        ("rl.lora.dropout=0.1", "rl.lora.dropout = 0.1 is not supported"),
+        ("rl.lora.targets=[\"qkv\"]", "`qkv` is not a Gemma linear"),
+        ("rl.lora.experts=[\"vision\"]", "`vision` is neither"),
+    ] {
+        let c = dir.path().join("c");
+        let mut args = small_run_args(c.to_str().unwrap(), q);
+        args.extend(["--set", "rl.train_scope=lora", "--set", set]);
+        let msg = err_of(&robofft(&args));
+        assert!(msg.contains(want), "{set}: {msg}");
+        assert!(!c.exists(), "a refused config leaves no run directory");
+    }
+}
