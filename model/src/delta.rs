@@ -97,7 +97,9 @@ fn short(h: &str) -> &str {
 pub fn read_trained(path: &Path, expected: &std::collections::BTreeMap<String, Vec<usize>>, device: &Device) -> Result<HashMap<String, Tensor>> {
     let t = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })?;
     let mut out = HashMap::with_capacity(t.len());
-    for (name, x) in t {
+    for (stored, x) in t {
+        // Written in the openpi-converted layout, where the token embedding is stored as its tied lm_head.
+        let name = if stored == crate::weights::TIED_LM_HEAD { crate::weights::EMBED.to_string() } else { stored };
         // A LoRA adapter is checked against the weight it adapts (its rank is the file's choice).
         if let Some(w) = crate::lora::adapted_weight(&name) {
             let shape = expected

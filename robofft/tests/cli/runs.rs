@@ -298,3 +298,34 @@ fn a_lora_run_saves_adapters_only_resumes_exactly_and_exports_merged() {
         assert!(!c.exists(), "a refused config leaves no run directory");
     }
 }
+
+/// Full scope: the checkpoint holds every tensor (the token embedding under its tied lm_head name, as the
+/// openpi-converted layout stores it) and still reads back: a resume ends where a straight run does, and the
+/// export samples what the run checkpoint samples.
+#[test]
+fn a_full_scope_run_resumes_exactly_and_exports() {
+    let dir = tempfile::tempdir().unwrap();
+    let quick = workspace_root().join("configs/quickstart.toml");
+    let q = quick.to_str().unwrap();
+    let (a, b) = (dir.path().join("a"), dir.path().join("b"));
+    let full = ["--set", "rl.train_scope=full", "--set", "rl.iterations=2"];
+    let mut args_a = small_run_args(a.to_str().unwrap(), q);
+    args_a.extend(full);
+    ok(&robofft(&args_a));
+    let mut args_b = small_run_args(b.to_str().unwrap(), q);
+    args_b.extend(full);
+    args_b.extend(["--set", "rl.iterations=1"]);
+    ok(&robofft(&args_b));
+    ok(&robofft(&["finetune", "--resume", b.to_str().unwrap(), "--set", "rl.iterations=2"]));
+    let f = "checkpoints/000002/pretrained_model/trained.safetensors";
+    assert!(std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap(), "the resumed full-scope run ends where the straight one does");
+    let e = dir.path().join("export");
+    ok(&robofft(&["export", "--run", a.to_str().unwrap(), "--out", e.to_str().unwrap()]));
+    let pm = a.join("checkpoints/000002/pretrained_model");
+    let inputs = dir.path().join("in.safetensors");
+    write_inputs(&inputs, false);
+    let (o1, o2) = (dir.path().join("o1.safetensors"), dir.path().join("o2.safetensors"));
+    ok(&robofft(&["sample", "--checkpoint", pm.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", o1.to_str().unwrap()]));
+    ok(&robofft(&["sample", "--checkpoint", e.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", o2.to_str().unwrap()]));
+    assert!(std::fs::read(&o1).unwrap() == std::fs::read(&o2).unwrap(), "export and run checkpoint sample the same actions");
+}
