@@ -1,6 +1,6 @@
 #!/usr/bin/env bash
 # The test suite, exactly as CI runs it: the reference venv, the LIBERO venv (+ headless rendering packages),
-# then every Rust test in release mode
+# then every Rust test in release mode, then the `cuda` feature checked (scripts/check_cuda.sh)
 # (the model tests are f32 numerics, far too slow unoptimised). One profile is built: release.
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -17,3 +17,5 @@ export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-1}"
 cargo fmt --all -- --check
 cargo clippy --release --workspace --all-targets -- -D warnings
 cargo test --release --workspace
+# The GPU build (`--features cuda`) checked against CUDA 13.4 from PyPI, so a GPU user's build is never broken.
+bash scripts/check_cuda.sh

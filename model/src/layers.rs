@@ -44,8 +44,10 @@ impl Module for Linear {
         // The low-rank path costs r·(in + out) per row instead of a merged in·out weight per step.
         let y = match &self.lora {
             Some((a, b, scale)) => {
+                // The scale goes on the small B, not on a [rows, out] product: one activation fewer kept per
+                // linear for the backward.
                 let x2 = x.reshape((rows, in_dim))?;
-                (y + (x2.matmul(&a.t()?)?.matmul(&b.t()?)? * *scale)?)?
+                (y + x2.matmul(&a.t()?)?.matmul(&(b * *scale)?.t()?)?)?
             }
             None => y,
         };
