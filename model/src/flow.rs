@@ -127,7 +127,7 @@ pub fn flow_matching_loss(
     let per_sample = match element_mask {
         None => per_element.flatten_from(1)?.mean(D::Minus1)?,
         Some(m) => {
-            let count = m.sum_all()?.to_scalar::<f32>()?;
+            let count = crate::host::scalar(&m.sum_all()?)? as f32;
             if count <= 0.0 {
                 return Err(Error::Input("the element mask selects no element".into()));
             }

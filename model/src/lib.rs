@@ -9,6 +9,7 @@ pub mod delta;
 pub mod error;
 pub mod flow;
 pub mod gemma;
+pub mod host;
 pub mod init;
 pub mod kernels;
 pub mod layers;

@@ -97,6 +97,6 @@ pub fn value_loss(values: &Tensor, old_values: &Tensor, returns: &Tensor, clip: 
     let clipped_v = (old_values + (values - old_values)?.clamp(-clip, clip)?)?;
     let l1 = huber(&(returns - values)?, delta)?;
     let l2 = huber(&(returns - &clipped_v)?, delta)?;
-    let frac = l2.gt(&l1)?.to_dtype(candle_core::DType::F32)?.mean_all()?.to_scalar::<f32>()? as f64;
+    let frac = robofft_model::host::scalar(&l2.gt(&l1)?.to_dtype(candle_core::DType::F32)?.mean_all()?)?;
     Ok((l1.maximum(&l2)?.mean_all()?, frac))
 }

@@ -95,11 +95,20 @@ impl GradAccumulator {
     }
     /// Global L2 norm; scales all gradients down to `max_norm` when above it. Returns the norm before.
     pub fn clip_global_norm(&mut self, max_norm: f64) -> Result<f64> {
-        let mut sq = 0f64;
+        // Summed on the device (in f64, in tensor order: the same figure as summing on the host), one copy to
+        // the host: not one synchronisation per trainable tensor.
+        let mut sq: Option<Tensor> = None;
         for g in self.grads.iter().flatten() {
-            sq += g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+            let s = g.sqr()?.sum_all()?.to_dtype(candle_core::DType::F64)?;
+            sq = Some(match sq {
+                Some(acc) => (acc + s)?,
+                None => s,
+            });
         }
-        let norm = sq.sqrt();
+        let norm = match sq {
+            Some(s) => robofft_model::host::scalar(&s)?.sqrt(),
+            None => 0.0,
+        };
         if max_norm > 0.0 && norm > max_norm {
             let s = max_norm / (norm + 1e-6);
             for g in self.grads.iter_mut().flatten() {

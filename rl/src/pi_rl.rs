@@ -113,7 +113,7 @@ pub fn flow_sde_rollout(
             let eps = gaussian(rng, x.dims(), x.device())?;
             let next = (&mean + (eps * std[k])?)?;
             let s = Tensor::full(std[k] as f32, next.dims(), next.device())?;
-            log_prob = masked_sum(&gaussian_log_prob(&next, &mean, &s)?, mask)?.to_vec1()?;
+            log_prob = robofft_model::host::to_vec1(&masked_sum(&gaussian_log_prob(&next, &mean, &s)?, mask)?)?;
             x = next;
         } else {
             x = transition_mean(&x, &v, grid[k], delta, 0.0)?;
@@ -203,7 +203,7 @@ pub fn flow_noise_rollout(
         x = next.detach();
         chain.push(x.clone());
     }
-    let log_prob = (total / (steps + 1) as f64)?.to_vec1()?;
+    let log_prob = robofft_model::host::to_vec1(&(total / (steps + 1) as f64)?)?;
     Ok(ChainSample { actions: x, chain, sde_step: None, log_prob })
 }
 
@@ -227,7 +227,7 @@ pub fn flow_noise_log_prob(model: &Pi0, head: &NoiseHead, cache: &PrefixCache, s
     let lp0 = masked_sum(&gaussian_log_prob(&chain[0], &chain[0].zeros_like()?, &ones)?, mask)?;
     let log_prob = ((lp_steps + lp0)? / (steps + 1) as f64)?;
     let entropy = ((std.sqr()? * (2.0 * std::f64::consts::PI * std::f64::consts::E))?.log()? * 0.5)?;
-    let n = mask.sum_all()?.to_scalar::<f32>()? as f64;
+    let n = robofft_model::host::scalar(&mask.sum_all()?)?;
     let entropy = (entropy.broadcast_mul(mask)?.flatten_from(1)?.sum(1)? / n)?.reshape((b, steps))?.mean(1)?;
     Ok((log_prob, entropy))
 }

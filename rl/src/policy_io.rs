@@ -83,7 +83,11 @@ impl PolicyIo {
     /// transforms make them: unnormalised, the delta dims made absolute with the env's raw state at the policy
     /// call (`AbsoluteActions`), cut to the env's width. `states[b]` is env b's raw state.
     pub fn env_actions(&self, chunks: &Tensor, states: &[&[f32]], steps: usize, env_dim: usize) -> Result<Vec<Vec<Vec<f32>>>> {
-        let rows: Vec<Vec<Vec<f32>>> = chunks.to_vec3()?;
+        self.env_actions_from_rows(robofft_model::host::to_vec3(chunks)?, states, steps, env_dim)
+    }
+
+    /// [`PolicyIo::env_actions`] of chunks already on the host ([B][H][A]).
+    pub fn env_actions_from_rows(&self, rows: Vec<Vec<Vec<f32>>>, states: &[&[f32]], steps: usize, env_dim: usize) -> Result<Vec<Vec<Vec<f32>>>> {
         ensure!(rows.len() == states.len(), "{} chunks for {} states", rows.len(), states.len());
         rows.into_iter()
             .zip(states)

@@ -36,9 +36,9 @@ pub fn clipped_objective(log_ratio: &Tensor, advantages: &Tensor, c: ClipConfig)
         per_sample
     };
     let loss = per_sample.mean_all()?;
-    let r: Vec<f32> = ratio.to_vec1()?;
-    let a: Vec<f32> = advantages.to_vec1()?;
-    let lr: Vec<f32> = log_ratio.to_vec1()?;
+    // The ratio statistics' inputs in one device → host copy.
+    let rows = robofft_model::host::to_vec2::<f32>(&Tensor::stack(&[ratio.detach(), advantages.detach(), log_ratio.detach()], 0)?)?;
+    let [r, a, lr]: [Vec<f32>; 3] = rows.try_into().map_err(|_| candle_core::Error::Msg("ratio statistics: three rows expected".into()))?;
     let n = r.len().max(1) as f64;
     let clipped_n = r.iter().zip(&a).filter(|(&r, &a)| is_clipped(r as f64, a as f64, c)).count();
     let stats = RatioStats {

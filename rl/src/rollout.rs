@@ -49,9 +49,10 @@ pub fn executed_mask(horizon: usize, action_dim: usize, steps: usize, dims: usiz
     Ok((element_weights(horizon, action_dim, steps, dims, device)? * dims as f64)?)
 }
 
-fn flat(t: &Tensor) -> Result<Vec<Vec<f32>>> {
-    let b = t.dim(0)?;
-    Ok(t.reshape((b, ()))?.to_vec2()?)
+/// Chain steps [B, H, A] each → [step][b] flat rows, in one device → host copy for all the steps.
+fn flat_steps(steps: &[&Tensor]) -> Result<Vec<Vec<Vec<f32>>>> {
+    let b = steps[0].dim(0)?;
+    Ok(robofft_model::host::to_vec3(&Tensor::stack(steps, 0)?.reshape((steps.len(), b, ()))?)?)
 }
 
 pub struct ChunkDecision {
@@ -71,7 +72,7 @@ pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env
     let b = obs.len();
     let (h, a) = (m.cfg.action_horizon, m.cfg.action_dim);
     let values = match policy.value_head {
-        Some(vh) => vh.forward(&value_features(m, &cache, &o.state)?)?.to_vec1()?,
+        Some(vh) => robofft_model::host::to_vec1(&vh.forward(&value_features(m, &cache, &o.state)?)?)?,
         None => vec![0.0; b],
     };
     let noise = gaussian(rng, &[b, h, a], &dev)?;
@@ -83,14 +84,15 @@ pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env
         RolloutSampler::FlowSde { noise_level } => {
             let s = flow_sde_rollout(m, &cache, &o.state, &noise, k, noise_level, &mask, rng)?;
             let ks = s.sde_step.unwrap_or(0);
-            let (xk, xn) = (flat(&s.chain[ks])?, flat(&s.chain[ks + 1])?);
+            let mut pair = flat_steps(&[&s.chain[ks], &s.chain[ks + 1]])?.into_iter();
+            let (xk, xn) = (pair.next().unwrap_or_default(), pair.next().unwrap_or_default());
             let chain = xk.into_iter().zip(xn).map(|(a, b)| vec![a, b]).collect();
             (s.actions, chain, ks, s.log_prob)
         }
         RolloutSampler::FlowNoise => {
             let head = policy.noise_head.ok_or_else(|| anyhow::anyhow!("the flow_noise sampler needs a noise head"))?;
             let s = flow_noise_rollout(m, head, &cache, &o.state, &noise, k, &mask, rng)?;
-            let per_step: Vec<Vec<Vec<f32>>> = s.chain.iter().map(flat).collect::<Result<_>>()?;
+            let per_step = flat_steps(&s.chain.iter().collect::<Vec<_>>())?;
             let chain = (0..b).map(|i| per_step.iter().map(|st| st[i].clone()).collect()).collect();
             (s.actions, chain, 0, s.log_prob)
         }
@@ -132,8 +134,10 @@ pub fn collect(
             let batch: Vec<&EnvObservation> = active.iter().map(|&i| &obs[i]).collect();
             let d = decide(policy, cfg, &batch, dims, rng)?;
             let states: Vec<&[f32]> = batch.iter().map(|o| o.state.as_slice()).collect();
-            let plan = policy.io.env_actions(&d.chunks, &states, cfg.replan_steps, dims)?;
-            let chunks = flat(&d.chunks)?;
+            // One copy of the chunks serves the env actions and the stored samples.
+            let rows: Vec<Vec<Vec<f32>>> = robofft_model::host::to_vec3(&d.chunks)?;
+            let chunks: Vec<Vec<f32>> = rows.iter().map(|c| c.concat()).collect();
+            let plan = policy.io.env_actions_from_rows(rows, &states, cfg.replan_steps, dims)?;
             let mut reward = vec![0f32; active.len()];
             let mut ended = vec![None; active.len()];
             let start_obs: Vec<EnvObservation> = active.iter().map(|&i| obs[i].clone()).collect();
@@ -195,7 +199,7 @@ pub fn collect(
             let batch: Vec<&EnvObservation> = truncated_last.iter().map(|(_, o)| o).collect();
             let o = policy.io.observation(&batch, policy.model.device())?;
             let cache = policy.model.prefix_cache(&o)?.detach();
-            let v: Vec<f32> = vh.forward(&value_features(policy.model, &cache, &o.state)?)?.to_vec1()?;
+            let v: Vec<f32> = robofft_model::host::to_vec1(&vh.forward(&value_features(policy.model, &cache, &o.state)?)?)?;
             for ((idx, _), v) in truncated_last.iter().zip(v) {
                 samples[*idx].bootstrap_value = v;
             }

@@ -176,7 +176,8 @@ impl Trainer {
         self.episode_counter = c;
     }
 
-    fn policy<'a>(&'a self, io: &'a PolicyIo) -> Policy<'a> {
+    /// θ with its heads, as a rollout calls it.
+    pub fn policy<'a>(&'a self, io: &'a PolicyIo) -> Policy<'a> {
         Policy { model: &self.model, io, value_head: Some(&self.value_head), noise_head: self.noise_head.as_ref() }
     }
 
@@ -343,14 +344,14 @@ impl Trainer {
         // With the VLM frozen the prefix is the same for θ, θ_old and θ_ref: computed once, without a graph.
         let cache = models.theta_cache(&mb.obs)?;
         let PolicyLoss { loss: policy_loss, stats, mut extra } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, &mut self.rng)?;
-        extra.push((key::POLICY_LOSS.into(), policy_loss.to_scalar::<f32>()? as f64));
+        extra.push((key::POLICY_LOSS.into(), robofft_model::host::scalar(&policy_loss)?));
         // Critic on detached expert features of the current θ.
         let feats = value_features(m, &cache.detach(), &mb.obs.state)?;
         let values = self.value_head.forward(&feats)?;
         let old_v = Tensor::from_vec(batch.iter().map(|s| s.value).collect::<Vec<f32>>(), batch.len(), &dev)?;
         let rets = Tensor::from_vec(batch.iter().map(|s| s.ret).collect::<Vec<f32>>(), batch.len(), &dev)?;
         let (vloss, vclip) = value_loss(&values, &old_v, &rets, cfg.critic.value_clip, cfg.critic.huber_delta)?;
-        extra.push((key::VALUE_LOSS.into(), vloss.to_scalar::<f32>()? as f64));
+        extra.push((key::VALUE_LOSS.into(), robofft_model::host::scalar(&vloss)?));
         extra.push((key::VALUE_CLIP_RATIO.into(), vclip));
         Ok(((policy_loss + vloss)?, stats, extra))
     }

@@ -16,7 +16,8 @@ use std::time::Instant;
 pub struct BenchArgs {
     /// What to measure: `model` (sampling, FM loss), `rl` (policy-update cost per chunk sample), `memory`
     /// (peak RSS of an update per scope and size, projection for π0), `precision` (bf16-stored frozen weights
-    /// against f32: actions, loss, gradients, bytes) or `libero` (env steps/s for 1 and 2 workers, bridge overhead).
+    /// against f32: actions, loss, gradients, bytes), `device` (the tiny π0/π0.5 on `--device` against the CPU,
+    /// bound 1e-4) or `libero` (env steps/s for 1 and 2 workers, bridge overhead).
     #[arg(default_value = "model")]
     what: String,
     /// Comma-separated presets.
@@ -54,7 +55,7 @@ pub struct BenchArgs {
     case: String,
 }
 
-fn device_name(d: &Device) -> &'static str {
+pub fn device_name(d: &Device) -> &'static str {
     if d.is_cpu() {
         "CPU"
     } else {
@@ -109,6 +110,9 @@ pub fn run(args: BenchArgs) -> Result<()> {
         let dir = args.checkpoint.as_deref().ok_or_else(|| anyhow::anyhow!("bench checkpoint needs --checkpoint DIR"))?;
         return bench_checkpoint(dir, &args, &device);
     }
+    if args.what == "device" {
+        return crate::bench_device::run(&device);
+    }
     if args.what == "precision" {
         return crate::bench_precision::run(&args.presets, args.batch, &device);
     }
@@ -132,7 +136,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         });
     }
     if args.what != "model" {
-        bail!("unknown benchmark `{}`; available: model, rl, memory, precision, checkpoint, libero", args.what);
+        bail!("unknown benchmark `{}`; available: model, rl, memory, precision, device, checkpoint, libero", args.what);
     }
     println!(
         "robofft bench model — batch {}, f32 {}, {} threads, median of {} reps",

@@ -1,6 +1,7 @@
 //! `robofft`: finetune π0-style VLA policies with forward-process RL, evaluate them on LIBERO.
 
 mod bench;
+mod bench_device;
 mod bench_libero;
 mod bench_memory;
 mod bench_precision;

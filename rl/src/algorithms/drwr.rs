@@ -34,10 +34,11 @@ impl PolicyObjective for Drwr {
         let w = loss_weights(cfg, mb)?;
         let l_theta = surrogate_loss(models.theta, theta_cache, &mb.obs.state, &mb.actions, &draws, &w)?;
         let b = mb.len();
-        let weights: Vec<f32> = mb.advantages.to_vec1::<f32>()?.iter().map(|&a| (a as f64 / cfg.drwr.temperature).min(3.0).exp() as f32).collect();
+        let weights: Vec<f32> =
+            robofft_model::host::to_vec1::<f32>(&mb.advantages)?.iter().map(|&a| (a as f64 / cfg.drwr.temperature).min(3.0).exp() as f32).collect();
         let mean = weights.iter().sum::<f32>() / b as f32;
         let wt = Tensor::from_vec(weights.iter().map(|x| x / mean).collect::<Vec<f32>>(), b, mb.actions.device())?;
-        let extra = vec![(key::FM_LOSS.to_string(), l_theta.mean_all()?.to_scalar::<f32>()? as f64)];
+        let extra = vec![(key::FM_LOSS.to_string(), robofft_model::host::scalar(&l_theta.mean_all()?)?)];
         let stats = RatioStats { ratio_mean: 1.0, ratio_min: 1.0, ratio_max: 1.0, ..Default::default() };
         Ok(PolicyLoss { loss: (l_theta * wt)?.mean_all()?, stats, extra })
     }

@@ -44,7 +44,7 @@ impl PolicyObjective for FlowNoise {
         let clip = ClipConfig { clip_low: cfg.ppo.clip_low, clip_high: cfg.ppo.clip_high, beta_neg: cfg.ppo.beta_neg };
         let (pg, stats) = clipped_objective(&(lp - &mb.old_log_prob)?, &mb.advantages, clip)?;
         let ent = ent.mean_all()?;
-        let extra = vec![(key::ENTROPY.to_string(), ent.to_scalar::<f32>()? as f64)];
+        let extra = vec![(key::ENTROPY.to_string(), robofft_model::host::scalar(&ent)?)];
         Ok(PolicyLoss { loss: (pg - (ent * cfg.pi_rl.entropy_bonus)?)?, stats, extra })
     }
 }

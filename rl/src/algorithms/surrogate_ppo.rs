@@ -57,12 +57,12 @@ impl PolicyObjective for SurrogatePpo {
         let s = surrogate_log_ratio(&l_old, &l_theta, sc.alpha_ratio, sc.log_ratio_clamp)?;
         let clip = ClipConfig { clip_low: cfg.ppo.clip_low, clip_high: cfg.ppo.clip_high, beta_neg: cfg.ppo.beta_neg };
         let (mut loss, stats) = clipped_objective(&s, &mb.advantages, clip)?;
-        let mut extra = vec![(key::SURROGATE_LOSS.to_string(), l_theta.mean_all()?.to_scalar::<f32>()? as f64)];
+        let mut extra = vec![(key::SURROGATE_LOSS.to_string(), robofft_model::host::scalar(&l_theta.mean_all()?)?)];
         if sc.kl_beta > 0.0 {
             let ref_cache = models.frozen_cache(models.reference, theta_cache, &mb.obs)?;
             let l_ref = surrogate_loss(models.reference, &ref_cache, state, &mb.actions, &draws, &w)?;
             let kl = kl_to_reference(&l_theta, &l_ref, sc.alpha_ratio, sc.kl_estimator)?.mean_all()?;
-            extra.push((key::KL_REF.into(), kl.to_scalar::<f32>()? as f64));
+            extra.push((key::KL_REF.into(), robofft_model::host::scalar(&kl)?));
             loss = (loss + (kl * sc.kl_beta)?)?;
         }
         Ok(PolicyLoss { loss, stats, extra })

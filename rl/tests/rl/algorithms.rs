@@ -83,3 +83,71 @@ fn lora_scope_trains_adapters_and_projections_only() -> R<()> {
     }
     Ok(())
 }
+
+/// Device → host copies (`robofft_model::host`, each a synchronisation on a GPU), counted here on the CPU: one
+/// policy call (and turning its chunks into env actions) makes the same fixed few whatever the batch and the
+/// number of denoising steps, for each rollout sampler; an update makes a fixed few per micro-batch, the same
+/// for expert and full scope (the gradient norm is summed on the device, not copied per tensor).
+#[test]
+fn host_copies_are_a_fixed_few_per_policy_call_and_per_micro_batch() -> R<()> {
+    use robofft_model::host::copies;
+    use robofft_rl::config::TrainScope;
+    use robofft_rl::rollout::decide;
+    let cfg = Pi0Config::tiny();
+    let start = LoadedPolicy::random(cfg.clone(), 3, None, &dev())?;
+    let small = |preset: &str| -> RlConfig {
+        let mut rl = RlConfig::preset(preset).unwrap();
+        (rl.rollout.num_envs, rl.rollout.episodes_per_env, rl.rollout.denoise_steps) = (4, 1, 3);
+        (rl.ppo.update_epochs, rl.ppo.minibatch_size, rl.ppo.micro_batch_size) = (1, 8, 8);
+        rl.surrogate.n_mc = 2;
+        rl.critic.hidden = vec![16];
+        rl
+    };
+    // ODE (fpo), Flow-SDE (robofft's VLA preset) and Flow-Noise rollouts: values, actions, and the chain's
+    // log-prob and steps where the sampler has them.
+    for (preset, at_most) in [("fpo", 2), ("robofft", 4), ("pi_rl_flow_noise", 4)] {
+        let rl = small(preset);
+        let trainer = Trainer::new(rl.clone(), &cfg, start.params.clone(), &dev())?;
+        let mut counts = Vec::new();
+        for (n_envs, steps) in [(2, 2), (6, 7)] {
+            let mut env = Arena::new(arena_config(&cfg), n_envs);
+            let obs: Vec<_> = (0..n_envs).map(|i| env.reset(i, i as u64)).collect::<anyhow::Result<_>>()?;
+            let refs: Vec<_> = obs.iter().collect();
+            let states: Vec<&[f32]> = obs.iter().map(|o| o.state.as_slice()).collect();
+            let mut rc = rl.rollout.clone();
+            rc.denoise_steps = steps;
+            let policy = trainer.policy(&start.io);
+            let mut rng = rand::rngs::StdRng::seed_from_u64(0);
+            let before = copies();
+            let d = decide(&policy, &rc, &refs, 2, &mut rng)?;
+            policy.io.env_actions(&d.chunks, &states, rc.replan_steps, 2)?;
+            counts.push(copies() - before);
+        }
+        println!("{preset}: {counts:?} device → host copies per policy call for (2 envs, 2 steps) and (6 envs, 7 steps)");
+        assert_eq!(counts[0], counts[1], "{preset}: copies per policy call depend on the batch or the steps: {counts:?}");
+        assert!(counts[0] <= at_most, "{preset}: {} copies per policy call (at most {at_most})", counts[0]);
+    }
+    // The update: the same rollout (same start, same seed) through expert and full scope, one and two epochs.
+    let mut per_scope = Vec::new();
+    for scope in [TrainScope::Expert, TrainScope::Full] {
+        let mut by_epochs = Vec::new();
+        for epochs in [1, 2] {
+            let mut rl = small("robofft");
+            (rl.train_scope, rl.ppo.update_epochs) = (scope, epochs);
+            let mut trainer = Trainer::new(rl, &cfg, start.params.clone(), &dev())?;
+            let mut env = Arena::new(arena_config(&cfg), 4);
+            let rollout = trainer.collect(&start.io, &mut env)?;
+            let micro_batches = rollout.samples.len().div_ceil(8);
+            let before = copies();
+            trainer.update(&start.io, rollout)?;
+            by_epochs.push((copies() - before, micro_batches));
+        }
+        let ((c1, mb), (c2, _)) = (by_epochs[0], by_epochs[1]);
+        let per_epoch = c2 - c1;
+        println!("{scope:?}: update copies {c1} (1 epoch) / {c2} (2 epochs) for {mb} micro-batches per epoch");
+        assert!(per_epoch as usize <= 10 * mb, "{scope:?}: {per_epoch} copies per epoch of {mb} micro-batches");
+        per_scope.push(by_epochs);
+    }
+    assert_eq!(per_scope[0], per_scope[1], "expert and full scope copy differently: {per_scope:?}");
+    Ok(())
+}

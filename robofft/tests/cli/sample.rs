@@ -128,3 +128,16 @@ fn sample_reports_bad_inputs() {
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("truncated or corrupt"), "{err}");
 }
+
+/// `bench device` (what `scripts/bench_gpu.sh` runs first on a GPU): against itself the CPU agrees exactly for
+/// both variants and both precisions; a build without `cuda` says how to get one instead of running.
+#[test]
+fn bench_device_compares_a_device_with_the_cpu() {
+    let out = ok(&robofft(&["bench", "device", "--device", "cpu"]));
+    assert_eq!(out.lines().filter(|l| l.trim_end().ends_with(" ok")).count(), 4, "{out}");
+    assert!(out.contains("tiny-pi05") && out.contains("bf16"), "{out}");
+    if !cfg!(feature = "cuda") {
+        let e = err_of(&robofft(&["bench", "device", "--device", "cuda"]));
+        assert!(e.contains("--features cuda"), "{e}");
+    }
+}
