@@ -9,7 +9,8 @@
 # ../shared/docs/gpu.md) and carry the binary.
 # Steps, each stopping the script when it fails:
 #   0. the machine: nvidia-smi, the driver's CUDA version, the CUDA libraries the loader sees; whether BIN loads
-#   1. device parity: `bench device` — tiny π0 and π0.5, f32 and bf16-stored weights, CUDA vs CPU, bound 1e-4
+#   1. device parity: `bench device` — tiny π0 and π0.5, f32, bf16 storage and bf16 compute, CUDA vs CPU, bounds
+#      1e-4 (f32, bf16 storage) and 0.05 (bf16 compute)
 #   2. real-size π0 sampling latency: `bench model --presets pi0 --batch 1` (LIBERO's two views, the third camera
 #      slot masked; 10 ODE steps; anchors: 32.9 ms on an RTX 4090 with hand-written Triton kernels, openpi with
 #      torch.compile about 65 ms)

@@ -17,11 +17,13 @@ pub struct Linear {
     pub bias: Option<Tensor>,
     /// A LoRA adapter (`lora.rs`): `A` [r, in], `B` [out, r] and α / r, added as `scale · B (A x)`.
     pub lora: Option<(Tensor, Tensor, f64)>,
+    /// Run the product in bf16 (a bf16-stored frozen weight under `Precision::Bf16Compute`).
+    pub bf16_compute: bool,
 }
 
 impl Linear {
     pub fn new(weight: Tensor, bias: Option<Tensor>) -> Self {
-        Self { weight, bias, lora: None }
+        Self { weight, bias, lora: None, bf16_compute: false }
     }
     pub fn out_dim(&self) -> usize {
         self.weight.dims()[0]
@@ -35,8 +37,14 @@ impl Module for Linear {
         let rows = x.elem_count() / in_dim;
         // A frozen weight may be stored in bf16 (half the memory); the product runs in the input's dtype, one
         // widened weight at a time.
-        let w = self.weight.to_dtype(x.dtype())?;
-        let y = x.reshape((rows, in_dim))?.matmul(&w.t()?)?;
+        let x2 = x.reshape((rows, in_dim))?;
+        let y = if self.bf16_compute {
+            // openpi's frozen-weight products: bf16 operands; the result back in the activations' dtype, so
+            // norms, softmax, RoPE and the loss stay f32.
+            x2.to_dtype(DType::BF16)?.matmul(&self.weight.t()?)?.to_dtype(x.dtype())?
+        } else {
+            x2.matmul(&self.weight.to_dtype(x.dtype())?.t()?)?
+        };
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
             None => y,
@@ -46,7 +54,6 @@ impl Module for Linear {
             Some((a, b, scale)) => {
                 // The scale goes on the small B, not on a [rows, out] product: one activation fewer kept per
                 // linear for the backward.
-                let x2 = x.reshape((rows, in_dim))?;
                 (y + x2.matmul(&a.t()?)?.matmul(&(b * *scale)?.t()?)?)?
             }
             None => y,

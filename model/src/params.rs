@@ -30,16 +30,18 @@ pub struct Params {
     recorded: Option<Arc<Mutex<Shapes>>>,
     /// α of the LoRA adapters the store holds (`lora.rs`); unused without adapters.
     lora_alpha: Option<f64>,
+    /// Products with bf16-stored weights run in bf16 (`Precision::Bf16Compute`).
+    bf16_compute: bool,
 }
 
 impl Params {
     pub fn new(tensors: HashMap<String, Tensor>) -> Self {
-        Self { tensors, recorded: None, lora_alpha: None }
+        Self { tensors, recorded: None, lora_alpha: None, bf16_compute: false }
     }
 
     /// A store that holds nothing and records what a model built from it asks for.
     pub fn recorder() -> Self {
-        Self { tensors: HashMap::new(), recorded: Some(Arc::default()), lora_alpha: None }
+        Self { tensors: HashMap::new(), recorded: Some(Arc::default()), lora_alpha: None, bf16_compute: false }
     }
 
     /// What a recording store was asked for: canonical name → shape.
@@ -69,6 +71,11 @@ impl Params {
     pub fn add_lora(&mut self, adapters: HashMap<String, Tensor>, alpha: f64) {
         self.tensors.extend(adapters);
         self.lora_alpha = Some(alpha);
+    }
+
+    /// Whether a model built from this store runs its bf16-stored weights' products in bf16.
+    pub fn set_bf16_compute(&mut self, on: bool) {
+        self.bf16_compute = on;
     }
 
     pub fn lora_alpha(&self) -> Option<f64> {
@@ -116,7 +123,7 @@ impl Params {
             let t = if t.is_variable() { t.detach().copy()? } else { t.clone() };
             tensors.insert(k.clone(), t);
         }
-        Ok(Self { tensors, recorded: self.recorded.clone(), lora_alpha: self.lora_alpha })
+        Ok(Self { tensors, recorded: self.recorded.clone(), lora_alpha: self.lora_alpha, bf16_compute: self.bf16_compute })
     }
 }
 
@@ -152,6 +159,7 @@ impl ParamView<'_> {
         let p = self.pp(name);
         let b = if bias { Some(p.get("bias", &[out_dim])?) } else { None };
         let mut lin = Linear::new(p.get("weight", &[out_dim, in_dim])?, b);
+        lin.bf16_compute = self.params.bf16_compute && lin.weight.dtype() == DType::BF16;
         if let (Some(a), Some(alpha)) = (self.params.tensors.get(&p.full("lora_A")), self.params.lora_alpha) {
             let rank = a.dim(0)?;
             lin.lora = Some((p.get("lora_A", &[rank, in_dim])?, p.get("lora_B", &[out_dim, rank])?, crate::lora::scale(alpha, rank)));

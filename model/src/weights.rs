@@ -243,7 +243,12 @@ pub fn inspect(path: &Path, cfg: &Pi0Config) -> Result<WeightsHeader> {
 pub enum Precision {
     #[default]
     F32,
+    /// Frozen matrices stored in bf16, every product in f32 (each weight widened at use).
     Bf16,
+    /// Frozen matrices stored in bf16 and their products run in bf16 (the input rounded to bf16, the result
+    /// widened back), as openpi runs its frozen weights; everything else as `Bf16`.
+    #[serde(rename = "bf16-compute")]
+    Bf16Compute,
 }
 
 impl Precision {
@@ -251,6 +256,7 @@ impl Precision {
         match s {
             "f32" => Some(Precision::F32),
             "bf16" => Some(Precision::Bf16),
+            "bf16-compute" => Some(Precision::Bf16Compute),
             _ => None,
         }
     }
@@ -258,16 +264,22 @@ impl Precision {
         match self {
             Precision::F32 => "f32",
             Precision::Bf16 => "bf16",
+            Precision::Bf16Compute => "bf16-compute",
         }
+    }
+
+    /// Whether the bf16-stored matrices' products run in bf16 (`Params::set_bf16_compute`).
+    pub fn computes_in_bf16(self) -> bool {
+        self == Precision::Bf16Compute
     }
 
     /// The dtype tensor `name` of `shape` is kept in: f32 for what `trainable` selects (master weights for
     /// the optimiser) and for every vector (norm scales, biases, adaRMS offsets: tiny and precision-sensitive);
-    /// under `Bf16`, bf16 for the frozen matrices — 90 % of π0's bytes with the expert scope. Compute stays in
-    /// f32: each product widens its weight (`Linear`).
+    /// under `Bf16` and `Bf16Compute`, bf16 for the frozen matrices — 90 % of π0's bytes with the expert
+    /// scope. Under `Bf16` each product widens its weight (`Linear`); under `Bf16Compute` it runs in bf16.
     pub fn storage(self, name: &str, shape: &[usize], trainable: &dyn Fn(&str) -> bool) -> DType {
         match self {
-            Precision::Bf16 if shape.len() >= 2 && !trainable(name) => DType::BF16,
+            Precision::Bf16 | Precision::Bf16Compute if shape.len() >= 2 && !trainable(name) => DType::BF16,
             _ => DType::F32,
         }
     }

@@ -25,6 +25,7 @@ struct Outcome {
 fn measure(cfg: &Pi0Config, precision: Precision, batch: usize, device: &Device) -> Result<Outcome> {
     let mut params = Params::new(random_weights(cfg, 0, device)?);
     params.store_as(&|n, s| precision.storage(n, s, &is_action_expert_param))?;
+    params.set_bf16_compute(precision.computes_in_bf16());
     let vars = params.make_trainable(is_action_expert_param)?;
     let weight_bytes = params.tensors().values().map(|t| t.elem_count() * t.dtype().size_in_bytes()).sum();
     let model = Pi0::new(cfg, &params, device)?;
@@ -59,33 +60,36 @@ fn norm(v: &[f32]) -> f64 {
 }
 
 pub fn run(presets: &str, batch: usize, device: &Device) -> Result<()> {
-    println!("robofft bench precision — bf16-stored frozen weights vs f32 (compute f32), expert scope, batch {batch}, random weights (seed 0):");
+    println!("robofft bench precision — bf16-stored frozen weights vs f32, products in f32 (bf16) or in bf16 (bf16-compute), expert scope, batch {batch}, random weights (seed 0):");
     println!("  10-step ODE chunk, FM loss over 4 (t, ε) per chunk and its gradient on the trainable expert, weights' resident bytes, sampling time");
     println!(
-        "  {:<9} {:>10} {:>12} {:>8} {:>10} {:>13} {:>13} {:>13} {:>9} {:>9}",
-        "model", "max|Δa|", "max|Δa|/|a|", "|ΔL|/L", "‖Δg‖/‖g‖", "cos(g16,g32)", "weights f32", "weights bf16", "sample32", "sample16"
+        "  {:<9} {:<12} {:>10} {:>12} {:>8} {:>10} {:>13} {:>13} {:>13} {:>9} {:>9}",
+        "model", "precision", "max|Δa|", "max|Δa|/|a|", "|ΔL|/L", "‖Δg‖/‖g‖", "cos(g16,g32)", "weights f32", "weights bf16", "sample32", "sample16"
     );
     for name in presets.split(',').map(str::trim) {
         let cfg = Pi0Config::preset(name).ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
         let f = measure(&cfg, Precision::F32, batch, device)?;
-        let b = measure(&cfg, Precision::Bf16, batch, device)?;
-        let da = f.actions.iter().zip(&b.actions).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
-        let amax = f.actions.iter().map(|x| x.abs()).fold(0f32, f32::max);
-        let diff: Vec<f32> = f.grads.iter().zip(&b.grads).map(|(x, y)| x - y).collect();
-        let dot: f64 = f.grads.iter().zip(&b.grads).map(|(&x, &y)| x as f64 * y as f64).sum();
-        println!(
-            "  {:<9} {:>10.2e} {:>12.2e} {:>8.1e} {:>10.2e} {:>13.6} {:>9.1} MB {:>10.1} MB {:>8.2}s {:>8.2}s",
-            name,
-            da,
-            da / amax,
-            ((f.loss - b.loss) / f.loss).abs(),
-            norm(&diff) / norm(&f.grads),
-            dot / (norm(&f.grads) * norm(&b.grads)),
-            f.weight_bytes as f64 / 1e6,
-            b.weight_bytes as f64 / 1e6,
-            f.sample_secs,
-            b.sample_secs
-        );
+        for precision in [Precision::Bf16, Precision::Bf16Compute] {
+            let b = measure(&cfg, precision, batch, device)?;
+            let da = f.actions.iter().zip(&b.actions).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+            let amax = f.actions.iter().map(|x| x.abs()).fold(0f32, f32::max);
+            let diff: Vec<f32> = f.grads.iter().zip(&b.grads).map(|(x, y)| x - y).collect();
+            let dot: f64 = f.grads.iter().zip(&b.grads).map(|(&x, &y)| x as f64 * y as f64).sum();
+            println!(
+                "  {:<9} {:<12} {:>10.2e} {:>12.2e} {:>8.1e} {:>10.2e} {:>13.6} {:>9.1} MB {:>10.1} MB {:>8.2}s {:>8.2}s",
+                name,
+                precision.name(),
+                da,
+                da / amax,
+                ((f.loss - b.loss) / f.loss).abs(),
+                norm(&diff) / norm(&f.grads),
+                dot / (norm(&f.grads) * norm(&b.grads)),
+                f.weight_bytes as f64 / 1e6,
+                b.weight_bytes as f64 / 1e6,
+                f.sample_secs,
+                b.sample_secs
+            );
+        }
     }
     Ok(())
 }

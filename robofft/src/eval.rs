@@ -25,7 +25,8 @@ pub struct EvalArgs {
     /// Checkpoint directory or Hugging Face hub id.
     #[arg(long)]
     checkpoint: String,
-    /// `f32`, or `bf16`: the weights' matrices kept in bf16 (half the memory; compute stays f32).
+    /// `f32`; `bf16`: the weights' matrices kept in bf16 (half the memory; products in f32); `bf16-compute`:
+    /// kept and multiplied in bf16, as openpi runs its frozen weights.
     #[arg(long, default_value = "f32")]
     precision: String,
     #[arg(long, default_value = "main")]
@@ -85,6 +86,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     };
     let precision = crate::policy::parse_precision(&args.precision)?;
     let mut policy = resolve_policy(&args.checkpoint, &args.revision, args.tokenizer.as_deref(), 0, &dev, &|n, s| precision.storage(n, s, &|_| false))?;
+    policy.params.set_bf16_compute(precision.computes_in_bf16());
     if let Some(d) = args.delta_actions {
         policy.io.delta_action_mask = robofft_model::checkpoint::delta_mask(d);
     }

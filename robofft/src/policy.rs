@@ -56,9 +56,9 @@ pub fn resolve_policy(
     Ok(builtin)
 }
 
-/// `--precision f32|bf16`.
+/// `--precision f32|bf16|bf16-compute`.
 pub fn parse_precision(s: &str) -> Result<robofft_model::weights::Precision> {
-    robofft_model::weights::Precision::parse(s).with_context(|| format!("--precision `{s}` is not one of f32, bf16"))
+    robofft_model::weights::Precision::parse(s).with_context(|| format!("--precision `{s}` is not one of f32, bf16, bf16-compute"))
 }
 
 /// The HF hub cache root: `$HF_HUB_CACHE`, `$HUGGINGFACE_HUB_CACHE`, `$HF_HOME/hub`, `$XDG_CACHE_HOME/huggingface/hub`,

@@ -49,8 +49,9 @@ pub struct PolicySection {
     /// `paligemma_tokenizer.model`); default: beside the weights, else `~/.cache/openpi/`.
     #[serde(default)]
     pub tokenizer: Option<PathBuf>,
-    /// `f32` (default), or `bf16`: frozen weight matrices kept in bf16 as openpi keeps them (half the real π0's
-    /// resident memory); trainable tensors, their optimiser state and all compute stay f32.
+    /// `f32` (default); `bf16`: frozen weight matrices kept in bf16 as openpi keeps them (half the real π0's
+    /// resident memory), their products in f32; `bf16-compute`: their products in bf16 too, as openpi runs them.
+    /// Trainable tensors, their optimiser state, norms, softmax, RoPE, the time embedding and the loss stay f32.
     #[serde(default)]
     pub precision: robofft_model::weights::Precision,
 }

@@ -129,6 +129,7 @@ impl Run {
     pub fn open(cfg: RunConfig, rd: RunDir) -> Result<Self> {
         let device = crate::device::parse(&cfg.run.device)?;
         let mut start = start_policy(&cfg, &rd, &device)?;
+        start.params.set_bf16_compute(cfg.policy.precision.computes_in_bf16());
         cfg.policy.apply(&mut start.io);
         println!(
             "[finetune] run {} — policy {}, {:?} on {:?} with {} envs, {} iterations, {}",

@@ -18,7 +18,8 @@ pub struct SampleArgs {
     device: String,
     #[arg(long)]
     checkpoint: PathBuf,
-    /// `f32`, or `bf16`: the weights' matrices kept in bf16 (half the memory; compute stays f32).
+    /// `f32`; `bf16`: the weights' matrices kept in bf16 (half the memory; products in f32); `bf16-compute`:
+    /// kept and multiplied in bf16, as openpi runs its frozen weights.
     #[arg(long, default_value = "f32")]
     precision: String,
     #[arg(long)]
@@ -72,7 +73,8 @@ pub fn run(args: SampleArgs) -> Result<()> {
     let device = crate::device::parse(&args.device)?;
     let precision = crate::policy::parse_precision(&args.precision)?;
     let ck = Checkpoint::open(&args.checkpoint)?;
-    let params = robofft_model::Params::new(ck.load_weights_stored(&device, &|n, s| precision.storage(n, s, &|_| false))?.tensors);
+    let mut params = robofft_model::Params::new(ck.load_weights_stored(&device, &|n, s| precision.storage(n, s, &|_| false))?.tensors);
+    params.set_bf16_compute(precision.computes_in_bf16());
     let model = robofft_model::Pi0::new(&ck.config, &params, &device)?;
     let inputs = candle_core::safetensors::load(&args.inputs, &device).with_context(|| format!("reading {}", args.inputs.display()))?;
     let p = &args.inputs;

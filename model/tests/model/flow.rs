@@ -88,6 +88,7 @@ fn bf16_frozen_weights_run_train_and_stay_close_to_f32() -> R<()> {
         let run = |precision: Precision| -> R<(Tensor, f32, Vec<f32>, Params)> {
             let mut params = Params::new(tensors.clone());
             params.store_as(&|n, s| precision.storage(n, s, &is_action_expert_param))?;
+            params.set_bf16_compute(precision.computes_in_bf16());
             let vars = params.make_trainable(is_action_expert_param)?;
             let model = Pi0::new(&cfg, &params, &dev())?;
             let mut rng = rand::rngs::StdRng::seed_from_u64(9);
@@ -108,28 +109,36 @@ fn bf16_frozen_weights_run_train_and_stay_close_to_f32() -> R<()> {
             Ok((actions, loss.to_scalar::<f32>()?, g, params))
         };
         let (a32, l32, g32, _) = run(Precision::F32)?;
-        let (a16, l16, g16, p16) = run(Precision::Bf16)?;
-        for (name, t) in p16.tensors() {
-            let want = if t.dims().len() >= 2 && !is_action_expert_param(name) { DType::BF16 } else { DType::F32 };
-            assert_eq!(t.dtype(), want, "{name} {:?}", t.dims());
+        let mut seen = Vec::new();
+        for precision in [Precision::Bf16, Precision::Bf16Compute] {
+            let (a16, l16, g16, p16) = run(precision)?;
+            for (name, t) in p16.tensors() {
+                let want = if t.dims().len() >= 2 && !is_action_expert_param(name) { DType::BF16 } else { DType::F32 };
+                assert_eq!(t.dtype(), want, "{name} {:?}", t.dims());
+            }
+            let da = max_abs_diff(&a32, &a16)?;
+            let dl = ((l32 - l16) / l32).abs();
+            let dot: f64 = g32.iter().zip(&g16).map(|(&x, &y)| x as f64 * y as f64).sum();
+            let n = |v: &[f32]| v.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
+            let rel: f64 = n(&g32.iter().zip(&g16).map(|(x, y)| x - y).collect::<Vec<_>>()) / n(&g32);
+            let what = format!("{} {}", cfg.variant_name(), precision.name());
+            println!("{what}: max|Δa| {da:.2e}, |ΔL|/L {dl:.2e}, ‖Δg‖/‖g‖ {rel:.2e}, cos {:.6}", dot / (n(&g32) * n(&g16)));
+            assert!(da > 0.0, "{what} changed nothing: were the weights converted?");
+            assert!(da < TOL_ACTIONS, "{what}: actions moved by {da}");
+            assert!(dl < TOL_LOSS, "{what}: loss moved by {dl} (relative)");
+            assert!(rel < TOL_GRAD, "{what}: gradient moved by {rel} (relative L2)");
+            seen.push(a16);
         }
-        let da = max_abs_diff(&a32, &a16)?;
-        let dl = ((l32 - l16) / l32).abs();
-        let dot: f64 = g32.iter().zip(&g16).map(|(&x, &y)| x as f64 * y as f64).sum();
-        let n = |v: &[f32]| v.iter().map(|&x| (x as f64).powi(2)).sum::<f64>().sqrt();
-        let rel: f64 = n(&g32.iter().zip(&g16).map(|(x, y)| x - y).collect::<Vec<_>>()) / n(&g32);
-        println!("{}: max|Δa| {da:.2e}, |ΔL|/L {dl:.2e}, ‖Δg‖/‖g‖ {rel:.2e}, cos {:.6}", cfg.variant_name(), dot / (n(&g32) * n(&g16)));
-        assert!(da > 0.0, "bf16 storage changed nothing: were the weights converted?");
-        assert!(da < TOL_ACTIONS, "{}: actions moved by {da}", cfg.variant_name());
-        assert!(dl < TOL_LOSS, "{}: loss moved by {dl} (relative)", cfg.variant_name());
-        assert!(rel < TOL_GRAD, "{}: gradient moved by {rel} (relative L2)", cfg.variant_name());
+        // bf16 compute is a different computation from bf16 storage, not the same one relabelled.
+        assert!(max_abs_diff(&seen[0], &seen[1])? > 0.0, "{}: bf16-compute ran the f32 products", cfg.variant_name());
     }
     Ok(())
 }
 
-// Measured by this test (its printout), random tiny weights: max|Δa| 1.1e-2 (π0) / 1.2e-3 (π0.5) on actions of
-// order 1, |ΔL|/L 5.5e-4 / 8.8e-5, ‖Δg‖/‖g‖ 8.8e-3 / 2.1e-3 (cosine ≥ 0.99996). Each bound is about 4× the
-// larger of the two.
-const TOL_ACTIONS: f32 = 0.05;
-const TOL_LOSS: f32 = 2.5e-3;
-const TOL_GRAD: f64 = 0.04;
+// Measured by this test (its printout), random tiny weights, bf16 storage: max|Δa| 1.1e-2 (π0) / 1.2e-3 (π0.5)
+// on actions of order 1, |ΔL|/L 5.5e-4 / 8.8e-5, ‖Δg‖/‖g‖ 8.8e-3 / 2.1e-3 (cosine ≥ 0.99996); bf16 compute:
+// max|Δa| 1.9e-2 / 1.0e-3, |ΔL|/L 1.4e-3 / 1.3e-5, ‖Δg‖/‖g‖ 1.3e-2 / 2.7e-3 (cosine ≥ 0.99991). Each bound is
+// about 4× the largest of the four.
+const TOL_ACTIONS: f32 = 0.075;
+const TOL_LOSS: f32 = 6e-3;
+const TOL_GRAD: f64 = 0.055;

@@ -220,6 +220,22 @@ fn a_bf16_run_trains_saves_f32_masters_and_resumes() {
     write_inputs(&inputs, false);
     let o = dir.path().join("o.safetensors");
     ok(&robofft(&["sample", "--precision", "bf16", "--checkpoint", pm.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", o.to_str().unwrap()]));
+    // bf16 compute runs the frozen products in bf16: a different (close) result from bf16 storage.
+    let o3 = dir.path().join("o3.safetensors");
+    ok(&robofft(&[
+        "sample",
+        "--precision",
+        "bf16-compute",
+        "--checkpoint",
+        pm.to_str().unwrap(),
+        "--inputs",
+        inputs.to_str().unwrap(),
+        "--out",
+        o3.to_str().unwrap(),
+    ]));
+    let (x, y) = (candle_core::safetensors::load(&o, &Device::Cpu).unwrap(), candle_core::safetensors::load(&o3, &Device::Cpu).unwrap());
+    let d = (&x["actions"] - &y["actions"]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert!(d > 0.0 && d < 0.075, "bf16-compute vs bf16 actions differ by {d}");
     let o2 = dir.path().join("o2.safetensors");
     let e = err_of(&robofft(&[
         "sample",

@@ -134,7 +134,7 @@ fn sample_reports_bad_inputs() {
 #[test]
 fn bench_device_compares_a_device_with_the_cpu() {
     let out = ok(&robofft(&["bench", "device", "--device", "cpu"]));
-    assert_eq!(out.lines().filter(|l| l.trim_end().ends_with(" ok")).count(), 4, "{out}");
+    assert_eq!(out.lines().filter(|l| l.trim_end().ends_with(" ok")).count(), 6, "{out}");
     assert!(out.contains("tiny-pi05") && out.contains("bf16"), "{out}");
     if !cfg!(feature = "cuda") {
         let e = err_of(&robofft(&["bench", "device", "--device", "cuda"]));
