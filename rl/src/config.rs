@@ -62,6 +62,16 @@ pub enum TrainScope {
 }
 
 impl TrainScope {
+    /// The scope named as in the config (`expert`, `lora`, `full`).
+    pub fn from_name(name: &str) -> Option<Self> {
+        Some(match name {
+            "expert" => TrainScope::Expert,
+            "lora" => TrainScope::Lora,
+            "full" => TrainScope::Full,
+            _ => return None,
+        })
+    }
+
     /// Whether the scope trains tensor `name` (canonical).
     pub fn trains(self, name: &str) -> bool {
         match self {

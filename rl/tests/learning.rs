@@ -82,18 +82,25 @@ fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent() {
     }
     assert!(mean >= 0.90, "RoboFFT mean {mean} below 90 % (from {bc})");
     assert!(flow_sde >= bc + 0.15, "π_RL Flow-SDE did not improve clearly: {bc} → {flow_sde}");
+    println!("RoboFFT lift of π0: {:+.1} points (mean of 2 seeds; the π0.5 test prints its own)", (mean - bc) * 100.0);
+}
 
-    // π0.5 (adaRMSNorm expert, discrete state in the prompt) from its own BC start, same preset and budget.
+/// π0.5 (adaRMSNorm expert, discrete state in the prompt) from its own BC start, with π0's preset and budget.
+/// Its own test, so that it runs beside the π0 one on a second core.
+#[test]
+fn robofft_lifts_the_tiny_pi05_from_its_bc_start() {
+    let dev = Device::Cpu;
+    let k = RlConfig::arena_robofft().rollout.denoise_steps;
     let pre05 = LoadedPolicy::from_dir(Path::new(BC_START_PI05), &dev).unwrap();
     assert!(pre05.cfg().pi05 && pre05.cfg().discrete_state_input);
     let bc05 = eval_success(&Pi0::new(pre05.cfg(), &pre05.params, &dev).unwrap(), &pre05.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
     println!("π0.5 BC start (checkpoints/arena_bc_pi05): {:.1}%", bc05 * 100.0);
     assert!((0.2..=0.6).contains(&bc05), "checkpoints/arena_bc_pi05 should start at 20–60 % as its README records: {bc05}");
-    let robofft05 = run(&pre05, RlConfig { iterations, ..RlConfig::arena_robofft() }, 0, &dev);
-    let (margin0, margin05) = (mean - bc, robofft05 - bc05);
-    println!("RoboFFT lift: π0 {:+.1} points (mean of 2 seeds), π0.5 {:+.1} points", margin0 * 100.0, margin05 * 100.0);
+    let robofft05 = run(&pre05, RlConfig { iterations: 60, ..RlConfig::arena_robofft() }, 0, &dev);
+    let margin05 = robofft05 - bc05;
+    println!("RoboFFT lift of π0.5: {:+.1} points (π0's is printed by robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent)", margin05 * 100.0);
     // Paired held-out evaluation (standard error of a difference about 3 points): 35 points is a clear lift.
-    assert!(margin05 >= 0.35, "RoboFFT lifted π0.5 by only {margin05:.3} ({bc05} → {robofft05}); π0 gained {margin0:.3}");
+    assert!(margin05 >= 0.35, "RoboFFT lifted π0.5 by only {margin05:.3} ({bc05} → {robofft05})");
 }
 
 const BC_START_PI05: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc_pi05");

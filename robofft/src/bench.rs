@@ -47,7 +47,8 @@ pub struct BenchArgs {
     /// checkpoint: the checkpoint directory to time (the robofft side of `scripts/bench_lerobot.sh`).
     #[arg(long)]
     checkpoint: Option<std::path::PathBuf>,
-    /// rl: train scope, `expert` (VLM frozen) or `full` (also memory-case, internally).
+    /// rl: train scope, `expert` (VLM frozen), `lora` (the default adapters, rank 16 on both stacks) or `full`
+    /// (also memory-case, internally).
     #[arg(long, default_value = "expert")]
     scope: String,
     /// memory-case (internal): the update to run.
@@ -257,11 +258,8 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
     use crate::bench_update::UpdateBench;
     use robofft_rl::config::{RlConfig, TrainScope};
     println!("robofft bench rl — ms per chunk sample (forward + backward of the policy term), batch {} chunk samples, f32 {}, {} threads, median of {} reps, {} scope, K = {}", args.batch, device_name(device), candle_core::utils::get_num_threads(), args.reps, args.scope, crate::bench_update::BENCH_DENOISE_STEPS);
-    let scope = match args.scope.as_str() {
-        "expert" => TrainScope::Expert,
-        "full" => TrainScope::Full,
-        other => bail!("--scope: `{other}` is not a train scope; choose expert or full"),
-    };
+    let scope =
+        TrainScope::from_name(&args.scope).ok_or_else(|| anyhow::anyhow!("--scope: `{}` is not a train scope; choose expert, lora or full", args.scope))?;
     for name in args.presets.split(',') {
         let cfg = Pi0Config::preset(name.trim()).ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);

@@ -30,12 +30,7 @@ pub fn run_case(preset: &str, scope: &str, case: &str, batch: usize) -> Result<(
     use robofft_rl::config::{RlConfig, TrainScope};
     let device = Device::Cpu;
     let cfg = Pi0Config::preset(preset).with_context(|| format!("unknown preset `{preset}`"))?;
-    let scope = match scope {
-        "expert" => TrainScope::Expert,
-        "full" => TrainScope::Full,
-        "lora" => TrainScope::Lora,
-        _ => bail!("unknown scope `{scope}`"),
-    };
+    let scope = TrainScope::from_name(scope).with_context(|| format!("unknown scope `{scope}`"))?;
     let rl = match case {
         "flow_sde" => RlConfig::pi_rl_flow_sde(),
         c if c.starts_with("robofft") => {

@@ -4,18 +4,25 @@ use robofft_rl::loaded_policy::LoadedPolicy;
 use robofft_rl::trainer::Trainer;
 use robofft_rl::RlConfig;
 
+/// `preset` at the size of these tests: 4 envs × 1 episode, 3 denoising steps, one epoch of 16-sample
+/// minibatches in micro-batches of 8, N_mc ≤ 2, a 16-wide critic, learning rates 1e-3.
+fn small(preset: &str) -> RlConfig {
+    let mut rl = RlConfig::preset(preset).unwrap();
+    (rl.rollout.num_envs, rl.rollout.episodes_per_env, rl.rollout.denoise_steps) = (4, 1, 3);
+    (rl.ppo.update_epochs, rl.ppo.minibatch_size, rl.ppo.micro_batch_size) = (1, 16, 8);
+    rl.surrogate.n_mc = rl.surrogate.n_mc.min(2);
+    (rl.optim.actor_lr, rl.optim.value_lr) = (1e-3, 1e-3);
+    rl.critic.hidden = vec![16];
+    rl
+}
+
 /// Every algorithm through the whole trainer (rollout, critic, GAE, update) on both variants: one small
 /// iteration must give finite metrics, move the action expert and leave the VLM untouched.
 #[test]
 fn every_algorithm_updates_pi0_and_pi05_through_the_trainer() -> R<()> {
     for model_cfg in [Pi0Config::tiny(), Pi0Config::tiny_pi05()] {
         for preset in ["robofft", "pi_rl_flow_sde", "pi_rl_flow_noise", "fpo", "drwr"] {
-            let mut rl = RlConfig::preset(preset).unwrap();
-            (rl.rollout.num_envs, rl.rollout.episodes_per_env, rl.rollout.denoise_steps) = (4, 1, 3);
-            (rl.ppo.update_epochs, rl.ppo.minibatch_size, rl.ppo.micro_batch_size) = (1, 16, 8);
-            rl.surrogate.n_mc = rl.surrogate.n_mc.min(2);
-            (rl.optim.actor_lr, rl.optim.value_lr) = (1e-3, 1e-3);
-            rl.critic.hidden = vec![16];
+            let rl = small(preset);
             rl.validate()?;
             let start = LoadedPolicy::random(model_cfg.clone(), 3, None, &dev())?;
             let before = start.params.snapshot()?.into_tensors();
@@ -49,15 +56,10 @@ fn lora_scope_trains_adapters_and_projections_only() -> R<()> {
     use robofft_rl::config::TrainScope;
     let model_cfg = Pi0Config::tiny();
     for (preset, experts) in [("pi_rl_flow_sde", vec!["prefix"]), ("robofft", vec!["prefix", "action"])] {
-        let mut rl = RlConfig::preset(preset).unwrap();
-        rl.train_scope = TrainScope::Lora;
+        let mut rl = small(preset);
+        (rl.train_scope, rl.ppo.update_epochs) = (TrainScope::Lora, 2);
         (rl.lora.rank, rl.lora.alpha) = (4, 8.0);
         rl.lora.experts = experts.iter().map(|s| s.to_string()).collect();
-        (rl.rollout.num_envs, rl.rollout.episodes_per_env, rl.rollout.denoise_steps) = (4, 1, 3);
-        (rl.ppo.update_epochs, rl.ppo.minibatch_size, rl.ppo.micro_batch_size) = (2, 16, 8);
-        rl.surrogate.n_mc = 2;
-        (rl.optim.actor_lr, rl.optim.value_lr) = (1e-3, 1e-3);
-        rl.critic.hidden = vec![16];
         rl.validate()?;
         let start = LoadedPolicy::random(model_cfg.clone(), 3, None, &dev())?;
         let before = start.params.snapshot()?.into_tensors();
@@ -96,11 +98,8 @@ fn host_copies_are_a_fixed_few_per_policy_call_and_per_micro_batch() -> R<()> {
     let cfg = Pi0Config::tiny();
     let start = LoadedPolicy::random(cfg.clone(), 3, None, &dev())?;
     let small = |preset: &str| -> RlConfig {
-        let mut rl = RlConfig::preset(preset).unwrap();
-        (rl.rollout.num_envs, rl.rollout.episodes_per_env, rl.rollout.denoise_steps) = (4, 1, 3);
-        (rl.ppo.update_epochs, rl.ppo.minibatch_size, rl.ppo.micro_batch_size) = (1, 8, 8);
-        rl.surrogate.n_mc = 2;
-        rl.critic.hidden = vec![16];
+        let mut rl = small(preset);
+        rl.ppo.minibatch_size = 8;
         rl
     };
     // ODE (fpo), Flow-SDE (robofft's VLA preset) and Flow-Noise rollouts: values, actions, and the chain's
