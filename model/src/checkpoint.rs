@@ -328,7 +328,7 @@ impl Checkpoint {
     }
 
     fn load_trained(&self, path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
-        delta::read_trained(path, &weights::expected_tensors(&self.config)?, device)
+        delta::read_trained(path, &self.config, device)
     }
 
     pub fn load_model(&self, device: &Device) -> Result<(Pi0, Params, LoadedWeights)> {

@@ -92,14 +92,16 @@ fn short(h: &str) -> &str {
     &h[..h.len().min(16)]
 }
 
-/// Reads `trained.safetensors` (canonical names) as f32 tensors on `device`, each checked against `expected`
-/// (canonical name → shape).
-pub fn read_trained(path: &Path, expected: &std::collections::BTreeMap<String, Vec<usize>>, device: &Device) -> Result<HashMap<String, Tensor>> {
+/// Reads `trained.safetensors` (canonical names) as f32 tensors on `device`, each checked against `cfg`'s
+/// tensor table (a LoRA adapter against the weight it adapts).
+pub fn read_trained(path: &Path, cfg: &crate::Pi0Config, device: &Device) -> Result<HashMap<String, Tensor>> {
+    let expected = crate::weights::expected_tensors(cfg)?;
     let t = candle_core::safetensors::load(path, &Device::Cpu).map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })?;
     let mut out = HashMap::with_capacity(t.len());
     for (stored, x) in t {
-        // Written in the openpi-converted layout, where the token embedding is stored as its tied lm_head.
-        let name = if stored == crate::weights::TIED_LM_HEAD { crate::weights::EMBED.to_string() } else { stored };
+        // Written in the openpi-converted layout: read back through the loaders' one name mapping (the token
+        // embedding, for one, is stored as its tied lm_head).
+        let name = crate::weights::canonical_name(&stored, cfg.pi05).0.unwrap_or(stored);
         // A LoRA adapter is checked against the weight it adapts (its rank is the file's choice).
         if let Some(w) = crate::lora::adapted_weight(&name) {
             let shape = expected

@@ -79,7 +79,7 @@ const LEGACY_PREFIXES: [(&str, &str); 4] = [
 ];
 
 /// What a stored name means. `None`: accepted and ignored. `pi05`: the time MLP's names are π0.5's own.
-fn canonical_name(raw: &str, pi05: bool) -> (Option<String>, Option<Layout>) {
+pub(crate) fn canonical_name(raw: &str, pi05: bool) -> (Option<String>, Option<Layout>) {
     let (name, mut layout) = match raw.strip_prefix("model.") {
         Some(rest) => (rest, Some(Layout::Lerobot)),
         None => (raw, None),
@@ -422,12 +422,15 @@ pub fn save_merged(
             (Some(t), None) => Source::Tensor(t),
             (None, None) => Source::Stored(stored()?),
             (w, Some((a, b))) => {
-                let shape: Vec<usize> = w.map(|t| t.dims().to_vec()).unwrap_or(stored()?.shape().to_vec());
-                let rank = crate::lora::check_pair(canon, &shape, a.dims(), b.dims())?;
                 let base_w = match w {
                     Some(t) => AdaptedBase::Tensor(t),
                     None => AdaptedBase::Stored(stored()?),
                 };
+                let shape = match &base_w {
+                    AdaptedBase::Tensor(t) => t.dims().to_vec(),
+                    AdaptedBase::Stored(v) => v.shape().to_vec(),
+                };
+                let rank = crate::lora::check_pair(canon, &shape, a.dims(), b.dims())?;
                 Source::Adapted { base: base_w, a, b, scale: crate::lora::scale(alpha, rank) }
             }
         };

@@ -91,7 +91,7 @@ impl UpdateBench {
             reference: &self.reference,
             noise_head: Some(&self.head),
             theta_is_old,
-            prefix_trains: self.config(rl.clone()).prefix_trains(),
+            prefix_trains: rl.prefix_trains(),
         };
         // A frozen prefix once, without a graph; a training one (full, LoRA on the prefix) keeps θ's graph.
         let cache = models.theta_cache(&mb.obs)?;
