@@ -9,6 +9,7 @@ use crate::pi_rl::NoiseHead;
 use crate::policy_io::PolicyIo;
 use crate::ppo::RatioStats;
 use crate::rollout::ChunkSample;
+use crate::surrogate::FrozenLosses;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
@@ -29,6 +30,11 @@ pub struct MicroBatch {
     pub sde_steps: Vec<usize>,
     /// Action width of the environment (the first dims of the padded action).
     pub env_dims: usize,
+    /// One seed per chunk for its Monte-Carlo draws when they are fixed for the iteration
+    /// (`rl.surrogate.redraw = "per_iteration"`); `None`: drawn from the update's stream.
+    pub draw_seeds: Option<Vec<u64>>,
+    /// L_old and L_ref of these chunks on those fixed draws, once an earlier epoch computed them.
+    pub frozen: Option<FrozenLosses>,
 }
 
 /// One scalar per sample → [B].
@@ -54,6 +60,8 @@ impl MicroBatch {
             chain: (0..chain_len).map(|j| per_sample_chunk(batch, |s| &s.chain[j], h, a, dev)).collect::<candle_core::Result<_>>()?,
             sde_steps: batch.iter().map(|s| s.sde_step).collect(),
             env_dims,
+            draw_seeds: None,
+            frozen: None,
         })
     }
 
@@ -104,6 +112,8 @@ pub struct PolicyLoss {
     pub stats: RatioStats,
     /// Extra metrics (name, value), averaged over the iteration by the trainer.
     pub extra: Vec<(String, f64)>,
+    /// The frozen losses this call computed on fixed draws (for the trainer to keep for later epochs).
+    pub frozen: Option<FrozenLosses>,
 }
 
 pub trait PolicyObjective: Sync {
@@ -111,6 +121,11 @@ pub trait PolicyObjective: Sync {
     fn check(&self, cfg: &RlConfig) -> Vec<String>;
     /// Whether the algorithm trains a learned noise head beside the policy.
     fn needs_noise_head(&self) -> bool {
+        false
+    }
+    /// Whether its Monte-Carlo draws are fixed per rollout sample for the iteration (then the trainer hands
+    /// each micro-batch its chunks' draw seeds and, after the first epoch, their frozen losses).
+    fn draws_per_iteration(&self, _cfg: &RlConfig) -> bool {
         false
     }
     /// The policy loss of one micro-batch. `theta_cache` is θ's prefix cache (detached in expert scope);

@@ -221,6 +221,33 @@ pub struct SurrogateConfig {
     pub kl_beta: f64,
     /// Estimator of that KL from surrogate log-likelihoods.
     pub kl_estimator: KlEstimator,
+    /// When the N_mc pairs of a rollout sample are drawn: once per iteration (FPO's choice; L_old and L_ref
+    /// are then computed once per sample and later epochs pay only θ's pass) or afresh in every epoch.
+    #[serde(default)]
+    pub redraw: Redraw,
+    /// θ_old and θ_ref take their losses on θ's own (t_i, ε_i) (the paper), so that the ratio differs only
+    /// through the parameters; `false` gives them an independent draw (the ablation).
+    #[serde(default = "yes")]
+    pub shared_draws: bool,
+    /// L averages over the counted action dimensions (the paper's per-dimension normalisation, so α's scale
+    /// does not grow with the action width); `false` sums over them.
+    #[serde(default = "yes")]
+    pub per_dim_norm: bool,
+}
+
+fn yes() -> bool {
+    true
+}
+
+/// `rl.surrogate.redraw`: how long a rollout sample keeps its Monte-Carlo draws.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Redraw {
+    /// Drawn once per iteration and kept across the update epochs.
+    #[default]
+    PerIteration,
+    /// Drawn afresh in every epoch (L_old and L_ref recomputed with them).
+    PerEpoch,
 }
 
 /// `[rl.ppo]`: the clipped objective and the update's batching.
@@ -351,7 +378,8 @@ pub const MOVED_KEYS: &[(&str, &str)] = &[
 
 impl RlConfig {
     /// The names `preset` accepts.
-    pub const PRESETS: [&'static str; 7] = ["robofft", "pi_rl_flow_sde", "pi_rl_flow_noise", "fpo", "drwr", "arena_robofft", "arena_flow_sde"];
+    pub const PRESETS: [&'static str; 10] =
+        ["robofft", "pi_rl_flow_sde", "pi_rl_flow_noise", "fpo", "drwr", "arena_robofft", "arena_flow_sde", "arena_flow_noise", "arena_fpo", "arena_drwr"];
 
     /// The paper's VLA setting (RoboFFT on π0/LIBERO): π_RL's data collection and PPO, with the surrogate
     /// log-prob, KL β = 0.5, clip 0.05/0.05, N_mc = 8.
@@ -376,6 +404,9 @@ impl RlConfig {
                 log_ratio_clamp: None,
                 kl_beta: 0.5,
                 kl_estimator: KlEstimator::K3,
+                redraw: Redraw::PerIteration,
+                shared_draws: true,
+                per_dim_norm: true,
             },
             ppo: PpoConfig { clip_low: 0.05, clip_high: 0.05, beta_neg: 1.0, update_epochs: 4, minibatch_size: 2048, micro_batch_size: 128, target_kl: None },
             pi_rl: PiRlConfig { entropy_bonus: 0.0, noise_std_range: [0.08, 0.16] },
@@ -438,10 +469,14 @@ impl RlConfig {
 
     /// RoboFFT sized for the built-in arena and the tiny π0 on a CPU: the same method with task-scale
     /// hyperparameters — α = 2 (the paper's Robomimic value), N_mc = 4, a light KL (β = 0.05: with a
-    /// 200k-parameter model the surrogate KL grows fast and β = 0.5 freezes the policy), tiny-model lr.
+    /// 200k-parameter model the surrogate KL grows fast and β = 0.5 freezes the policy), tiny-model lr, and
+    /// (t, ε) redrawn every epoch: with draws fixed for the iteration the tight clip binds on those few draws
+    /// after an epoch or two and the tiny model learns less per iteration (60 iterations from `arena_bc`:
+    /// 90.7 / 90.3 % held-out against 97.0 / 96.7 % redrawn; the ablation study has both).
     pub fn arena_robofft() -> Self {
         let mut c = Self::robofft_vla();
         c.iterations = 50;
+        c.surrogate.redraw = Redraw::PerEpoch;
         (c.rollout.num_envs, c.rollout.episodes_per_env) = (32, 2);
         (c.surrogate.n_mc, c.surrogate.alpha_ratio, c.surrogate.kl_beta) = (4, 2.0, 0.05);
         (c.ppo.minibatch_size, c.ppo.micro_batch_size) = (64, 64);
@@ -455,6 +490,36 @@ impl RlConfig {
         let mut c = Self::arena_robofft();
         c.algorithm = Algorithm::FlowSde;
         (c.ppo.clip_low, c.ppo.clip_high, c.surrogate.kl_beta) = (0.2, 0.2, 0.0);
+        c
+    }
+
+    /// π_RL Flow-Noise on the arena: `arena_flow_sde`'s shared settings with the learned-noise sampler and
+    /// its entropy bonus (0.005, RLinf's).
+    pub fn arena_flow_noise() -> Self {
+        let mut c = Self::arena_flow_sde();
+        c.algorithm = Algorithm::FlowNoise;
+        c.rollout.sampler = RolloutSampler::FlowNoise;
+        c.pi_rl.entropy_bonus = 0.005;
+        c
+    }
+
+    /// FPO on the arena: the shared settings with FPO's own (ODE rollouts, α = 1, no KL, t on the grid of the
+    /// rollout's steps, (t, ε) drawn once per iteration as its reference code does) and RoboFFT's clip and N_mc.
+    pub fn arena_fpo() -> Self {
+        let mut c = Self::arena_robofft();
+        c.algorithm = Algorithm::Fpo;
+        c.surrogate.redraw = Redraw::PerIteration;
+        c.rollout.sampler = RolloutSampler::Ode;
+        (c.surrogate.alpha_ratio, c.surrogate.kl_beta) = (1.0, 0.0);
+        c.surrogate.t_sampling = TimeSampling::Grid { steps: c.rollout.denoise_steps };
+        c
+    }
+
+    /// Reward-weighted flow matching on the arena: the shared settings, one draw per chunk, no KL.
+    pub fn arena_drwr() -> Self {
+        let mut c = Self::arena_robofft();
+        c.algorithm = Algorithm::Drwr;
+        (c.surrogate.n_mc, c.surrogate.kl_beta) = (1, 0.0);
         c
     }
 
@@ -477,6 +542,9 @@ impl RlConfig {
             "drwr" => Self::drwr(),
             "arena_robofft" => Self::arena_robofft(),
             "arena_flow_sde" => Self::arena_flow_sde(),
+            "arena_flow_noise" => Self::arena_flow_noise(),
+            "arena_fpo" => Self::arena_fpo(),
+            "arena_drwr" => Self::arena_drwr(),
             _ => return None,
         })
     }

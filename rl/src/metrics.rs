@@ -29,6 +29,8 @@ pub const SURROGATE_LOSS: &str = "train/actor/surrogate_loss";
 pub const FM_LOSS: &str = "train/actor/fm_loss";
 pub const ENTROPY: &str = "train/actor/entropy";
 pub const TARGET_KL_STOP: &str = "train/actor/target_kl_stop";
+/// Fraction of the update's micro-batches whose L_old / L_ref came from an earlier epoch (fixed draws).
+pub const FROZEN_REUSED: &str = "train/actor/frozen_reused";
 /// Optimiser steps of the iteration skipped for a non-finite loss or gradient norm.
 pub const SKIPPED_UPDATES: &str = "train/skipped_updates";
 pub const VALUE_LOSS: &str = "train/critic/value_loss";

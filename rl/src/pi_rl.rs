@@ -231,3 +231,44 @@ pub fn flow_noise_log_prob(model: &Pi0, head: &NoiseHead, cache: &PrefixCache, s
     let entropy = (entropy.broadcast_mul(mask)?.flatten_from(1)?.sum(1)? / n)?.reshape((b, steps))?.mean(1)?;
     Ok((log_prob, entropy))
 }
+
+/// Flow-Noise's log-prob evaluated the way π_RL (RLinf `get_log_prob_value`) and ReinFlow (`get_logprobs`)
+/// evaluate it: a loop of K expert passes, one per denoising step, each over the micro-batch's B rows —
+/// against the one prefix cache (RLinf), or with the prefix recomputed at every step when `prefix_per_step`
+/// builds it (ReinFlow runs its whole network, vision included, per step). The same values as
+/// `flow_noise_log_prob`; the benchmarks time it beside the batched pass.
+pub fn flow_noise_log_prob_stepwise(
+    model: &Pi0,
+    head: &NoiseHead,
+    cache: &PrefixCache,
+    prefix_per_step: Option<&dyn Fn() -> Result<PrefixCache>>,
+    state: &Tensor,
+    chain: &[Tensor],
+    mask: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let steps = chain.len() - 1;
+    let grid = flow_grid(steps);
+    let delta = 1.0 / steps as f64;
+    let (b, h, a) = chain[0].dims3()?;
+    let ones = Tensor::ones((b, h, a), candle_core::DType::F32, chain[0].device())?;
+    let mut total = masked_sum(&gaussian_log_prob(&chain[0], &chain[0].zeros_like()?, &ones)?, mask)?;
+    let n = robofft_model::host::scalar(&mask.sum_all()?)?;
+    let mut entropy = Tensor::zeros(b, candle_core::DType::F32, chain[0].device())?;
+    for (k, &t) in grid.iter().take(steps).enumerate() {
+        let fresh;
+        let step_cache = match prefix_per_step {
+            Some(build) => {
+                fresh = build()?;
+                &fresh
+            }
+            None => cache,
+        };
+        let out = model.velocity(step_cache, state, &chain[k], &vec![t as f32; b])?;
+        let mean = (&chain[k] - (&out.velocity * delta)?)?;
+        let std = head.std(&out.action_hidden)?;
+        total = (total + masked_sum(&gaussian_log_prob(&chain[k + 1], &mean, &std)?, mask)?)?;
+        let ent = ((std.sqr()? * (2.0 * std::f64::consts::PI * std::f64::consts::E))?.log()? * 0.5)?;
+        entropy = (entropy + (ent.broadcast_mul(mask)?.flatten_from(1)?.sum(1)? / n)?)?;
+    }
+    Ok(((total / (steps + 1) as f64)?, (entropy / steps as f64)?))
+}

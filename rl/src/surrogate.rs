@@ -1,8 +1,8 @@
 //! RoboFFT's forward-process surrogate (paper §4.2–4.3): the Monte-Carlo flow-matching loss of the rollout
 //! chunk a⁰ stands in for −log π(a⁰|o).
 //!
-//! For each sample, N_mc pairs (t_i, ε_i) are drawn once per update epoch and shared by θ, θ_old and the
-//! frozen reference, so that their losses differ only through the parameters:
+//! For each sample, N_mc pairs (t_i, ε_i) are drawn once per iteration (or per epoch, `rl.surrogate.redraw`)
+//! and shared by θ, θ_old and the frozen reference, so that their losses differ only through the parameters:
 //!   L_θ = (1/N_mc) Σ_i Σ_h (1/|dims|) Σ_d (v_θ(x_{t_i}, t_i, o) − (ε_i − a⁰))²_{h,d}
 //! over the executed steps h and the environment's action dims d (normalised per action dimension, summed
 //! over the horizon, so the scale does not grow with the action width);
@@ -12,7 +12,8 @@
 use crate::config::{KlEstimator, TimeSampling};
 use anyhow::Result;
 use candle_core::{Device, Tensor};
-use rand::Rng;
+use rand::{Rng, SeedableRng};
+use rand_distr::{Distribution, StandardNormal};
 use robofft_model::flow::{flow_matching_loss, gaussian, time_grid};
 use robofft_model::{Pi0, PrefixCache};
 
@@ -25,18 +26,46 @@ pub struct McDraws {
     pub noise: Tensor,
 }
 
+/// `n` flow times drawn as `sampling` says.
+fn draw_times(rng: &mut impl Rng, n: usize, sampling: TimeSampling) -> Vec<f32> {
+    match sampling {
+        // Kept off the exact end points, where the target or the input degenerates.
+        TimeSampling::Uniform => (0..n).map(|_| rng.random_range(0.001f32..0.999)).collect(),
+        TimeSampling::Grid { steps } => {
+            let grid = time_grid(steps);
+            (0..n).map(|_| grid[rng.random_range(0..grid.len())]).collect()
+        }
+    }
+}
+
 impl McDraws {
     pub fn sample(rng: &mut impl Rng, batch: usize, n_mc: usize, horizon: usize, action_dim: usize, sampling: TimeSampling, device: &Device) -> Result<Self> {
-        let t = match sampling {
-            // Kept off the exact end points, where the target or the input degenerates.
-            TimeSampling::Uniform => (0..batch * n_mc).map(|_| rng.random_range(0.001f32..0.999)).collect(),
-            TimeSampling::Grid { steps } => {
-                let grid = time_grid(steps);
-                (0..batch * n_mc).map(|_| grid[rng.random_range(0..grid.len())]).collect()
-            }
-        };
+        let t = draw_times(rng, batch * n_mc, sampling);
         Ok(Self { n_mc, t, noise: gaussian(rng, &[batch * n_mc, horizon, action_dim], device)? })
     }
+
+    /// The draws of chunks that each own a seed: chunk j's N_mc pairs come from its seed alone, so the same
+    /// seed gives the same (t_i, ε_i) in every epoch and in any micro-batch it lands in (the per-iteration
+    /// draws of `rl.surrogate.redraw = "per_iteration"`, without storing N_mc noises per rollout sample).
+    pub fn from_seeds(seeds: &[u64], n_mc: usize, horizon: usize, action_dim: usize, sampling: TimeSampling, device: &Device) -> Result<Self> {
+        let per_chunk = n_mc * horizon * action_dim;
+        let (mut t, mut noise) = (Vec::with_capacity(seeds.len() * n_mc), Vec::with_capacity(seeds.len() * per_chunk));
+        for &seed in seeds {
+            let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+            t.extend(draw_times(&mut rng, n_mc, sampling));
+            noise.extend((0..per_chunk).map(|_| -> f32 { StandardNormal.sample(&mut rng) }));
+        }
+        Ok(Self { n_mc, t, noise: Tensor::from_vec(noise, (seeds.len() * n_mc, horizon, action_dim), device)? })
+    }
+}
+
+/// L_old and L_ref of a micro-batch's chunks ([B] each): computed once per iteration on its fixed draws and
+/// reused by every later epoch, which then pays only θ's forward and backward.
+#[derive(Clone)]
+pub struct FrozenLosses {
+    pub l_old: Tensor,
+    /// Present when the KL term is on (β > 0).
+    pub l_ref: Option<Tensor>,
 }
 
 /// Weights over [H, A] that select the counted elements: 1/|dims| on the first `steps` rows and `dims`

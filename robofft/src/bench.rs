@@ -51,6 +51,12 @@ pub struct BenchArgs {
     /// (also memory-case, internally).
     #[arg(long, default_value = "expert")]
     scope: String,
+    /// rl: only the fused-kernel column (the composed one doubles the time; real size).
+    #[arg(long)]
+    fused_only: bool,
+    /// rl: comma-separated N_mc values of the RoboFFT rows (default 1,2,8).
+    #[arg(long, value_delimiter = ',')]
+    n_mc: Vec<usize>,
     /// memory-case (internal): the update to run.
     #[arg(long, default_value = "robofft8", hide = true)]
     case: String,
@@ -256,62 +262,87 @@ fn bench_checkpoint(dir: &std::path::Path, args: &BenchArgs, device: &Device) ->
 /// π_RL Flow-SDE (one chain step) and Flow-Noise (all K steps), on the same model and batch.
 fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
     use crate::bench_update::UpdateBench;
-    use robofft_rl::config::{RlConfig, TrainScope};
+    use robofft_rl::config::{Redraw, RlConfig, TrainScope};
+    let epochs = RlConfig::robofft_vla().ppo.update_epochs;
     println!("robofft bench rl — ms per chunk sample (forward + backward of the policy term), batch {} chunk samples, f32 {}, {} threads, median of {} reps, {} scope, K = {}", args.batch, device_name(device), candle_core::utils::get_num_threads(), args.reps, args.scope, crate::bench_update::BENCH_DENOISE_STEPS);
     let scope =
         TrainScope::from_name(&args.scope).ok_or_else(|| anyhow::anyhow!("--scope: `{}` is not a train scope; choose expert, lora or full", args.scope))?;
+    /// What a row times.
+    enum Case {
+        /// The trainer's objective: `theta_is_old` (first minibatch of an iteration), `frozen` (a later epoch
+        /// of per-iteration draws: L_old and L_ref known).
+        Objective { rl: Box<RlConfig>, theta_is_old: bool, frozen: bool },
+        /// Flow-Noise evaluated step by step (π_RL: one prefix; ReinFlow: the prefix per step).
+        NoiseStepwise { prefix_per_step: bool },
+        /// RoboFFT per iteration of `epochs` epochs with per-iteration draws: the mean of rows `first`
+        /// (epoch 1, θ_old and θ_ref passes) and `later` (θ only) weighted 1 : epochs − 1.
+        Amortised { first: usize, later: usize },
+    }
     for name in args.presets.split(',') {
         let cfg = Pi0Config::preset(name.trim()).ok_or_else(|| anyhow::anyhow!("unknown preset `{name}`"))?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(0);
         let bench = UpdateBench::new(&cfg, args.batch, scope, &mut rng, device)?;
         let b = args.batch;
-        let mut cases: Vec<(String, RlConfig, bool)> = vec![
-            ("π_RL Flow-SDE   (1 step)".into(), bench.config(RlConfig::pi_rl_flow_sde()), false),
-            ("π_RL Flow-Noise (K=4 steps)".into(), bench.config(RlConfig::pi_rl_flow_noise()), false),
+        let noise_rl = bench.config(RlConfig::pi_rl_flow_noise());
+        let mut cases: Vec<(String, Case)> = vec![
+            ("π_RL Flow-SDE   (1 step)".into(), Case::Objective { rl: Box::new(bench.config(RlConfig::pi_rl_flow_sde())), theta_is_old: false, frozen: false }),
+            ("Flow-Noise K=4, batched (robofft)".into(), Case::Objective { rl: Box::new(noise_rl.clone()), theta_is_old: false, frozen: false }),
+            ("Flow-Noise K=4, stepwise (π_RL)".into(), Case::NoiseStepwise { prefix_per_step: false }),
+            ("Flow-Noise K=4, +prefix (ReinFlow)".into(), Case::NoiseStepwise { prefix_per_step: true }),
         ];
-        for n in [1usize, 2, 8] {
-            for theta_is_old in [false, true] {
-                let mut rl = bench.config(RlConfig::robofft_vla());
-                rl.surrogate.n_mc = n;
-                // θ_old is a separate pass once θ has taken an optimizer step in the iteration; before that
-                // (the first minibatch) the trainer uses θ's own loss, detached.
-                let passes = if theta_is_old { "θ, θ_ref        " } else { "θ, θ_old, θ_ref " };
-                cases.push((format!("RoboFFT N_mc={n:<2} ({passes})"), rl, theta_is_old));
-            }
+        let ns: &[usize] = if args.n_mc.is_empty() { &[1, 2, 8] } else { &args.n_mc };
+        for &n in ns {
+            let mut rl = bench.config(RlConfig::robofft_vla());
+            rl.surrogate.n_mc = n;
+            let mut per_epoch = rl.clone();
+            per_epoch.surrogate.redraw = Redraw::PerEpoch;
+            // The first minibatch of an iteration (θ is θ_old: no separate θ_old pass), any later one of the
+            // first epoch (or of every epoch with per-epoch redraws), and a later epoch of per-iteration draws.
+            let first = cases.len() + 1;
+            cases.push((
+                format!("RoboFFT N_mc={n:<2} 1st mb (θ, θ_ref)"),
+                Case::Objective { rl: Box::new(per_epoch.clone()), theta_is_old: true, frozen: false },
+            ));
+            cases.push((format!("RoboFFT N_mc={n:<2} (θ, θ_old, θ_ref)"), Case::Objective { rl: Box::new(per_epoch), theta_is_old: false, frozen: false }));
+            cases.push((format!("RoboFFT N_mc={n:<2} epoch ≥ 2 (θ only)"), Case::Objective { rl: Box::new(rl), theta_is_old: false, frozen: true }));
+            cases.push((format!("RoboFFT N_mc={n:<2} per iteration, {epochs} ep"), Case::Amortised { first, later: first + 1 }));
         }
         println!("\n[{name}]");
         // Every case twice: with the fused CPU kernels (split softmax, GELU) and with candle's composed ops.
         // The kernels are CPU-only: on a GPU both columns would run the same code.
-        let mut table: Vec<(String, [f64; 2])> = cases.iter().map(|(l, _, _)| (l.clone(), [0.0; 2])).collect();
-        let settings: &[(usize, bool)] = if device.is_cpu() { &[(0, true), (1, false)] } else { &[(0, true)] };
+        let mut table: Vec<(String, [f64; 2])> = cases.iter().map(|(l, _)| (l.clone(), [0.0; 2])).collect();
+        let settings: &[(usize, bool)] = if device.is_cpu() && !args.fused_only { &[(0, true), (1, false)] } else { &[(0, true)] };
         for &(col, fused) in settings {
             robofft_model::kernels::set_enabled(fused);
-            for (row, (_, rl, theta_is_old)) in cases.iter().enumerate() {
-                table[row].1[col] = median_secs(args.reps, device, || bench.step(rl, *theta_is_old, &mut rng))?;
+            for (row, (_, case)) in cases.iter().enumerate() {
+                table[row].1[col] = match case {
+                    Case::Objective { rl, theta_is_old, frozen } => {
+                        let known = if *frozen { bench.step_with(rl, true, None, &mut rng)? } else { None };
+                        median_secs(args.reps, device, || bench.step_with(rl, *theta_is_old, known.clone(), &mut rng).map(|_| ()))?
+                    }
+                    Case::NoiseStepwise { prefix_per_step } => median_secs(args.reps, device, || bench.step_flow_noise_stepwise(&noise_rl, *prefix_per_step))?,
+                    Case::Amortised { first, later } => (table[*first].1[col] + (epochs - 1) as f64 * table[*later].1[col]) / epochs as f64,
+                };
             }
         }
         robofft_model::kernels::set_enabled(true);
-        if !device.is_cpu() {
+        if settings.len() == 1 {
             for row in &mut table {
                 row.1[1] = row.1[0];
             }
         }
-        let (sde_t, noise_t) = (table[0].1, table[1].1);
+        let base: Vec<[f64; 2]> = (0..4).map(|r| table[r].1).collect();
         println!(
-            "  {:<36} {:>12} {:>8} {:>8}   {:>12} {:>8} {:>8}   {:>8}",
-            "", "fused ms", "/SDE", "/Noise", "composed ms", "/SDE", "/Noise", "fused/composed"
+            "  {:<40} {:>11} {:>6} {:>6} {:>6} {:>6}   {:>11} {:>6} {:>6} {:>6} {:>6}",
+            "", "fused ms", "/SDE", "/Nb", "/Nπ", "/NRF", "composed ms", "/SDE", "/Nb", "/Nπ", "/NRF"
         );
-        for (label, [f, c]) in &table {
-            println!(
-                "  {label:<36} {:>12.2} {:>8.2} {:>8.2}   {:>12.2} {:>8.2} {:>8.2}   {:>8.2}",
-                f * 1e3 / b as f64,
-                f / sde_t[0],
-                f / noise_t[0],
-                c * 1e3 / b as f64,
-                c / sde_t[1],
-                c / noise_t[1],
-                f / c
-            );
+        for (label, t) in &table {
+            let ratios = |c: usize| base.iter().map(|r| format!("{:>6.2}", t[c] / r[c])).collect::<Vec<_>>().join(" ");
+            println!("  {label:<40} {:>11.2} {}   {:>11.2} {}", t[0] * 1e3 / b as f64, ratios(0), t[1] * 1e3 / b as f64, ratios(1));
+        }
+        println!("  (/Nb: robofft's batched Flow-Noise; /Nπ: stepwise as π_RL; /NRF: stepwise with the prefix per step as ReinFlow; per iteration = (epoch 1 + {} × epoch ≥ 2) / {epochs}, epoch 1 timed as its (θ, θ_old, θ_ref) minibatches)", epochs - 1);
+        if settings.len() == 1 {
+            println!("  (composed columns repeat the fused ones: {})", if device.is_cpu() { "--fused-only" } else { "the fused kernels are CPU-only" });
         }
     }
     Ok(())

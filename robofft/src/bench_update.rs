@@ -10,8 +10,10 @@ use robofft_model::init::random_weights;
 use robofft_model::{Observation, Params, Pi0, Pi0Config};
 use robofft_rl::algorithm::{objective, MicroBatch, Models};
 use robofft_rl::config::{Algorithm, RlConfig, TrainScope};
-use robofft_rl::pi_rl::{flow_noise_rollout, flow_sde_rollout, ChainSample, NoiseHead};
+use robofft_rl::pi_rl::{flow_noise_log_prob_stepwise, flow_noise_rollout, flow_sde_rollout, ChainSample, NoiseHead};
+use robofft_rl::ppo::{clipped_objective, ClipConfig};
 use robofft_rl::rollout::executed_mask;
+use robofft_rl::surrogate::FrozenLosses;
 
 /// Denoising steps of the π_RL chains the benchmarks record (RLinf's LIBERO setting).
 pub const BENCH_DENOISE_STEPS: usize = 4;
@@ -66,6 +68,12 @@ impl UpdateBench {
     /// One forward + backward of `rl`'s policy loss through the trainer's objective. `theta_is_old`: θ has
     /// not moved yet in the iteration, so no separate θ_old pass.
     pub fn step(&self, rl: &RlConfig, theta_is_old: bool, rng: &mut StdRng) -> Result<()> {
+        self.step_with(rl, theta_is_old, None, rng).map(|_| ())
+    }
+
+    /// `step` with the micro-batch's frozen losses already known (a later epoch of per-iteration draws:
+    /// θ's pass only); returns the frozen losses the objective computed, if it did.
+    pub fn step_with(&self, rl: &RlConfig, theta_is_old: bool, frozen: Option<FrozenLosses>, rng: &mut StdRng) -> Result<Option<FrozenLosses>> {
         let b = self.obs.batch();
         let (chain, log_prob, sde_steps) = match rl.algorithm {
             Algorithm::FlowSde => {
@@ -84,6 +92,9 @@ impl UpdateBench {
             chain,
             sde_steps,
             env_dims: self.env_dims,
+            // Fixed draws as the trainer hands them (one seed per chunk) when the objective keeps them.
+            draw_seeds: objective(rl.algorithm).draws_per_iteration(rl).then(|| (0..b as u64).map(|k| k + 1).collect()),
+            frozen,
         };
         let models = Models {
             theta: &self.model,
@@ -95,7 +106,36 @@ impl UpdateBench {
         };
         // A frozen prefix once, without a graph; a training one (full, LoRA on the prefix) keeps θ's graph.
         let cache = models.theta_cache(&mb.obs)?;
-        objective(rl.algorithm).policy_loss(rl, &models, &cache, &mb, rng)?.loss.backward()?;
+        let pl = objective(rl.algorithm).policy_loss(rl, &models, &cache, &mb, rng)?;
+        pl.loss.backward()?;
+        Ok(pl.frozen.map(|f| FrozenLosses { l_old: f.l_old.detach(), l_ref: f.l_ref.map(|r| r.detach()) }))
+    }
+
+    /// Flow-Noise's PPO loss (clipped ratio, entropy bonus) with the chain's log-prob evaluated step by step as
+    /// π_RL does (`prefix_per_step` false: one prefix per micro-batch) or as ReinFlow does (true: the whole
+    /// network, prefix included, per denoising step); forward + backward.
+    pub fn step_flow_noise_stepwise(&self, rl: &RlConfig, prefix_per_step: bool) -> Result<()> {
+        let device = self.model.device();
+        let (h, a) = (self.model.cfg.action_horizon, self.model.cfg.action_dim);
+        let mask = executed_mask(h, a, rl.rollout.replan_steps, self.env_dims, device)?;
+        let prefix = || -> anyhow::Result<robofft_model::PrefixCache> {
+            let c = self.model.prefix_cache(&self.obs)?;
+            Ok(if rl.prefix_trains() { c } else { c.detach() })
+        };
+        let cache = prefix()?;
+        let (lp, ent) = flow_noise_log_prob_stepwise(
+            &self.model,
+            &self.head,
+            &cache,
+            if prefix_per_step { Some(&prefix) } else { None },
+            &self.obs.state,
+            &self.noise_chain.chain,
+            &mask,
+        )?;
+        let old = Tensor::from_vec(self.noise_chain.log_prob.clone(), self.obs.batch(), device)?;
+        let clip = ClipConfig { clip_low: rl.ppo.clip_low, clip_high: rl.ppo.clip_high, beta_neg: rl.ppo.beta_neg };
+        let (pg, _) = clipped_objective(&(lp - old)?, &self.advantages, clip)?;
+        (pg - (ent.mean_all()? * rl.pi_rl.entropy_bonus)?)?.backward()?;
         Ok(())
     }
 }

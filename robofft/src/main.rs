@@ -21,6 +21,7 @@ mod run_dir;
 mod runner;
 mod sample;
 mod scratch;
+mod study;
 mod tokenize;
 mod video;
 
@@ -71,6 +72,9 @@ enum Command {
     Tokenize(tokenize::TokenizeArgs),
     /// Benchmarks, printed as ratios measured side by side in one run.
     Bench(bench::BenchArgs),
+    /// Arms (algorithms, ablation settings) × seeds from one base config, each a finetune run, then one table
+    /// and one plot of held-out success against env steps and training seconds (`configs/study_*.toml`).
+    Study(study::StudyArgs),
     /// The embedded default: finetune the compiled-in BC policy of the built-in task (`builtin:arena_bc`)
     /// with RoboFFT, print the before/after success table and write the finetuned checkpoint.
     Quickstart(quickstart::QuickstartArgs),
@@ -136,6 +140,7 @@ fn run() -> Result<()> {
         Command::Sample(args) => sample::run(args),
         Command::Tokenize(args) => tokenize::run(args),
         Command::Bench(args) => bench::run(args),
+        Command::Study(args) => study::run(args),
         Command::Quickstart(args) => quickstart::run(args),
         Command::Finetune(args) => finetune::run(args),
         Command::Eval(args) => eval::run(args),

@@ -19,10 +19,15 @@ const PANELS: &[(&str, &str, &[&str])] = &[
     ("losses", "losses", &[key::POLICY_LOSS, key::VALUE_LOSS]),
 ];
 
-pub fn write_plots(rd: &RunDir) -> Result<()> {
+/// Makes the bundled font the "sans-serif" every plot uses (once per process).
+pub fn register_font() {
     REGISTER.call_once(|| {
         let _ = plotters::style::register_font("sans-serif", FontStyle::Normal, FONT);
     });
+}
+
+pub fn write_plots(rd: &RunDir) -> Result<()> {
+    register_font();
     let recs = rd.read_metrics()?;
     let dir = rd.root.join("plots");
     std::fs::create_dir_all(&dir)?;

@@ -383,7 +383,12 @@ mod tests {
         let mut n = 0;
         for entry in std::fs::read_dir(&dir).unwrap() {
             let path = entry.unwrap().path();
-            if path.extension().is_some_and(|e| e == "toml") {
+            let stem = path.file_stem().unwrap().to_string_lossy().to_string();
+            if path.extension().is_some_and(|e| e == "toml") && stem.starts_with("study_") {
+                // A study file: every arm's run config resolves and validates.
+                let arms = crate::study::check_file(&path, &dir.join("..")).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
+                assert!(arms >= 5, "{}: {arms} arms", path.display());
+            } else if path.extension().is_some_and(|e| e == "toml") {
                 let cfg = RunConfig::load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
                 n += 1;
                 if path.file_stem().unwrap().to_string_lossy().ends_with("_pi05") {

@@ -30,7 +30,7 @@ impl PolicyObjective for Drwr {
     }
 
     fn policy_loss(&self, cfg: &RlConfig, models: &Models, theta_cache: &PrefixCache, mb: &MicroBatch, rng: &mut StdRng) -> Result<PolicyLoss> {
-        let draws = draws(cfg, mb, rng)?;
+        let draws = draws(cfg, mb, 0, rng)?;
         let w = loss_weights(cfg, mb)?;
         let l_theta = surrogate_loss(models.theta, theta_cache, &mb.obs.state, &mb.actions, &draws, &w)?;
         let b = mb.len();
@@ -40,6 +40,6 @@ impl PolicyObjective for Drwr {
         let wt = Tensor::from_vec(weights.iter().map(|x| x / mean).collect::<Vec<f32>>(), b, mb.actions.device())?;
         let extra = vec![(key::FM_LOSS.to_string(), robofft_model::host::scalar(&l_theta.mean_all()?)?)];
         let stats = RatioStats { ratio_mean: 1.0, ratio_min: 1.0, ratio_max: 1.0, ..Default::default() };
-        Ok(PolicyLoss { loss: (l_theta * wt)?.mean_all()?, stats, extra })
+        Ok(PolicyLoss { loss: (l_theta * wt)?.mean_all()?, stats, extra, frozen: None })
     }
 }

@@ -45,6 +45,6 @@ impl PolicyObjective for FlowNoise {
         let (pg, stats) = clipped_objective(&(lp - &mb.old_log_prob)?, &mb.advantages, clip)?;
         let ent = ent.mean_all()?;
         let extra = vec![(key::ENTROPY.to_string(), robofft_model::host::scalar(&ent)?)];
-        Ok(PolicyLoss { loss: (pg - (ent * cfg.pi_rl.entropy_bonus)?)?, stats, extra })
+        Ok(PolicyLoss { loss: (pg - (ent * cfg.pi_rl.entropy_bonus)?)?, stats, extra, frozen: None })
     }
 }

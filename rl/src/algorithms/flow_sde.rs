@@ -28,6 +28,6 @@ impl PolicyObjective for FlowSde {
         let lp = flow_sde_log_prob(models.theta, theta_cache, &mb.obs.state, x_k, x_next, &mb.sde_steps, cfg.rollout.denoise_steps, noise_level, &mask)?;
         let clip = ClipConfig { clip_low: cfg.ppo.clip_low, clip_high: cfg.ppo.clip_high, beta_neg: cfg.ppo.beta_neg };
         let (loss, stats) = clipped_objective(&(lp - &mb.old_log_prob)?, &mb.advantages, clip)?;
-        Ok(PolicyLoss { loss, stats, extra: vec![] })
+        Ok(PolicyLoss { loss, stats, extra: vec![], frozen: None })
     }
 }

@@ -150,3 +150,37 @@ fn host_copies_are_a_fixed_few_per_policy_call_and_per_micro_batch() -> R<()> {
     assert_eq!(per_scope[0], per_scope[1], "expert and full scope copy differently: {per_scope:?}");
     Ok(())
 }
+
+/// `rl.surrogate.redraw = "per_iteration"` through the trainer: from the second epoch on every micro-batch
+/// takes L_old and L_ref from the first epoch's passes on the same (t_i, ε_i) — with θ kept at θ_old (a
+/// vanishing learning rate) every ratio of both epochs is then 1 to float rounding, which a kept loss put
+/// on the wrong sample, or a draw that changed between epochs, would break; per-epoch redraws reuse nothing,
+/// and independent draws for θ_old (the ablation) move the ratio off 1 even at θ = θ_old.
+#[test]
+fn per_iteration_draws_reuse_the_first_epochs_frozen_losses() -> R<()> {
+    use robofft_rl::config::Redraw;
+    let model_cfg = Pi0Config::tiny();
+    let start = LoadedPolicy::random(model_cfg.clone(), 3, None, &dev())?;
+    let run = |redraw: Redraw, shared: bool| -> R<robofft_rl::trainer::Metrics> {
+        let mut rl = small("robofft");
+        rl.ppo.update_epochs = 2;
+        rl.optim.actor_lr = 1e-30;
+        (rl.surrogate.redraw, rl.surrogate.shared_draws) = (redraw, shared);
+        let mut env = Arena::new(arena_config(&model_cfg), rl.rollout.num_envs);
+        let mut trainer = Trainer::new(rl, &model_cfg, start.params.clone(), &dev())?;
+        Ok(trainer.iterate(&start.io, &mut env)?)
+    };
+    let fixed = run(Redraw::PerIteration, true)?;
+    let reused = fixed["train/actor/frozen_reused"];
+    assert!((reused - 0.5).abs() < 1e-9, "2 epochs: the second epoch's micro-batches (half) reuse, got {reused}");
+    for k in ["train/actor/ratio_min", "train/actor/ratio_max"] {
+        assert!((fixed[k] - 1.0).abs() < 1e-4, "θ = θ_old and kept losses: {k} = {}", fixed[k]);
+    }
+    let fresh = run(Redraw::PerEpoch, true)?;
+    assert_eq!(fresh.get("train/actor/frozen_reused"), None, "per-epoch redraws keep nothing");
+    assert!((fresh["train/actor/ratio_max"] - 1.0).abs() < 1e-4);
+    let independent = run(Redraw::PerIteration, false)?;
+    let spread = independent["train/actor/ratio_max"] - independent["train/actor/ratio_min"];
+    assert!(spread > 1e-3, "independent draws for θ_old should move ρ off 1 at θ = θ_old: spread {spread}");
+    Ok(())
+}

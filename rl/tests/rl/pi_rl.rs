@@ -88,3 +88,40 @@ fn flow_noise_head_and_log_prob() -> R<()> {
     assert!(e.iter().all(|&x| x >= lo - 1e-4 && x <= hi + 1e-4), "{e:?}");
     Ok(())
 }
+
+/// The step-by-step Flow-Noise log-prob the benchmarks time as π_RL's and ReinFlow's (one expert pass per
+/// denoising step; ReinFlow's with the prefix rebuilt each step) is the batched one's value, and so are its
+/// gradients: the baseline rows time the same computation. Bound 1e-5 relative: f32 sums in another order.
+#[test]
+fn stepwise_flow_noise_log_prob_equals_the_batched_one() -> R<()> {
+    let cfg = Pi0Config::tiny();
+    let mut params = Params::new(random_weights(&cfg, 13, &dev())?);
+    let vars = params.make_trainable(is_action_expert_param)?;
+    let model = Pi0::new(&cfg, &params, &dev())?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(14);
+    let head = NoiseHead::new(cfg.action_expert.width, cfg.action_dim, [0.08, 0.16], &mut rng, &dev())?;
+    let o = obs(&cfg, 3, 15)?;
+    let cache = model.prefix_cache(&o)?.detach();
+    let noise = gaussian(&mut rng, &[3, cfg.action_horizon, cfg.action_dim], &dev())?;
+    let mask = executed_mask(cfg.action_horizon, cfg.action_dim, 5, 7, &dev())?;
+    let s = flow_noise_rollout(&model, &head, &cache, &o.state, &noise, 4, &mask, &mut rng)?;
+    let (lp, ent) = flow_noise_log_prob(&model, &head, &cache, &o.state, &s.chain, &mask)?;
+    let g_batched = (lp.sum_all()? + ent.sum_all()?)?.backward()?;
+    let rebuild = || -> anyhow::Result<robofft_model::PrefixCache> { Ok(model.prefix_cache(&o)?.detach()) };
+    for per_step in [false, true] {
+        let (lp2, ent2) = flow_noise_log_prob_stepwise(&model, &head, &cache, if per_step { Some(&rebuild) } else { None }, &o.state, &s.chain, &mask)?;
+        for (a, b) in [(&lp, &lp2), (&ent, &ent2)] {
+            let (a, b) = (a.to_vec1::<f32>()?, b.to_vec1::<f32>()?);
+            for (x, y) in a.iter().zip(&b) {
+                assert!((x - y).abs() <= 1e-5 * x.abs().max(1.0), "prefix per step {per_step}: {a:?} vs {b:?}");
+            }
+        }
+        let g = (lp2.sum_all()? + ent2.sum_all()?)?.backward()?;
+        for (name, v) in vars.iter().filter(|(n, _)| n.contains("layers.0.self_attn.q_proj") || n.starts_with("action_out_proj")) {
+            let (ga, gb) = (g_batched.get(v.as_tensor()).unwrap(), g.get(v.as_tensor()).unwrap());
+            let rel = scalar(&(ga - gb)?.abs()?.max_all()?) / scalar(&ga.abs()?.max_all()?).max(1e-12);
+            assert!(rel < 1e-4, "{name}: stepwise gradient differs by {rel:.2e} (relative to its max)");
+        }
+    }
+    Ok(())
+}

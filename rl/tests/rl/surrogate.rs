@@ -86,3 +86,19 @@ fn robofft_objective_gradient_matches_finite_differences() -> R<()> {
     assert_eq!(checked, 5);
     Ok(())
 }
+
+/// Per-iteration draws: a chunk's (t_i, ε_i) depend on its seed alone, so they are the same in any
+/// micro-batch it lands in and in any epoch (the trainer's reuse is tested in `algorithms`).
+#[test]
+fn seeded_draws_depend_on_the_chunks_seed_alone() -> R<()> {
+    let cfg = Pi0Config::tiny();
+    let (h, a) = (cfg.action_horizon, cfg.action_dim);
+    for sampling in [TimeSampling::Uniform, TimeSampling::Grid { steps: 10 }] {
+        let both = McDraws::from_seeds(&[7, 9], 3, h, a, sampling, &dev())?;
+        let (d7, d9) = (McDraws::from_seeds(&[7], 3, h, a, sampling, &dev())?, McDraws::from_seeds(&[9], 3, h, a, sampling, &dev())?);
+        assert_eq!(both.t, [d7.t.clone(), d9.t.clone()].concat());
+        assert_eq!(both.noise.flatten_all()?.to_vec1::<f32>()?, Tensor::cat(&[&d7.noise, &d9.noise], 0)?.flatten_all()?.to_vec1::<f32>()?);
+        assert_ne!(d7.t, d9.t, "different seeds, different draws");
+    }
+    Ok(())
+}

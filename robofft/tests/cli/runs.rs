@@ -345,3 +345,70 @@ fn a_full_scope_run_resumes_exactly_and_exports() {
     ok(&robofft(&["sample", "--checkpoint", e.to_str().unwrap(), "--inputs", inputs.to_str().unwrap(), "--out", o2.to_str().unwrap()]));
     assert!(std::fs::read(&o1).unwrap() == std::fs::read(&o2).unwrap(), "export and run checkpoint sample the same actions");
 }
+
+/// `robofft study`: arms × seeds as finetune runs of one base config, then the table and the plot; a finished
+/// run is kept (the same command again reruns nothing and writes the same table), and a bad study file is
+/// refused naming the problem.
+#[test]
+fn study_runs_arms_by_seeds_keeps_finished_runs_and_names_bad_study_files() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = workspace_root();
+    let base = root.join("configs/arena_bc.toml");
+    let ckpt = root.join("checkpoints/arena_bc");
+    let study = dir.path().join("study.toml");
+    let write = |extra: &str| {
+        std::fs::write(
+            &study,
+            format!(
+                r#"[study]
+title = "test study"
+base = "{}"
+seeds = [0, 1]
+iterations = 1
+eval_every = 1
+eval_episodes = 10
+early_iteration = 1
+jobs = 2
+set = ["policy.checkpoint=\"{}\"", "rl.rollout.num_envs=4", "rl.rollout.episodes_per_env=1", "rl.ppo.minibatch_size=16", "rl.ppo.micro_batch_size=16"]
+{extra}
+[[arm]]
+name = "RoboFFT"
+set = ["rl.preset=arena_robofft"]
+
+[[arm]]
+name = "Flow-SDE"
+set = ["rl.preset=arena_flow_sde"]
+"#,
+                base.display(),
+                ckpt.display()
+            ),
+        )
+        .unwrap()
+    };
+    write("");
+    let out = dir.path().join("out");
+    let (s, o) = (study.to_str().unwrap(), out.to_str().unwrap());
+    let first = ok(&robofft(&["study", "--config", s, "--out", o]));
+    assert!(first.contains("4 to run (0 kept)"), "{first}");
+    let table = std::fs::read_to_string(out.join("study.md")).unwrap();
+    for arm in ["| RoboFFT |", "| Flow-SDE |"] {
+        assert!(table.contains(arm), "{arm} missing from\n{table}");
+    }
+    assert!(std::fs::metadata(out.join("curves.png")).unwrap().len() > 10_000, "the plot is written");
+    for run in ["robofft-s0", "robofft-s1", "flow_sde-s0", "flow_sde-s1"] {
+        assert!(out.join("runs").join(run).join("metrics.jsonl").is_file(), "{run} has its run directory");
+    }
+    let again = ok(&robofft(&["study", "--config", s, "--out", o]));
+    assert!(again.contains("0 to run (4 kept)"), "{again}");
+    assert_eq!(std::fs::read_to_string(out.join("study.md")).unwrap(), table, "the kept runs give the same table");
+
+    write("seeds_typo = 1");
+    let err = err_of(&robofft(&["study", "--config", s, "--out", o]));
+    assert!(err.contains("unknown field `seeds_typo`") && err.contains("study.toml"), "{err}");
+    std::fs::write(&study, std::fs::read_to_string(&study).unwrap().replace("iterations = 1", "iterations = 0").replace("seeds_typo = 1", "")).unwrap();
+    let err = err_of(&robofft(&["study", "--config", s, "--out", o]));
+    assert!(err.contains("study.iterations = 0"), "{err}");
+    write("");
+    let err = err_of(&robofft(&["study", "--config", s, "--out", o, "--arms", "Nope"]));
+    assert!(err.contains("matches no arm"), "{err}");
+}

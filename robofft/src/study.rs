@@ -1,0 +1,448 @@
+//! `robofft study`: arms (algorithms, or one setting changed at a time) × seeds, each a `robofft finetune` run
+//! of one base config — the same start, budget, evaluation and code path for every arm — then one table and
+//! one plot: held-out success against environment steps and against wall-clock seconds, mean and spread over
+//! the seeds, with the update time per iteration.
+//!
+//! A study file (`configs/study_*.toml`):
+//! ```toml
+//! [study]
+//! title = "…"
+//! base = "configs/arena_bc.toml"   # the run config every arm starts from
+//! seeds = [0, 1, 2]
+//! iterations = 40
+//! eval_every = 10
+//! eval_episodes = 200
+//! early_iteration = 10             # the "fixed early budget" column
+//! jobs = 2                         # runs at once, each on cores / jobs threads
+//! set = []                         # --set overrides for every arm
+//! [[arm]]
+//! name = "RoboFFT"
+//! set = ["rl.preset=arena_robofft"]
+//! ```
+//! Runs are child processes (`robofft finetune --run-dir <out>/runs/<arm>-s<seed>`), so each has its own run
+//! directory, log and metrics; a finished run is kept and not rerun, so an interrupted study resumes where
+//! it stopped.
+
+use anyhow::{bail, Context, Result};
+use plotters::prelude::*;
+use robofft_rl::metrics as key;
+use serde::Deserialize;
+use std::path::{Path, PathBuf};
+
+#[derive(clap::Args)]
+pub struct StudyArgs {
+    /// The study file (TOML), e.g. configs/study_methods.toml.
+    #[arg(long)]
+    config: PathBuf,
+    /// Output directory (default: results/<study file stem>).
+    #[arg(long)]
+    out: Option<PathBuf>,
+    /// Runs at once (default: the study file's `jobs`).
+    #[arg(long)]
+    jobs: Option<usize>,
+    /// Comma-separated seeds instead of the study file's.
+    #[arg(long, value_delimiter = ',')]
+    seeds: Vec<u64>,
+    /// Iterations instead of the study file's (a quick check of the set-up).
+    #[arg(long)]
+    iterations: Option<usize>,
+    /// Only the arms whose names contain one of these (comma-separated).
+    #[arg(long, value_delimiter = ',')]
+    arms: Vec<String>,
+    /// Threads per run (default: the cores divided by the runs at once).
+    #[arg(long)]
+    threads: Option<usize>,
+    /// Rerun finished runs instead of keeping them.
+    #[arg(long)]
+    rerun: bool,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct StudyFile {
+    study: Section,
+    arm: Vec<Arm>,
+}
+
+#[derive(Deserialize)]
+#[serde(deny_unknown_fields)]
+struct Section {
+    title: String,
+    base: PathBuf,
+    seeds: Vec<u64>,
+    iterations: usize,
+    eval_every: usize,
+    eval_episodes: usize,
+    early_iteration: usize,
+    #[serde(default = "one")]
+    jobs: usize,
+    #[serde(default)]
+    set: Vec<String>,
+}
+
+fn one() -> usize {
+    1
+}
+
+#[derive(Deserialize, Clone)]
+#[serde(deny_unknown_fields)]
+struct Arm {
+    name: String,
+    #[serde(default)]
+    set: Vec<String>,
+}
+
+/// One held-out evaluation of a run: iteration, cumulative env steps, cumulative training seconds (rollout
+/// + update, evaluations excluded), success.
+#[derive(Clone, Copy, Debug)]
+struct Point {
+    iteration: usize,
+    env_steps: f64,
+    train_s: f64,
+    success: f64,
+}
+
+struct RunResult {
+    points: Vec<Point>,
+    update_s: f64,
+    rollout_s: f64,
+}
+
+fn slug(name: &str) -> String {
+    let s: String = name.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '_' }).collect();
+    s.split('_').filter(|p| !p.is_empty()).collect::<Vec<_>>().join("_")
+}
+
+/// A run's evaluations and mean per-iteration times from its `metrics.jsonl`; `None` until it has all
+/// `iterations` and its last evaluation.
+fn read_run(dir: &Path, iterations: usize) -> Result<Option<RunResult>> {
+    let path = dir.join("metrics.jsonl");
+    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(None) };
+    let (mut points, mut train_s, mut upd, mut roll, mut n) = (Vec::new(), 0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let mut last_it = 0;
+    for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
+        let r: serde_json::Value = serde_json::from_str(line).with_context(|| format!("{}: line {}", path.display(), i + 1))?;
+        let it = r[key::ITERATION].as_u64().unwrap_or(0) as usize;
+        let f = |k: &str| r.get(k).and_then(|v| v.as_f64());
+        if let (Some(u), Some(ro)) = (f(key::TIME_UPDATE), f(key::TIME_ROLLOUT)) {
+            train_s += u + ro;
+            (upd, roll, n) = (upd + u, roll + ro, n + 1.0);
+        }
+        if let Some(s) = f(key::EVAL_SUCCESS) {
+            points.push(Point { iteration: it, env_steps: f(key::ENV_STEPS).unwrap_or(0.0), train_s, success: s });
+        }
+        last_it = last_it.max(it);
+    }
+    if last_it < iterations || points.last().is_none_or(|p| p.iteration != iterations) {
+        return Ok(None);
+    }
+    Ok(Some(RunResult { points, update_s: upd / n.max(1.0), rollout_s: roll / n.max(1.0) }))
+}
+
+impl StudyFile {
+    fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).with_context(|| format!("reading the study file {}", path.display()))?;
+        toml::from_str(&text).with_context(|| format!("{}: not a valid study file", path.display()))
+    }
+
+    /// The `--set` overrides of one run of `arm` (the study's, the arm's, then the schedule's).
+    fn overrides(&self, arm: &Arm, seed: u64) -> Vec<String> {
+        let st = &self.study;
+        st.set
+            .iter()
+            .chain(&arm.set)
+            .cloned()
+            .chain([
+                format!("rl.seed={seed}"),
+                format!("rl.iterations={}", st.iterations),
+                format!("eval.every={}", st.eval_every),
+                format!("eval.episodes={}", st.eval_episodes),
+                format!("run.save_every={}", st.iterations),
+                format!("name=\"{}-s{seed}\"", slug(&arm.name)),
+            ])
+            .collect()
+    }
+
+    /// Every arm's run config, resolved and checked before anything runs (a bad override in the last arm
+    /// fails at once, not an hour in).
+    /// Relative paths resolve against `root` (the directory the study runs in).
+    fn check_arms(&self, path: &Path, root: &Path) -> Result<()> {
+        for arm in &self.arm {
+            let seed = self.study.seeds.first().copied().unwrap_or(0);
+            crate::run_config::RunConfig::load(&root.join(&self.study.base), &self.overrides(arm, seed))
+                .and_then(|c| c.rl.validate().map_err(|e| anyhow::anyhow!(e)))
+                .with_context(|| format!("{}: arm `{}`", path.display(), arm.name))?;
+        }
+        Ok(())
+    }
+}
+
+/// Loads a study file and checks every arm's run config (the shipped-config test).
+#[cfg(test)]
+pub fn check_file(path: &Path, root: &Path) -> Result<usize> {
+    let f = StudyFile::load(path)?;
+    f.check_arms(path, root)?;
+    Ok(f.arm.len())
+}
+
+pub fn run(args: StudyArgs) -> Result<()> {
+    let mut file = StudyFile::load(&args.config)?;
+    if !args.seeds.is_empty() {
+        file.study.seeds = args.seeds.clone();
+    }
+    if let Some(n) = args.iterations {
+        file.study.iterations = n;
+    }
+    let st = &file.study;
+    let jobs = args.jobs.unwrap_or(st.jobs);
+    let problems: Vec<String> = [
+        (st.seeds.is_empty(), "study.seeds is empty".to_string()),
+        (st.iterations == 0, "study.iterations = 0 (≥ 1)".into()),
+        (st.eval_every == 0, "study.eval_every = 0 (≥ 1: the curves are its evaluations)".into()),
+        (st.eval_episodes == 0, "study.eval_episodes = 0 (≥ 1)".into()),
+        (jobs == 0, "jobs = 0 (≥ 1)".into()),
+        (file.arm.is_empty(), "no [[arm]]".into()),
+        (!st.base.is_file(), format!("study.base = {} is not a file", st.base.display())),
+    ]
+    .into_iter()
+    .filter_map(|(bad, msg)| bad.then_some(msg))
+    .collect();
+    if !problems.is_empty() {
+        bail!("{}: {}", args.config.display(), problems.join("; "));
+    }
+    let mut seen = std::collections::BTreeSet::new();
+    for a in &file.arm {
+        if !seen.insert(slug(&a.name)) {
+            bail!("{}: two arms named like `{}` (their run directories would collide)", args.config.display(), a.name);
+        }
+    }
+    file.check_arms(&args.config, Path::new("."))?;
+    let arms: Vec<Arm> = file.arm.iter().filter(|a| args.arms.is_empty() || args.arms.iter().any(|f| a.name.contains(f.as_str()))).cloned().collect();
+    if arms.is_empty() {
+        bail!("--arms {:?} matches no arm of {}", args.arms, args.config.display());
+    }
+    let stem = args.config.file_stem().and_then(|s| s.to_str()).unwrap_or("study").to_string();
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("results").join(&stem));
+    std::fs::create_dir_all(out.join("runs"))?;
+    let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) / jobs).max(1);
+    let exe = std::env::current_exe()?;
+
+    // Every (arm, seed) not yet finished, run `jobs` at a time.
+    let mut todo = Vec::new();
+    for a in &arms {
+        for &seed in &st.seeds {
+            let dir = out.join("runs").join(format!("{}-s{seed}", slug(&a.name)));
+            if args.rerun || read_run(&dir, st.iterations)?.is_none() {
+                todo.push((a.clone(), seed, dir));
+            }
+        }
+    }
+    let total = arms.len() * st.seeds.len();
+    println!(
+        "[study] {}: {} arms × {} seeds, {} to run ({} kept), {jobs} at a time on {threads} thread(s) each → {}",
+        st.title,
+        arms.len(),
+        st.seeds.len(),
+        todo.len(),
+        total - todo.len(),
+        out.display()
+    );
+    let t0 = std::time::Instant::now();
+    let mut running: Vec<(String, std::process::Child, std::time::Instant)> = Vec::new();
+    let mut queue = todo.into_iter();
+    let mut failed = Vec::new();
+    loop {
+        while running.len() < jobs {
+            let Some((arm, seed, dir)) = queue.next() else { break };
+            let mut cmd = std::process::Command::new(&exe);
+            cmd.arg("finetune").arg("--config").arg(&st.base);
+            for s in file.overrides(&arm, seed) {
+                cmd.arg("--set").arg(s);
+            }
+            cmd.arg("--run-dir").arg(&dir).arg("--overwrite");
+            std::fs::create_dir_all(&dir)?;
+            let log = std::fs::File::create(out.join("runs").join(format!("{}-s{seed}.log", slug(&arm.name))))?;
+            cmd.stdout(log.try_clone()?).stderr(log).env("RAYON_NUM_THREADS", threads.to_string());
+            let child = cmd.spawn().with_context(|| format!("starting {}", exe.display()))?;
+            running.push((format!("{} seed {seed}", arm.name), child, std::time::Instant::now()));
+        }
+        if running.is_empty() {
+            break;
+        }
+        std::thread::sleep(std::time::Duration::from_millis(500));
+        let mut i = 0;
+        while i < running.len() {
+            if let Some(status) = running[i].1.try_wait()? {
+                let (label, _, started) = running.remove(i);
+                let secs = started.elapsed().as_secs_f64();
+                if status.success() {
+                    println!("[study] done: {label} ({secs:.0} s; {:.0} s into the study)", t0.elapsed().as_secs_f64());
+                } else {
+                    println!("[study] FAILED: {label} ({status}); its log is under {}", out.join("runs").display());
+                    failed.push(label);
+                }
+            } else {
+                i += 1;
+            }
+        }
+    }
+    if !failed.is_empty() {
+        bail!("{} run(s) failed: {} (finished runs are kept; rerun the same command to retry the rest)", failed.len(), failed.join(", "));
+    }
+
+    // Aggregate.
+    let mut results = Vec::new();
+    for a in &arms {
+        let mut runs = Vec::new();
+        for &seed in &st.seeds {
+            let dir = out.join("runs").join(format!("{}-s{seed}", slug(&a.name)));
+            runs.push(
+                read_run(&dir, st.iterations)?
+                    .with_context(|| format!("{}: the run did not finish ({} iterations with a final evaluation)", dir.display(), st.iterations))?,
+            );
+        }
+        results.push((a.name.clone(), runs));
+    }
+    let table = render_table(st, &results, &args.config);
+    robofft_model::checkpoint::write_atomic(&out.join("study.md"), table.as_bytes())?;
+    let plot = out.join("curves.png");
+    draw_curves(&plot, &st.title, &results).map_err(|e| anyhow::anyhow!("{}: {e}", plot.display()))?;
+    println!("{table}");
+    println!("[study] wrote {} and {} ({:.0} s)", out.join("study.md").display(), plot.display(), t0.elapsed().as_secs_f64());
+    Ok(())
+}
+
+/// The command as it was run (`robofft study --config …` and any overrides), for the table's header.
+fn command_line(file: &Path) -> String {
+    let rest: Vec<String> = std::env::args().skip(2).collect();
+    if rest.is_empty() {
+        format!("robofft study --config {}", file.display())
+    } else {
+        format!("robofft study {}", rest.join(" "))
+    }
+}
+
+fn mean_sd(v: &[f64]) -> (f64, f64) {
+    if v.is_empty() {
+        return (f64::NAN, f64::NAN);
+    }
+    let n = v.len() as f64;
+    let m = v.iter().sum::<f64>() / n;
+    let var = if v.len() > 1 { v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0) } else { 0.0 };
+    (m, var.sqrt())
+}
+
+/// The success of every run of an arm at `iteration` (the runs share the evaluation schedule).
+fn at(runs: &[RunResult], iteration: usize) -> Vec<f64> {
+    runs.iter().filter_map(|r| r.points.iter().find(|p| p.iteration == iteration).map(|p| p.success)).collect()
+}
+
+fn render_table(st: &Section, results: &[(String, Vec<RunResult>)], file: &Path) -> String {
+    let pct = |(m, s): (f64, f64)| if m.is_finite() { format!("{:.1} ± {:.1}", 100.0 * m, 100.0 * s) } else { "–".into() };
+    let mut t = format!(
+        "### {}\n\n`{}` — {} seeds per arm ({:?}), {} iterations from `{}`, held-out ODE success on {} episodes every {} iterations (mean ± sd over seeds, %); seconds are training time (rollout + update, evaluations excluded) per run, each run on its own core(s).\n\n",
+        st.title,
+        command_line(file),
+        st.seeds.len(),
+        st.seeds,
+        st.iterations,
+        st.base.display(),
+        st.eval_episodes,
+        st.eval_every
+    );
+    t += &format!(
+        "| arm | start | it {} | final (it {}) | finals per seed | env steps | train s | update s/it | rollout s/it |\n|---|---|---|---|---|---|---|---|---|\n",
+        st.early_iteration, st.iterations
+    );
+    for (name, runs) in results {
+        let finals = at(runs, st.iterations);
+        let last = |f: &dyn Fn(&RunResult) -> f64| mean_sd(&runs.iter().map(f).collect::<Vec<_>>()).0;
+        t += &format!(
+            "| {name} | {} | {} | {} | {} | {:.0} | {:.0} | {:.2} | {:.2} |\n",
+            pct(mean_sd(&at(runs, 0))),
+            pct(mean_sd(&at(runs, st.early_iteration))),
+            pct(mean_sd(&finals)),
+            finals.iter().map(|f| format!("{:.1}", 100.0 * f)).collect::<Vec<_>>().join(" / "),
+            last(&|r| r.points.last().map_or(0.0, |p| p.env_steps)),
+            last(&|r| r.points.last().map_or(0.0, |p| p.train_s)),
+            last(&|r| r.update_s),
+            last(&|r| r.rollout_s),
+        );
+    }
+    let its: Vec<usize> = results.first().map(|(_, r)| r[0].points.iter().map(|p| p.iteration).collect()).unwrap_or_default();
+    t += &format!(
+        "\nMean held-out success (%) at each evaluation:\n\n| arm | {} |\n|---|{}\n",
+        its.iter().map(|i| format!("it {i}")).collect::<Vec<_>>().join(" | "),
+        "---|".repeat(its.len())
+    );
+    for (name, runs) in results {
+        t += &format!("| {name} | {} |\n", its.iter().map(|&i| format!("{:.1}", 100.0 * mean_sd(&at(runs, i)).0)).collect::<Vec<_>>().join(" | "));
+    }
+    t
+}
+
+/// Two panels — success against env steps, against training seconds — a mean line per arm and its
+/// min–max band over seeds.
+fn draw_curves(path: &Path, title: &str, results: &[(String, Vec<RunResult>)]) -> std::result::Result<(), Box<dyn std::error::Error>> {
+    crate::plots::register_font();
+    let tmp = path.with_extension("tmp.png");
+    {
+        let root = BitMapBackend::new(&tmp, (1280, 520)).into_drawing_area();
+        root.fill(&WHITE)?;
+        let root = root.titled(title, ("sans-serif", 22))?;
+        let panels = root.split_evenly((1, 2));
+        let palette = [
+            RGBColor(31, 119, 180),
+            RGBColor(214, 39, 40),
+            RGBColor(44, 160, 44),
+            RGBColor(255, 127, 14),
+            RGBColor(148, 103, 189),
+            RGBColor(140, 86, 75),
+            RGBColor(227, 119, 194),
+            RGBColor(127, 127, 127),
+            RGBColor(188, 189, 34),
+            RGBColor(23, 190, 207),
+        ];
+        for (panel, (xlabel, xof)) in panels.iter().zip([("environment steps", 0usize), ("training seconds (rollout + update)", 1)]) {
+            let x = |p: &Point| if xof == 0 { p.env_steps } else { p.train_s };
+            let xmax = results.iter().flat_map(|(_, rs)| rs.iter().flat_map(|r| r.points.iter().map(x))).fold(1.0f64, f64::max);
+            let mut chart = ChartBuilder::on(panel).margin(14).x_label_area_size(40).y_label_area_size(50).build_cartesian_2d(0.0..xmax * 1.02, 0.0..100.0)?;
+            chart
+                .configure_mesh()
+                .x_desc(xlabel)
+                .y_desc("held-out success %")
+                .x_label_formatter(&|v| format!("{v:.0}"))
+                .y_label_formatter(&|v| format!("{v:.0}"))
+                .label_style(("sans-serif", 13))
+                .draw()?;
+            for (i, (name, runs)) in results.iter().enumerate() {
+                let c = palette[i % palette.len()];
+                let n_pts = runs[0].points.len();
+                let col = |j: usize| -> (f64, f64, f64, f64) {
+                    let xs: Vec<f64> = runs.iter().filter_map(|r| r.points.get(j).map(x)).collect();
+                    let ys: Vec<f64> = runs.iter().filter_map(|r| r.points.get(j).map(|p| 100.0 * p.success)).collect();
+                    let (lo, hi) = ys.iter().fold((f64::INFINITY, f64::NEG_INFINITY), |(a, b), &y| (a.min(y), b.max(y)));
+                    (mean_sd(&xs).0, mean_sd(&ys).0, lo, hi)
+                };
+                let cols: Vec<_> = (0..n_pts).map(col).collect();
+                let band: Vec<(f64, f64)> = cols.iter().map(|c| (c.0, c.3)).chain(cols.iter().rev().map(|c| (c.0, c.2))).collect();
+                chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.15).filled())))?;
+                chart
+                    .draw_series(LineSeries::new(cols.iter().map(|c| (c.0, c.1)), c.stroke_width(2)))?
+                    .label(name.as_str())
+                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+                chart.draw_series(cols.iter().map(|k| Circle::new((k.0, k.1), 3, c.filled())))?;
+            }
+            chart
+                .configure_series_labels()
+                .position(SeriesLabelPosition::LowerRight)
+                .background_style(WHITE.mix(0.85))
+                .border_style(BLACK)
+                .label_font(("sans-serif", 13))
+                .draw()?;
+        }
+        root.present()?;
+    }
+    std::fs::rename(&tmp, path)?;
+    Ok(())
+}
