@@ -4,9 +4,8 @@
 //! - from the behaviour-cloned checkpoint `checkpoints/arena_bc` (~44 %: BC on demonstrations that dawdle in
 //!   80 % of their episodes; the command is in its README), RoboFFT (two seeds) reaches ≥ 90 % within 60
 //!   iterations, and π_RL Flow-SDE improves on the same budget;
-//! - from `checkpoints/arena_bc_pi05`, the tiny π0.5 behaviour-cloned the same way (~44 %), RoboFFT with the
-//!   same preset and budget lifts it by ≥ 35 points (measured: about 44, where π0 gains about 54; both lifts
-//!   are printed).
+//! - from `checkpoints/arena_bc_pi05`, the tiny π0.5 behaviour-cloned the same way (~43 %), RoboFFT with the
+//!   same preset and budget lifts it at least as much as it lifts π0 (`PI0_LIFT`, which the π0 test pins).
 
 use candle_core::Device;
 use robofft_model::{Pi0, Pi0Config};
@@ -18,6 +17,12 @@ use robofft_rl::RlConfig;
 use std::path::Path;
 
 const EVAL_EPISODES: usize = 300;
+
+/// RoboFFT's lift of π0 from `arena_bc` in `robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent`
+/// (mean of seeds 0 and 1, 60 iterations: 45.0 → 97.0 / 96.7 %). The π0 test checks it still measures this
+/// (±2 points), so the π0.5 test's "at least as large as π0's" compares against the current figure while the
+/// two run side by side on two cores.
+const PI0_LIFT: f64 = 0.518;
 
 /// Finetunes `pre` with `rl` (seed `seed`) and returns the held-out ODE success.
 fn run(pre: &LoadedPolicy, mut rl: RlConfig, seed: u64, dev: &Device) -> f64 {
@@ -82,7 +87,9 @@ fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent() {
     }
     assert!(mean >= 0.90, "RoboFFT mean {mean} below 90 % (from {bc})");
     assert!(flow_sde >= bc + 0.15, "π_RL Flow-SDE did not improve clearly: {bc} → {flow_sde}");
-    println!("RoboFFT lift of π0: {:+.1} points (mean of 2 seeds; the π0.5 test prints its own)", (mean - bc) * 100.0);
+    let lift = mean - bc;
+    println!("RoboFFT lift of π0: {:+.1} points (mean of 2 seeds; PI0_LIFT = {:+.1})", lift * 100.0, PI0_LIFT * 100.0);
+    assert!((lift - PI0_LIFT).abs() <= 0.02, "π0's lift {lift:.3} moved from PI0_LIFT = {PI0_LIFT}: update the constant the π0.5 test compares with");
 }
 
 /// π0.5 (adaRMSNorm expert, discrete state in the prompt) from its own BC start, with π0's preset and budget.
@@ -98,9 +105,8 @@ fn robofft_lifts_the_tiny_pi05_from_its_bc_start() {
     assert!((0.2..=0.6).contains(&bc05), "checkpoints/arena_bc_pi05 should start at 20–60 % as its README records: {bc05}");
     let robofft05 = run(&pre05, RlConfig { iterations: 60, ..RlConfig::arena_robofft() }, 0, &dev);
     let margin05 = robofft05 - bc05;
-    println!("RoboFFT lift of π0.5: {:+.1} points (π0's is printed by robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent)", margin05 * 100.0);
-    // Paired held-out evaluation (standard error of a difference about 3 points): 35 points is a clear lift.
-    assert!(margin05 >= 0.35, "RoboFFT lifted π0.5 by only {margin05:.3} ({bc05} → {robofft05})");
+    println!("RoboFFT lift of π0.5: {:+.1} points (π0's: {:+.1})", margin05 * 100.0, PI0_LIFT * 100.0);
+    assert!(margin05 >= PI0_LIFT, "RoboFFT lifted π0.5 by {margin05:.3} ({bc05} → {robofft05}), less than π0's {PI0_LIFT}");
 }
 
 const BC_START_PI05: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc_pi05");

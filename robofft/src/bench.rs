@@ -344,6 +344,28 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
         if settings.len() == 1 {
             println!("  (composed columns repeat the fused ones: {})", if device.is_cpu() { "--fused-only" } else { "the fused kernels are CPU-only" });
         }
+        if scope == TrainScope::Expert {
+            // The same comparison by matrix-product FLOPs (prefix P without a graph, once per micro-batch;
+            // a suffix row s forward, 3s with its backward; θ_old and θ_ref rows forward only).
+            let (p, s) = crate::bench_update::forward_flops(&cfg);
+            let k = crate::bench_update::BENCH_DENOISE_STEPS as f64;
+            let (sde, noise, reinflow) = (p + 3.0 * s, p + 3.0 * k * s, k * p + 3.0 * k * s);
+            let g = |x: f64| if x >= 1e9 { format!("{:.1} GFLOP", x / 1e9) } else { format!("{:.2} MFLOP", x / 1e6) };
+            println!("  FLOP count (matrix products): prefix {}, suffix row {} forward; Flow-SDE {}, Flow-Noise {} (ReinFlow {}) per chunk sample", g(p), g(s), g(sde), g(noise), g(reinflow));
+            for &n in ns {
+                let n = n as f64;
+                let (later, per_epoch) = (p + 3.0 * n * s, p + 5.0 * n * s);
+                let per_iter = later + 2.0 * n * s / epochs as f64;
+                println!(
+                    "    RoboFFT N_mc={n:<2}: per iteration /SDE {:.2} /Nπ {:.2} /NRF {:.2}; epoch ≥ 2 /SDE {:.2}; redrawn every epoch /SDE {:.2}",
+                    per_iter / sde,
+                    per_iter / noise,
+                    per_iter / reinflow,
+                    later / sde,
+                    per_epoch / sde
+                );
+            }
+        }
     }
     Ok(())
 }

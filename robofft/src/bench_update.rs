@@ -139,3 +139,26 @@ impl UpdateBench {
         Ok(())
     }
 }
+
+/// Matrix-product FLOPs of one chunk sample, forward: the prefix (SigLIP over every camera + the PaliGemma
+/// expert over image and prompt tokens) and one suffix row (the action expert over its tokens, attending to
+/// the prefix). Elementwise work (norms, softmax, activations) is left out: it is what makes small models
+/// cost more than this count says.
+pub fn forward_flops(cfg: &Pi0Config) -> (f64, f64) {
+    let v = &cfg.vision;
+    let img = ((v.image_size / v.patch_size) * (v.image_size / v.patch_size)) as f64;
+    let (vw, vm) = (v.width as f64, v.mlp_dim as f64);
+    let patch = img * 2.0 * (3 * v.patch_size * v.patch_size) as f64 * vw;
+    let siglip = patch + v.depth as f64 * (2.0 * img * (4.0 * vw * vw + 2.0 * vw * vm) + 4.0 * img * img * vw);
+    let gemma = |g: &robofft_model::config::GemmaConfig, tokens: f64, keys: f64| {
+        let (w, hd) = (g.width as f64, g.head_dim as f64);
+        let (q, kv) = (g.num_heads as f64 * hd, g.num_kv_heads as f64 * hd);
+        let linear = 2.0 * tokens * (w * q + 2.0 * w * kv + q * w + 3.0 * w * g.mlp_dim as f64);
+        g.depth as f64 * (linear + 4.0 * tokens * keys * q)
+    };
+    let prefix_tokens = cfg.num_cameras as f64 * img + cfg.max_token_len as f64;
+    let prefix = cfg.num_cameras as f64 * siglip + gemma(&cfg.paligemma, prefix_tokens, prefix_tokens);
+    let suffix_tokens = (cfg.action_horizon + usize::from(!cfg.pi05)) as f64;
+    let suffix = gemma(&cfg.action_expert, suffix_tokens, prefix_tokens + suffix_tokens);
+    (prefix, suffix)
+}
