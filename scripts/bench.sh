@@ -2,7 +2,8 @@
 # Regenerates BENCHMARKS.md: every figure comes from one robofft run, ratios measured side by side.
 #   bash scripts/bench.sh                      # ~30 min on 2 cores (+ the lerobot venv the first time)
 #   LEROBOT_SIZES="tiny tiny-pi05 pi0 pi05" bash scripts/bench.sh   # + the real sizes against lerobot (~23 GB RAM, ~15 min each)
-#   REAL_SIZE=1 bash scripts/bench.sh          # + the real π0 end to end (f32 and bf16) and its precision figures (~40 min, 21 GB)
+#   REAL_SIZE=1 bash scripts/bench.sh          # + the real π0 end to end (f32 and bf16), its update cost and precision figures (~55 min, 21 GB)
+#   STUDIES=1 bash scripts/bench.sh            # + the learning-curve, ablation and VLA-settings studies (~52 min)
 set -euo pipefail
 cd "$(dirname "$0")/.."
 cargo build --release -q
@@ -28,8 +29,20 @@ out=BENCHMARKS.md
     "$BIN" bench rl --presets tiny --batch 8 --reps 15 --scope $scope
     "$BIN" bench rl --presets mid --batch 2 --reps 1 --scope $scope
   done
+  if [ -n "${REAL_SIZE:-}" ]; then
+    "$BIN" bench rl --presets pi0 --batch 1 --reps 1 --fused-only --n-mc 8   # ~15 min, ~16 GB
+  fi
   echo '```'
   echo
+  if [ -n "${STUDIES:-}" ]; then
+    # The learning curves (~15 min), the ablations (~27 min) and the VLA settings (~10 min): tables here, plots
+    # in results/study_*/curves.png.
+    for s in methods ablations vla; do
+      "$BIN" study --config configs/study_$s.toml --jobs 2 --threads 1 >/dev/null
+      cat results/study_$s/study.md
+      echo
+    done
+  fi
   echo '## Memory: peak RSS of one update per train scope and size; projection for π0 on an 80 GB GPU'
   echo
   echo '```'

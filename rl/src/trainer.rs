@@ -237,7 +237,10 @@ impl Trainer {
     }
 
     /// The update epochs over a rollout: θ_old snapshot, shuffled minibatches, accumulated micro-batches,
-    /// clipped gradients, AdamW. Returns the iteration's metrics (the rollout's included).
+    /// clipped gradients, AdamW. Returns the iteration's metrics (the rollout's included). With Monte-Carlo
+    /// draws fixed for the iteration (`rl.surrogate.redraw = "per_iteration"`), each rollout sample draws its
+    /// (t_i, ε_i) from its own seed in every epoch, and its L_old / L_ref, computed in the first epoch, are
+    /// kept on the host and handed back in the later ones, which then pay only θ's pass.
     pub fn update(&mut self, io: &PolicyIo, rollout: Rollout) -> Result<Metrics> {
         let cfg = self.cfg.clone();
         let Rollout { samples, mut metrics, env_dims } = rollout;

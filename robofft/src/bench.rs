@@ -347,11 +347,19 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
         if scope == TrainScope::Expert {
             // The same comparison by matrix-product FLOPs (prefix P without a graph, once per micro-batch;
             // a suffix row s forward, 3s with its backward; θ_old and θ_ref rows forward only).
-            let (p, s) = crate::bench_update::forward_flops(&cfg);
+            // The benchmark's observations have LIBERO's layout: the last camera absent, dropped from the prefix.
+            let (p, s) = crate::bench_update::forward_flops(&cfg, if cfg.num_cameras > 1 { cfg.num_cameras - 1 } else { 1 });
             let k = crate::bench_update::BENCH_DENOISE_STEPS as f64;
             let (sde, noise, reinflow) = (p + 3.0 * s, p + 3.0 * k * s, k * p + 3.0 * k * s);
             let g = |x: f64| if x >= 1e9 { format!("{:.1} GFLOP", x / 1e9) } else { format!("{:.2} MFLOP", x / 1e6) };
-            println!("  FLOP count (matrix products): prefix {}, suffix row {} forward; Flow-SDE {}, Flow-Noise {} (ReinFlow {}) per chunk sample", g(p), g(s), g(sde), g(noise), g(reinflow));
+            println!(
+                "  FLOP count (matrix products): prefix {}, suffix row {} forward; Flow-SDE {}, Flow-Noise {} (ReinFlow {}) per chunk sample",
+                g(p),
+                g(s),
+                g(sde),
+                g(noise),
+                g(reinflow)
+            );
             for &n in ns {
                 let n = n as f64;
                 let (later, per_epoch) = (p + 3.0 * n * s, p + 5.0 * n * s);

@@ -140,11 +140,11 @@ impl UpdateBench {
     }
 }
 
-/// Matrix-product FLOPs of one chunk sample, forward: the prefix (SigLIP over every camera + the PaliGemma
-/// expert over image and prompt tokens) and one suffix row (the action expert over its tokens, attending to
+/// Matrix-product FLOPs of one chunk sample, forward: the prefix (SigLIP over the `cameras` present + the
+/// PaliGemma expert over their image tokens and the prompt) and one suffix row (the action expert over its tokens, attending to
 /// the prefix). Elementwise work (norms, softmax, activations) is left out: it is what makes small models
 /// cost more than this count says.
-pub fn forward_flops(cfg: &Pi0Config) -> (f64, f64) {
+pub fn forward_flops(cfg: &Pi0Config, cameras: usize) -> (f64, f64) {
     let v = &cfg.vision;
     let img = ((v.image_size / v.patch_size) * (v.image_size / v.patch_size)) as f64;
     let (vw, vm) = (v.width as f64, v.mlp_dim as f64);
@@ -156,9 +156,23 @@ pub fn forward_flops(cfg: &Pi0Config) -> (f64, f64) {
         let linear = 2.0 * tokens * (w * q + 2.0 * w * kv + q * w + 3.0 * w * g.mlp_dim as f64);
         g.depth as f64 * (linear + 4.0 * tokens * keys * q)
     };
-    let prefix_tokens = cfg.num_cameras as f64 * img + cfg.max_token_len as f64;
-    let prefix = cfg.num_cameras as f64 * siglip + gemma(&cfg.paligemma, prefix_tokens, prefix_tokens);
+    let prefix_tokens = cameras as f64 * img + cfg.max_token_len as f64;
+    let prefix = cameras as f64 * siglip + gemma(&cfg.paligemma, prefix_tokens, prefix_tokens);
     let suffix_tokens = (cfg.action_horizon + usize::from(!cfg.pi05)) as f64;
     let suffix = gemma(&cfg.action_expert, suffix_tokens, prefix_tokens + suffix_tokens);
     (prefix, suffix)
+}
+
+#[cfg(test)]
+mod tests {
+    /// The real π0 by hand (LIBERO's two cameras, 48 prompt tokens): SigLIP so400m 2 × 256 tokens × 27 layers
+    /// × 2·(4·1152² + 2·1152·4304) ≈ 0.42 TFLOP, Gemma-2B 560 tokens × 18 layers × 2·(2·2048² + 2·2048·256 +
+    /// 3·2048·16384) ≈ 2.22 TFLOP plus attention; one suffix row of 51 tokens through Gemma-300M ≈ 31.8 GFLOP
+    /// plus its attention to 611 keys ≈ 4.6 GFLOP.
+    #[test]
+    fn flop_count_of_the_real_pi0_matches_the_hand_count() {
+        let (p, s) = super::forward_flops(&robofft_model::Pi0Config::pi0(), 2);
+        assert!((p / 1e12 - 2.69).abs() < 0.05, "prefix {:.3} TFLOP", p / 1e12);
+        assert!((s / 1e9 - 36.4).abs() < 1.0, "suffix row {:.2} GFLOP", s / 1e9);
+    }
 }

@@ -20,8 +20,8 @@
 //! set = ["rl.preset=arena_robofft"]
 //! ```
 //! Runs are child processes (`robofft finetune --run-dir <out>/runs/<arm>-s<seed>`), so each has its own run
-//! directory, log and metrics; a finished run is kept and not rerun, so an interrupted study resumes where
-//! it stopped.
+//! directory, log and metrics; a finished run whose resolved config is still the arm's is kept and not rerun,
+//! so an interrupted study resumes where it stopped, and an edited arm runs again.
 
 use anyhow::{bail, Context, Result};
 use plotters::prelude::*;
@@ -108,8 +108,28 @@ struct RunResult {
     rollout_s: f64,
 }
 
+/// A run directory's name for an arm: lower-case ASCII, the Greek letters of the paper's symbols spelled out.
 fn slug(name: &str) -> String {
-    let s: String = name.chars().map(|c| if c.is_ascii_alphanumeric() { c.to_ascii_lowercase() } else { '_' }).collect();
+    let spelled = |c: char| -> Option<&'static str> {
+        Some(match c {
+            'α' => "alpha",
+            'β' => "beta",
+            'ε' => "eps",
+            'η' => "eta",
+            'θ' => "theta",
+            'π' => "pi",
+            'σ' => "sigma",
+            _ => return None,
+        })
+    };
+    let s: String = name
+        .chars()
+        .map(|c| match spelled(c) {
+            Some(w) => format!("_{w}_"),
+            None if c.is_ascii_alphanumeric() => c.to_ascii_lowercase().to_string(),
+            None => "_".into(),
+        })
+        .collect();
     s.split('_').filter(|p| !p.is_empty()).collect::<Vec<_>>().join("_")
 }
 
@@ -232,7 +252,11 @@ pub fn run(args: StudyArgs) -> Result<()> {
     for a in &arms {
         for &seed in &st.seeds {
             let dir = out.join("runs").join(format!("{}-s{seed}", slug(&a.name)));
-            if args.rerun || read_run(&dir, st.iterations)?.is_none() {
+            // Kept only when finished *and* made by this arm's settings as they are now: a run whose resolved
+            // config differs (the study file was edited) is run again.
+            let expected = crate::run_config::RunConfig::load(&st.base, &file.overrides(a, seed))?.to_resolved_toml()?;
+            let same_config = std::fs::read_to_string(dir.join("config.toml")).is_ok_and(|c| c == expected);
+            if args.rerun || !same_config || read_run(&dir, st.iterations)?.is_none() {
                 todo.push((a.clone(), seed, dir));
             }
         }
@@ -387,10 +411,13 @@ fn draw_curves(path: &Path, title: &str, results: &[(String, Vec<RunResult>)]) -
     crate::plots::register_font();
     let tmp = path.with_extension("tmp.png");
     {
-        let root = BitMapBackend::new(&tmp, (1280, 520)).into_drawing_area();
+        let root = BitMapBackend::new(&tmp, (1580, 560)).into_drawing_area();
         root.fill(&WHITE)?;
         let root = root.titled(title, ("sans-serif", 22))?;
-        let panels = root.split_evenly((1, 2));
+        // The legend gets its own column: with many arms it would cover the curves.
+        let (plots, legend) = root.split_horizontally(1580 - 300);
+        let panels = plots.split_evenly((1, 2));
+        // Twenty distinct colours (matplotlib's tab10, then the lighter halves of its tab20).
         let palette = [
             RGBColor(31, 119, 180),
             RGBColor(214, 39, 40),
@@ -402,7 +429,23 @@ fn draw_curves(path: &Path, title: &str, results: &[(String, Vec<RunResult>)]) -
             RGBColor(127, 127, 127),
             RGBColor(188, 189, 34),
             RGBColor(23, 190, 207),
+            RGBColor(174, 199, 232),
+            RGBColor(255, 152, 150),
+            RGBColor(152, 223, 138),
+            RGBColor(255, 187, 120),
+            RGBColor(197, 176, 213),
+            RGBColor(196, 156, 148),
+            RGBColor(247, 182, 210),
+            RGBColor(199, 199, 199),
+            RGBColor(219, 219, 141),
+            RGBColor(158, 218, 229),
         ];
+        for (i, (name, _)) in results.iter().enumerate() {
+            let c = palette[i % palette.len()];
+            let y = 60 + 22 * i as i32;
+            legend.draw(&PathElement::new(vec![(10, y), (34, y)], c.stroke_width(3)))?;
+            legend.draw(&Text::new(name.clone(), (42, y - 8), ("sans-serif", 14)))?;
+        }
         for (panel, (xlabel, xof)) in panels.iter().zip([("environment steps", 0usize), ("training seconds (rollout + update)", 1)]) {
             let x = |p: &Point| if xof == 0 { p.env_steps } else { p.train_s };
             let xmax = results.iter().flat_map(|(_, rs)| rs.iter().flat_map(|r| r.points.iter().map(x))).fold(1.0f64, f64::max);
@@ -415,7 +458,7 @@ fn draw_curves(path: &Path, title: &str, results: &[(String, Vec<RunResult>)]) -
                 .y_label_formatter(&|v| format!("{v:.0}"))
                 .label_style(("sans-serif", 13))
                 .draw()?;
-            for (i, (name, runs)) in results.iter().enumerate() {
+            for (i, (_, runs)) in results.iter().enumerate() {
                 let c = palette[i % palette.len()];
                 let n_pts = runs[0].points.len();
                 let col = |j: usize| -> (f64, f64, f64, f64) {
@@ -427,22 +470,23 @@ fn draw_curves(path: &Path, title: &str, results: &[(String, Vec<RunResult>)]) -
                 let cols: Vec<_> = (0..n_pts).map(col).collect();
                 let band: Vec<(f64, f64)> = cols.iter().map(|c| (c.0, c.3)).chain(cols.iter().rev().map(|c| (c.0, c.2))).collect();
                 chart.draw_series(std::iter::once(Polygon::new(band, c.mix(0.15).filled())))?;
-                chart
-                    .draw_series(LineSeries::new(cols.iter().map(|c| (c.0, c.1)), c.stroke_width(2)))?
-                    .label(name.as_str())
-                    .legend(move |(x, y)| PathElement::new(vec![(x, y), (x + 18, y)], c.stroke_width(2)));
+                chart.draw_series(LineSeries::new(cols.iter().map(|c| (c.0, c.1)), c.stroke_width(2)))?;
                 chart.draw_series(cols.iter().map(|k| Circle::new((k.0, k.1), 3, c.filled())))?;
             }
-            chart
-                .configure_series_labels()
-                .position(SeriesLabelPosition::LowerRight)
-                .background_style(WHITE.mix(0.85))
-                .border_style(BLACK)
-                .label_font(("sans-serif", 13))
-                .draw()?;
         }
         root.present()?;
     }
     std::fs::rename(&tmp, path)?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn run_directory_names_spell_the_greek_letters_out() {
+        assert_eq!(super::slug("α 1"), "alpha_1");
+        assert_eq!(super::slug("KL β 0.5"), "kl_beta_0_5");
+        assert_eq!(super::slug("independent (t, ε) for θ_old"), "independent_t_eps_for_theta_old");
+        assert_ne!(super::slug("α 1"), super::slug("β 1"), "arms that differ only in a Greek letter get different directories");
+    }
 }

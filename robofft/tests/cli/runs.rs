@@ -401,6 +401,10 @@ set = ["rl.preset=arena_flow_sde"]
     let again = ok(&robofft(&["study", "--config", s, "--out", o]));
     assert!(again.contains("0 to run (4 kept)"), "{again}");
     assert_eq!(std::fs::read_to_string(out.join("study.md")).unwrap(), table, "the kept runs give the same table");
+    // An arm whose settings changed runs again; the other arm's runs are kept.
+    std::fs::write(&study, std::fs::read_to_string(&study).unwrap().replace("rl.preset=arena_flow_sde", "rl.preset=arena_flow_noise")).unwrap();
+    let edited = ok(&robofft(&["study", "--config", s, "--out", o]));
+    assert!(edited.contains("2 to run (2 kept)"), "{edited}");
 
     write("seeds_typo = 1");
     let err = err_of(&robofft(&["study", "--config", s, "--out", o]));
