@@ -207,6 +207,12 @@ pub fn flow_noise_rollout(
     Ok(ChainSample { actions: x, chain, sde_step: None, log_prob })
 }
 
+/// The Gaussian entropy ½·log(2πe·σ²) of each row's counted elements, averaged over the `n` counted ones: [rows].
+fn masked_entropy(std: &Tensor, mask: &Tensor, n: f64) -> Result<Tensor> {
+    let entropy = ((std.sqr()? * (2.0 * std::f64::consts::PI * std::f64::consts::E))?.log()? * 0.5)?;
+    Ok((entropy.broadcast_mul(mask)?.flatten_from(1)?.sum(1)? / n)?)
+}
+
 /// Flow-Noise log-prob of a recorded chain under θ, [B], and the mean Gaussian entropy of its steps.
 /// All K steps run as one batched suffix pass: K suffix rows per cached prefix row.
 pub fn flow_noise_log_prob(model: &Pi0, head: &NoiseHead, cache: &PrefixCache, state: &Tensor, chain: &[Tensor], mask: &Tensor) -> Result<(Tensor, Tensor)> {
@@ -226,9 +232,8 @@ pub fn flow_noise_log_prob(model: &Pi0, head: &NoiseHead, cache: &PrefixCache, s
     let ones = Tensor::ones((b, h, a), candle_core::DType::F32, xs.device())?;
     let lp0 = masked_sum(&gaussian_log_prob(&chain[0], &chain[0].zeros_like()?, &ones)?, mask)?;
     let log_prob = ((lp_steps + lp0)? / (steps + 1) as f64)?;
-    let entropy = ((std.sqr()? * (2.0 * std::f64::consts::PI * std::f64::consts::E))?.log()? * 0.5)?;
     let n = robofft_model::host::scalar(&mask.sum_all()?)?;
-    let entropy = (entropy.broadcast_mul(mask)?.flatten_from(1)?.sum(1)? / n)?.reshape((b, steps))?.mean(1)?;
+    let entropy = masked_entropy(&std, mask, n)?.reshape((b, steps))?.mean(1)?;
     Ok((log_prob, entropy))
 }
 
@@ -267,8 +272,7 @@ pub fn flow_noise_log_prob_stepwise(
         let mean = (&chain[k] - (&out.velocity * delta)?)?;
         let std = head.std(&out.action_hidden)?;
         total = (total + masked_sum(&gaussian_log_prob(&chain[k + 1], &mean, &std)?, mask)?)?;
-        let ent = ((std.sqr()? * (2.0 * std::f64::consts::PI * std::f64::consts::E))?.log()? * 0.5)?;
-        entropy = (entropy + (ent.broadcast_mul(mask)?.flatten_from(1)?.sum(1)? / n)?)?;
+        entropy = (entropy + masked_entropy(&std, mask, n)?)?;
     }
     Ok(((total / (steps + 1) as f64)?, (entropy / steps as f64)?))
 }
