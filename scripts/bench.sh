@@ -35,9 +35,9 @@ out=BENCHMARKS.md
   echo '```'
   echo
   if [ -n "${STUDIES:-}" ]; then
-    # The learning curves (~15 min), the ablations (~27 min) and the VLA settings (~10 min): tables here, plots
-    # in results/study_*/curves.png.
-    for s in methods ablations vla; do
+    # The learning curves (~15 min), the ablations (~27 min), the VLA settings (~10 min) and the VLA settings
+    # across action-expert sizes (~33 min): tables here, plots in results/study_*/curves.png.
+    for s in methods ablations vla sizes; do
       "$BIN" study --config configs/study_$s.toml --jobs 2 --threads 1 >/dev/null
       cat results/study_$s/study.md
       echo

@@ -89,17 +89,29 @@ impl LoadedPolicy {
         })
     }
 
-    /// This policy's weights carried into the other variant of the same sizes (π0 → π0.5 or back, as openpi
-    /// starts π0.5 from PaliGemma's weights): every tensor whose name and shape both have is kept, the rest
-    /// (π0.5's time MLP and adaRMSNorm modulations) are random from `seed`. The tokenizer is kept; `norm`
-    /// replaces the norm stats (the new expert learns a new action space), normalised as `cfg`'s variant does.
+    /// This policy's weights carried into another architecture that shares its vision tower and prefix
+    /// Gemma: the other variant (π0 → π0.5 or back, as openpi starts π0.5 from PaliGemma's weights) and/or an
+    /// action expert of another width or MLP size (as π0 starts a fresh action expert on a pretrained VLM).
+    /// Every tensor whose name and shape both have is kept, the rest (π0.5's time MLP and adaRMSNorm
+    /// modulations, a resized expert's tensors) are random from `seed`. The tokenizer is kept; `norm` replaces
+    /// the norm stats (the new expert learns a new action space), normalised as `cfg`'s variant does.
     /// Returns the new policy and how many tensors were kept and made fresh.
     pub fn transplant(self, cfg: Pi0Config, norm: NormStats, seed: u64, device: &Device) -> Result<(Self, usize, usize)> {
-        // The prompt length holds no tensor: the discrete state needs a longer one.
-        let same_sizes = Pi0Config { pi05: cfg.pi05, discrete_state_input: cfg.discrete_state_input, max_token_len: cfg.max_token_len, ..self.cfg().clone() };
+        // The prompt length holds no tensor: the discrete state needs a longer one. The expert's width and MLP
+        // are free; its depth and heads are the prefix's (one shared attention), which `validate` enforces.
+        let mut expert = self.cfg().action_expert.clone();
+        (expert.width, expert.mlp_dim) = (cfg.action_expert.width, cfg.action_expert.mlp_dim);
+        let same_vlm = Pi0Config {
+            pi05: cfg.pi05,
+            discrete_state_input: cfg.discrete_state_input,
+            max_token_len: cfg.max_token_len,
+            action_expert: expert,
+            ..self.cfg().clone()
+        };
         anyhow::ensure!(
-            same_sizes == cfg,
-            "cannot carry {} weights into this architecture: only π0 ↔ π0.5 of the same sizes share their tensors",
+            same_vlm == cfg,
+            "cannot carry {} weights into this architecture: only its other variant (π0 ↔ π0.5) and action experts of \
+             another width or MLP size share its vision tower and prefix Gemma",
             self.cfg().variant_name()
         );
         let old = self.params.snapshot()?.into_tensors();

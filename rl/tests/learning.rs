@@ -2,10 +2,13 @@
 //! held-out episodes (figures asserted, never timings; printed for the record):
 //! - from a 3 000-step behaviour-cloned start made from random weights (~30 %), RoboFFT improves it;
 //! - from the behaviour-cloned checkpoint `checkpoints/arena_bc` (~44 %: BC on demonstrations that dawdle in
-//!   80 % of their episodes; the command is in its README), RoboFFT (two seeds) reaches ≥ 90 % within 60
+//!   80 % of their episodes; the command is in its README), RoboFFT (seeds 0 and 1) reaches ≥ 90 % within 60
 //!   iterations, and π_RL Flow-SDE improves on the same budget;
 //! - from `checkpoints/arena_bc_pi05`, the tiny π0.5 behaviour-cloned the same way (~43 %), RoboFFT with the
-//!   same preset and budget lifts it at least as much as it lifts π0 (`PI0_LIFT`, which the π0 test pins).
+//!   same preset and budget lifts it at least as much as it lifts π0 (`PI0_LIFT`, which the π0 tests pin).
+//!
+//! One RL run per test, so that libtest's two threads share them evenly on 2 cores: tests start in name order,
+//! and the longest (the pretraining from scratch) sorts first, the shortest (Flow-SDE) last.
 
 use candle_core::Device;
 use robofft_model::{Pi0, Pi0Config};
@@ -18,10 +21,10 @@ use std::path::Path;
 
 const EVAL_EPISODES: usize = 300;
 
-/// RoboFFT's lift of π0 from `arena_bc` in `robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent`
-/// (mean of seeds 0 and 1, 60 iterations: 45.0 → 97.0 / 96.7 %). The π0 test checks it still measures this
-/// (±2 points), so the π0.5 test's "at least as large as π0's" compares against the current figure while the
-/// two run side by side on two cores.
+/// RoboFFT's lift of π0 from `arena_bc` in the `robofft_reaches_90_percent_…_seed_{0,1}` tests (mean of seeds
+/// 0 and 1, 60 iterations: 45.0 → 97.0 / 96.7 %, lifts 52.0 / 51.7). Each seed's test checks its lift is
+/// within 2 points of it, so the π0.5 test's "at least as large as π0's" compares against the current figure
+/// while the tests run side by side.
 const PI0_LIFT: f64 = 0.518;
 
 /// Finetunes `pre` with `rl` (seed `seed`) and returns the held-out ODE success.
@@ -67,29 +70,48 @@ fn robofft_improves_a_bc_policy_trained_from_scratch() {
 
 const BC_START: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc");
 
-#[test]
-fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent() {
-    let dev = Device::Cpu;
-    let pre = LoadedPolicy::from_dir(Path::new(BC_START), &dev).unwrap();
+/// `checkpoints/arena_bc` and its held-out ODE success, checked against its README's 20–60 %.
+fn bc_start(dev: &Device) -> (LoadedPolicy, f64) {
+    let pre = LoadedPolicy::from_dir(Path::new(BC_START), dev).unwrap();
     let k = RlConfig::arena_robofft().rollout.denoise_steps;
-    let bc_model = Pi0::new(pre.cfg(), &pre.params, &dev).unwrap();
+    let bc_model = Pi0::new(pre.cfg(), &pre.params, dev).unwrap();
     let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
     println!("BC start (checkpoints/arena_bc): {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
     assert!((0.2..=0.6).contains(&bc), "checkpoints/arena_bc should start at 20–60 % as its README records (44 %): {bc}");
+    (pre, bc)
+}
 
-    let iterations = 60;
-    let robofft: Vec<f64> = [0, 1].iter().map(|&s| run(&pre, RlConfig { iterations, ..RlConfig::arena_robofft() }, s, &dev)).collect();
-    let flow_sde = run(&pre, RlConfig { iterations, ..RlConfig::arena_flow_sde() }, 0, &dev);
-    let mean = robofft.iter().sum::<f64>() / robofft.len() as f64;
-    println!("RoboFFT mean {:.1}% (seeds {:?}), π_RL Flow-SDE {:.1}%, BC {:.1}%", mean * 100.0, robofft, flow_sde * 100.0, bc * 100.0);
-    for (s, r) in robofft.iter().enumerate() {
-        assert!(*r >= 0.85, "RoboFFT seed {s}: {bc} → {r}, below 85 %");
-    }
-    assert!(mean >= 0.90, "RoboFFT mean {mean} below 90 % (from {bc})");
+/// RoboFFT from `arena_bc` with seed `seed`: ≥ 90 % after 60 iterations, and the lift is still `PI0_LIFT`.
+fn robofft_from_arena_bc(seed: u64) {
+    let dev = Device::Cpu;
+    let (pre, bc) = bc_start(&dev);
+    let r = run(&pre, RlConfig { iterations: 60, ..RlConfig::arena_robofft() }, seed, &dev);
+    assert!(r >= 0.90, "RoboFFT seed {seed}: {bc} → {r}, below 90 %");
+    let lift = r - bc;
+    println!("RoboFFT lift of π0, seed {seed}: {:+.1} points (PI0_LIFT = {:+.1})", lift * 100.0, PI0_LIFT * 100.0);
+    assert!(
+        (lift - PI0_LIFT).abs() <= 0.02,
+        "π0's lift {lift:.3} (seed {seed}) moved from PI0_LIFT = {PI0_LIFT}: update the constant the π0.5 test compares with"
+    );
+}
+
+#[test]
+fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent_seed_0() {
+    robofft_from_arena_bc(0);
+}
+
+#[test]
+fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent_seed_1() {
+    robofft_from_arena_bc(1);
+}
+
+/// The baseline on the same start and budget (named to run last: it is the shortest run).
+#[test]
+fn the_flow_sde_baseline_improves_the_same_bc_start() {
+    let dev = Device::Cpu;
+    let (pre, bc) = bc_start(&dev);
+    let flow_sde = run(&pre, RlConfig { iterations: 60, ..RlConfig::arena_flow_sde() }, 0, &dev);
     assert!(flow_sde >= bc + 0.15, "π_RL Flow-SDE did not improve clearly: {bc} → {flow_sde}");
-    let lift = mean - bc;
-    println!("RoboFFT lift of π0: {:+.1} points (mean of 2 seeds; PI0_LIFT = {:+.1})", lift * 100.0, PI0_LIFT * 100.0);
-    assert!((lift - PI0_LIFT).abs() <= 0.02, "π0's lift {lift:.3} moved from PI0_LIFT = {PI0_LIFT}: update the constant the π0.5 test compares with");
 }
 
 /// π0.5 (adaRMSNorm expert, discrete state in the prompt) from its own BC start, with π0's preset and budget.

@@ -19,13 +19,21 @@ pub struct PretrainArgs {
     #[arg(long)]
     out: PathBuf,
     /// Continue behaviour cloning from this checkpoint (weights, tokenizer and norm stats kept) instead of
-    /// random weights. With a --preset of the other variant (π0 ↔ π0.5, same sizes) its shared weights and
+    /// random weights. With a --preset of the other variant (π0 ↔ π0.5) or another --expert-width /
+    /// --expert-mlp-dim, its shared weights (vision tower, prefix Gemma, every tensor of unchanged shape) and
     /// tokenizer are carried over and the rest starts fresh.
     #[arg(long)]
     init: Option<PathBuf>,
     /// Architecture: tiny or tiny-pi05 (default: --init's, else tiny).
     #[arg(long)]
     preset: Option<String>,
+    /// Action-expert width instead of the architecture's (even; its MLP scales with it unless
+    /// --expert-mlp-dim is given). Depth and heads stay the prefix Gemma's: the experts share one attention.
+    #[arg(long)]
+    expert_width: Option<usize>,
+    /// Action-expert MLP size instead of the architecture's (or the --expert-width-scaled one).
+    #[arg(long)]
+    expert_mlp_dim: Option<usize>,
     #[arg(long, default_value_t = 3000)]
     steps: usize,
     #[arg(long, default_value_t = 300)]
@@ -91,17 +99,39 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     let t0 = std::time::Instant::now();
     let demo = Demonstrator { p_hesitant: a.p_hesitant, hesitant_speed: a.hesitant_speed, hesitant_wait: a.hesitant_wait, ..Default::default() };
     let bar = crate::progress::steps_bar(a.steps as u64, "BC");
-    let model_cfg = match (&a.preset, &init) {
+    let mut model_cfg = match (&a.preset, &init) {
         (Some(p), _) => Pi0Config::preset(p).with_context(|| format!("--preset `{p}` is not one of {:?}", Pi0Config::PRESETS))?,
         (None, Some(init)) => init.cfg().clone(),
         (None, None) => Pi0Config::tiny(),
     };
+    let expert = &mut model_cfg.action_expert;
+    if let Some(w) = a.expert_width {
+        if w == 0 || w % 2 != 0 {
+            bail!("--expert-width = {w} is out of range (an even number ≥ 2: the sin/cos time embedding halves it)");
+        }
+        // Keep the architecture's MLP-to-width ratio unless the MLP is given.
+        expert.mlp_dim = (expert.mlp_dim * w).div_ceil(expert.width);
+        expert.width = w;
+    }
+    if let Some(m) = a.expert_mlp_dim {
+        if m == 0 {
+            bail!("--expert-mlp-dim = 0 is out of range (≥ 1)");
+        }
+        expert.mlp_dim = m;
+    }
+    model_cfg.validate().map_err(|e| anyhow::anyhow!("the architecture asked for is invalid: {e}"))?;
     if let Some(init) = &init {
-        if *init.cfg() != model_cfg {
+        let (from, to) = (init.cfg(), &model_cfg);
+        if from != to {
             println!(
-                "carrying {} into {}: shared tensors kept, the rest random; norm stats from the demonstrations",
-                init.cfg().variant_name(),
-                model_cfg.variant_name()
+                "carrying {} (action expert {}×{}) into {} (action expert {}×{}): tensors of the same name and shape kept, \
+                 the rest random; norm stats from the demonstrations",
+                from.variant_name(),
+                from.action_expert.width,
+                from.action_expert.mlp_dim,
+                to.variant_name(),
+                to.action_expert.width,
+                to.action_expert.mlp_dim
             );
         }
     }

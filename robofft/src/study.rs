@@ -106,6 +106,11 @@ struct RunResult {
     points: Vec<Point>,
     update_s: f64,
     rollout_s: f64,
+    /// Means over the run of the update's statistics (absent where the algorithm does not report them):
+    /// PPO clip fraction, approx KL(θ_old ‖ θ) per update (the k3 estimator (r − 1) − log r ≈ ½ (log r)²), and the KL to θ_ref over the last quarter.
+    clip_fraction: Option<f64>,
+    approx_kl: Option<f64>,
+    kl_ref_late: Option<f64>,
 }
 
 /// A run directory's name for an arm: lower-case ASCII, the Greek letters of the paper's symbols spelled out.
@@ -139,6 +144,7 @@ fn read_run(dir: &Path, iterations: usize) -> Result<Option<RunResult>> {
     let path = dir.join("metrics.jsonl");
     let Ok(text) = std::fs::read_to_string(&path) else { return Ok(None) };
     let (mut points, mut train_s, mut upd, mut roll, mut n) = (Vec::new(), 0.0f64, 0.0f64, 0.0f64, 0.0f64);
+    let (mut clip, mut kl, mut kl_ref) = (Vec::new(), Vec::new(), Vec::new());
     let mut last_it = 0;
     for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         let r: serde_json::Value = serde_json::from_str(line).with_context(|| format!("{}: line {}", path.display(), i + 1))?;
@@ -148,6 +154,11 @@ fn read_run(dir: &Path, iterations: usize) -> Result<Option<RunResult>> {
             train_s += u + ro;
             (upd, roll, n) = (upd + u, roll + ro, n + 1.0);
         }
+        clip.extend(f(key::CLIP_FRACTION));
+        kl.extend(f(key::APPROX_KL));
+        if 4 * it > 3 * iterations {
+            kl_ref.extend(f(key::KL_REF));
+        }
         if let Some(s) = f(key::EVAL_SUCCESS) {
             points.push(Point { iteration: it, env_steps: f(key::ENV_STEPS).unwrap_or(0.0), train_s, success: s });
         }
@@ -156,7 +167,15 @@ fn read_run(dir: &Path, iterations: usize) -> Result<Option<RunResult>> {
     if last_it < iterations || points.last().is_none_or(|p| p.iteration != iterations) {
         return Ok(None);
     }
-    Ok(Some(RunResult { points, update_s: upd / n.max(1.0), rollout_s: roll / n.max(1.0) }))
+    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    Ok(Some(RunResult {
+        points,
+        update_s: upd / n.max(1.0),
+        rollout_s: roll / n.max(1.0),
+        clip_fraction: mean(&clip),
+        approx_kl: mean(&kl),
+        kl_ref_late: mean(&kl_ref),
+    }))
 }
 
 impl StudyFile {
@@ -391,6 +410,21 @@ fn render_table(st: &Section, results: &[(String, Vec<RunResult>)], file: &Path)
             last(&|r| r.points.last().map_or(0.0, |p| p.train_s)),
             last(&|r| r.update_s),
             last(&|r| r.rollout_s),
+        );
+    }
+    // How far each update moves the policy, and how far the run has moved from the reference: under a
+    // tight clip and a KL term these say whether an arm is frozen (tiny moves, clip rarely binding) or held.
+    t += "\nUpdate statistics (means over the run and the seeds; KL to θ_ref over the last quarter of the iterations; – where the algorithm has none):\n\n| arm | clip fraction | approx KL(θ_old ‖ θ) | √(2·KL) ≈ rms log-ratio | KL to θ_ref |\n|---|---|---|---|---|\n";
+    for (name, runs) in results {
+        let m = |f: &dyn Fn(&RunResult) -> Option<f64>| runs.iter().map(f).collect::<Option<Vec<f64>>>().map(|v| mean_sd(&v).0);
+        let cell = |v: Option<f64>, fmt: &dyn Fn(f64) -> String| v.filter(|x| x.is_finite()).map_or("–".into(), fmt);
+        let kl = m(&|r| r.approx_kl);
+        t += &format!(
+            "| {name} | {} | {} | {} | {} |\n",
+            cell(m(&|r| r.clip_fraction), &|x| format!("{x:.3}")),
+            cell(kl, &|x| format!("{x:.2e}")),
+            cell(kl, &|x| format!("{:.3}", (2.0 * x.max(0.0)).sqrt())),
+            cell(m(&|r| r.kl_ref_late), &|x| format!("{x:.3}")),
         );
     }
     let its: Vec<usize> = results.first().map(|(_, r)| r[0].points.iter().map(|p| p.iteration).collect()).unwrap_or_default();

@@ -86,6 +86,35 @@ fn quickstart_starts_from_the_compiled_in_bc_policy_and_pretrain_continues_a_che
     assert_eq!(std::fs::read(Path::new(&p).join("tokenizer.json")).unwrap(), std::fs::read(init.join("tokenizer.json")).unwrap());
     let e = err_of(&robofft(&["pretrain", "--init", &d("missing"), "--out", &d("p2"), "--steps", "3"]));
     assert!(e.contains("--init") && e.contains("missing"), "{e}");
+
+    // A wider action expert on the checkpoint's VLM (the sizes study's starts): the MLP scales with the width.
+    let w = d("w");
+    let out = ok(&robofft(&[
+        "pretrain",
+        "--init",
+        init.to_str().unwrap(),
+        "--expert-width",
+        "64",
+        "--out",
+        &w,
+        "--steps",
+        "3",
+        "--demos",
+        "4",
+        "--eval-episodes",
+        "0",
+    ]));
+    assert!(out.contains("carrying π0 (action expert 32×64) into π0 (action expert 64×128)"), "{out}");
+    let arch: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(Path::new(&w).join("robofft_architecture.json")).unwrap()).unwrap();
+    assert_eq!((arch["action_expert"]["width"].as_u64(), arch["action_expert"]["mlp_dim"].as_u64()), (Some(64), Some(128)), "{arch}");
+    assert_eq!(arch["paligemma"]["width"].as_u64(), Some(64));
+    let info = ok(&robofft(&["info", &w]));
+    assert!(info.contains("action expert   Gemma width 64, depth 2, mlp 128"), "{info}");
+    for (flag, v, want) in [("--expert-width", "63", "--expert-width = 63 is out of range"), ("--expert-mlp-dim", "0", "--expert-mlp-dim = 0 is out of range")]
+    {
+        let e = err_of(&robofft(&["pretrain", "--init", init.to_str().unwrap(), flag, v, "--out", &d("p3"), "--steps", "3"]));
+        assert!(e.contains(want), "{e}");
+    }
 }
 
 /// Messages that help: a checkpoint whose sizes do not match its weights says which architecture was

@@ -394,6 +394,13 @@ set = ["rl.preset=arena_flow_sde"]
     for arm in ["| RoboFFT |", "| Flow-SDE |"] {
         assert!(table.contains(arm), "{arm} missing from\n{table}");
     }
+    // The update statistics: RoboFFT (KL β 0.05) has a KL to θ_ref, Flow-SDE (β 0) none.
+    let stats = table.split("Update statistics").nth(1).unwrap_or_else(|| panic!("no update statistics in\n{table}"));
+    let row = |arm: &str| stats.lines().find(|l| l.starts_with(&format!("| {arm} |"))).unwrap_or_else(|| panic!("no {arm} row in\n{stats}"));
+    let cells = |l: &str| l.split('|').map(str::trim).filter(|c| !c.is_empty()).skip(1).map(String::from).collect::<Vec<_>>();
+    let (r, f) = (cells(row("RoboFFT")), cells(row("Flow-SDE")));
+    assert!(r.len() == 4 && r.iter().all(|c| c.parse::<f64>().is_ok_and(f64::is_finite)), "{r:?}");
+    assert!(f.len() == 4 && f[3] == "–" && f[0].parse::<f64>().is_ok(), "{f:?}");
     assert!(std::fs::metadata(out.join("curves.png")).unwrap().len() > 10_000, "the plot is written");
     for run in ["robofft-s0", "robofft-s1", "flow_sde-s0", "flow_sde-s1"] {
         assert!(out.join("runs").join(run).join("metrics.jsonl").is_file(), "{run} has its run directory");
