@@ -1,14 +1,14 @@
 //! Proof that the method learns, on the built-in arena, judged by the deterministic (ODE) policy's success on
 //! held-out episodes (figures asserted, never timings; printed for the record):
-//! - from a 3 000-step behaviour-cloned start made from random weights (~30 %), RoboFFT improves it;
+//! - behaviour cloning from random weights learns, and from its 3 000-step product (`checkpoints/arena_bc_scratch`,
+//!   ~30 %) RoboFFT improves;
 //! - from the behaviour-cloned checkpoint `checkpoints/arena_bc` (~44 %: BC on demonstrations that dawdle in
 //!   80 % of their episodes; the command is in its README), RoboFFT (seeds 0 and 1) reaches ≥ 90 % within 60
 //!   iterations, and π_RL Flow-SDE improves on the same budget;
 //! - from `checkpoints/arena_bc_pi05`, the tiny π0.5 behaviour-cloned the same way (~43 %), RoboFFT with the
 //!   same preset and budget lifts it at least as much as it lifts π0 (`PI0_LIFT`, which the π0 tests pin).
 //!
-//! One RL run per test, so that libtest's two threads share them evenly on 2 cores: tests start in name order,
-//! and the longest (the pretraining from scratch) sorts first, the shortest (Flow-SDE) last.
+//! One RL run per test, so that libtest's two threads share them evenly on 2 cores (tests start in name order).
 
 use candle_core::Device;
 use robofft_model::{Pi0, Pi0Config};
@@ -42,24 +42,32 @@ fn run(pre: &LoadedPolicy, mut rl: RlConfig, seed: u64, dev: &Device) -> f64 {
     sr
 }
 
-/// The whole pipeline from random weights (what `--set policy.checkpoint=builtin:tiny --set pretrain.steps=3000`
-/// runs). Seed robustness and the baseline are the next test's.
+/// Behaviour cloning from random weights learns (the first stage of every start below, and what
+/// `--set policy.checkpoint=builtin:tiny --set pretrain.steps=3000` runs). A velocity that ignores its inputs
+/// scores about 2 (unit-variance noise minus normalised actions, per action dim); 300 steps (100 of them the
+/// lr warm-up) bring the loss from 2.45 to 1.26 here, the 3 000 steps of `checkpoints/arena_bc_scratch` to 0.64.
+#[test]
+fn bc_from_random_weights_lowers_the_flow_matching_loss() {
+    let pcfg = PretrainConfig { steps: 300, ..PretrainConfig::default() };
+    let (_, curve) = pretrain_builtin(&Pi0Config::tiny(), &Demonstrator::default(), 300, &pcfg, &Device::Cpu).unwrap();
+    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+    let (first, last) = (mean(&curve[..10]), mean(&curve[curve.len() - 50..]));
+    println!("BC from random weights: loss {first:.3} (first 10 steps) → {last:.3} (last 50 of 300)");
+    assert!(curve.iter().all(|l| l.is_finite()) && last < 0.6 * first && last < 1.5, "BC did not learn: {first} → {last}");
+}
+
+/// RL on the whole pipeline's product: the tiny π0 behaviour-cloned from random weights for 3 000 steps
+/// (`checkpoints/arena_bc_scratch`, which learns the vision–language binding only partly; its README has the
+/// command, which the previous test's BC starts the same way). Seed robustness and the baseline are the
+/// `arena_bc` tests'.
 #[test]
 fn robofft_improves_a_bc_policy_trained_from_scratch() {
     let dev = Device::Cpu;
-    let cfg = Pi0Config::tiny();
-    let t0 = std::time::Instant::now();
-    let (pre, curve) = pretrain_builtin(&cfg, &Demonstrator::default(), 300, &PretrainConfig::default(), &dev).unwrap();
+    let pre = LoadedPolicy::from_dir(Path::new(BC_SCRATCH), &dev).unwrap();
     let k = RlConfig::arena_robofft().rollout.denoise_steps;
-    let bc_model = Pi0::new(&cfg, &pre.params, &dev).unwrap();
+    let bc_model = Pi0::new(pre.cfg(), &pre.params, &dev).unwrap();
     let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
-    println!(
-        "BC start: {:.1}% ODE success on {EVAL_EPISODES} held-out episodes (pretrain {:.0}s, loss {:.3} → {:.3})",
-        bc * 100.0,
-        t0.elapsed().as_secs_f64(),
-        curve[0],
-        curve.last().unwrap()
-    );
+    println!("BC start (checkpoints/arena_bc_scratch): {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
     assert!((0.15..=0.65).contains(&bc), "the BC start should succeed sometimes, not always: {bc}");
 
     let robofft = run(&pre, RlConfig::arena_robofft(), 0, &dev);
@@ -68,6 +76,7 @@ fn robofft_improves_a_bc_policy_trained_from_scratch() {
     assert!(robofft >= bc + 0.07, "RoboFFT did not improve clearly: {bc} → {robofft}");
 }
 
+const BC_SCRATCH: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc_scratch");
 const BC_START: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc");
 
 /// `checkpoints/arena_bc` and its held-out ODE success, checked against its README's 20–60 %.
