@@ -79,13 +79,18 @@ fn robofft_improves_a_bc_policy_trained_from_scratch() {
 const BC_SCRATCH: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc_scratch");
 const BC_START: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc");
 
-/// `checkpoints/arena_bc` and its held-out ODE success, checked against its README's 20–60 %.
+/// `checkpoints/arena_bc` and its held-out ODE success, checked against its README's 20–60 %. The figure is
+/// evaluated once for the three tests that start there (the first to ask computes it, the others wait).
 fn bc_start(dev: &Device) -> (LoadedPolicy, f64) {
+    static BC: std::sync::OnceLock<f64> = std::sync::OnceLock::new();
     let pre = LoadedPolicy::from_dir(Path::new(BC_START), dev).unwrap();
-    let k = RlConfig::arena_robofft().rollout.denoise_steps;
-    let bc_model = Pi0::new(pre.cfg(), &pre.params, dev).unwrap();
-    let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
-    println!("BC start (checkpoints/arena_bc): {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
+    let bc = *BC.get_or_init(|| {
+        let k = RlConfig::arena_robofft().rollout.denoise_steps;
+        let bc_model = Pi0::new(pre.cfg(), &pre.params, dev).unwrap();
+        let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
+        println!("BC start (checkpoints/arena_bc): {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
+        bc
+    });
     assert!((0.2..=0.6).contains(&bc), "checkpoints/arena_bc should start at 20–60 % as its README records (44 %): {bc}");
     (pre, bc)
 }

@@ -167,7 +167,7 @@ fn read_run(dir: &Path, iterations: usize) -> Result<Option<RunResult>> {
     if last_it < iterations || points.last().is_none_or(|p| p.iteration != iterations) {
         return Ok(None);
     }
-    let mean = |v: &[f64]| (!v.is_empty()).then(|| v.iter().sum::<f64>() / v.len() as f64);
+    let mean = |v: &[f64]| (!v.is_empty()).then(|| mean_sd(v).0);
     Ok(Some(RunResult {
         points,
         update_s: upd / n.max(1.0),
