@@ -6,6 +6,7 @@ use crate::config::Pi0Config;
 use crate::delta::{self, BaseRef};
 use crate::error::{io_err, Error, Result};
 use crate::norm_stats::{NormMode, NormStats};
+use crate::owned;
 use crate::params::Params;
 use crate::pi0::Pi0;
 use crate::weights::{self, Layout, LoadedWeights};
@@ -121,10 +122,24 @@ pub fn mask_name(mask: &[bool]) -> String {
 }
 
 /// Writes `bytes` to `path` through a temp file in the same directory and a rename, so a crash leaves either
-/// the old file or the new one, never half of one.
+/// the old file or the new one, never half of one. The temp file is created new (`O_EXCL`: a link planted
+/// under its name is never written through) and the rename replaces a link at `path` itself, not its target.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
     let tmp = weights::tmp_path(path);
-    std::fs::write(&tmp, bytes).map_err(io_err(&tmp))?;
+    // A leftover of a process that had this pid: removing a link removes the link, not what it points to.
+    if std::fs::symlink_metadata(&tmp).is_ok_and(|m| !m.is_dir()) {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    let write = || -> std::io::Result<()> {
+        let mut f = std::fs::OpenOptions::new().write(true).create_new(true).open(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_data()
+    };
+    if let Err(e) = write() {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(Error::Io { path: tmp, io: e });
+    }
     std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 
@@ -367,44 +382,78 @@ pub struct CheckpointFiles<'a> {
     pub n_action_steps: usize,
 }
 
-/// Removes the entries of `dir` named `<prefix><pid>` whose process is gone (what a killed writer left).
-pub fn remove_dead_temps(dir: &Path, prefix: &str) {
-    let Ok(entries) = std::fs::read_dir(dir) else { return };
-    for e in entries.filter_map(|e| e.ok()) {
-        let name = e.file_name().to_string_lossy().into_owned();
-        let Some(pid) = name.strip_prefix(prefix).and_then(|p| p.parse::<u32>().ok()) else { continue };
-        if pid != std::process::id() && !Path::new("/proc").join(pid.to_string()).exists() {
-            let p = e.path();
-            let _ = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
-        }
-    }
-}
+pub use crate::owned::remove_dead_temps;
 
-/// Writes a checkpoint directory whole: into a sibling temp directory, then renamed into place (an existing
-/// `dir` is replaced only once the new one is complete). A failure — a full disk — leaves `dir` as it was.
-pub fn write_checkpoint_dir(dir: &Path, files: &CheckpointFiles) -> Result<()> {
+/// Writes a checkpoint directory whole: into a sibling temp directory, then renamed into place. `replace`
+/// (`--force`) allows replacing a checkpoint robofft wrote there and nothing else (see `owned`); without it
+/// an existing checkpoint is refused, and a directory that appears meanwhile is never replaced (no-clobber
+/// rename). A failure — a full disk — leaves `dir` as it was. An output that holds the weights it is made from
+/// is refused: replacing it would delete them.
+pub fn write_checkpoint_dir(dir: &Path, files: &CheckpointFiles, replace: bool) -> Result<()> {
+    let existing = owned::check_writable(dir, owned::Kind::Checkpoint, replace, "--force", &owned::checkpoint_foreign)?;
+    let sources: Vec<&Path> = match &files.weights {
+        WeightsOut::Tensors(_) => vec![],
+        WeightsOut::Merged { base, .. } => vec![base],
+        WeightsOut::Delta { base, .. } => vec![base.weights.as_path()],
+    };
+    if let Some(src) = sources.into_iter().find(|s| existing != owned::Existing::Absent && owned::contains(dir, s)) {
+        return Err(Error::Input(format!("the output {} holds {}, which this checkpoint is made from; write it elsewhere", dir.display(), src.display())));
+    }
     let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
     let parent = dir.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
     std::fs::create_dir_all(parent).map_err(io_err(parent))?;
     let (tmp_prefix, old_prefix) = (format!(".{name}.tmp"), format!(".{name}.old"));
     remove_dead_temps(parent, &tmp_prefix);
-    remove_dead_temps(parent, &old_prefix);
     let tmp = parent.join(format!("{tmp_prefix}{}", std::process::id()));
-    let _ = std::fs::remove_dir_all(&tmp);
-    if let Err(e) = write_checkpoint_files(&tmp, files) {
+    if std::fs::symlink_metadata(&tmp).is_ok() {
+        // This pid's own leftover (a pid reused after a kill), marked, or a stranger's: never deleted blindly.
+        if owned::read_marker(&tmp).is_none() {
+            return Err(Error::Input(format!("{} exists and is not robofft's temporary directory; move it away", tmp.display())));
+        }
+        std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
+    }
+    // Marked as scratch from the start, so that a kill leaves a directory a later run can prove is its own.
+    let written = owned::make_scratch(&tmp).and_then(|_| write_checkpoint_files(&tmp, files)).and_then(|_| owned::write_marker(&tmp, owned::Kind::Checkpoint));
+    if let Err(e) = written {
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(e);
     }
-    let old = parent.join(format!("{old_prefix}{}", std::process::id()));
-    if dir.exists() {
-        std::fs::rename(dir, &old).map_err(io_err(dir))?;
-    }
-    if let Err(e) = std::fs::rename(&tmp, dir) {
-        let _ = std::fs::rename(&old, dir);
+    let fail = |e: std::io::Error| {
         let _ = std::fs::remove_dir_all(&tmp);
-        return Err(Error::Io { path: dir.into(), io: e });
+        if e.kind() == std::io::ErrorKind::AlreadyExists || e.raw_os_error() == Some(libc::ENOTEMPTY) {
+            Error::Input(format!("{} appeared while the checkpoint was being written (another robofft writing there?); nothing was replaced", dir.display()))
+        } else {
+            Error::Io { path: dir.into(), io: e }
+        }
+    };
+    match existing {
+        owned::Existing::Absent => owned::rename_noreplace(&tmp, dir).map_err(fail)?,
+        owned::Existing::Empty => {
+            // `remove_dir` removes only an empty directory: one that filled up meanwhile stays.
+            std::fs::remove_dir(dir).map_err(fail)?;
+            owned::rename_noreplace(&tmp, dir).map_err(fail)?;
+        }
+        owned::Existing::Owned => {
+            let old = (0..)
+                .map(|k| parent.join(format!("{old_prefix}{}-{k}", std::process::id())))
+                .find(|p| std::fs::symlink_metadata(p).is_err())
+                .expect("a free name");
+            owned::rename_noreplace(dir, &old).map_err(io_err(dir))?;
+            if let Err(e) = owned::rename_noreplace(&tmp, dir) {
+                let _ = owned::rename_noreplace(&old, dir);
+                return Err(fail(e));
+            }
+            // Only what the old checkpoint's marker lists is deleted; anything that appeared in it meanwhile stays.
+            let left = owned::remove_checkpoint(&old)?;
+            if !left.is_empty() {
+                eprintln!(
+                    "warning: the replaced checkpoint gained files robofft did not write ({}); they are kept in {}",
+                    owned::describe(&left),
+                    old.display()
+                );
+            }
+        }
     }
-    let _ = std::fs::remove_dir_all(&old);
     Ok(())
 }
 

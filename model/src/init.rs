@@ -47,7 +47,8 @@ pub fn random_weights(cfg: &Pi0Config, seed: u64, device: &Device) -> Result<Has
 }
 
 /// Writes a complete random-weight checkpoint directory for `cfg`.
-pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout) -> Result<()> {
+/// `replace` (`--force`) allows replacing a checkpoint robofft wrote at `dir`, and nothing else.
+pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout, replace: bool) -> Result<()> {
     let tensors = random_weights(cfg, seed, &Device::Cpu)?;
     let tok = PromptTokenizer::tiny(cfg.vocab_size)?;
     let stats = NormStats::neutral(cfg.state_dim, cfg.action_dim);
@@ -64,5 +65,6 @@ pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout) -
             asset_id: "robofft/random",
             n_action_steps: cfg.action_horizon.min(5),
         },
+        replace,
     )
 }

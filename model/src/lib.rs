@@ -16,6 +16,7 @@ pub mod layers;
 pub mod lerobot_processor;
 pub mod lora;
 pub mod norm_stats;
+pub mod owned;
 pub mod params;
 pub mod pi0;
 pub mod preprocess;

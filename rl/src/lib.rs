@@ -18,6 +18,7 @@ pub mod builtin;
 pub mod config;
 pub mod critic;
 pub mod gae;
+pub mod interrupt;
 pub mod loaded_policy;
 pub mod metrics;
 pub mod optim;

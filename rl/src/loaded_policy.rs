@@ -138,9 +138,9 @@ impl LoadedPolicy {
 
     /// Writes `params` (the current values of this policy's weights) with this policy's tokenizer and norm
     /// stats as an inference checkpoint directory.
-    pub fn write(&self, dir: &Path, params: &Params, layout: Layout, dtype: DType, asset_id: &str, n_action_steps: usize) -> Result<()> {
+    pub fn write(&self, dir: &Path, params: &Params, layout: Layout, dtype: DType, asset_id: &str, n_action_steps: usize, replace: bool) -> Result<()> {
         // A trainable tensor's values are read where they are: no snapshot copy of the model.
-        self.write_weights(dir, WeightsOut::Tensors(params.tensors()), layout, dtype, asset_id, n_action_steps)
+        self.write_weights(dir, WeightsOut::Tensors(params.tensors()), layout, dtype, asset_id, n_action_steps, replace)
     }
 
     /// A run checkpoint of this policy: the tensors named in `changed` (what the run trains, plus what this
@@ -152,10 +152,11 @@ impl LoadedPolicy {
             trained.insert(name.clone(), t.clone());
         }
         let lora = params.lora_alpha().filter(|_| trained.keys().any(|n| robofft_model::lora::adapted_weight(n).is_some()));
-        self.write_weights(dir, WeightsOut::Delta { base, trained: &trained, lora }, Layout::OpenpiConverted, DType::F32, "robofft", n_action_steps)
+        self.write_weights(dir, WeightsOut::Delta { base, trained: &trained, lora }, Layout::OpenpiConverted, DType::F32, "robofft", n_action_steps, false)
     }
 
-    fn write_weights(&self, dir: &Path, weights: WeightsOut, layout: Layout, dtype: DType, asset_id: &str, n_action_steps: usize) -> Result<()> {
+    #[allow(clippy::too_many_arguments)]
+    fn write_weights(&self, dir: &Path, weights: WeightsOut, layout: Layout, dtype: DType, asset_id: &str, n_action_steps: usize, replace: bool) -> Result<()> {
         write_checkpoint_dir(
             dir,
             &CheckpointFiles {
@@ -169,6 +170,7 @@ impl LoadedPolicy {
                 asset_id,
                 n_action_steps,
             },
+            replace,
         )?;
         Ok(())
     }

@@ -130,6 +130,7 @@ pub fn pretrain(
     let mut pos = order.len();
     let mut curve = Vec::with_capacity(cfg.steps);
     for step in 0..cfg.steps {
+        crate::interrupt::check()?;
         if pos + cfg.batch_size > order.len() {
             order.shuffle(&mut rng);
             pos = 0;

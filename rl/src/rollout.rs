@@ -131,6 +131,8 @@ pub fn collect(
         let mut active: Vec<usize> = resets.iter().map(|&(i, _)| i).collect();
         let mut truncated_last: Vec<(usize, EnvObservation)> = Vec::new();
         while !active.is_empty() {
+            // A stop request is honoured before each policy call: the rollout is discarded, nothing is trained on it.
+            crate::interrupt::check()?;
             let batch: Vec<&EnvObservation> = active.iter().map(|&i| &obs[i]).collect();
             let d = decide(policy, cfg, &batch, dims, rng)?;
             let states: Vec<&[f32]> = batch.iter().map(|o| o.state.as_slice()).collect();

@@ -275,6 +275,8 @@ impl Trainer {
                 let mut epoch_kl = 0.0;
                 let mut finite = true;
                 for micro in mb.chunks(cfg.ppo.micro_batch_size) {
+                    // A stop request ends the update here; the caller must not save θ, now part-way through it.
+                    crate::interrupt::check()?;
                     let batch: Vec<&ChunkSample> = micro.iter().map(|&k| &samples[k]).collect();
                     let weight = micro.len() as f64 / mb.len() as f64;
                     let fixed = if fixed_draws {

@@ -14,7 +14,7 @@ use std::path::{Path, PathBuf};
 pub struct ConvertArgs {
     /// The checkpoint directory to read.
     input: PathBuf,
-    /// The directory to write (replaced only with --force, and only if it holds a checkpoint).
+    /// The directory to write (replaced only with --force, and only a checkpoint robofft wrote there).
     out: PathBuf,
     /// lerobot (`model.`-prefixed keys, processor files) or openpi (openpi-converted keys).
     #[arg(long)]
@@ -41,11 +41,12 @@ pub fn parse_dtype(s: &str) -> Result<DType> {
 pub fn run(a: ConvertArgs) -> Result<()> {
     let layout = Layout::parse(&a.layout).with_context(|| format!("--layout `{}` is not one of lerobot, openpi", a.layout))?;
     let dtype = parse_dtype(&a.dtype)?;
-    if a.input.canonicalize().ok().is_some_and(|i| a.out.canonicalize().ok() == Some(i)) {
-        bail!("the output {} is the input; write the conversion elsewhere", a.out.display());
+    // Replacing an output that is, or holds, the input would delete what is being read.
+    if robofft_model::owned::contains(&a.out, &a.input) {
+        bail!("the output {} is or contains the input {}; write the conversion elsewhere", a.out.display(), a.input.display());
     }
     crate::export::check_out_dir(&a.out, a.force)?;
-    let summary = convert_dir(&a.input, &a.out, layout, dtype, a.tokenizer.as_deref())?;
+    let summary = convert_dir(&a.input, &a.out, layout, dtype, a.tokenizer.as_deref(), a.force)?;
     println!("{summary}");
     Ok(())
 }
@@ -59,7 +60,8 @@ fn asset_id(dir: &Path, stats: &Path) -> Option<String> {
 }
 
 /// Reads the checkpoint in `src` and writes it to `out` in `layout`; returns a one-line summary.
-pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokenizer: Option<&Path>) -> Result<String> {
+/// `replace`: `--force` (a checkpoint robofft wrote at `out` may be replaced).
+pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokenizer: Option<&Path>, replace: bool) -> Result<String> {
     let ck = Checkpoint::open(src).with_context(|| format!("reading {}", src.display()))?;
     // Streamed from the source file (a run checkpoint: its base, with the trained tensors put in): never the
     // whole model in memory.
@@ -96,6 +98,7 @@ pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokeniz
             asset_id: &asset,
             n_action_steps,
         },
+        replace,
     )
     .with_context(|| format!("writing {}", out.display()))?;
     let what = |o: Option<&PathBuf>| o.map_or("none".to_string(), |p| p.display().to_string());

@@ -79,6 +79,7 @@ fn parse_tasks(s: &str) -> Result<Vec<usize>> {
 
 pub fn run(args: EvalArgs) -> Result<()> {
     let dev = crate::device::parse(&args.device)?;
+    crate::finetune::install_stop_handler();
     let suite = Suite::parse(&args.suite)?;
     let tasks = match &args.tasks {
         Some(t) => parse_tasks(t)?,

@@ -5,6 +5,7 @@
 use crate::run_dir::RunDir;
 use anyhow::{bail, Context, Result};
 use candle_core::DType;
+use robofft_model::owned;
 use robofft_model::weights::Layout;
 use std::path::{Path, PathBuf};
 
@@ -31,37 +32,56 @@ pub struct ExportArgs {
 pub fn run(a: ExportArgs) -> Result<()> {
     let layout = Layout::parse(&a.layout).with_context(|| format!("unknown layout `{}`; choose lerobot or openpi", a.layout))?;
     let dtype = crate::convert::parse_dtype(&a.dtype)?;
-    check_out_dir(&a.out, a.force)?;
-    let it = export_run(&a.run, a.step, &a.out, layout, dtype)?;
+    let it = export_run(&a.run, a.step, &a.out, layout, dtype, a.force)?;
     println!("exported iteration {it} of {} → {} ({} layout, {})", a.run.display(), a.out.display(), layout.name(), a.dtype);
     Ok(())
 }
 
-/// `out` may be written when it does not exist or is empty; with `force` also when it holds a checkpoint
-/// (which is replaced). A directory of other files is never replaced.
+/// `out` may be written when it does not exist or is an empty directory; with `force` also when it is a
+/// checkpoint robofft wrote that holds nothing else (which is then replaced). Anything else is refused with
+/// the foreign files named. Checked up front so that no work is wasted; `write_checkpoint_dir` checks again.
 pub fn check_out_dir(out: &Path, force: bool) -> Result<()> {
-    if !out.exists() {
-        return Ok(());
-    }
-    if !out.is_dir() {
-        bail!("--out {} is a file; give a directory path", out.display());
-    }
-    let empty = std::fs::read_dir(out).with_context(|| format!("reading {}", out.display()))?.next().is_none();
-    let checkpoint = out.join("model.safetensors").exists() || out.join("config.json").exists();
-    match (empty, checkpoint, force) {
-        (true, _, _) | (_, true, true) => Ok(()),
-        (_, true, false) => bail!("{} already holds a checkpoint; pass --force to replace it", out.display()),
-        _ => bail!("{} holds other files (no checkpoint); choose another --out", out.display()),
-    }
+    owned::check_writable(out, owned::Kind::Checkpoint, force, "--force", &owned::checkpoint_foreign)?;
+    Ok(())
 }
 
-/// Exports iteration `step` (default: last) of a run; returns the iteration.
-pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, dtype: DType) -> Result<usize> {
+/// Exports iteration `step` (default: the newest usable one, announcing any newer one it passes over) of a
+/// run; returns the iteration. `replace`: `--force`.
+pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, dtype: DType, replace: bool) -> Result<usize> {
     if !run.join("config.toml").is_file() {
         bail!("{} is not a robofft run directory (no config.toml); to convert a checkpoint directory, give the run that holds it", run.display());
     }
+    if owned::contains(out, run) {
+        bail!("the output {} contains the run {} it would be exported from; write it elsewhere", out.display(), run.display());
+    }
+    check_out_dir(out, replace)?;
     let rd = RunDir { root: run.to_path_buf() };
-    let (it, dir) = rd.find_checkpoint(step)?;
-    crate::convert::convert_dir(&dir.join("pretrained_model"), out, layout, dtype, None).with_context(|| format!("exporting to {}", out.display()))?;
+    let (it, dir) = match step {
+        Some(_) => rd.find_checkpoint(step)?,
+        None => {
+            let (found, unusable) = rd.newest_valid_checkpoint()?;
+            // None usable: find_checkpoint says so, with every reason.
+            let found = match found {
+                Some(f) => f,
+                None => rd.find_checkpoint(None)?,
+            };
+            for (d, why) in &unusable {
+                eprintln!("warning: {} is unusable ({why}); exporting the newest usable checkpoint, iteration {}, instead", d.display(), found.0);
+            }
+            found
+        }
+    };
+    crate::convert::convert_dir(&dir.join("pretrained_model"), out, layout, dtype, None, replace).map_err(|e| {
+        if !dir.exists() {
+            // A running run prunes its old checkpoints (`run.keep`): this one went while it was being read.
+            anyhow::anyhow!(
+                "checkpoint {} was removed while it was being exported — a run still writing to {} prunes old checkpoints (run.keep); export again, or name a kept one with --step",
+                dir.display(),
+                run.display()
+            )
+        } else {
+            e.context(format!("exporting {} to {}", dir.display(), out.display()))
+        }
+    })?;
     Ok(it)
 }

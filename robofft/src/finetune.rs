@@ -1,14 +1,15 @@
 //! `robofft finetune`: a config (+ `--set` overrides) → a run directory with metrics, checkpoints, plots,
 //! videos; `--resume RUN_DIR` continues from `checkpoints/last` exactly (every random stream is derived from
 //! (seed, iteration), and the training state holds the optimiser moments, heads and counters).
-//! Ctrl-C finishes the running iteration, saves a checkpoint and exits.
+//! Ctrl-C (or SIGTERM) is acknowledged at once and honoured at the next safe point: a finished iteration is
+//! saved, one part-way through is not; the command then exits with 130 (143), naming where it stopped.
 
 use crate::run_config::RunConfig;
 use crate::run_dir::{utc_timestamp, RunDir, RunLock};
-use crate::runner::Run;
+use crate::runner::{Ended, Run};
 use anyhow::{bail, Context, Result};
+use robofft_model::owned;
 use std::path::PathBuf;
-use std::sync::atomic::{AtomicBool, Ordering};
 
 #[derive(clap::Args)]
 pub struct FinetuneArgs {
@@ -24,18 +25,30 @@ pub struct FinetuneArgs {
     /// The run directory (default: <run.out_dir>/<name>-<timestamp>).
     #[arg(long)]
     run_dir: Option<PathBuf>,
-    /// Replace an existing, non-empty --run-dir.
+    /// Replace an existing --run-dir that robofft wrote as a run (its `.robofft` marker) and that holds
+    /// nothing else; a directory of other files is never replaced.
     #[arg(long)]
     overwrite: bool,
 }
 
-static INTERRUPTED: AtomicBool = AtomicBool::new(false);
-
-extern "C" fn on_sigint(_: libc::c_int) {
-    INTERRUPTED.store(true, Ordering::SeqCst);
-    // A second Ctrl-C kills at once.
+extern "C" fn on_stop_signal(signal: libc::c_int) {
+    robofft_rl::interrupt::request(signal);
+    // Acknowledged at once (write(2) is async-signal-safe; formatting is not), and a second signal of the same
+    // kind kills at once.
+    const MSG: &[u8] =
+        b"\nrobofft: stop requested - stopping at the next safe point, within seconds (nothing half-updated is saved); press Ctrl-C again to stop at once\n";
     unsafe {
-        libc::signal(libc::SIGINT, libc::SIG_DFL);
+        libc::write(2, MSG.as_ptr().cast(), MSG.len());
+        libc::signal(signal, libc::SIG_DFL);
+    }
+}
+
+/// Turns Ctrl-C and SIGTERM into a stop request (see `robofft_rl::interrupt`) for the long commands.
+pub fn install_stop_handler() {
+    for signal in [libc::SIGINT, libc::SIGTERM] {
+        unsafe {
+            libc::signal(signal, on_stop_signal as *const () as libc::sighandler_t);
+        }
     }
 }
 
@@ -50,6 +63,7 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
             let lock = rd.lock()?;
             // Validated before anything is written: a refused --set leaves the run as it was.
             let cfg = RunConfig::load(&path, &args.set)?;
+            refuse_unresumable(&RunConfig::load(&path, &[])?, &cfg, &args.set, dir)?;
             run_in(cfg, rd, true, lock)
         }
         None => {
@@ -59,23 +73,32 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
                 bail!("--run-dir {} is a file, not a directory", root.display());
             }
             let existed = root.exists();
+            // Checked before anything is made there: a directory of other files is never touched, and only a run
+            // robofft wrote (its marker) with nothing foreign in it is replaced, and only with --overwrite.
+            let existing = owned::check_writable(&root, owned::Kind::Run, args.overwrite, "--overwrite", &RunDir::foreign).map_err(|e| {
+                match (e, root.join("config.toml").is_file()) {
+                    (robofft_model::Error::Input(m), true) if m.contains("pass --overwrite") => {
+                        anyhow::anyhow!(
+                            "{} already exists and holds a run: continue it with --resume {}, or pass --overwrite to replace it",
+                            root.display(),
+                            root.display()
+                        )
+                    }
+                    (e, _) => e.into(),
+                }
+            })?;
             std::fs::create_dir_all(&root).with_context(|| format!("creating the run directory {}", root.display()))?;
             let rd = RunDir { root: root.clone() };
             let lock = rd.lock()?;
-            let contents = run_contents(&root)?;
-            if !contents.is_empty() {
-                if !args.overwrite {
-                    bail!(
-                        "{} already exists and is not empty: continue it with --resume {}, or pass --overwrite to replace it",
-                        root.display(),
-                        root.display()
-                    );
-                }
-                for p in contents {
-                    let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
-                    r.with_context(|| format!("removing {} (--overwrite)", p.display()))?;
-                }
+            // Again under the lock: another process may have written there between the check and the lock.
+            let changed = if existing == owned::Existing::Owned { RunDir::foreign(&root)? } else { run_contents(&root)? };
+            if !changed.is_empty() {
+                bail!("{} changed while it was being prepared ({} appeared); nothing was replaced", root.display(), owned::describe(&changed));
             }
+            if existing == owned::Existing::Owned {
+                rd.clear()?;
+            }
+            rd.mark()?;
             // An initial policy that is a copy of a built-in one costs nothing to make again; a behaviour-cloned one is work.
             let copied_start = cfg.pretrain.is_none();
             let result = run_in(cfg, rd, false, lock);
@@ -93,18 +116,70 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
     }
 }
 
-/// What a run directory holds, apart from its lock file.
+/// Settings a resume cannot honour: they decide the start policy (made once, kept in `initial_policy/`) or the
+/// shapes and meaning of the trained state in the checkpoints. Every other setting may change on resume.
+const FIXED_ON_RESUME: [&str; 9] =
+    ["policy.checkpoint", "policy.revision", "policy.tokenizer", "pretrain", "env.kind", "rl.algorithm", "rl.train_scope", "rl.lora", "rl.critic.hidden"];
+
+/// Refuses a resume whose `--set`s change a [`FIXED_ON_RESUME`] setting, naming the override and both values.
+fn refuse_unresumable(stored: &RunConfig, new: &RunConfig, overrides: &[String], dir: &std::path::Path) -> Result<()> {
+    let flat = |c: &RunConfig| -> Result<Vec<(String, String)>> {
+        let mut out = Vec::new();
+        let t: toml::Table = toml::from_str(&c.to_resolved_toml()?)?;
+        flatten("", &toml::Value::Table(t), &mut out);
+        Ok(out)
+    };
+    let (a, b) = (flat(stored)?, flat(new)?);
+    let get = |v: &[(String, String)], k: &str| v.iter().filter(|(key, _)| key == k || key.starts_with(&format!("{k}."))).cloned().collect::<Vec<_>>();
+    for key in FIXED_ON_RESUME {
+        let (was, now) = (get(&a, key), get(&b, key));
+        if was != now {
+            let show = |v: &[(String, String)]| {
+                if v.is_empty() {
+                    "unset".to_string()
+                } else {
+                    v.iter().map(|(k, x)| format!("{k} = {x}")).collect::<Vec<_>>().join(", ")
+                }
+            };
+            let culprit: Vec<&String> =
+                overrides.iter().filter(|o| o.split('=').next().is_some_and(|k| k.trim().starts_with(key) || key.starts_with(k.trim()))).collect();
+            bail!(
+                "--resume {}: {} cannot change on resume (the run was made with {}; {} asks for {}) — the run's start policy and trained state depend on it. Drop that --set, or start a new run with it",
+                dir.display(),
+                if culprit.is_empty() { format!("`{key}`") } else { culprit.iter().map(|c| format!("`--set {c}`")).collect::<Vec<_>>().join(", ") },
+                show(&was),
+                if culprit.len() == 1 { "it" } else { "this resume" },
+                show(&now)
+            );
+        }
+    }
+    Ok(())
+}
+
+/// `a.b.c = value` pairs of a TOML value.
+fn flatten(prefix: &str, v: &toml::Value, out: &mut Vec<(String, String)>) {
+    match v {
+        toml::Value::Table(t) => {
+            for (k, x) in t {
+                flatten(&if prefix.is_empty() { k.clone() } else { format!("{prefix}.{k}") }, x, out);
+            }
+        }
+        x => out.push((prefix.to_string(), x.to_string())),
+    }
+}
+
+/// What a run directory holds, apart from its lock file and marker.
 fn run_contents(root: &std::path::Path) -> Result<Vec<PathBuf>> {
     Ok(std::fs::read_dir(root)
         .with_context(|| format!("reading {}", root.display()))?
         .filter_map(|e| e.ok())
         .map(|e| e.path())
-        .filter(|p| p.file_name().is_some_and(|n| n != ".lock"))
+        .filter(|p| p.file_name().is_some_and(|n| n != ".lock" && n != owned::MARKER))
         .collect())
 }
 
-/// Runs (or, with `resume`, continues) the run `cfg` in `rd`, whose lock `lock` is held; Ctrl-C finishes
-/// the running iteration, saves it and stops. A resumed run's config.toml is rewritten only once its
+/// Runs (or, with `resume`, continues) the run `cfg` in `rd`, whose lock `lock` is held; a stop request ends
+/// it with the interruption as the error. A resumed run's config.toml is rewritten only once its
 /// checkpoint has loaded, so a refused change leaves the run resumable as it was.
 pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool, lock: RunLock) -> Result<()> {
     let config_path = rd.root.join("config.toml");
@@ -112,15 +187,16 @@ pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool, lock: RunLock) -> Result
     if !resume {
         robofft_model::checkpoint::write_atomic(&config_path, resolved.as_bytes())?;
     }
-    unsafe {
-        libc::signal(libc::SIGINT, on_sigint as *const () as libc::sighandler_t);
-    }
+    install_stop_handler();
     let mut run = Run::open(cfg, rd)?;
     run.resume_or_start(resume)?;
     if resume && std::fs::read_to_string(&config_path).ok().as_deref() != Some(resolved.as_str()) {
         robofft_model::checkpoint::write_atomic(&config_path, resolved.as_bytes())?;
     }
-    run.run(&|| INTERRUPTED.load(Ordering::SeqCst))?;
+    let ended = run.run()?;
     drop(lock);
-    Ok(())
+    match (ended, robofft_rl::interrupt::requested()) {
+        (Ended::Stopped, Some(signal)) => Err(robofft_rl::interrupt::Interrupted { signal }.into()),
+        _ => Ok(()),
+    }
 }

@@ -25,7 +25,7 @@ mod study;
 mod tokenize;
 mod video;
 
-use anyhow::{bail, Context, Result};
+use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use robofft_model::checkpoint::Checkpoint;
 use robofft_model::config::Pi0Config;
@@ -56,7 +56,7 @@ enum Command {
         /// Weight layout: lerobot (default, `model.` prefix) or openpi (openpi-converted, no prefix).
         #[arg(long, default_value = "lerobot")]
         layout: String,
-        /// Overwrite an existing checkpoint directory.
+        /// Replace a checkpoint directory robofft wrote at --out (never a directory of other files).
         #[arg(long)]
         force: bool,
     },
@@ -98,6 +98,11 @@ fn main() {
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
     tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
     if let Err(e) = run() {
+        // A run stopped on request is no success, and no failure either: the shell's code for the signal.
+        if let Some(i) = robofft_rl::interrupt::cause(&e) {
+            eprintln!("robofft: {e:#}");
+            std::process::exit(i.exit_code());
+        }
         eprintln!("error: {e:#}");
         std::process::exit(1);
     }
@@ -129,10 +134,7 @@ fn run() -> Result<()> {
                 None => Pi0Config::preset(&preset).with_context(|| format!("unknown preset `{preset}`; choose one of {:?}", Pi0Config::PRESETS))?,
             };
             let layout = Layout::parse(&layout).with_context(|| format!("unknown layout `{layout}`; choose lerobot or openpi"))?;
-            if out.join("model.safetensors").exists() && !force {
-                bail!("{} already holds a checkpoint; pass --force to overwrite it", out.display());
-            }
-            robofft_model::init::init_checkpoint(&out, &cfg, seed, layout)?;
+            robofft_model::init::init_checkpoint(&out, &cfg, seed, layout, force)?;
             println!("wrote a random-weight checkpoint ({} layout) to {}", layout.name(), out.display());
             Ok(())
         }

@@ -29,8 +29,7 @@ pub fn register_font() {
 pub fn write_plots(rd: &RunDir) -> Result<()> {
     register_font();
     let recs = rd.read_metrics()?;
-    let dir = rd.root.join("plots");
-    std::fs::create_dir_all(&dir)?;
+    let dir = rd.subdir("plots")?;
     for (stem, title, keys) in PANELS {
         let series: Vec<(&str, Vec<(f64, f64)>)> = keys
             .iter()
@@ -44,6 +43,8 @@ pub fn write_plots(rd: &RunDir) -> Result<()> {
         }
         let path = dir.join(format!("{stem}.png"));
         let tmp = dir.join(format!(".{stem}.tmp.png"));
+        // The drawing library opens its path as given: a link planted under the temp name is removed first.
+        let _ = std::fs::remove_file(&tmp);
         draw(&tmp, title, &series).map_err(|e| anyhow!("{}: {e}", path.display()))?;
         std::fs::rename(&tmp, &path)?;
     }

@@ -18,8 +18,7 @@ const ARENA_BC_FILES: [(&str, &[u8]); 5] = [
 
 /// `checkpoints/arena_bc` compiled into the binary, so that the embedded default job needs no file.
 fn builtin_arena_bc(device: &Device) -> Result<LoadedPolicy> {
-    let dir = crate::scratch::temp_dir("arena_bc");
-    let _ = std::fs::remove_dir_all(&dir);
+    let dir = crate::scratch::temp_dir("arena_bc")?;
     for (name, bytes) in ARENA_BC_FILES {
         let path = dir.join(name);
         std::fs::create_dir_all(path.parent().expect("relative file name"))

@@ -86,10 +86,10 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     if !(a.hesitant_speed >= 0.0 && a.hesitant_speed.is_finite()) {
         bail!("--hesitant-speed = {} is out of range (≥ 0)", a.hesitant_speed);
     }
-    if a.out.join("model.safetensors").exists() && !a.force {
-        bail!("{} already holds a checkpoint; pass --force to overwrite it", a.out.display());
-    }
+    // Checked before minutes of training, and again when writing (the directory may change meanwhile).
+    crate::export::check_out_dir(&a.out, a.force)?;
     let dev = crate::device::parse(&a.device)?;
+    crate::finetune::install_stop_handler();
     // With --init, the checkpoint's tokenizer (its bytes) and norm stats travel with the policy.
     let init = match &a.init {
         Some(dir) => Some(LoadedPolicy::from_dir(dir, &dev).with_context(|| format!("--init {}", dir.display()))?),
@@ -152,7 +152,7 @@ pub fn run(a: PretrainArgs) -> Result<()> {
         let m = Pi0::new(cfg, &pre.params, &dev)?;
         println!("held-out success (ODE, {} episodes): {:.1}%", a.eval_episodes, 100.0 * eval_success(&m, &pre.io, a.eval_episodes, 10, 5, 50, a.seed)?);
     }
-    pre.write(&a.out, &pre.params, Layout::Lerobot, DType::F32, "robofft/arena", 5)?;
+    pre.write(&a.out, &pre.params, Layout::Lerobot, DType::F32, "robofft/arena", 5, a.force)?;
     println!("wrote {}", a.out.display());
     Ok(())
 }

@@ -22,14 +22,15 @@ pub struct QuickstartArgs {
 
 pub fn run(args: QuickstartArgs) -> Result<()> {
     let cfg = RunConfig::parse(QUICKSTART_TOML, &args.set)?;
-    // Checked before the run, not after it: the export replaces an earlier quickstart's checkpoint only.
+    // Checked before the run, not after it: the export replaces only a checkpoint robofft wrote there (an
+    // earlier quickstart's), never a directory of other files.
     crate::export::check_out_dir(&args.out, true)?;
     let root = cfg.run.out_dir.join(format!("{}-{}", cfg.name, utc_timestamp()));
     std::fs::create_dir_all(&root).map_err(|e| anyhow::anyhow!("creating {}: {e}", root.display()))?;
     let rd = RunDir { root: root.clone() };
     let lock = rd.lock()?;
     crate::finetune::run_in(cfg, rd, false, lock)?;
-    crate::export::export_run(&root, None, &args.out, robofft_model::weights::Layout::Lerobot, candle_core::DType::F32)?;
+    crate::export::export_run(&root, None, &args.out, robofft_model::weights::Layout::Lerobot, candle_core::DType::F32, true)?;
     println!("exported the finetuned policy to {} (lerobot layout); run directory {}", args.out.display(), root.display());
     Ok(())
 }

@@ -121,17 +121,33 @@ impl RunDir {
     }
 
     /// Removes what a killed process left half-written: checkpoint temp directories, the `last` link's temp
-    /// file, temp files of atomic writes (`*.tmp<pid>`), the initial policy's temp directory.
+    /// file, temp files of atomic writes (`*.tmp<pid>` of a process that is gone), the initial policy's temp
+    /// directory. Only real files and directories of those names in the run's own (real) directories: a link
+    /// is never followed, a live process's temp file never touched.
     pub fn clean_leftovers(&self) -> Result<Vec<PathBuf>> {
         let mut removed = Vec::new();
         for dir in [self.root.clone(), self.checkpoints()] {
+            if dir != self.root && !std::fs::symlink_metadata(&dir).is_ok_and(|m| m.is_dir()) {
+                continue;
+            }
             let Ok(entries) = std::fs::read_dir(&dir) else { continue };
             for e in entries.filter_map(|e| e.ok()) {
                 let name = e.file_name().to_string_lossy().into_owned();
-                let temp = name.starts_with(".tmp-") || name == ".last.tmp" || is_atomic_temp(&name);
-                if temp {
-                    let p = e.path();
-                    let r = if p.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+                let Ok(t) = e.file_type() else { continue };
+                let p = e.path();
+                let ours = if name.starts_with(".tmp-") {
+                    // A checkpoint being written: only this run's lock holder writes one, and the lock is held.
+                    t.is_dir()
+                } else if name == ".last.tmp" {
+                    t.is_symlink()
+                } else if let Some(pid) = atomic_temp_pid(&name) {
+                    let dead = pid != std::process::id() && !robofft_model::owned::process_alive(pid);
+                    dead && (t.is_file() || (t.is_dir() && robofft_model::owned::read_marker(&p).is_some()))
+                } else {
+                    false
+                };
+                if ours {
+                    let r = if t.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
                     r.with_context(|| format!("removing the leftover {}", p.display()))?;
                     removed.push(p);
                 }
@@ -140,24 +156,57 @@ impl RunDir {
         Ok(removed)
     }
 
+    /// `root/rel`, made if missing, as a real directory: a link (or a file) planted anywhere on the way is
+    /// refused, so nothing the run writes lands outside it.
+    pub fn subdir(&self, rel: &str) -> Result<PathBuf> {
+        let mut p = self.root.clone();
+        for part in Path::new(rel).components() {
+            p.push(part);
+            match std::fs::symlink_metadata(&p) {
+                Ok(m) if m.is_dir() => {}
+                Ok(m) if m.file_type().is_symlink() => {
+                    bail!("{} is a symbolic link; robofft never writes through a link in a run directory — remove it", p.display())
+                }
+                Ok(_) => bail!("{} is not a directory; robofft writes a directory there — move it away", p.display()),
+                Err(e) if e.kind() == std::io::ErrorKind::NotFound => std::fs::create_dir(&p).with_context(|| format!("creating {}", p.display()))?,
+                Err(e) => return Err(e).with_context(|| format!("reading {}", p.display())),
+            }
+        }
+        Ok(p)
+    }
+
+    /// Refuses a run directory whose own sub-directories (checkpoints, the initial policy, evaluations, videos,
+    /// plots) are links: what the run reads from or writes to them would be somewhere else.
+    pub fn check_no_links(&self) -> Result<()> {
+        for name in ["checkpoints", "initial_policy", "eval", "videos", "plots"] {
+            let p = self.root.join(name);
+            if std::fs::symlink_metadata(&p).is_ok_and(|m| m.file_type().is_symlink()) {
+                bail!("{} is a symbolic link; robofft never reads a run's state through, or writes through, a link in a run directory — replace it with the directory itself", p.display());
+            }
+        }
+        Ok(())
+    }
+
     /// Writes a checkpoint through `fill(tmp_dir)`, renames it into place and re-points `last`.
     pub fn save_checkpoint(&self, iteration: usize, fill: impl FnOnce(&Path) -> Result<()>) -> Result<PathBuf> {
-        let cks = self.checkpoints();
-        std::fs::create_dir_all(&cks)?;
+        let cks = self.subdir("checkpoints")?;
         let tmp = cks.join(format!(".tmp-{iteration:06}"));
-        if tmp.exists() {
-            std::fs::remove_dir_all(&tmp)?;
+        if let Ok(m) = std::fs::symlink_metadata(&tmp) {
+            // remove_dir_all removes a link itself, never what it points to.
+            if m.is_dir() { std::fs::remove_dir_all(&tmp) } else { std::fs::remove_file(&tmp) }.with_context(|| format!("removing {}", tmp.display()))?;
         }
-        std::fs::create_dir_all(&tmp)?;
+        std::fs::create_dir(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
         fill(&tmp)?;
         let dst = self.checkpoint(iteration);
-        if dst.exists() {
-            // Resume continues from the newest valid checkpoint and sets unusable ones aside, so an existing
-            // directory here is another run's work or a newer checkpoint: never written over.
+        // Resume continues from the newest valid checkpoint and sets unusable ones aside, so an existing
+        // directory here is another run's work or a newer checkpoint: never written over (no-clobber rename).
+        if let Err(e) = robofft_model::owned::rename_noreplace(&tmp, &dst) {
             let _ = std::fs::remove_dir_all(&tmp);
-            bail!("{} already exists; refusing to write over it (is another run using {}?)", dst.display(), self.root.display());
+            if e.kind() == std::io::ErrorKind::AlreadyExists || e.raw_os_error() == Some(libc::ENOTEMPTY) || std::fs::symlink_metadata(&dst).is_ok() {
+                bail!("{} already exists; refusing to write over it (is another run using {}?)", dst.display(), self.root.display());
+            }
+            return Err(e).with_context(|| format!("moving the checkpoint into {}", dst.display()));
         }
-        std::fs::rename(&tmp, &dst).with_context(|| format!("moving the checkpoint into {}", dst.display()))?;
         let link_tmp = cks.join(".last.tmp");
         let _ = std::fs::remove_file(&link_tmp);
         std::os::unix::fs::symlink(format!("{iteration:06}"), &link_tmp)?;
@@ -166,13 +215,13 @@ impl RunDir {
         Ok(dst)
     }
 
-    /// Deletes the oldest iteration checkpoints beyond `keep` (0 = keep all); `last` is never deleted.
+    /// Deletes the oldest iteration checkpoints beyond `keep` (0 = keep all); the newest valid one is never
+    /// deleted. Only real `<iteration:06>` directories of this run are counted and removed.
     pub fn prune(&self, keep: usize) -> Result<()> {
         if keep == 0 {
             return Ok(());
         }
-        let mut its: Vec<usize> =
-            std::fs::read_dir(self.checkpoints())?.filter_map(|e| e.ok()).filter_map(|e| e.file_name().to_str().and_then(|n| n.parse().ok())).collect();
+        let mut its: Vec<usize> = self.checkpoint_dirs()?.into_iter().map(|(i, _)| i).collect();
         its.sort();
         let last = self.last_checkpoint()?.map(|(i, _)| i);
         let n = its.len();
@@ -184,10 +233,60 @@ impl RunDir {
         Ok(())
     }
 
+    /// Marks a new (or empty) run directory as robofft's, so that `--overwrite` can later prove it is.
+    pub fn mark(&self) -> Result<()> {
+        if robofft_model::owned::read_marker(&self.root).is_none() {
+            robofft_model::owned::write_marker(&self.root, robofft_model::owned::Kind::Run)?;
+        }
+        Ok(())
+    }
+
+    /// The entries of a run directory that robofft did not write there (for `--overwrite`): anything but the
+    /// files and directories a run makes, by name and place.
+    pub fn foreign(root: &Path) -> robofft_model::Result<Vec<PathBuf>> {
+        let mut foreign = Vec::new();
+        let entries = robofft_model::owned::walk(root)?;
+        // Checkpoint directories (the initial policy, each iteration's pretrained_model) speak for themselves.
+        let mut checkpoint_dirs: Vec<PathBuf> = Vec::new();
+        for (rel, t) in &entries {
+            if t.is_dir() && (rel == Path::new("initial_policy") || rel.ends_with("pretrained_model")) {
+                checkpoint_dirs.push(rel.clone());
+                match robofft_model::owned::foreign_in_checkpoint(&root.join(rel))? {
+                    Some(f) => foreign.extend(f.into_iter().map(|f| rel.join(f))),
+                    None => foreign.push(rel.clone()),
+                }
+            }
+        }
+        for (rel, t) in entries {
+            if checkpoint_dirs.iter().any(|c| rel.starts_with(c)) {
+                continue;
+            }
+            if !run_owns(&rel, &t) {
+                foreign.push(rel);
+            }
+        }
+        Ok(foreign)
+    }
+
+    /// Empties a run directory robofft wrote (`--overwrite`), after [`RunDir::foreign`] found nothing foreign:
+    /// every entry but its marker and lock.
+    pub fn clear(&self) -> Result<()> {
+        for e in std::fs::read_dir(&self.root).with_context(|| format!("reading {}", self.root.display()))?.filter_map(|e| e.ok()) {
+            let name = e.file_name();
+            if name == ".lock" || name == robofft_model::owned::MARKER {
+                continue;
+            }
+            let p = e.path();
+            let r = if e.file_type().is_ok_and(|t| t.is_dir()) { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
+            r.with_context(|| format!("removing {} (--overwrite)", p.display()))?;
+        }
+        Ok(())
+    }
+
     /// Appends one metrics record and flushes it to disk.
     pub fn append_metrics(&self, record: &serde_json::Value) -> Result<()> {
         let p = self.metrics_path();
-        let mut f = std::fs::OpenOptions::new().create(true).append(true).open(&p).with_context(|| format!("opening {}", p.display()))?;
+        let mut f = open_append(&p)?;
         let mut line = serde_json::to_vec(record)?;
         line.push(b'\n');
         f.write_all(&line)?;
@@ -195,31 +294,90 @@ impl RunDir {
         Ok(())
     }
 
-    /// All metrics records (a torn last line from a kill is dropped).
+    /// All metrics records that parse (a torn last line from a kill, or a damaged line, is passed over here;
+    /// [`RunDir::truncate_metrics`] sets such lines aside on resume).
     pub fn read_metrics(&self) -> Result<Vec<serde_json::Value>> {
-        let p = self.metrics_path();
-        let text = match std::fs::read_to_string(&p) {
-            Ok(t) => t,
-            Err(_) => return Ok(vec![]),
-        };
-        Ok(text.lines().filter_map(|l| serde_json::from_str(l).ok()).collect())
+        Ok(self.metrics_lines()?.into_iter().filter_map(|l| l.record).collect())
     }
 
-    /// Keeps one record per iteration (the last one written) for iterations ≤ `iteration`, in order; `None`
-    /// keeps none. A resumed run re-does the later iterations, so each iteration is recorded once.
+    /// metrics.jsonl as lines of raw bytes, each with its record when it parses as one.
+    fn metrics_lines(&self) -> Result<Vec<MetricsLine>> {
+        let p = self.metrics_path();
+        let bytes = match std::fs::symlink_metadata(&p) {
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
+            Err(e) => return Err(e).with_context(|| format!("reading {}", p.display())),
+            Ok(m) if !m.file_type().is_file() => bail!("{} is not a regular file (a link, a directory or a FIFO?); move it away", p.display()),
+            Ok(_) => std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?,
+        };
+        let mut lines: Vec<MetricsLine> = Vec::new();
+        let mut rest = bytes.as_slice();
+        while !rest.is_empty() {
+            let (line, next, complete) = match rest.iter().position(|&b| b == b'\n') {
+                Some(i) => (&rest[..i], &rest[i + 1..], true),
+                None => (rest, &[][..], false),
+            };
+            let record = serde_json::from_slice::<serde_json::Value>(line).ok().filter(|r| r[key_iteration()].as_u64().is_some());
+            lines.push(MetricsLine { raw: line.to_vec(), record, complete });
+            rest = next;
+        }
+        Ok(lines)
+    }
+
+    /// Keeps one record per iteration (the last one written) for iterations ≤ `iteration`, in order, each
+    /// line byte for byte as it was; `None` keeps none. A resumed run re-does the later iterations, so each
+    /// iteration is recorded once. Nothing is lost: every line not kept — later iterations, superseded
+    /// duplicates, lines that do not parse (with a warning naming them) — is appended to
+    /// `metrics.set-aside.jsonl` as it was. An unchanged file is not rewritten.
     pub fn truncate_metrics(&self, iteration: Option<usize>) -> Result<()> {
-        let mut by_it: std::collections::BTreeMap<u64, serde_json::Value> = Default::default();
-        for r in self.read_metrics()? {
-            if let Some(i) = r["iteration"].as_u64().filter(|&i| iteration.is_some_and(|last| i as usize <= last)) {
-                by_it.insert(i, r);
+        let lines = self.metrics_lines()?;
+        let mut last_of: std::collections::BTreeMap<u64, usize> = Default::default();
+        for (k, l) in lines.iter().enumerate() {
+            if let Some(i) = l.record.as_ref().and_then(|r| r[key_iteration()].as_u64()).filter(|&i| iteration.is_some_and(|last| i as usize <= last)) {
+                last_of.insert(i, k);
             }
         }
-        let mut text = String::new();
-        for r in by_it.values() {
-            text.push_str(&serde_json::to_string(r)?);
-            text.push('\n');
+        let kept: Vec<usize> = last_of.values().copied().collect();
+        let unchanged = kept.len() == lines.len() && kept.windows(2).all(|w| w[0] < w[1]) && lines.iter().all(|l| l.complete);
+        if unchanged {
+            return Ok(());
         }
-        robofft_model::checkpoint::write_atomic(&self.metrics_path(), text.as_bytes())?;
+        let keep: std::collections::HashSet<usize> = kept.iter().copied().collect();
+        let (mut aside, mut unreadable, mut later) = (Vec::new(), Vec::new(), 0usize);
+        for (k, l) in lines.iter().enumerate().filter(|(k, l)| !keep.contains(k) && !l.raw.is_empty()) {
+            if l.record.is_none() {
+                unreadable.push(k + 1);
+            } else {
+                later += 1;
+            }
+            aside.extend_from_slice(&l.raw);
+            aside.push(b'\n');
+        }
+        let side = self.root.join(METRICS_SET_ASIDE);
+        if !aside.is_empty() {
+            use std::io::Write;
+            let mut f = open_append(&side)?;
+            f.write_all(&aside)?;
+            f.sync_data()?;
+        }
+        if !unreadable.is_empty() {
+            let lines: Vec<String> = unreadable.iter().take(10).map(|n| n.to_string()).collect();
+            eprintln!(
+                "warning: {}: line(s) {}{} do not parse as metrics records (damaged, or torn by a kill); set aside unchanged in {}",
+                self.metrics_path().display(),
+                lines.join(", "),
+                if unreadable.len() > 10 { format!(" and {} more", unreadable.len() - 10) } else { String::new() },
+                side.display()
+            );
+        }
+        if later > 0 {
+            println!("[finetune] {later} metrics record(s) of iterations to be re-done (or recorded twice) moved to {}", side.display());
+        }
+        let mut text = Vec::new();
+        for &k in &kept {
+            text.extend_from_slice(&lines[k].raw);
+            text.push(b'\n');
+        }
+        robofft_model::checkpoint::write_atomic(&self.metrics_path(), &text)?;
         Ok(())
     }
 
@@ -227,7 +385,18 @@ impl RunDir {
     /// (`flock`), so a killed process holds none and a stale lock file never blocks a resume.
     pub fn lock(&self) -> Result<RunLock> {
         let p = self.root.join(".lock");
-        let f = std::fs::OpenOptions::new().create(true).truncate(false).write(true).open(&p).with_context(|| format!("opening {}", p.display()))?;
+        use std::os::unix::fs::OpenOptionsExt;
+        // O_NOFOLLOW: a link planted as `.lock` must not have its target truncated and overwritten with a pid.
+        let f = std::fs::OpenOptions::new().create(true).truncate(false).write(true).custom_flags(libc::O_NOFOLLOW).open(&p).map_err(|e| {
+            if e.raw_os_error() == Some(libc::ELOOP) {
+                anyhow::anyhow!("{} is a symbolic link; robofft never writes through a link in a run directory — remove it", p.display())
+            } else {
+                anyhow::anyhow!("opening {}: {e}", p.display())
+            }
+        })?;
+        if !f.metadata().is_ok_and(|m| m.is_file()) {
+            bail!("{} is not a regular file; remove it", p.display());
+        }
         use std::os::fd::AsRawFd;
         // SAFETY: flock on a file descriptor this process owns; no memory is shared.
         if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
@@ -250,9 +419,63 @@ pub struct RunLock {
     _file: std::fs::File,
 }
 
-/// `name.tmp<pid>` as `write_atomic` and the weight writer leave behind when killed.
-fn is_atomic_temp(name: &str) -> bool {
-    name.rsplit_once(".tmp").is_some_and(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit()))
+/// Where resume puts the metrics lines it does not keep (see [`RunDir::truncate_metrics`]).
+pub const METRICS_SET_ASIDE: &str = "metrics.set-aside.jsonl";
+
+/// One line of metrics.jsonl.
+struct MetricsLine {
+    raw: Vec<u8>,
+    /// The record, when the line parses as a JSON object with an iteration.
+    record: Option<serde_json::Value>,
+    /// Ended by a newline (a torn last line is not).
+    complete: bool,
+}
+
+fn key_iteration() -> &'static str {
+    robofft_rl::metrics::ITERATION
+}
+
+/// Opens a file of the run directory for appending, never through a link (`O_NOFOLLOW`).
+fn open_append(p: &Path) -> Result<std::fs::File> {
+    use std::os::unix::fs::OpenOptionsExt;
+    std::fs::OpenOptions::new().create(true).append(true).custom_flags(libc::O_NOFOLLOW).open(p).map_err(|e| {
+        if e.raw_os_error() == Some(libc::ELOOP) {
+            anyhow::anyhow!("{} is a symbolic link; robofft never writes through a link in a run directory — remove it", p.display())
+        } else {
+            anyhow::anyhow!("opening {}: {e}", p.display())
+        }
+    })
+}
+
+/// The pid of `name.tmp<pid>`, as `write_atomic` and the weight writer leave behind when killed.
+fn atomic_temp_pid(name: &str) -> Option<u32> {
+    name.rsplit_once(".tmp").filter(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit())).and_then(|(_, pid)| pid.parse().ok())
+}
+
+/// Whether a run writes an entry of this name at this place (relative to the run directory).
+fn run_owns(rel: &Path, t: &std::fs::FileType) -> bool {
+    let parts: Vec<String> = rel.components().map(|c| c.as_os_str().to_string_lossy().into_owned()).collect();
+    let p: Vec<&str> = parts.iter().map(String::as_str).collect();
+    let digits = |s: &str, n: usize| s.len() == n && s.bytes().all(|b| b.is_ascii_digit());
+    let iteration_dir = |s: &str| s.strip_prefix("iteration_").is_some_and(|d| !d.is_empty() && d.bytes().all(|b| b.is_ascii_digit()));
+    let temp = |s: &str| atomic_temp_pid(s).is_some();
+    let (dir, file) = (t.is_dir(), t.is_file());
+    match p.as_slice() {
+        [".lock" | ".robofft" | "config.toml" | "metrics.jsonl" | METRICS_SET_ASIDE] => file,
+        [n] if temp(n) => file,
+        ["checkpoints" | "eval" | "videos" | "plots"] => dir,
+        ["checkpoints", "last" | ".last.tmp"] => t.is_symlink(),
+        ["checkpoints", n] => dir && (digits(n, 6) || n.starts_with(".tmp-") || n.contains(".unusable-")),
+        ["checkpoints", n, ..] if n.starts_with(".tmp-") || n.contains(".unusable-") => true,
+        ["checkpoints", n, "training_state"] => dir && digits(n, 6),
+        ["checkpoints", n, "training_state", f] => file && digits(n, 6) && (matches!(*f, "state.json" | "state.safetensors") || temp(f)),
+        ["eval", it] | ["videos", it] => dir && iteration_dir(it),
+        ["eval", it, f] => file && iteration_dir(it) && (*f == "eval_info.json" || temp(f)),
+        ["videos", it, _task] => dir && iteration_dir(it),
+        ["videos", it, _task, f] => file && iteration_dir(it) && [".mp4", ".gif", ".tmp"].iter().any(|e| f.ends_with(e)),
+        ["plots", f] => file && f.ends_with(".png"),
+        _ => false,
+    }
 }
 
 /// What resume relies on, checked without loading the weights: the inference weights' header and size, the

@@ -75,7 +75,7 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPoli
     if policy.base_weights.is_none() {
         // Made in memory (or compiled in): written once, atomically, so a resume finds the whole initial policy
         // or none, and the run's checkpoints have a file to refer to for the tensors they do not train.
-        policy.write(&init_dir, &policy.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps)?;
+        policy.write(&init_dir, &policy.params, Layout::Lerobot, DType::F32, "robofft", cfg.rl.rollout.replan_steps, false)?;
         policy.base_weights = Some(init_dir.join("model.safetensors"));
     }
     Ok(policy)
@@ -128,6 +128,7 @@ impl Run {
     /// The start policy, the environments and the trainer of the run in `rd`, on `cfg.run.device`.
     pub fn open(cfg: RunConfig, rd: RunDir) -> Result<Self> {
         let device = crate::device::parse(&cfg.run.device)?;
+        rd.check_no_links()?;
         let mut start = start_policy(&cfg, &rd, &device)?;
         start.params.set_bf16_compute(cfg.policy.precision.computes_in_bf16());
         cfg.policy.apply(&mut start.io);
@@ -187,20 +188,38 @@ impl Run {
             }
             match found {
                 Some((it, dir)) => {
-                    let c = self.trainer.load_training_state(&dir.join("training_state"), &self.device).with_context(|| {
-                        let older: Vec<String> =
-                            self.rd.checkpoint_dirs().unwrap_or_default().iter().filter(|(i, _)| *i < it).map(|(i, _)| format!("{i:06}")).collect();
+                    let restored = self
+                        .trainer
+                        .load_training_state(&dir.join("training_state"), &self.device)
+                        .and_then(|c| self.restore_trained(&dir.join("pretrained_model")).map(|_| c));
+                    let c = restored.with_context(|| {
+                        // The header checks passed but the contents did not load: name the older checkpoints that
+                        // verify, so the user can choose to go back to one (robofft does not do it silently).
+                        let older: Vec<String> = self
+                            .rd
+                            .checkpoint_dirs()
+                            .unwrap_or_default()
+                            .into_iter()
+                            .filter(|(i, d)| *i < it && crate::run_dir::verify_checkpoint(d, *i).is_ok())
+                            .map(|(i, _)| format!("{i:06}"))
+                            .collect();
                         format!(
-                            "resuming from {}{}",
+                            "resuming from {} (iteration {it}){}",
                             dir.display(),
                             if older.is_empty() {
-                                String::new()
+                                " — no older checkpoint verifies either".to_string()
                             } else {
-                                format!(" (older checkpoints: {}; move this one aside to resume from them)", older.join(", "))
+                                format!(
+                                    "; older checkpoints that verify: {} — to resume from {}, move {} aside yourself (e.g. `mv {} {}.bad`)",
+                                    older.join(", "),
+                                    older[0],
+                                    dir.display(),
+                                    dir.display(),
+                                    dir.display()
+                                )
                             }
                         )
                     })?;
-                    self.restore_trained(&dir.join("pretrained_model"))?;
                     self.env_steps = c.env_steps;
                     self.rd.truncate_metrics(Some(c.iteration))?;
                     println!("[finetune] resumed from {} (iteration {it}, {} env steps)", dir.display(), self.env_steps);
@@ -260,8 +279,12 @@ impl Run {
                 } else {
                     (0..env.tasks.len()).collect()
                 };
-                let out = self.rd.root.join("eval").join(format!("iteration_{iteration:06}"));
-                let videos = self.rd.root.join("videos").join(format!("iteration_{iteration:06}"));
+                let out = self.rd.subdir(&format!("eval/iteration_{iteration:06}"))?;
+                let videos = if cfg.eval.videos > 0 {
+                    self.rd.subdir(&format!("videos/iteration_{iteration:06}"))?
+                } else {
+                    self.rd.root.join("videos").join(format!("iteration_{iteration:06}"))
+                };
                 let limit = cfg.eval.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval);
                 let info = evaluate_libero(
                     &self.trainer.model,
@@ -276,7 +299,6 @@ impl Run {
                     &videos,
                     7,
                 )?;
-                std::fs::create_dir_all(&out)?;
                 robofft_model::checkpoint::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&info)?.as_bytes())?;
                 let o = &info["overall"];
                 Ok(vec![
@@ -384,16 +406,54 @@ impl Run {
         Ok(dir)
     }
 
-    /// The iterations, in order, until the last one or until `stop()` says so (checked after each).
-    pub fn run(&mut self, stop: &dyn Fn() -> bool) -> Result<Ended> {
+    /// The iterations, in order, until the last one or until a stop is requested (`robofft_rl::interrupt`).
+    /// A stop during a rollout discards the rollout (θ is still the last finished iteration's, which is then
+    /// saved if it was not yet); a stop during an update discards that iteration (θ is part-way through it:
+    /// nothing is saved, the last checkpoint stands); a stop during or after an evaluation saves the finished
+    /// iteration. The run then returns [`Ended::Stopped`] or the interruption.
+    pub fn run(&mut self) -> Result<Ended> {
         let total = self.cfg.rl.iterations;
+        let stop = || robofft_rl::interrupt::requested().is_some();
         while self.trainer.iteration < total {
-            let rollout = self.collect()?;
-            let m = self.update(rollout)?;
+            let rollout = match self.collect() {
+                Ok(r) => r,
+                Err(e) if robofft_rl::interrupt::cause(&e).is_some() => {
+                    let it = self.trainer.iteration;
+                    if it > 0 && self.rd.last_checkpoint()?.map(|(i, _)| i) != Some(it) {
+                        let dir = self.checkpoint()?;
+                        self.say_interrupted(&format!("during the rollout of iteration {}; iteration {it} is saved as {}", it + 1, dir.display()));
+                    } else {
+                        self.say_interrupted(&format!("during the rollout of iteration {}", it + 1));
+                    }
+                    return Err(e);
+                }
+                Err(e) => return Err(e),
+            };
+            let m = match self.update(rollout) {
+                Ok(m) => m,
+                Err(e) => {
+                    if robofft_rl::interrupt::cause(&e).is_some() {
+                        self.say_interrupted(&format!("during the update of iteration {}, which is not saved", self.trainer.iteration + 1));
+                    }
+                    return Err(e);
+                }
+            };
             let it = self.trainer.iteration;
-            let (stopping, last) = (stop(), it == total);
+            let (mut stopping, last) = (stop(), it == total);
             let every = self.cfg.eval.every;
-            let eval = if !stopping && every > 0 && (it.is_multiple_of(every) || last) || (last && every == 0) { self.evaluate(it)? } else { vec![] };
+            let eval = if !stopping && every > 0 && (it.is_multiple_of(every) || last) || (last && every == 0) {
+                match self.evaluate(it) {
+                    Ok(ev) => ev,
+                    // The iteration itself is whole: it is recorded and saved without its evaluation.
+                    Err(e) if robofft_rl::interrupt::cause(&e).is_some() => {
+                        stopping = true;
+                        vec![]
+                    }
+                    Err(e) => return Err(e),
+                }
+            } else {
+                vec![]
+            };
             self.record(&m, &eval)?;
             if it.is_multiple_of(self.cfg.run.save_every) || last || stopping {
                 // The save's own peak, beside the iteration's: a save must never be what runs out of memory.
@@ -415,13 +475,25 @@ impl Run {
                 );
                 let _ = crate::bench_memory::reset_peak();
                 if stopping {
-                    println!("[finetune] interrupted: saved {}; continue with `robofft finetune --resume {}`", dir.display(), self.rd.root.display());
+                    self.say_interrupted(&format!("after iteration {it}, saved as {}", dir.display()));
                     return Ok(Ended::Stopped);
                 }
             }
         }
         summary(&self.rd)?;
         Ok(Ended::Done)
+    }
+}
+
+impl Run {
+    /// Where an interrupted run stopped and how to go on.
+    fn say_interrupted(&self, when: &str) {
+        let last = self.rd.last_checkpoint().ok().flatten();
+        let how = match &last {
+            Some((it, _)) => format!("the last checkpoint is iteration {it}; continue with `robofft finetune --resume {}`", self.rd.root.display()),
+            None => format!("no checkpoint was saved yet; `robofft finetune --resume {}` starts it again", self.rd.root.display()),
+        };
+        eprintln!("[finetune] interrupted {when}; {how}");
     }
 }
 

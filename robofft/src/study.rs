@@ -294,8 +294,22 @@ pub fn run(args: StudyArgs) -> Result<()> {
     let mut running: Vec<(String, std::process::Child, std::time::Instant)> = Vec::new();
     let mut queue = todo.into_iter();
     let mut failed = Vec::new();
+    let mut interrupted = Vec::new();
+    crate::finetune::install_stop_handler();
+    let mut forwarded = false;
     loop {
-        while running.len() < jobs {
+        let stop = robofft_rl::interrupt::requested();
+        if let (Some(signal), false) = (stop, forwarded) {
+            // Ctrl-C in a terminal reaches the runs too; a SIGTERM sent to the study alone is passed on, so each
+            // run stops at its next safe point and stays resumable.
+            for (_, child, _) in &running {
+                unsafe {
+                    libc::kill(child.id() as libc::pid_t, signal);
+                }
+            }
+            forwarded = true;
+        }
+        while running.len() < jobs && stop.is_none() {
             let Some((arm, seed, dir)) = queue.next() else { break };
             let mut cmd = std::process::Command::new(&exe);
             cmd.arg("finetune").arg("--config").arg(&st.base);
@@ -320,6 +334,9 @@ pub fn run(args: StudyArgs) -> Result<()> {
                 let secs = started.elapsed().as_secs_f64();
                 if status.success() {
                     println!("[study] done: {label} ({secs:.0} s; {:.0} s into the study)", t0.elapsed().as_secs_f64());
+                } else if matches!(status.code(), Some(130 | 143)) || std::os::unix::process::ExitStatusExt::signal(&status).is_some() {
+                    println!("[study] interrupted: {label} ({status}; {secs:.0} s); rerun the same command to resume it");
+                    interrupted.push(label);
                 } else {
                     println!("[study] FAILED: {label} ({status}); its log is under {}", out.join("runs").display());
                     failed.push(label);
@@ -329,7 +346,16 @@ pub fn run(args: StudyArgs) -> Result<()> {
             }
         }
     }
-    if !failed.is_empty() {
+    if let Some(signal) = robofft_rl::interrupt::requested() {
+        println!(
+            "[study] interrupted: {} run(s) stopped ({}); finished runs are kept, rerun the same command to go on",
+            interrupted.len(),
+            interrupted.join(", ")
+        );
+        return Err(robofft_rl::interrupt::Interrupted { signal }.into());
+    }
+    if !failed.is_empty() || !interrupted.is_empty() {
+        failed.extend(interrupted);
         bail!("{} run(s) failed: {} (finished runs are kept; rerun the same command to retry the rest)", failed.len(), failed.join(", "));
     }
 

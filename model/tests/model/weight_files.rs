@@ -235,7 +235,7 @@ fn checkpoint_configs_map_to_the_real_sizes() -> R<()> {
 #[test]
 fn init_writes_a_checkpoint_that_loads_back() -> R<()> {
     let dir = tempfile::tempdir()?;
-    init_checkpoint(dir.path(), &tiny(), 0, Layout::Lerobot)?;
+    init_checkpoint(dir.path(), &tiny(), 0, Layout::Lerobot, false)?;
     let ck = Checkpoint::open(dir.path())?;
     assert_eq!(ck.config, tiny());
     assert!(ck.tokenizer_path.is_some());
@@ -263,7 +263,7 @@ fn an_openpi_converted_pi05_is_recognised_from_its_weights() -> R<()> {
     let dir = tempfile::tempdir()?;
     let d = dir.path();
     let cfg = Pi0Config::tiny_pi05();
-    init_checkpoint(d, &cfg, 2, Layout::OpenpiConverted)?;
+    init_checkpoint(d, &cfg, 2, Layout::OpenpiConverted, false)?;
     // As the converter leaves it: its own config.json, an architecture file from before π0.5 (the tiny sizes
     // need one), the asset where openpi's LIBERO configs put the stats, no robofft_io.json.
     let openpi = serde_json::json!({"action_dim": 8, "action_horizon": 5, "paligemma_variant": "gemma_2b", "action_expert_variant": "gemma_300m", "precision": "float32"});
@@ -283,7 +283,7 @@ fn an_openpi_converted_pi05_is_recognised_from_its_weights() -> R<()> {
     ck.load_model(&dev())?;
     // A π0 converted the same way stays π0 (with openpi's pi0_libero delta actions).
     let d0 = dir.path().join("pi0");
-    init_checkpoint(&d0, &tiny(), 2, Layout::OpenpiConverted)?;
+    init_checkpoint(&d0, &tiny(), 2, Layout::OpenpiConverted, false)?;
     std::fs::remove_file(d0.join("robofft_io.json"))?;
     let ck0 = Checkpoint::open(&d0)?;
     assert!(!ck0.config.pi05);
@@ -306,7 +306,7 @@ fn delta_checkpoints_load_over_their_base_and_merge_to_the_same_bytes() -> R<()>
     for cfg in variants() {
         let dir = tempfile::tempdir()?;
         let base_dir = dir.path().join("base");
-        init_checkpoint(&base_dir, &cfg, 3, Layout::Lerobot)?;
+        init_checkpoint(&base_dir, &cfg, 3, Layout::Lerobot, false)?;
         let base_file = base_dir.join("model.safetensors");
         let base = BaseRef::of(&base_file)?;
         let full = weights::load(&base_file, &cfg, &dev())?.tensors;
@@ -328,7 +328,7 @@ fn delta_checkpoints_load_over_their_base_and_merge_to_the_same_bytes() -> R<()>
             n_action_steps: 5,
         };
         let delta = dir.path().join("delta");
-        write_checkpoint_dir(&delta, &files(WeightsOut::Delta { base: &base, trained: &trained, lora: None }))?;
+        write_checkpoint_dir(&delta, &files(WeightsOut::Delta { base: &base, trained: &trained, lora: None }), false)?;
         assert!(!delta.join("model.safetensors").exists());
         let ck = Checkpoint::open(&delta)?;
         let loaded = ck.load_weights(&dev())?;
@@ -369,7 +369,7 @@ fn delta_checkpoints_load_over_their_base_and_merge_to_the_same_bytes() -> R<()>
         // A trained tensor the architecture does not have.
         let mut stray = trained.clone();
         stray.insert("no.such.weight".into(), Tensor::zeros(3, DType::F32, &dev())?);
-        write_checkpoint_dir(&delta, &files(WeightsOut::Delta { base: &base, trained: &stray, lora: None }))?;
+        write_checkpoint_dir(&delta, &files(WeightsOut::Delta { base: &base, trained: &stray, lora: None }), true)?;
         let e = Checkpoint::open(&delta)?.load_weights(&dev()).err().expect("stray tensor").to_string();
         assert!(e.contains("`no.such.weight` is not a tensor of this architecture"), "{e}");
     }

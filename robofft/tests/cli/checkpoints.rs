@@ -195,9 +195,14 @@ fn convert_round_trips_pi0_and_pi05_with_identical_actions() {
     );
     // Refusals name the problem.
     let e = robofft(&["convert", out.to_str().unwrap(), out.to_str().unwrap(), "--layout", "openpi", "--force"]);
-    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("is the input"));
+    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("is or contains the input"));
     let e = robofft(&["convert", out.to_str().unwrap(), dir.path().join("x").to_str().unwrap(), "--layout", "jax"]);
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("`jax` is not one of lerobot, openpi"));
-    let e = robofft(&["convert", out.to_str().unwrap(), rlinf.to_str().unwrap(), "--layout", "openpi"]);
-    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("--force"));
+    // A checkpoint robofft did not write (RLinf's) is never replaced, not even with --force.
+    for force in [&[][..], &["--force"][..]] {
+        let mut args = vec!["convert", out.to_str().unwrap(), rlinf.to_str().unwrap(), "--layout", "openpi"];
+        args.extend_from_slice(force);
+        let e = robofft(&args);
+        assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("did not write"), "{}", String::from_utf8_lossy(&e.stderr));
+    }
 }

@@ -62,7 +62,7 @@ fn resume_never_goes_back_nor_mixes_runs() {
     std::fs::remove_file(b.join("checkpoints/last")).unwrap();
     let leftovers = [b.join("checkpoints/.tmp-000005"), b.join("checkpoints/.last.tmp"), b.join("metrics.jsonl.tmp4242")];
     std::fs::create_dir_all(&leftovers[0]).unwrap();
-    std::fs::write(&leftovers[1], "x").unwrap();
+    std::os::unix::fs::symlink("000005", &leftovers[1]).unwrap(); // what a kill between symlink and rename leaves
     std::fs::write(&leftovers[2], "x").unwrap();
     let out = ok(&robofft(&["finetune", "--resume", b.to_str().unwrap()]));
     assert!(out.contains("resumed from") && out.contains("iteration 4"), "{out}");
@@ -113,12 +113,17 @@ fn resume_never_goes_back_nor_mixes_runs() {
     assert!(!limited(&f, true).status.success());
     ok(&robofft(&["info", f.to_str().unwrap()]));
     let e = err_of(&robofft(&["export", "--run", b.to_str().unwrap(), "--out", dir.path().to_str().unwrap(), "--force"]));
-    assert!(e.contains("holds other files"), "a directory that is not a checkpoint is never replaced: {e}");
+    assert!(e.contains("contains the run"), "an output holding the run is never replaced: {e}");
+    let other = dir.path().join("other");
+    std::fs::create_dir_all(&other).unwrap();
+    std::fs::write(other.join("notes.txt"), "mine").unwrap();
+    let e = err_of(&robofft(&["export", "--run", b.to_str().unwrap(), "--out", other.to_str().unwrap(), "--force"]));
+    assert!(e.contains("notes.txt") && e.contains("robofft did not write it"), "a directory that is not a checkpoint is never replaced: {e}");
 
     // 3. A refused --set changes nothing; the run still resumes.
     let config = std::fs::read(b.join("config.toml")).unwrap();
     let e = err_of(&robofft(&["finetune", "--resume", b.to_str().unwrap(), "--set", "rl.critic.hidden=[32]"]));
-    assert!(e.contains("heads."), "{e}");
+    assert!(e.contains("`--set rl.critic.hidden=[32]` cannot change on resume") && e.contains("[64, 64]"), "{e}");
     assert_eq!(std::fs::read(b.join("config.toml")).unwrap(), config, "config.toml untouched by a refused resume");
     let e = err_of(&robofft(&["finetune", "--resume", b.to_str().unwrap(), "--set", "rl.optim.actor_lr=-1"]));
     assert!(e.contains("rl.optim.actor_lr = -1 is out of range (> 0)"), "{e}");
@@ -240,8 +245,14 @@ fn non_finite_updates_stop_the_run_and_nothing_non_finite_is_saved() {
     let pid = dead.id();
     let mut dead = dead;
     dead.wait().unwrap();
+    // What a killed robofft leaves (marked as its scratch directory) is removed; a directory of that name that
+    // robofft did not make (no marker) is not.
     let stale = tmp.path().join(format!("robofft-arena_bc-{pid}"));
     std::fs::create_dir_all(stale.join("assets")).unwrap();
+    std::fs::write(stale.join(".robofft"), r#"{"kind": "scratch"}"#).unwrap();
+    let foreign = tmp.path().join("robofft-arena_bc-4194303");
+    std::fs::create_dir_all(&foreign).unwrap();
+    std::fs::write(foreign.join("mine.txt"), "not robofft's").unwrap();
     let mut args = vec!["finetune", "--config", quick.to_str().unwrap(), "--run-dir", run.to_str().unwrap()];
     for s in [
         "rl.optim.actor_lr=1e30",
@@ -257,6 +268,7 @@ fn non_finite_updates_stop_the_run_and_nothing_non_finite_is_saved() {
     }
     let out = Command::new(env!("CARGO_BIN_EXE_robofft")).args(&args).env("TMPDIR", tmp.path()).output().unwrap();
     assert!(!stale.exists(), "the dead process's scratch directory is removed");
+    assert!(foreign.join("mine.txt").exists(), "an unmarked directory is never removed");
     let err = String::from_utf8_lossy(&out.stderr);
     assert_eq!(out.status.code(), Some(1), "{err}");
     assert!(err.contains("skipped an optimiser step") && err.contains("3 optimiser steps in a row had a non-finite loss"), "{err}");

@@ -3,6 +3,7 @@
 
 mod checkpoints;
 mod common;
+mod data_loss;
 mod faults;
 mod runs;
 mod sample;

@@ -47,13 +47,17 @@ fn run_config_errors_name_the_problem() {
     let bad = dir.path().join("bad.toml");
     std::fs::write(&bad, "name = \"x\"\n[policy\ncheckpoint = 1\n").unwrap();
     assert!(err_of(&robofft(&["finetune", "--config", bad.to_str().unwrap()])).contains("not valid TOML"));
-    // An existing run directory is never clobbered silently.
+    // A directory robofft did not write is never used as a run directory, with or without --overwrite.
     let run = dir.path().join("run");
     std::fs::create_dir_all(&run).unwrap();
     std::fs::write(run.join("metrics.jsonl"), "{}\n").unwrap();
-    let e = err_of(&robofft(&["finetune", "--config", q, "--run-dir", run.to_str().unwrap()]));
-    assert!(e.contains("already exists") && e.contains("--resume") && e.contains("--overwrite"), "{e}");
-    assert!(run.join("metrics.jsonl").exists());
+    for extra in [&[][..], &["--overwrite"][..]] {
+        let mut args = vec!["finetune", "--config", q, "--run-dir", run.to_str().unwrap()];
+        args.extend_from_slice(extra);
+        let e = err_of(&robofft(&args));
+        assert!(e.contains("metrics.jsonl") && e.contains("robofft did not write it"), "{e}");
+        assert_eq!(std::fs::read_to_string(run.join("metrics.jsonl")).unwrap(), "{}\n");
+    }
     let e = err_of(&robofft(&["finetune", "--resume", dir.path().to_str().unwrap()]));
     assert!(e.contains("not a robofft run directory"), "{e}");
     // Checked once the policy is known (its action horizon is 5): a refused start leaves no run directory.
@@ -170,13 +174,15 @@ fn finetune_resumes_exactly_after_a_kill_and_exports_round_trip() {
 }
 
 #[test]
-fn ctrl_c_saves_a_checkpoint_and_exits_cleanly() {
+fn ctrl_c_saves_the_finished_iteration_and_exits_130() {
     let dir = tempfile::tempdir().unwrap();
     let quick = workspace_root().join("configs/quickstart.toml");
     let run = dir.path().join("run");
     let mut args = small_run_args(run.to_str().unwrap(), quick.to_str().unwrap());
-    args.extend(["--set", "rl.iterations=50", "--set", "run.save_every=100"]);
-    let child = Command::new(env!("CARGO_BIN_EXE_robofft")).args(&args).stdout(std::process::Stdio::piped()).spawn().unwrap();
+    // Long rollouts: the signal lands in iteration 2's rollout, and iteration 1 — finished, not yet saved — is.
+    args.extend(["--set", "rl.iterations=50", "--set", "run.save_every=100", "--set", "rl.rollout.episodes_per_env=150", "--set", "rl.ppo.update_epochs=1"]);
+    let child =
+        Command::new(env!("CARGO_BIN_EXE_robofft")).args(&args).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped()).spawn().unwrap();
     let t0 = std::time::Instant::now();
     // Wait for the first iteration's metrics, then interrupt.
     while std::fs::read_to_string(run.join("metrics.jsonl")).map(|s| s.lines().count() < 1).unwrap_or(true) {
@@ -185,9 +191,9 @@ fn ctrl_c_saves_a_checkpoint_and_exits_cleanly() {
     }
     unsafe { libc::kill(child.id() as i32, libc::SIGINT) };
     let out = child.wait_with_output().unwrap();
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(out.status.success(), "{stdout}");
-    assert!(stdout.contains("interrupted: saved") && stdout.contains("--resume"), "{stdout}");
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert_eq!(out.status.code(), Some(130), "an interrupted run is no success:\n{stdout}\n{stderr}");
+    assert!(stderr.contains("stop requested") && stderr.contains("iteration 1 is saved") && stderr.contains("--resume"), "{stderr}");
     let last: usize = std::fs::read_link(run.join("checkpoints/last")).unwrap().to_str().unwrap().parse().unwrap();
     assert!((1..50).contains(&last), "a checkpoint of the interrupted iteration, not of the end: {last}");
     assert!(run.join(format!("checkpoints/{last:06}/training_state/state.json")).exists());
