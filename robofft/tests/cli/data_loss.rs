@@ -363,3 +363,45 @@ fn an_interrupted_run_exits_non_zero_says_where_it_stopped_and_exports_nothing()
     ok(&robofft(&["finetune", "--resume", run.to_str().unwrap()]));
     assert!(run.join("checkpoints/000004").is_dir());
 }
+
+#[test]
+fn an_interrupted_study_reports_its_runs_as_interrupted_not_done() {
+    let dir = tempfile::tempdir().unwrap();
+    let root = workspace_root();
+    let study = dir.path().join("study.toml");
+    std::fs::write(
+        &study,
+        format!(
+            r#"[study]
+title = "interrupted study"
+base = "{}"
+seeds = [0]
+iterations = 40
+eval_every = 10
+eval_episodes = 10
+early_iteration = 1
+jobs = 2
+set = ["policy.checkpoint=\"{}\"", "rl.rollout.num_envs=4", "rl.rollout.episodes_per_env=1", "rl.ppo.minibatch_size=16", "rl.ppo.micro_batch_size=16"]
+
+[[arm]]
+name = "RoboFFT"
+set = ["rl.preset=arena_robofft"]
+
+[[arm]]
+name = "Flow-SDE"
+set = ["rl.preset=arena_flow_sde"]
+"#,
+            root.join("configs/arena_bc.toml").display(),
+            root.join("checkpoints/arena_bc").display()
+        ),
+    )
+    .unwrap();
+    let out = dir.path().join("out");
+    // SIGTERM to the study alone (as a scheduler sends it): passed on to its runs, which stop and stay resumable.
+    let (code, stdout, stderr, secs) = interrupt_when(&["study", "--config", study.to_str().unwrap(), "--out", out.to_str().unwrap()], "to run", libc::SIGTERM);
+    assert_eq!(code, Some(143), "{stdout}\n{stderr}");
+    assert!(secs < 60.0, "{secs:.0} s");
+    assert!(stdout.contains("[study] interrupted: RoboFFT seed 0") && stdout.contains("[study] interrupted: Flow-SDE seed 0"), "{stdout}");
+    assert!(!stdout.contains("[study] done"), "{stdout}");
+    assert!(!out.join("study.md").exists());
+}
