@@ -29,6 +29,7 @@ pub fn run(args: QuickstartArgs) -> Result<()> {
     std::fs::create_dir_all(&root).map_err(|e| anyhow::anyhow!("creating {}: {e}", root.display()))?;
     let rd = RunDir { root: root.clone() };
     let lock = rd.lock()?;
+    rd.mark()?;
     crate::finetune::run_in(cfg, rd, false, lock)?;
     crate::export::export_run(&root, None, &args.out, robofft_model::weights::Layout::Lerobot, candle_core::DType::F32, true)?;
     println!("exported the finetuned policy to {} (lerobot layout); run directory {}", args.out.display(), root.display());

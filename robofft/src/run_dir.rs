@@ -249,7 +249,13 @@ impl RunDir {
         // Checkpoint directories (the initial policy, each iteration's pretrained_model) speak for themselves.
         let mut checkpoint_dirs: Vec<PathBuf> = Vec::new();
         for (rel, t) in &entries {
-            if t.is_dir() && (rel == Path::new("initial_policy") || rel.ends_with("pretrained_model")) {
+            let parts: Vec<&std::ffi::OsStr> = rel.iter().collect();
+            let iteration_policy = parts.len() == 3
+                && parts[0] == "checkpoints"
+                && parts[2] == "pretrained_model"
+                && parts[1].len() == 6
+                && parts[1].to_string_lossy().bytes().all(|b| b.is_ascii_digit());
+            if t.is_dir() && (rel == Path::new("initial_policy") || iteration_policy) {
                 checkpoint_dirs.push(rel.clone());
                 match robofft_model::owned::foreign_in_checkpoint(&root.join(rel))? {
                     Some(f) => foreign.extend(f.into_iter().map(|f| rel.join(f))),
