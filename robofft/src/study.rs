@@ -280,6 +280,8 @@ pub fn run(args: StudyArgs) -> Result<()> {
             }
         }
     }
+    // From here on a stop request is the study's to pass on and report (before its first line is printed).
+    crate::finetune::install_stop_handler();
     let total = arms.len() * st.seeds.len();
     println!(
         "[study] {}: {} arms × {} seeds, {} to run ({} kept), {jobs} at a time on {threads} thread(s) each → {}",
@@ -295,7 +297,6 @@ pub fn run(args: StudyArgs) -> Result<()> {
     let mut queue = todo.into_iter();
     let mut failed = Vec::new();
     let mut interrupted = Vec::new();
-    crate::finetune::install_stop_handler();
     let mut forwarded = false;
     loop {
         let stop = robofft_rl::interrupt::requested();

@@ -398,7 +398,26 @@ set = ["rl.preset=arena_flow_sde"]
     .unwrap();
     let out = dir.path().join("out");
     // SIGTERM to the study alone (as a scheduler sends it): passed on to its runs, which stop and stay resumable.
-    let (code, stdout, stderr, secs) = interrupt_when(&["study", "--config", study.to_str().unwrap(), "--out", out.to_str().unwrap()], "to run", libc::SIGTERM);
+    // Sent once both runs are under way (their logs show their first iteration).
+    let child = Command::new(env!("CARGO_BIN_EXE_robofft"))
+        .args(["study", "--config", study.to_str().unwrap(), "--out", out.to_str().unwrap()])
+        .stdout(Stdio::piped())
+        .stderr(Stdio::piped())
+        .spawn()
+        .unwrap();
+    let t0 = std::time::Instant::now();
+    let started = |arm: &str| std::fs::read_to_string(out.join(format!("runs/{arm}-s0.log"))).is_ok_and(|l| l.contains("[it    1/"));
+    while !(started("robofft") && started("flow_sde")) {
+        assert!(t0.elapsed().as_secs() < 300, "the runs never started: {:?}", std::fs::read_dir(out.join("runs")).map(|d| d.count()));
+        std::thread::sleep(std::time::Duration::from_millis(50));
+    }
+    let t1 = std::time::Instant::now();
+    unsafe {
+        libc::kill(child.id() as i32, libc::SIGTERM);
+    }
+    let o = child.wait_with_output().unwrap();
+    let (code, stdout, stderr, secs) =
+        (o.status.code(), String::from_utf8_lossy(&o.stdout).into_owned(), String::from_utf8_lossy(&o.stderr).into_owned(), t1.elapsed().as_secs_f64());
     assert_eq!(code, Some(143), "{stdout}\n{stderr}");
     assert!(secs < 60.0, "{secs:.0} s");
     assert!(stdout.contains("[study] interrupted: RoboFFT seed 0") && stdout.contains("[study] interrupted: Flow-SDE seed 0"), "{stdout}");
