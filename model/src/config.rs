@@ -106,8 +106,10 @@ impl VisionConfig {
     pub fn so400m_14_224() -> Self {
         Self { image_size: 224, patch_size: 14, width: 1152, depth: 27, num_heads: 16, mlp_dim: 4304, layer_norm_eps: 1e-6 }
     }
+    /// Patches per image. Saturates instead of wrapping (a validated config never gets there: `validate`
+    /// refuses any size whose products overflow).
     pub fn num_patches(&self) -> usize {
-        (self.image_size / self.patch_size).pow(2)
+        (self.image_size / self.patch_size.max(1)).saturating_pow(2)
     }
 }
 
@@ -204,11 +206,32 @@ impl Pi0Config {
         self.vision.num_patches()
     }
     pub fn prefix_len(&self) -> usize {
-        self.num_cameras * self.tokens_per_image() + self.max_token_len
+        self.num_cameras.saturating_mul(self.tokens_per_image()).saturating_add(self.max_token_len)
     }
     /// π0: one state token followed by the action tokens; π0.5: the action tokens alone.
     pub fn suffix_len(&self) -> usize {
-        usize::from(!self.pi05) + self.action_horizon
+        usize::from(!self.pi05).saturating_add(self.action_horizon)
+    }
+
+    /// The number of parameters, in closed form and in f64 (so that it cannot overflow): what `validate`
+    /// bounds before any shape is multiplied in `usize`. Matches `weights::expected_tensors` to within the
+    /// norms' and biases' few widths (the unit test pins it within 1 %).
+    pub fn approx_parameter_count(&self) -> f64 {
+        let v = &self.vision;
+        let f = |x: usize| x as f64;
+        let (vw, vm) = (f(v.width), f(v.mlp_dim));
+        let vision_layer = 4.0 * vw * vw + 2.0 * vw * vm + vm + 9.0 * vw;
+        let vision = 3.0 * f(v.patch_size) * f(v.patch_size) * vw + vw + f(v.num_patches()) * vw + f(v.depth) * vision_layer + 2.0 * vw;
+        let gemma = |g: &GemmaConfig, ada: bool| {
+            let (w, hd) = (f(g.width), f(g.head_dim));
+            let attn = 2.0 * f(g.num_heads) * hd * w + 2.0 * f(g.num_kv_heads) * hd * w;
+            // π0.5's adaRMSNorm: each norm is a width → 3·width dense layer instead of a scale.
+            let norm = if ada { 3.0 * w * w + 3.0 * w } else { w };
+            f(g.depth) * (attn + 3.0 * w * f(g.mlp_dim) + 2.0 * norm) + norm
+        };
+        let (d0, d1) = (f(self.paligemma.width), f(self.action_expert.width));
+        let projections = vw * d0 + d0 + 2.0 * f(self.action_dim) * d1 + f(self.state_dim) * d1 + 3.0 * d1 * d1 + 6.0 * d1;
+        vision + f(self.vocab_size) * d0 + gemma(&self.paligemma, false) + gemma(&self.action_expert, self.pi05) + projections
     }
 
     /// A generous estimate of the activation memory one observation needs during inference (bytes, f32):
@@ -282,11 +305,146 @@ impl Pi0Config {
         if self.discrete_state_input && !self.pi05 {
             bad.push("discrete_state_input needs pi05: π0 reads the state through its state token".into());
         }
+        // Every float of the architecture: a negative or zero ε (or θ) does not fail anywhere, it turns every
+        // output into NaN.
+        for (name, val) in [
+            ("vision.layer_norm_eps", v.layer_norm_eps),
+            ("paligemma.rms_norm_eps", p.rms_norm_eps),
+            ("action_expert.rms_norm_eps", e.rms_norm_eps),
+            ("rope_theta", self.rope_theta),
+        ] {
+            if !(val > 0.0 && val.is_finite()) {
+                bad.push(format!("{name} = {val} is out of range (> 0, finite)"));
+            }
+        }
+        bad.extend(self.size_problems());
         if bad.is_empty() {
             Ok(())
         } else {
             Err(bad.join("; "))
         }
+    }
+
+    /// Bounds that keep every shape product of the model inside `usize` (and its loops finite) whatever a
+    /// file says: depths, token counts and the parameter count. They are far above anything that runs (the
+    /// real π0 has 27 + 18 layers, 816 prefix tokens and 3.3e9 parameters); whether a size fits the machine
+    /// is the memory estimates' question (`init`, `sample`, the RL trainer), not this one.
+    fn size_problems(&self) -> Vec<String> {
+        let v = &self.vision;
+        let mut bad = Vec::new();
+        for (name, depth) in [("vision.depth", v.depth), ("paligemma.depth", self.paligemma.depth), ("action_expert.depth", self.action_expert.depth)] {
+            if depth > MAX_DEPTH {
+                bad.push(format!("{name} = {depth} is out of range (at most {MAX_DEPTH} layers)"));
+            }
+        }
+        let side = v.image_size / v.patch_size.max(1);
+        let patches = side.checked_mul(side);
+        let prefix = patches.and_then(|n| n.checked_mul(self.num_cameras)).and_then(|n| n.checked_add(self.max_token_len));
+        match (patches, prefix) {
+            (Some(n), _) if n > MAX_TOKENS => bad.push(format!(
+                "vision.image_size = {} with vision.patch_size = {} gives {n} tokens per image, more than {MAX_TOKENS} (largest image_size: {})",
+                v.image_size,
+                v.patch_size,
+                (MAX_TOKENS as f64).sqrt().floor() as usize * v.patch_size.max(1)
+            )),
+            (None, _) => bad.push(format!(
+                "vision.image_size = {} with vision.patch_size = {} gives ({side})² tokens per image, which overflows (at most {MAX_TOKENS}; largest image_size: {})",
+                v.image_size,
+                v.patch_size,
+                (MAX_TOKENS as f64).sqrt().floor() as usize * v.patch_size.max(1)
+            )),
+            (Some(_), p) if p.is_none_or(|p| p > MAX_TOKENS) => bad.push(format!(
+                "the prefix (num_cameras {} × tokens per image + max_token_len {}) is longer than {MAX_TOKENS} tokens",
+                self.num_cameras, self.max_token_len
+            )),
+            _ => {}
+        }
+        if self.action_horizon > MAX_TOKENS {
+            bad.push(format!("action_horizon = {} is out of range (at most {MAX_TOKENS})", self.action_horizon));
+        }
+        if bad.is_empty() {
+            let n = self.approx_parameter_count();
+            if n.is_nan() || n > MAX_PARAMETERS {
+                bad.push(format!(
+                    "the architecture has about {n:.3e} parameters, more than {MAX_PARAMETERS:.3e} (no machine holds that; the real π0 has 3.3e9)"
+                ));
+            }
+        }
+        bad
+    }
+
+    /// The size-like fields that `largest_fitting` searches when a config does not fit the machine, with a
+    /// getter and a setter each (`paligemma.depth` sets both experts' depths, which must be equal).
+    pub const SIZE_KEYS: &'static [&'static str] = &[
+        "vocab_size",
+        "vision.image_size",
+        "vision.width",
+        "vision.depth",
+        "vision.mlp_dim",
+        "paligemma.width",
+        "paligemma.depth",
+        "paligemma.mlp_dim",
+        "action_expert.width",
+        "action_expert.mlp_dim",
+        "num_cameras",
+        "max_token_len",
+        "action_horizon",
+    ];
+
+    pub fn size_field(&self, key: &str) -> usize {
+        match key {
+            "vocab_size" => self.vocab_size,
+            "vision.image_size" => self.vision.image_size,
+            "vision.width" => self.vision.width,
+            "vision.depth" => self.vision.depth,
+            "vision.mlp_dim" => self.vision.mlp_dim,
+            "paligemma.width" => self.paligemma.width,
+            "paligemma.depth" => self.paligemma.depth,
+            "paligemma.mlp_dim" => self.paligemma.mlp_dim,
+            "action_expert.width" => self.action_expert.width,
+            "action_expert.mlp_dim" => self.action_expert.mlp_dim,
+            "num_cameras" => self.num_cameras,
+            "max_token_len" => self.max_token_len,
+            "action_horizon" => self.action_horizon,
+            _ => 0,
+        }
+    }
+
+    pub fn with_size_field(&self, key: &str, value: usize) -> Self {
+        let mut c = self.clone();
+        match key {
+            "vocab_size" => c.vocab_size = value,
+            "vision.image_size" => c.vision.image_size = value,
+            "vision.width" => c.vision.width = value,
+            "vision.depth" => c.vision.depth = value,
+            "vision.mlp_dim" => c.vision.mlp_dim = value,
+            "paligemma.width" => c.paligemma.width = value,
+            "paligemma.depth" => (c.paligemma.depth, c.action_expert.depth) = (value, value),
+            "paligemma.mlp_dim" => c.paligemma.mlp_dim = value,
+            "action_expert.width" => c.action_expert.width = value,
+            "action_expert.mlp_dim" => c.action_expert.mlp_dim = value,
+            "num_cameras" => c.num_cameras = value,
+            "max_token_len" => c.max_token_len = value,
+            "action_horizon" => c.action_horizon = value,
+            _ => {}
+        }
+        c
+    }
+
+    /// Which one size field to name when `bytes(cfg)` exceeds `avail` bytes: the one furthest above the largest
+    /// value that fits with the others held fixed. Returns (key, value, largest value that fits).
+    pub fn oversized_field(&self, avail: f64, bytes: impl Fn(&Self) -> f64) -> Option<(&'static str, usize, usize)> {
+        let mut best: Option<(&'static str, usize, usize, f64)> = None;
+        for &key in Self::SIZE_KEYS {
+            let value = self.size_field(key);
+            if let Some(fit) = largest_fitting(value, |x| bytes(&self.with_size_field(key, x)) <= avail) {
+                let ratio = value as f64 / fit as f64;
+                if best.is_none_or(|b| ratio > b.3) {
+                    best = Some((key, value, fit, ratio));
+                }
+            }
+        }
+        best.map(|(k, v, f, _)| (k, v, f))
     }
 
     /// Reads a robofft architecture file (JSON with exactly the fields of this struct).
@@ -422,6 +580,58 @@ impl Pi0Config {
     }
 }
 
+/// The most layers a stack may have (`validate`): π0 has 27 (SigLIP) and 18 (Gemma).
+pub const MAX_DEPTH: usize = 1024;
+/// The most tokens per image, in the prefix, or in the action chunk (`validate`): π0.5's prefix is 968.
+pub const MAX_TOKENS: usize = 1 << 20;
+/// The most parameters an architecture may have (`validate`): 2⁵⁰ (4.5 PB in f32), so that every tensor's
+/// element and byte count fits `usize` with room to spare; the real π0 has 3.3e9. Whether it fits the machine
+/// is `init`'s and the trainer's memory check.
+pub const MAX_PARAMETERS: f64 = 1_125_899_906_842_624.0;
+
+/// The largest `x` in 1..`current` for which `fits(x)` holds, `fits` being monotone (true up to some value);
+/// `None` when not even 1 fits. About 64 evaluations at most.
+pub fn largest_fitting(current: usize, fits: impl Fn(usize) -> bool) -> Option<usize> {
+    if current <= 1 || !fits(1) {
+        return None;
+    }
+    let (mut lo, mut hi) = (1usize, current); // fits(lo), and `current` is taken not to fit
+    while hi - lo > 1 {
+        let mid = lo + (hi - lo) / 2;
+        if fits(mid) {
+            lo = mid;
+        } else {
+            hi = mid;
+        }
+    }
+    Some(lo)
+}
+
+/// The memory this process may plan to use, in GiB: the kernel's `MemAvailable`, capped by
+/// `ROBOFFT_MEMORY_GIB` (a shared machine, a container limit). `None` when neither is known.
+pub fn available_memory_gib() -> Option<f64> {
+    let avail = std::fs::read_to_string("/proc/meminfo").ok().and_then(|text| {
+        let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
+        let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
+        Some(kb / (1024.0 * 1024.0))
+    });
+    let cap = std::env::var("ROBOFFT_MEMORY_GIB").ok().and_then(|v| v.trim().parse::<f64>().ok()).filter(|c| *c >= 0.0);
+    match (avail, cap) {
+        (Some(a), Some(c)) => Some(a.min(c)),
+        (a, c) => a.or(c),
+    }
+}
+
+/// Bytes as GiB with one decimal, as MiB below 1 GiB.
+pub fn gib(bytes: f64) -> String {
+    let g = bytes / f64::from(1u32 << 30);
+    if g < 1.0 {
+        format!("{:.1} MiB", bytes / f64::from(1u32 << 20))
+    } else {
+        format!("{g:.1} GiB")
+    }
+}
+
 /// π0's camera slots (openpi `IMAGE_KEYS`); LIBERO fills the first two.
 pub const CAMERA_NAMES: [&str; 3] = ["base_0_rgb", "left_wrist_0_rgb", "right_wrist_0_rgb"];
 
@@ -430,3 +640,28 @@ pub const ARCH_FILE: &str = "robofft_architecture.json";
 
 /// Key under which older robofft checkpoints stored a non-standard architecture inside `config.json`.
 pub const ARCH_KEY: &str = "robofft_architecture";
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_closed_form_parameter_count_matches_the_tensors() {
+        for name in Pi0Config::PRESETS {
+            let cfg = Pi0Config::preset(name).unwrap();
+            let exact: f64 = crate::weights::expected_tensors(&cfg).unwrap().values().map(|s| s.iter().product::<usize>() as f64).sum();
+            let approx = cfg.approx_parameter_count();
+            assert!((approx / exact - 1.0).abs() < 0.01, "{name}: {approx} vs {exact}");
+        }
+    }
+
+    #[test]
+    fn sizes_that_overflow_are_refused_and_the_search_finds_the_boundary() {
+        let mut cfg = Pi0Config::tiny();
+        (cfg.vision.image_size, cfg.vision.patch_size) = (1 << 33, 1);
+        assert!(cfg.validate().unwrap_err().contains("overflows"));
+        assert_eq!(cfg.vision.num_patches(), usize::MAX);
+        assert_eq!(largest_fitting(1000, |x| x <= 417), Some(417));
+        assert_eq!(largest_fitting(1000, |_| false), None);
+    }
+}

@@ -46,8 +46,37 @@ pub fn random_weights(cfg: &Pi0Config, seed: u64, device: &Device) -> Result<Has
     Ok(out)
 }
 
+/// What `init_checkpoint` holds at its peak: every tensor in f32 (the random weights are all built before the
+/// file is written; the write converts 4 M elements at a time), plus 64 MiB for the rest of the process.
+/// Exact up to that constant (the real π0: 12.1 GiB estimated, 11.8 GiB peak RSS measured).
+pub fn init_bytes(cfg: &Pi0Config) -> f64 {
+    4.0 * cfg.approx_parameter_count() + 64.0 * f64::from(1u32 << 20)
+}
+
+/// Refuses, before any allocation, an architecture whose weights do not fit the memory available, naming
+/// the size field furthest above what fits and its largest fitting value (the others held fixed).
+pub fn check_init_memory(cfg: &Pi0Config) -> Result<()> {
+    cfg.validate().map_err(|msg| crate::error::Error::Input(format!("architecture: {msg}")))?;
+    let Some(avail) = crate::config::available_memory_gib() else { return Ok(()) };
+    let (need, avail_bytes) = (init_bytes(cfg), avail * f64::from(1u32 << 30));
+    if need <= avail_bytes {
+        return Ok(());
+    }
+    let blame = match cfg.oversized_field(avail_bytes, init_bytes) {
+        Some((key, value, fit)) => format!("{key} = {value} is the size to lower: the largest {key} that fits (the others as they are) is {fit}"),
+        None => "no single size field brings it within reach".to_string(),
+    };
+    Err(crate::error::Error::Input(format!(
+        "the architecture's {:.3e} parameters need about {} in f32 to initialise, {} is available: {blame}",
+        cfg.approx_parameter_count(),
+        crate::config::gib(need),
+        crate::config::gib(avail_bytes)
+    )))
+}
+
 /// Writes a complete random-weight checkpoint directory for `cfg`.
 pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout) -> Result<()> {
+    check_init_memory(cfg)?;
     let tensors = random_weights(cfg, seed, &Device::Cpu)?;
     let tok = PromptTokenizer::tiny(cfg.vocab_size)?;
     let stats = NormStats::neutral(cfg.state_dim, cfg.action_dim);

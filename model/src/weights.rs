@@ -61,7 +61,21 @@ impl Layout {
 pub fn expected_tensors(cfg: &Pi0Config) -> Result<BTreeMap<String, Vec<usize>>> {
     let rec = Params::recorder();
     Pi0::new(cfg, &rec, &Device::Cpu)?;
-    Ok(rec.recorded())
+    let shapes = rec.recorded();
+    // `Pi0::new` validated the sizes; the element counts are checked once more here, so that no caller's
+    // `shape.iter().product()` can wrap.
+    let mut total = 0usize;
+    for (name, shape) in &shapes {
+        total = element_count(shape)
+            .and_then(|n| total.checked_add(n))
+            .ok_or_else(|| Error::Input(format!("tensor `{name}` {shape:?}: its element count overflows")))?;
+    }
+    Ok(shapes)
+}
+
+/// The product of a shape's dimensions, `None` when it overflows `usize`.
+pub fn element_count(shape: &[usize]) -> Option<usize> {
+    shape.iter().try_fold(1usize, |n, &d| n.checked_mul(d))
 }
 
 /// True for the tensors of the action expert and everything outside the PaliGemma VLM (the state/action/time
@@ -597,7 +611,7 @@ fn tensor_bytes(t: &Tensor) -> Result<Vec<u8>> {
 pub fn parameter_counts(cfg: &Pi0Config) -> Result<Vec<(&'static str, usize)>> {
     let mut counts: BTreeMap<&'static str, usize> = BTreeMap::new();
     for (name, shape) in expected_tensors(cfg)? {
-        let n: usize = shape.iter().product();
+        let n = element_count(&shape).ok_or_else(|| Error::Input(format!("tensor `{name}` {shape:?}: its element count overflows")))?;
         let block = if name.starts_with(VT) {
             "siglip vision tower"
         } else if name.starts_with(PROJECTOR) {
@@ -611,7 +625,8 @@ pub fn parameter_counts(cfg: &Pi0Config) -> Result<Vec<(&'static str, usize)>> {
         } else {
             "action/state/time projections"
         };
-        *counts.entry(block).or_insert(0) += n;
+        let c = counts.entry(block).or_insert(0);
+        *c = c.checked_add(n).ok_or_else(|| Error::Input(format!("the parameter count of {block} overflows")))?;
     }
     Ok(counts.into_iter().collect())
 }

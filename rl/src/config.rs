@@ -336,6 +336,9 @@ fn default_max_nonfinite() -> usize {
     3
 }
 
+/// The most hidden layers `rl.critic.hidden` may list.
+pub const MAX_CRITIC_LAYERS: usize = 64;
+
 /// Keys of the flat `[rl]` table before it was split into sections: old name → new place.
 pub const MOVED_KEYS: &[(&str, &str)] = &[
     ("num_envs", "rollout.num_envs"),
@@ -596,8 +599,13 @@ impl RlConfig {
         let c = &self.critic;
         check("critic.gamma", &c.gamma, c.gamma > 0.0 && c.gamma <= 1.0, "(0, 1]");
         check("critic.gae_lambda", &c.gae_lambda, (0.0..=1.0).contains(&c.gae_lambda), "[0, 1]");
-        for (i, &w) in c.hidden.iter().enumerate() {
-            check(&format!("critic.hidden[{i}]"), &w, (1..=65_536).contains(&w), "1 to 65536");
+        // The length first: a list of millions of layers is refused as one problem, before anything loops over it.
+        let layers = c.hidden.len();
+        check("critic.hidden (its length)", &layers, layers <= MAX_CRITIC_LAYERS, &format!("at most {MAX_CRITIC_LAYERS} layers; π_RL's value head has 3"));
+        if layers <= MAX_CRITIC_LAYERS {
+            for (i, &w) in c.hidden.iter().enumerate() {
+                check(&format!("critic.hidden[{i}]"), &w, (1..=65_536).contains(&w), "1 to 65536");
+            }
         }
         check("critic.value_clip", &c.value_clip, pos(c.value_clip), "> 0");
         check("critic.huber_delta", &c.huber_delta, pos(c.huber_delta), "> 0");

@@ -19,6 +19,7 @@ pub mod config;
 pub mod critic;
 pub mod gae;
 pub mod loaded_policy;
+pub mod memory;
 pub mod metrics;
 pub mod optim;
 pub mod pi_rl;

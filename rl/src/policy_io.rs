@@ -38,6 +38,7 @@ impl PolicyIo {
     fn tokens(&self, prompt: &str, normalized_state: &[f32]) -> Result<(Vec<u32>, Vec<bool>)> {
         if self.cfg.discrete_state_input {
             let (ids, mask, _) = self.tokenizer.encode_with_state(prompt, normalized_state, self.cfg.max_token_len)?;
+            self.check_ids(prompt, &ids)?;
             return Ok((ids, mask));
         }
         let mut cache = self.prompt_cache.lock().expect("prompt cache");
@@ -45,8 +46,25 @@ impl PolicyIo {
             return Ok(t.clone());
         }
         let (ids, mask, _) = self.tokenizer.encode(prompt, self.cfg.max_token_len)?;
+        self.check_ids(prompt, &ids)?;
         cache.insert(prompt.to_string(), (ids.clone(), mask.clone()));
         Ok((ids, mask))
+    }
+
+    /// An id beyond the model's vocabulary would fail deep in the embedding lookup ("index-select invalid
+    /// index"); here it names the tokenizer file and `vocab_size`: the tokenizer is another model's.
+    fn check_ids(&self, prompt: &str, ids: &[u32]) -> Result<()> {
+        let vocab = self.cfg.vocab_size;
+        if let Some(&id) = ids.iter().find(|&&id| id as usize >= vocab) {
+            anyhow::bail!(
+                "tokenizer {} gives id {id} (`{}`) for the prompt `{prompt}`, beyond the model's vocabulary (vocab_size = {vocab}; the tokenizer has {} pieces): \
+                 it is not this model's tokenizer (set policy.tokenizer / --tokenizer to the model's own)",
+                self.tokenizer.path().display(),
+                self.tokenizer.piece(id).unwrap_or_default(),
+                self.tokenizer.vocab_size()
+            );
+        }
+        Ok(())
     }
 
     pub fn observation(&self, batch: &[&EnvObservation], device: &Device) -> Result<Observation> {

@@ -100,6 +100,8 @@ impl Trainer {
         if cfg.rollout.replan_steps > pcfg.action_horizon {
             anyhow::bail!("rl.rollout.replan_steps = {} is out of range (1 to the model's action horizon, {})", cfg.rollout.replan_steps, pcfg.action_horizon);
         }
+        // The weights are resident already (0 bytes each here); what the run adds must fit what is left.
+        crate::memory::check(&cfg, pcfg, 0.0, 1).map_err(|e| anyhow::anyhow!("{e}"))?;
         let reference_params = params.clone();
         let scope = cfg.train_scope;
         if scope == crate::config::TrainScope::Lora {

@@ -9,6 +9,9 @@ use robofft_rl::RlConfig;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
+/// The largest run config `RunConfig::parse` reads.
+pub const MAX_CONFIG_BYTES: usize = 16 << 20;
+
 /// The `[rl] preset` value written into resolved configs: every field is present, no preset applies.
 pub const RESOLVED: &str = "none";
 
@@ -253,6 +256,11 @@ impl RunConfig {
     }
 
     pub fn parse(text: &str, overrides: &[String]) -> Result<Self> {
+        // Run configs are a few KB; a huge file (a list of millions of layers) is refused before TOML builds
+        // its tree of it.
+        if text.len() > MAX_CONFIG_BYTES {
+            bail!("the config is {} bytes, more than {MAX_CONFIG_BYTES} (run configs are a few KB): is it the right file?", text.len());
+        }
         let mut t: toml::Table = toml::from_str(text).context("not valid TOML")?;
         for o in overrides {
             let (keys, v) = parse_override(o)?;
@@ -332,7 +340,28 @@ impl RunConfig {
             bail!("run.save_every must be at least 1");
         }
         crate::device::check(&self.run.device)?;
-        Ok(())
+        self.check_memory()
+    }
+
+    /// The model this config's policy has, when it is known without loading anything: the built-in policies
+    /// (the tiny π0) and a local checkpoint directory's `config.json`. `None` for a hub id (the trainer checks
+    /// once it is loaded) or a directory that does not read (its loading reports that).
+    fn known_model(&self) -> Option<robofft_model::Pi0Config> {
+        let spec = &self.policy.checkpoint;
+        if spec.starts_with("builtin:") {
+            return Some(robofft_model::Pi0Config::tiny());
+        }
+        let config = Path::new(spec).join("config.json");
+        config.is_file().then(|| robofft_model::Pi0Config::from_checkpoint_config(&config).ok()).flatten()
+    }
+
+    /// Refuses, before any work (behaviour cloning, loading the weights, starting simulators), a run that
+    /// cannot fit the memory available: `robofft_rl::memory`'s estimate for the policy's model, weights
+    /// included (f32, or 2 B per parameter with bf16-stored matrices), one chunk per episode at least.
+    fn check_memory(&self) -> Result<()> {
+        let Some(model) = self.known_model() else { return Ok(()) };
+        let frozen = if matches!(self.policy.precision, robofft_model::weights::Precision::F32) { 4.0 } else { 2.0 };
+        robofft_rl::memory::check(&self.rl, &model, frozen, 1).map_err(|e| anyhow::anyhow!("{e}"))
     }
 
     /// The resolved config as TOML: `[rl]` complete, `preset = "none"`.

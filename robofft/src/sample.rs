@@ -87,26 +87,46 @@ pub fn run(args: SampleArgs) -> Result<()> {
     if tokens.rank() != 2 || tokens.dim(0)? == 0 {
         bail!("{}: `tokens` must be [B, L] with B ≥ 1, found shape {:?}", p.display(), tokens.dims());
     }
-    let vocab = model.cfg.vocab_size as f64;
-    let ids = tokens.to_dtype(DType::F64)?;
-    let (min_id, max_id) = (ids.min_all()?.to_scalar::<f64>()?, ids.max_all()?.to_scalar::<f64>()?);
-    if min_id < 0.0 || max_id >= vocab || ids.to_vec2::<f64>()?.iter().flatten().any(|x| x.fract() != 0.0) {
-        bail!("{}: `tokens` must hold whole ids in [0, {vocab}) (found min {min_id}, max {max_id})", p.display());
+    let vocab = model.cfg.vocab_size;
+    let ids = tokens.to_dtype(DType::F64)?.to_vec2::<f64>()?;
+    let config_json = args.checkpoint.join("config.json");
+    let flat = ids.iter().flatten();
+    if flat.clone().any(|&id| !(id >= 0.0 && id.fract() == 0.0)) {
+        let (min, max) = flat.fold((f64::INFINITY, f64::NEG_INFINITY), |(lo, hi), &x| (lo.min(x), hi.max(x)));
+        bail!("{}: `tokens` must hold whole ids in [0, {vocab}) (found min {min}, max {max})", p.display());
+    }
+    for (row, r) in ids.iter().enumerate() {
+        for (col, &id) in r.iter().enumerate() {
+            if id >= vocab as f64 {
+                bail!(
+                    "{}: `tokens`[{row}][{col}] = {id} is beyond the model's vocabulary: vocab_size = {vocab} ({}), so ids are 0 to {}; were these tokens made with another model's tokenizer?",
+                    p.display(),
+                    config_json.display(),
+                    vocab - 1
+                );
+            }
+        }
     }
     let b = tokens.dim(0)?;
     let per_obs = model.cfg.inference_bytes_per_observation();
-    // `ROBOFFT_MEMORY_GIB` caps what robofft may plan to use (a shared machine, a container limit).
-    let cap = std::env::var("ROBOFFT_MEMORY_GIB").ok().and_then(|v| v.trim().parse::<f64>().ok());
-    let avail = match (robofft_libero_bridge::pool::available_memory_gib(), cap) {
-        (Some(a), Some(c)) => Some(a.min(c)),
-        (a, c) => a.or(c),
-    };
-    if let Some(avail) = avail {
-        let need = per_obs * b as f64 / f64::from(1u32 << 30);
-        if need > avail {
-            let fits = ((avail * f64::from(1u32 << 30)) / per_obs).floor() as usize;
+    if let Some(avail) = robofft_model::config::available_memory_gib() {
+        let (need, avail_bytes) = (per_obs * b as f64, avail * f64::from(1u32 << 30));
+        if need > avail_bytes {
+            let fits = (avail_bytes / per_obs).floor() as usize;
+            if fits == 0 {
+                bail!(
+                    "even one observation needs about {} for activations ({} prefix tokens through {} layers), {} is available: this model needs a machine with more memory \
+                     (set ROBOFFT_MEMORY_GIB higher if the limit is yours; --precision bf16 halves the weights, not the activations, and --steps does not change them)",
+                    robofft_model::config::gib(per_obs),
+                    model.cfg.prefix_len(),
+                    model.cfg.paligemma.depth,
+                    robofft_model::config::gib(avail_bytes)
+                );
+            }
             bail!(
-                "a batch of {b} observations needs about {need:.1} GiB for activations, {avail:.1} GiB is available: split it (at most about {fits} per call)"
+                "a batch of {b} observations needs about {} for activations, {} is available: split it (at most about {fits} per call)",
+                robofft_model::config::gib(need),
+                robofft_model::config::gib(avail_bytes)
             );
         }
     }
@@ -145,6 +165,17 @@ pub fn run(args: SampleArgs) -> Result<()> {
         }
         (None, None) => {}
         _ => bail!("`x_t` and `time` must be given together"),
+    }
+    // A NaN or ±inf output is a broken model (a non-positive ε or θ in an older file, overflowing weights),
+    // never a result: nothing is written.
+    for (k, t) in &out {
+        if !robofft_model::all_finite(t)? {
+            let n = t.flatten_all()?.to_vec1::<f32>()?.iter().filter(|x| !x.is_finite()).count();
+            bail!(
+                "the model's `{k}` came out non-finite ({n} of {} values NaN or ±inf); nothing was written. Check the checkpoint's architecture floats (layer_norm_eps, rms_norm_eps, rope_theta) and its weights",
+                t.elem_count()
+            );
+        }
     }
     // Written beside the target and renamed over it: a failed write never leaves half a file.
     let tmp = args.out.with_file_name(format!(".{}.tmp{}", args.out.file_name().and_then(|n| n.to_str()).unwrap_or("out"), std::process::id()));

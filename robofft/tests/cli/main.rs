@@ -6,4 +6,5 @@ mod common;
 mod faults;
 mod runs;
 mod sample;
+mod sizes;
 mod tokenizer;

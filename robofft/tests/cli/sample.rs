@@ -112,7 +112,8 @@ fn sample_reports_bad_inputs() {
         .output()
         .unwrap();
     let e = err_of(&out);
-    assert!(e.contains("a batch of 2 observations needs about") && e.contains("at most about 0 per call"), "{e}");
+    // Not even one observation fits: it says so (issue #22: it used to say "at most about 0 per call").
+    assert!(e.contains("even one observation needs about") && !e.contains("at most about 0"), "{e}");
     // An existing --out is kept unless --force.
     std::fs::write(&out_file, b"keep me").unwrap();
     let out = robofft(&["sample", "--checkpoint", c, "--inputs", inputs.to_str().unwrap(), "--out", o]);
