@@ -12,6 +12,9 @@ use std::path::{Path, PathBuf};
 /// The largest run config `RunConfig::parse` reads.
 pub const MAX_CONFIG_BYTES: usize = 16 << 20;
 
+/// What an arena evaluation holds per episode, at least: its id and its record.
+const EVAL_BYTES_PER_EPISODE: f64 = 128.0;
+
 /// The `[rl] preset` value written into resolved configs: every field is present, no preset applies.
 pub const RESOLVED: &str = "none";
 
@@ -359,6 +362,19 @@ impl RunConfig {
     /// cannot fit the memory available: `robofft_rl::memory`'s estimate for the policy's model, weights
     /// included (f32, or 2 B per parameter with bf16-stored matrices), one chunk per episode at least.
     fn check_memory(&self) -> Result<()> {
+        // An arena evaluation lists its episode ids and keeps each episode's record (about 128 B each, a floor).
+        if let (EnvKind::Arena, Some(avail)) = (self.env.kind, robofft_model::config::available_memory_gib()) {
+            let (per, avail) = (EVAL_BYTES_PER_EPISODE, avail * f64::from(1u32 << 30));
+            if self.eval.episodes as f64 * per > avail {
+                bail!(
+                    "eval.episodes = {} needs about {} for its episode records, {} is available: the largest eval.episodes that fits is {}",
+                    self.eval.episodes,
+                    robofft_model::config::gib(self.eval.episodes as f64 * per),
+                    robofft_model::config::gib(avail),
+                    (avail / per).floor() as usize
+                );
+            }
+        }
         let Some(model) = self.known_model() else { return Ok(()) };
         let frozen = if matches!(self.policy.precision, robofft_model::weights::Precision::F32) { 4.0 } else { 2.0 };
         robofft_rl::memory::check(&self.rl, &model, frozen, 1).map_err(|e| anyhow::anyhow!("{e}"))

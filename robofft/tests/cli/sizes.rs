@@ -70,6 +70,12 @@ fn a_huge_n_mc_or_micro_batch_is_refused_with_the_largest_that_fits() {
 }
 
 #[test]
+fn a_huge_arena_evaluation_is_refused_before_training() {
+    let e = refused_run(&["eval.episodes=100000000000"]);
+    assert!(e.contains("eval.episodes = 100000000000 needs about") && e.contains("the largest eval.episodes that fits is 33554432"), "{e}");
+}
+
+#[test]
 fn a_critic_of_millions_of_layers_is_refused_before_it_is_built() {
     let dir = tempfile::tempdir().unwrap();
     // The 9 MB file: 3 000 000 hidden widths.
