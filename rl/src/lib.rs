@@ -20,6 +20,7 @@ pub mod critic;
 pub mod gae;
 pub mod interrupt;
 pub mod loaded_policy;
+pub mod memory;
 pub mod metrics;
 pub mod optim;
 pub mod pi_rl;

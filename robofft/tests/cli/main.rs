@@ -7,4 +7,5 @@ mod data_loss;
 mod faults;
 mod runs;
 mod sample;
+mod sizes;
 mod tokenizer;
