@@ -1,6 +1,7 @@
 //! Finding the LIBERO venv that worker processes load. Order: an explicit path (config / `--libero-venv`),
-//! `$ROBOFFT_LIBERO_VENV`, then `.venv-libero` in the working directory or above the executable (a
-//! checkout's `target/release/robofft` finds the checkout's venv).
+//! `$ROBOFFT_LIBERO_VENV`, then `.venv-libero` above the executable (a checkout's `target/release/robofft`
+//! finds the checkout's venv). Never the working directory: a venv's `.pth` files run code at start-up, so a
+//! `.venv-libero` planted wherever the user happens to run `eval` would execute in every worker.
 
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
@@ -24,16 +25,21 @@ impl LiberoVenv {
         if let Ok(p) = std::env::var(VENV_ENV) {
             return Self::open(Path::new(&p)).with_context(|| format!("from ${VENV_ENV}"));
         }
-        let mut candidates = vec![std::env::current_dir()?.join(".venv-libero")];
-        if let Ok(exe) = std::env::current_exe() {
-            candidates.extend(exe.ancestors().skip(1).map(|d| d.join(".venv-libero")));
-        }
-        for c in &candidates {
+        let exe = std::env::current_exe().context("locating the robofft binary (the LIBERO venv is looked for above it)")?;
+        Self::locate_above(&exe)
+    }
+
+    /// The first `.venv-libero` in a directory above `exe`.
+    pub fn locate_above(exe: &Path) -> Result<Self> {
+        for c in exe.ancestors().skip(1).map(|d| d.join(".venv-libero")) {
             if c.join("pyvenv.cfg").is_file() {
-                return Self::open(c);
+                return Self::open(&c);
             }
         }
-        bail!("no LIBERO venv found (looked for .venv-libero in the working directory and above the robofft binary; ${VENV_ENV} is not set): {SETUP_HINT}")
+        bail!(
+            "no LIBERO venv found (looked for .venv-libero above the robofft binary {}, never in the working directory; ${VENV_ENV} is not set, and no venv was configured): {SETUP_HINT}",
+            exe.display()
+        )
     }
 
     pub fn open(root: &Path) -> Result<Self> {

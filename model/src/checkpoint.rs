@@ -78,7 +78,7 @@ impl ResolvedIo {
     pub fn resolve(dir: &Path, norm_stats: Option<&Path>, cfg: &Pi0Config) -> Result<Self> {
         let file = dir.join(IO_FILE);
         let set: Option<IoSettings> = if file.is_file() {
-            let text = std::fs::read_to_string(&file).map_err(io_err(&file))?;
+            let text = crate::fsio::read_text(&file, crate::fsio::MAX_TEXT_BYTES)?;
             Some(serde_json::from_str(&text).map_err(|e| Error::Config { path: file.clone(), msg: e.to_string() })?)
         } else {
             None
@@ -187,10 +187,10 @@ impl Checkpoint {
     /// The error says every place looked.
     pub fn find_tokenizer(&self, explicit: Option<&Path>) -> Result<PathBuf> {
         if let Some(p) = explicit {
-            return if p.is_file() {
-                Ok(p.to_path_buf())
-            } else {
-                Err(Error::Io { path: p.into(), io: std::io::Error::new(std::io::ErrorKind::NotFound, "tokenizer not found") })
+            return match std::fs::metadata(p) {
+                Err(_) => Err(Error::Io { path: p.into(), io: std::io::Error::new(std::io::ErrorKind::NotFound, "tokenizer not found") }),
+                // A FIFO, a device or a directory is named as such (and never opened).
+                Ok(_) => crate::fsio::check_regular(p).map(|_| p.to_path_buf()),
             };
         }
         if let Some(p) = &self.tokenizer_path {
@@ -245,7 +245,7 @@ impl Checkpoint {
                 // An architecture file from before π0.5 joined: its sizes stand.
                 (config.pi05, config.discrete_state_input) = (true, !openpi_libero);
             } else {
-                let text = std::fs::read_to_string(&config_path).map_err(io_err(&config_path))?;
+                let text = crate::fsio::read_text(&config_path, crate::fsio::MAX_TEXT_BYTES)?;
                 let mut value: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config { path: config_path.clone(), msg: e.to_string() })?;
                 value["pi05"] = serde_json::Value::Bool(true);
                 if openpi_libero {
@@ -269,7 +269,7 @@ impl Checkpoint {
     /// architecture (file or key).
     fn config_names_variant(config_path: &Path) -> Result<bool> {
         let read = |path: &Path| -> Result<serde_json::Value> {
-            let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+            let text = crate::fsio::read_text(path, crate::fsio::MAX_TEXT_BYTES)?;
             serde_json::from_str(&text).map_err(|e| Error::Config { path: path.into(), msg: e.to_string() })
         };
         let arch = config_path.with_file_name(crate::config::ARCH_FILE);
@@ -328,7 +328,11 @@ impl Checkpoint {
     }
 
     fn load_trained(&self, path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
-        delta::read_trained(path, &self.config, device)
+        let t = delta::read_trained(path, &self.config, device)?;
+        if let Some((_, base)) = &self.trained {
+            base.check_trained_names(path, t.keys())?;
+        }
+        Ok(t)
     }
 
     pub fn load_model(&self, device: &Device) -> Result<(Pi0, Params, LoadedWeights)> {

@@ -291,7 +291,7 @@ impl Pi0Config {
 
     /// Reads a robofft architecture file (JSON with exactly the fields of this struct).
     pub fn from_arch_file(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(crate::error::io_err(path))?;
+        let text = crate::fsio::read_text(path, crate::fsio::MAX_TEXT_BYTES)?;
         let cfg: Self = serde_json::from_str(&text).map_err(|e| Error::Config { path: path.into(), msg: e.to_string() })?;
         cfg.validate().map_err(|msg| Error::Config { path: path.into(), msg })?;
         Ok(cfg)
@@ -302,7 +302,7 @@ impl Pi0Config {
     pub fn from_checkpoint_config(path: &Path) -> Result<Self> {
         // config.json is read (and must be valid) even when robofft_architecture.json gives the sizes: a broken
         // or foreign config beside the weights is an error, not something to skip silently.
-        let text = std::fs::read_to_string(path).map_err(crate::error::io_err(path))?;
+        let text = crate::fsio::read_text(path, crate::fsio::MAX_TEXT_BYTES)?;
         let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config { path: path.into(), msg: format!("not JSON: {e}") })?;
         let from_config = Self::from_checkpoint_json(&value).map_err(|msg| Error::Config { path: path.into(), msg });
         let arch = path.with_file_name(ARCH_FILE);

@@ -135,7 +135,7 @@ impl LoraFile {
         if !path.is_file() {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&path).map_err(|io| Error::Io { path: path.clone(), io })?;
+        let text = crate::fsio::read_text(&path, 1 << 20)?;
         let f: Self = serde_json::from_str(&text).map_err(|e| Error::Input(format!("{}: {e}", path.display())))?;
         if !(f.alpha > 0.0 && f.alpha.is_finite()) {
             return Err(Error::Input(format!("{}: alpha = {} is out of range (> 0)", path.display(), f.alpha)));

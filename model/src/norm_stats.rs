@@ -9,7 +9,7 @@
 //! state padded to 32 dims); when unnormalising a value wider than the stats, the extra dims are treated as
 //! mean 0 / std 1 (z-score) or passed through unchanged (quantile).
 
-use crate::error::{io_err, Error, Result};
+use crate::error::{Error, Result};
 use serde::{Deserialize, Serialize};
 use std::path::Path;
 
@@ -128,13 +128,33 @@ impl NormStats {
         Self { state: Stats::neutral(state_dim), actions: Stats::neutral(action_dim) }
     }
 
-    fn check(&self, path: &Path) -> Result<()> {
-        for (name, s) in [("state", &self.state), ("actions", &self.actions)] {
-            if s.mean.len() != s.std.len() {
-                return Err(Error::Config { path: path.into(), msg: format!("{name}: mean has {} values, std {}", s.mean.len(), s.std.len()) });
+    /// Every value finite, each series as long as `mean`, `std` ≥ 0, `q01` ≤ `q99`: stats that fail would
+    /// turn every observation into NaN (a run at 0 % throughout) or be written as JSON `null`. The error names
+    /// `path`, the key and the index.
+    pub fn check(&self, path: &Path) -> Result<()> {
+        self.check_named(path, ["state", "actions"])
+    }
+
+    /// [`NormStats::check`] with the file's own names of the two groups (lerobot: `observation.state`, `action`).
+    fn check_named(&self, path: &Path, names: [&str; 2]) -> Result<()> {
+        let bad = |msg: String| Error::Config { path: path.into(), msg };
+        for (name, s) in [(names[0], &self.state), (names[1], &self.actions)] {
+            let series = [("mean", Some(&s.mean)), ("std", Some(&s.std)), ("q01", s.q01.as_ref()), ("q99", s.q99.as_ref())];
+            for (key, v) in series.iter().filter_map(|(k, v)| Some((k, (*v)?))) {
+                if v.len() != s.mean.len() {
+                    return Err(bad(format!("{name}.{key} has {} values, {name}.mean {}", v.len(), s.mean.len())));
+                }
+                if let Some((i, x)) = v.iter().enumerate().find(|(_, x)| !x.is_finite()) {
+                    return Err(bad(format!("{name}.{key}[{i}] = {x} is not a finite number")));
+                }
             }
-            if let Some(bad) = s.std.iter().find(|v| !v.is_finite() || **v < 0.0) {
-                return Err(Error::Config { path: path.into(), msg: format!("{name}: std value {bad} is not a finite non-negative number") });
+            if let Some((i, x)) = s.std.iter().enumerate().find(|(_, x)| **x < 0.0) {
+                return Err(bad(format!("{name}.std[{i}] = {x} is negative")));
+            }
+            if let (Some(lo), Some(hi)) = (&s.q01, &s.q99) {
+                if let Some(i) = (0..lo.len()).find(|&i| lo[i] > hi[i]) {
+                    return Err(bad(format!("{name}.q01[{i}] = {} is above {name}.q99[{i}] = {}", lo[i], hi[i])));
+                }
             }
         }
         Ok(())
@@ -142,20 +162,22 @@ impl NormStats {
 
     /// openpi `norm_stats.json`.
     pub fn from_openpi_json(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(io_err(path))?;
+        let text = crate::fsio::read_text(path, crate::fsio::MAX_TEXT_BYTES)?;
         let f: NormStatsFile = serde_json::from_str(&text).map_err(|e| Error::Config { path: path.into(), msg: e.to_string() })?;
         f.norm_stats.check(path)?;
         Ok(f.norm_stats)
     }
 
     pub fn to_openpi_json(&self, path: &Path) -> Result<()> {
+        // Checked before writing: JSON has no NaN or ±inf, serde would write `null`.
+        self.check(path)?;
         let text = serde_json::to_string_pretty(&NormStatsFile { norm_stats: self.clone() }).expect("serialisable");
         crate::checkpoint::write_atomic(path, text.as_bytes())
     }
 
     /// lerobot's normaliser step file: `observation.state.{mean,std}`, `action.{mean,std}` (f32 1-D).
     pub fn from_lerobot_safetensors(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(io_err(path))?;
+        let bytes = crate::fsio::read_regular(path, crate::fsio::MAX_TEXT_BYTES)?;
         let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| Error::Safetensors { path: path.into(), msg: e.to_string() })?;
         let get = |key: &str| -> Result<Vec<f32>> {
             let v = st.tensor(key).map_err(|_| Error::Config { path: path.into(), msg: format!("missing key `{key}`") })?;
@@ -172,7 +194,7 @@ impl NormStats {
             },
             actions: Stats { mean: get("action.mean")?, std: get("action.std")?, q01: opt("action.q01"), q99: opt("action.q99") },
         };
-        s.check(path)?;
+        s.check_named(path, ["observation.state", "action"])?;
         Ok(s)
     }
 }
@@ -196,5 +218,29 @@ pub fn delta_to_absolute(actions: &mut [f32], action_dim: usize, state: &[f32], 
                 chunk[i] += state[i];
             }
         }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn non_finite_or_disordered_stats_are_never_written() {
+        let dir = tempfile::tempdir().unwrap();
+        let path = dir.path().join("norm_stats.json");
+        let mut ns = NormStats::neutral(2, 3);
+        ns.actions.mean[1] = f32::NAN;
+        let e = ns.to_openpi_json(&path).unwrap_err().to_string();
+        assert!(e.contains("actions.mean[1] = NaN is not a finite number") && e.contains("norm_stats.json"), "{e}");
+        assert!(!path.exists(), "nothing written (JSON would get `null`)");
+        let mut ns = NormStats::neutral(2, 3);
+        ns.state.q99.as_mut().unwrap()[0] = f32::INFINITY;
+        assert!(ns.to_openpi_json(&path).unwrap_err().to_string().contains("state.q99[0] = inf"));
+        let mut ns = NormStats::neutral(2, 3);
+        ns.state.q01.as_mut().unwrap()[1] = 2.0;
+        assert!(ns.to_openpi_json(&path).unwrap_err().to_string().contains("state.q01[1] = 2 is above state.q99[1] = 1"));
+        NormStats::neutral(2, 3).to_openpi_json(&path).unwrap();
+        assert_eq!(NormStats::from_openpi_json(&path).unwrap(), NormStats::neutral(2, 3));
     }
 }

@@ -120,7 +120,7 @@ fn fields(buf: &[u8]) -> Fields<'_> {
 
 impl SentencePiece {
     pub fn from_file(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(crate::error::io_err(path))?;
+        let bytes = crate::fsio::read_regular(path, crate::fsio::MAX_TEXT_BYTES)?;
         Self::from_bytes(&bytes, path)
     }
 

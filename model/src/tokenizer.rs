@@ -31,16 +31,23 @@ pub fn clean_prompt(text: &str) -> String {
 
 impl PromptTokenizer {
     pub fn from_file(path: &Path) -> Result<Self> {
-        let bytes = std::fs::read(path).map_err(crate::error::io_err(path))?;
+        let bytes = crate::fsio::read_regular(path, crate::fsio::MAX_TEXT_BYTES)?;
         Self::from_bytes(&bytes, path)
     }
 
     /// From the contents of a `tokenizer.json` or a SentencePiece model (told apart by their first byte: JSON
     /// opens with `{`, a serialised `ModelProto` with its pieces field); `origin` names it in errors.
     pub fn from_bytes(bytes: &[u8], origin: &Path) -> Result<Self> {
-        let json = bytes.iter().find(|b| !b.is_ascii_whitespace()) == Some(&b'{');
+        // A `.json` name says JSON whatever the content: its problems are reported as a JSON tokenizer's.
+        let named_json = origin.extension().is_some_and(|e| e.eq_ignore_ascii_case("json"));
+        let json = named_json || bytes.iter().find(|b| !b.is_ascii_whitespace()) == Some(&b'{');
+        if bytes.iter().all(u8::is_ascii_whitespace) {
+            let what = if named_json { "an HF tokenizer.json (a JSON object)" } else { "a tokenizer.json or a SentencePiece model" };
+            return Err(Error::Tokenizer { path: origin.into(), msg: format!("empty file; expected {what}") });
+        }
         let backend = if json {
-            Backend::Json(Box::new(Tokenizer::from_bytes(bytes).map_err(|e| Error::Tokenizer { path: origin.into(), msg: e.to_string() })?))
+            let t = Tokenizer::from_bytes(bytes).map_err(|e| Error::Tokenizer { path: origin.into(), msg: format!("not a valid HF tokenizer.json: {e}") })?;
+            Backend::Json(Box::new(t))
         } else {
             Backend::SentencePiece(SentencePiece::from_bytes(bytes, origin)?)
         };

@@ -216,7 +216,8 @@ fn validate(path: &Path, st: &safetensors::SafeTensors, cfg: &Pi0Config) -> Resu
 }
 
 fn map_file(path: &Path) -> Result<memmap2::Mmap> {
-    let file = std::fs::File::open(path).map_err(io_err(path))?;
+    // A FIFO would block the open, a device map what is not a file.
+    let (file, _) = crate::fsio::open_regular(path)?;
     // SAFETY: the file is mapped read-only; robofft never writes a file it has mapped (saves go to a temp
     // file that is renamed over the target, which leaves this mapping's inode intact).
     unsafe { memmap2::Mmap::map(&file) }.map_err(io_err(path))

@@ -152,7 +152,12 @@ impl LoadedPolicy {
             trained.insert(name.clone(), t.clone());
         }
         let lora = params.lora_alpha().filter(|_| trained.keys().any(|n| robofft_model::lora::adapted_weight(n).is_some()));
-        self.write_weights(dir, WeightsOut::Delta { base, trained: &trained, lora }, Layout::OpenpiConverted, DType::F32, "robofft", n_action_steps)
+        // The names are recorded beside the reference: reading checks every one is there (a lost tensor must not
+        // silently become the base's untrained one).
+        let mut names: Vec<String> = trained.keys().cloned().collect();
+        names.sort();
+        let base = BaseRef { trained: Some(names), ..base.clone() };
+        self.write_weights(dir, WeightsOut::Delta { base: &base, trained: &trained, lora }, Layout::OpenpiConverted, DType::F32, "robofft", n_action_steps)
     }
 
     fn write_weights(&self, dir: &Path, weights: WeightsOut, layout: Layout, dtype: DType, asset_id: &str, n_action_steps: usize) -> Result<()> {

@@ -85,10 +85,12 @@ impl Trainer {
     /// the same initial policy. Returns the counters.
     pub fn load_training_state(&mut self, dir: &Path, device: &Device) -> Result<TrainingCounters> {
         let sp = dir.join("state.safetensors");
+        // Checked to be a regular file first: a FIFO or a device in its place must not block or spin the read.
+        robofft_model::fsio::check_regular(&sp)?;
         let t = candle_core::safetensors::load(&sp, device).with_context(|| format!("reading {}", sp.display()))?;
         let jp = dir.join("state.json");
-        let c: TrainingCounters = serde_json::from_slice(&std::fs::read(&jp).with_context(|| format!("reading {}", jp.display()))?)
-            .with_context(|| format!("parsing {}", jp.display()))?;
+        let c: TrainingCounters =
+            serde_json::from_slice(&robofft_model::fsio::read_regular(&jp, 1 << 20)?).with_context(|| format!("parsing {}", jp.display()))?;
         let set = |prefix: &str, vars: &[(String, candle_core::Var)]| -> Result<()> {
             for (name, v) in vars {
                 let key = format!("{prefix}.{name}");

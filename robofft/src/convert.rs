@@ -7,6 +7,7 @@
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles, WeightsOut};
+use robofft_model::tokenizer::PromptTokenizer;
 use robofft_model::weights::Layout;
 use std::path::{Path, PathBuf};
 
@@ -73,14 +74,15 @@ pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokeniz
         Some(p) => Some(p.to_path_buf()),
         None => ck.find_tokenizer(None).ok(),
     };
+    // Parsed before anything is written (a tokenizer that does not load would ship a broken checkpoint), and
+    // written under the canonical name of its format, never the file's own name (which could be
+    // `model.safetensors` or `config.json` and replace the converted weights or config).
     let tok = match &tok_path {
-        Some(p) => {
-            let name = p.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "tokenizer.json".into());
-            Some((name, std::fs::read(p).with_context(|| format!("reading {}", p.display()))?))
-        }
+        Some(p) => Some(PromptTokenizer::from_file(p).with_context(|| format!("the tokenizer to ship, {}", p.display()))?),
         None => None,
     };
-    let config_json: serde_json::Value = serde_json::from_slice(&std::fs::read(src.join("config.json"))?).unwrap_or_default();
+    let config_json: serde_json::Value =
+        serde_json::from_slice(&robofft_model::fsio::read_regular(&src.join("config.json"), robofft_model::fsio::MAX_TEXT_BYTES)?).unwrap_or_default();
     let n_action_steps = config_json.get("n_action_steps").and_then(|v| v.as_u64()).map_or(ck.config.action_horizon.min(5), |n| n as usize);
     let asset = ck.norm_stats.as_ref().and_then(|(p, _)| asset_id(src, p)).filter(|id| !id.starts_with("policy_")).unwrap_or_else(|| "robofft".into());
     write_checkpoint_dir(
@@ -90,7 +92,7 @@ pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokeniz
             weights: WeightsOut::Merged { base: &ck.weights_path, overlay: &overlay, lora: ck.lora.map(|l| l.alpha) },
             layout,
             dtype,
-            tokenizer: tok.as_ref().map(|(n, b)| (n.as_str(), b.as_slice())),
+            tokenizer: tok.as_ref().map(|t| (t.file_name(), t.file_bytes())),
             io: Some(&ck.io.settings()),
             norm_stats: ck.norm_stats.as_ref().map(|(_, s)| s),
             asset_id: &asset,

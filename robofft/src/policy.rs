@@ -91,13 +91,25 @@ fn wanted(name: &str) -> bool {
         || name.starts_with("policy_postprocessor")
 }
 
+/// Why a hub request failed, plainly: the hub could not be reached (no network, a proxy, `HF_ENDPOINT`), or it
+/// answered that the repo or revision is not there or not public.
+fn hub_failure(spec: &str, revision: &str, e: hf_hub::api::sync::ApiError) -> anyhow::Error {
+    let raw = e.to_string();
+    let answered = ["status code 401", "status code 403", "status code 404"].iter().any(|c| raw.contains(c));
+    if answered {
+        anyhow::anyhow!("the Hugging Face hub has no public repo {spec} at revision {revision} ({raw})")
+    } else {
+        anyhow::anyhow!("the Hugging Face hub could not be reached (no network? {raw})")
+    }
+}
+
 /// Downloads a hub checkpoint into the HF cache through hf-hub; returns its snapshot directory.
 fn download(spec: &str, revision: &str, root: &Path) -> Result<PathBuf> {
     use hf_hub::api::sync::ApiBuilder;
     use hf_hub::{Repo, RepoType};
     let api = ApiBuilder::from_env().with_cache_dir(root.to_path_buf()).with_progress(std::io::IsTerminal::is_terminal(&std::io::stderr())).build()?;
     let repo = api.repo(Repo::with_revision(spec.to_string(), RepoType::Model, revision.to_string()));
-    let info = repo.info()?;
+    let info = repo.info().map_err(|e| hub_failure(spec, revision, e))?;
     let files: Vec<String> = info.siblings.iter().map(|s| s.rfilename.clone()).filter(|f| wanted(f)).collect();
     if !files.iter().any(|f| f == "model.safetensors") {
         bail!(
@@ -108,7 +120,7 @@ fn download(spec: &str, revision: &str, root: &Path) -> Result<PathBuf> {
     let mut snapshot = None;
     for f in &files {
         tracing::info!("downloading {spec}/{f}");
-        let p = repo.get(f)?;
+        let p = repo.get(f).map_err(|e| hub_failure(spec, revision, e))?;
         if f == "config.json" {
             snapshot = p.parent().map(Path::to_path_buf);
         }
@@ -116,8 +128,47 @@ fn download(spec: &str, revision: &str, root: &Path) -> Result<PathBuf> {
     snapshot.with_context(|| format!("hub repo {spec}@{revision} has no config.json"))
 }
 
+fn is_commit_hash(s: &str) -> bool {
+    s.len() == 40 && s.bytes().all(|b| b.is_ascii_hexdigit())
+}
+
+/// The closest existing directory at or above `p` (the working directory for a relative path with none).
+fn closest_existing_parent(p: &Path) -> PathBuf {
+    p.ancestors().skip(1).find(|a| !a.as_os_str().is_empty() && a.is_dir()).map_or_else(|| PathBuf::from("."), Path::to_path_buf)
+}
+
+/// Checks that everything in a cached snapshot (the directory and, through symlinks, every entry a few levels
+/// down) resolves inside the cache `root`: a planted cache must not hand over files from elsewhere.
+fn check_inside_cache(snap: &Path, root: &Path, spec: &str) -> Result<PathBuf> {
+    let root = std::fs::canonicalize(root).with_context(|| format!("the Hugging Face cache {}", root.display()))?;
+    let outside =
+        |p: &Path| anyhow::anyhow!("hub checkpoint {spec}: {} resolves outside the Hugging Face cache {}; refusing to load it", p.display(), root.display());
+    let canon = std::fs::canonicalize(snap).with_context(|| format!("hub checkpoint {spec}: snapshot {}", snap.display()))?;
+    if !canon.starts_with(&root) {
+        return Err(outside(snap));
+    }
+    let mut stack = vec![(snap.to_path_buf(), 0)];
+    while let Some((d, depth)) = stack.pop() {
+        for e in std::fs::read_dir(&d).with_context(|| format!("reading {}", d.display()))?.filter_map(|e| e.ok()) {
+            let p = e.path();
+            // A dangling link fails where it is read, with its name; what resolves must resolve inside.
+            if let Ok(c) = std::fs::canonicalize(&p) {
+                if !c.starts_with(&root) {
+                    return Err(outside(&p));
+                }
+                if depth < 4 && c.is_dir() {
+                    stack.push((p, depth + 1));
+                }
+            }
+        }
+    }
+    Ok(snap.to_path_buf())
+}
+
 /// A local directory as is; a hub id through the HF cache (`models--org--name/refs/<revision>` → commit →
 /// `snapshots/<commit>/`), downloaded through hf-hub when it is not cached and `HF_HUB_OFFLINE` is not set.
+/// A spec that looks like a path, or whose parent directory exists, is a local path that does not exist, never
+/// a hub id; a ref must hold a commit hash, and the snapshot must resolve inside the cache.
 /// Otherwise the error says where it looked and what to do.
 pub fn resolve_checkpoint_dir(spec: &str, revision: &str) -> Result<PathBuf> {
     let p = Path::new(spec);
@@ -127,28 +178,44 @@ pub fn resolve_checkpoint_dir(spec: &str, revision: &str) -> Result<PathBuf> {
     if p.exists() {
         bail!("checkpoint `{spec}` is a file; a checkpoint is the directory that holds config.json and model.safetensors (give its parent directory)");
     }
-    if spec.starts_with(['/', '.', '~']) || spec.ends_with(".safetensors") || spec.ends_with(".json") {
-        bail!("checkpoint `{spec}`: no such directory");
+    let parent = p.parent().filter(|q| !q.as_os_str().is_empty());
+    let path_like = spec.starts_with(['/', '.', '~']) || spec.ends_with(".safetensors") || spec.ends_with(".json") || spec.matches('/').count() > 1;
+    if path_like || parent.is_some_and(Path::is_dir) {
+        let near = closest_existing_parent(p);
+        let why = match parent.filter(|q| q.is_dir()) {
+            Some(q) if !path_like => format!(" (`{}` is a local directory, so this is a path, not a hub id)", q.display()),
+            _ => String::new(),
+        };
+        bail!("checkpoint `{spec}`: no such directory{why}; the closest existing directory is {}", near.display());
     }
     if !looks_like_hub_id(spec) {
         bail!("checkpoint `{spec}` is neither a directory nor a hub id (org/name)");
     }
+    // A revision is a branch, tag or commit name inside the repo's refs: never a way out of it.
+    if revision.is_empty() || Path::new(revision).components().any(|c| !matches!(c, std::path::Component::Normal(_))) {
+        bail!("revision `{revision}` is not a branch, tag or commit hash");
+    }
     let root = hf_cache_root();
     let repo = root.join(format!("models--{}", spec.replace('/', "--")));
-    let commit = if revision.len() == 40 && revision.chars().all(|c| c.is_ascii_hexdigit()) {
+    let commit = if is_commit_hash(revision) {
         revision.to_string()
     } else {
         let r = repo.join("refs").join(revision);
-        match std::fs::read_to_string(&r) {
-            Ok(c) => c.trim().to_string(),
+        match robofft_model::fsio::read_text(&r, 4096) {
+            Ok(c) if is_commit_hash(c.trim()) => c.trim().to_string(),
+            Ok(c) => bail!(
+                "hub checkpoint {spec}@{revision}: {} holds {:?}, not a commit hash (40 hex digits); the cache is corrupt or was tampered with",
+                r.display(),
+                c.trim()
+            ),
             Err(_) => {
                 let offline = std::env::var("HF_HUB_OFFLINE").is_ok_and(|v| v == "1" || v.eq_ignore_ascii_case("true"));
                 let why = if offline {
                     "HF_HUB_OFFLINE is set, so nothing was downloaded".to_string()
                 } else {
                     match download(spec, revision, &root) {
-                        Ok(dir) => return Ok(dir),
-                        Err(e) => format!("downloading it failed: {e}"),
+                        Ok(dir) => return check_inside_cache(&dir, &root, spec),
+                        Err(e) => format!("downloading it failed: {e:#}"),
                     }
                 };
                 bail!(
@@ -162,5 +229,5 @@ pub fn resolve_checkpoint_dir(spec: &str, revision: &str) -> Result<PathBuf> {
     if !snap.join("model.safetensors").exists() {
         bail!("hub checkpoint {spec}@{revision}: snapshot {} has no model.safetensors (incomplete download?)", snap.display());
     }
-    Ok(snap)
+    check_inside_cache(&snap, &root, spec)
 }

@@ -248,7 +248,7 @@ fn check_moved_keys(rl: &toml::Table) -> Result<()> {
 
 impl RunConfig {
     pub fn load(path: &Path, overrides: &[String]) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading config {}", path.display()))?;
+        let text = robofft_model::fsio::read_text(path, robofft_model::fsio::MAX_TEXT_BYTES).with_context(|| format!("reading config {}", path.display()))?;
         Self::parse(&text, overrides).with_context(|| format!("config {}", path.display()))
     }
 

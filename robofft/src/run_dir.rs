@@ -198,7 +198,7 @@ impl RunDir {
     /// All metrics records (a torn last line from a kill is dropped).
     pub fn read_metrics(&self) -> Result<Vec<serde_json::Value>> {
         let p = self.metrics_path();
-        let text = match std::fs::read_to_string(&p) {
+        let text = match robofft_model::fsio::read_text(&p, 1 << 30) {
             Ok(t) => t,
             Err(_) => return Ok(vec![]),
         };
@@ -270,8 +270,8 @@ pub fn verify_checkpoint(dir: &Path, iteration: usize) -> Result<()> {
     }
     let ts = dir.join("training_state");
     let jp = ts.join("state.json");
-    let c: robofft_rl::training_state::TrainingCounters = serde_json::from_slice(&std::fs::read(&jp).with_context(|| format!("reading {}", jp.display()))?)
-        .with_context(|| format!("parsing {}", jp.display()))?;
+    let c: robofft_rl::training_state::TrainingCounters =
+        serde_json::from_slice(&robofft_model::fsio::read_regular(&jp, 1 << 20)?).with_context(|| format!("parsing {}", jp.display()))?;
     if c.iteration != iteration {
         bail!("{} says iteration {}, its directory says {iteration}", jp.display(), c.iteration);
     }
@@ -282,7 +282,7 @@ pub fn verify_checkpoint(dir: &Path, iteration: usize) -> Result<()> {
 /// truncated or padded file fails), without reading the tensors.
 fn check_safetensors_size(path: &Path) -> Result<()> {
     use std::io::Read;
-    let mut f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let (mut f, _) = robofft_model::fsio::open_regular(path)?;
     let len = f.metadata()?.len();
     let mut n = [0u8; 8];
     f.read_exact(&mut n).with_context(|| format!("{}: shorter than a safetensors header", path.display()))?;

@@ -4,6 +4,8 @@
 mod checkpoints;
 mod common;
 mod faults;
+mod planted;
 mod runs;
 mod sample;
+mod sweep;
 mod tokenizer;
