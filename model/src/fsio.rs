@@ -78,29 +78,3 @@ pub fn read_text(path: &Path, max_bytes: u64) -> Result<String> {
     String::from_utf8(read_regular(path, max_bytes)?)
         .map_err(|e| Error::Io { path: path.into(), io: std::io::Error::new(std::io::ErrorKind::InvalidData, format!("not UTF-8 text ({e})")) })
 }
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn refuses_what_is_not_a_regular_file() {
-        let dir = tempfile::tempdir().unwrap();
-        let fifo = dir.path().join("fifo");
-        assert!(std::process::Command::new("mkfifo").arg(&fifo).status().unwrap().success());
-        // Would block forever if it were opened.
-        let e = read_regular(&fifo, 10).unwrap_err().to_string();
-        assert!(e.contains("a FIFO, not a regular file"), "{e}");
-        let e = read_regular(Path::new("/dev/zero"), 10).unwrap_err().to_string();
-        assert!(e.contains("a device"), "{e}");
-        let link = dir.path().join("zero");
-        std::os::unix::fs::symlink("/dev/zero", &link).unwrap();
-        assert!(read_regular(&link, 10).unwrap_err().to_string().contains("a device"));
-        assert!(read_regular(dir.path(), 10).unwrap_err().to_string().contains("a directory"));
-        let f = dir.path().join("f");
-        std::fs::write(&f, b"12345").unwrap();
-        assert_eq!(read_regular(&f, 5).unwrap(), b"12345");
-        let e = read_regular(&f, 4).unwrap_err().to_string();
-        assert!(e.contains("5 bytes, more than the 4"), "{e}");
-    }
-}

@@ -220,27 +220,3 @@ pub fn delta_to_absolute(actions: &mut [f32], action_dim: usize, state: &[f32], 
         }
     }
 }
-
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn non_finite_or_disordered_stats_are_never_written() {
-        let dir = tempfile::tempdir().unwrap();
-        let path = dir.path().join("norm_stats.json");
-        let mut ns = NormStats::neutral(2, 3);
-        ns.actions.mean[1] = f32::NAN;
-        let e = ns.to_openpi_json(&path).unwrap_err().to_string();
-        assert!(e.contains("actions.mean[1] = NaN is not a finite number") && e.contains("norm_stats.json"), "{e}");
-        assert!(!path.exists(), "nothing written (JSON would get `null`)");
-        let mut ns = NormStats::neutral(2, 3);
-        ns.state.q99.as_mut().unwrap()[0] = f32::INFINITY;
-        assert!(ns.to_openpi_json(&path).unwrap_err().to_string().contains("state.q99[0] = inf"));
-        let mut ns = NormStats::neutral(2, 3);
-        ns.state.q01.as_mut().unwrap()[1] = 2.0;
-        assert!(ns.to_openpi_json(&path).unwrap_err().to_string().contains("state.q01[1] = 2 is above state.q99[1] = 1"));
-        NormStats::neutral(2, 3).to_openpi_json(&path).unwrap();
-        assert_eq!(NormStats::from_openpi_json(&path).unwrap(), NormStats::neutral(2, 3));
-    }
-}

@@ -183,7 +183,10 @@ pub fn resolve_checkpoint_dir(spec: &str, revision: &str) -> Result<PathBuf> {
     if path_like || parent.is_some_and(Path::is_dir) {
         let near = closest_existing_parent(p);
         let why = match parent.filter(|q| q.is_dir()) {
-            Some(q) if !path_like => format!(" (`{}` is a local directory, so this is a path, not a hub id)", q.display()),
+            Some(q) if !path_like => format!(
+                " (`{}` is a local directory, so this is a path, not a hub id; for the hub repo of that name, run robofft from another directory)",
+                q.display()
+            ),
             _ => String::new(),
         };
         bail!("checkpoint `{spec}`: no such directory{why}; the closest existing directory is {}", near.display());

@@ -6,4 +6,5 @@ mod common;
 mod flow;
 mod gradients;
 mod io;
+mod reading;
 mod weight_files;
