@@ -313,7 +313,7 @@ impl RunDir {
             Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(vec![]),
             Err(e) => return Err(e).with_context(|| format!("reading {}", p.display())),
             Ok(m) if !m.file_type().is_file() => bail!("{} is not a regular file (a link, a directory or a FIFO?); move it away", p.display()),
-            Ok(_) => std::fs::read(&p).with_context(|| format!("reading {}", p.display()))?,
+            Ok(_) => robofft_model::fsio::read_regular(&p, 1 << 30)?,
         };
         let mut lines: Vec<MetricsLine> = Vec::new();
         let mut rest = bytes.as_slice();
@@ -499,8 +499,8 @@ pub fn verify_checkpoint(dir: &Path, iteration: usize) -> Result<()> {
     }
     let ts = dir.join("training_state");
     let jp = ts.join("state.json");
-    let c: robofft_rl::training_state::TrainingCounters = serde_json::from_slice(&std::fs::read(&jp).with_context(|| format!("reading {}", jp.display()))?)
-        .with_context(|| format!("parsing {}", jp.display()))?;
+    let c: robofft_rl::training_state::TrainingCounters =
+        serde_json::from_slice(&robofft_model::fsio::read_regular(&jp, 1 << 20)?).with_context(|| format!("parsing {}", jp.display()))?;
     if c.iteration != iteration {
         bail!("{} says iteration {}, its directory says {iteration}", jp.display(), c.iteration);
     }
@@ -511,7 +511,7 @@ pub fn verify_checkpoint(dir: &Path, iteration: usize) -> Result<()> {
 /// truncated or padded file fails), without reading the tensors.
 fn check_safetensors_size(path: &Path) -> Result<()> {
     use std::io::Read;
-    let mut f = std::fs::File::open(path).with_context(|| format!("opening {}", path.display()))?;
+    let (mut f, _) = robofft_model::fsio::open_regular(path)?;
     let len = f.metadata()?.len();
     let mut n = [0u8; 8];
     f.read_exact(&mut n).with_context(|| format!("{}: shorter than a safetensors header", path.display()))?;
