@@ -107,3 +107,52 @@ pub fn metric_series(run: &Path, key: &str) -> Vec<(u64, f64)> {
         .filter_map(|r| Some((r["iteration"].as_u64()?, r.get(key)?.as_f64()?)))
         .collect()
 }
+
+/// Copies a tree, symlinks as symlinks.
+pub fn copy_tree(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for e in std::fs::read_dir(from).unwrap().map(|e| e.unwrap()) {
+        let (src, dst) = (e.path(), to.join(e.file_name()));
+        let ty = e.file_type().unwrap();
+        if ty.is_symlink() {
+            std::os::unix::fs::symlink(std::fs::read_link(&src).unwrap(), &dst).unwrap();
+        } else if ty.is_dir() {
+            copy_tree(&src, &dst);
+        } else {
+            std::fs::copy(&src, &dst).unwrap();
+        }
+    }
+}
+
+/// Writes a study of two arms (RoboFFT, Flow-SDE) over the committed `checkpoints/arena_bc` with small rollouts;
+/// `extra` goes at the end of `[study]`.
+pub fn write_two_arm_study(path: &Path, title: &str, seeds: &str, iterations: usize, eval_every: usize, extra: &str) {
+    let root = workspace_root();
+    std::fs::write(
+        path,
+        format!(
+            r#"[study]
+title = "{title}"
+base = "{}"
+seeds = {seeds}
+iterations = {iterations}
+eval_every = {eval_every}
+eval_episodes = 10
+early_iteration = 1
+jobs = 2
+set = ["policy.checkpoint=\"{}\"", "rl.rollout.num_envs=4", "rl.rollout.episodes_per_env=1", "rl.ppo.minibatch_size=16", "rl.ppo.micro_batch_size=16"]
+{extra}
+[[arm]]
+name = "RoboFFT"
+set = ["rl.preset=arena_robofft"]
+
+[[arm]]
+name = "Flow-SDE"
+set = ["rl.preset=arena_flow_sde"]
+"#,
+            root.join("configs/arena_bc.toml").display(),
+            root.join("checkpoints/arena_bc").display()
+        ),
+    )
+    .unwrap()
+}

@@ -367,35 +367,8 @@ fn an_interrupted_run_exits_non_zero_says_where_it_stopped_and_exports_nothing()
 #[test]
 fn an_interrupted_study_reports_its_runs_as_interrupted_not_done() {
     let dir = tempfile::tempdir().unwrap();
-    let root = workspace_root();
     let study = dir.path().join("study.toml");
-    std::fs::write(
-        &study,
-        format!(
-            r#"[study]
-title = "interrupted study"
-base = "{}"
-seeds = [0]
-iterations = 40
-eval_every = 10
-eval_episodes = 10
-early_iteration = 1
-jobs = 2
-set = ["policy.checkpoint=\"{}\"", "rl.rollout.num_envs=4", "rl.rollout.episodes_per_env=1", "rl.ppo.minibatch_size=16", "rl.ppo.micro_batch_size=16"]
-
-[[arm]]
-name = "RoboFFT"
-set = ["rl.preset=arena_robofft"]
-
-[[arm]]
-name = "Flow-SDE"
-set = ["rl.preset=arena_flow_sde"]
-"#,
-            root.join("configs/arena_bc.toml").display(),
-            root.join("checkpoints/arena_bc").display()
-        ),
-    )
-    .unwrap();
+    write_two_arm_study(&study, "interrupted study", "[0]", 40, 10, "");
     let out = dir.path().join("out");
     // SIGTERM to the study alone (as a scheduler sends it): passed on to its runs, which stop and stay resumable.
     // Sent once both runs are under way (their logs show their first iteration).

@@ -30,21 +30,6 @@ fn iterations(run: &Path) -> Vec<u64> {
     metrics_without_times(run).iter().map(|r| r["iteration"].as_u64().unwrap()).collect()
 }
 
-fn copy_dir(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap().map(|e| e.unwrap()) {
-        let (src, dst) = (e.path(), to.join(e.file_name()));
-        let ty = e.file_type().unwrap();
-        if ty.is_symlink() {
-            std::os::unix::fs::symlink(std::fs::read_link(&src).unwrap(), &dst).unwrap();
-        } else if ty.is_dir() {
-            copy_dir(&src, &dst);
-        } else {
-            std::fs::copy(&src, &dst).unwrap();
-        }
-    }
-}
-
 #[test]
 fn resume_never_goes_back_nor_mixes_runs() {
     let dir = tempfile::tempdir().unwrap();
@@ -58,7 +43,7 @@ fn resume_never_goes_back_nor_mixes_runs() {
     // process left half-written (a checkpoint temp dir, the link's temp file, an atomic write's temp file) is
     // removed and named.
     let b = dir.path().join("b");
-    copy_dir(&a, &b);
+    copy_tree(&a, &b);
     std::fs::remove_file(b.join("checkpoints/last")).unwrap();
     let leftovers = [b.join("checkpoints/.tmp-000005"), b.join("checkpoints/.last.tmp"), b.join("metrics.jsonl.tmp4242")];
     std::fs::create_dir_all(&leftovers[0]).unwrap();

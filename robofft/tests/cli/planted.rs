@@ -64,22 +64,6 @@ pub fn mkfifo(p: &Path) {
     assert_eq!(unsafe { libc::mkfifo(c.as_ptr(), 0o644) }, 0, "mkfifo {}", p.display());
 }
 
-/// Copies a tree, symlinks as symlinks.
-pub fn copy_tree(from: &Path, to: &Path) {
-    std::fs::create_dir_all(to).unwrap();
-    for e in std::fs::read_dir(from).unwrap().map(|e| e.unwrap()) {
-        let (src, dst) = (e.path(), to.join(e.file_name()));
-        let ty = e.file_type().unwrap();
-        if ty.is_symlink() {
-            std::os::unix::fs::symlink(std::fs::read_link(&src).unwrap(), &dst).unwrap();
-        } else if ty.is_dir() {
-            copy_tree(&src, &dst);
-        } else {
-            std::fs::copy(&src, &dst).unwrap();
-        }
-    }
-}
-
 /// Replaces the file at `p` with what `kind` names: a FIFO, a symlink to /dev/zero, or a directory.
 pub fn plant(p: &Path, kind: &str) {
     let _ = std::fs::remove_file(p);

@@ -358,39 +358,8 @@ fn a_full_scope_run_resumes_exactly_and_exports() {
 #[test]
 fn study_runs_arms_by_seeds_keeps_finished_runs_and_names_bad_study_files() {
     let dir = tempfile::tempdir().unwrap();
-    let root = workspace_root();
-    let base = root.join("configs/arena_bc.toml");
-    let ckpt = root.join("checkpoints/arena_bc");
     let study = dir.path().join("study.toml");
-    let write = |extra: &str| {
-        std::fs::write(
-            &study,
-            format!(
-                r#"[study]
-title = "test study"
-base = "{}"
-seeds = [0, 1]
-iterations = 1
-eval_every = 1
-eval_episodes = 10
-early_iteration = 1
-jobs = 2
-set = ["policy.checkpoint=\"{}\"", "rl.rollout.num_envs=4", "rl.rollout.episodes_per_env=1", "rl.ppo.minibatch_size=16", "rl.ppo.micro_batch_size=16"]
-{extra}
-[[arm]]
-name = "RoboFFT"
-set = ["rl.preset=arena_robofft"]
-
-[[arm]]
-name = "Flow-SDE"
-set = ["rl.preset=arena_flow_sde"]
-"#,
-                base.display(),
-                ckpt.display()
-            ),
-        )
-        .unwrap()
-    };
+    let write = |extra: &str| write_two_arm_study(&study, "test study", "[0, 1]", 1, 1, extra);
     write("");
     let out = dir.path().join("out");
     let (s, o) = (study.to_str().unwrap(), out.to_str().unwrap());

@@ -6,7 +6,7 @@
 //! iteration it resumed from, byte for byte. Seeded: a failure prints the case, which reruns the same way.
 
 use super::common::*;
-use super::planted::{copy_tree, mkfifo, robofft_timed, small_run};
+use super::planted::{mkfifo, robofft_timed, small_run};
 use std::time::{Duration, Instant, SystemTime};
 
 const SEED: u64 = 22;
