@@ -26,3 +26,9 @@ bash scripts/check_cuda.sh
 phase "fmt, clippy on the cuda build"
 cargo test --release --workspace
 phase "cargo test --release"
+# The GPU path's own scripts, on the CPU (~10 s; no cuda build): the bundle launcher on a fake bundle, and the
+# one GPU script's dry run (every step with the tiny presets, the binary just tested), so neither rots before a
+# GPU is lent.
+bash scripts/test_launcher.sh
+BENCH_OUT=target/bench-gpu-dry bash scripts/bench_gpu.sh --dry-run > target/bench-gpu-dry.log 2>&1 || { tail -30 target/bench-gpu-dry.log; echo "bench_gpu.sh --dry-run failed (target/bench-gpu-dry.log)"; exit 1; }
+phase "GPU launcher test, bench_gpu.sh --dry-run"

@@ -8,7 +8,7 @@ use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use robofft_model::flow::{flow_matching_loss, gaussian, sample_actions, time_grid, Sampler};
 use robofft_model::init::random_weights;
-use robofft_model::weights::is_action_expert_param;
+use robofft_model::weights::{is_action_expert_param, Precision};
 use robofft_model::{Observation, Params, Pi0, Pi0Config};
 use std::time::Instant;
 
@@ -16,8 +16,10 @@ use std::time::Instant;
 pub struct BenchArgs {
     /// What to measure: `model` (sampling, FM loss), `rl` (policy-update cost per chunk sample), `memory`
     /// (peak RSS of an update per scope and size, projection for π0), `precision` (bf16-stored frozen weights
-    /// against f32: actions, loss, gradients, bytes), `device` (the tiny π0/π0.5 on `--device` against the CPU,
-    /// bound 1e-4) or `libero` (env steps/s for 1 and 2 workers, bridge overhead).
+    /// against f32: actions, loss, gradients, bytes), `device` (the tiny π0/π0.5 on `--device` against the CPU:
+    /// forward, sample and every trainable tensor's gradient in three scopes), `sample` (chunk latency and
+    /// throughput per precision and batch), `update` (RoboFFT vs Flow-SDE per chunk sample, bf16 frozen weights,
+    /// per micro-batch) or `libero` (env steps/s for 1 and 2 workers, bridge overhead).
     #[arg(default_value = "model")]
     what: String,
     /// Comma-separated presets.
@@ -57,6 +59,13 @@ pub struct BenchArgs {
     /// rl: comma-separated N_mc values of the RoboFFT rows (default 1,2,8).
     #[arg(long, value_delimiter = ',')]
     n_mc: Vec<usize>,
+    /// sample, update: comma-separated batch sizes (sample default 1,8,32,64; update default 8).
+    #[arg(long, value_delimiter = ',')]
+    batches: Vec<usize>,
+    /// sample: comma-separated precisions (`f32`, `bf16`, `bf16-compute`; default f32,bf16-compute); update:
+    /// the frozen weights' (default bf16).
+    #[arg(long, value_delimiter = ',')]
+    precision: Vec<String>,
     /// memory-case (internal): the update to run.
     #[arg(long, default_value = "robofft8", hide = true)]
     case: String,
@@ -120,6 +129,35 @@ pub fn run(args: BenchArgs) -> Result<()> {
     if args.what == "device" {
         return crate::bench_device::run(&device);
     }
+    if args.what == "sample" || args.what == "update" {
+        let precisions = args
+            .precision
+            .iter()
+            .map(|p| Precision::parse(p.trim()).ok_or_else(|| anyhow::anyhow!("--precision: `{p}` is not one of f32, bf16, bf16-compute")))
+            .collect::<Result<Vec<_>>>()?;
+        if args.batches.contains(&0) {
+            bail!("--batches: every batch must be ≥ 1 (got {:?})", args.batches);
+        }
+        if args.what == "sample" {
+            let precisions = if precisions.is_empty() { vec![Precision::F32, Precision::Bf16Compute] } else { precisions };
+            let batches = if args.batches.is_empty() { vec![1, 8, 32, 64] } else { args.batches.clone() };
+            return crate::bench_device::sample(&args.presets, &precisions, &batches, args.reps, &device);
+        }
+        let scope = robofft_rl::config::TrainScope::from_name(&args.scope)
+            .ok_or_else(|| anyhow::anyhow!("--scope: `{}` is not a train scope; choose expert, lora or full", args.scope))?;
+        let precision = match precisions[..] {
+            [] => Precision::Bf16,
+            [p] => p,
+            _ => bail!("bench update: one --precision (the frozen weights'), got {}", precisions.len()),
+        };
+        let n_mc = match args.n_mc[..] {
+            [] => 8,
+            [n] if n >= 1 => n,
+            _ => bail!("bench update: one --n-mc ≥ 1, got {:?}", args.n_mc),
+        };
+        let batches = if args.batches.is_empty() { vec![8] } else { args.batches.clone() };
+        return crate::bench_device::update(&args.presets, scope, precision, n_mc, &batches, args.reps, &device);
+    }
     if args.what == "precision" {
         return crate::bench_precision::run(&args.presets, args.batch, &device);
     }
@@ -143,7 +181,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         });
     }
     if args.what != "model" {
-        bail!("unknown benchmark `{}`; available: model, rl, memory, precision, device, checkpoint, libero", args.what);
+        bail!("unknown benchmark `{}`; available: model, rl, memory, precision, device, sample, update, checkpoint, libero", args.what);
     }
     println!(
         "robofft bench model — batch {}, f32 {}, {} threads, median of {} reps",

@@ -7,6 +7,7 @@ use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
 use robofft_model::flow::gaussian;
 use robofft_model::init::random_weights;
+use robofft_model::weights::Precision;
 use robofft_model::{Observation, Params, Pi0, Pi0Config};
 use robofft_rl::algorithm::{objective, MicroBatch, Models};
 use robofft_rl::config::{Algorithm, RlConfig, TrainScope};
@@ -35,7 +36,23 @@ impl UpdateBench {
     /// Random weights (θ = θ_old = θ_ref at the start, as in an iteration's first minibatch), `batch` random
     /// observations, and one Flow-SDE and one Flow-Noise rollout of them.
     pub fn new(cfg: &Pi0Config, batch: usize, scope: TrainScope, rng: &mut StdRng, device: &Device) -> Result<Self> {
-        let base = Params::new(random_weights(cfg, 0, device)?);
+        Self::with_weights(cfg, random_weights(cfg, 0, device)?, batch, scope, Precision::F32, rng, device)
+    }
+
+    /// `new` from given f32 weights, the frozen matrices stored as `precision` says (`bench update`: bf16, as
+    /// the trainer keeps them; the same weights for every micro-batch size).
+    pub fn with_weights(
+        cfg: &Pi0Config,
+        weights: std::collections::HashMap<String, Tensor>,
+        batch: usize,
+        scope: TrainScope,
+        precision: Precision,
+        rng: &mut StdRng,
+        device: &Device,
+    ) -> Result<Self> {
+        let mut base = Params::new(weights);
+        base.store_as(&|n, s| precision.storage(n, s, &|n| scope.trains(n)))?;
+        base.set_bf16_compute(precision.computes_in_bf16());
         let reference = Pi0::new(cfg, &base, device)?;
         let mut params = base.snapshot()?;
         if scope == TrainScope::Lora {

@@ -4,6 +4,7 @@
 mod checkpoints;
 mod common;
 mod faults;
+mod gpu_bench;
 mod runs;
 mod sample;
 mod tokenizer;

@@ -130,11 +130,12 @@ fn sample_reports_bad_inputs() {
 }
 
 /// `bench device` (what `scripts/bench_gpu.sh` runs first on a GPU): against itself the CPU agrees exactly for
-/// both variants and both precisions; a build without `cuda` says how to get one instead of running.
+/// both variants and all three precisions, forward (6 rows) and every trainable tensor's gradient in three
+/// scopes (18 rows); a build without `cuda` says how to get one instead of running.
 #[test]
 fn bench_device_compares_a_device_with_the_cpu() {
     let out = ok(&robofft(&["bench", "device", "--device", "cpu"]));
-    assert_eq!(out.lines().filter(|l| l.trim_end().ends_with(" ok")).count(), 6, "{out}");
+    assert_eq!(out.lines().filter(|l| l.trim_end().ends_with(" ok")).count(), 6 + 18, "{out}");
     assert!(out.contains("tiny-pi05") && out.contains("bf16"), "{out}");
     if !cfg!(feature = "cuda") {
         let e = err_of(&robofft(&["bench", "device", "--device", "cuda"]));
