@@ -8,7 +8,7 @@
 #   bench_gpu.txt   every step's output;  summary.txt  one line per step (ok / FAIL / TIMEOUT, seconds);
 #   gpu_mem.log     GPU memory every 0.2 s (nvidia-smi);  peaks.txt  the peak GPU memory of each timed row.
 # ROBOFFT: the binary (default gpu-bundle/robofft-gpu, the launcher; target/release/robofft in the dry run).
-# BENCH_BUDGET_S: seconds for all steps (default 480): each step gets at most what is left, the optional ones
+# BENCH_STEPS: which of steps 1–3 to run (default "1 2 3"). BENCH_BUDGET_S: seconds for all steps (default 480): each step gets at most what is left, the optional ones
 # are skipped when the budget is spent. Exit status: 0 when every step passed, 1 otherwise.
 # Steps (each row of the timed ones ends with `@ms START-END`, its wall-clock window):
 #   0. the machine: GPU, memory, driver, the driver's CUDA version, the bundle's build, which CUDA library the
@@ -35,6 +35,14 @@ mkdir -p "$OUTDIR"
 LOG=$OUTDIR/bench_gpu.txt SUMMARY=$OUTDIR/summary.txt MEMLOG=$OUTDIR/gpu_mem.log PEAKS=$OUTDIR/peaks.txt
 : > "$LOG"; : > "$SUMMARY"; : > "$MEMLOG"; : > "$PEAKS"
 exec > >(tee -a "$LOG") 2>&1
+tee_pid=$!
+# Ends the script once tee has written everything (the device tool collects $OUT when the command returns).
+finish() {
+  [ -n "${poller:-}" ] && kill "$poller" 2>/dev/null
+  exec 1>&- 2>&-
+  wait "$tee_pid" 2>/dev/null
+  exit "$1"
+}
 BUDGET=${BENCH_BUDGET_S:-480}
 t_start=$(date +%s)
 if [ $DRY = 1 ]; then
@@ -43,14 +51,17 @@ if [ $DRY = 1 ]; then
   UPDATE_PRESETS=tiny UPDATE_BATCHES=1,2,4 UPDATE_REPS=1
 else
   DEV=cuda R=${ROBOFFT:-gpu-bundle/robofft-gpu}
-  SAMPLE_PRESETS=pi0,pi05 SAMPLE_BATCHES=1,8,32,64 SAMPLE_REPS=5
+  SAMPLE_PRESETS=pi0,pi05 SAMPLE_BATCHES=1,8,32,64 SAMPLE_REPS=3
   UPDATE_PRESETS=pi0 UPDATE_BATCHES=8,16,32,64,128 UPDATE_REPS=2
 fi
 failed=0
 left() { echo $(( BUDGET - ($(date +%s) - t_start) )); }
+# BENCH_STEPS: the steps to run (default all: "1 2 3"; a rerun after a fix can take one, e.g. BENCH_STEPS=3).
+STEPS=" ${BENCH_STEPS:-1 2 3} "
 # step NAME CAP_S CMD...: runs CMD with at most min(CAP_S, budget left) seconds; one summary line.
 step() {
   local name=$1 cap=$2; shift 2
+  case "$STEPS" in *" ${name%%[a-z.]*} "*) ;; *) echo "== $name: not in BENCH_STEPS"; return 0 ;; esac
   local l; l=$(left)
   if [ "$l" -lt 20 ]; then
     echo "== $name: SKIPPED (budget of $BUDGET s spent)"; echo "SKIPPED  $name" >> "$SUMMARY"; failed=1; return 0
@@ -90,7 +101,7 @@ timeout 30 python3 -c 'import torch; print("python3:", torch.__version__, "CUDA"
 if ! ver=$(timeout 30 "$R" --version 2>&1); then
   echo "bench_gpu: $R does not start here: $(printf '%s' "$ver" | head -1)"
   echo "FAIL         0. the binary loads" >> "$SUMMARY"
-  exit 1
+  finish 1
 fi
 echo "binary: $R ($ver)"
 export RUST_BACKTRACE=1
@@ -130,4 +141,4 @@ AWK
 grep -a -E '^== [0-9]|@ms ' "$LOG" | awk -v memlog="$MEMLOG" "$PEAK_AWK" | tee "$PEAKS"
 echo "== summary ($(( $(date +%s) - t_start )) s in all; $OUTDIR/)"
 cat "$SUMMARY"
-exit $failed
+finish $failed

@@ -111,6 +111,9 @@ echo >> "$BUNDLE/NEEDED"
   echo "CUDA $CUDA_VERSION (nvcc $(nvcc --version | grep -o 'V[0-9.]*')), CUDA_COMPUTE_CAP=$CUDA_COMPUTE_CAP, libmoe $([ "${ROBOFFT_GPU_FULL_KERNELS:-0}" = 1 ] && echo compiled || echo 'left out (abort stubs)')"
   echo "needed: $needed"
 } > "$BUNDLE/BUILD_INFO"
+# The newest glibc symbol version the binary and the bundled libpython need: the launcher checks it first.
+objdump -T "$BUNDLE/bin/robofft" "$BUNDLE"/lib/*.so* | grep -o 'GLIBC_[0-9.]*' | sed 's/GLIBC_//' | sort -uV | tail -1 > "$BUNDLE/GLIBC"
+echo "needs glibc >= $(cat "$BUNDLE/GLIBC")" >> "$BUNDLE/BUILD_INFO"
 cat "$BUNDLE/BUILD_INFO" >&2
 size=$(du -sb "$BUNDLE" | cut -f1)
 mib=$(awk -v s="$size" 'BEGIN { printf "%.1f", s / 1048576 }')

@@ -53,7 +53,18 @@ set -e
 [ "$rc" = 127 ] && [ "$(printf '%s\n' "$out" | wc -l)" = 1 ] || fail "cuBLASLt missing: rc $rc: $out"
 case "$out" in "robofft-gpu: missing libcublasLt.so.13; looked in "*) ;; *) fail "cuBLASLt missing: $out" ;; esac
 
-# 4. The real bundle, when built, on this machine (no driver here): the one line, not a loader trace.
+# 4. A bundle linked against a newer glibc than this machine's: one line, before any library search.
+echo 9.99 > "$tmp/bundle/GLIBC"
+set +e
+out=$(launch "$tmp/pybin:/usr/bin:/bin" "$tmp/driver" --version 2>&1); rc=$?
+set -e
+[ "$rc" = 127 ] || fail "new glibc: rc $rc: $out"
+case "$out" in "robofft-gpu: this machine's glibc "*" is older than the 9.99 the bundle was linked against"*) ;; *) fail "new glibc: $out" ;; esac
+echo 2.17 > "$tmp/bundle/GLIBC"
+touch "$tmp/site/nvidia/cu13/lib/libcublasLt.so.13"
+out=$(launch "$tmp/pybin:/usr/bin:/bin" "$tmp/driver" --version 2>&1) || fail "old glibc requirement: $out"
+
+# 5. The real bundle, when built, on this machine (no driver here): the one line, not a loader trace.
 if [ -x gpu-bundle/robofft-gpu ] && ! [ -e /dev/nvidia0 ]; then
   set +e
   out=$(gpu-bundle/robofft-gpu --version 2>&1); rc=$?
