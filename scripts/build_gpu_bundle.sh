@@ -97,9 +97,13 @@ bin=$TARGET_DIR/release/robofft
 rm -rf "$BUNDLE"
 mkdir -p "$BUNDLE/bin" "$BUNDLE/lib"
 strip -o "$BUNDLE/bin/robofft" "$bin"
-libpy=$(LD_LIBRARY_PATH=$stubs ldd "$bin" | awk '/libpython/ {print $3}')
-[ -f "$libpy" ] || { echo "build_gpu_bundle: cannot find the libpython $bin links" >&2; exit 1; }
-strip --strip-unneeded -o "$BUNDLE/lib/$(basename "$libpy")" "$libpy"
+# pyo3 links the interpreter's libpython (LIBERO's workers embed it); the GPU machine's Python may be another
+# version or static, so the bundle carries it (no bench command starts the interpreter).
+if readelf -d "$bin" | grep -q 'NEEDED.*libpython'; then
+  libpy=$(LD_LIBRARY_PATH=$stubs ldd "$bin" | awk '/libpython/ {print $3}')
+  [ -f "$libpy" ] || { echo "build_gpu_bundle: cannot find the libpython $bin links (PYO3_PYTHON=$PYO3_PYTHON)" >&2; exit 1; }
+  strip --strip-unneeded -o "$BUNDLE/lib/$(basename "$libpy")" "$libpy"
+fi
 cp scripts/robofft-gpu "$BUNDLE/robofft-gpu"
 chmod +x "$BUNDLE/robofft-gpu"
 needed=$(readelf -d "$bin" | sed -n 's/.*(NEEDED).*\[\(.*\)\]/\1/p' | tr '\n' ' ')
@@ -112,7 +116,7 @@ echo >> "$BUNDLE/NEEDED"
   echo "needed: $needed"
 } > "$BUNDLE/BUILD_INFO"
 # The newest glibc symbol version the binary and the bundled libpython need: the launcher checks it first.
-objdump -T "$BUNDLE/bin/robofft" "$BUNDLE"/lib/*.so* | grep -o 'GLIBC_[0-9.]*' | sed 's/GLIBC_//' | sort -uV | tail -1 > "$BUNDLE/GLIBC"
+{ objdump -T "$BUNDLE/bin/robofft"; for f in "$BUNDLE"/lib/*; do [ -f "$f" ] && objdump -T "$f"; done; } | grep -o 'GLIBC_[0-9.]*' | sed 's/GLIBC_//' | sort -uV | tail -1 > "$BUNDLE/GLIBC"
 echo "needs glibc >= $(cat "$BUNDLE/GLIBC")" >> "$BUNDLE/BUILD_INFO"
 cat "$BUNDLE/BUILD_INFO" >&2
 size=$(du -sb "$BUNDLE" | cut -f1)
