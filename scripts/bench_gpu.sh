@@ -24,8 +24,8 @@
 #   3. real-size π0 update per chunk sample (`bench update`): RoboFFT N_mc 8 vs π_RL Flow-SDE, bf16 frozen
 #      weights, expert scope and LoRA, micro-batch 8, 16, 32, 64, 128 until one fails (the last that ran is the
 #      largest that fits of those); peak GPU memory per micro-batch from gpu_mem.log.
-#   4. lerobot's PI0Policy on the same card: only if `import lerobot` works in python3 there (its wheels and
-#      the deps the machine lacks do not fit the 64 MiB that can be carried; the step says what is missing).
+#   4. lerobot's PI0Policy on the same card: NOT run yet; the step says what is missing (the wheels would fit:
+#      the image has torch, transformers, opencv, scipy; scripts/bench_lerobot.py has no CUDA path).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 DRY=0
@@ -114,15 +114,16 @@ for scope in expert lora; do
 done
 
 echo "== 4. lerobot's PI0Policy on the same card"
-if timeout 60 python3 -c 'import lerobot, sys; print("lerobot", lerobot.__version__)' 2>/dev/null; then
-  echo "lerobot is importable here: run scripts/bench_lerobot.py against the same weights by hand (not timed by this script)"
+# The image holds torch 2.11, transformers, opencv, scipy, einops, safetensors, huggingface-hub; lerobot 0.6.1
+# itself and draccus, gymnasium, termcolor (+ their small deps) are missing: ~2.3 MB of wheels, which WOULD fit
+# the carry. Not done yet: scripts/bench_lerobot.py runs lerobot on the CPU only (device "cpu" in build_policy),
+# and the image's numpy 2.5 is outside lerobot 0.6.1's pin (numpy < 2.3). This step only reports.
+if timeout 60 python3 -c 'import lerobot; print("lerobot", lerobot.__version__, "is importable here")' 2>/dev/null; then
+  echo "lerobot: importable, but scripts/bench_lerobot.py has no CUDA path yet: not run"
 else
-  # Measured on the CPU machine with `pip download --no-deps` (Python 3.12 wheels, MiB): lerobot 0.6.1, and
-  # the largest of the deps a torch-only machine lacks. Together they exceed the 64 MiB that can be carried
-  # beside the bundle.
-  echo "lerobot: not importable in python3 here; not run: lerobot 0.6.1 needs wheels a torch-only image lacks (transformers 5.5.4, opencv-python-headless 4.13, scipy 1.18, draccus, gymnasium, ...), more than the 64 MiB carry limit beside the bundle (sizes: BENCHMARKS.md, GPU section)"
+  echo "lerobot: not importable in python3 here: not run (needs the wheels of lerobot 0.6.1, draccus, gymnasium, termcolor carried, and a CUDA path in scripts/bench_lerobot.py)"
 fi
-echo "SKIPPED      4. lerobot (not installed there)" >> "$SUMMARY"
+echo "SKIPPED      4. lerobot (no CUDA path in bench_lerobot.py yet)" >> "$SUMMARY"
 
 # Peak memory per timed row: the largest logged value inside its window.
 [ -n "${poller:-}" ] && kill "$poller" 2>/dev/null
