@@ -112,7 +112,7 @@ echo "$needed" | tr ' ' '\n' | grep -vE '^(libc|libm|libgcc_s|libstdc\+\+|libdl|
 echo >> "$BUNDLE/NEEDED"
 {
   echo "robofft $(git rev-parse --short HEAD 2>/dev/null || echo '?')$(git diff --quiet HEAD 2>/dev/null || echo '+dirty'), built $(date -u +%FT%TZ)"
-  echo "CUDA $CUDA_VERSION (nvcc $(nvcc --version | grep -o 'V[0-9.]*')), CUDA_COMPUTE_CAP=$CUDA_COMPUTE_CAP, libmoe $([ "${ROBOFFT_GPU_FULL_KERNELS:-0}" = 1 ] && echo compiled || echo 'left out (abort stubs)')"
+  echo "CUDA $CUDA_VERSION (nvcc $(nvcc --version | grep -o 'V[0-9][0-9.]*')), CUDA_COMPUTE_CAP=$CUDA_COMPUTE_CAP, libmoe $([ "${ROBOFFT_GPU_FULL_KERNELS:-0}" = 1 ] && echo compiled || echo 'left out (abort stubs)')"
   echo "needed: $needed"
 } > "$BUNDLE/BUILD_INFO"
 # The newest glibc symbol version the binary and the bundled libpython need: the launcher checks it first.
