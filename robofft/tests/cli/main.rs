@@ -5,6 +5,7 @@ mod checkpoints;
 mod common;
 mod data_loss;
 mod faults;
+mod gpu_bench;
 mod planted;
 mod runs;
 mod sample;
