@@ -76,6 +76,8 @@ pub fn run(args: SampleArgs) -> Result<()> {
     let mut params = robofft_model::Params::new(ck.load_weights_stored(&device, &|n, s| precision.storage(n, s, &|_| false))?.tensors);
     params.set_bf16_compute(precision.computes_in_bf16());
     let model = robofft_model::Pi0::new(&ck.config, &params, &device)?;
+    // A FIFO or a device as --inputs would block or spin the memory map: only a regular file is read.
+    robofft_model::fsio::check_regular(&args.inputs)?;
     let inputs = candle_core::safetensors::load(&args.inputs, &device).with_context(|| format!("reading {}", args.inputs.display()))?;
     let p = &args.inputs;
     for (k, t) in &inputs {

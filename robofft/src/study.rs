@@ -142,7 +142,7 @@ fn slug(name: &str) -> String {
 /// `iterations` and its last evaluation.
 fn read_run(dir: &Path, iterations: usize) -> Result<Option<RunResult>> {
     let path = dir.join("metrics.jsonl");
-    let Ok(text) = std::fs::read_to_string(&path) else { return Ok(None) };
+    let Ok(text) = robofft_model::fsio::read_text(&path, 1 << 30) else { return Ok(None) };
     let (mut points, mut train_s, mut upd, mut roll, mut n) = (Vec::new(), 0.0f64, 0.0f64, 0.0f64, 0.0f64);
     let (mut clip, mut kl, mut kl_ref) = (Vec::new(), Vec::new(), Vec::new());
     let mut last_it = 0;
@@ -180,7 +180,7 @@ fn read_run(dir: &Path, iterations: usize) -> Result<Option<RunResult>> {
 
 impl StudyFile {
     fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).with_context(|| format!("reading the study file {}", path.display()))?;
+        let text = robofft_model::fsio::read_text(path, 16 << 20).with_context(|| format!("reading the study file {}", path.display()))?;
         toml::from_str(&text).with_context(|| format!("{}: not a valid study file", path.display()))
     }
 

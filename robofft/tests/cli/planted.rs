@@ -180,6 +180,21 @@ fn fifos_devices_and_directories_in_place_of_files_never_hang() {
             }
         }
     }
+    // Files named on the command line: `sample --inputs`, a study file.
+    for kind in ["fifo", "dev-zero", "dir"] {
+        let p = dir.path().join(format!("named-{kind}"));
+        plant(&p, kind);
+        let out_file = dir.path().join("actions.safetensors");
+        for args in [
+            vec!["sample", "--checkpoint", ck.to_str().unwrap(), "--inputs", p.to_str().unwrap(), "--out", out_file.to_str().unwrap()],
+            vec!["study", "--config", p.to_str().unwrap()],
+        ] {
+            let out = timed(&args);
+            let e = err_of(&out);
+            assert!(e.contains("not a regular file"), "{} {kind}: {e}", args[0]);
+        }
+        assert!(!out_file.exists());
+    }
     // The run's files read by resume and export.
     let src = small_run();
     for (i, f) in [
