@@ -13,32 +13,34 @@ use rand_distr::{Distribution, Normal};
 use std::collections::HashMap;
 use std::path::Path;
 
-/// Scaled Gaussian init that keeps activations O(1) through the stack; norms and biases get small random
-/// values (not zeros/ones) so that tests exercise every parameter's effect.
+/// The (mean, std) of tensor `name`'s Gaussian init: scaled so that activations stay O(1) through the stack;
+/// norms and biases get small random values (not zeros/ones) so that tests exercise every parameter's effect.
+/// One rule for the CPU init below and for weights drawn on a device (`bench`).
+pub fn init_distribution(cfg: &Pi0Config, name: &str, shape: &[usize]) -> (f64, f64) {
+    let gemma = name.contains("language_model") || name.contains("gemma_expert");
+    if gemma && name.ends_with("norm.weight") {
+        (0.0, 0.1) // Gemma RMSNorm: zero-centred scale, used as (1 + w)
+    } else if name.contains("layer_norm") || name.contains("post_layernorm") {
+        (if name.ends_with(".weight") { 1.0 } else { 0.0 }, 0.1)
+    } else if name.ends_with(".bias") {
+        (0.0, 0.1)
+    } else if name.ends_with("embed_tokens.weight") {
+        (0.0, 1.0 / (cfg.paligemma.width as f64).sqrt())
+    } else if name.ends_with("position_embedding.weight") {
+        (0.0, 0.5)
+    } else {
+        let fan_in: usize = shape[1..].iter().product();
+        (0.0, 1.0 / (fan_in as f64).sqrt())
+    }
+}
+
+/// Random weights for `cfg` from `seed`, each tensor drawn from its [`init_distribution`].
 pub fn random_weights(cfg: &Pi0Config, seed: u64, device: &Device) -> Result<HashMap<String, Tensor>> {
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
     let mut out = HashMap::new();
     for (name, shape) in expected_tensors(cfg)? {
         let n: usize = shape.iter().product();
-        let gemma = name.contains("language_model") || name.contains("gemma_expert");
-        let (mean, std) = if gemma && name.ends_with("norm.weight") {
-            (0.0, 0.1) // Gemma RMSNorm: zero-centred scale, used as (1 + w)
-        } else if name.contains("layer_norm") || name.contains("post_layernorm") {
-            if name.ends_with(".weight") {
-                (1.0, 0.1)
-            } else {
-                (0.0, 0.1)
-            }
-        } else if name.ends_with(".bias") {
-            (0.0, 0.1)
-        } else if name.ends_with("embed_tokens.weight") {
-            (0.0, 1.0 / (cfg.paligemma.width as f64).sqrt())
-        } else if name.ends_with("position_embedding.weight") {
-            (0.0, 0.5)
-        } else {
-            let fan_in: usize = shape[1..].iter().product();
-            (0.0, 1.0 / (fan_in as f64).sqrt())
-        };
+        let (mean, std) = init_distribution(cfg, &name, &shape);
         let dist = Normal::new(mean, std).expect("valid normal");
         let v: Vec<f32> = (0..n).map(|_| dist.sample(&mut rng) as f32).collect();
         out.insert(name, Tensor::from_vec(v, shape, device)?);

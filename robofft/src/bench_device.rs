@@ -292,26 +292,23 @@ fn timed(reps: usize, device: &Device, mut f: impl FnMut() -> Result<()>) -> Res
     Ok(v[v.len() / 2])
 }
 
+/// A preset's architecture and random weights drawn on `device`, with the time it took printed.
+fn preset_on_device(preset: &str, device: &Device) -> Result<(Pi0Config, HashMap<String, Tensor>)> {
+    let cfg = Pi0Config::preset(preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}`"))?;
+    let start = now_ms();
+    let weights = device_weights(&cfg, device)?;
+    device.synchronize()?;
+    println!("  {preset:<10} f32 weights made on the device in {:.1} s", (now_ms() - start) as f64 / 1e3);
+    Ok((cfg, weights))
+}
+
 /// Random weights for `cfg` drawn ON `device` (candle's randn: cuRAND on a GPU, seconds for the real size
 /// where `init::random_weights`' one CPU thread takes minutes), with `init::random_weights`' scales: the same
 /// shapes and magnitudes, other values. For timing only.
 pub fn device_weights(cfg: &Pi0Config, device: &Device) -> Result<HashMap<String, Tensor>> {
     let mut out = HashMap::new();
     for (name, shape) in robofft_model::weights::expected_tensors(cfg)? {
-        let gemma = name.contains("language_model") || name.contains("gemma_expert");
-        let (mean, std) = if gemma && name.ends_with("norm.weight") {
-            (0.0, 0.1)
-        } else if name.contains("layer_norm") || name.contains("post_layernorm") {
-            (if name.ends_with(".weight") { 1.0 } else { 0.0 }, 0.1)
-        } else if name.ends_with(".bias") {
-            (0.0, 0.1)
-        } else if name.ends_with("embed_tokens.weight") {
-            (0.0, 1.0 / (cfg.paligemma.width as f64).sqrt())
-        } else if name.ends_with("position_embedding.weight") {
-            (0.0, 0.5)
-        } else {
-            (0.0, 1.0 / (shape[1..].iter().product::<usize>() as f64).sqrt())
-        };
+        let (mean, std) = robofft_model::init::init_distribution(cfg, &name, &shape);
         out.insert(name, Tensor::randn(mean as f32, std as f32, shape, device)?);
     }
     Ok(out)
@@ -329,11 +326,7 @@ pub fn sample(presets: &str, precisions: &[Precision], batches: &[usize], reps: 
     );
     println!("  {:<10} {:<12} {:>6} {:>12} {:>14} {:>10}  window (ms since epoch)", "model", "weights", "batch", "ms / batch", "ms / chunk", "chunks/s");
     for preset in presets.split(',').map(str::trim) {
-        let cfg = Pi0Config::preset(preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}`"))?;
-        let start = now_ms();
-        let weights = device_weights(&cfg, device)?;
-        device.synchronize()?;
-        println!("  {preset:<10} f32 weights made on the device in {:.1} s", (now_ms() - start) as f64 / 1e3);
+        let (cfg, weights) = preset_on_device(preset, device)?;
         for &precision in precisions {
             let start = now_ms();
             let mut params = Params::new(weights.clone());
@@ -394,11 +387,7 @@ pub fn update(presets: &str, scope: TrainScope, precision: Precision, n_mc: usiz
         "model", "batch", "Flow-SDE", "RoboFFT θ,old,ref", "RoboFFT θ only", "/SDE", "/SDE"
     );
     for preset in presets.split(',').map(str::trim) {
-        let cfg = Pi0Config::preset(preset).ok_or_else(|| anyhow::anyhow!("unknown preset `{preset}`"))?;
-        let start = now_ms();
-        let weights = device_weights(&cfg, device)?;
-        device.synchronize()?;
-        println!("  {preset:<10} f32 weights made on the device in {:.1} s", (now_ms() - start) as f64 / 1e3);
+        let (cfg, weights) = preset_on_device(preset, device)?;
         let mut largest = None;
         for &b in batches {
             let t0 = now_ms();
