@@ -2,6 +2,8 @@
 //! LIBERO bridge. A `VecEnv` steps a batch of environments with one action per environment. This crate is
 //! all the two sides share: the bridge sees neither the model's training nor the trainer.
 
+pub mod arena;
+
 use robofft_model::preprocess::RgbImage;
 
 /// What the policy sees of one environment, before model pre-processing.

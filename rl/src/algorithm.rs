@@ -6,7 +6,6 @@
 use crate::algorithms::{drwr::Drwr, flow_noise::FlowNoise, flow_sde::FlowSde, surrogate_ppo::SurrogatePpo};
 use crate::config::{Algorithm, RlConfig};
 use crate::pi_rl::NoiseHead;
-use crate::policy_io::PolicyIo;
 use crate::ppo::RatioStats;
 use crate::rollout::ChunkSample;
 use crate::surrogate::FrozenLosses;
@@ -14,6 +13,7 @@ use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
 use robofft_model::{Observation, Pi0, PrefixCache};
+use robofft_policy::policy_io::PolicyIo;
 
 /// One micro-batch of rollout samples as tensors, in model space.
 pub struct MicroBatch {

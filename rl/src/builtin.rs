@@ -1,17 +1,17 @@
 //! The built-in task end to end: demonstrations → BC pretraining → evaluation → RL → evaluation.
 //! Used by the learning test and by the CLI's quickstart.
 
-use crate::arena::{Arena, ArenaConfig, Demonstrator};
 use crate::config::RlConfig;
-use crate::loaded_policy::LoadedPolicy;
-use crate::policy_io::PolicyIo;
 use crate::pretrain::{collect_demos, norm_stats_from_demos, pretrain, PretrainConfig};
 use crate::rollout::{evaluate, success_rate};
 use crate::trainer::{Metrics, Trainer};
 use anyhow::Result;
 use candle_core::Device;
 use rand::SeedableRng;
+use robofft_env::arena::{Arena, ArenaConfig, Demonstrator};
 use robofft_model::{Pi0, Pi0Config};
+use robofft_policy::loaded_policy::LoadedPolicy;
+use robofft_policy::policy_io::PolicyIo;
 
 /// Held-out evaluation episodes start here (demos and training use ids far below).
 pub const EVAL_EPISODE_BASE: u64 = 1 << 50;

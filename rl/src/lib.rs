@@ -1,10 +1,11 @@
 //! RoboFFT: forward-process PPO for π0 (the flow-matching loss as a surrogate log-likelihood), the π_RL
 //! baselines beside it on the same buffer, critic and GAE, and a fast built-in task that proves learning.
 //!
-//! The environment interface (`VecEnv`, observations, episode records) is the `robofft_env` crate.
+//! The environment interface (`VecEnv`, observations, episode records) and the built-in task (`arena`) are the
+//! `robofft_env` crate; the policy bundle and its I/O conventions are `robofft_policy`.
 //! Where each idea of the paper lives: the surrogate ratio and KL in `surrogate.rs`, the clipped objective
 //! in `ppo.rs`, GAE in `gae.rs`, the value head in `critic.rs`, Flow-SDE / Flow-Noise in `pi_rl.rs`, the
-//! loop in `trainer.rs`, data collection in `rollout.rs`, the built-in task in `arena.rs`, behaviour-cloning
+//! loop in `trainer.rs`, data collection in `rollout.rs`, behaviour-cloning
 //! pretraining in `pretrain.rs`.
 
 // The π_RL kernels and the rollout take the tensors of their formula explicitly (model, cache, state, chain
@@ -13,18 +14,15 @@
 
 pub mod algorithm;
 pub mod algorithms;
-pub mod arena;
 pub mod builtin;
 pub mod config;
 pub mod critic;
 pub mod gae;
 pub mod interrupt;
-pub mod loaded_policy;
 pub mod memory;
 pub mod metrics;
 pub mod optim;
 pub mod pi_rl;
-pub mod policy_io;
 pub mod ppo;
 pub mod pretrain;
 pub mod rollout;

@@ -3,18 +3,18 @@
 //! Norm stats are computed from the demonstrations (mean/std of state and of the env action dims), as
 //! openpi's `compute_norm_stats` does, and stored with the checkpoint.
 
-use crate::arena::{Arena, ArenaConfig, ArenaEpisode, Demonstrator};
 use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
-use crate::policy_io::PolicyIo;
 use crate::surrogate::element_weights;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
+use robofft_env::arena::{Arena, ArenaConfig, ArenaEpisode, Demonstrator};
 use robofft_env::EnvObservation;
 use robofft_model::flow::{flow_matching_loss, gaussian, sample_pi0_time};
 use robofft_model::norm_stats::{NormStats, Stats};
 use robofft_model::{Params, Pi0, Pi0Config};
+use robofft_policy::policy_io::PolicyIo;
 
 /// One demonstration sample: the observation and the next `horizon` environment actions.
 #[derive(Clone)]

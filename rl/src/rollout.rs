@@ -6,7 +6,6 @@ use crate::config::{RolloutConfig, RolloutSampler};
 use crate::critic::{value_features, ValueHead};
 use crate::gae::{chunk_advantage, ChunkStep};
 use crate::pi_rl::{flow_noise_rollout, flow_sde_rollout, NoiseHead};
-use crate::policy_io::PolicyIo;
 use crate::surrogate::element_weights;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
@@ -15,6 +14,7 @@ pub use robofft_env::{success_rate, EpisodeRecord};
 use robofft_env::{EnvObservation, VecEnv};
 use robofft_model::flow::{gaussian, sample_with_cache, Sampler};
 use robofft_model::Pi0;
+use robofft_policy::policy_io::PolicyIo;
 
 /// One policy call of one environment.
 #[derive(Debug, Clone)]

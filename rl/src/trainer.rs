@@ -8,7 +8,6 @@ use crate::critic::{value_features, value_loss, ValueHead};
 use crate::gae::{explained_variance, normalize};
 use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
 use crate::pi_rl::NoiseHead;
-use crate::policy_io::PolicyIo;
 use crate::ppo::RatioStats;
 use crate::rollout::{collect, compute_advantages, ChunkSample, Policy};
 use crate::surrogate::FrozenLosses;
@@ -18,6 +17,7 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use robofft_env::VecEnv;
 use robofft_model::{Params, Pi0};
+use robofft_policy::policy_io::PolicyIo;
 use std::collections::BTreeMap;
 use std::time::Instant;
 

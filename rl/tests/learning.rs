@@ -11,10 +11,10 @@
 //! One RL run per test, so that libtest's two threads share them evenly on 2 cores (tests start in name order).
 
 use candle_core::Device;
+use robofft_env::arena::Demonstrator;
 use robofft_model::{Pi0, Pi0Config};
-use robofft_rl::arena::Demonstrator;
+use robofft_policy::loaded_policy::LoadedPolicy;
 use robofft_rl::builtin::{eval_success, finetune_builtin, pretrain_builtin};
-use robofft_rl::loaded_policy::LoadedPolicy;
 use robofft_rl::pretrain::PretrainConfig;
 use robofft_rl::RlConfig;
 use std::path::Path;

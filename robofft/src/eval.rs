@@ -3,14 +3,14 @@
 //! fixed seeds. Prints a per-task success table and writes `eval_info.json` (lerobot's layout: per_task,
 //! per_group, overall) and up to N videos per task.
 
-use crate::policy::resolve_policy;
 use crate::video::write_video;
 use anyhow::{ensure, Context, Result};
+use robofft_policy::resolve::resolve_policy;
 
 use rand::SeedableRng;
 use robofft_libero_bridge::{EvalSettings, LiberoConfig, LiberoEnv, StepLimit, Suite};
 use robofft_model::Pi0;
-use robofft_rl::policy_io::PolicyIo;
+use robofft_policy::policy_io::PolicyIo;
 use robofft_rl::rollout::evaluate;
 use serde_json::json;
 use std::collections::HashSet;
@@ -85,7 +85,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         Some(t) => parse_tasks(t)?,
         None => (0..suite.num_tasks()).collect(),
     };
-    let precision = crate::policy::parse_precision(&args.precision)?;
+    let precision = robofft_policy::resolve::parse_precision(&args.precision)?;
     let mut policy = resolve_policy(&args.checkpoint, &args.revision, args.tokenizer.as_deref(), 0, &dev, &|n, s| precision.storage(n, s, &|_| false))?;
     policy.params.set_bf16_compute(precision.computes_in_bf16());
     if let Some(d) = args.delta_actions {

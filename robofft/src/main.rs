@@ -12,7 +12,6 @@ mod eval;
 mod export;
 mod finetune;
 mod plots;
-mod policy;
 mod pretrain_cmd;
 mod progress;
 mod quickstart;
@@ -20,7 +19,6 @@ mod run_config;
 mod run_dir;
 mod runner;
 mod sample;
-mod scratch;
 mod study;
 mod tokenize;
 mod video;
@@ -138,7 +136,7 @@ fn run() -> Result<()> {
             println!("wrote a random-weight checkpoint ({} layout) to {}", layout.name(), out.display());
             Ok(())
         }
-        Command::Info { checkpoint, revision } => info(&policy::resolve_checkpoint_dir(&checkpoint, &revision)?),
+        Command::Info { checkpoint, revision } => info(&robofft_policy::resolve::resolve_checkpoint_dir(&checkpoint, &revision)?),
         Command::Sample(args) => sample::run(args),
         Command::Tokenize(args) => tokenize::run(args),
         Command::Bench(args) => bench::run(args),

@@ -3,11 +3,11 @@
 
 use anyhow::{bail, Context, Result};
 use candle_core::DType;
+use robofft_env::arena::Demonstrator;
 use robofft_model::weights::Layout;
 use robofft_model::{Pi0, Pi0Config};
-use robofft_rl::arena::Demonstrator;
+use robofft_policy::loaded_policy::LoadedPolicy;
 use robofft_rl::builtin::{eval_success, pretrain_builtin_with_progress};
-use robofft_rl::loaded_policy::LoadedPolicy;
 use robofft_rl::pretrain::PretrainConfig;
 use std::path::PathBuf;
 

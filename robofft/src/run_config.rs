@@ -64,7 +64,7 @@ pub struct PolicySection {
 
 impl PolicySection {
     /// Applies the overrides to a loaded policy's I/O.
-    pub fn apply(&self, io: &mut robofft_rl::policy_io::PolicyIo) {
+    pub fn apply(&self, io: &mut robofft_policy::policy_io::PolicyIo) {
         if let Some(n) = self.normalization {
             io.norm_mode = n;
         }

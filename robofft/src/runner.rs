@@ -5,20 +5,20 @@
 //! parses arguments, prepares the run directory and turns Ctrl-C into a stop request.
 
 use crate::eval::evaluate_libero;
-use crate::policy::resolve_policy;
 use crate::run_config::{EnvKind, RunConfig};
 use crate::run_dir::RunDir;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
+use robofft_env::arena::{Arena, Demonstrator};
 use robofft_env::VecEnv;
 use robofft_libero_bridge::{LiberoConfig, LiberoEnv, StepLimit};
 use robofft_model::checkpoint::Checkpoint;
 use robofft_model::delta::BaseRef;
 use robofft_model::weights::Layout;
 use robofft_model::Pi0Config;
-use robofft_rl::arena::{Arena, Demonstrator};
+use robofft_policy::loaded_policy::LoadedPolicy;
+use robofft_policy::resolve::resolve_policy;
 use robofft_rl::builtin::{arena_config, eval_success, pretrain_builtin_with_progress};
-use robofft_rl::loaded_policy::LoadedPolicy;
 use robofft_rl::metrics::{self as key, Metrics};
 use robofft_rl::pretrain::PretrainConfig;
 use robofft_rl::Trainer;

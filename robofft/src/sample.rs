@@ -71,7 +71,7 @@ pub fn run(args: SampleArgs) -> Result<()> {
         bail!("--eta = {} is out of range (≥ 0, finite)", args.eta);
     }
     let device = crate::device::parse(&args.device)?;
-    let precision = crate::policy::parse_precision(&args.precision)?;
+    let precision = robofft_policy::resolve::parse_precision(&args.precision)?;
     let ck = Checkpoint::open(&args.checkpoint)?;
     let mut params = robofft_model::Params::new(ck.load_weights_stored(&device, &|n, s| precision.storage(n, s, &|_| false))?.tensors);
     params.set_bf16_compute(precision.computes_in_bf16());

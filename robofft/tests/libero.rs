@@ -179,7 +179,7 @@ fn tiny_pi0_drives_real_libero_through_the_rollout() {
     use candle_core::Device;
     use rand::SeedableRng;
     use robofft_model::{Pi0, Pi0Config};
-    use robofft_rl::loaded_policy::LoadedPolicy;
+    use robofft_policy::loaded_policy::LoadedPolicy;
     use robofft_rl::rollout::{evaluate, success_rate};
 
     let mcfg = Pi0Config::tiny();
@@ -321,7 +321,7 @@ fn libero_smoke_config_runs_finetuning_end_to_end() {
 fn delta_actions_follow_openpi_pi0_libero_on_real_libero() {
     use candle_core::{Device, Tensor};
     use robofft_model::norm_stats::{NormMode, NormStats, Stats};
-    use robofft_rl::loaded_policy::LoadedPolicy;
+    use robofft_policy::loaded_policy::LoadedPolicy;
 
     // A tiny π0 checkpoint laid out as openpi's LIBERO export: norm stats under physical-intelligence/libero.
     let dir = tempfile::tempdir().unwrap();

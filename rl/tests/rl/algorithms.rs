@@ -1,6 +1,6 @@
 use super::common::*;
+use robofft_policy::loaded_policy::LoadedPolicy;
 use robofft_rl::builtin::arena_config;
-use robofft_rl::loaded_policy::LoadedPolicy;
 use robofft_rl::trainer::Trainer;
 use robofft_rl::RlConfig;
 

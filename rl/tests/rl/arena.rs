@@ -14,7 +14,7 @@ fn arena_rewards_success_and_truncates() -> R<()> {
     let (colour, pos) = ep.targets[ep.goal];
     let px = |v: f32| ((v + 1.0) * 0.5 * 55.0).round() as usize;
     let i = (px(pos[1]) * 56 + px(pos[0])) * 3;
-    assert_eq!(&o.images[0].data[i..i + 3], &robofft_rl::arena::COLOURS[colour].1);
+    assert_eq!(&o.images[0].data[i..i + 3], &robofft_env::arena::COLOURS[colour].1);
     // Heading straight for the goal succeeds, with reward 1 and termination.
     env.reset(1, 6)?;
     let goal = env.episodes[1].goal_position();

@@ -3,12 +3,12 @@
 
 pub use candle_core::{DType, Device, Tensor, Var};
 pub use rand::SeedableRng;
+pub use robofft_env::arena::{Arena, ArenaConfig, ArenaEpisode, Demonstrator};
 pub use robofft_env::VecEnv;
 pub use robofft_model::flow::gaussian;
 pub use robofft_model::init::random_weights;
 pub use robofft_model::weights::is_action_expert_param;
 pub use robofft_model::{Observation, Params, Pi0, Pi0Config};
-pub use robofft_rl::arena::{Arena, ArenaConfig, ArenaEpisode, Demonstrator};
 pub use robofft_rl::config::{KlEstimator, TimeSampling};
 pub use robofft_rl::critic::value_loss;
 pub use robofft_rl::gae::{chunk_advantage, ChunkStep};

@@ -4,7 +4,7 @@
 
 use candle_core::Device;
 use robofft_model::host::to_vec1;
-use robofft_rl::loaded_policy::LoadedPolicy;
+use robofft_policy::loaded_policy::LoadedPolicy;
 use std::path::Path;
 
 const ARENA_BC: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc");

@@ -2,10 +2,10 @@
 //! cache), `builtin:tiny`, or `builtin:arena_bc` (the committed 44 % BC checkpoint, compiled in).
 //! Each resolves to one `LoadedPolicy` (weights, architecture, tokenizer, norm stats).
 
+use crate::loaded_policy::LoadedPolicy;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use robofft_model::Pi0Config;
-use robofft_rl::loaded_policy::LoadedPolicy;
 use std::path::{Path, PathBuf};
 
 const ARENA_BC_FILES: [(&str, &[u8]); 5] = [

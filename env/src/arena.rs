@@ -6,10 +6,10 @@
 //!
 //! It runs in microseconds per step, so learning can be shown in CI where real LIBERO (≈4 steps/s) cannot.
 
+use crate::{EnvObservation, StepOutcome, VecEnv};
 use rand::seq::SliceRandom;
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, Normal};
-use robofft_env::{EnvObservation, StepOutcome, VecEnv};
 use robofft_model::preprocess::RgbImage;
 
 pub const COLOURS: [(&str, [u8; 3]); 4] = [("red", [230, 40, 40]), ("green", [40, 200, 60]), ("blue", [50, 90, 240]), ("yellow", [235, 220, 40])];
