@@ -138,6 +138,7 @@ impl LoadedPolicy {
 
     /// Writes `params` (the current values of this policy's weights) with this policy's tokenizer and norm
     /// stats as an inference checkpoint directory.
+    #[allow(clippy::too_many_arguments)]
     pub fn write(&self, dir: &Path, params: &Params, layout: Layout, dtype: DType, asset_id: &str, n_action_steps: usize, replace: bool) -> Result<()> {
         // A trainable tensor's values are read where they are: no snapshot copy of the model.
         self.write_weights(dir, WeightsOut::Tensors(params.tensors()), layout, dtype, asset_id, n_action_steps, replace)

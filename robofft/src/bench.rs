@@ -118,7 +118,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     if args.batch == 0 || args.reps == 0 || args.steps == 0 {
         bail!("--batch, --reps and --steps must be ≥ 1 (got {}, {}, {})", args.batch, args.reps, args.steps);
     }
-    let device = crate::device::parse(&args.device)?;
+    let device = robofft_run::device::parse(&args.device)?;
     if args.what == "rl" {
         return bench_rl(&args, &device);
     }
@@ -286,7 +286,7 @@ fn bench_checkpoint(dir: &std::path::Path, args: &BenchArgs, device: &Device) ->
         loss.per_sample.mean_all()?.backward()?;
         Ok(())
     })?;
-    let peak_kb = crate::bench_memory::status_kb("VmHWM:").map_or(f64::NAN, |kb| kb as f64);
+    let peak_kb = robofft_run::memory::status_kb("VmHWM:").map_or(f64::NAN, |kb| kb as f64);
     println!(
         "{}",
         serde_json::json!({"impl": "robofft", "batch": b, "threads": candle_core::utils::get_num_threads(), "sample_ms": sample_s * 1e3, "loss_fwd_bwd_ms": loss_s * 1e3, "peak_rss_mib": peak_kb / 1024.0})

@@ -11,17 +11,7 @@ use candle_core::Device;
 use rand::SeedableRng;
 use robofft_model::config::{GemmaConfig, Pi0Config};
 use robofft_model::weights::{expected_tensors, is_action_expert_param};
-
-pub fn status_kb(field: &str) -> Result<u64> {
-    let s = std::fs::read_to_string("/proc/self/status")?;
-    let line = s.lines().find(|l| l.starts_with(field)).with_context(|| format!("no {field} in /proc/self/status"))?;
-    Ok(line.split_whitespace().nth(1).context("malformed status line")?.parse()?)
-}
-
-/// Resets this process's peak resident set (VmHWM) to its current size (Linux ≥ 4.0).
-pub fn reset_peak() -> Result<()> {
-    std::fs::write("/proc/self/clear_refs", "5").context("resetting the peak RSS (/proc/self/clear_refs)")
-}
+use robofft_run::memory::{reset_peak, status_kb};
 
 /// One case, run in this (child) process: prints `setup_kb peak_kb`. Cases: `flow_sde`, `robofft<N_mc>`
 /// (the paper's VLA settings), each the trainer's own objective with a separate θ_old pass.

@@ -2,11 +2,11 @@
 //! checkpoint directory in lerobot's or openpi's key layout (config.json, model.safetensors, tokenizer.json,
 //! norm stats under assets/), loadable by lerobot/openpi and by robofft itself.
 
-use crate::run_dir::RunDir;
 use anyhow::{bail, Context, Result};
 use candle_core::DType;
 use robofft_model::owned;
 use robofft_model::weights::Layout;
+use robofft_run::run_dir::RunDir;
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]

@@ -7,27 +7,18 @@ mod bench_memory;
 mod bench_precision;
 mod bench_update;
 mod convert;
-mod device;
-mod eval;
 mod export;
-mod finetune;
-mod plots;
 mod pretrain_cmd;
-mod progress;
 mod quickstart;
-mod run_config;
-mod run_dir;
-mod runner;
 mod sample;
-mod study;
 mod tokenize;
-mod video;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
 use robofft_model::checkpoint::Checkpoint;
 use robofft_model::config::Pi0Config;
 use robofft_model::weights::{self, Layout};
+use robofft_run::{eval, finetune, study};
 use std::path::PathBuf;
 
 #[derive(Parser)]

@@ -60,26 +60,8 @@ pub struct PretrainArgs {
     force: bool,
 }
 
-/// The behaviour-cloning values both `robofft pretrain` and a run's `[pretrain]` take; the error starts with
-/// the key.
-pub fn check_bc_values(steps: usize, demos: usize, batch_size: usize, lr: f64) -> std::result::Result<(), String> {
-    if steps == 0 {
-        return Err("steps = 0 is out of range (≥ 1)".into());
-    }
-    if demos == 0 {
-        return Err("demos = 0 is out of range (≥ 1)".into());
-    }
-    if !(1..=4096).contains(&batch_size) {
-        return Err(format!("batch_size = {batch_size} is out of range (1 to 4096)"));
-    }
-    if !(lr > 0.0 && lr.is_finite()) {
-        return Err(format!("lr = {lr} is out of range (> 0)"));
-    }
-    Ok(())
-}
-
 pub fn run(a: PretrainArgs) -> Result<()> {
-    check_bc_values(a.steps, a.demos, a.batch_size, a.lr).map_err(|e| anyhow::anyhow!("--{}", e.replace('_', "-")))?;
+    robofft_run::run_config::check_bc_values(a.steps, a.demos, a.batch_size, a.lr).map_err(|e| anyhow::anyhow!("--{}", e.replace('_', "-")))?;
     if !(0.0..=1.0).contains(&a.p_hesitant) {
         bail!("--p-hesitant = {} is out of range ([0, 1])", a.p_hesitant);
     }
@@ -88,8 +70,8 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     }
     // Checked before minutes of training, and again when writing (the directory may change meanwhile).
     crate::export::check_out_dir(&a.out, a.force)?;
-    let dev = crate::device::parse(&a.device)?;
-    crate::finetune::install_stop_handler();
+    let dev = robofft_run::device::parse(&a.device)?;
+    robofft_run::finetune::install_stop_handler();
     // With --init, the checkpoint's tokenizer (its bytes) and norm stats travel with the policy.
     let init = match &a.init {
         Some(dir) => Some(LoadedPolicy::from_dir(dir, &dev).with_context(|| format!("--init {}", dir.display()))?),
@@ -98,7 +80,7 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     let pcfg = PretrainConfig { steps: a.steps, batch_size: a.batch_size, lr: a.lr, seed: a.seed, ..Default::default() };
     let t0 = std::time::Instant::now();
     let demo = Demonstrator { p_hesitant: a.p_hesitant, hesitant_speed: a.hesitant_speed, hesitant_wait: a.hesitant_wait, ..Default::default() };
-    let bar = crate::progress::steps_bar(a.steps as u64, "BC");
+    let bar = robofft_run::progress::steps_bar(a.steps as u64, "BC");
     let mut model_cfg = match (&a.preset, &init) {
         (Some(p), _) => Pi0Config::preset(p).with_context(|| format!("--preset `{p}` is not one of {:?}", Pi0Config::PRESETS))?,
         (None, Some(init)) => init.cfg().clone(),

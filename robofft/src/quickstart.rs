@@ -3,9 +3,9 @@
 //! (`builtin:arena_bc`, compiled in) finetuned with RoboFFT, a before/after held-out success table, and the
 //! finetuned checkpoint exported.
 
-use crate::run_config::RunConfig;
-use crate::run_dir::{utc_timestamp, RunDir};
 use anyhow::Result;
+use robofft_run::run_config::RunConfig;
+use robofft_run::run_dir::{utc_timestamp, RunDir};
 use std::path::PathBuf;
 
 const QUICKSTART_TOML: &str = include_str!("../../configs/quickstart.toml");
@@ -30,7 +30,7 @@ pub fn run(args: QuickstartArgs) -> Result<()> {
     let rd = RunDir { root: root.clone() };
     let lock = rd.lock()?;
     rd.mark()?;
-    crate::finetune::run_in(cfg, rd, false, lock)?;
+    robofft_run::finetune::run_in(cfg, rd, false, lock)?;
     crate::export::export_run(&root, None, &args.out, robofft_model::weights::Layout::Lerobot, candle_core::DType::F32, true)?;
     println!("exported the finetuned policy to {} (lerobot layout); run directory {}", args.out.display(), root.display());
     Ok(())

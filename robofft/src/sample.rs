@@ -70,7 +70,7 @@ pub fn run(args: SampleArgs) -> Result<()> {
     if !(args.eta >= 0.0 && args.eta.is_finite()) {
         bail!("--eta = {} is out of range (≥ 0, finite)", args.eta);
     }
-    let device = crate::device::parse(&args.device)?;
+    let device = robofft_run::device::parse(&args.device)?;
     let precision = robofft_policy::resolve::parse_precision(&args.precision)?;
     let ck = Checkpoint::open(&args.checkpoint)?;
     let mut params = robofft_model::Params::new(ck.load_weights_stored(&device, &|n, s| precision.storage(n, s, &|_| false))?.tensors);

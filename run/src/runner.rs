@@ -457,12 +457,12 @@ impl Run {
             self.record(&m, &eval)?;
             if it.is_multiple_of(self.cfg.run.save_every) || last || stopping {
                 // The save's own peak, beside the iteration's: a save must never be what runs out of memory.
-                let iteration_peak = crate::bench_memory::status_kb("VmHWM:").ok();
-                let before = crate::bench_memory::status_kb("VmRSS:").ok();
-                let reset = crate::bench_memory::reset_peak().is_ok();
+                let iteration_peak = crate::memory::status_kb("VmHWM:").ok();
+                let before = crate::memory::status_kb("VmRSS:").ok();
+                let reset = crate::memory::reset_peak().is_ok();
                 let t0 = std::time::Instant::now();
                 let dir = self.checkpoint()?;
-                let save_peak = crate::bench_memory::status_kb("VmHWM:").ok().filter(|_| reset);
+                let save_peak = crate::memory::status_kb("VmHWM:").ok().filter(|_| reset);
                 let gb = |kb: Option<u64>| kb.map_or("?".to_string(), |kb| format!("{:.2} GB", kb as f64 / 1e6));
                 println!(
                     "[finetune] saved {} ({:.1} MB) in {:.1} s; RSS {} before the save, peak {} while saving, peak {} in the iterations before",
@@ -473,7 +473,7 @@ impl Run {
                     gb(save_peak),
                     gb(iteration_peak)
                 );
-                let _ = crate::bench_memory::reset_peak();
+                let _ = crate::memory::reset_peak();
                 if stopping {
                     self.say_interrupted(&format!("after iteration {it}, saved as {}", dir.display()));
                     return Ok(Ended::Stopped);

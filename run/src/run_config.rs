@@ -91,7 +91,7 @@ pub struct PretrainSection {
 
 impl PretrainSection {
     pub fn validate(&self) -> Result<()> {
-        crate::pretrain_cmd::check_bc_values(self.steps, self.demos, self.batch_size, self.lr).map_err(|e| anyhow::anyhow!("pretrain.{e}"))
+        check_bc_values(self.steps, self.demos, self.batch_size, self.lr).map_err(|e| anyhow::anyhow!("pretrain.{e}"))
     }
 }
 
@@ -388,6 +388,24 @@ impl RunConfig {
         }
         Ok(format!("# Resolved robofft run config (preset expanded, --set applied). `robofft finetune --resume` reads it.\n{}", toml::to_string_pretty(&t)?))
     }
+}
+
+/// The behaviour-cloning values both `robofft pretrain` and a run's `[pretrain]` take; the error starts with
+/// the key.
+pub fn check_bc_values(steps: usize, demos: usize, batch_size: usize, lr: f64) -> std::result::Result<(), String> {
+    if steps == 0 {
+        return Err("steps = 0 is out of range (≥ 1)".into());
+    }
+    if demos == 0 {
+        return Err("demos = 0 is out of range (≥ 1)".into());
+    }
+    if !(1..=4096).contains(&batch_size) {
+        return Err(format!("batch_size = {batch_size} is out of range (1 to 4096)"));
+    }
+    if !(lr > 0.0 && lr.is_finite()) {
+        return Err(format!("lr = {lr} is out of range (> 0)"));
+    }
+    Ok(())
 }
 
 #[cfg(test)]
