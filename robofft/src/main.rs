@@ -1,11 +1,5 @@
 //! `robofft`: finetune π0-style VLA policies with forward-process RL, evaluate them on LIBERO.
 
-mod bench;
-mod bench_device;
-mod bench_libero;
-mod bench_memory;
-mod bench_precision;
-mod bench_update;
 mod convert;
 mod export;
 mod pretrain_cmd;
@@ -60,7 +54,7 @@ enum Command {
     /// Show what the policy's tokenizer makes of a text: ids, pieces, and the exact π0 prompt.
     Tokenize(tokenize::TokenizeArgs),
     /// Benchmarks, printed as ratios measured side by side in one run.
-    Bench(bench::BenchArgs),
+    Bench(robofft_bench::bench::BenchArgs),
     /// Arms (algorithms, ablation settings) × seeds from one base config, each a finetune run, then one table
     /// and one plot of held-out success against env steps and training seconds (`configs/study_*.toml`).
     Study(study::StudyArgs),
@@ -130,7 +124,7 @@ fn run() -> Result<()> {
         Command::Info { checkpoint, revision } => info(&robofft_policy::resolve::resolve_checkpoint_dir(&checkpoint, &revision)?),
         Command::Sample(args) => sample::run(args),
         Command::Tokenize(args) => tokenize::run(args),
-        Command::Bench(args) => bench::run(args),
+        Command::Bench(args) => robofft_bench::bench::run(args),
         Command::Study(args) => study::run(args),
         Command::Quickstart(args) => quickstart::run(args),
         Command::Finetune(args) => finetune::run(args),
