@@ -10,6 +10,8 @@ use robofft_model::flow::{flow_matching_loss, gaussian, sample_actions, time_gri
 use robofft_model::init::random_weights;
 use robofft_model::weights::{is_action_expert_param, Precision};
 use robofft_model::{Observation, Params, Pi0, Pi0Config};
+use robofft_run::choices::PrecisionArg;
+use robofft_run::device::DeviceSpec;
 use std::time::Instant;
 
 #[derive(clap::Args)]
@@ -45,7 +47,7 @@ pub struct BenchArgs {
     fast_render: bool,
     /// model, rl, checkpoint: `cpu`, `cuda` or `cuda:N` (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
-    device: String,
+    device: DeviceSpec,
     /// checkpoint: the checkpoint directory to time (the robofft side of `scripts/bench_lerobot.sh`).
     #[arg(long)]
     checkpoint: Option<std::path::PathBuf>,
@@ -65,7 +67,7 @@ pub struct BenchArgs {
     /// sample: comma-separated precisions (`f32`, `bf16`, `bf16-compute`; default f32,bf16-compute); update:
     /// the frozen weights' (default bf16).
     #[arg(long, value_delimiter = ',')]
-    precision: Vec<String>,
+    precision: Vec<PrecisionArg>,
     /// memory-case (internal): the update to run.
     #[arg(long, default_value = "robofft8", hide = true)]
     case: String,
@@ -118,7 +120,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
     if args.batch == 0 || args.reps == 0 || args.steps == 0 {
         bail!("--batch, --reps and --steps must be ≥ 1 (got {}, {}, {})", args.batch, args.reps, args.steps);
     }
-    let device = robofft_run::device::parse(&args.device)?;
+    let device = args.device.open()?;
     if args.what == "rl" {
         return bench_rl(&args, &device);
     }
@@ -130,11 +132,7 @@ pub fn run(args: BenchArgs) -> Result<()> {
         return crate::bench_device::run(&device);
     }
     if args.what == "sample" || args.what == "update" {
-        let precisions = args
-            .precision
-            .iter()
-            .map(|p| Precision::parse(p.trim()).ok_or_else(|| anyhow::anyhow!("--precision: `{p}` is not one of f32, bf16, bf16-compute")))
-            .collect::<Result<Vec<_>>>()?;
+        let precisions: Vec<Precision> = args.precision.iter().map(|&p| p.into()).collect();
         if args.batches.contains(&0) {
             bail!("--batches: every batch must be ≥ 1 (got {:?})", args.batches);
         }

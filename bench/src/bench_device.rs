@@ -87,8 +87,7 @@ fn forward(device: &Device) -> Result<Vec<String>> {
         for precision in [Precision::F32, Precision::Bf16, Precision::Bf16Compute] {
             let mut params = Params::new(weights.clone());
             // Every matrix of the model counts as frozen here: the most bf16 storage there can be.
-            params.store_as(&|name, shape| precision.storage(name, shape, &|_| false))?;
-            params.set_bf16_compute(precision.computes_in_bf16());
+            robofft_policy::resolve::apply_precision(&mut params, precision, &|_| false)?;
             let (a_cpu, v_cpu) = run_on(&cfg, &params, &obs, &noise, &x_t, &t, &Device::Cpu)?;
             let (a_dev, v_dev) = run_on(&cfg, &params, &obs, &noise, &x_t, &t, device)?;
             let (da, dv) = (max_diff(&a_cpu, &a_dev)?, max_diff(&v_cpu, &v_dev)?);
@@ -118,8 +117,7 @@ fn trainable_model(
         params.add_lora(moved(lora)?, LoraConfig::default().alpha);
     }
     // Frozen matrices in bf16 as the trainer keeps them; the trained tensors stay f32 masters.
-    params.store_as(&|name, shape| precision.storage(name, shape, &|n| scope.trains(n)))?;
-    params.set_bf16_compute(precision.computes_in_bf16());
+    robofft_policy::resolve::apply_precision(&mut params, precision, &|n| scope.trains(n))?;
     let vars = params.make_trainable(|n| scope.trains(n))?;
     Ok((Pi0::new(cfg, &params, device)?, vars))
 }
@@ -330,8 +328,7 @@ pub fn sample(presets: &str, precisions: &[Precision], batches: &[usize], reps: 
         for &precision in precisions {
             let start = now_ms();
             let mut params = Params::new(weights.clone());
-            params.store_as(&|name, shape| precision.storage(name, shape, &|_| false))?;
-            params.set_bf16_compute(precision.computes_in_bf16());
+            robofft_policy::resolve::apply_precision(&mut params, precision, &|_| false)?;
             let model = Pi0::new(&cfg, &params, device)?;
             drop(params);
             device.synchronize()?;

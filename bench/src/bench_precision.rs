@@ -24,8 +24,7 @@ struct Outcome {
 
 fn measure(cfg: &Pi0Config, precision: Precision, batch: usize, device: &Device) -> Result<Outcome> {
     let mut params = Params::new(random_weights(cfg, 0, device)?);
-    params.store_as(&|n, s| precision.storage(n, s, &is_action_expert_param))?;
-    params.set_bf16_compute(precision.computes_in_bf16());
+    robofft_policy::resolve::apply_precision(&mut params, precision, &is_action_expert_param)?;
     let vars = params.make_trainable(is_action_expert_param)?;
     let weight_bytes = params.tensors().values().map(|t| t.elem_count() * t.dtype().size_in_bytes()).sum();
     let model = Pi0::new(cfg, &params, device)?;

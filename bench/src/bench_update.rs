@@ -51,8 +51,7 @@ impl UpdateBench {
         device: &Device,
     ) -> Result<Self> {
         let mut base = Params::new(weights);
-        base.store_as(&|n, s| precision.storage(n, s, &|n| scope.trains(n)))?;
-        base.set_bf16_compute(precision.computes_in_bf16());
+        robofft_policy::resolve::apply_precision(&mut base, precision, &|n| scope.trains(n))?;
         let reference = Pi0::new(cfg, &base, device)?;
         let mut params = base.snapshot()?;
         if scope == TrainScope::Lora {

@@ -5,6 +5,7 @@
 use crate::config::Pi0Config;
 use crate::delta::{self, BaseRef};
 use crate::error::{io_err, Error, Result};
+use crate::fsio::write_atomic;
 use crate::norm_stats::{NormMode, NormStats};
 use crate::owned;
 use crate::params::Params;
@@ -119,28 +120,6 @@ pub fn mask_name(mask: &[bool]) -> String {
     } else {
         format!("dims {} relative to the state", dims.join(","))
     }
-}
-
-/// Writes `bytes` to `path` through a temp file in the same directory and a rename, so a crash leaves either
-/// the old file or the new one, never half of one. The temp file is created new (`O_EXCL`: a link planted
-/// under its name is never written through) and the rename replaces a link at `path` itself, not its target.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    use std::io::Write;
-    let tmp = weights::tmp_path(path);
-    // A leftover of a process that had this pid: removing a link removes the link, not what it points to.
-    if std::fs::symlink_metadata(&tmp).is_ok_and(|m| !m.is_dir()) {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    let write = || -> std::io::Result<()> {
-        let mut f = std::fs::OpenOptions::new().write(true).create_new(true).open(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_data()
-    };
-    if let Err(e) = write() {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(Error::Io { path: tmp, io: e });
-    }
-    std::fs::rename(&tmp, path).map_err(io_err(path))
 }
 
 /// Every place the sources put norm stats, in this order: `<dir>/norm_stats.json`; openpi's

@@ -72,7 +72,7 @@ impl BaseRef {
     }
 
     pub fn write(&self, dir: &Path) -> Result<()> {
-        crate::checkpoint::write_atomic(&dir.join(BASE_FILE), serde_json::to_string_pretty(self).expect("serialisable").as_bytes())
+        crate::fsio::write_atomic(&dir.join(BASE_FILE), serde_json::to_string_pretty(self).expect("serialisable").as_bytes())
     }
 
     /// Whether the base file is still the one recorded: a regular file of the recorded size and hash (the size

@@ -1,4 +1,4 @@
-//! Reading the files of a checkpoint or run directory as what they claim to be. A planted or careless
+//! Reading the files of a checkpoint or run directory as what they claim to be, and writing files whole. A planted or careless
 //! directory may hold a FIFO (`open` blocks until a writer comes), a device (`/dev/zero` reads forever), a
 //! directory or a huge file in a file's place, directly or through a symlink: every read here checks the
 //! metadata first (a FIFO is never opened), again on the open handle, and reads at most a stated size.
@@ -77,4 +77,26 @@ pub fn read_regular(path: &Path, max_bytes: u64) -> Result<Vec<u8>> {
 pub fn read_text(path: &Path, max_bytes: u64) -> Result<String> {
     String::from_utf8(read_regular(path, max_bytes)?)
         .map_err(|e| Error::Io { path: path.into(), io: std::io::Error::new(std::io::ErrorKind::InvalidData, format!("not UTF-8 text ({e})")) })
+}
+
+/// Writes `bytes` to `path` through a temp file in the same directory and a rename, so a crash leaves either
+/// the old file or the new one, never half of one. The temp file is created new (`O_EXCL`: a link planted
+/// under its name is never written through) and the rename replaces a link at `path` itself, not its target.
+pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let tmp = crate::weights::tmp_path(path);
+    // A leftover of a process that had this pid: removing a link removes the link, not what it points to.
+    if std::fs::symlink_metadata(&tmp).is_ok_and(|m| !m.is_dir()) {
+        let _ = std::fs::remove_file(&tmp);
+    }
+    let write = || -> std::io::Result<()> {
+        let mut f = std::fs::OpenOptions::new().write(true).create_new(true).open(&tmp)?;
+        f.write_all(bytes)?;
+        f.sync_data()
+    };
+    if let Err(e) = write() {
+        let _ = std::fs::remove_file(&tmp);
+        return Err(Error::Io { path: tmp, io: e });
+    }
+    std::fs::rename(&tmp, path).map_err(crate::error::io_err(path))
 }

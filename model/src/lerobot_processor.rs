@@ -5,9 +5,9 @@
 //! the checkpoint's: its norm stats, z-scores or quantiles, and its delta-action mask as lerobot's
 //! relative/absolute action steps.
 
-use crate::checkpoint::write_atomic;
 use crate::config::{Pi0Config, CAMERA_NAMES};
 use crate::error::{io_err, Result};
+use crate::fsio::write_atomic;
 use crate::norm_stats::{NormMode, NormStats, Stats};
 use serde_json::{json, Value};
 use std::path::Path;

@@ -172,7 +172,7 @@ impl NormStats {
         // Checked before writing: JSON has no NaN or ±inf, serde would write `null`.
         self.check(path)?;
         let text = serde_json::to_string_pretty(&NormStatsFile { norm_stats: self.clone() }).expect("serialisable");
-        crate::checkpoint::write_atomic(path, text.as_bytes())
+        crate::fsio::write_atomic(path, text.as_bytes())
     }
 
     /// lerobot's normaliser step file: `observation.state.{mean,std}`, `action.{mean,std}` (f32 1-D).

@@ -68,7 +68,7 @@ pub fn write_marker(dir: &Path, kind: Kind) -> Result<()> {
         vec![]
     };
     let json = serde_json::to_vec_pretty(&Marker { kind, files }).expect("serialisable");
-    crate::checkpoint::write_atomic(&dir.join(MARKER), &json)
+    crate::fsio::write_atomic(&dir.join(MARKER), &json)
 }
 
 /// Every entry under `root`, depth first, as (path relative to `root`, its own type): links are listed, never

@@ -1,5 +1,5 @@
 //! A policy's one home. `resolve` turns a spec (a checkpoint directory, a Hugging Face hub id, `builtin:*`)
-//! into a `LoadedPolicy`; `loaded_policy` is the bundle (weights, architecture, tokenizer, norm stats) and how
+//! into a `LoadedPolicy` through one call, [`load`] (device, precision: [`LoadOptions`]); `loaded_policy` is the bundle (weights, architecture, tokenizer, norm stats) and how
 //! it is written back; `policy_io` is the bundle's I/O conventions (environment observation → model inputs,
 //! model chunk → environment actions). Every command that loads a policy goes through here; training is
 //! elsewhere (`robofft_rl`).
@@ -11,3 +11,4 @@ pub mod scratch;
 
 pub use loaded_policy::LoadedPolicy;
 pub use policy_io::PolicyIo;
+pub use resolve::{load, LoadOptions};

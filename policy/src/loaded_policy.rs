@@ -47,7 +47,7 @@ impl LoadedPolicy {
     }
 
     /// [`LoadedPolicy::from_dir_with`] keeping each tensor in `storage(name, shape)` (`Precision::storage`).
-    pub fn from_dir_stored(dir: &Path, tokenizer: Option<&Path>, device: &Device, storage: &dyn Fn(&str, &[usize]) -> DType) -> Result<Self> {
+    pub(crate) fn from_dir_stored(dir: &Path, tokenizer: Option<&Path>, device: &Device, storage: &dyn Fn(&str, &[usize]) -> DType) -> Result<Self> {
         let ck = Checkpoint::open(dir)?;
         let tok_path = ck.find_tokenizer(tokenizer)?;
         let tokenizer = PromptTokenizer::from_file(&tok_path)?;

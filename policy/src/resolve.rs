@@ -5,7 +5,9 @@
 use crate::loaded_policy::LoadedPolicy;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
-use robofft_model::Pi0Config;
+use robofft_model::checkpoint::Checkpoint;
+use robofft_model::weights::Precision;
+use robofft_model::{Params, Pi0Config};
 use std::path::{Path, PathBuf};
 
 const ARENA_BC_FILES: [(&str, &[u8]); 5] = [
@@ -33,8 +35,8 @@ fn builtin_arena_bc(device: &Device) -> Result<LoadedPolicy> {
 
 /// A checkpoint directory, a hub id, `builtin:tiny` (random weights from `seed`) or `builtin:arena_bc`;
 /// `tokenizer` replaces the checkpoint's tokenizer file (`policy.tokenizer`, `eval --tokenizer`).
-/// Each tensor is kept in `storage(name, shape)` (`Precision::storage`).
-pub fn resolve_policy(
+/// Each tensor is kept in `storage(name, shape)` (`Precision::storage`); [`load`] is the call from outside.
+fn resolve_policy(
     spec: &str,
     revision: &str,
     tokenizer: Option<&Path>,
@@ -55,9 +57,68 @@ pub fn resolve_policy(
     Ok(builtin)
 }
 
-/// `--precision f32|bf16|bf16-compute`.
-pub fn parse_precision(s: &str) -> Result<robofft_model::weights::Precision> {
-    robofft_model::weights::Precision::parse(s).with_context(|| format!("--precision `{s}` is not one of f32, bf16, bf16-compute"))
+/// How a policy is loaded: which revision and tokenizer, where it runs, in which precision. Precision is
+/// applied here and nowhere else: each tensor kept in `precision.storage`, the compute mode set, once.
+pub struct LoadOptions<'a> {
+    /// A hub id's branch, tag or commit (`main`).
+    pub revision: &'a str,
+    /// A tokenizer file instead of the checkpoint's (`policy.tokenizer`, `eval --tokenizer`).
+    pub tokenizer: Option<&'a Path>,
+    /// The seed of `builtin:tiny`'s random weights.
+    pub seed: u64,
+    pub device: &'a Device,
+    pub precision: Precision,
+    /// Tensors kept in f32 under any precision: the ones a run trains (the optimiser's master weights).
+    pub trains: &'a dyn Fn(&str) -> bool,
+}
+
+impl<'a> LoadOptions<'a> {
+    /// Revision `main`, the checkpoint's tokenizer, seed 0, f32, nothing trained.
+    pub fn new(device: &'a Device) -> Self {
+        Self { revision: "main", tokenizer: None, seed: 0, device, precision: Precision::F32, trains: &|_| false }
+    }
+
+    fn storage(&self, name: &str, shape: &[usize]) -> DType {
+        self.precision.storage(name, shape, self.trains)
+    }
+}
+
+/// The one load call: a checkpoint directory, a hub id, `builtin:tiny` or `builtin:arena_bc` as a
+/// [`LoadedPolicy`] (weights, tokenizer, norm stats, I/O conventions) under `o`'s device and precision.
+pub fn load(spec: &str, o: &LoadOptions) -> Result<LoadedPolicy> {
+    let mut policy = resolve_policy(spec, o.revision, o.tokenizer, o.seed, o.device, &|n, s| o.storage(n, s))?;
+    policy.params.set_bf16_compute(o.precision.computes_in_bf16());
+    Ok(policy)
+}
+
+/// [`load`] of a directory given as a path (a run's `initial_policy/`), whatever its name looks like.
+pub fn load_dir(dir: &Path, o: &LoadOptions) -> Result<LoadedPolicy> {
+    let mut policy = LoadedPolicy::from_dir_stored(dir, o.tokenizer, o.device, &|n, s| o.storage(n, s))?;
+    policy.params.set_bf16_compute(o.precision.computes_in_bf16());
+    Ok(policy)
+}
+
+/// The weights of the checkpoint directory `dir` alone, under `o`'s device and precision, with the opened
+/// checkpoint (architecture, files): for `sample`, whose inputs are already the model's, so a checkpoint
+/// without a tokenizer or norm stats serves.
+pub fn load_weights(dir: &Path, o: &LoadOptions) -> Result<(Checkpoint, Params)> {
+    let ck = Checkpoint::open(dir)?;
+    let mut params = Params::new(ck.load_weights_stored(o.device, &|n, s| o.storage(n, s))?.tensors);
+    params.set_bf16_compute(o.precision.computes_in_bf16());
+    Ok((ck, params))
+}
+
+/// `params` (made in memory: random, behaviour-cloned) kept and computed in `precision`, with what `trains`
+/// selects in f32 — the same rule [`load`] applies.
+pub fn apply_precision(params: &mut Params, precision: Precision, trains: &dyn Fn(&str) -> bool) -> Result<()> {
+    params.store_as(&|n, s| precision.storage(n, s, trains))?;
+    params.set_bf16_compute(precision.computes_in_bf16());
+    Ok(())
+}
+
+/// `--precision f32|bf16|bf16-compute` of a command whose arguments are still strings (`eval`).
+pub fn parse_precision(s: &str) -> Result<Precision> {
+    Precision::parse(s).with_context(|| format!("--precision `{s}` is not one of f32, bf16, bf16-compute"))
 }
 
 /// The HF hub cache root: `$HF_HUB_CACHE`, `$HUGGINGFACE_HUB_CACHE`, `$HF_HOME/hub`, `$XDG_CACHE_HOME/huggingface/hub`,

@@ -9,6 +9,7 @@ use candle_core::{DType, Device};
 use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles, WeightsOut};
 use robofft_model::tokenizer::PromptTokenizer;
 use robofft_model::weights::Layout;
+use robofft_run::choices::{DTypeArg, LayoutArg};
 use std::path::{Path, PathBuf};
 
 #[derive(clap::Args)]
@@ -19,10 +20,10 @@ pub struct ConvertArgs {
     out: PathBuf,
     /// lerobot (`model.`-prefixed keys, processor files) or openpi (openpi-converted keys).
     #[arg(long)]
-    layout: String,
+    layout: LayoutArg,
     /// f32, bf16 (openpi's released weights) or f16.
     #[arg(long, default_value = "f32")]
-    dtype: String,
+    dtype: DTypeArg,
     /// A tokenizer file to ship instead of the one the source has (or lacks, as RLinf's checkpoints do).
     #[arg(long)]
     tokenizer: Option<PathBuf>,
@@ -30,18 +31,8 @@ pub struct ConvertArgs {
     force: bool,
 }
 
-pub fn parse_dtype(s: &str) -> Result<DType> {
-    Ok(match s {
-        "f32" => DType::F32,
-        "bf16" => DType::BF16,
-        "f16" => DType::F16,
-        d => bail!("--dtype `{d}` is not one of f32, bf16, f16"),
-    })
-}
-
 pub fn run(a: ConvertArgs) -> Result<()> {
-    let layout = Layout::parse(&a.layout).with_context(|| format!("--layout `{}` is not one of lerobot, openpi", a.layout))?;
-    let dtype = parse_dtype(&a.dtype)?;
+    let (layout, dtype): (Layout, DType) = (a.layout.into(), a.dtype.into());
     // Replacing an output that is, or holds, the input would delete what is being read.
     if robofft_model::owned::contains(&a.out, &a.input) {
         bail!("the output {} is or contains the input {}; write the conversion elsewhere", a.out.display(), a.input.display());

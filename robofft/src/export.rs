@@ -2,10 +2,11 @@
 //! checkpoint directory in lerobot's or openpi's key layout (config.json, model.safetensors, tokenizer.json,
 //! norm stats under assets/), loadable by lerobot/openpi and by robofft itself.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use candle_core::DType;
 use robofft_model::owned;
 use robofft_model::weights::Layout;
+use robofft_run::choices::{DTypeArg, LayoutArg};
 use robofft_run::run_dir::RunDir;
 use std::path::{Path, PathBuf};
 
@@ -21,19 +22,18 @@ pub struct ExportArgs {
     out: PathBuf,
     /// lerobot (`model.`-prefixed keys) or openpi (openpi-converted keys).
     #[arg(long, default_value = "lerobot")]
-    layout: String,
+    layout: LayoutArg,
     /// f32 or bf16 (openpi's released weights are bf16).
     #[arg(long, default_value = "f32")]
-    dtype: String,
+    dtype: DTypeArg,
     #[arg(long)]
     force: bool,
 }
 
 pub fn run(a: ExportArgs) -> Result<()> {
-    let layout = Layout::parse(&a.layout).with_context(|| format!("unknown layout `{}`; choose lerobot or openpi", a.layout))?;
-    let dtype = crate::convert::parse_dtype(&a.dtype)?;
-    let it = export_run(&a.run, a.step, &a.out, layout, dtype, a.force)?;
-    println!("exported iteration {it} of {} → {} ({} layout, {})", a.run.display(), a.out.display(), layout.name(), a.dtype);
+    let layout: Layout = a.layout.into();
+    let it = export_run(&a.run, a.step, &a.out, layout, a.dtype.into(), a.force)?;
+    println!("exported iteration {it} of {} → {} ({} layout, {})", a.run.display(), a.out.display(), layout.name(), a.dtype.name());
     Ok(())
 }
 

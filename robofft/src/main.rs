@@ -12,6 +12,7 @@ use clap::{Parser, Subcommand};
 use robofft_model::checkpoint::Checkpoint;
 use robofft_model::config::Pi0Config;
 use robofft_model::weights::{self, Layout};
+use robofft_run::choices::LayoutArg;
 use robofft_run::{eval, finetune, study};
 use std::path::PathBuf;
 
@@ -38,7 +39,7 @@ enum Command {
         seed: u64,
         /// Weight layout: lerobot (default, `model.` prefix) or openpi (openpi-converted, no prefix).
         #[arg(long, default_value = "lerobot")]
-        layout: String,
+        layout: LayoutArg,
         /// Replace a checkpoint directory robofft wrote at --out (never a directory of other files).
         #[arg(long)]
         force: bool,
@@ -105,8 +106,22 @@ fn tune_allocator() {
     }
 }
 
+/// The command line, parsed. A value outside a closed choice (`--layout jax`) or a malformed one
+/// (`--device tpu`) exits 1 with clap's message (the flag, the value, the possible values), as the commands'
+/// own checks did before clap made them; other usage errors keep clap's exit code 2.
+fn parse_cli() -> Cli {
+    Cli::try_parse().unwrap_or_else(|e| {
+        use clap::error::ErrorKind;
+        if matches!(e.kind(), ErrorKind::InvalidValue | ErrorKind::ValueValidation) {
+            let _ = e.print();
+            std::process::exit(1);
+        }
+        e.exit()
+    })
+}
+
 fn run() -> Result<()> {
-    let cli = Cli::parse();
+    let cli = parse_cli();
     if !matches!(cli.command, Command::LiberoWorker) {
         tune_allocator();
     }
@@ -116,7 +131,7 @@ fn run() -> Result<()> {
                 Some(path) => Pi0Config::from_arch_file(&path)?,
                 None => Pi0Config::preset(&preset).with_context(|| format!("unknown preset `{preset}`; choose one of {:?}", Pi0Config::PRESETS))?,
             };
-            let layout = Layout::parse(&layout).with_context(|| format!("unknown layout `{layout}`; choose lerobot or openpi"))?;
+            let layout: Layout = layout.into();
             robofft_model::init::init_checkpoint(&out, &cfg, seed, layout, force)?;
             println!("wrote a random-weight checkpoint ({} layout) to {}", layout.name(), out.display());
             Ok(())

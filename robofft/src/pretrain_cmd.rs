@@ -6,16 +6,16 @@ use candle_core::DType;
 use robofft_env::arena::Demonstrator;
 use robofft_model::weights::Layout;
 use robofft_model::{Pi0, Pi0Config};
-use robofft_policy::loaded_policy::LoadedPolicy;
 use robofft_rl::builtin::{eval_success, pretrain_builtin_with_progress};
 use robofft_rl::pretrain::PretrainConfig;
+use robofft_run::device::DeviceSpec;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
 pub struct PretrainArgs {
     /// Where the model runs: cpu, cuda or cuda:N (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
-    device: String,
+    device: DeviceSpec,
     #[arg(long)]
     out: PathBuf,
     /// Continue behaviour cloning from this checkpoint (weights, tokenizer and norm stats kept) instead of
@@ -70,11 +70,13 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     }
     // Checked before minutes of training, and again when writing (the directory may change meanwhile).
     crate::export::check_out_dir(&a.out, a.force)?;
-    let dev = robofft_run::device::parse(&a.device)?;
+    let dev = a.device.open()?;
     robofft_run::finetune::install_stop_handler();
     // With --init, the checkpoint's tokenizer (its bytes) and norm stats travel with the policy.
     let init = match &a.init {
-        Some(dir) => Some(LoadedPolicy::from_dir(dir, &dev).with_context(|| format!("--init {}", dir.display()))?),
+        Some(dir) => {
+            Some(robofft_policy::resolve::load_dir(dir, &robofft_policy::LoadOptions::new(&dev)).with_context(|| format!("--init {}", dir.display()))?)
+        }
         None => None,
     };
     let pcfg = PretrainConfig { steps: a.steps, batch_size: a.batch_size, lr: a.lr, seed: a.seed, ..Default::default() };

@@ -5,9 +5,11 @@
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Tensor};
 use rand::SeedableRng;
-use robofft_model::checkpoint::Checkpoint;
 use robofft_model::flow::{gaussian, sample_with_cache, Sampler};
 use robofft_model::Observation;
+use robofft_policy::LoadOptions;
+use robofft_run::choices::PrecisionArg;
+use robofft_run::device::DeviceSpec;
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -15,13 +17,13 @@ use std::path::{Path, PathBuf};
 pub struct SampleArgs {
     /// Where the model runs: cpu, cuda or cuda:N (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
-    device: String,
+    device: DeviceSpec,
     #[arg(long)]
     checkpoint: PathBuf,
     /// `f32`; `bf16`: the weights' matrices kept in bf16 (half the memory; products in f32); `bf16-compute`:
     /// kept and multiplied in bf16, as openpi runs its frozen weights.
     #[arg(long, default_value = "f32")]
-    precision: String,
+    precision: PrecisionArg,
     #[arg(long)]
     inputs: PathBuf,
     #[arg(long)]
@@ -29,9 +31,8 @@ pub struct SampleArgs {
     /// Denoising steps.
     #[arg(long, default_value_t = 10)]
     steps: usize,
-    /// `ode` (deterministic Euler) or `sde` (Euler–Maruyama with --eta).
-    #[arg(long, default_value = "ode")]
-    sampler: String,
+    #[arg(long, value_enum, default_value_t = SamplerArg::Ode)]
+    sampler: SamplerArg,
     /// SDE noise scale η ≥ 0.
     #[arg(long, default_value_t = 0.5, allow_negative_numbers = true)]
     eta: f64,
@@ -41,6 +42,15 @@ pub struct SampleArgs {
     /// Replace an existing --out file.
     #[arg(long)]
     force: bool,
+}
+
+/// `--sampler`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum SamplerArg {
+    /// Deterministic Euler.
+    Ode,
+    /// Euler–Maruyama with --eta.
+    Sde,
 }
 
 /// The largest number of denoising steps `sample` takes (openpi uses 10; RLinf's rollouts 3–4).
@@ -70,11 +80,8 @@ pub fn run(args: SampleArgs) -> Result<()> {
     if !(args.eta >= 0.0 && args.eta.is_finite()) {
         bail!("--eta = {} is out of range (≥ 0, finite)", args.eta);
     }
-    let device = robofft_run::device::parse(&args.device)?;
-    let precision = robofft_policy::resolve::parse_precision(&args.precision)?;
-    let ck = Checkpoint::open(&args.checkpoint)?;
-    let mut params = robofft_model::Params::new(ck.load_weights_stored(&device, &|n, s| precision.storage(n, s, &|_| false))?.tensors);
-    params.set_bf16_compute(precision.computes_in_bf16());
+    let device = args.device.open()?;
+    let (ck, params) = robofft_policy::resolve::load_weights(&args.checkpoint, &LoadOptions { precision: args.precision.into(), ..LoadOptions::new(&device) })?;
     let model = robofft_model::Pi0::new(&ck.config, &params, &device)?;
     // A FIFO or a device as --inputs would block or spin the memory map: only a regular file is read.
     robofft_model::fsio::check_regular(&args.inputs)?;
@@ -147,10 +154,9 @@ pub fn run(args: SampleArgs) -> Result<()> {
         Some(n) => n.to_dtype(DType::F32)?,
         None => gaussian(&mut rng, &[b, h, a], &device)?,
     };
-    let sampler = match args.sampler.as_str() {
-        "ode" => Sampler::Ode { steps: args.steps },
-        "sde" => Sampler::Sde { steps: args.steps, eta: args.eta },
-        other => bail!("unknown sampler `{other}`; choose ode or sde"),
+    let sampler = match args.sampler {
+        SamplerArg::Ode => Sampler::Ode { steps: args.steps },
+        SamplerArg::Sde => Sampler::Sde { steps: args.steps, eta: args.eta },
     };
     let cache = model.prefix_cache(&obs)?;
     let mut out: HashMap<String, Tensor> = HashMap::new();

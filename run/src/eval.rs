@@ -5,7 +5,6 @@
 
 use crate::video::write_video;
 use anyhow::{ensure, Context, Result};
-use robofft_policy::resolve::resolve_policy;
 
 use rand::SeedableRng;
 use robofft_libero_bridge::{EvalSettings, LiberoConfig, LiberoEnv, StepLimit, Suite};
@@ -86,8 +85,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
         None => (0..suite.num_tasks()).collect(),
     };
     let precision = robofft_policy::resolve::parse_precision(&args.precision)?;
-    let mut policy = resolve_policy(&args.checkpoint, &args.revision, args.tokenizer.as_deref(), 0, &dev, &|n, s| precision.storage(n, s, &|_| false))?;
-    policy.params.set_bf16_compute(precision.computes_in_bf16());
+    let opts =
+        robofft_policy::LoadOptions { revision: &args.revision, tokenizer: args.tokenizer.as_deref(), precision, ..robofft_policy::LoadOptions::new(&dev) };
+    let mut policy = robofft_policy::load(&args.checkpoint, &opts)?;
     if let Some(d) = args.delta_actions {
         policy.io.delta_action_mask = robofft_model::checkpoint::delta_mask(d);
     }
@@ -141,7 +141,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     )?;
     print_table(&info);
     std::fs::create_dir_all(&out)?;
-    robofft_model::checkpoint::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&info)?.as_bytes())?;
+    robofft_model::fsio::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&info)?.as_bytes())?;
     println!("wrote {}", out.join("eval_info.json").display());
     Ok(())
 }

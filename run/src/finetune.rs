@@ -185,13 +185,13 @@ pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool, lock: RunLock) -> Result
     let config_path = rd.root.join("config.toml");
     let resolved = cfg.to_resolved_toml()?;
     if !resume {
-        robofft_model::checkpoint::write_atomic(&config_path, resolved.as_bytes())?;
+        robofft_model::fsio::write_atomic(&config_path, resolved.as_bytes())?;
     }
     install_stop_handler();
     let mut run = Run::open(cfg, rd)?;
     run.resume_or_start(resume)?;
     if resume && std::fs::read_to_string(&config_path).ok().as_deref() != Some(resolved.as_str()) {
-        robofft_model::checkpoint::write_atomic(&config_path, resolved.as_bytes())?;
+        robofft_model::fsio::write_atomic(&config_path, resolved.as_bytes())?;
     }
     let ended = run.run()?;
     drop(lock);

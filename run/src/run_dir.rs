@@ -383,7 +383,7 @@ impl RunDir {
             text.extend_from_slice(&lines[k].raw);
             text.push(b'\n');
         }
-        robofft_model::checkpoint::write_atomic(&self.metrics_path(), &text)?;
+        robofft_model::fsio::write_atomic(&self.metrics_path(), &text)?;
         Ok(())
     }
 

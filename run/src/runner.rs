@@ -17,7 +17,7 @@ use robofft_model::delta::BaseRef;
 use robofft_model::weights::Layout;
 use robofft_model::Pi0Config;
 use robofft_policy::loaded_policy::LoadedPolicy;
-use robofft_policy::resolve::resolve_policy;
+use robofft_policy::{load, LoadOptions};
 use robofft_rl::builtin::{arena_config, eval_success, pretrain_builtin_with_progress};
 use robofft_rl::metrics::{self as key, Metrics};
 use robofft_rl::pretrain::PretrainConfig;
@@ -42,10 +42,18 @@ impl Envs {
 /// neither re-pretrains nor depends on a random seed).
 fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPolicy> {
     let scope = cfg.rl.train_scope;
-    let storage = |name: &str, shape: &[usize]| cfg.policy.precision.storage(name, shape, &|n| scope.trains(n));
+    let trains = |n: &str| scope.trains(n);
+    let opts = LoadOptions {
+        revision: &cfg.policy.revision,
+        tokenizer: cfg.policy.tokenizer.as_deref(),
+        seed: cfg.rl.seed,
+        device: dev,
+        precision: cfg.policy.precision,
+        trains: &trains,
+    };
     let init_dir = rd.root.join("initial_policy");
     if init_dir.join("model.safetensors").is_file() {
-        return LoadedPolicy::from_dir_stored(&init_dir, None, dev, &storage);
+        return robofft_policy::resolve::load_dir(&init_dir, &LoadOptions { tokenizer: None, ..opts });
     }
     let made = if let Some(p) = &cfg.pretrain {
         if cfg.policy.checkpoint != "builtin:tiny" {
@@ -61,17 +69,19 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPoli
         })?;
         bar.finish_and_clear();
         println!("[pretrain] loss {:.3} → {:.3} in {:.0} s", curve[0], curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
-        Some(LoadedPolicy { source: "builtin:tiny + behaviour cloning".into(), ..pre })
+        let mut pre = LoadedPolicy { source: "builtin:tiny + behaviour cloning".into(), ..pre };
+        // Made in memory in f32: kept in the run's precision as a loaded policy is.
+        robofft_policy::resolve::apply_precision(&mut pre.params, cfg.policy.precision, &trains)?;
+        Some(pre)
     } else if cfg.policy.checkpoint == "builtin:tiny" {
-        Some(resolve_policy("builtin:tiny", "", None, cfg.rl.seed, dev, &storage)?)
+        Some(load("builtin:tiny", &LoadOptions { revision: "", tokenizer: None, ..opts })?)
     } else {
         None
     };
     let mut policy = match made {
         Some(p) => p,
-        None => resolve_policy(&cfg.policy.checkpoint, &cfg.policy.revision, cfg.policy.tokenizer.as_deref(), cfg.rl.seed, dev, &storage)?,
+        None => load(&cfg.policy.checkpoint, &opts)?,
     };
-    policy.params.store_as(&storage)?;
     if policy.base_weights.is_none() {
         // Made in memory (or compiled in): written once, atomically, so a resume finds the whole initial policy
         // or none, and the run's checkpoints have a file to refer to for the tensors they do not train.
@@ -130,7 +140,6 @@ impl Run {
         let device = crate::device::parse(&cfg.run.device)?;
         rd.check_no_links()?;
         let mut start = start_policy(&cfg, &rd, &device)?;
-        start.params.set_bf16_compute(cfg.policy.precision.computes_in_bf16());
         cfg.policy.apply(&mut start.io);
         println!(
             "[finetune] run {} — policy {}, {:?} on {:?} with {} envs, {} iterations, {}",
@@ -299,7 +308,7 @@ impl Run {
                     &videos,
                     7,
                 )?;
-                robofft_model::checkpoint::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&info)?.as_bytes())?;
+                robofft_model::fsio::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&info)?.as_bytes())?;
                 let o = &info["overall"];
                 Ok(vec![
                     (key::EVAL_SUCCESS.into(), o["pc_success"].as_f64().unwrap_or(0.0) / 100.0),

@@ -374,7 +374,7 @@ pub fn run(args: StudyArgs) -> Result<()> {
         results.push((a.name.clone(), runs));
     }
     let table = render_table(st, &results, &args.config);
-    robofft_model::checkpoint::write_atomic(&out.join("study.md"), table.as_bytes())?;
+    robofft_model::fsio::write_atomic(&out.join("study.md"), table.as_bytes())?;
     let plot = out.join("curves.png");
     draw_curves(&plot, &st.title, &results).map_err(|e| anyhow::anyhow!("{}: {e}", plot.display()))?;
     println!("{table}");

@@ -197,7 +197,9 @@ fn convert_round_trips_pi0_and_pi05_with_identical_actions() {
     let e = robofft(&["convert", out.to_str().unwrap(), out.to_str().unwrap(), "--layout", "openpi", "--force"]);
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("is or contains the input"));
     let e = robofft(&["convert", out.to_str().unwrap(), dir.path().join("x").to_str().unwrap(), "--layout", "jax"]);
-    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("`jax` is not one of lerobot, openpi"));
+    assert!(
+        !e.status.success() && String::from_utf8_lossy(&e.stderr).contains("invalid value 'jax' for '--layout <LAYOUT>'\n  [possible values: lerobot, openpi]")
+    );
     // A checkpoint robofft did not write (RLinf's) is never replaced, not even with --force.
     for force in [&[][..], &["--force"][..]] {
         let mut args = vec!["convert", out.to_str().unwrap(), rlinf.to_str().unwrap(), "--layout", "openpi"];

@@ -46,7 +46,10 @@ fn bench_update_times_robofft_against_flow_sde_per_micro_batch() {
 #[test]
 fn bench_sample_and_update_name_bad_arguments() {
     for (args, want) in [
-        (&["bench", "sample", "--presets", "tiny", "--precision", "f16"][..], "--precision: `f16` is not one of f32, bf16, bf16-compute"),
+        (
+            &["bench", "sample", "--presets", "tiny", "--precision", "f16"][..],
+            "invalid value 'f16' for '--precision <PRECISION>'\n  [possible values: f32, bf16, bf16-compute]",
+        ),
         (&["bench", "sample", "--presets", "tiny", "--batches", "2,0"][..], "--batches: every batch must be ≥ 1"),
         (&["bench", "update", "--presets", "tiny", "--scope", "vlm"][..], "--scope: `vlm` is not a train scope"),
         (&["bench", "update", "--presets", "tiny", "--precision", "f32,bf16"][..], "one --precision"),

@@ -254,7 +254,7 @@ fn a_bf16_run_trains_saves_f32_masters_and_resumes() {
         "--out",
         o2.to_str().unwrap(),
     ]));
-    assert!(e.contains("--precision `f16` is not one of f32, bf16"), "{e}");
+    assert!(e.contains("invalid value 'f16' for '--precision <PRECISION>'") && e.contains("[possible values: f32, bf16, bf16-compute]"), "{e}");
 }
 
 /// `train_scope = "lora"`: the checkpoint holds the adapters (rank and α as configured) and the small
