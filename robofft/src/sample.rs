@@ -31,6 +31,7 @@ pub struct SampleArgs {
     /// Denoising steps.
     #[arg(long, default_value_t = 10)]
     steps: usize,
+    /// `ode` (deterministic Euler) or `sde` (Euler–Maruyama with --eta).
     #[arg(long, value_enum, default_value_t = SamplerArg::Ode)]
     sampler: SamplerArg,
     /// SDE noise scale η ≥ 0.
@@ -47,9 +48,7 @@ pub struct SampleArgs {
 /// `--sampler`.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 enum SamplerArg {
-    /// Deterministic Euler.
     Ode,
-    /// Euler–Maruyama with --eta.
     Sde,
 }
 

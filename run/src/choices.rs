@@ -1,6 +1,7 @@
 //! The closed choices commands take, as clap `ValueEnum`s: clap lists the possible values in `--help` and in
 //! the error for a value outside them, so no command keeps a hand parser. Each maps onto the type the
 //! libraries use (`Precision`, `Layout`, candle's `DType`), which know nothing of clap.
+//! The variants carry plain comments, not doc comments: those would switch `--help` to clap's long layout.
 
 use candle_core::DType;
 use robofft_model::weights::{Layout, Precision};
@@ -8,11 +9,11 @@ use robofft_model::weights::{Layout, Precision};
 /// `--precision`: how the weights are kept and multiplied.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum PrecisionArg {
-    /// Every weight in f32.
+    // Every weight in f32.
     F32,
-    /// The frozen matrices kept in bf16 (half the memory), every product in f32.
+    // The frozen matrices kept in bf16 (half the memory), every product in f32.
     Bf16,
-    /// The frozen matrices kept and multiplied in bf16, as openpi runs its frozen weights.
+    // The frozen matrices kept and multiplied in bf16, as openpi runs its frozen weights.
     #[value(name = "bf16-compute")]
     Bf16Compute,
 }
@@ -30,12 +31,12 @@ impl From<PrecisionArg> for Precision {
 /// `--layout`: the tensor names a checkpoint is written with.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum LayoutArg {
-    /// lerobot's `PI0Policy.save_pretrained` (`model.` prefix).
+    // lerobot's `PI0Policy.save_pretrained` (`model.` prefix).
     Lerobot,
-    /// openpi's JAX→PyTorch conversion (no prefix).
+    // openpi's JAX→PyTorch conversion (no prefix).
     #[value(alias = "openpi-converted")]
     Openpi,
-    /// lerobot before its transformers-4.52 module tree.
+    // lerobot before its transformers-4.52 module tree.
     #[value(name = "lerobot-legacy", hide = true)]
     LerobotLegacy,
 }
