@@ -5,6 +5,7 @@
 
 use crate::algorithms::{drwr::Drwr, flow_noise::FlowNoise, flow_sde::FlowSde, surrogate_ppo::SurrogatePpo};
 use crate::config::{Algorithm, RlConfig};
+use crate::inputs::ModelInput;
 use crate::pi_rl::NoiseHead;
 use crate::ppo::RatioStats;
 use crate::rollout::ChunkSample;
@@ -13,7 +14,6 @@ use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
 use robofft_model::{Observation, Pi0, PrefixCache};
-use robofft_policy::policy_io::PolicyIo;
 
 /// One micro-batch of rollout samples as tensors, in model space.
 pub struct MicroBatch {
@@ -48,12 +48,13 @@ fn per_sample_chunk(batch: &[&ChunkSample], f: impl Fn(&ChunkSample) -> &[f32], 
 }
 
 impl MicroBatch {
-    pub fn from_samples(batch: &[&ChunkSample], io: &PolicyIo, env_dims: usize, dev: &Device) -> Result<Self> {
-        let (h, a) = (io.cfg.action_horizon, io.cfg.action_dim);
-        let env_obs: Vec<_> = batch.iter().map(|s| &s.obs).collect();
+    /// The samples' model inputs are the rollout's, stacked: nothing is pre-processed again.
+    pub fn from_samples(batch: &[&ChunkSample], horizon: usize, action_dim: usize, env_dims: usize, dev: &Device) -> Result<Self> {
+        let (h, a) = (horizon, action_dim);
+        let inputs: Vec<&ModelInput> = batch.iter().map(|s| &s.input).collect();
         let chain_len = batch.first().map_or(0, |s| s.chain.len());
         Ok(Self {
-            obs: io.observation(&env_obs, dev)?,
+            obs: ModelInput::stack(&inputs, dev)?,
             actions: per_sample_chunk(batch, |s| &s.actions, h, a, dev)?,
             advantages: per_sample(batch, |s| s.advantage, dev)?,
             old_log_prob: per_sample(batch, |s| s.old_log_prob, dev)?,

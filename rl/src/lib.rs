@@ -18,6 +18,7 @@ pub mod builtin;
 pub mod config;
 pub mod critic;
 pub mod gae;
+pub mod inputs;
 pub mod interrupt;
 pub mod memory;
 pub mod metrics;

@@ -1,10 +1,11 @@
 //! Data collection: every environment runs its episodes to the end, one policy call per executed chunk.
-//! Each call records the observation, the sampled chunk a⁰ (model space), the critic's value, and — for the
+//! Each call records the observation's model inputs (pre-processed once, for every epoch of the update), the sampled chunk a⁰ (model space), the critic's value, and — for the
 //! π_RL baselines — the chain states their log-probs are recomputed from.
 
 use crate::config::{RolloutConfig, RolloutSampler};
 use crate::critic::{value_features, ValueHead};
 use crate::gae::{chunk_advantage, ChunkStep};
+use crate::inputs::ModelInput;
 use crate::pi_rl::{flow_noise_rollout, flow_sde_rollout, NoiseHead};
 use crate::surrogate::element_weights;
 use anyhow::Result;
@@ -20,7 +21,8 @@ use robofft_policy::policy_io::PolicyIo;
 #[derive(Debug, Clone)]
 pub struct ChunkSample {
     pub env: usize,
-    pub obs: EnvObservation,
+    /// The observation as the model took it (the update stacks these rows instead of pre-processing again).
+    pub input: ModelInput,
     /// a⁰, model space, [H·A].
     pub actions: Vec<f32>,
     /// π_RL: Flow-SDE keeps [x_k*, x_k*+1], Flow-Noise the whole chain (K+1 states), each [H·A].
@@ -56,6 +58,8 @@ fn flat_steps(steps: &[&Tensor]) -> Result<Vec<Vec<Vec<f32>>>> {
 }
 
 pub struct ChunkDecision {
+    /// Each observation's model inputs, one row per observation.
+    pub inputs: Vec<ModelInput>,
     pub chunks: Tensor,
     pub values: Vec<f32>,
     pub chain: Vec<Vec<Vec<f32>>>,
@@ -98,7 +102,7 @@ pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env
         }
     };
     let chain = if chain.is_empty() { vec![vec![]; b] } else { chain };
-    Ok(ChunkDecision { chunks, values, chain, sde_step, log_prob })
+    Ok(ChunkDecision { inputs: ModelInput::rows(&o)?, chunks, values, chain, sde_step, log_prob })
 }
 
 /// Runs `cfg.episodes_per_env` rounds of one episode per environment; `next_episode` gives each reset's
@@ -134,7 +138,7 @@ pub fn collect(
             // A stop request is honoured before each policy call: the rollout is discarded, nothing is trained on it.
             crate::interrupt::check()?;
             let batch: Vec<&EnvObservation> = active.iter().map(|&i| &obs[i]).collect();
-            let d = decide(policy, cfg, &batch, dims, rng)?;
+            let mut d = decide(policy, cfg, &batch, dims, rng)?;
             let states: Vec<&[f32]> = batch.iter().map(|o| o.state.as_slice()).collect();
             // One copy of the chunks serves the env actions and the stored samples.
             let rows: Vec<Vec<Vec<f32>>> = robofft_model::host::to_vec3(&d.chunks)?;
@@ -142,7 +146,6 @@ pub fn collect(
             let plan = policy.io.env_actions_from_rows(rows, &states, cfg.replan_steps, dims)?;
             let mut reward = vec![0f32; active.len()];
             let mut ended = vec![None; active.len()];
-            let start_obs: Vec<EnvObservation> = active.iter().map(|&i| obs[i].clone()).collect();
             // `step` indexes the inner (time) axis of every live env's plan.
             #[allow(clippy::needless_range_loop)]
             for step in 0..cfg.replan_steps {
@@ -174,7 +177,7 @@ pub fn collect(
                 let truncated = out.is_some_and(|o| o.truncated || o.infra_failure);
                 samples.push(ChunkSample {
                     env: i,
-                    obs: start_obs[j].clone(),
+                    input: std::mem::take(&mut d.inputs[j]),
                     actions: chunks[j].clone(),
                     chain: d.chain[j].clone(),
                     sde_step: d.sde_step,

@@ -187,7 +187,7 @@ impl Trainer {
     /// One RL iteration: rollout and advantages, then the update epochs. Returns the iteration's metrics.
     pub fn iterate(&mut self, io: &PolicyIo, env: &mut dyn VecEnv) -> Result<Metrics> {
         let rollout = self.collect(io, env)?;
-        self.update(io, rollout)
+        self.update(rollout)
     }
 
     /// Rollout of the current policy (θ_old of this iteration) and chunk-level GAE.
@@ -243,7 +243,7 @@ impl Trainer {
     /// draws fixed for the iteration (`rl.surrogate.redraw = "per_iteration"`), each rollout sample draws its
     /// (t_i, ε_i) from its own seed in every epoch, and its L_old / L_ref, computed in the first epoch, are
     /// kept on the host and handed back in the later ones, which then pay only θ's pass.
-    pub fn update(&mut self, io: &PolicyIo, rollout: Rollout) -> Result<Metrics> {
+    pub fn update(&mut self, rollout: Rollout) -> Result<Metrics> {
         let cfg = self.cfg.clone();
         let Rollout { samples, mut metrics, env_dims } = rollout;
         // Every random stream of an iteration derives from (seed, iteration): a resumed run replays it exactly.
@@ -289,7 +289,7 @@ impl Trainer {
                         None
                     };
                     // Until the first optimizer step of the iteration θ is θ_old: L_old is θ's own loss, detached.
-                    let (loss, stats, extra, computed) = self.micro_batch_loss(io, &old_model, done_steps == 0, &batch, env_dims, fixed)?;
+                    let (loss, stats, extra, computed) = self.micro_batch_loss(&old_model, done_steps == 0, &batch, env_dims, fixed)?;
                     if let (true, Some(c)) = (fixed_draws, computed) {
                         for (&k, v) in micro.iter().zip(frozen_to_host(&c)?) {
                             frozen[k] = Some(v);
@@ -355,7 +355,6 @@ impl Trainer {
     /// Loss of one micro-batch: the configured algorithm's policy term + the critic's loss.
     fn micro_batch_loss(
         &mut self,
-        io: &PolicyIo,
         old: &Pi0,
         theta_is_old: bool,
         batch: &[&ChunkSample],
@@ -365,7 +364,7 @@ impl Trainer {
         let cfg = &self.cfg;
         let dev = self.device.clone();
         let m = &self.model;
-        let mut mb = MicroBatch::from_samples(batch, io, env_dims, &dev)?;
+        let mut mb = MicroBatch::from_samples(batch, m.cfg.action_horizon, m.cfg.action_dim, env_dims, &dev)?;
         if let Some((seeds, known)) = fixed {
             (mb.draw_seeds, mb.frozen) = (Some(seeds), known);
         }

@@ -364,6 +364,7 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             }
         }
         robofft_model::kernels::set_enabled(true);
+        let (again, stacked) = micro_batch_inputs(&cfg, b, args.reps, device)?;
         if settings.len() == 1 {
             for row in &mut table {
                 row.1[1] = row.1[0];
@@ -379,6 +380,11 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             println!("  {label:<40} {:>11.2} {}   {:>11.2} {}", t[0] * 1e3 / b as f64, ratios(0), t[1] * 1e3 / b as f64, ratios(1));
         }
         println!("  (/Nb: robofft's batched Flow-Noise; /Nπ: stepwise as π_RL; /NRF: stepwise with the prefix per step as ReinFlow; per iteration = (epoch 1 + {} × epoch ≥ 2) / {epochs}, epoch 1 timed as its (θ, θ_old, θ_ref) minibatches)", epochs - 1);
+        println!(
+            "  micro-batch inputs per chunk sample (arena observations): pre-processed again {:.3} ms (before: in every micro-batch of every epoch, {epochs} × per iteration), stacked from the rollout's rows {:.3} ms (after)",
+            again * 1e3 / b as f64,
+            stacked * 1e3 / b as f64
+        );
         if settings.len() == 1 {
             println!("  (composed columns repeat the fused ones: {})", if device.is_cpu() { "--fused-only" } else { "the fused kernels are CPU-only" });
         }
@@ -414,4 +420,20 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
         }
     }
     Ok(())
+}
+
+/// Seconds to build one micro-batch's model inputs from `b` arena observations at `cfg`'s layout: pre-processed
+/// from the environment observations (what every micro-batch did before the rollout kept its rows) against
+/// stacked from the rows the rollout keeps.
+fn micro_batch_inputs(cfg: &Pi0Config, b: usize, reps: usize, device: &Device) -> Result<(f64, f64)> {
+    use robofft_env::VecEnv;
+    let io = robofft_policy::loaded_policy::LoadedPolicy::random(cfg.clone(), 0, None, device)?.io;
+    let mut env = robofft_env::arena::Arena::new(robofft_rl::builtin::arena_config(cfg), b);
+    let env_obs = env.reset_batch(&(0..b).map(|i| (i, i as u64)).collect::<Vec<_>>())?;
+    let refs: Vec<&robofft_env::EnvObservation> = env_obs.iter().collect();
+    let rows = robofft_rl::inputs::ModelInput::rows(&io.observation(&refs, device)?)?;
+    let row_refs: Vec<&robofft_rl::inputs::ModelInput> = rows.iter().collect();
+    let again = median_secs(reps.max(5), device, || io.observation(&refs, device).map(|_| ()))?;
+    let stacked = median_secs(reps.max(5), device, || robofft_rl::inputs::ModelInput::stack(&row_refs, device).map(|_| ()))?;
+    Ok((again, stacked))
 }

@@ -252,7 +252,7 @@ impl Run {
 
     /// The update epochs on a rollout; the iteration's metrics.
     pub fn update(&mut self, rollout: robofft_rl::trainer::Rollout) -> Result<Metrics> {
-        self.trainer.update(&self.start.io, rollout)
+        self.trainer.update(rollout)
     }
 
     /// Held-out evaluation of the current policy with the ODE sampler: `eval/success` (fraction) and friends.

@@ -138,7 +138,7 @@ fn host_copies_are_a_fixed_few_per_policy_call_and_per_micro_batch() -> R<()> {
             let rollout = trainer.collect(&start.io, &mut env)?;
             let micro_batches = rollout.samples.len().div_ceil(8);
             let before = copies();
-            trainer.update(&start.io, rollout)?;
+            trainer.update(rollout)?;
             by_epochs.push((copies() - before, micro_batches));
         }
         let ((c1, mb), (c2, _)) = (by_epochs[0], by_epochs[1]);

@@ -4,6 +4,7 @@
 mod algorithms;
 mod arena;
 mod common;
+mod inputs;
 mod loaded_policy;
 mod pi_rl;
 mod ppo;
