@@ -9,7 +9,6 @@ use crate::inputs::ModelInput;
 use crate::pi_rl::NoiseHead;
 use crate::ppo::RatioStats;
 use crate::rollout::ChunkSample;
-use crate::surrogate::FrozenLosses;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
@@ -30,11 +29,8 @@ pub struct MicroBatch {
     pub sde_steps: Vec<usize>,
     /// Action width of the environment (the first dims of the padded action).
     pub env_dims: usize,
-    /// One seed per chunk for its Monte-Carlo draws when they are fixed for the iteration
-    /// (`rl.surrogate.redraw = "per_iteration"`); `None`: drawn from the update's stream.
-    pub draw_seeds: Option<Vec<u64>>,
-    /// L_old and L_ref of these chunks on those fixed draws, once an earlier epoch computed them.
-    pub frozen: Option<FrozenLosses>,
+    /// Each chunk's index in the iteration's rollout (what an objective's per-sample state is keyed by).
+    pub samples: Vec<usize>,
 }
 
 /// One scalar per sample → [B].
@@ -49,7 +45,8 @@ fn per_sample_chunk(batch: &[&ChunkSample], f: impl Fn(&ChunkSample) -> &[f32], 
 
 impl MicroBatch {
     /// The samples' model inputs are the rollout's, stacked: nothing is pre-processed again.
-    pub fn from_samples(batch: &[&ChunkSample], horizon: usize, action_dim: usize, env_dims: usize, dev: &Device) -> Result<Self> {
+    /// `batch[j]` is sample `indices[j]` of the rollout.
+    pub fn from_samples(batch: &[&ChunkSample], indices: &[usize], horizon: usize, action_dim: usize, env_dims: usize, dev: &Device) -> Result<Self> {
         let (h, a) = (horizon, action_dim);
         let inputs: Vec<&ModelInput> = batch.iter().map(|s| &s.input).collect();
         let chain_len = batch.first().map_or(0, |s| s.chain.len());
@@ -61,8 +58,7 @@ impl MicroBatch {
             chain: (0..chain_len).map(|j| per_sample_chunk(batch, |s| &s.chain[j], h, a, dev)).collect::<candle_core::Result<_>>()?,
             sde_steps: batch.iter().map(|s| s.sde_step).collect(),
             env_dims,
-            draw_seeds: None,
-            frozen: None,
+            samples: indices.to_vec(),
         })
     }
 
@@ -113,9 +109,11 @@ pub struct PolicyLoss {
     pub stats: RatioStats,
     /// Extra metrics (name, value), averaged over the iteration by the trainer.
     pub extra: Vec<(String, f64)>,
-    /// The frozen losses this call computed on fixed draws (for the trainer to keep for later epochs).
-    pub frozen: Option<FrozenLosses>,
 }
+
+/// What an objective keeps over one iteration's update, in its own file (RoboFFT: the per-iteration
+/// Monte-Carlo draw seeds and the frozen θ_old / θ_ref losses computed on them); `()` when it keeps nothing.
+pub type UpdateState = Box<dyn std::any::Any + Send>;
 
 pub trait PolicyObjective: Sync {
     /// Problems with `cfg` for this algorithm (e.g. the rollout sampler its log-prob is of), each naming its key.
@@ -124,14 +122,22 @@ pub trait PolicyObjective: Sync {
     fn needs_noise_head(&self) -> bool {
         false
     }
-    /// Whether its Monte-Carlo draws are fixed per rollout sample for the iteration (then the trainer hands
-    /// each micro-batch its chunks' draw seeds and, after the first epoch, their frozen losses).
-    fn draws_per_iteration(&self, _cfg: &RlConfig) -> bool {
-        false
+    /// The objective's state for the update of an iteration of `samples` rollout samples, made once before its
+    /// first epoch; `rng` is the update's stream (RoboFFT draws its per-iteration draw seed from it).
+    fn begin_update(&self, _cfg: &RlConfig, _samples: usize, _rng: &mut StdRng) -> Result<UpdateState> {
+        Ok(Box::new(()))
     }
     /// The policy loss of one micro-batch. `theta_cache` is θ's prefix cache (detached in expert scope);
-    /// `rng` draws whatever the objective samples (the surrogate's (t, ε)).
-    fn policy_loss(&self, cfg: &RlConfig, models: &Models, theta_cache: &PrefixCache, mb: &MicroBatch, rng: &mut StdRng) -> Result<PolicyLoss>;
+    /// `state` is what `begin_update` made; `rng` draws whatever the objective samples (the surrogate's (t, ε)).
+    fn policy_loss(
+        &self,
+        cfg: &RlConfig,
+        models: &Models,
+        theta_cache: &PrefixCache,
+        mb: &MicroBatch,
+        state: &mut UpdateState,
+        rng: &mut StdRng,
+    ) -> Result<PolicyLoss>;
 }
 
 /// The one place an `Algorithm` name becomes its implementation.

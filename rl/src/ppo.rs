@@ -11,6 +11,13 @@ pub struct ClipConfig {
     pub beta_neg: f64,
 }
 
+impl From<&crate::config::PpoConfig> for ClipConfig {
+    /// `[rl.ppo]`'s clip settings: the one place they become a `ClipConfig`.
+    fn from(p: &crate::config::PpoConfig) -> Self {
+        Self { clip_low: p.clip_low, clip_high: p.clip_high, beta_neg: p.beta_neg }
+    }
+}
+
 #[derive(Debug, Clone, Copy, Default)]
 pub struct RatioStats {
     pub ratio_mean: f64,

@@ -2,7 +2,7 @@
 //! over minibatches (micro-batches accumulate gradients) → metrics. One `Trainer` serves every algorithm:
 //! only the per-sample log-ratio (and its extra terms) differs between RoboFFT and the π_RL baselines.
 
-use crate::algorithm::{objective, MicroBatch, Models, PolicyLoss};
+use crate::algorithm::{objective, MicroBatch, Models, PolicyLoss, UpdateState};
 use crate::config::RlConfig;
 use crate::critic::{value_features, value_loss, ValueHead};
 use crate::gae::{explained_variance, normalize};
@@ -10,7 +10,6 @@ use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
 use crate::pi_rl::NoiseHead;
 use crate::ppo::RatioStats;
 use crate::rollout::{collect, compute_advantages, ChunkSample, Policy};
-use crate::surrogate::FrozenLosses;
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
@@ -239,10 +238,9 @@ impl Trainer {
     }
 
     /// The update epochs over a rollout: θ_old snapshot, shuffled minibatches, accumulated micro-batches,
-    /// clipped gradients, AdamW. Returns the iteration's metrics (the rollout's included). With Monte-Carlo
-    /// draws fixed for the iteration (`rl.surrogate.redraw = "per_iteration"`), each rollout sample draws its
-    /// (t_i, ε_i) from its own seed in every epoch, and its L_old / L_ref, computed in the first epoch, are
-    /// kept on the host and handed back in the later ones, which then pay only θ's pass.
+    /// clipped gradients, AdamW. Returns the iteration's metrics (the rollout's included). Whatever the
+    /// objective keeps across the epochs (RoboFFT's per-iteration draws and frozen losses) is its own
+    /// `UpdateState`, made once before the first epoch.
     pub fn update(&mut self, rollout: Rollout) -> Result<Metrics> {
         let cfg = self.cfg.clone();
         let Rollout { samples, mut metrics, env_dims } = rollout;
@@ -263,12 +261,9 @@ impl Trainer {
         let planned = cfg.ppo.update_epochs * samples.len().div_ceil(cfg.ppo.minibatch_size.max(1));
         let mut done_steps = 0;
         let mut skipped = 0usize;
-        // Monte-Carlo draws fixed for the iteration: one seed per rollout sample, and its L_old / L_ref once
-        // the first epoch has computed them on those draws.
-        let fixed_draws = objective(cfg.algorithm).draws_per_iteration(&cfg);
-        let draw_base = if fixed_draws { rand::RngCore::next_u64(&mut self.rng) } else { 0 };
-        let draw_seed = |k: usize| draw_base ^ (k as u64 + 1).wrapping_mul(0x9E37_79B9_7F4A_7C15);
-        let mut frozen: Vec<Option<(f32, Option<f32>)>> = vec![None; samples.len()];
+        // What the objective keeps over this update (RoboFFT: its per-iteration draws and frozen losses).
+        let objective = objective(cfg.algorithm);
+        let mut state = objective.begin_update(&cfg, samples.len(), &mut self.rng)?;
         'epochs: for _epoch in 0..cfg.ppo.update_epochs {
             order.shuffle(&mut self.rng);
             for mb in order.chunks(cfg.ppo.minibatch_size) {
@@ -281,20 +276,8 @@ impl Trainer {
                     crate::interrupt::check()?;
                     let batch: Vec<&ChunkSample> = micro.iter().map(|&k| &samples[k]).collect();
                     let weight = micro.len() as f64 / mb.len() as f64;
-                    let fixed = if fixed_draws {
-                        let known: Option<Vec<(f32, Option<f32>)>> = micro.iter().map(|&k| frozen[k]).collect();
-                        run.add(key::FROZEN_REUSED, if known.is_some() { 1.0 } else { 0.0 });
-                        Some((micro.iter().map(|&k| draw_seed(k)).collect(), known.map(|k| frozen_losses(&k, &self.device)).transpose()?))
-                    } else {
-                        None
-                    };
                     // Until the first optimizer step of the iteration θ is θ_old: L_old is θ's own loss, detached.
-                    let (loss, stats, extra, computed) = self.micro_batch_loss(&old_model, done_steps == 0, &batch, env_dims, fixed)?;
-                    if let (true, Some(c)) = (fixed_draws, computed) {
-                        for (&k, v) in micro.iter().zip(frozen_to_host(&c)?) {
-                            frozen[k] = Some(v);
-                        }
-                    }
+                    let (loss, stats, extra) = self.micro_batch_loss(&old_model, done_steps == 0, &batch, micro, env_dims, &mut state)?;
                     let grads = (loss * weight)?.backward()?;
                     actor_acc.add(&self.actor_opt.vars, &grads)?;
                     critic_acc.add(&self.critic_opt.vars, &grads)?;
@@ -358,21 +341,19 @@ impl Trainer {
         old: &Pi0,
         theta_is_old: bool,
         batch: &[&ChunkSample],
+        indices: &[usize],
         env_dims: usize,
-        fixed: Option<(Vec<u64>, Option<FrozenLosses>)>,
-    ) -> Result<(Tensor, RatioStats, Vec<Metric>, Option<FrozenLosses>)> {
+        state: &mut UpdateState,
+    ) -> Result<(Tensor, RatioStats, Vec<Metric>)> {
         let cfg = &self.cfg;
         let dev = self.device.clone();
         let m = &self.model;
-        let mut mb = MicroBatch::from_samples(batch, m.cfg.action_horizon, m.cfg.action_dim, env_dims, &dev)?;
-        if let Some((seeds, known)) = fixed {
-            (mb.draw_seeds, mb.frozen) = (Some(seeds), known);
-        }
+        let mb = MicroBatch::from_samples(batch, indices, m.cfg.action_horizon, m.cfg.action_dim, env_dims, &dev)?;
         let models =
             Models { theta: m, old, reference: &self.reference, noise_head: self.noise_head.as_ref(), theta_is_old, prefix_trains: cfg.prefix_trains() };
         // With the VLM frozen the prefix is the same for θ, θ_old and θ_ref: computed once, without a graph.
         let cache = models.theta_cache(&mb.obs)?;
-        let PolicyLoss { loss: policy_loss, stats, mut extra, frozen } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, &mut self.rng)?;
+        let PolicyLoss { loss: policy_loss, stats, mut extra } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, state, &mut self.rng)?;
         extra.push((key::POLICY_LOSS.into(), robofft_model::host::scalar(&policy_loss)?));
         // Critic on detached expert features of the current θ.
         let feats = value_features(m, &cache.detach(), &mb.obs.state)?;
@@ -382,29 +363,6 @@ impl Trainer {
         let (vloss, vclip) = value_loss(&values, &old_v, &rets, cfg.critic.value_clip, cfg.critic.huber_delta)?;
         extra.push((key::VALUE_LOSS.into(), robofft_model::host::scalar(&vloss)?));
         extra.push((key::VALUE_CLIP_RATIO.into(), vclip));
-        Ok(((policy_loss + vloss)?, stats, extra, frozen))
+        Ok(((policy_loss + vloss)?, stats, extra))
     }
-}
-
-/// Kept per-sample losses → the tensors of a micro-batch.
-fn frozen_losses(known: &[(f32, Option<f32>)], dev: &Device) -> Result<FrozenLosses> {
-    let n = known.len();
-    let l_old = Tensor::from_vec(known.iter().map(|k| k.0).collect::<Vec<f32>>(), n, dev)?;
-    let l_ref = match known.iter().map(|k| k.1).collect::<Option<Vec<f32>>>() {
-        Some(r) => Some(Tensor::from_vec(r, n, dev)?),
-        None => None,
-    };
-    Ok(FrozenLosses { l_old, l_ref })
-}
-
-/// A micro-batch's frozen losses → per-sample values, in one device → host copy.
-fn frozen_to_host(f: &FrozenLosses) -> Result<Vec<(f32, Option<f32>)>> {
-    let n = f.l_old.dim(0)?;
-    Ok(match &f.l_ref {
-        None => robofft_model::host::to_vec1::<f32>(&f.l_old)?.into_iter().map(|o| (o, None)).collect(),
-        Some(r) => {
-            let both = robofft_model::host::to_vec1::<f32>(&Tensor::cat(&[&f.l_old, r], 0)?)?;
-            (0..n).map(|i| (both[i], Some(both[n + i]))).collect()
-        }
-    })
 }

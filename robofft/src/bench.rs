@@ -355,8 +355,12 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             for (row, (_, case)) in cases.iter().enumerate() {
                 table[row].1[col] = match case {
                     Case::Objective { rl, theta_is_old, frozen } => {
-                        let known = if *frozen { bench.step_with(rl, true, None, &mut rng)? } else { None };
-                        median_secs(args.reps, device, || bench.step_with(rl, *theta_is_old, known.clone(), &mut rng).map(|_| ()))?
+                        // A later epoch: the first call keeps the frozen losses in the objective's state, the timed ones reuse them.
+                        let mut state = if *frozen { Some(bench.update_state(rl, &mut rng)?) } else { None };
+                        if let Some(s) = state.as_mut() {
+                            bench.step_with(rl, true, Some(s), &mut rng)?;
+                        }
+                        median_secs(args.reps, device, || bench.step_with(rl, *theta_is_old, state.as_mut(), &mut rng))?
                     }
                     Case::NoiseStepwise { prefix_per_step } => median_secs(args.reps, device, || bench.step_flow_noise_stepwise(&noise_rl, *prefix_per_step))?,
                     Case::Amortised { first, later } => (table[*first].1[col] + (epochs - 1) as f64 * table[*later].1[col]) / epochs as f64,
@@ -364,7 +368,9 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             }
         }
         robofft_model::kernels::set_enabled(true);
-        let (again, stacked) = micro_batch_inputs(&cfg, b, args.reps, device)?;
+        // Rendered at the model's resolution (the arena as the trainer runs it) and at LIBERO's 256×256 cameras
+        // (the pre-processing then resizes, as it does on LIBERO).
+        let inputs = [cfg.vision.image_size, 256].map(|side| micro_batch_inputs(&cfg, b, side, args.reps, device));
         if settings.len() == 1 {
             for row in &mut table {
                 row.1[1] = row.1[0];
@@ -380,11 +386,14 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             println!("  {label:<40} {:>11.2} {}   {:>11.2} {}", t[0] * 1e3 / b as f64, ratios(0), t[1] * 1e3 / b as f64, ratios(1));
         }
         println!("  (/Nb: robofft's batched Flow-Noise; /Nπ: stepwise as π_RL; /NRF: stepwise with the prefix per step as ReinFlow; per iteration = (epoch 1 + {} × epoch ≥ 2) / {epochs}, epoch 1 timed as its (θ, θ_old, θ_ref) minibatches)", epochs - 1);
-        println!(
-            "  micro-batch inputs per chunk sample (arena observations): pre-processed again {:.3} ms (before: in every micro-batch of every epoch, {epochs} × per iteration), stacked from the rollout's rows {:.3} ms (after)",
-            again * 1e3 / b as f64,
-            stacked * 1e3 / b as f64
-        );
+        for (side, r) in [cfg.vision.image_size, 256].iter().zip(inputs) {
+            let (again, stacked) = r?;
+            println!(
+                "  micro-batch inputs per chunk sample (arena at {side}×{side}): pre-processed again {:.3} ms (before: in every micro-batch of every epoch, {epochs} × per iteration), stacked from the rollout's rows {:.3} ms (after)",
+                again * 1e3 / b as f64,
+                stacked * 1e3 / b as f64
+            );
+        }
         if settings.len() == 1 {
             println!("  (composed columns repeat the fused ones: {})", if device.is_cpu() { "--fused-only" } else { "the fused kernels are CPU-only" });
         }
@@ -422,13 +431,14 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
     Ok(())
 }
 
-/// Seconds to build one micro-batch's model inputs from `b` arena observations at `cfg`'s layout: pre-processed
+/// Seconds to build one micro-batch's model inputs from `b` arena observations at `cfg`'s camera layout,
+/// rendered `side` pixels square: pre-processed
 /// from the environment observations (what every micro-batch did before the rollout kept its rows) against
 /// stacked from the rows the rollout keeps.
-fn micro_batch_inputs(cfg: &Pi0Config, b: usize, reps: usize, device: &Device) -> Result<(f64, f64)> {
+fn micro_batch_inputs(cfg: &Pi0Config, b: usize, side: usize, reps: usize, device: &Device) -> Result<(f64, f64)> {
     use robofft_env::VecEnv;
     let io = robofft_policy::loaded_policy::LoadedPolicy::random(cfg.clone(), 0, None, device)?.io;
-    let mut env = robofft_env::arena::Arena::new(robofft_rl::builtin::arena_config(cfg), b);
+    let mut env = robofft_env::arena::Arena::new(robofft_env::arena::ArenaConfig { image_size: side, ..robofft_rl::builtin::arena_config(cfg) }, b);
     let env_obs = env.reset_batch(&(0..b).map(|i| (i, i as u64)).collect::<Vec<_>>())?;
     let refs: Vec<&robofft_env::EnvObservation> = env_obs.iter().collect();
     let rows = robofft_rl::inputs::ModelInput::rows(&io.observation(&refs, device)?)?;

@@ -399,10 +399,11 @@ pub fn update(presets: &str, scope: TrainScope, precision: Precision, n_mc: usiz
                 rl.surrogate.n_mc = n_mc;
                 let mut every = rl.clone();
                 every.surrogate.redraw = Redraw::PerEpoch;
-                let t_sde = timed(reps, device, || bench.step_with(&sde, false, None, &mut rng).map(|_| ()))?;
-                let t_all = timed(reps, device, || bench.step_with(&every, false, None, &mut rng).map(|_| ()))?;
-                let known = bench.step_with(&rl, true, None, &mut rng)?;
-                let t_theta = timed(reps, device, || bench.step_with(&rl, false, known.clone(), &mut rng).map(|_| ()))?;
+                let t_sde = timed(reps, device, || bench.step_with(&sde, false, None, &mut rng))?;
+                let t_all = timed(reps, device, || bench.step_with(&every, false, None, &mut rng))?;
+                let mut state = bench.update_state(&rl, &mut rng)?;
+                bench.step_with(&rl, true, Some(&mut state), &mut rng)?;
+                let t_theta = timed(reps, device, || bench.step_with(&rl, false, Some(&mut state), &mut rng))?;
                 Ok([t_sde, t_all, t_theta])
             };
             match run() {

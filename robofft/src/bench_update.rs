@@ -9,12 +9,11 @@ use robofft_model::flow::gaussian;
 use robofft_model::init::random_weights;
 use robofft_model::weights::Precision;
 use robofft_model::{Observation, Params, Pi0, Pi0Config};
-use robofft_rl::algorithm::{objective, MicroBatch, Models};
+use robofft_rl::algorithm::{objective, MicroBatch, Models, UpdateState};
 use robofft_rl::config::{Algorithm, RlConfig, TrainScope};
 use robofft_rl::pi_rl::{flow_noise_log_prob_stepwise, flow_noise_rollout, flow_sde_rollout, ChainSample, NoiseHead};
 use robofft_rl::ppo::{clipped_objective, ClipConfig};
 use robofft_rl::rollout::executed_mask;
-use robofft_rl::surrogate::FrozenLosses;
 
 /// Denoising steps of the π_RL chains the benchmarks record (RLinf's LIBERO setting).
 pub const BENCH_DENOISE_STEPS: usize = 4;
@@ -85,12 +84,20 @@ impl UpdateBench {
     /// One forward + backward of `rl`'s policy loss through the trainer's objective. `theta_is_old`: θ has
     /// not moved yet in the iteration, so no separate θ_old pass.
     pub fn step(&self, rl: &RlConfig, theta_is_old: bool, rng: &mut StdRng) -> Result<()> {
-        self.step_with(rl, theta_is_old, None, rng).map(|_| ())
+        self.step_with(rl, theta_is_old, None, rng)
     }
 
-    /// `step` with the micro-batch's frozen losses already known (a later epoch of per-iteration draws:
-    /// θ's pass only); returns the frozen losses the objective computed, if it did.
-    pub fn step_with(&self, rl: &RlConfig, theta_is_old: bool, frozen: Option<FrozenLosses>, rng: &mut StdRng) -> Result<Option<FrozenLosses>> {
+    /// `step` within an update whose objective state `state` carries over calls (a later epoch of per-iteration
+    /// draws: the first call keeps L_old / L_ref, the later ones pay θ's pass only); `None`: a fresh update.
+    pub fn step_with(&self, rl: &RlConfig, theta_is_old: bool, state: Option<&mut UpdateState>, rng: &mut StdRng) -> Result<()> {
+        let mut fresh;
+        let state = match state {
+            Some(s) => s,
+            None => {
+                fresh = self.update_state(rl, rng)?;
+                &mut fresh
+            }
+        };
         let b = self.obs.batch();
         let (chain, log_prob, sde_steps) = match rl.algorithm {
             Algorithm::FlowSde => {
@@ -109,9 +116,7 @@ impl UpdateBench {
             chain,
             sde_steps,
             env_dims: self.env_dims,
-            // Fixed draws as the trainer hands them (one seed per chunk) when the objective keeps them.
-            draw_seeds: objective(rl.algorithm).draws_per_iteration(rl).then(|| (0..b as u64).map(|k| k + 1).collect()),
-            frozen,
+            samples: (0..b).collect(),
         };
         let models = Models {
             theta: &self.model,
@@ -123,9 +128,14 @@ impl UpdateBench {
         };
         // A frozen prefix once, without a graph; a training one (full, LoRA on the prefix) keeps θ's graph.
         let cache = models.theta_cache(&mb.obs)?;
-        let pl = objective(rl.algorithm).policy_loss(rl, &models, &cache, &mb, rng)?;
+        let pl = objective(rl.algorithm).policy_loss(rl, &models, &cache, &mb, state, rng)?;
         pl.loss.backward()?;
-        Ok(pl.frozen.map(|f| FrozenLosses { l_old: f.l_old.detach(), l_ref: f.l_ref.map(|r| r.detach()) }))
+        Ok(())
+    }
+
+    /// The objective's state for an update over this benchmark's `batch` chunk samples.
+    pub fn update_state(&self, rl: &RlConfig, rng: &mut StdRng) -> Result<UpdateState> {
+        objective(rl.algorithm).begin_update(rl, self.obs.batch(), rng)
     }
 
     /// Flow-Noise's PPO loss (clipped ratio, entropy bonus) with the chain's log-prob evaluated step by step as
@@ -150,7 +160,7 @@ impl UpdateBench {
             &mask,
         )?;
         let old = Tensor::from_vec(self.noise_chain.log_prob.clone(), self.obs.batch(), device)?;
-        let clip = ClipConfig { clip_low: rl.ppo.clip_low, clip_high: rl.ppo.clip_high, beta_neg: rl.ppo.beta_neg };
+        let clip = ClipConfig::from(&rl.ppo);
         let (pg, _) = clipped_objective(&(lp - old)?, &self.advantages, clip)?;
         (pg - (ent.mean_all()? * rl.pi_rl.entropy_bonus)?)?.backward()?;
         Ok(())

@@ -1,7 +1,7 @@
 //! Reward-weighted flow matching: the flow-matching loss of each rollout chunk weighted by exp(Â/τ)
 //! (normalised to mean 1 over the micro-batch, exponent capped for stability); no ratio, no clip.
 
-use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective};
+use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
 use crate::algorithms::surrogate_ppo::{draws, loss_weights};
 use crate::config::RlConfig;
 use crate::metrics as key;
@@ -29,8 +29,16 @@ impl PolicyObjective for Drwr {
         bad
     }
 
-    fn policy_loss(&self, cfg: &RlConfig, models: &Models, theta_cache: &PrefixCache, mb: &MicroBatch, rng: &mut StdRng) -> Result<PolicyLoss> {
-        let draws = draws(cfg, mb, 0, rng)?;
+    fn policy_loss(
+        &self,
+        cfg: &RlConfig,
+        models: &Models,
+        theta_cache: &PrefixCache,
+        mb: &MicroBatch,
+        _state: &mut UpdateState,
+        rng: &mut StdRng,
+    ) -> Result<PolicyLoss> {
+        let draws = draws(cfg, mb, None, 0, rng)?;
         let w = loss_weights(cfg, mb)?;
         let l_theta = surrogate_loss(models.theta, theta_cache, &mb.obs.state, &mb.actions, &draws, &w)?;
         let b = mb.len();
@@ -40,6 +48,6 @@ impl PolicyObjective for Drwr {
         let wt = Tensor::from_vec(weights.iter().map(|x| x / mean).collect::<Vec<f32>>(), b, mb.actions.device())?;
         let extra = vec![(key::FM_LOSS.to_string(), robofft_model::host::scalar(&l_theta.mean_all()?)?)];
         let stats = RatioStats { ratio_mean: 1.0, ratio_min: 1.0, ratio_max: 1.0, ..Default::default() };
-        Ok(PolicyLoss { loss: (l_theta * wt)?.mean_all()?, stats, extra, frozen: None })
+        Ok(PolicyLoss { loss: (l_theta * wt)?.mean_all()?, stats, extra })
     }
 }

@@ -1,7 +1,7 @@
 //! π_RL Flow-Noise: PPO on the mean log-prob of the whole recorded chain under θ and its learned noise head
 //! (all K steps in one batched suffix pass), minus an entropy bonus.
 
-use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective};
+use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
 use crate::config::{RlConfig, RolloutSampler};
 use crate::metrics as key;
 use crate::pi_rl::flow_noise_log_prob;
@@ -30,7 +30,15 @@ impl PolicyObjective for FlowNoise {
         true
     }
 
-    fn policy_loss(&self, cfg: &RlConfig, models: &Models, theta_cache: &PrefixCache, mb: &MicroBatch, _rng: &mut StdRng) -> Result<PolicyLoss> {
+    fn policy_loss(
+        &self,
+        cfg: &RlConfig,
+        models: &Models,
+        theta_cache: &PrefixCache,
+        mb: &MicroBatch,
+        _state: &mut UpdateState,
+        _rng: &mut StdRng,
+    ) -> Result<PolicyLoss> {
         let head = models.noise_head.context("flow_noise trains a noise head, and none was built")?;
         ensure!(
             mb.chain.len() == cfg.rollout.denoise_steps + 1,
@@ -41,10 +49,10 @@ impl PolicyObjective for FlowNoise {
         let (_, h, a) = mb.actions.dims3()?;
         let mask = executed_mask(h, a, cfg.rollout.replan_steps, mb.env_dims, mb.actions.device())?;
         let (lp, ent) = flow_noise_log_prob(models.theta, head, theta_cache, &mb.obs.state, &mb.chain, &mask)?;
-        let clip = ClipConfig { clip_low: cfg.ppo.clip_low, clip_high: cfg.ppo.clip_high, beta_neg: cfg.ppo.beta_neg };
+        let clip = ClipConfig::from(&cfg.ppo);
         let (pg, stats) = clipped_objective(&(lp - &mb.old_log_prob)?, &mb.advantages, clip)?;
         let ent = ent.mean_all()?;
         let extra = vec![(key::ENTROPY.to_string(), robofft_model::host::scalar(&ent)?)];
-        Ok(PolicyLoss { loss: (pg - (ent * cfg.pi_rl.entropy_bonus)?)?, stats, extra, frozen: None })
+        Ok(PolicyLoss { loss: (pg - (ent * cfg.pi_rl.entropy_bonus)?)?, stats, extra })
     }
 }
