@@ -140,6 +140,23 @@ pub trait PolicyObjective: Sync {
     ) -> Result<PolicyLoss>;
 }
 
+impl RlConfig {
+    /// Every problem with the values, each naming its key, the value and the valid range: the settings' own
+    /// ranges, what the configured objective needs of them, and LoRA's in its scope. Here rather than in
+    /// `config.rs`, so that the dependency runs one way (the objectives read the configuration; the
+    /// configuration knows no objective).
+    pub fn validate(&self) -> Result<(), String> {
+        let (mut bad, lora) = self.setting_problems();
+        bad.extend(objective(self.algorithm).check(self));
+        bad.extend(lora);
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            Err(bad.join("; "))
+        }
+    }
+}
+
 /// The one place an `Algorithm` name becomes its implementation.
 pub fn objective(algorithm: Algorithm) -> &'static dyn PolicyObjective {
     match algorithm {

@@ -552,9 +552,11 @@ impl RlConfig {
         })
     }
 
-    /// Every problem with the values, each naming its key, the value and the valid range; the algorithm adds
-    /// its own constraints. NaN fails every range.
-    pub fn validate(&self) -> Result<(), String> {
+    /// Every problem with the settings' own values, each naming its key, the value and the valid range (NaN
+    /// fails every range), then LoRA's in its scope. What the algorithm needs of them (its rollout sampler…)
+    /// its objective checks: `RlConfig::validate` (in `algorithm.rs`) runs both, so that the configuration
+    /// does not call into the algorithms it configures.
+    pub(crate) fn setting_problems(&self) -> (Vec<String>, Vec<String>) {
         let mut bad = Vec::new();
         let mut check = |key: &str, value: &dyn std::fmt::Display, ok: bool, range: &str| {
             if !ok {
@@ -619,14 +621,7 @@ impl RlConfig {
         check("optim.max_grad_norm", &o.max_grad_norm, pos(o.max_grad_norm), "> 0");
         check("optim.lr_min_ratio", &o.lr_min_ratio, (0.0..=1.0).contains(&o.lr_min_ratio), "[0, 1]");
         check("optim.max_nonfinite_updates", &o.max_nonfinite_updates, o.max_nonfinite_updates >= 1, "≥ 1");
-        bad.extend(crate::algorithm::objective(self.algorithm).check(self));
-        if self.train_scope == TrainScope::Lora {
-            bad.extend(self.lora.problems());
-        }
-        if bad.is_empty() {
-            Ok(())
-        } else {
-            Err(bad.join("; "))
-        }
+        let lora = if self.train_scope == TrainScope::Lora { self.lora.problems() } else { vec![] };
+        (bad, lora)
     }
 }

@@ -127,7 +127,7 @@ impl PolicyObjective for SurrogatePpo {
     ) -> Result<PolicyLoss> {
         let sc = &cfg.surrogate;
         let state_in = &mb.obs.state;
-        let mut fixed = state.downcast_mut::<FixedDraws>();
+        let fixed = state.downcast_mut::<FixedDraws>();
         let known = match &fixed {
             Some(f) => Some(f.known(mb, mb.actions.device())?),
             None => None,
@@ -159,7 +159,7 @@ impl PolicyObjective for SurrogatePpo {
                     None
                 };
                 let f = FrozenLosses { l_old, l_ref };
-                if let Some(fd) = fixed.as_deref_mut() {
+                if let Some(fd) = fixed {
                     fd.keep(mb, &f)?;
                 }
                 f
