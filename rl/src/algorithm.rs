@@ -5,15 +5,14 @@
 
 use crate::algorithms::{drwr::Drwr, flow_noise::FlowNoise, flow_sde::FlowSde, surrogate_ppo::SurrogatePpo};
 use crate::config::{Algorithm, RlConfig};
+use crate::inputs::ModelInput;
 use crate::pi_rl::NoiseHead;
 use crate::ppo::RatioStats;
 use crate::rollout::ChunkSample;
-use crate::surrogate::FrozenLosses;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
 use robofft_model::{Observation, Pi0, PrefixCache};
-use robofft_policy::policy_io::PolicyIo;
 
 /// One micro-batch of rollout samples as tensors, in model space.
 pub struct MicroBatch {
@@ -30,11 +29,8 @@ pub struct MicroBatch {
     pub sde_steps: Vec<usize>,
     /// Action width of the environment (the first dims of the padded action).
     pub env_dims: usize,
-    /// One seed per chunk for its Monte-Carlo draws when they are fixed for the iteration
-    /// (`rl.surrogate.redraw = "per_iteration"`); `None`: drawn from the update's stream.
-    pub draw_seeds: Option<Vec<u64>>,
-    /// L_old and L_ref of these chunks on those fixed draws, once an earlier epoch computed them.
-    pub frozen: Option<FrozenLosses>,
+    /// Each chunk's index in the iteration's rollout (what an objective's per-sample state is keyed by).
+    pub samples: Vec<usize>,
 }
 
 /// One scalar per sample → [B].
@@ -48,20 +44,21 @@ fn per_sample_chunk(batch: &[&ChunkSample], f: impl Fn(&ChunkSample) -> &[f32], 
 }
 
 impl MicroBatch {
-    pub fn from_samples(batch: &[&ChunkSample], io: &PolicyIo, env_dims: usize, dev: &Device) -> Result<Self> {
-        let (h, a) = (io.cfg.action_horizon, io.cfg.action_dim);
-        let env_obs: Vec<_> = batch.iter().map(|s| &s.obs).collect();
+    /// The samples' model inputs are the rollout's, stacked: nothing is pre-processed again.
+    /// `batch[j]` is sample `indices[j]` of the rollout.
+    pub fn from_samples(batch: &[&ChunkSample], indices: &[usize], horizon: usize, action_dim: usize, env_dims: usize, dev: &Device) -> Result<Self> {
+        let (h, a) = (horizon, action_dim);
+        let inputs: Vec<&ModelInput> = batch.iter().map(|s| &s.input).collect();
         let chain_len = batch.first().map_or(0, |s| s.chain.len());
         Ok(Self {
-            obs: io.observation(&env_obs, dev)?,
+            obs: ModelInput::stack(&inputs, dev)?,
             actions: per_sample_chunk(batch, |s| &s.actions, h, a, dev)?,
             advantages: per_sample(batch, |s| s.advantage, dev)?,
             old_log_prob: per_sample(batch, |s| s.old_log_prob, dev)?,
             chain: (0..chain_len).map(|j| per_sample_chunk(batch, |s| &s.chain[j], h, a, dev)).collect::<candle_core::Result<_>>()?,
             sde_steps: batch.iter().map(|s| s.sde_step).collect(),
             env_dims,
-            draw_seeds: None,
-            frozen: None,
+            samples: indices.to_vec(),
         })
     }
 
@@ -112,9 +109,11 @@ pub struct PolicyLoss {
     pub stats: RatioStats,
     /// Extra metrics (name, value), averaged over the iteration by the trainer.
     pub extra: Vec<(String, f64)>,
-    /// The frozen losses this call computed on fixed draws (for the trainer to keep for later epochs).
-    pub frozen: Option<FrozenLosses>,
 }
+
+/// What an objective keeps over one iteration's update, in its own file (RoboFFT: the per-iteration
+/// Monte-Carlo draw seeds and the frozen θ_old / θ_ref losses computed on them); `()` when it keeps nothing.
+pub type UpdateState = Box<dyn std::any::Any + Send>;
 
 pub trait PolicyObjective: Sync {
     /// Problems with `cfg` for this algorithm (e.g. the rollout sampler its log-prob is of), each naming its key.
@@ -123,14 +122,39 @@ pub trait PolicyObjective: Sync {
     fn needs_noise_head(&self) -> bool {
         false
     }
-    /// Whether its Monte-Carlo draws are fixed per rollout sample for the iteration (then the trainer hands
-    /// each micro-batch its chunks' draw seeds and, after the first epoch, their frozen losses).
-    fn draws_per_iteration(&self, _cfg: &RlConfig) -> bool {
-        false
+    /// The objective's state for the update of an iteration of `samples` rollout samples, made once before its
+    /// first epoch; `rng` is the update's stream (RoboFFT draws its per-iteration draw seed from it).
+    fn begin_update(&self, _cfg: &RlConfig, _samples: usize, _rng: &mut StdRng) -> Result<UpdateState> {
+        Ok(Box::new(()))
     }
     /// The policy loss of one micro-batch. `theta_cache` is θ's prefix cache (detached in expert scope);
-    /// `rng` draws whatever the objective samples (the surrogate's (t, ε)).
-    fn policy_loss(&self, cfg: &RlConfig, models: &Models, theta_cache: &PrefixCache, mb: &MicroBatch, rng: &mut StdRng) -> Result<PolicyLoss>;
+    /// `state` is what `begin_update` made; `rng` draws whatever the objective samples (the surrogate's (t, ε)).
+    fn policy_loss(
+        &self,
+        cfg: &RlConfig,
+        models: &Models,
+        theta_cache: &PrefixCache,
+        mb: &MicroBatch,
+        state: &mut UpdateState,
+        rng: &mut StdRng,
+    ) -> Result<PolicyLoss>;
+}
+
+impl RlConfig {
+    /// Every problem with the values, each naming its key, the value and the valid range: the settings' own
+    /// ranges, what the configured objective needs of them, and LoRA's in its scope. Here rather than in
+    /// `config.rs`, so that the dependency runs one way (the objectives read the configuration; the
+    /// configuration knows no objective).
+    pub fn validate(&self) -> Result<(), String> {
+        let (mut bad, lora) = self.setting_problems();
+        bad.extend(objective(self.algorithm).check(self));
+        bad.extend(lora);
+        if bad.is_empty() {
+            Ok(())
+        } else {
+            Err(bad.join("; "))
+        }
+    }
 }
 
 /// The one place an `Algorithm` name becomes its implementation.
