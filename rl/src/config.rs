@@ -18,6 +18,24 @@ pub enum Algorithm {
     Drwr,
 }
 
+/// `rl.advantage`: how a rollout's chunk samples get their advantages.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Advantage {
+    /// Chunk-level GAE on the critic's values, normalised over the batch (PPO + critic; the paper's setting).
+    #[default]
+    Gae,
+    /// Group-relative and critic-free (`[rl.grpo]`, `grpo.rs`): G episodes from one initial state, each
+    /// episode's return standardised within its group.
+    Grpo,
+}
+
+impl Advantage {
+    fn is_gae(&self) -> bool {
+        *self == Advantage::Gae
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RolloutSampler {
@@ -175,6 +193,13 @@ pub struct RlConfig {
     pub seed: u64,
     /// Which parameters the update trains.
     pub train_scope: TrainScope,
+    /// The advantage estimator. Left out of a resolved config while it is the default (and `[rl.grpo]` while
+    /// it is untouched), so that the resolved config of every run from before GRPO reads the same.
+    #[serde(default, skip_serializing_if = "Advantage::is_gae")]
+    pub advantage: Advantage,
+    /// Used only with `advantage = "grpo"`.
+    #[serde(default, skip_serializing_if = "crate::grpo::GrpoConfig::is_default")]
+    pub grpo: crate::grpo::GrpoConfig,
     pub rollout: RolloutConfig,
     pub surrogate: SurrogateConfig,
     pub ppo: PpoConfig,
@@ -392,6 +417,8 @@ impl RlConfig {
             iterations: 100,
             seed: 0,
             train_scope: TrainScope::Expert,
+            advantage: Advantage::Gae,
+            grpo: crate::grpo::GrpoConfig::default(),
             rollout: RolloutConfig {
                 num_envs: 64,
                 episodes_per_env: 8,
@@ -536,6 +563,19 @@ impl RlConfig {
         }
     }
 
+    /// Whether the run trains a critic: GAE reads its values, GRPO has none (no value forward, loss or step).
+    pub fn uses_critic(&self) -> bool {
+        self.advantage == Advantage::Gae
+    }
+
+    /// How many environments of a round reset with one episode id (one initial state): GRPO's G, else 1.
+    pub fn envs_per_initial_state(&self) -> usize {
+        match self.advantage {
+            Advantage::Gae => 1,
+            Advantage::Grpo => self.grpo.group_size,
+        }
+    }
+
     pub fn preset(name: &str) -> Option<Self> {
         Some(match name {
             "robofft" => Self::robofft_vla(),
@@ -619,6 +659,7 @@ impl RlConfig {
         check("optim.max_grad_norm", &o.max_grad_norm, pos(o.max_grad_norm), "> 0");
         check("optim.lr_min_ratio", &o.lr_min_ratio, (0.0..=1.0).contains(&o.lr_min_ratio), "[0, 1]");
         check("optim.max_nonfinite_updates", &o.max_nonfinite_updates, o.max_nonfinite_updates >= 1, "≥ 1");
+        bad.extend(self.grpo.problems(self.advantage == Advantage::Grpo, r.num_envs));
         bad.extend(crate::algorithm::objective(self.algorithm).check(self));
         if self.train_scope == TrainScope::Lora {
             bad.extend(self.lora.problems());

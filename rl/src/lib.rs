@@ -4,7 +4,7 @@
 //! The environment interface (`VecEnv`, observations, episode records) and the built-in task (`arena`) are the
 //! `robofft_env` crate; the policy bundle and its I/O conventions are `robofft_policy`.
 //! Where each idea of the paper lives: the surrogate ratio and KL in `surrogate.rs`, the clipped objective
-//! in `ppo.rs`, GAE in `gae.rs`, the value head in `critic.rs`, Flow-SDE / Flow-Noise in `pi_rl.rs`, the
+//! in `ppo.rs`, GAE in `gae.rs`, GRPO's group-relative advantages in `grpo.rs`, the value head in `critic.rs`, Flow-SDE / Flow-Noise in `pi_rl.rs`, the
 //! loop in `trainer.rs`, data collection in `rollout.rs`, behaviour-cloning
 //! pretraining in `pretrain.rs`.
 
@@ -18,6 +18,7 @@ pub mod builtin;
 pub mod config;
 pub mod critic;
 pub mod gae;
+pub mod grpo;
 pub mod interrupt;
 pub mod memory;
 pub mod metrics;

@@ -36,6 +36,12 @@ pub const SKIPPED_UPDATES: &str = "train/skipped_updates";
 pub const VALUE_LOSS: &str = "train/critic/value_loss";
 pub const VALUE_CLIP_RATIO: &str = "train/critic/value_clip_ratio";
 pub const EXPLAINED_VARIANCE: &str = "train/critic/explained_variance";
+/// GRPO (critic-free, so no critic metrics): the rollout's groups, those inside the success band (trained on),
+/// their chunk samples, and the mean within-group standard deviation of the return over the kept groups.
+pub const GRPO_GROUPS: &str = "train/grpo/groups";
+pub const GRPO_KEPT_GROUPS: &str = "train/grpo/kept_groups";
+pub const GRPO_KEPT_SAMPLES: &str = "train/grpo/kept_samples";
+pub const GRPO_RETURN_STD: &str = "train/grpo/return_std";
 pub const TIME_ROLLOUT: &str = "time/rollout_s";
 pub const TIME_UPDATE: &str = "time/update_s";
 pub const ITERATION: &str = "iteration";

@@ -181,7 +181,8 @@ impl Trainer {
 
     /// θ with its heads, as a rollout calls it.
     pub fn policy<'a>(&'a self, io: &'a PolicyIo) -> Policy<'a> {
-        Policy { model: &self.model, io, value_head: Some(&self.value_head), noise_head: self.noise_head.as_ref() }
+        let value_head = self.cfg.uses_critic().then_some(&self.value_head);
+        Policy { model: &self.model, io, value_head, noise_head: self.noise_head.as_ref() }
     }
 
     /// One RL iteration: rollout and advantages, then the update epochs. Returns the iteration's metrics.
@@ -207,8 +208,15 @@ impl Trainer {
                 f(ended, planned);
             }
         };
+        // G consecutive environments of a round share an episode id, i.e. an initial state (GRPO's groups; G = 1
+        // for GAE, every reset its own id).
+        let per_state = cfg.envs_per_initial_state() as u64;
+        let mut resets = 0u64;
         let mut next = || {
-            counter += 1;
+            if resets.is_multiple_of(per_state) {
+                counter += 1;
+            }
+            resets += 1;
             Some(base + counter)
         };
         let (mut samples, episodes) = collect(&self.policy(io), &cfg.rollout, env, &mut next, &mut rng, &mut on_end).context("rollout")?;
@@ -224,15 +232,22 @@ impl Trainer {
         metrics.insert(key::ENV_INFRA_FAILURES.into(), (episodes.len() - counted.len()) as f64);
         metrics.insert(key::ENV_CHUNK_SAMPLES.into(), samples.len() as f64);
 
-        // GAE over chunk steps, advantages normalised over the batch.
-        compute_advantages(&mut samples, cfg.critic.gamma, cfg.critic.gae_lambda);
-        let values: Vec<f32> = samples.iter().map(|s| s.value).collect();
-        let returns: Vec<f32> = samples.iter().map(|s| s.ret).collect();
-        metrics.insert(key::EXPLAINED_VARIANCE.into(), explained_variance(&values, &returns) as f64);
-        let mut adv: Vec<f32> = samples.iter().map(|s| s.advantage).collect();
-        normalize(&mut adv);
-        for (s, a) in samples.iter_mut().zip(adv) {
-            s.advantage = a;
+        if cfg.uses_critic() {
+            // GAE over chunk steps, advantages normalised over the batch.
+            compute_advantages(&mut samples, cfg.critic.gamma, cfg.critic.gae_lambda);
+            let values: Vec<f32> = samples.iter().map(|s| s.value).collect();
+            let returns: Vec<f32> = samples.iter().map(|s| s.ret).collect();
+            metrics.insert(key::EXPLAINED_VARIANCE.into(), explained_variance(&values, &returns) as f64);
+            let mut adv: Vec<f32> = samples.iter().map(|s| s.advantage).collect();
+            normalize(&mut adv);
+            for (s, a) in samples.iter_mut().zip(adv) {
+                s.advantage = a;
+            }
+        } else {
+            // GRPO: group-relative advantages; the samples of groups outside the success band are left out.
+            let grouped;
+            (samples, grouped) = crate::grpo::assign(samples, &episodes, env.num_envs(), &cfg.grpo).context("GRPO advantages")?;
+            metrics.extend(grouped);
         }
         metrics.insert(key::TIME_ROLLOUT.into(), t0.elapsed().as_secs_f64());
         Ok(Rollout { samples, metrics, env_dims: env.action_dim() })
@@ -297,7 +312,9 @@ impl Trainer {
                     }
                     let grads = (loss * weight)?.backward()?;
                     actor_acc.add(&self.actor_opt.vars, &grads)?;
-                    critic_acc.add(&self.critic_opt.vars, &grads)?;
+                    if cfg.uses_critic() {
+                        critic_acc.add(&self.critic_opt.vars, &grads)?;
+                    }
                     for (k, v) in extra {
                         finite &= v.is_finite();
                         run.add(&k, v);
@@ -309,7 +326,7 @@ impl Trainer {
                     epoch_kl += stats.approx_kl * weight;
                 }
                 let gn = actor_acc.clip_global_norm(cfg.optim.max_grad_norm)?;
-                let critic_gn = critic_acc.clip_global_norm(cfg.optim.max_grad_norm)?;
+                let critic_gn = if cfg.uses_critic() { critic_acc.clip_global_norm(cfg.optim.max_grad_norm)? } else { 0.0 };
                 // A non-finite loss or gradient would poison θ and the moments: the step is skipped, and a
                 // streak of them ends the run.
                 if !(finite && gn.is_finite() && critic_gn.is_finite()) {
@@ -330,7 +347,9 @@ impl Trainer {
                 self.nonfinite_streak = 0;
                 run.add(key::GRAD_NORM, gn);
                 self.actor_opt.apply(&actor_acc.grads)?;
-                self.critic_opt.apply(&critic_acc.grads)?;
+                if cfg.uses_critic() {
+                    self.critic_opt.apply(&critic_acc.grads)?;
+                }
                 done_steps += 1;
                 if let Some(f) = &self.on_update_step {
                     f(done_steps, planned);
@@ -375,6 +394,10 @@ impl Trainer {
         let cache = models.theta_cache(&mb.obs)?;
         let PolicyLoss { loss: policy_loss, stats, mut extra, frozen } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, &mut self.rng)?;
         extra.push((key::POLICY_LOSS.into(), robofft_model::host::scalar(&policy_loss)?));
+        if !cfg.uses_critic() {
+            // GRPO is critic-free: no value forward, no value loss.
+            return Ok((policy_loss, stats, extra, frozen));
+        }
         // Critic on detached expert features of the current θ.
         let feats = value_features(m, &cache.detach(), &mb.obs.state)?;
         let values = self.value_head.forward(&feats)?;

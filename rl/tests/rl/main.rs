@@ -1,9 +1,10 @@
 //! RL core tests: the surrogate's identities and gradient, PPO clipping, GAE, the π_RL kernels against
-//! closed forms, the optimiser, the critic loss, and the built-in task.
+//! closed forms, the optimiser, the critic loss, GRPO's group-relative advantages, and the built-in task.
 
 mod algorithms;
 mod arena;
 mod common;
+mod grpo;
 mod loaded_policy;
 mod pi_rl;
 mod ppo;

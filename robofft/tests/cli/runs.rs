@@ -36,6 +36,11 @@ fn run_config_errors_name_the_problem() {
         (&["--set", "rl.iterations=0"], "rl.iterations = 0 is out of range (≥ 1)"),
         (&["--set", "eval.episodes=0"], "eval.episodes = 0 is out of range"),
         (&["--set", "run.device=\"tpu\""], "run.device = `tpu` is not one of cpu, cuda, cuda:N"),
+        // GRPO's keys (rl/src/grpo.rs).
+        (&["--set", "rl.advantage=\"grpo\"", "--set", "rl.rollout.num_envs=30"], "rl.rollout.num_envs = 30 is not a multiple of rl.grpo.group_size = 8"),
+        (&["--set", "rl.grpo.success_band=[0.9, 0.1]"], "rl.grpo.success_band = [0.9, 0.1] is out of range (0 ≤ lower ≤ upper ≤ 1)"),
+        (&["--set", "rl.grpo.groupsize=8"], "unknown field `groupsize`"),
+        (&["--set", "rl.advantage=\"vtrace\""], "unknown variant `vtrace`"),
     ];
     for (sets, want) in cases {
         let mut args = vec!["finetune", "--config", q];
