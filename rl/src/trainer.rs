@@ -191,7 +191,8 @@ impl Trainer {
         self.update(io, rollout)
     }
 
-    /// Rollout of the current policy (θ_old of this iteration) and chunk-level GAE.
+    /// Rollout of the current policy (θ_old of this iteration) and its advantages: chunk-level GAE, or GRPO's
+    /// group-relative ones (`grpo.rs`).
     pub fn collect(&mut self, io: &PolicyIo, env: &mut dyn VecEnv) -> Result<Rollout> {
         let cfg = self.cfg.clone();
         let mut metrics = Metrics::new();
