@@ -450,7 +450,8 @@ mod tests {
             if path.extension().is_some_and(|e| e == "toml") && stem.starts_with("study_") {
                 // A study file: every arm's run config resolves and validates.
                 let arms = crate::study::check_file(&path, &dir.join("..")).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
-                assert!(arms >= 5, "{}: {arms} arms", path.display());
+                // The smallest shipped study compares two arms (study_grpo: GRPO against PPO + critic).
+                assert!(arms >= 2, "{}: {arms} arms", path.display());
             } else if path.extension().is_some_and(|e| e == "toml") {
                 let cfg = RunConfig::load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
                 n += 1;
