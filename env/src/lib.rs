@@ -1,8 +1,14 @@
-//! The environment interface every rollout uses: the built-in arena implements it, and so does the
-//! LIBERO bridge. A `VecEnv` steps a batch of environments with one action per environment. This crate is
-//! all the two sides share: the bridge sees neither the model's training nor the trainer.
+//! The environment layer: the interface every rollout uses (`VecEnv`: a batch of environments stepped
+//! with one action per environment), the built-in arena, episode bookkeeping (`episode`), the evaluation
+//! protocol and its episode loop over a small policy trait (`evaluation`), the typed evaluation report
+//! (`report`), and what a run asks of its environment (`RunEnv`). The LIBERO bridge implements `VecEnv` and
+//! `RunEnv` beside it; neither side sees the model's training or the trainer.
 
 pub mod arena;
+pub mod arena_run;
+pub mod episode;
+pub mod evaluation;
+pub mod report;
 
 use robofft_model::preprocess::RgbImage;
 
@@ -53,21 +59,21 @@ pub trait VecEnv {
     fn step(&mut self, active: &[usize], actions: &[Vec<f32>]) -> anyhow::Result<Vec<(EnvObservation, StepOutcome)>>;
 }
 
-/// What a rollout records of one finished episode.
-#[derive(Debug, Clone, Default)]
-pub struct EpisodeRecord {
-    pub episode: u64,
-    pub success: bool,
-    pub length: usize,
-    pub ret: f32,
-    pub infra_failure: bool,
-}
+pub use episode::{success_rate, EpisodeRecord};
 
-/// Success rate over the episodes that count (infrastructure failures do not); 0 when none does.
-pub fn success_rate(records: &[EpisodeRecord]) -> f64 {
-    let counted: Vec<&EpisodeRecord> = records.iter().filter(|r| !r.infra_failure).collect();
-    if counted.is_empty() {
-        return 0.0;
-    }
-    counted.iter().filter(|r| r.success).count() as f64 / counted.len() as f64
+/// What a finetuning run asks of its environments, whatever their kind: the batch its rollouts step, and
+/// evaluations of the current policy under the env's protocol. Made by the one factory keyed by `env.kind`
+/// (`robofft_libero_bridge::factory`), so a run never names a kind.
+pub trait RunEnv {
+    /// The training environments.
+    fn vec_env(&mut self) -> &mut dyn VecEnv;
+    /// The evaluation protocol of this env for a run's `[eval]` settings.
+    fn eval_protocol(&self, request: &evaluation::EvalRequest) -> evaluation::EvalProtocol;
+    /// Runs the protocol's episodes with `actor`; `on_episode_end` sees each record as it ends.
+    fn evaluate(
+        &mut self,
+        actor: &mut dyn evaluation::Actor,
+        protocol: &evaluation::EvalProtocol,
+        on_episode_end: &mut dyn FnMut(&EpisodeRecord),
+    ) -> anyhow::Result<report::EvalReport>;
 }

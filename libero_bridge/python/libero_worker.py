@@ -1,8 +1,8 @@
 """The Python half of a robofft LIBERO worker process.
 
-A worker is the `robofft` binary itself (hidden `libero-worker` subcommand) embedding this interpreter; the Rust
-side owns the protocol and calls the functions below. Every function returns plain Python values and numpy
-arrays. Images are returned exactly as robosuite renders them (OpenGL orientation); the 180° rotation that
+A worker is the `robofft` binary itself (hidden worker subcommand) embedding this interpreter; the generic Rust
+side owns the protocol and calls the functions below by name. Every function returns plain Python values and
+numpy arrays; the camera images travel as the reply's blob (the `_blob` entry). Images are returned exactly as robosuite renders them (OpenGL orientation); the 180° rotation that
 openpi applies happens on the Rust side, so the raw frame stays available to tests.
 
 Conventions follow openpi's `examples/libero/main.py`: OffScreenRenderEnv with square cameras, `reset()` then
@@ -122,7 +122,7 @@ def _pack(obs):
     """The parts of robosuite's observation the policy uses, as contiguous arrays."""
     images = [np.ascontiguousarray(obs[c], dtype=np.uint8) for c in CAMERAS]
     return {
-        "images": images,
+        "_blob": images,
         "eef_pos": np.asarray(obs["robot0_eef_pos"], dtype=np.float64),
         "eef_quat": np.asarray(obs["robot0_eef_quat"], dtype=np.float64),
         "gripper_qpos": np.asarray(obs["robot0_gripper_qpos"], dtype=np.float64),
@@ -148,6 +148,13 @@ def step(slot, action):
     out = _pack(obs)
     out.update(reward=reward, done=done, success=bool(_slots[slot].env.check_success()), python_seconds=seconds)
     return out
+
+
+def close(slot):
+    """Drops a slot's env (after a Python error leaves it in an unknown state)."""
+    s = _slots.pop(slot, None)
+    if s is not None:
+        s.close()
 
 
 # ---- inspection hooks, used by the integration tests ------------------------------------------------------

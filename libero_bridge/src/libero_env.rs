@@ -1,21 +1,60 @@
 //! `LiberoEnv`: a batch of real LIBERO environments behind robofft's `VecEnv`, spread over worker processes.
 //!
-//! Env slot `i` lives in worker `i % num_workers`. A batched call sends every request first and then
-//! collects the replies, so the workers simulate and render in parallel while the parent waits.
-//! Episode ids map to the benchmark's fixed init states: episode `e` runs task `tasks[(e / 50) % tasks.len()]`
-//! from init state `e % 50` (50 = init states per task), so ids `0..50·n` cover every (task, init) pair once.
+//! LIBERO is one client of the generic Python-simulator worker (`pool`, `worker`, `protocol`): its Python
+//! side is `python/libero_worker.py`, compiled in; [`libero_sim`] is its description to the pool. Env slot
+//! `i` lives in worker `i % num_workers`. A batched call sends every request first and then collects the
+//! replies, so the workers simulate and render in parallel while the parent waits. Episode ids map to the
+//! benchmark's fixed init states through `robofft_env::episode::TaskEpisodes` (50 init states per task).
 
-use crate::observation::{env_observation, raw_images};
-use crate::pool::{available_memory_gib, Worker, WorkerFailure, WorkerSpec};
-use crate::protocol::{FrameMeta, Request};
+use crate::observation::{env_observation, raw_images, FrameMeta};
+use crate::pool::{available_memory_gib, Pool, SimSpec, WorkerFailure};
+use crate::protocol::Request;
 use crate::suite::{StepLimit, Suite};
-use crate::venv::LiberoVenv;
+use crate::venv::{PyVenv, VenvRule};
 use anyhow::{bail, ensure, Context, Result};
+use robofft_env::episode::{EpisodeRecord, TaskEpisodes};
 use robofft_env::{EnvObservation, StepOutcome, VecEnv};
 use robofft_model::preprocess::RgbImage;
+use serde_json::json;
 use std::collections::HashSet;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
+
+/// The Python side of a LIBERO worker.
+pub const WORKER_PY: &str = include_str!("../python/libero_worker.py");
+
+pub const SETUP_HINT: &str = "run `bash scripts/setup_libero.sh` from the robofft checkout (it installs the rendering libraries and the venv)";
+
+/// Where LIBERO's venv is found (`scripts/setup_libero.sh` makes `.venv-libero`).
+pub const LIBERO_VENV: VenvRule =
+    VenvRule { env_var: "ROBOFFT_LIBERO_VENV", dir_name: ".venv-libero", installed: "libero/libero", name: "LIBERO", setup_hint: SETUP_HINT };
+
+/// LIBERO's venv: an explicit path, `$ROBOFFT_LIBERO_VENV`, or `.venv-libero` above the robofft binary.
+pub fn libero_venv(explicit: Option<&Path>) -> Result<PyVenv> {
+    PyVenv::locate(&LIBERO_VENV, explicit)
+}
+
+/// LIBERO as the generic worker pool serves it: `libero_worker.py` in the venv's interpreter, rendering with
+/// `mujoco_gl` (`egl` or `osmesa`; both render the same pixels on Mesa's llvmpipe).
+pub fn libero_sim(exe: PathBuf, venv: &PyVenv, mujoco_gl: &str, verbose: bool) -> SimSpec {
+    SimSpec {
+        name: "LIBERO".into(),
+        exe,
+        module: "libero_worker".into(),
+        source: Some(WORKER_PY.into()),
+        sys_path: vec![],
+        site_packages: Some(venv.site_packages.clone()),
+        python: Some(venv.python.clone()),
+        env: vec![
+            ("MUJOCO_GL".into(), mujoco_gl.into()),
+            ("PYOPENGL_PLATFORM".into(), mujoco_gl.into()),
+            // One llvmpipe thread per env: more threads only fight over the two cores (libero.md §4).
+            ("LP_NUM_THREADS".into(), std::env::var("LP_NUM_THREADS").unwrap_or_else(|_| "1".into())),
+        ],
+        verbose,
+        setup_hint: SETUP_HINT.into(),
+    }
+}
 
 /// LIBERO's dummy action while objects settle: no motion, gripper open.
 pub const NOOP_ACTION: [f64; 7] = [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0];
@@ -94,13 +133,10 @@ pub struct TaskInfo {
 /// One finished episode.
 #[derive(Debug, Clone)]
 pub struct LiberoEpisode {
-    pub episode: u64,
+    /// Its id, success, policy steps (after the warm-up), return and infrastructure failure.
+    pub record: EpisodeRecord,
     pub task: usize,
     pub init_state: usize,
-    pub success: bool,
-    /// Policy steps (after the warm-up).
-    pub length: usize,
-    pub infra_failure: bool,
     /// Agentview frames, as the policy saw them (when `record_frames`).
     pub frames: Vec<RgbImage>,
 }
@@ -131,12 +167,10 @@ pub struct StepTiming {
 
 pub struct LiberoEnv {
     cfg: LiberoConfig,
-    spec: WorkerSpec,
-    workers: Vec<Worker>,
+    pool: Pool,
     slots: Vec<SlotState>,
     pub tasks: Vec<TaskInfo>,
     finished: Vec<LiberoEpisode>,
-    pub restarts: usize,
     pub timing: StepTiming,
     /// With `record_frames`: only these episodes keep frames (None = all). A 220-step episode is 43 MB of
     /// 256² frames, so evaluations record only the episodes they make videos of. Set by an `EvalSession`.
@@ -217,26 +251,14 @@ impl LiberoEnv {
                 );
             }
         }
-        let venv = LiberoVenv::locate(cfg.venv.as_deref())?;
+        let venv = libero_venv(cfg.venv.as_deref())?;
         let exe = match &cfg.worker_exe {
             Some(p) => p.clone(),
             None => std::env::current_exe().context("locating the robofft executable for the workers")?,
         };
-        let spec = WorkerSpec { exe, venv, mujoco_gl: cfg.mujoco_gl.clone(), verbose: cfg.verbose };
-        // Start all workers at once: start-up is mostly importing MuJoCo and LIBERO.
-        let handles: Vec<_> = (0..cfg.num_workers)
-            .map(|_| {
-                let spec = spec.clone();
-                let t = cfg.reset_timeout;
-                std::thread::spawn(move || Worker::spawn(&spec, t))
-            })
-            .collect();
-        let mut workers = Vec::new();
-        for h in handles {
-            workers.push(h.join().map_err(|_| anyhow::anyhow!("worker start-up thread panicked"))??);
-        }
-        let (reply, _) = workers[0]
-            .call(&Request::DescribeSuite { suite: cfg.suite.name().into() }, cfg.reset_timeout)
+        let mut pool = Pool::start(libero_sim(exe, &venv, &cfg.mujoco_gl, cfg.verbose), cfg.num_workers, cfg.reset_timeout)?;
+        let (reply, _) = pool
+            .call(0, &Request::call("describe_suite", vec![json!(cfg.suite.name())]), cfg.reset_timeout)
             .map_err(|e| anyhow::anyhow!("describing {}: {e}", cfg.suite.name()))?;
         let all: Vec<serde_json::Value> = serde_json::from_value(reply.value.unwrap_or_default())?;
         let tasks: Vec<TaskInfo> = all
@@ -253,7 +275,7 @@ impl LiberoEnv {
             ensure!(t < tasks.len(), "{} has tasks 0..{}, not {t}", cfg.suite.name(), tasks.len() - 1);
         }
         let slots = (0..cfg.num_envs).map(|_| SlotState::default()).collect();
-        Ok(Self { cfg, spec, workers, slots, tasks, finished: vec![], restarts: 0, timing: StepTiming::default(), record_only: None })
+        Ok(Self { cfg, pool, slots, tasks, finished: vec![], timing: StepTiming::default(), record_only: None })
     }
 
     pub fn cfg(&self) -> &LiberoConfig {
@@ -288,25 +310,34 @@ impl LiberoEnv {
         }
     }
 
-    /// (task id, init state) of an episode id.
+    /// The episode ids of this suite: its init states per task (the benchmark's 50).
+    pub fn episode_ids(&self) -> TaskEpisodes {
+        TaskEpisodes { per_task: self.tasks.first().map_or(1, |t| t.num_init_states) }
+    }
+
+    /// (task id, init state) of an episode id, over the current task list.
     pub fn episode_task(&self, episode: u64) -> (usize, usize) {
         let ids = self.task_ids();
-        let per = self.tasks[ids[0]].num_init_states.max(1) as u64;
-        let task = ids[((episode / per) % ids.len() as u64) as usize];
-        let n = self.tasks[task].num_init_states.max(1) as u64;
-        (task, (episode % n) as usize)
+        let (index, init_state) = self.episode_ids().decode(episode, ids.len());
+        let task = ids[index];
+        (task, init_state % self.tasks[task].num_init_states.max(1))
     }
 
     pub fn worker_of(&self, slot: usize) -> usize {
-        slot % self.workers.len()
+        self.pool.worker_of(slot)
     }
 
     pub fn worker_pids(&self) -> Vec<u32> {
-        self.workers.iter().map(|w| w.pid).collect()
+        self.pool.pids()
     }
 
     pub fn worker_versions(&self) -> &serde_json::Value {
-        &self.workers[0].versions
+        self.pool.versions()
+    }
+
+    /// Workers restarted so far (crashed or hung).
+    pub fn restarts(&self) -> usize {
+        self.pool.restarts
     }
 
     /// Finished episodes since the last call.
@@ -314,62 +345,25 @@ impl LiberoEnv {
         std::mem::take(&mut self.finished)
     }
 
-    fn restart(&mut self, w: usize, why: &str) -> Result<()> {
-        tracing::warn!("LIBERO worker {} (pid {}) failed, restarting it: {why}", w, self.workers[w].pid);
-        self.workers[w].kill();
-        self.workers[w] = Worker::spawn(&self.spec, self.cfg.reset_timeout).context("restarting a LIBERO worker")?;
-        self.restarts += 1;
-        let n = self.workers.len();
-        for (i, s) in self.slots.iter_mut().enumerate() {
-            if i % n == w {
-                s.lost = true;
-            }
-        }
-        Ok(())
-    }
-
-    /// Sends one request per (slot, request) and collects the replies, workers running in parallel. Replies
-    /// come back per worker in request order. A dead worker fails all its requests of this batch.
+    /// One request per (slot, request), the workers in parallel (see `Pool::batch`); the slots of a restarted
+    /// worker lost their env, so their episodes end as infrastructure failures.
     fn batch(&mut self, reqs: Vec<(usize, Request)>, timeout: Duration) -> Result<Vec<FrameReply>> {
-        let n = self.workers.len();
-        let mut sent = vec![false; reqs.len()];
-        let mut dead: Vec<Option<String>> = vec![None; n];
-        for (k, (slot, req)) in reqs.iter().enumerate() {
-            let w = slot % n;
-            if dead[w].is_some() {
-                continue;
-            }
-            match self.workers[w].send(req) {
-                Ok(()) => sent[k] = true,
-                Err(e) => dead[w] = Some(format!("{e:#}")),
-            }
-        }
-        let mut out = Vec::with_capacity(reqs.len());
-        for (k, (slot, _)) in reqs.iter().enumerate() {
-            let w = slot % n;
-            if let Some(why) = &dead[w] {
-                out.push(Err(WorkerFailure::Dead(why.clone())));
-                continue;
-            }
-            debug_assert!(sent[k]);
-            match self.workers[w].recv(timeout) {
-                Ok((reply, blob)) => match reply.frame {
-                    Some(f) => out.push(Ok((f, blob))),
-                    None => out.push(Err(WorkerFailure::Python("reply without an observation".into()))),
-                },
-                Err(WorkerFailure::Dead(why)) => {
-                    dead[w] = Some(why.clone());
-                    out.push(Err(WorkerFailure::Dead(why)));
+        let (replies, restarted) = self.pool.batch(&reqs, timeout)?;
+        for w in restarted {
+            for (i, s) in self.slots.iter_mut().enumerate() {
+                if self.pool.worker_of(i) == w {
+                    s.lost = true;
                 }
-                Err(e) => out.push(Err(e)),
             }
         }
-        for (w, why) in dead.iter().enumerate() {
-            if let Some(why) = why {
-                self.restart(w, why)?;
-            }
-        }
-        Ok(out)
+        Ok(replies
+            .into_iter()
+            .map(|r| {
+                r.and_then(|(reply, blob)| {
+                    FrameMeta::from_reply(reply.value, &reply.arrays).map(|m| (m, blob)).map_err(|e| WorkerFailure::Python(format!("{e:#}")))
+                })
+            })
+            .collect())
     }
 
     fn observation(&mut self, slot: usize, meta: &FrameMeta, blob: &[u8]) -> Result<EnvObservation> {
@@ -383,7 +377,7 @@ impl LiberoEnv {
         let s = &mut self.slots[slot];
         s.done = true;
         if let Some(mut e) = s.episode.take() {
-            e.infra_failure |= infra;
+            e.record.infra_failure |= infra;
             self.finished.push(e);
         }
     }
@@ -395,19 +389,20 @@ impl LiberoEnv {
         }
         let make = |env: &Self, (slot, episode): (usize, u64)| {
             let (task, init_state) = env.episode_task(episode);
-            (
-                slot,
-                Request::Reset {
-                    slot,
-                    suite: env.cfg.suite.name().into(),
-                    task,
-                    init_state,
-                    num_steps_wait: env.cfg.num_steps_wait,
-                    resolution: env.cfg.resolution,
-                    seed: env.cfg.seed,
-                    fast_render: env.cfg.fast_render,
-                },
-            )
+            // Rebuilds the slot's env when the task or render settings changed, resets it to the init state and
+            // runs the no-op warm-up.
+            let c = &env.cfg;
+            let args = vec![
+                json!(slot),
+                json!(c.suite.name()),
+                json!(task),
+                json!(init_state),
+                json!(c.num_steps_wait),
+                json!(c.resolution),
+                json!(c.seed),
+                json!(c.fast_render),
+            ];
+            (slot, Request::call("reset", args))
         };
         // An unfinished episode of a slot being reset is abandoned, not counted.
         for &(i, _) in resets {
@@ -432,7 +427,7 @@ impl LiberoEnv {
             let frames = if recording { vec![obs.images[0].clone()] } else { vec![] };
             let s = &mut self.slots[slot];
             s.recording = recording;
-            s.episode = Some(LiberoEpisode { episode, task, init_state, success: false, length: 0, infra_failure: false, frames });
+            s.episode = Some(LiberoEpisode { record: EpisodeRecord { episode, ..Default::default() }, task, init_state, frames });
             s.last = Some(obs.clone());
             s.last_raw = Some((meta, blob));
             s.lost = false;
@@ -445,24 +440,23 @@ impl LiberoEnv {
     /// robosuite's raw values of an env's last observation (test hook): eef pos/quat, gripper qpos and
     /// robosuite's own axis-angle of the quaternion.
     pub fn raw_state(&mut self, slot: usize) -> Result<serde_json::Value> {
-        let w = self.worker_of(slot);
         let t = self.cfg.step_timeout;
-        self.workers[w].call(&Request::RawState { slot }, t).map(|(r, _)| r.value.unwrap_or_default()).map_err(|e| anyhow::anyhow!("{e}"))
+        self.pool.call(slot, &Request::call("raw_state", vec![json!(slot)]), t).map(|(r, _)| r.value.unwrap_or_default()).map_err(|e| anyhow::anyhow!("{e}"))
     }
 
     /// Moves `object` `dz` above `target` (test hook for success detection).
     pub fn place_object(&mut self, slot: usize, object: &str, target: &str, dz: f64) -> Result<()> {
-        let w = self.worker_of(slot);
         let t = self.cfg.step_timeout;
-        self.workers[w].call(&Request::PlaceObject { slot, object: object.into(), target: target.into(), dz }, t).map_err(|e| anyhow::anyhow!("{e}"))?;
+        self.pool
+            .call(slot, &Request::call("place_object", vec![json!(slot), json!(object), json!(target), json!(dz)]), t)
+            .map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(())
     }
 
     /// The task's BDDL goal predicates, e.g. `[["in", "alphabet_soup_1", "basket_1_contain_region"]]`.
     pub fn goal_state(&mut self, slot: usize) -> Result<Vec<Vec<String>>> {
-        let w = self.worker_of(slot);
         let t = self.cfg.step_timeout;
-        let (r, _) = self.workers[w].call(&Request::GoalState { slot }, t).map_err(|e| anyhow::anyhow!("{e}"))?;
+        let (r, _) = self.pool.call(slot, &Request::call("goal_state", vec![json!(slot)]), t).map_err(|e| anyhow::anyhow!("{e}"))?;
         Ok(serde_json::from_value(r.value.unwrap_or_default())?)
     }
 
@@ -510,7 +504,8 @@ impl VecEnv for LiberoEnv {
                 if let Some(bad) = a.iter().find(|x| !x.is_finite()) {
                     bail!("non-finite action {bad} for env {i}");
                 }
-                reqs.push((i, Request::Step { slot: i, action: a.iter().map(|&x| x as f64).collect() }));
+                let action: Vec<f64> = a.iter().map(|&x| x as f64).collect();
+                reqs.push((i, Request::call("step", vec![json!(i), json!(action)])));
                 slot_of_req.push(i);
             }
         }
@@ -535,9 +530,8 @@ impl VecEnv for LiberoEnv {
                 Some(Err(WorkerFailure::Dead(w))) => out.push(infra(self, Some(w))),
                 Some(Err(WorkerFailure::Python(w))) => {
                     // The env raised (e.g. unstable physics): its state is unknown, so it is rebuilt at the next reset.
-                    let wk = self.worker_of(i);
                     let t = self.cfg.step_timeout;
-                    let _ = self.workers[wk].call(&Request::Close { slot: i }, t);
+                    let _ = self.pool.call(i, &Request::call("close", vec![json!(i)]), t);
                     out.push(infra(self, Some(w)))
                 }
                 Some(Ok((meta, blob))) => {
@@ -546,22 +540,22 @@ impl VecEnv for LiberoEnv {
                     let s = &mut self.slots[i];
                     let record = s.recording;
                     let ep = s.episode.as_mut().expect("checked above");
-                    ep.length += 1;
                     if record {
                         ep.frames.push(obs.images[0].clone());
                     }
                     // LIBERO's `done` is its success check; the reward is +1 at the first success.
                     let success = meta.success || meta.done;
-                    let first = success && !ep.success;
-                    ep.success |= success;
+                    let first = success && !ep.record.success;
                     let terminated = success;
-                    let truncated = !terminated && ep.length >= max_steps;
+                    let truncated = !terminated && ep.record.length + 1 >= max_steps;
+                    let outcome = StepOutcome { reward: if first { 1.0 } else { 0.0 }, success, terminated, truncated, infra_failure: false };
+                    ep.record.record_step(&outcome);
                     s.last = Some(obs.clone());
                     s.last_raw = Some((meta, blob));
                     if terminated || truncated {
                         self.finish(i, false);
                     }
-                    out.push((obs, StepOutcome { reward: if first { 1.0 } else { 0.0 }, success, terminated, truncated, infra_failure: false }));
+                    out.push((obs, outcome));
                 }
             }
         }

@@ -3,10 +3,42 @@
 //! eef position (3) + axis-angle of the eef quaternion (3) + gripper finger positions (2). The resize to the
 //! model's resolution (with pad) happens in the policy's pre-processing, as on openpi's policy server.
 
-use crate::protocol::FrameMeta;
 use anyhow::{ensure, Result};
 use robofft_env::EnvObservation;
 use robofft_model::preprocess::RgbImage;
+use serde::{Deserialize, Serialize};
+
+/// One observation as the LIBERO worker's `reset`/`step` return it: robosuite's raw values; the images are
+/// the reply's blob, their shapes in `images`.
+#[derive(Debug, Clone, Serialize, Deserialize, Default)]
+#[serde(default)]
+pub struct FrameMeta {
+    /// [height, width, 3] per camera, in blob order (agentview, wrist).
+    pub images: Vec<[usize; 3]>,
+    pub eef_pos: [f64; 3],
+    /// robosuite order (x, y, z, w).
+    pub eef_quat: [f64; 4],
+    pub gripper_qpos: [f64; 2],
+    pub reward: f64,
+    pub done: bool,
+    pub success: bool,
+    /// Time spent inside `env.step` in Python, for the bridge-overhead benchmark.
+    pub python_seconds: f64,
+    pub language: Option<String>,
+}
+
+impl FrameMeta {
+    /// A worker reply's value and array shapes as a frame.
+    pub fn from_reply(value: Option<serde_json::Value>, arrays: &[Vec<usize>]) -> Result<Self> {
+        let mut meta: FrameMeta =
+            serde_json::from_value(value.unwrap_or_default()).map_err(|e| anyhow::anyhow!("a LIBERO observation that does not read: {e}"))?;
+        meta.images = arrays
+            .iter()
+            .map(|s| <[usize; 3]>::try_from(s.as_slice()).map_err(|_| anyhow::anyhow!("a LIBERO camera image of shape {s:?}, expected [height, width, 3]")))
+            .collect::<Result<_>>()?;
+        Ok(meta)
+    }
+}
 
 /// robosuite's `quat2axisangle` (quaternion in x, y, z, w order), which openpi copies.
 pub fn quat2axisangle(q: [f64; 4]) -> [f64; 3] {

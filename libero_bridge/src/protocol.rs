@@ -1,6 +1,11 @@
-//! The pipe protocol between the robofft process and its LIBERO workers. A frame is
-//! `[u32 LE header length][JSON header][u32 LE blob length][blob]`: small structured fields travel as JSON,
-//! the camera images as one raw blob (HWC uint8, cameras back to back), so a step costs one copy per image.
+//! The pipe protocol between the robofft process and its Python-simulator workers, simulator-neutral. A
+//! frame is `[u32 LE header length][JSON header][u32 LE blob length][blob]`: small structured fields travel
+//! as JSON, bulk arrays (camera images) as one raw blob, so a step costs one copy per image.
+//!
+//! A worker first gets [`Request::Hello`], which names the Python module it serves; after that every
+//! request is a [`Request::Call`] of one of the module's functions with JSON arguments. A reply's `value` is
+//! the function's result as JSON; the byte arrays it returned under the key `_blob` are the blob, back to
+//! back, their shapes in `arrays`.
 
 use anyhow::{bail, Context, Result};
 use serde::{de::DeserializeOwned, Deserialize, Serialize};
@@ -9,74 +14,44 @@ use std::io::{Read, Write};
 /// Largest frame accepted (a corrupt length must not allocate gigabytes): 64 cameras of 1024² RGB.
 const MAX_FRAME: usize = 64 * 1024 * 1024 * 3;
 
+/// The key of a result dict whose list of byte arrays travels as the blob.
+pub const BLOB_KEY: &str = "_blob";
+
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(tag = "op", rename_all = "snake_case")]
 pub enum Request {
-    /// Handshake: versions of the embedded interpreter and of the simulator stack.
-    Hello,
-    DescribeSuite {
-        suite: String,
+    /// Handshake: loads `module` (from `source` when given, else imported by name with `sys_path` first on the
+    /// path) after adding `site` (a venv's site-packages) as a site dir. The reply holds the module's
+    /// `versions()` (when it has one) and the embedded interpreter's version.
+    Hello {
+        module: String,
+        source: Option<String>,
+        sys_path: Vec<String>,
+        site: Option<String>,
     },
-    /// (Re)builds the slot's env when the task or render settings changed, resets it to an init state and
-    /// runs the no-op warm-up.
-    Reset {
-        slot: usize,
-        suite: String,
-        task: usize,
-        init_state: usize,
-        num_steps_wait: usize,
-        resolution: usize,
-        seed: u64,
-        fast_render: bool,
-    },
-    Step {
-        slot: usize,
-        action: Vec<f64>,
-    },
-    /// Drops a slot's env (after a Python error leaves it in an unknown state).
-    Close {
-        slot: usize,
-    },
-    /// Test hooks: robosuite's raw values, moving an object, the BDDL goal.
-    RawState {
-        slot: usize,
-    },
-    PlaceObject {
-        slot: usize,
-        object: String,
-        target: String,
-        dz: f64,
-    },
-    GoalState {
-        slot: usize,
+    /// `module.method(*args)`.
+    Call {
+        method: String,
+        args: Vec<serde_json::Value>,
     },
     Exit,
 }
 
-/// One observation as the worker sends it: robosuite's raw values; images are in the blob.
-#[derive(Debug, Clone, Serialize, Deserialize, Default)]
-pub struct FrameMeta {
-    /// [height, width, 3] per camera, in blob order (agentview, wrist).
-    pub images: Vec<[usize; 3]>,
-    pub eef_pos: [f64; 3],
-    /// robosuite order (x, y, z, w).
-    pub eef_quat: [f64; 4],
-    pub gripper_qpos: [f64; 2],
-    pub reward: f64,
-    pub done: bool,
-    pub success: bool,
-    /// Time spent inside `env.step` in Python, for the bridge-overhead benchmark.
-    pub python_seconds: f64,
-    pub language: Option<String>,
+impl Request {
+    pub fn call(method: &str, args: Vec<serde_json::Value>) -> Self {
+        Request::Call { method: method.into(), args }
+    }
 }
 
 #[derive(Debug, Clone, Serialize, Deserialize, Default)]
 pub struct Reply {
     pub ok: bool,
     pub error: Option<String>,
-    pub frame: Option<FrameMeta>,
-    /// Any other result, as JSON.
+    /// The function's result (its `_blob` entry taken out).
     pub value: Option<serde_json::Value>,
+    /// Shapes of the blob's arrays, in blob order.
+    #[serde(default)]
+    pub arrays: Vec<Vec<usize>>,
 }
 
 impl Reply {

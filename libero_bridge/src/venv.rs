@@ -1,50 +1,67 @@
-//! Finding the LIBERO venv that worker processes load. Order: an explicit path (config / `--libero-venv`),
-//! `$ROBOFFT_LIBERO_VENV`, then `.venv-libero` above the executable (a checkout's `target/release/robofft`
-//! finds the checkout's venv). Never the working directory: a venv's `.pth` files run code at start-up, so a
-//! `.venv-libero` planted wherever the user happens to run `eval` would execute in every worker.
+//! Finding the venv a simulator's workers load. Order: an explicit path (config / `--libero-venv`), the
+//! simulator's environment variable, then its venv directory above the executable (a checkout's
+//! `target/release/robofft` finds the checkout's venv). Never the working directory: a venv's `.pth` files
+//! run code at start-up, so a venv planted wherever the user happens to run `eval` would execute in every worker.
 
 use anyhow::{bail, Context, Result};
 use std::path::{Path, PathBuf};
 
-pub const VENV_ENV: &str = "ROBOFFT_LIBERO_VENV";
-pub const SETUP_HINT: &str = "run `bash scripts/setup_libero.sh` from the robofft checkout (it installs the rendering libraries and the venv)";
+/// Where a simulator's venv is looked for and what it must hold.
+#[derive(Debug, Clone, Copy)]
+pub struct VenvRule {
+    /// Environment variable naming the venv (`ROBOFFT_LIBERO_VENV`).
+    pub env_var: &'static str,
+    /// The venv's directory name, looked for above the executable (`.venv-libero`).
+    pub dir_name: &'static str,
+    /// A directory inside site-packages that proves the simulator is installed (`libero/libero`).
+    pub installed: &'static str,
+    /// The simulator's name, for messages.
+    pub name: &'static str,
+    /// How to make the venv.
+    pub setup_hint: &'static str,
+}
 
 #[derive(Debug, Clone)]
-pub struct LiberoVenv {
+pub struct PyVenv {
     pub root: PathBuf,
     pub site_packages: PathBuf,
     /// `major.minor` of the venv's interpreter, from `pyvenv.cfg`.
     pub python: String,
 }
 
-impl LiberoVenv {
-    pub fn locate(explicit: Option<&Path>) -> Result<Self> {
+impl PyVenv {
+    pub fn locate(rule: &VenvRule, explicit: Option<&Path>) -> Result<Self> {
         if let Some(p) = explicit {
-            return Self::open(p);
+            return Self::open(rule, p);
         }
-        if let Ok(p) = std::env::var(VENV_ENV) {
-            return Self::open(Path::new(&p)).with_context(|| format!("from ${VENV_ENV}"));
+        if let Ok(p) = std::env::var(rule.env_var) {
+            return Self::open(rule, Path::new(&p)).with_context(|| format!("from ${}", rule.env_var));
         }
-        let exe = std::env::current_exe().context("locating the robofft binary (the LIBERO venv is looked for above it)")?;
-        Self::locate_above(&exe)
+        let exe = std::env::current_exe().with_context(|| format!("locating the robofft binary (the {} venv is looked for above it)", rule.name))?;
+        Self::locate_above(rule, &exe)
     }
 
-    /// The first `.venv-libero` in a directory above `exe`.
-    pub fn locate_above(exe: &Path) -> Result<Self> {
-        for c in exe.ancestors().skip(1).map(|d| d.join(".venv-libero")) {
+    /// The first venv directory of the rule in a directory above `exe`.
+    pub fn locate_above(rule: &VenvRule, exe: &Path) -> Result<Self> {
+        for c in exe.ancestors().skip(1).map(|d| d.join(rule.dir_name)) {
             if c.join("pyvenv.cfg").is_file() {
-                return Self::open(&c);
+                return Self::open(rule, &c);
             }
         }
         bail!(
-            "no LIBERO venv found (looked for .venv-libero above the robofft binary {}, never in the working directory; ${VENV_ENV} is not set, and no venv was configured): {SETUP_HINT}",
-            exe.display()
+            "no {} venv found (looked for {} above the robofft binary {}, never in the working directory; ${} is not set, and no venv was configured): {}",
+            rule.name,
+            rule.dir_name,
+            exe.display(),
+            rule.env_var,
+            rule.setup_hint
         )
     }
 
-    pub fn open(root: &Path) -> Result<Self> {
+    pub fn open(rule: &VenvRule, root: &Path) -> Result<Self> {
         let cfg = root.join("pyvenv.cfg");
-        let text = std::fs::read_to_string(&cfg).with_context(|| format!("{} is not a Python venv (no readable pyvenv.cfg): {SETUP_HINT}", root.display()))?;
+        let hint = rule.setup_hint;
+        let text = std::fs::read_to_string(&cfg).with_context(|| format!("{} is not a Python venv (no readable pyvenv.cfg): {hint}", root.display()))?;
         let version = text
             .lines()
             .filter_map(|l| l.split_once('='))
@@ -53,8 +70,8 @@ impl LiberoVenv {
             .with_context(|| format!("{} names no Python version", cfg.display()))?;
         let python: String = version.split('.').take(2).collect::<Vec<_>>().join(".");
         let site_packages = root.join("lib").join(format!("python{python}")).join("site-packages");
-        if !site_packages.join("libero").join("libero").is_dir() {
-            bail!("LIBERO is not installed in {} (no libero/libero in {}): {SETUP_HINT}", root.display(), site_packages.display());
+        if !site_packages.join(rule.installed).is_dir() {
+            bail!("{} is not installed in {} (no {} in {}): {hint}", rule.name, root.display(), rule.installed, site_packages.display());
         }
         Ok(Self { root: root.to_path_buf(), site_packages, python })
     }

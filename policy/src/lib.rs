@@ -1,9 +1,11 @@
 //! A policy's one home. `resolve` turns a spec (a checkpoint directory, a Hugging Face hub id, `builtin:*`)
 //! into a `LoadedPolicy`; `loaded_policy` is the bundle (weights, architecture, tokenizer, norm stats) and how
 //! it is written back; `policy_io` is the bundle's I/O conventions (environment observation → model inputs,
-//! model chunk → environment actions). Every command that loads a policy goes through here; training is
+//! model chunk → environment actions); `actor` drives a loaded policy through the environment layer's
+//! evaluation loop (ODE sampling). Every command that loads a policy goes through here; training is
 //! elsewhere (`robofft_rl`).
 
+pub mod actor;
 pub mod loaded_policy;
 pub mod policy_io;
 pub mod resolve;

@@ -3,22 +3,20 @@
 
 use crate::config::RlConfig;
 use crate::pretrain::{collect_demos, norm_stats_from_demos, pretrain, PretrainConfig};
-use crate::rollout::{evaluate, success_rate};
 use crate::trainer::{Metrics, Trainer};
 use anyhow::Result;
 use candle_core::Device;
-use rand::SeedableRng;
 use robofft_env::arena::{Arena, ArenaConfig, Demonstrator};
 use robofft_model::{Pi0, Pi0Config};
 use robofft_policy::loaded_policy::LoadedPolicy;
 use robofft_policy::policy_io::PolicyIo;
 
 /// Held-out evaluation episodes start here (demos and training use ids far below).
-pub const EVAL_EPISODE_BASE: u64 = 1 << 50;
+pub const EVAL_EPISODE_BASE: u64 = robofft_env::evaluation::ARENA_EVAL_EPISODE_BASE;
 
 /// The arena rendered at the model's resolution, with the model's camera slots.
 pub fn arena_config(model_cfg: &Pi0Config) -> ArenaConfig {
-    ArenaConfig { image_size: model_cfg.vision.image_size, num_cameras: model_cfg.num_cameras, ..Default::default() }
+    robofft_env::arena_run::arena_for_model(model_cfg.vision.image_size, model_cfg.num_cameras)
 }
 
 /// A behaviour-cloned policy and its BC loss curve.
@@ -58,11 +56,8 @@ pub fn pretrain_builtin_with_progress(
 }
 
 pub fn eval_success(model: &Pi0, io: &PolicyIo, episodes: usize, steps: usize, replan: usize, num_envs: usize, seed: u64) -> Result<f64> {
-    let arena_cfg = arena_config(&model.cfg);
-    let mut env = Arena::new(arena_cfg, num_envs);
-    let ids: Vec<u64> = (0..episodes as u64).map(|i| EVAL_EPISODE_BASE + i).collect();
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    Ok(success_rate(&evaluate(model, io, &mut env, &ids, steps, replan, &mut rng, &mut |_| {})?))
+    let mut actor = crate::eval_actor::trainer_actor(model, io, steps, replan);
+    Ok(robofft_env::arena_run::evaluate_arena(&arena_config(&model.cfg), &mut actor, episodes, num_envs, seed, &mut |_| {})?.success())
 }
 
 /// Runs `cfg.iterations` RL iterations on the arena from `start`; calls `on_iter` after each.

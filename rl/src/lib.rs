@@ -17,6 +17,7 @@ pub mod algorithms;
 pub mod builtin;
 pub mod config;
 pub mod critic;
+pub mod eval_actor;
 pub mod gae;
 pub mod interrupt;
 pub mod memory;

@@ -233,7 +233,9 @@ pub fn compute_advantages(samples: &mut [ChunkSample], gamma: f32, lambda: f32) 
     }
 }
 
-/// Success rate of the deterministic (ODE) policy on the given episodes; `steps` denoising steps.
+/// The records of the deterministic (ODE) policy on the given episodes; `steps` denoising steps (the
+/// environment layer's evaluation loop, driving the trainer's policy).
+#[allow(clippy::too_many_arguments)]
 pub fn evaluate(
     model: &Pi0,
     io: &PolicyIo,
@@ -244,15 +246,6 @@ pub fn evaluate(
     rng: &mut impl Rng,
     on_episode_end: &mut dyn FnMut(&EpisodeRecord),
 ) -> Result<Vec<EpisodeRecord>> {
-    // Deterministic sampling, one episode per env and round.
-    let cfg = RolloutConfig { num_envs: env.num_envs(), episodes_per_env: 1, sampler: RolloutSampler::Ode, denoise_steps: steps, replan_steps: replan };
-    let policy = Policy { model, io, value_head: None, noise_head: None };
-    let mut out = Vec::new();
-    for chunk in episodes.chunks(env.num_envs()) {
-        let mut it = chunk.iter().copied();
-        let mut next = || it.next();
-        let (_, recs) = collect(&policy, &cfg, env, &mut next, rng, on_episode_end)?;
-        out.extend(recs);
-    }
-    Ok(out)
+    let mut actor = crate::eval_actor::trainer_actor(model, io, steps, replan);
+    robofft_env::evaluation::run_episodes(&mut actor, env, episodes, rng, on_episode_end)
 }

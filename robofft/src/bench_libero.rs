@@ -17,9 +17,9 @@ pub struct LiberoBenchArgs {
 
 /// The same task stepped by a plain Python loop in the venv (`libero_bridge/python/bench_loop.py`).
 fn python_loop(a: &LiberoBenchArgs, suite: Suite, processes: usize) -> Result<f64> {
-    let venv = robofft_libero_bridge::venv::LiberoVenv::locate(None)?;
+    let venv = robofft_libero_bridge::libero_venv(None)?;
     let dir = robofft_policy::scratch::temp_dir("bench")?;
-    std::fs::write(dir.join("libero_worker.py"), robofft_libero_bridge::worker::WORKER_PY)?;
+    std::fs::write(dir.join("libero_worker.py"), robofft_libero_bridge::libero_env::WORKER_PY)?;
     std::fs::write(dir.join("bench_loop.py"), include_str!("../../libero_bridge/python/bench_loop.py"))?;
     let out = std::process::Command::new(venv.root.join("bin/python"))
         .arg(dir.join("bench_loop.py"))

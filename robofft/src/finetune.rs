@@ -43,6 +43,12 @@ extern "C" fn on_stop_signal(signal: libc::c_int) {
     }
 }
 
+/// `Err(Interrupted)` once a stop was requested: the check of loops outside the RL crate (`robofft eval`'s).
+pub fn stop_requested() -> Result<()> {
+    robofft_rl::interrupt::check()?;
+    Ok(())
+}
+
 /// Turns Ctrl-C and SIGTERM into a stop request (see `robofft_rl::interrupt`) for the long commands.
 pub fn install_stop_handler() {
     for signal in [libc::SIGINT, libc::SIGTERM] {

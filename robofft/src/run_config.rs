@@ -4,16 +4,14 @@
 //! (preset expanded, overrides applied) is what the run directory keeps and what `--resume` reads.
 
 use anyhow::{bail, Context, Result};
-use robofft_libero_bridge::{StepLimit, Suite};
+pub use robofft_libero_bridge::factory::EnvSection;
+use robofft_libero_bridge::factory::RunFacts;
 use robofft_rl::RlConfig;
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
 /// The largest run config `RunConfig::parse` reads.
 pub const MAX_CONFIG_BYTES: usize = 16 << 20;
-
-/// What an arena evaluation holds per episode, at least: its id and its record.
-const EVAL_BYTES_PER_EPISODE: f64 = 128.0;
 
 /// The `[rl] preset` value written into resolved configs: every field is present, no preset applies.
 pub const RESOLVED: &str = "none";
@@ -102,48 +100,6 @@ fn default_bc_lr() -> f64 {
     3e-3
 }
 
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum EnvKind {
-    /// The built-in 2-D arena (coloured targets, instruction).
-    Arena,
-    /// Real LIBERO through the bridge.
-    Libero,
-}
-
-#[derive(Debug, Clone, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct EnvSection {
-    pub kind: EnvKind,
-    /// LIBERO suite: libero_spatial | libero_object | libero_goal | libero_10 | libero_90.
-    #[serde(default)]
-    pub suite: Option<String>,
-    /// Task ids the training episodes cycle through (empty = all of the suite).
-    #[serde(default)]
-    pub tasks: Vec<usize>,
-    /// LIBERO worker processes (the envs, `rl.rollout.num_envs`, are spread over them).
-    #[serde(default = "one")]
-    pub num_workers: usize,
-    /// "train" (RLinf: 240/240/320/480), "eval" (openpi: 220/280/300/520/400) or a number of steps.
-    #[serde(default = "default_limit")]
-    pub step_limit: toml::Value,
-    #[serde(default = "default_wait")]
-    pub num_steps_wait: usize,
-    /// No shadows/reflections/MSAA: for smoke tests only.
-    #[serde(default)]
-    pub fast_render: bool,
-}
-
-fn one() -> usize {
-    1
-}
-fn default_limit() -> toml::Value {
-    toml::Value::String("train".into())
-}
-fn default_wait() -> usize {
-    10
-}
-
 #[derive(Debug, Clone, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct EvalSection {
@@ -180,20 +136,6 @@ pub struct RunSection {
 impl Default for RunSection {
     fn default() -> Self {
         Self { out_dir: "runs".into(), save_every: 1, keep: 0, device: "cpu".into() }
-    }
-}
-
-impl EnvSection {
-    pub fn suite(&self) -> Result<Suite> {
-        Suite::parse(self.suite.as_deref().context("env.suite is required for env.kind = \"libero\"")?)
-    }
-    pub fn step_limit(&self) -> Result<StepLimit> {
-        match &self.step_limit {
-            toml::Value::String(s) if s == "train" => Ok(StepLimit::Train),
-            toml::Value::String(s) if s == "eval" => Ok(StepLimit::Eval),
-            toml::Value::Integer(n) if *n > 0 => Ok(StepLimit::Custom(*n as usize)),
-            v => bail!("env.step_limit must be \"train\", \"eval\" or a positive number of steps, not {v}"),
-        }
     }
 }
 
@@ -308,36 +250,14 @@ impl RunConfig {
         if self.name.is_empty() || self.name.contains('/') {
             bail!("name `{}` must be non-empty and contain no `/`", self.name);
         }
-        match self.env.kind {
-            EnvKind::Libero => {
-                let suite = self.env.suite()?;
-                self.env.step_limit()?;
-                for &t in self.env.tasks.iter().chain(&self.eval.tasks) {
-                    if t >= suite.num_tasks() {
-                        bail!("task {t} is not in {} (tasks 0..{})", suite.name(), suite.num_tasks() - 1);
-                    }
-                }
-                if self.env.num_workers == 0 || self.env.num_workers > self.rl.rollout.num_envs {
-                    bail!("env.num_workers = {} must be in 1..=rl.rollout.num_envs ({})", self.env.num_workers, self.rl.rollout.num_envs);
-                }
-                if self.pretrain.is_some() {
-                    bail!("[pretrain] (behaviour cloning on the built-in task) needs env.kind = \"arena\"");
-                }
-            }
-            EnvKind::Arena => {
-                if self.env.suite.is_some() {
-                    bail!("env.suite applies to env.kind = \"libero\" only");
-                }
-            }
-        }
+        let facts =
+            RunFacts { num_envs: self.rl.rollout.num_envs, eval_tasks: &self.eval.tasks, eval_episodes: self.eval.episodes, pretrain: self.pretrain.is_some() };
+        self.env.validate(&facts)?;
         if let Some(p) = &self.pretrain {
             p.validate()?;
         }
         if self.eval.episodes == 0 {
             bail!("eval.episodes = 0 is out of range (≥ 1: held-out episodes on the arena, trials per task on LIBERO)");
-        }
-        if self.env.kind == EnvKind::Libero && self.eval.episodes > 50 {
-            bail!("eval.episodes = {} is out of range (1 to 50: LIBERO has 50 fixed init states per task)", self.eval.episodes);
         }
         if self.run.save_every == 0 {
             bail!("run.save_every must be at least 1");
@@ -362,19 +282,6 @@ impl RunConfig {
     /// cannot fit the memory available: `robofft_rl::memory`'s estimate for the policy's model, weights
     /// included (f32, or 2 B per parameter with bf16-stored matrices), one chunk per episode at least.
     fn check_memory(&self) -> Result<()> {
-        // An arena evaluation lists its episode ids and keeps each episode's record (about 128 B each, a floor).
-        if let (EnvKind::Arena, Some(avail)) = (self.env.kind, robofft_model::config::available_memory_gib()) {
-            let (per, avail) = (EVAL_BYTES_PER_EPISODE, avail * f64::from(1u32 << 30));
-            if self.eval.episodes as f64 * per > avail {
-                bail!(
-                    "eval.episodes = {} needs about {} for its episode records, {} is available: the largest eval.episodes that fits is {}",
-                    self.eval.episodes,
-                    robofft_model::config::gib(self.eval.episodes as f64 * per),
-                    robofft_model::config::gib(avail),
-                    (avail / per).floor() as usize
-                );
-            }
-        }
         let Some(model) = self.known_model() else { return Ok(()) };
         let frozen = if matches!(self.policy.precision, robofft_model::weights::Precision::F32) { 4.0 } else { 2.0 };
         robofft_rl::memory::check(&self.rl, &model, frozen, 1).map_err(|e| anyhow::anyhow!("{e}"))

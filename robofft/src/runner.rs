@@ -4,39 +4,24 @@
 //! checkpoint (on its cadence) — until the last iteration or a stop request. The CLI (`finetune.rs`) only
 //! parses arguments, prepares the run directory and turns Ctrl-C into a stop request.
 
-use crate::eval::evaluate_libero;
-use crate::run_config::{EnvKind, RunConfig};
+use crate::run_config::RunConfig;
 use crate::run_dir::RunDir;
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
-use robofft_env::arena::{Arena, Demonstrator};
-use robofft_env::VecEnv;
-use robofft_libero_bridge::{LiberoConfig, LiberoEnv, StepLimit};
+use robofft_env::arena::Demonstrator;
+use robofft_env::evaluation::EvalRequest;
+use robofft_env::RunEnv;
 use robofft_model::checkpoint::Checkpoint;
 use robofft_model::delta::BaseRef;
 use robofft_model::weights::Layout;
 use robofft_model::Pi0Config;
 use robofft_policy::loaded_policy::LoadedPolicy;
 use robofft_policy::resolve::resolve_policy;
-use robofft_rl::builtin::{arena_config, eval_success, pretrain_builtin_with_progress};
+use robofft_rl::builtin::pretrain_builtin_with_progress;
 use robofft_rl::metrics::{self as key, Metrics};
 use robofft_rl::pretrain::PretrainConfig;
 use robofft_rl::Trainer;
 use serde_json::json;
-
-enum Envs {
-    Arena(Arena),
-    Libero(Box<LiberoEnv>),
-}
-
-impl Envs {
-    fn vec_env(&mut self) -> &mut dyn VecEnv {
-        match self {
-            Envs::Arena(a) => a,
-            Envs::Libero(l) => l.as_mut(),
-        }
-    }
-}
 
 /// Builds the policy RL starts from, writing it to `initial_policy/` when the run made it (so a resume
 /// neither re-pretrains nor depends on a random seed).
@@ -81,31 +66,13 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPoli
     Ok(policy)
 }
 
-fn make_env(cfg: &RunConfig, model_cfg: &Pi0Config) -> Result<Envs> {
-    Ok(match cfg.env.kind {
-        EnvKind::Arena => Envs::Arena(Arena::new(arena_config(model_cfg), cfg.rl.rollout.num_envs)),
-        EnvKind::Libero => Envs::Libero(Box::new(LiberoEnv::new(LiberoConfig {
-            suite: cfg.env.suite()?,
-            tasks: cfg.env.tasks.clone(),
-            num_envs: cfg.rl.rollout.num_envs,
-            num_workers: cfg.env.num_workers,
-            step_limit: cfg.env.step_limit()?,
-            num_steps_wait: cfg.env.num_steps_wait,
-            fast_render: cfg.env.fast_render,
-            num_cameras: model_cfg.num_cameras,
-            record_frames: cfg.eval.videos > 0,
-            ..Default::default()
-        })?)),
-    })
-}
-
 /// An open run: everything its phases share.
 pub struct Run {
     pub cfg: RunConfig,
     pub rd: RunDir,
     pub start: LoadedPolicy,
     pub trainer: Trainer,
-    envs: Envs,
+    envs: Box<dyn RunEnv>,
     device: Device,
     /// Environment steps of the run so far (the x-axis of its curves).
     pub env_steps: u64,
@@ -153,7 +120,7 @@ impl Run {
             &base.blake3[..16],
             t0.elapsed().as_secs_f64()
         );
-        let envs = make_env(&cfg, start.cfg())?;
+        let envs = robofft_libero_bridge::make_env(&cfg.env, cfg.rl.rollout.num_envs, start.cfg(), cfg.eval.videos > 0)?;
         let mut trainer = Trainer::new(cfg.rl.clone(), start.cfg(), start.params.clone(), &device)?;
         let update_bar = crate::progress::steps_bar(0, "update");
         trainer.on_update_step = Some(Box::new(move |done, planned| {
@@ -258,57 +225,34 @@ impl Run {
     /// Held-out evaluation of the current policy with the ODE sampler: `eval/success` (fraction) and friends.
     pub fn evaluate(&mut self, iteration: usize) -> Result<Vec<(String, f64)>> {
         let (cfg, rl) = (&self.cfg, &self.cfg.rl);
-        match &mut self.envs {
-            Envs::Arena(_) => {
-                let s = eval_success(
-                    &self.trainer.model,
-                    &self.start.io,
-                    cfg.eval.episodes,
-                    rl.rollout.denoise_steps.max(10),
-                    rl.rollout.replan_steps,
-                    50,
-                    rl.seed,
-                )?;
-                Ok(vec![(key::EVAL_SUCCESS.into(), s), (key::EVAL_EPISODES.into(), cfg.eval.episodes as f64)])
-            }
-            Envs::Libero(env) => {
-                let tasks = if !cfg.eval.tasks.is_empty() {
-                    cfg.eval.tasks.clone()
-                } else if !cfg.env.tasks.is_empty() {
-                    cfg.env.tasks.clone()
-                } else {
-                    (0..env.tasks.len()).collect()
-                };
-                let out = self.rd.subdir(&format!("eval/iteration_{iteration:06}"))?;
-                let videos = if cfg.eval.videos > 0 {
-                    self.rd.subdir(&format!("videos/iteration_{iteration:06}"))?
-                } else {
-                    self.rd.root.join("videos").join(format!("iteration_{iteration:06}"))
-                };
-                let limit = cfg.eval.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval);
-                let info = evaluate_libero(
-                    &self.trainer.model,
-                    &self.start.io,
-                    env,
-                    &tasks,
-                    cfg.eval.episodes,
-                    10,
-                    rl.rollout.replan_steps,
-                    limit,
-                    cfg.eval.videos,
-                    &videos,
-                    7,
-                )?;
-                robofft_model::checkpoint::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&info)?.as_bytes())?;
-                let o = &info["overall"];
-                Ok(vec![
-                    (key::EVAL_SUCCESS.into(), o["pc_success"].as_f64().unwrap_or(0.0) / 100.0),
-                    (key::EVAL_EPISODES.into(), o["n_episodes"].as_f64().unwrap_or(0.0)),
-                    (key::EVAL_EPISODE_LEN.into(), o["episode_len_mean"].as_f64().unwrap_or(0.0)),
-                    (key::EVAL_INFRA_FAILURES.into(), o["infra_failures"].as_f64().unwrap_or(0.0)),
-                ])
-            }
+        let request = EvalRequest {
+            episodes: cfg.eval.episodes,
+            tasks: cfg.eval.tasks.clone(),
+            videos_per_task: cfg.eval.videos,
+            max_steps: cfg.eval.max_steps,
+            rollout_denoise_steps: rl.rollout.denoise_steps,
+            replan_steps: rl.rollout.replan_steps,
+            run_seed: rl.seed,
+        };
+        let protocol = self.envs.eval_protocol(&request);
+        let mut actor = robofft_rl::eval_actor::trainer_actor(&self.trainer.model, &self.start.io, protocol.denoise_steps, protocol.replan_steps);
+        let mut report = self.envs.evaluate(&mut actor, &protocol, &mut |_| {})?;
+        let mut metrics = vec![(key::EVAL_SUCCESS.into(), report.success()), (key::EVAL_EPISODES.into(), report.n_episodes() as f64)];
+        // An env with a protocol record (LIBERO) also keeps its eval_info.json, videos, episode lengths and
+        // infrastructure failures; the arena's evaluation records its success and episode count only.
+        if report.protocol.is_some() {
+            let videos = if cfg.eval.videos > 0 {
+                self.rd.subdir(&format!("videos/iteration_{iteration:06}"))?
+            } else {
+                self.rd.root.join("videos").join(format!("iteration_{iteration:06}"))
+            };
+            report.write_videos(&videos, &crate::video::write_video)?;
+            let out = self.rd.subdir(&format!("eval/iteration_{iteration:06}"))?;
+            robofft_model::checkpoint::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&report.to_json())?.as_bytes())?;
+            metrics.push((key::EVAL_EPISODE_LEN.into(), report.episode_len_mean()));
+            metrics.push((key::EVAL_INFRA_FAILURES.into(), report.infra_failures() as f64));
         }
+        Ok(metrics)
     }
 
     /// Appends the iteration's record to metrics.jsonl and prints its console line.

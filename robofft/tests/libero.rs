@@ -113,8 +113,8 @@ fn success_is_detected_when_the_goal_holds_and_episodes_are_recorded() {
     let eps = env.take_episodes();
     assert_eq!(eps.len(), 1);
     let e = &eps[0];
-    assert!(e.success && !e.infra_failure);
-    assert_eq!((e.task, e.init_state, e.length), (0, 0, steps));
+    assert!(e.record.success && !e.record.infra_failure);
+    assert_eq!((e.task, e.init_state, e.record.length), (0, 0, steps));
     assert_eq!(e.frames.len(), steps + 1, "the first observation and one frame per step");
 
     // A time limit without success is a truncation, not a termination.
@@ -129,7 +129,7 @@ fn success_is_detected_when_the_goal_holds_and_episodes_are_recorded() {
     }
     let last = last.unwrap();
     assert!(last.truncated && !last.terminated && !last.success, "{last:?}");
-    assert_eq!(env.take_episodes()[0].length, 40);
+    assert_eq!(env.take_episodes()[0].record.length, 40);
 }
 
 #[test]
@@ -150,11 +150,11 @@ fn a_killed_or_hung_worker_is_restarted_and_the_batch_completes() {
     let out = env.step(&[0, 1], &a).unwrap();
     assert!(!out[0].1.done(), "env 0's worker is untouched");
     assert!(out[1].1.infra_failure && !out[1].1.success, "env 1's episode is an infrastructure failure: {:?}", out[1].1);
-    assert_eq!(env.restarts, 1);
+    assert_eq!(env.restarts(), 1);
     assert_ne!(env.worker_pids()[1], pids[1], "a new worker took its place");
     let eps = env.take_episodes();
     assert_eq!(eps.len(), 1);
-    assert!(eps[0].infra_failure && eps[0].episode == 51);
+    assert!(eps[0].record.infra_failure && eps[0].record.episode == 51);
 
     // The batch goes on: env 1 resets on the fresh worker, env 0 continues its episode.
     let o1 = env.reset_batch(&[(1, 52)]).unwrap();
@@ -168,7 +168,7 @@ fn a_killed_or_hung_worker_is_restarted_and_the_batch_completes() {
     unsafe { libc::kill(pid0 as i32, libc::SIGSTOP) };
     let out = env.step(&[0, 1], &a).unwrap();
     assert!(out[0].1.infra_failure && !out[1].1.done(), "{:?}", out.iter().map(|o| o.1).collect::<Vec<_>>());
-    assert_eq!(env.restarts, 2);
+    assert_eq!(env.restarts(), 2);
     env.reset_batch(&[(0, 2)]).unwrap();
     let out = env.step(&[0, 1], &a).unwrap();
     assert!(out.iter().all(|(_, o)| !o.done()));
@@ -205,6 +205,31 @@ fn tiny_pi0_drives_real_libero_through_the_rollout() {
     let mut tasks: Vec<usize> = eps.iter().map(|e| e.task).collect();
     tasks.sort();
     assert_eq!(tasks, vec![0, 1, 2]);
+
+    // The same episodes through openpi's protocol on the same workers: the typed report holds, per task,
+    // the records the loop gave (same seed, same draws, same steps).
+    let protocol = robofft_env::evaluation::EvalProtocol {
+        tasks: vec![0, 1, 2],
+        episodes: 1,
+        denoise_steps: 3,
+        replan_steps: 5,
+        seed: 0,
+        max_steps: Some(10),
+        videos_per_task: 0,
+    };
+    let mut actor = robofft_policy::actor::OdeActor::new(&model, &io, 3, 5);
+    let report = robofft_libero_bridge::evaluate_libero(&mut env, &mut actor, &protocol, &mut |_| {}).unwrap();
+    assert_eq!(report.tasks.iter().map(|t| t.task_id).collect::<Vec<_>>(), vec![0, 1, 2]);
+    for (t, r) in report.tasks.iter().zip(&recs) {
+        assert_eq!(t.episodes.len(), 1);
+        let e = &t.episodes[0];
+        assert_eq!((e.init_state, e.record.episode, e.record.length, e.record.success, e.record.infra_failure), (0, r.episode, r.length, r.success, false));
+        assert_eq!((t.n_episodes(), t.pc_success(), t.language.as_str()), (1, 0.0, env.tasks[t.task_id].language.as_str()));
+    }
+    assert_eq!((report.n_episodes(), report.infra_failures(), report.success(), report.episode_len_mean()), (3, 0, 0.0, 10.0));
+    let p = report.protocol.as_ref().unwrap();
+    assert_eq!((p.group.as_str(), p.trials_per_task, p.max_steps, p.num_steps_wait), ("libero_spatial", 1, 10, 10));
+    assert_eq!(env.max_steps(), 10, "the training settings come back after the evaluation");
 }
 
 #[test]
@@ -382,4 +407,80 @@ fn delta_actions_follow_openpi_pi0_libero_on_real_libero() {
     let moved_wrong = step_all(&mut env, &wrong[0]).state[0] - x0;
     assert!(moved > 0.005, "the EEF moves along +x with openpi's convention: {moved}");
     assert!((moved - moved_wrong).abs() > 0.003, "the wrong convention moves it elsewhere: {moved} vs {moved_wrong}");
+}
+
+/// The generic Python-simulator worker with a second client described in a few lines: a pure-Python fake
+/// simulator (`libero_bridge/python/fake_sim.py`) imported by name. Framing both ways (floats exactly, byte
+/// arrays as the blob), Python errors that leave the worker alive, and the restart of a crashed or hung worker.
+#[test]
+fn the_generic_worker_serves_a_second_simulator_and_restarts_crashed_or_hung_workers() {
+    use robofft_libero_bridge::pool::{Pool, SimSpec, WorkerFailure};
+    use robofft_libero_bridge::protocol::Request;
+    use serde_json::json;
+
+    let python_dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../libero_bridge/python");
+    let spec = SimSpec {
+        name: "fake".into(),
+        exe: env!("CARGO_BIN_EXE_robofft").into(),
+        module: "fake_sim".into(),
+        source: None,
+        sys_path: vec![python_dir.clone()],
+        site_packages: None,
+        python: None,
+        env: vec![],
+        verbose: false,
+        setup_hint: "(a test simulator)".into(),
+    };
+    let t = Duration::from_secs(60);
+    let mut pool = Pool::start(spec.clone(), 2, t).unwrap();
+    assert_eq!(pool.versions()["fake_sim"], json!("1"));
+    assert!(pool.versions()["python"].as_str().unwrap().starts_with("3."));
+
+    // Slots 0 and 2 live in worker 0, slot 1 in worker 1; each worker answers its requests in order.
+    let resets: Vec<(usize, Request)> = [(0, 10), (1, 11), (2, 12)].iter().map(|&(s, seed)| (s, Request::call("reset", vec![json!(s), json!(seed)]))).collect();
+    let (replies, restarted) = pool.batch(&resets, t).unwrap();
+    assert!(restarted.is_empty());
+    for (k, r) in replies.into_iter().enumerate() {
+        let (reply, blob) = r.unwrap();
+        let v = reply.value.unwrap();
+        assert_eq!((v["x"].as_u64(), v["slot"].as_u64(), &v["flags"]), (Some(10 + k as u64), Some(k as u64), &json!([true, null, "s"])));
+        assert!(v.get("_blob").is_none(), "the blob is not repeated in the value");
+        assert_eq!(reply.arrays, vec![vec![6], vec![2]]);
+        assert_eq!(blob, [vec![k as u8; 6], vec![(10 + k) as u8, 7]].concat());
+    }
+    // Floats cross exactly: Python's 11 + (0.1 + 0.2) is Rust's.
+    let (reply, _) = pool.call(1, &Request::call("step", vec![json!(1), json!([0.1, 0.2])]), t).unwrap();
+    assert_eq!(reply.value.unwrap()["x"].as_f64().unwrap().to_bits(), (11.0 + (0.1f64 + 0.2)).to_bits());
+
+    // A Python error fails the request, not the worker.
+    let pid0 = pool.pids()[0];
+    match pool.call(0, &Request::call("fail", vec![json!("no such object")]), t) {
+        Err(WorkerFailure::Python(m)) => assert!(m.contains("ValueError") && m.contains("no such object"), "{m}"),
+        other => panic!("expected a Python error, got {other:?}"),
+    }
+    match pool.call(0, &Request::call("opaque", vec![]), t) {
+        Err(WorkerFailure::Python(m)) => assert!(m.contains("cannot cross the protocol"), "{m}"),
+        other => panic!("expected a Python error, got {other:?}"),
+    }
+    assert_eq!(pool.call(0, &Request::call("pid", vec![]), t).unwrap().0.value.unwrap().as_u64(), Some(pid0 as u64));
+
+    // A crash (EOF) fails that worker's requests of the batch at once; the other worker's complete.
+    let pids = pool.pids();
+    let (replies, restarted) = pool.batch(&[(1, Request::call("crash", vec![])), (0, Request::call("pid", vec![]))], t).unwrap();
+    assert!(matches!(&replies[0], Err(WorkerFailure::Dead(m)) if m.contains("closed its output")), "{:?}", replies[0]);
+    assert_eq!(replies[1].as_ref().unwrap().0.value.as_ref().unwrap().as_u64(), Some(pids[0] as u64));
+    assert_eq!((restarted, pool.restarts), (vec![1], 1));
+    assert_ne!(pool.pids()[1], pids[1], "a fresh worker took its place");
+    let (reply, _) = pool.call(1, &Request::call("reset", vec![json!(1), json!(5)]), t).unwrap();
+    assert_eq!(reply.value.unwrap()["x"], json!(5));
+
+    // A hang is found by the timeout.
+    let (replies, restarted) = pool.batch(&[(0, Request::call("hang", vec![json!(60)]))], Duration::from_secs(2)).unwrap();
+    assert!(matches!(&replies[0], Err(WorkerFailure::Dead(m)) if m.contains("no reply within")), "{:?}", replies[0]);
+    assert_eq!((restarted, pool.restarts), (vec![0], 2));
+    assert!(pool.call(0, &Request::call("pid", vec![]), t).is_ok());
+
+    // A module that does not import is refused at start-up, naming it.
+    let e = Pool::start(SimSpec { module: "no_such_sim".into(), ..spec }, 1, t).err().expect("no such module").to_string();
+    assert!(e.contains("no_such_sim") && e.contains("(a test simulator)"), "{e}");
 }
