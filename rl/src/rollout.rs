@@ -156,10 +156,7 @@ pub fn collect(
                     let i = active[j];
                     reward[j] += out.reward;
                     let r = &mut records[i];
-                    r.length += 1;
-                    r.ret += out.reward;
-                    r.success |= out.success;
-                    r.infra_failure |= out.infra_failure;
+                    r.record_step(&out);
                     obs[i] = o;
                     if out.done() {
                         ended[j] = Some(out);
