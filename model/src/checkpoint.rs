@@ -27,99 +27,16 @@ pub struct Checkpoint {
     /// The tokenizer beside the weights (`tokenizer.json`, `paligemma_tokenizer.model`, `tokenizer.model`).
     pub tokenizer_path: Option<PathBuf>,
     pub norm_stats: Option<(PathBuf, NormStats)>,
-    /// How states and actions map to the environment, with the reason for each choice.
-    pub io: ResolvedIo,
-}
-
-/// The file robofft keeps the policy's I/O conventions in (what openpi keeps in its training config).
-pub const IO_FILE: &str = "robofft_io.json";
-
-/// What the weights alone do not say about a policy's inputs and outputs: openpi's `use_quantile_norm` and
-/// `extra_delta_transform` (`DeltaActions` / `AbsoluteActions` with a mask), stored as `robofft_io.json`.
-#[derive(Debug, Clone, Default, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct IoSettings {
-    /// `zscore` (π0) or `quantile` (π0.5).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub normalization: Option<NormMode>,
-    /// Action dims trained relative to the state (openpi `make_bool_mask(6, -1)` for `pi0_libero`): the
-    /// model's action is the delta, the state is added back before the env step. Empty = absolute actions.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub delta_action_mask: Option<Vec<bool>>,
-}
-
-/// The settings in force for a checkpoint and where each came from.
-#[derive(Debug, Clone, PartialEq)]
-pub struct ResolvedIo {
-    pub normalization: NormMode,
-    pub delta_action_mask: Vec<bool>,
-    pub why: String,
-}
-
-/// The mask of a `delta_actions = true|false` setting: openpi's LIBERO mask, or none.
-pub fn delta_mask(on: bool) -> Vec<bool> {
-    if on {
-        libero_delta_mask()
-    } else {
-        vec![]
-    }
-}
-
-/// openpi's `make_bool_mask(6, -1)`: the 6 EEF dims relative, the gripper absolute.
-pub fn libero_delta_mask() -> Vec<bool> {
-    let mut m = vec![true; 6];
-    m.push(false);
-    m
-}
-
-impl ResolvedIo {
-    /// `robofft_io.json` when present; otherwise the source's convention: openpi's and RLinf's π0 LIBERO
-    /// checkpoints (norm stats under `physical-intelligence/libero`, openpi's `pi0_libero` asset) were trained
-    /// with `extra_delta_transform`, their π0.5 ones (`pi05_libero`) and every other source (lerobot, robofft)
-    /// with absolute actions; z-scores for π0, quantiles for π0.5 (openpi's `use_quantile_norm`).
-    pub fn resolve(dir: &Path, norm_stats: Option<&Path>, cfg: &Pi0Config) -> Result<Self> {
-        let file = dir.join(IO_FILE);
-        let set: Option<IoSettings> = if file.is_file() {
-            let text = crate::fsio::read_text(&file, crate::fsio::MAX_TEXT_BYTES)?;
-            Some(serde_json::from_str(&text).map_err(|e| Error::Config { path: file.clone(), msg: e.to_string() })?)
-        } else {
-            None
-        };
-        let openpi_libero = norm_stats.is_some_and(is_openpi_libero_asset);
-        let (delta, why_delta) = match set.as_ref().and_then(|s| s.delta_action_mask.clone()) {
-            Some(m) => (m, format!("from {IO_FILE}")),
-            None if openpi_libero && !cfg.pi05 => {
-                (libero_delta_mask(), "openpi's pi0_libero convention (its norm stats are physical-intelligence/libero's)".into())
-            }
-            None if openpi_libero => (vec![], "openpi's pi05_libero convention (extra_delta_transform off)".into()),
-            None => (vec![], "absolute actions (no robofft_io.json, not an openpi LIBERO asset)".into()),
-        };
-        let (norm, why_norm) = match set.as_ref().and_then(|s| s.normalization) {
-            Some(n) => (n, format!("from {IO_FILE}")),
-            None => (NormMode::default_for(cfg), format!("{}'s default", cfg.variant_name())),
-        };
-        let why = format!("normalisation {} ({why_norm}); delta actions: {} ({why_delta})", norm.name(), mask_name(&delta));
-        Ok(Self { normalization: norm, delta_action_mask: delta, why })
-    }
-
-    pub fn settings(&self) -> IoSettings {
-        IoSettings { normalization: Some(self.normalization), delta_action_mask: Some(self.delta_action_mask.clone()) }
-    }
+    /// How the architecture was read from the weights when config.json does not say it (openpi's converter),
+    /// for the policy's report; `None` when the config says it.
+    pub detected: Option<String>,
 }
 
 /// Norm stats of openpi's LIBERO asset (`physical-intelligence/libero`): openpi's and RLinf's LIBERO checkpoints.
-fn is_openpi_libero_asset(norm_stats: &Path) -> bool {
+/// An architecture fact for openpi's converted π0.5 (`pi05_libero` has no discrete state) and, in the policy
+/// crate, an I/O convention (`pi0_libero`'s delta actions).
+pub fn is_openpi_libero_asset(norm_stats: &Path) -> bool {
     norm_stats.to_string_lossy().contains("physical-intelligence/libero")
-}
-
-/// `dims 0–5 relative to the state` or `none`.
-pub fn mask_name(mask: &[bool]) -> String {
-    let dims: Vec<String> = mask.iter().enumerate().filter(|(_, &m)| m).map(|(i, _)| i.to_string()).collect();
-    if dims.is_empty() {
-        "none".into()
-    } else {
-        format!("dims {} relative to the state", dims.join(","))
-    }
 }
 
 /// Every place the sources put norm stats, in this order: `<dir>/norm_stats.json`; openpi's
@@ -252,11 +169,7 @@ impl Checkpoint {
                 if config.discrete_state_input { "on (openpi's default)" } else { "off (pi05_libero: LIBERO norm stats)" }
             ));
         }
-        let mut io = ResolvedIo::resolve(dir, norm_stats.as_ref().map(|(p, _)| p.as_path()), &config)?;
-        if let Some(d) = detected {
-            io.why = format!("{d}; {}", io.why);
-        }
-        Ok(Self { dir: dir.into(), config, weights_path, trained, lora, tokenizer_path: tok, norm_stats, io })
+        Ok(Self { dir: dir.into(), config, weights_path, trained, lora, tokenizer_path: tok, norm_stats, detected })
     }
 
     /// Whether the checkpoint says π0 or π0.5 itself: lerobot's `type`, openpi's `pi05`, robofft's
@@ -357,12 +270,22 @@ pub struct CheckpointFiles<'a> {
     pub dtype: DType,
     /// (file name, bytes): `tokenizer.json` or `paligemma_tokenizer.model`.
     pub tokenizer: Option<(&'a str, &'a [u8])>,
-    /// Written as `robofft_io.json`, so the conventions travel with the weights.
-    pub io: Option<&'a IoSettings>,
+    /// The policy's I/O conventions, so that they travel with the weights (the policy crate's file, and what
+    /// lerobot's processor files state); `None`: no file, the variant's normalisation and absolute actions.
+    pub conventions: Option<ConventionsOut<'a>>,
     pub norm_stats: Option<&'a NormStats>,
     /// openpi asset id under which norm stats are written (`assets/<id>/norm_stats.json`).
     pub asset_id: &'a str,
     pub n_action_steps: usize,
+}
+
+/// The I/O conventions written beside the weights. Their meaning is the policy crate's (`robofft_policy::conventions`):
+/// here they are a file to write and the two values lerobot's processor files state.
+pub struct ConventionsOut<'a> {
+    /// (file name, bytes): `robofft_io.json`.
+    pub file: (&'a str, &'a [u8]),
+    pub normalization: NormMode,
+    pub delta_action_mask: &'a [bool],
 }
 
 pub use crate::owned::remove_dead_temps;
@@ -465,8 +388,8 @@ fn write_checkpoint_files(dir: &Path, files: &CheckpointFiles) -> Result<()> {
         None => {}
     }
     write_atomic(&dir.join("config.json"), cfg.as_bytes())?;
-    if let Some(io) = files.io {
-        write_atomic(&dir.join(IO_FILE), serde_json::to_string_pretty(io).expect("serialisable").as_bytes())?;
+    if let Some(ConventionsOut { file: (name, bytes), .. }) = &files.conventions {
+        write_atomic(&dir.join(name), bytes)?;
     }
     if let Some((name, tok)) = files.tokenizer {
         write_atomic(&dir.join(name), tok)?;
@@ -476,9 +399,8 @@ fn write_checkpoint_files(dir: &Path, files: &CheckpointFiles) -> Result<()> {
         std::fs::create_dir_all(&d).map_err(io_err(&d))?;
         ns.to_openpi_json(&d.join("norm_stats.json"))?;
         if matches!(files.layout, Layout::Lerobot | Layout::LerobotLegacy) {
-            let mode = files.io.and_then(|io| io.normalization).unwrap_or_else(|| NormMode::default_for(files.config));
-            let mask = files.io.and_then(|io| io.delta_action_mask.clone()).unwrap_or_default();
-            crate::lerobot_processor::write(dir, files.config, ns, mode, &mask)?;
+            let (mode, mask) = files.conventions.as_ref().map_or((NormMode::default_for(files.config), &[][..]), |c| (c.normalization, c.delta_action_mask));
+            crate::lerobot_processor::write(dir, files.config, ns, mode, mask)?;
         }
     }
     Ok(())

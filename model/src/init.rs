@@ -1,7 +1,7 @@
 //! Random weights for any architecture, and `robofft init`'s checkpoint: config, lerobot-layout weights,
 //! a tokenizer the project builds itself, and neutral norm stats.
 
-use crate::checkpoint::{write_checkpoint_dir, CheckpointFiles, WeightsOut};
+use crate::checkpoint::{write_checkpoint_dir, CheckpointFiles, ConventionsOut, WeightsOut};
 use crate::config::Pi0Config;
 use crate::error::Result;
 use crate::norm_stats::NormStats;
@@ -79,6 +79,12 @@ pub fn check_init_memory(cfg: &Pi0Config) -> Result<()> {
 /// Writes a complete random-weight checkpoint directory for `cfg`.
 /// `replace` (`--force`) allows replacing a checkpoint robofft wrote at `dir`, and nothing else.
 pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout, replace: bool) -> Result<()> {
+    init_checkpoint_with(dir, cfg, seed, layout, replace, None)
+}
+
+/// [`init_checkpoint`] with the policy's I/O conventions written beside the weights (`robofft init` writes
+/// `robofft_policy`'s; the model crate gives them no meaning).
+pub fn init_checkpoint_with(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout, replace: bool, conventions: Option<ConventionsOut>) -> Result<()> {
     check_init_memory(cfg)?;
     // Refused before the weights are drawn (13 GB for π0), not after; write_checkpoint_dir checks again.
     crate::owned::check_writable(dir, crate::owned::Kind::Checkpoint, replace, "--force", &crate::owned::checkpoint_foreign)?;
@@ -93,7 +99,7 @@ pub fn init_checkpoint(dir: &Path, cfg: &Pi0Config, seed: u64, layout: Layout, r
             layout,
             dtype: DType::F32,
             tokenizer: Some((tok.file_name(), tok.file_bytes())),
-            io: Some(&crate::checkpoint::IoSettings { normalization: Some(crate::norm_stats::NormMode::default_for(cfg)), delta_action_mask: Some(vec![]) }),
+            conventions,
             norm_stats: Some(&stats),
             asset_id: "robofft/random",
             n_action_steps: cfg.action_horizon.min(5),

@@ -2,10 +2,12 @@
 //! (architecture, prompt tokenizer, norm stats) — with the one loader from a checkpoint directory and the one
 //! writer back to one. RL, behaviour cloning, evaluation and export all hand this type around.
 
+use crate::bundle::Bundle;
+use crate::conventions::{conventions_out, IoSettings};
 use crate::policy_io::PolicyIo;
 use anyhow::{Context, Result};
 use candle_core::{DType, Device};
-use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles, IoSettings, WeightsOut};
+use robofft_model::checkpoint::{write_checkpoint_dir, CheckpointFiles, WeightsOut};
 use robofft_model::delta::BaseRef;
 use robofft_model::init::random_weights;
 use robofft_model::norm_stats::{NormMode, NormStats};
@@ -48,7 +50,7 @@ impl LoadedPolicy {
 
     /// [`LoadedPolicy::from_dir_with`] keeping each tensor in `storage(name, shape)` (`Precision::storage`).
     pub(crate) fn from_dir_stored(dir: &Path, tokenizer: Option<&Path>, device: &Device, storage: &dyn Fn(&str, &[usize]) -> DType) -> Result<Self> {
-        let ck = Checkpoint::open(dir)?;
+        let Bundle { checkpoint: ck, conventions } = Bundle::open(dir)?;
         let tok_path = ck.find_tokenizer(tokenizer)?;
         let tokenizer = PromptTokenizer::from_file(&tok_path)?;
         let (_, norm) = ck.norm_stats.clone().with_context(|| {
@@ -61,14 +63,14 @@ impl LoadedPolicy {
         let overlaid = loaded.overlaid;
         let params = Params::new(loaded.tensors);
         let mut io = PolicyIo::new(ck.config.clone(), tokenizer, norm);
-        io.norm_mode = ck.io.normalization;
-        io.delta_action_mask = ck.io.delta_action_mask.clone();
+        io.norm_mode = conventions.normalization;
+        io.delta_action_mask = conventions.delta_action_mask;
         let norm_path = ck.norm_stats.as_ref().map(|(p, _)| p.display().to_string()).unwrap_or_default();
         Ok(Self {
             params,
             io,
             source: dir.display().to_string(),
-            io_report: format!("tokenizer {}; norm stats {norm_path}; {}", tok_path.display(), ck.io.why),
+            io_report: format!("tokenizer {}; norm stats {norm_path}; {}", tok_path.display(), conventions.why),
             base_weights: Some(ck.weights_path.clone()),
             overlaid,
         })
@@ -171,6 +173,8 @@ impl LoadedPolicy {
 
     #[allow(clippy::too_many_arguments)]
     fn write_weights(&self, dir: &Path, weights: WeightsOut, layout: Layout, dtype: DType, asset_id: &str, n_action_steps: usize, replace: bool) -> Result<()> {
+        let settings = IoSettings { normalization: Some(self.io.norm_mode), delta_action_mask: Some(self.io.delta_action_mask.clone()) };
+        let bytes = settings.to_bytes();
         write_checkpoint_dir(
             dir,
             &CheckpointFiles {
@@ -179,7 +183,7 @@ impl LoadedPolicy {
                 layout,
                 dtype,
                 tokenizer: Some((self.io.tokenizer.file_name(), self.io.tokenizer.file_bytes())),
-                io: Some(&IoSettings { normalization: Some(self.io.norm_mode), delta_action_mask: Some(self.io.delta_action_mask.clone()) }),
+                conventions: Some(conventions_out(&settings, &bytes, self.cfg())),
                 norm_stats: Some(&self.io.norm),
                 asset_id,
                 n_action_steps,

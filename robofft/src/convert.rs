@@ -6,9 +6,11 @@
 
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
-use robofft_model::checkpoint::{write_checkpoint_dir, Checkpoint, CheckpointFiles, WeightsOut};
+use robofft_model::checkpoint::{write_checkpoint_dir, CheckpointFiles, WeightsOut};
 use robofft_model::tokenizer::PromptTokenizer;
 use robofft_model::weights::Layout;
+use robofft_policy::conventions::conventions_out;
+use robofft_policy::Bundle;
 use robofft_run::choices::{DTypeArg, LayoutArg};
 use std::path::{Path, PathBuf};
 
@@ -54,7 +56,7 @@ fn asset_id(dir: &Path, stats: &Path) -> Option<String> {
 /// Reads the checkpoint in `src` and writes it to `out` in `layout`; returns a one-line summary.
 /// `replace`: `--force` (a checkpoint robofft wrote at `out` may be replaced).
 pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokenizer: Option<&Path>, replace: bool) -> Result<String> {
-    let ck = Checkpoint::open(src).with_context(|| format!("reading {}", src.display()))?;
+    let Bundle { checkpoint: ck, conventions } = Bundle::open(src).with_context(|| format!("reading {}", src.display()))?;
     // Streamed from the source file (a run checkpoint: its base, with the trained tensors put in): never the
     // whole model in memory.
     if let Some((_, base)) = &ck.trained {
@@ -77,6 +79,8 @@ pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokeniz
     let config_json: serde_json::Value =
         serde_json::from_slice(&robofft_model::fsio::read_regular(&src.join("config.json"), robofft_model::fsio::MAX_TEXT_BYTES)?).unwrap_or_default();
     let n_action_steps = config_json.get("n_action_steps").and_then(|v| v.as_u64()).map_or(ck.config.action_horizon.min(5), |n| n as usize);
+    let settings = conventions.settings();
+    let settings_bytes = settings.to_bytes();
     let asset = ck.norm_stats.as_ref().and_then(|(p, _)| asset_id(src, p)).filter(|id| !id.starts_with("policy_")).unwrap_or_else(|| "robofft".into());
     write_checkpoint_dir(
         out,
@@ -86,7 +90,7 @@ pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokeniz
             layout,
             dtype,
             tokenizer: tok.as_ref().map(|t| (t.file_name(), t.file_bytes())),
-            io: Some(&ck.io.settings()),
+            conventions: Some(conventions_out(&settings, &settings_bytes, &ck.config)),
             norm_stats: ck.norm_stats.as_ref().map(|(_, s)| s),
             asset_id: &asset,
             n_action_steps,
@@ -107,6 +111,6 @@ pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokeniz
         layout.name(),
         what(tok_path.as_ref()),
         what(ck.norm_stats.as_ref().map(|(p, _)| p)),
-        ck.io.why
+        conventions.why
     ))
 }

@@ -9,7 +9,6 @@ mod tokenize;
 
 use anyhow::{Context, Result};
 use clap::{Parser, Subcommand};
-use robofft_model::checkpoint::Checkpoint;
 use robofft_model::config::Pi0Config;
 use robofft_model::weights::{self, Layout};
 use robofft_run::choices::LayoutArg;
@@ -132,11 +131,14 @@ fn run() -> Result<()> {
                 None => Pi0Config::preset(&preset).with_context(|| format!("unknown preset `{preset}`; choose one of {:?}", Pi0Config::PRESETS))?,
             };
             let layout: Layout = layout.into();
-            robofft_model::init::init_checkpoint(&out, &cfg, seed, layout, force)?;
+            robofft_policy::conventions::init_checkpoint(&out, &cfg, seed, layout, force)?;
             println!("wrote a random-weight checkpoint ({} layout) to {}", layout.name(), out.display());
             Ok(())
         }
-        Command::Info { checkpoint, revision } => info(&robofft_policy::resolve::resolve_checkpoint_dir(&checkpoint, &revision)?),
+        Command::Info { checkpoint, revision } => {
+            let (dir, bundle) = robofft_policy::bundle::inspect(&checkpoint, &revision)?;
+            info(&dir, &bundle)
+        }
         Command::Sample(args) => sample::run(args),
         Command::Tokenize(args) => tokenize::run(args),
         Command::Bench(args) => robofft_bench::bench::run(args),
@@ -151,8 +153,8 @@ fn run() -> Result<()> {
     }
 }
 
-fn info(dir: &std::path::Path) -> Result<()> {
-    let ck = Checkpoint::open(dir)?;
+fn info(dir: &std::path::Path, bundle: &robofft_policy::Bundle) -> Result<()> {
+    let ck = &bundle.checkpoint;
     let cfg = &ck.config;
     // The header is enough: a 3.3B checkpoint is described without reading 13 GB.
     let loaded = ck.inspect_weights()?;
@@ -214,7 +216,7 @@ fn info(dir: &std::path::Path) -> Result<()> {
         Some((p, s)) => println!("norm stats      {} (state {}, actions {})", p.display(), s.state.dim(), s.actions.dim()),
         None => println!("norm stats      none"),
     }
-    println!("conventions     {}", ck.io.why);
+    println!("conventions     {}", bundle.conventions.why);
     Ok(())
 }
 

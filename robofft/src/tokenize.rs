@@ -3,9 +3,9 @@
 //! `[BOS] + "Task: {text}, State: {bins};\nAction: "` with the state normalised by the checkpoint's stats.
 
 use anyhow::{bail, Context, Result};
-use robofft_model::checkpoint::Checkpoint;
 use robofft_model::norm_stats::NormMode;
-use robofft_model::tokenizer::{clean_prompt, state_prompt, PromptTokenizer};
+use robofft_model::tokenizer::{clean_prompt, state_prompt};
+use robofft_policy::Bundle;
 use std::path::PathBuf;
 
 #[derive(clap::Args)]
@@ -28,9 +28,10 @@ pub struct TokenizeArgs {
 }
 
 pub fn run(a: TokenizeArgs) -> Result<()> {
-    let ck = Checkpoint::open(&a.checkpoint)?;
-    let path = ck.find_tokenizer(a.tokenizer.as_deref())?;
-    let tok = PromptTokenizer::from_file(&path)?;
+    // The bundle without its weights: the architecture, norm stats, conventions and the tokenizer in force.
+    let bundle = Bundle::open(&a.checkpoint)?;
+    let (path, tok) = bundle.tokenizer(a.tokenizer.as_deref())?;
+    let (ck, io) = (&bundle.checkpoint, &bundle.conventions);
     let ids = tok.encode_text(&a.text)?;
     let pieces: Vec<String> = ids.iter().map(|&i| tok.piece(i).unwrap_or_else(|| format!("<id {i}>"))).collect();
     let max_len = ck.config.max_token_len;
@@ -39,7 +40,7 @@ pub fn run(a: TokenizeArgs) -> Result<()> {
     // π0.5's form: the state normalised as the policy normalises it (quantiles for π0.5 unless overridden).
     let normalized: Vec<f32> = match (&a.state, &ck.norm_stats) {
         (Some(raw), Some((_, stats))) => {
-            let mode = if ck.config.pi05 { ck.io.normalization } else { NormMode::Quantile };
+            let mode = if ck.config.pi05 { io.normalization } else { NormMode::Quantile };
             stats.state.normalize(raw, mode).with_context(|| format!("--state with the norm stats of {}", a.checkpoint.display()))?
         }
         (Some(_), None) => bail!("--state needs the checkpoint's norm stats to normalise it, and {} has none", a.checkpoint.display()),

@@ -89,7 +89,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         robofft_policy::LoadOptions { revision: &args.revision, tokenizer: args.tokenizer.as_deref(), precision, ..robofft_policy::LoadOptions::new(&dev) };
     let mut policy = robofft_policy::load(&args.checkpoint, &opts)?;
     if let Some(d) = args.delta_actions {
-        policy.io.delta_action_mask = robofft_model::checkpoint::delta_mask(d);
+        policy.io.delta_action_mask = robofft_policy::conventions::delta_mask(d);
     }
     println!("{}: {}; delta mask {:?}", policy.source, policy.io_report, policy.io.delta_action_mask);
     ensure!(

@@ -69,7 +69,7 @@ impl PolicySection {
             io.norm_mode = n;
         }
         if let Some(d) = self.delta_actions {
-            io.delta_action_mask = robofft_model::checkpoint::delta_mask(d);
+            io.delta_action_mask = robofft_policy::conventions::delta_mask(d);
         }
     }
 }

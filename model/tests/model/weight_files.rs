@@ -257,7 +257,8 @@ fn init_writes_a_checkpoint_that_loads_back() -> R<()> {
 
 /// openpi's JAX→PyTorch converter (what RLinf's π0.5 SFT checkpoints come from) writes a config.json with no
 /// `pi05` flag and the norm stats under `physical-intelligence/libero`: the weights' adaRMSNorm names say
-/// π0.5, and the LIBERO asset says `pi05_libero` (no discrete state, no delta actions, quantile norm).
+/// π0.5, and the LIBERO asset says `pi05_libero`'s architecture (no discrete state). Its I/O conventions (no
+/// delta actions, quantile norm) are the policy crate's: `rl/tests/rl/loaded_policy.rs`.
 #[test]
 fn an_openpi_converted_pi05_is_recognised_from_its_weights() -> R<()> {
     let dir = tempfile::tempdir()?;
@@ -265,28 +266,28 @@ fn an_openpi_converted_pi05_is_recognised_from_its_weights() -> R<()> {
     let cfg = Pi0Config::tiny_pi05();
     init_checkpoint(d, &cfg, 2, Layout::OpenpiConverted, false)?;
     // As the converter leaves it: its own config.json, an architecture file from before π0.5 (the tiny sizes
-    // need one), the asset where openpi's LIBERO configs put the stats, no robofft_io.json.
+    // need one), the asset where openpi's LIBERO configs put the stats, no robofft_io.json (the model's
+    // `init_checkpoint` writes none).
     let openpi = serde_json::json!({"action_dim": 8, "action_horizon": 5, "paligemma_variant": "gemma_2b", "action_expert_variant": "gemma_300m", "precision": "float32"});
     std::fs::write(d.join("config.json"), openpi.to_string())?;
     let arch_path = d.join(robofft_model::config::ARCH_FILE);
     let mut arch: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&arch_path)?)?;
     arch.as_object_mut().unwrap().retain(|k, _| k != "pi05" && k != "discrete_state_input");
     std::fs::write(&arch_path, arch.to_string())?;
-    std::fs::remove_file(d.join("robofft_io.json"))?;
+    assert!(!d.join("robofft_io.json").exists());
     let libero = d.join("assets/physical-intelligence/libero");
     std::fs::create_dir_all(&libero)?;
     std::fs::rename(d.join("assets/robofft/random/norm_stats.json"), libero.join("norm_stats.json"))?;
     let ck = Checkpoint::open(d)?;
     assert!(ck.config.pi05 && !ck.config.discrete_state_input, "{:?}", ck.config);
-    assert_eq!((ck.io.normalization, ck.io.delta_action_mask.clone()), (NormMode::Quantile, vec![]));
-    assert!(ck.io.why.contains("π0.5 from the weights") && ck.io.why.contains("pi05_libero"), "{}", ck.io.why);
+    let why = ck.detected.clone().unwrap_or_default();
+    assert!(why.contains("π0.5 from the weights") && why.contains("pi05_libero"), "{why}");
     ck.load_model(&dev())?;
     // A π0 converted the same way stays π0 (with openpi's pi0_libero delta actions).
     let d0 = dir.path().join("pi0");
     init_checkpoint(&d0, &tiny(), 2, Layout::OpenpiConverted, false)?;
-    std::fs::remove_file(d0.join("robofft_io.json"))?;
     let ck0 = Checkpoint::open(&d0)?;
-    assert!(!ck0.config.pi05);
+    assert!(!ck0.config.pi05 && ck0.detected.is_none());
     // A config that says π0 over π0.5 weights: the error says which the file holds.
     let mut lie = arch.clone();
     lie["pi05"] = serde_json::Value::Bool(false);
@@ -322,7 +323,7 @@ fn delta_checkpoints_load_over_their_base_and_merge_to_the_same_bytes() -> R<()>
             layout: Layout::OpenpiConverted,
             dtype: DType::F32,
             tokenizer: None,
-            io: None,
+            conventions: None,
             norm_stats: Some(&norm),
             asset_id: "robofft",
             n_action_steps: 5,
