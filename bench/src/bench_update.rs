@@ -11,6 +11,7 @@ use robofft_model::weights::Precision;
 use robofft_model::{Observation, Params, Pi0, Pi0Config};
 use robofft_rl::algorithm::{objective, MicroBatch, Models, UpdateState};
 use robofft_rl::config::{Algorithm, RlConfig, TrainScope};
+use robofft_rl::flow_policy::Conditioning;
 use robofft_rl::pi_rl::{flow_noise_log_prob_stepwise, flow_noise_rollout, flow_sde_rollout, ChainSample, NoiseHead};
 use robofft_rl::ppo::{clipped_objective, ClipConfig};
 use robofft_rl::rollout::executed_mask;
@@ -64,7 +65,7 @@ impl UpdateBench {
         let env_dims = 7.min(a);
         let mask = executed_mask(h, a, 5.min(h), env_dims, device)?;
         let noise = gaussian(rng, &[batch, h, a], device)?;
-        let cache = model.prefix_cache(&obs)?.detach();
+        let cache: Conditioning = model.prefix_cache(&obs)?.detach().into();
         let sde = flow_sde_rollout(&model, &cache, &obs.state, &noise, BENCH_DENOISE_STEPS, 0.5, &mask, rng)?;
         let head = NoiseHead::new(cfg.action_expert.width, a, [0.08, 0.16], rng, device)?;
         let noise_chain = flow_noise_rollout(&model, &head, &cache, &obs.state, &noise, BENCH_DENOISE_STEPS, &mask, rng)?;
@@ -144,9 +145,9 @@ impl UpdateBench {
         let device = self.model.device();
         let (h, a) = (self.model.cfg.action_horizon, self.model.cfg.action_dim);
         let mask = executed_mask(h, a, rl.rollout.replan_steps, self.env_dims, device)?;
-        let prefix = || -> anyhow::Result<robofft_model::PrefixCache> {
+        let prefix = || -> anyhow::Result<Conditioning> {
             let c = self.model.prefix_cache(&self.obs)?;
-            Ok(if rl.prefix_trains() { c } else { c.detach() })
+            Ok(if rl.prefix_trains() { c } else { c.detach() }.into())
         };
         let cache = prefix()?;
         let (lp, ent) = flow_noise_log_prob_stepwise(

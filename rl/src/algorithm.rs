@@ -5,6 +5,7 @@
 
 use crate::algorithms::{drwr::Drwr, flow_noise::FlowNoise, flow_sde::FlowSde, surrogate_ppo::SurrogatePpo};
 use crate::config::{Algorithm, RlConfig};
+use crate::flow_policy::{Conditioning, FlowPolicy};
 use crate::inputs::ModelInput;
 use crate::pi_rl::NoiseHead;
 use crate::ppo::RatioStats;
@@ -12,7 +13,7 @@ use crate::rollout::ChunkSample;
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
-use robofft_model::{Observation, Pi0, PrefixCache};
+use robofft_model::Observation;
 
 /// One micro-batch of rollout samples as tensors, in model space.
 pub struct MicroBatch {
@@ -74,11 +75,11 @@ impl MicroBatch {
 /// The policies an update step sees.
 pub struct Models<'a> {
     /// θ, with the graph of its trainable tensors.
-    pub theta: &'a Pi0,
+    pub theta: &'a dyn FlowPolicy,
     /// θ_old: the policy that collected the rollout (frozen snapshot of this iteration's start).
-    pub old: &'a Pi0,
+    pub old: &'a dyn FlowPolicy,
     /// The frozen initial policy (KL reference).
-    pub reference: &'a Pi0,
+    pub reference: &'a dyn FlowPolicy,
     /// Flow-Noise's learned noise head.
     pub noise_head: Option<&'a NoiseHead>,
     /// Until θ takes its first optimiser step of the iteration it *is* θ_old: no separate θ_old pass.
@@ -90,15 +91,15 @@ pub struct Models<'a> {
 impl Models<'_> {
     /// θ's prefix cache for a micro-batch: with the VLM frozen (expert scope, LoRA on the action expert only)
     /// it has no graph, and θ_old and θ_ref reuse it; when the prefix trains it keeps θ's graph.
-    pub fn theta_cache(&self, obs: &Observation) -> Result<PrefixCache> {
-        let cache = self.theta.prefix_cache(obs)?;
-        Ok(if self.prefix_trains { cache } else { cache.detach() })
+    pub fn theta_cache(&self, obs: &Observation) -> Result<Conditioning> {
+        let cache = self.theta.condition(obs)?;
+        Ok(if self.prefix_trains { cache } else { self.theta.detach(&cache)? })
     }
 
     /// The prefix cache of a frozen model (θ_old, θ_ref): with the VLM frozen it is θ's own, detached;
     /// otherwise that model's own prefix, without a graph.
-    pub fn frozen_cache(&self, model: &Pi0, theta_cache: &PrefixCache, obs: &Observation) -> Result<PrefixCache> {
-        Ok(if self.prefix_trains { model.prefix_cache(obs)?.detach() } else { theta_cache.clone() })
+    pub fn frozen_cache(&self, model: &dyn FlowPolicy, theta_cache: &Conditioning, obs: &Observation) -> Result<Conditioning> {
+        Ok(if self.prefix_trains { model.detach(&model.condition(obs)?)? } else { theta_cache.clone() })
     }
 }
 
@@ -133,7 +134,7 @@ pub trait PolicyObjective: Sync {
         &self,
         cfg: &RlConfig,
         models: &Models,
-        theta_cache: &PrefixCache,
+        theta_cache: &Conditioning,
         mb: &MicroBatch,
         state: &mut UpdateState,
         rng: &mut StdRng,

@@ -2,6 +2,7 @@
 //! Used by the learning test and by the CLI's quickstart.
 
 use crate::config::RlConfig;
+use crate::flow_policy::FlowPolicy;
 use crate::pretrain::{collect_demos, norm_stats_from_demos, pretrain, PretrainConfig};
 use crate::rollout::{evaluate, success_rate};
 use crate::trainer::{Metrics, Trainer};
@@ -9,7 +10,7 @@ use anyhow::Result;
 use candle_core::Device;
 use rand::SeedableRng;
 use robofft_env::arena::{Arena, ArenaConfig, Demonstrator};
-use robofft_model::{Pi0, Pi0Config};
+use robofft_model::Pi0Config;
 use robofft_policy::loaded_policy::LoadedPolicy;
 use robofft_policy::policy_io::PolicyIo;
 
@@ -18,7 +19,12 @@ pub const EVAL_EPISODE_BASE: u64 = 1 << 50;
 
 /// The arena rendered at the model's resolution, with the model's camera slots.
 pub fn arena_config(model_cfg: &Pi0Config) -> ArenaConfig {
-    ArenaConfig { image_size: model_cfg.vision.image_size, num_cameras: model_cfg.num_cameras, ..Default::default() }
+    arena_for_cameras((model_cfg.num_cameras, model_cfg.vision.image_size))
+}
+
+/// The arena rendered for (camera slots, image side) (`FlowPolicy::cameras`).
+fn arena_for_cameras((num_cameras, image_size): (usize, usize)) -> ArenaConfig {
+    ArenaConfig { image_size, num_cameras, ..Default::default() }
 }
 
 /// A behaviour-cloned policy and its BC loss curve.
@@ -57,8 +63,8 @@ pub fn pretrain_builtin_with_progress(
     Ok((start.with_params(params, source), bc_curve))
 }
 
-pub fn eval_success(model: &Pi0, io: &PolicyIo, episodes: usize, steps: usize, replan: usize, num_envs: usize, seed: u64) -> Result<f64> {
-    let arena_cfg = arena_config(&model.cfg);
+pub fn eval_success(model: &dyn FlowPolicy, io: &PolicyIo, episodes: usize, steps: usize, replan: usize, num_envs: usize, seed: u64) -> Result<f64> {
+    let arena_cfg = arena_for_cameras(model.cameras());
     let mut env = Arena::new(arena_cfg, num_envs);
     let ids: Vec<u64> = (0..episodes as u64).map(|i| EVAL_EPISODE_BASE + i).collect();
     let mut rng = rand::rngs::StdRng::seed_from_u64(seed);

@@ -1,4 +1,5 @@
-//! The critic: a value head on the action expert's output averaged over action tokens (π0 in RLinf),
+//! The critic: a value head on the policy's action-step features averaged over the chunk
+//! (`FlowPolicy::critic_features`; π0 in RLinf: the action expert's output),
 //! MLP (512, 256, 128) with ReLU, input detached so that the value loss trains the head only; Huber loss
 //! (δ = 10) with value clipping. Also the small MLP type the Flow-Noise head reuses.
 
@@ -7,7 +8,6 @@ use candle_core::{Device, Module, Tensor, Var};
 use rand::Rng;
 use rand_distr::{Distribution, Normal};
 use robofft_model::layers::Linear;
-use robofft_model::{Pi0, PrefixCache};
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Activation {
@@ -55,16 +55,6 @@ impl Mlp {
         }
         Ok(x)
     }
-}
-
-/// Detached critic input for each observation: the action expert's final-normed action tokens, averaged,
-/// at a fixed query (x = 0, t = 1), so that V depends on the observation only.
-pub fn value_features(model: &Pi0, cache: &PrefixCache, state: &Tensor) -> Result<Tensor> {
-    let b = cache.batch();
-    let (h, a) = (model.cfg.action_horizon, model.cfg.action_dim);
-    let x = Tensor::zeros((b, h, a), candle_core::DType::F32, model.device())?;
-    let out = model.velocity(cache, state, &x, &vec![1.0; b])?;
-    Ok(out.action_hidden.mean(1)?.detach())
 }
 
 pub struct ValueHead {

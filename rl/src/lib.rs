@@ -3,6 +3,7 @@
 //!
 //! The environment interface (`VecEnv`, observations, episode records) and the built-in task (`arena`) are the
 //! `robofft_env` crate; the policy bundle and its I/O conventions are `robofft_policy`.
+//! The model is reached through `flow_policy.rs` (π0 / π0.5 implement it in `policies/pi0.rs`).
 //! Where each idea of the paper lives: the surrogate ratio and KL in `surrogate.rs`, the clipped objective
 //! in `ppo.rs`, GAE in `gae.rs`, GRPO's group-relative advantages in `grpo.rs`, the value head in `critic.rs`, Flow-SDE / Flow-Noise in `pi_rl.rs`, the
 //! loop in `trainer.rs`, data collection in `rollout.rs`, behaviour-cloning
@@ -17,6 +18,7 @@ pub mod algorithms;
 pub mod builtin;
 pub mod config;
 pub mod critic;
+pub mod flow_policy;
 pub mod gae;
 pub mod grpo;
 pub mod inputs;
@@ -25,6 +27,7 @@ pub mod memory;
 pub mod metrics;
 pub mod optim;
 pub mod pi_rl;
+pub mod policies;
 pub mod ppo;
 pub mod pretrain;
 pub mod rollout;

@@ -11,11 +11,11 @@
 //!   Each log-prob is summed over the executed elements (steps × env dims).
 
 use crate::critic::{Activation, Mlp};
+use crate::flow_policy::{Conditioning, FlowPolicy};
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::Rng;
 use robofft_model::flow::gaussian;
-use robofft_model::{Pi0, PrefixCache};
 
 /// t_0 = 1 … t_{K−1} = 1/K, t_K = 0.
 pub fn flow_grid(steps: usize) -> Vec<f64> {
@@ -88,8 +88,8 @@ fn masked_sum(lp: &Tensor, mask: &Tensor) -> Result<Tensor> {
 
 /// Flow-SDE rollout: ODE steps except one uniformly drawn k*, which uses the SDE kernel.
 pub fn flow_sde_rollout(
-    model: &Pi0,
-    cache: &PrefixCache,
+    model: &dyn FlowPolicy,
+    cache: &Conditioning,
     state: &Tensor,
     noise: &Tensor,
     steps: usize,
@@ -126,8 +126,8 @@ pub fn flow_sde_rollout(
 /// log-prob of the recorded Flow-SDE step under the current θ, [B] (one expert pass per sample).
 /// `x_k`, `x_next` [B, H, A]; `k` per sample.
 pub fn flow_sde_log_prob(
-    model: &Pi0,
-    cache: &PrefixCache,
+    model: &dyn FlowPolicy,
+    cache: &Conditioning,
     state: &Tensor,
     x_k: &Tensor,
     x_next: &Tensor,
@@ -177,9 +177,9 @@ impl NoiseHead {
 
 /// Flow-Noise rollout: every step stochastic with the learned std.
 pub fn flow_noise_rollout(
-    model: &Pi0,
+    model: &dyn FlowPolicy,
     head: &NoiseHead,
-    cache: &PrefixCache,
+    cache: &Conditioning,
     state: &Tensor,
     noise: &Tensor,
     steps: usize,
@@ -215,7 +215,14 @@ fn masked_entropy(std: &Tensor, mask: &Tensor, n: f64) -> Result<Tensor> {
 
 /// Flow-Noise log-prob of a recorded chain under θ, [B], and the mean Gaussian entropy of its steps.
 /// All K steps run as one batched suffix pass: K suffix rows per cached prefix row.
-pub fn flow_noise_log_prob(model: &Pi0, head: &NoiseHead, cache: &PrefixCache, state: &Tensor, chain: &[Tensor], mask: &Tensor) -> Result<(Tensor, Tensor)> {
+pub fn flow_noise_log_prob(
+    model: &dyn FlowPolicy,
+    head: &NoiseHead,
+    cache: &Conditioning,
+    state: &Tensor,
+    chain: &[Tensor],
+    mask: &Tensor,
+) -> Result<(Tensor, Tensor)> {
     let steps = chain.len() - 1;
     let grid = flow_grid(steps);
     let delta = 1.0 / steps as f64;
@@ -243,10 +250,10 @@ pub fn flow_noise_log_prob(model: &Pi0, head: &NoiseHead, cache: &PrefixCache, s
 /// builds it (ReinFlow runs its whole network, vision included, per step). The same values as
 /// `flow_noise_log_prob`; the benchmarks time it beside the batched pass.
 pub fn flow_noise_log_prob_stepwise(
-    model: &Pi0,
+    model: &dyn FlowPolicy,
     head: &NoiseHead,
-    cache: &PrefixCache,
-    prefix_per_step: Option<&dyn Fn() -> Result<PrefixCache>>,
+    cache: &Conditioning,
+    prefix_per_step: Option<&dyn Fn() -> Result<Conditioning>>,
     state: &Tensor,
     chain: &[Tensor],
     mask: &Tensor,

@@ -3,6 +3,7 @@
 //! Norm stats are computed from the demonstrations (mean/std of state and of the env action dims), as
 //! openpi's `compute_norm_stats` does, and stored with the checkpoint.
 
+use crate::flow_policy::PolicyArchitecture;
 use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
 use crate::surrogate::element_weights;
 use anyhow::Result;
@@ -11,9 +12,8 @@ use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use robofft_env::arena::{Arena, ArenaConfig, ArenaEpisode, Demonstrator};
 use robofft_env::EnvObservation;
-use robofft_model::flow::{flow_matching_loss, gaussian, sample_pi0_time};
 use robofft_model::norm_stats::{NormStats, Stats};
-use robofft_model::{Params, Pi0, Pi0Config};
+use robofft_model::Params;
 use robofft_policy::policy_io::PolicyIo;
 
 /// One demonstration sample: the observation and the next `horizon` environment actions.
@@ -105,12 +105,12 @@ impl Default for PretrainConfig {
     }
 }
 
-/// Full-scope flow-matching BC (openpi's `compute_loss`: t ~ Beta(1.5, 1), one (t, ε) per chunk), loss on
+/// Full-scope flow-matching BC (`FlowPolicy::behaviour_cloning_loss`; π0: openpi's `compute_loss`, t ~ Beta(1.5, 1), one (t, ε) per chunk), loss on
 /// the env action dims only (lerobot's convention). Returns the trained constants and the loss curve.
 /// `on_step(step, loss)` is called after every optimiser step (progress display).
 #[allow(clippy::too_many_arguments)]
 pub fn pretrain(
-    model_cfg: &Pi0Config,
+    model_cfg: &dyn PolicyArchitecture,
     params: Params,
     io: &PolicyIo,
     demos: &[DemoSample],
@@ -121,10 +121,10 @@ pub fn pretrain(
 ) -> Result<(Params, Vec<f32>)> {
     let mut params = params;
     let vars = params.make_trainable(|_| true)?;
-    let model = Pi0::new(model_cfg, &params, device)?;
+    let model = model_cfg.build(&params, device)?;
     let mut opt = AdamW::new(vars.clone(), AdamWConfig { lr: cfg.lr, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 1e-4 })?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
-    let (h, a) = (model_cfg.action_horizon, model_cfg.action_dim);
+    let (h, a) = (model.action_horizon(), model.action_dim());
     let w = (element_weights(h, a, h, env_dims, device)? / h as f64)?; // mean over steps × env dims
     let mut order: Vec<usize> = (0..demos.len()).collect();
     let mut pos = order.len();
@@ -146,11 +146,7 @@ pub fn pretrain(
             }
         }
         let actions = Tensor::from_vec(act, (idx.len(), h, a), device)?;
-        let cache = model.prefix_cache(&obs)?;
-        let t = sample_pi0_time(&mut rng, idx.len());
-        let noise = gaussian(&mut rng, &[idx.len(), h, a], device)?;
-        let fm = flow_matching_loss(&model, &cache, &obs.state, &actions, &t, &noise, None)?;
-        let loss = fm.per_element.broadcast_mul(&w)?.flatten_from(1)?.sum(1)?.mean_all()?;
+        let loss = model.behaviour_cloning_loss(&obs, &actions, &w, &mut rng)?;
         curve.push(loss.to_scalar::<f32>()?);
         let grads = loss.backward()?;
         let mut acc = GradAccumulator::new(vars.len());

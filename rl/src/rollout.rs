@@ -3,7 +3,8 @@
 //! π_RL baselines — the chain states their log-probs are recomputed from.
 
 use crate::config::{RolloutConfig, RolloutSampler};
-use crate::critic::{value_features, ValueHead};
+use crate::critic::ValueHead;
+use crate::flow_policy::FlowPolicy;
 use crate::gae::{chunk_advantage, ChunkStep};
 use crate::inputs::ModelInput;
 use crate::pi_rl::{flow_noise_rollout, flow_sde_rollout, NoiseHead};
@@ -13,8 +14,7 @@ use candle_core::{Device, Tensor};
 use rand::Rng;
 pub use robofft_env::{success_rate, EpisodeRecord};
 use robofft_env::{EnvObservation, VecEnv};
-use robofft_model::flow::{gaussian, sample_with_cache, Sampler};
-use robofft_model::Pi0;
+use robofft_model::flow::{gaussian, Sampler};
 use robofft_policy::policy_io::PolicyIo;
 
 /// One policy call of one environment.
@@ -40,7 +40,7 @@ pub struct ChunkSample {
 
 /// The policy as the rollout sees it.
 pub struct Policy<'a> {
-    pub model: &'a Pi0,
+    pub model: &'a dyn FlowPolicy,
     pub io: &'a PolicyIo,
     pub value_head: Option<&'a ValueHead>,
     pub noise_head: Option<&'a NoiseHead>,
@@ -72,19 +72,19 @@ pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env
     let m = policy.model;
     let dev = m.device().clone();
     let o = policy.io.observation(obs, &dev)?;
-    let cache = m.prefix_cache(&o)?.detach();
+    let cache = m.detach(&m.condition(&o)?)?;
     let b = obs.len();
-    let (h, a) = (m.cfg.action_horizon, m.cfg.action_dim);
+    let (h, a) = (m.action_horizon(), m.action_dim());
     let values = match policy.value_head {
-        Some(vh) => robofft_model::host::to_vec1(&vh.forward(&value_features(m, &cache, &o.state)?)?)?,
+        Some(vh) => robofft_model::host::to_vec1(&vh.forward(&m.critic_features(&cache, &o.state)?)?)?,
         None => vec![0.0; b],
     };
     let noise = gaussian(rng, &[b, h, a], &dev)?;
     let mask = executed_mask(h, a, cfg.replan_steps, env_dims, &dev)?;
     let k = cfg.denoise_steps;
     let (chunks, chain, sde_step, log_prob) = match cfg.sampler {
-        RolloutSampler::Ode => (sample_with_cache(m, &cache, &o.state, &noise, Sampler::Ode { steps: k }, rng)?.actions, vec![], 0, vec![0.0; b]),
-        RolloutSampler::Sde { eta } => (sample_with_cache(m, &cache, &o.state, &noise, Sampler::Sde { steps: k, eta }, rng)?.actions, vec![], 0, vec![0.0; b]),
+        RolloutSampler::Ode => (m.sample(&cache, &o.state, &noise, Sampler::Ode { steps: k }, rng)?, vec![], 0, vec![0.0; b]),
+        RolloutSampler::Sde { eta } => (m.sample(&cache, &o.state, &noise, Sampler::Sde { steps: k, eta }, rng)?, vec![], 0, vec![0.0; b]),
         RolloutSampler::FlowSde { noise_level } => {
             let s = flow_sde_rollout(m, &cache, &o.state, &noise, k, noise_level, &mask, rng)?;
             let ks = s.sde_step.unwrap_or(0);
@@ -203,8 +203,8 @@ pub fn collect(
         if let (Some(vh), false) = (policy.value_head, truncated_last.is_empty()) {
             let batch: Vec<&EnvObservation> = truncated_last.iter().map(|(_, o)| o).collect();
             let o = policy.io.observation(&batch, policy.model.device())?;
-            let cache = policy.model.prefix_cache(&o)?.detach();
-            let v: Vec<f32> = robofft_model::host::to_vec1(&vh.forward(&value_features(policy.model, &cache, &o.state)?)?)?;
+            let cache = policy.model.detach(&policy.model.condition(&o)?)?;
+            let v: Vec<f32> = robofft_model::host::to_vec1(&vh.forward(&policy.model.critic_features(&cache, &o.state)?)?)?;
             for ((idx, _), v) in truncated_last.iter().zip(v) {
                 samples[*idx].bootstrap_value = v;
             }
@@ -238,7 +238,7 @@ pub fn compute_advantages(samples: &mut [ChunkSample], gamma: f32, lambda: f32) 
 
 /// Success rate of the deterministic (ODE) policy on the given episodes; `steps` denoising steps.
 pub fn evaluate(
-    model: &Pi0,
+    model: &dyn FlowPolicy,
     io: &PolicyIo,
     env: &mut dyn VecEnv,
     episodes: &[u64],

@@ -10,12 +10,12 @@
 //!   KL(π_θ‖π_ref) from log π ≈ −α·L on the same (t_i, ε_i): k3 = e^d − d − 1 with d = α(L_θ − L_ref).
 
 use crate::config::{KlEstimator, TimeSampling};
+use crate::flow_policy::{Conditioning, FlowPolicy};
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_distr::{Distribution, StandardNormal};
-use robofft_model::flow::{flow_matching_loss, gaussian, time_grid};
-use robofft_model::{Pi0, PrefixCache};
+use robofft_model::flow::{gaussian, time_grid};
 
 /// The shared Monte-Carlo draws of one minibatch: N_mc noise levels and noises per chunk.
 pub struct McDraws {
@@ -81,9 +81,9 @@ pub fn element_weights(horizon: usize, action_dim: usize, steps: usize, dims: us
 }
 
 /// L(a⁰, o) per chunk, [B]: the weighted per-element loss summed, averaged over the N_mc copies.
-pub fn surrogate_loss(model: &Pi0, cache: &PrefixCache, state: &Tensor, actions: &Tensor, draws: &McDraws, weights: &Tensor) -> Result<Tensor> {
-    let fm = flow_matching_loss(model, cache, state, actions, &draws.t, &draws.noise, None)?;
-    let per_copy = fm.per_element.broadcast_mul(weights)?.flatten_from(1)?.sum(1)?; // [B·N]
+pub fn surrogate_loss(model: &dyn FlowPolicy, cache: &Conditioning, state: &Tensor, actions: &Tensor, draws: &McDraws, weights: &Tensor) -> Result<Tensor> {
+    let per_element = model.flow_matching_error(cache, state, actions, &draws.t, &draws.noise)?;
+    let per_copy = per_element.broadcast_mul(weights)?.flatten_from(1)?.sum(1)?; // [B·N]
     let b = actions.dim(0)?;
     Ok(per_copy.reshape((b, draws.n_mc))?.mean(1)?)
 }

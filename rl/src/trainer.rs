@@ -4,7 +4,8 @@
 
 use crate::algorithm::{objective, MicroBatch, Models, PolicyLoss, UpdateState};
 use crate::config::RlConfig;
-use crate::critic::{value_features, value_loss, ValueHead};
+use crate::critic::{value_loss, ValueHead};
+use crate::flow_policy::{FlowPolicy, PolicyArchitecture};
 use crate::gae::{explained_variance, normalize};
 use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
 use crate::pi_rl::NoiseHead;
@@ -15,7 +16,7 @@ use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
 use rand::SeedableRng;
 use robofft_env::VecEnv;
-use robofft_model::{Params, Pi0};
+use robofft_model::Params;
 use robofft_policy::policy_io::PolicyIo;
 use std::collections::BTreeMap;
 use std::time::Instant;
@@ -38,9 +39,10 @@ pub struct Rollout {
 pub struct Trainer {
     pub cfg: RlConfig,
     pub params: Params,
-    pub model: Pi0,
+    /// θ.
+    pub model: Box<dyn FlowPolicy>,
     /// The frozen initial policy (KL reference).
-    pub reference: Pi0,
+    pub reference: Box<dyn FlowPolicy>,
     pub actor_vars: Vec<(String, Var)>,
     pub value_head: ValueHead,
     pub noise_head: Option<NoiseHead>,
@@ -94,28 +96,28 @@ impl Running {
 
 impl Trainer {
     /// `params` are the pretrained weights (constants); the train scope decides which become `Var`s.
-    pub fn new(cfg: RlConfig, pcfg: &robofft_model::Pi0Config, mut params: Params, device: &Device) -> Result<Self> {
+    /// `arch` is the policy's architecture (π0: its `Pi0Config`).
+    pub fn new(cfg: RlConfig, arch: &dyn PolicyArchitecture, mut params: Params, device: &Device) -> Result<Self> {
         cfg.validate().map_err(|e| anyhow::anyhow!("rl config: {e}"))?;
-        if cfg.rollout.replan_steps > pcfg.action_horizon {
-            anyhow::bail!("rl.rollout.replan_steps = {} is out of range (1 to the model's action horizon, {})", cfg.rollout.replan_steps, pcfg.action_horizon);
+        let horizon = arch.action_horizon();
+        if cfg.rollout.replan_steps > horizon {
+            anyhow::bail!("rl.rollout.replan_steps = {} is out of range (1 to the model's action horizon, {horizon})", cfg.rollout.replan_steps);
         }
-        // The weights are resident already (0 bytes each here); what the run adds must fit what is left.
-        crate::memory::check(&cfg, pcfg, 0.0, 1).map_err(|e| anyhow::anyhow!("{e}"))?;
+        arch.check_memory(&cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
         let reference_params = params.clone();
         let scope = cfg.train_scope;
         if scope == crate::config::TrainScope::Lora {
             // θ = base + adapters with B = 0: it starts exactly at θ_ref, which shares the base and has none.
-            let adapters = robofft_model::lora::init(&cfg.lora.target_weights(pcfg)?, cfg.lora.rank, cfg.seed ^ 0x4c6f5241, device)?;
-            params.add_lora(adapters, cfg.lora.alpha);
+            arch.add_lora(&mut params, &cfg, cfg.seed ^ 0x4c6f5241, device)?;
         }
-        let actor_vars = params.make_trainable(|name| scope.trains(name))?;
-        let model = Pi0::new(pcfg, &params, device)?;
-        let reference = Pi0::new(pcfg, &reference_params, device)?;
+        let actor_vars = params.make_trainable(|name| arch.trains(scope, name))?;
+        let model = arch.build(&params, device)?;
+        let reference = arch.build(&reference_params, device)?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
-        let width = pcfg.action_expert.width;
+        let width = model.feature_width();
         let value_head = ValueHead::new(width, &cfg.critic.hidden, &mut rng, device)?;
         let noise_head = if objective(cfg.algorithm).needs_noise_head() {
-            Some(NoiseHead::new(width, pcfg.action_dim, cfg.pi_rl.noise_std_range, &mut rng, device)?)
+            Some(NoiseHead::new(width, model.action_dim(), cfg.pi_rl.noise_std_range, &mut rng, device)?)
         } else {
             None
         };
@@ -181,7 +183,7 @@ impl Trainer {
     /// θ with its heads, as a rollout calls it.
     pub fn policy<'a>(&'a self, io: &'a PolicyIo) -> Policy<'a> {
         let value_head = self.cfg.uses_critic().then_some(&self.value_head);
-        Policy { model: &self.model, io, value_head, noise_head: self.noise_head.as_ref() }
+        Policy { model: self.model.as_ref(), io, value_head, noise_head: self.noise_head.as_ref() }
     }
 
     /// One RL iteration: rollout and advantages, then the update epochs. Returns the iteration's metrics.
@@ -264,7 +266,7 @@ impl Trainer {
         self.rng = rand::rngs::StdRng::seed_from_u64(cfg.seed.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_mul(self.iteration as u64 + 1));
         // θ_old: a frozen copy of the trainable tensors (frozen ones are shared, not copied).
         let old_params = self.params.snapshot()?;
-        let old_model = Pi0::new(&self.model.cfg, &old_params, &self.device)?;
+        let old_model = self.model.with_params(&old_params)?;
 
         let t1 = Instant::now();
         let lr = scheduled_lr(cfg.optim.actor_lr, self.iteration, cfg.optim.lr_warmup_iters, cfg.iterations, cfg.optim.lr_min_ratio);
@@ -293,7 +295,7 @@ impl Trainer {
                     let batch: Vec<&ChunkSample> = micro.iter().map(|&k| &samples[k]).collect();
                     let weight = micro.len() as f64 / mb.len() as f64;
                     // Until the first optimizer step of the iteration θ is θ_old: L_old is θ's own loss, detached.
-                    let (loss, stats, extra) = self.micro_batch_loss(&old_model, done_steps == 0, &batch, micro, env_dims, &mut state)?;
+                    let (loss, stats, extra) = self.micro_batch_loss(old_model.as_ref(), done_steps == 0, &batch, micro, env_dims, &mut state)?;
                     let grads = (loss * weight)?.backward()?;
                     actor_acc.add(&self.actor_opt.vars, &grads)?;
                     if cfg.uses_critic() {
@@ -358,7 +360,7 @@ impl Trainer {
     /// Loss of one micro-batch: the configured algorithm's policy term + the critic's loss.
     fn micro_batch_loss(
         &mut self,
-        old: &Pi0,
+        old: &dyn FlowPolicy,
         theta_is_old: bool,
         batch: &[&ChunkSample],
         indices: &[usize],
@@ -367,10 +369,16 @@ impl Trainer {
     ) -> Result<(Tensor, RatioStats, Vec<Metric>)> {
         let cfg = &self.cfg;
         let dev = self.device.clone();
-        let m = &self.model;
-        let mb = MicroBatch::from_samples(batch, indices, m.cfg.action_horizon, m.cfg.action_dim, env_dims, &dev)?;
-        let models =
-            Models { theta: m, old, reference: &self.reference, noise_head: self.noise_head.as_ref(), theta_is_old, prefix_trains: cfg.prefix_trains() };
+        let m = self.model.as_ref();
+        let mb = MicroBatch::from_samples(batch, indices, m.action_horizon(), m.action_dim(), env_dims, &dev)?;
+        let models = Models {
+            theta: m,
+            old,
+            reference: self.reference.as_ref(),
+            noise_head: self.noise_head.as_ref(),
+            theta_is_old,
+            prefix_trains: cfg.prefix_trains(),
+        };
         // With the VLM frozen the prefix is the same for θ, θ_old and θ_ref: computed once, without a graph.
         let cache = models.theta_cache(&mb.obs)?;
         let PolicyLoss { loss: policy_loss, stats, mut extra } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, state, &mut self.rng)?;
@@ -380,7 +388,7 @@ impl Trainer {
             return Ok((policy_loss, stats, extra));
         }
         // Critic on detached expert features of the current θ.
-        let feats = value_features(m, &cache.detach(), &mb.obs.state)?;
+        let feats = m.critic_features(&m.detach(&cache)?, &mb.obs.state)?;
         let values = self.value_head.forward(&feats)?;
         let old_v = Tensor::from_vec(batch.iter().map(|s| s.value).collect::<Vec<f32>>(), batch.len(), &dev)?;
         let rets = Tensor::from_vec(batch.iter().map(|s| s.ret).collect::<Vec<f32>>(), batch.len(), &dev)?;

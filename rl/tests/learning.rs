@@ -37,7 +37,7 @@ fn run(pre: &LoadedPolicy, mut rl: RlConfig, seed: u64, dev: &Device) -> f64 {
         }
     })
     .unwrap();
-    let sr = eval_success(&trainer.model, &pre.io, EVAL_EPISODES, rl.rollout.denoise_steps, rl.rollout.replan_steps, 50, 0).unwrap();
+    let sr = eval_success(&*trainer.model, &pre.io, EVAL_EPISODES, rl.rollout.denoise_steps, rl.rollout.replan_steps, 50, 0).unwrap();
     println!("{:?} seed {seed}: {:.1}% after {} iterations ({:.0}s)", rl.algorithm, sr * 100.0, rl.iterations, t.elapsed().as_secs_f64());
     sr
 }

@@ -150,7 +150,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
 /// eval info. Videos go to `video_dir/<suite>_<task>/eval_episode_<init state>_<success|failure>.{mp4,gif}`.
 #[allow(clippy::too_many_arguments)]
 pub fn evaluate_libero(
-    model: &Pi0,
+    model: &dyn robofft_rl::flow_policy::FlowPolicy,
     io: &PolicyIo,
     env: &mut LiberoEnv,
     tasks: &[usize],

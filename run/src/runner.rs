@@ -270,7 +270,7 @@ impl Run {
         match &mut self.envs {
             Envs::Arena(_) => {
                 let s = eval_success(
-                    &self.trainer.model,
+                    &*self.trainer.model,
                     &self.start.io,
                     cfg.eval.episodes,
                     rl.rollout.denoise_steps.max(10),
@@ -296,7 +296,7 @@ impl Run {
                 };
                 let limit = cfg.eval.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval);
                 let info = evaluate_libero(
-                    &self.trainer.model,
+                    &*self.trainer.model,
                     &self.start.io,
                     env,
                     &tasks,

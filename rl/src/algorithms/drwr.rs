@@ -4,13 +4,13 @@
 use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
 use crate::algorithms::surrogate_ppo::{draws, loss_weights};
 use crate::config::RlConfig;
+use crate::flow_policy::Conditioning;
 use crate::metrics as key;
 use crate::ppo::RatioStats;
 use crate::surrogate::surrogate_loss;
 use anyhow::Result;
 use candle_core::Tensor;
 use rand::rngs::StdRng;
-use robofft_model::PrefixCache;
 
 pub struct Drwr;
 
@@ -33,7 +33,7 @@ impl PolicyObjective for Drwr {
         &self,
         cfg: &RlConfig,
         models: &Models,
-        theta_cache: &PrefixCache,
+        theta_cache: &Conditioning,
         mb: &MicroBatch,
         _state: &mut UpdateState,
         rng: &mut StdRng,

@@ -3,13 +3,13 @@
 
 use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
 use crate::config::{RlConfig, RolloutSampler};
+use crate::flow_policy::Conditioning;
 use crate::metrics as key;
 use crate::pi_rl::flow_noise_log_prob;
 use crate::ppo::{clipped_objective, ClipConfig};
 use crate::rollout::executed_mask;
 use anyhow::{ensure, Context, Result};
 use rand::rngs::StdRng;
-use robofft_model::PrefixCache;
 
 pub struct FlowNoise;
 
@@ -34,7 +34,7 @@ impl PolicyObjective for FlowNoise {
         &self,
         cfg: &RlConfig,
         models: &Models,
-        theta_cache: &PrefixCache,
+        theta_cache: &Conditioning,
         mb: &MicroBatch,
         _state: &mut UpdateState,
         _rng: &mut StdRng,

@@ -3,12 +3,12 @@
 
 use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
 use crate::config::{RlConfig, RolloutSampler};
+use crate::flow_policy::Conditioning;
 use crate::pi_rl::flow_sde_log_prob;
 use crate::ppo::{clipped_objective, ClipConfig};
 use crate::rollout::executed_mask;
 use anyhow::{bail, Result};
 use rand::rngs::StdRng;
-use robofft_model::PrefixCache;
 
 pub struct FlowSde;
 
@@ -24,7 +24,7 @@ impl PolicyObjective for FlowSde {
         &self,
         cfg: &RlConfig,
         models: &Models,
-        theta_cache: &PrefixCache,
+        theta_cache: &Conditioning,
         mb: &MicroBatch,
         _state: &mut UpdateState,
         _rng: &mut StdRng,

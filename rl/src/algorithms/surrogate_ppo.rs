@@ -14,13 +14,13 @@
 
 use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
 use crate::config::{Redraw, RlConfig};
+use crate::flow_policy::Conditioning;
 use crate::metrics as key;
 use crate::ppo::{clipped_objective, ClipConfig};
 use crate::surrogate::{element_weights, kl_to_reference, surrogate_log_ratio, surrogate_loss, FrozenLosses, McDraws};
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
-use robofft_model::PrefixCache;
 
 pub struct SurrogatePpo;
 
@@ -120,7 +120,7 @@ impl PolicyObjective for SurrogatePpo {
         &self,
         cfg: &RlConfig,
         models: &Models,
-        theta_cache: &PrefixCache,
+        theta_cache: &Conditioning,
         mb: &MicroBatch,
         state: &mut UpdateState,
         rng: &mut StdRng,

@@ -11,6 +11,7 @@ pub use robofft_model::weights::is_action_expert_param;
 pub use robofft_model::{Observation, Params, Pi0, Pi0Config};
 pub use robofft_rl::config::{KlEstimator, TimeSampling};
 pub use robofft_rl::critic::value_loss;
+pub use robofft_rl::flow_policy::{Conditioning, FlowPolicy};
 pub use robofft_rl::gae::{chunk_advantage, ChunkStep};
 pub use robofft_rl::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
 pub use robofft_rl::pi_rl::*;

@@ -31,7 +31,7 @@ fn flow_sde_std_table_and_log_probs_match_closed_forms() -> R<()> {
     let cfg = Pi0Config::tiny();
     let model = Pi0::new(&cfg, &Params::new(random_weights(&cfg, 7, &dev())?), &dev())?;
     let o = obs(&cfg, 2, 8)?;
-    let cache = model.prefix_cache(&o)?;
+    let cache: Conditioning = model.prefix_cache(&o)?.into();
     let mut rng = rand::rngs::StdRng::seed_from_u64(9);
     let noise = gaussian(&mut rng, &[2, cfg.action_horizon, cfg.action_dim], &dev())?;
     let mask = executed_mask(cfg.action_horizon, cfg.action_dim, 5, 7, &dev())?;
@@ -42,7 +42,7 @@ fn flow_sde_std_table_and_log_probs_match_closed_forms() -> R<()> {
         assert!((lp[i] - s.log_prob[i]).abs() < 1e-3 * s.log_prob[i].abs().max(1.0), "{lp:?} vs {:?}", s.log_prob);
     }
     // Closed form: x_{k+1} − mean is std·ε, so log p = Σ_executed [−log std − ½log 2π − ½ε²].
-    let v = model.velocity(&cache, &o.state, &s.chain[k], &[flow_grid(4)[k] as f32; 2])?.velocity;
+    let v = FlowPolicy::velocity(&model, &cache, &o.state, &s.chain[k], &[flow_grid(4)[k] as f32; 2])?.velocity;
     let mean = transition_mean(&s.chain[k], &v, flow_grid(4)[k], 0.25, flow_sde_sigma(4, 0.5)[k])?;
     let std = flow_sde_std(4, 0.5)[k];
     let eps: Vec<Vec<Vec<f32>>> = ((&s.chain[k + 1] - mean)? / std)?.to_vec3()?;
@@ -54,7 +54,7 @@ fn flow_sde_std_table_and_log_probs_match_closed_forms() -> R<()> {
     }
     // The other steps are deterministic Euler steps.
     for j in (0..4).filter(|&j| j != k) {
-        let v = model.velocity(&cache, &o.state, &s.chain[j], &[flow_grid(4)[j] as f32; 2])?.velocity;
+        let v = FlowPolicy::velocity(&model, &cache, &o.state, &s.chain[j], &[flow_grid(4)[j] as f32; 2])?.velocity;
         let want = (&s.chain[j] - (v * 0.25)?)?;
         assert!((&s.chain[j + 1] - want)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()? < 1e-5);
     }
@@ -68,7 +68,7 @@ fn flow_noise_head_and_log_prob() -> R<()> {
     let mut rng = rand::rngs::StdRng::seed_from_u64(11);
     let head = NoiseHead::new(cfg.action_expert.width, cfg.action_dim, [0.08, 0.16], &mut rng, &dev())?;
     let o = obs(&cfg, 2, 12)?;
-    let cache = model.prefix_cache(&o)?;
+    let cache: Conditioning = model.prefix_cache(&o)?.into();
     let noise = gaussian(&mut rng, &[2, cfg.action_horizon, cfg.action_dim], &dev())?;
     let mask = executed_mask(cfg.action_horizon, cfg.action_dim, 5, 7, &dev())?;
     let s = flow_noise_rollout(&model, &head, &cache, &o.state, &noise, 4, &mask, &mut rng)?;
@@ -101,13 +101,13 @@ fn stepwise_flow_noise_log_prob_equals_the_batched_one() -> R<()> {
     let mut rng = rand::rngs::StdRng::seed_from_u64(14);
     let head = NoiseHead::new(cfg.action_expert.width, cfg.action_dim, [0.08, 0.16], &mut rng, &dev())?;
     let o = obs(&cfg, 3, 15)?;
-    let cache = model.prefix_cache(&o)?.detach();
+    let cache: Conditioning = model.prefix_cache(&o)?.detach().into();
     let noise = gaussian(&mut rng, &[3, cfg.action_horizon, cfg.action_dim], &dev())?;
     let mask = executed_mask(cfg.action_horizon, cfg.action_dim, 5, 7, &dev())?;
     let s = flow_noise_rollout(&model, &head, &cache, &o.state, &noise, 4, &mask, &mut rng)?;
     let (lp, ent) = flow_noise_log_prob(&model, &head, &cache, &o.state, &s.chain, &mask)?;
     let g_batched = (lp.sum_all()? + ent.sum_all()?)?.backward()?;
-    let rebuild = || -> anyhow::Result<robofft_model::PrefixCache> { Ok(model.prefix_cache(&o)?.detach()) };
+    let rebuild = || -> anyhow::Result<Conditioning> { Ok(model.prefix_cache(&o)?.detach().into()) };
     for per_step in [false, true] {
         let (lp2, ent2) = flow_noise_log_prob_stepwise(&model, &head, &cache, if per_step { Some(&rebuild) } else { None }, &o.state, &s.chain, &mask)?;
         for (a, b) in [(&lp, &lp2), (&ent, &ent2)] {

@@ -11,9 +11,9 @@ fn ratio_is_one_and_kl_zero_when_all_policies_coincide() -> R<()> {
     let actions = gaussian(&mut rng, &[3, cfg.action_horizon, cfg.action_dim], &dev())?;
     let draws = McDraws::sample(&mut rng, 3, 8, cfg.action_horizon, cfg.action_dim, TimeSampling::Uniform, &dev())?;
     let w = element_weights(cfg.action_horizon, cfg.action_dim, 2, 7, &dev())?;
-    let cache = theta.prefix_cache(&o)?;
+    let cache: Conditioning = theta.prefix_cache(&o)?.into();
     let l_theta = surrogate_loss(&theta, &cache, &o.state, &actions, &draws, &w)?;
-    let l_old = surrogate_loss(&old, &old.prefix_cache(&o)?, &o.state, &actions, &draws, &w)?;
+    let l_old = surrogate_loss(&old, &old.prefix_cache(&o)?.into(), &o.state, &actions, &draws, &w)?;
     let s = surrogate_log_ratio(&l_old, &l_theta, 2.0, None)?;
     assert_eq!(s.to_vec1::<f32>()?, vec![0.0; 3], "shared (t, ε) make ρ exactly 1");
     for est in [KlEstimator::K1, KlEstimator::K3] {
@@ -43,7 +43,7 @@ fn robofft_objective_gradient_matches_finite_differences() -> R<()> {
     }
     let theta = Pi0::new(&cfg, &p, &dev())?;
     let o = obs(&cfg, 4, 6)?;
-    let cache = reference.prefix_cache(&o)?.detach();
+    let cache: Conditioning = reference.prefix_cache(&o)?.detach().into();
     let actions = gaussian(&mut rng, &[4, cfg.action_horizon, cfg.action_dim], &dev())?;
     let adv = Tensor::new(&[1.0f32, -0.5, 2.0, -1.5], &dev())?;
     let draws = McDraws::sample(&mut rng, 4, 4, cfg.action_horizon, cfg.action_dim, TimeSampling::Uniform, &dev())?;

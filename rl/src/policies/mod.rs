@@ -1,0 +1,3 @@
+//! The policy families that implement the model interface (`flow_policy.rs`).
+
+pub mod pi0;
