@@ -6,7 +6,7 @@ use robofft_rl::RlConfig;
 
 /// `preset` at the size of these tests: 4 envs × 1 episode, 3 denoising steps, one epoch of 16-sample
 /// minibatches in micro-batches of 8, N_mc ≤ 2, a 16-wide critic, learning rates 1e-3.
-fn small(preset: &str) -> RlConfig {
+pub fn small(preset: &str) -> RlConfig {
     let mut rl = RlConfig::preset(preset).unwrap();
     (rl.rollout.num_envs, rl.rollout.episodes_per_env, rl.rollout.denoise_steps) = (4, 1, 3);
     (rl.ppo.update_epochs, rl.ppo.minibatch_size, rl.ppo.micro_batch_size) = (1, 16, 8);

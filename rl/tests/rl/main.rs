@@ -1,5 +1,5 @@
 //! RL core tests: the surrogate's identities and gradient, PPO clipping, GAE, the π_RL kernels against
-//! closed forms, the optimiser, the critic loss, GRPO's group-relative advantages, and the built-in task.
+//! closed forms, the optimiser, the critic loss, GRPO's group-relative advantages, the MLP flow policy, and the built-in task.
 
 mod algorithms;
 mod arena;
@@ -7,6 +7,7 @@ mod common;
 mod grpo;
 mod inputs;
 mod loaded_policy;
+mod mlp;
 mod pi_rl;
 mod ppo;
 mod surrogate;
