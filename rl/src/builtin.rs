@@ -2,12 +2,13 @@
 //! Used by the learning test and by the CLI's quickstart.
 
 use crate::config::RlConfig;
+use crate::flow_policy::FlowPolicy;
 use crate::pretrain::{collect_demos, norm_stats_from_demos, pretrain, PretrainConfig};
 use crate::trainer::{Metrics, Trainer};
 use anyhow::Result;
 use candle_core::Device;
 use robofft_env::arena::{Arena, ArenaConfig, Demonstrator};
-use robofft_model::{Pi0, Pi0Config};
+use robofft_model::Pi0Config;
 use robofft_policy::loaded_policy::LoadedPolicy;
 use robofft_policy::policy_io::PolicyIo;
 
@@ -55,9 +56,18 @@ pub fn pretrain_builtin_with_progress(
     Ok((start.with_params(params, source), bc_curve))
 }
 
-pub fn eval_success(model: &Pi0, io: &PolicyIo, episodes: usize, steps: usize, replan: usize, num_envs: usize, seed: u64) -> Result<f64> {
+pub fn eval_success(model: &dyn FlowPolicy, io: &PolicyIo, episodes: usize, steps: usize, replan: usize, num_envs: usize, seed: u64) -> Result<f64> {
+    let (num_cameras, image_size) = model.cameras();
     let mut actor = crate::eval_actor::trainer_actor(model, io, steps, replan);
-    Ok(robofft_env::arena_run::evaluate_arena(&arena_config(&model.cfg), &mut actor, episodes, num_envs, seed, &mut |_| {})?.success())
+    Ok(robofft_env::arena_run::evaluate_arena(
+        &robofft_env::arena_run::arena_for_model(image_size, num_cameras),
+        &mut actor,
+        episodes,
+        num_envs,
+        seed,
+        &mut |_| {},
+    )?
+    .success())
 }
 
 /// Runs `cfg.iterations` RL iterations on the arena from `start`; calls `on_iter` after each.

@@ -244,7 +244,7 @@ impl Run {
             run_seed: rl.seed,
         };
         let protocol = self.envs.eval_protocol(&request);
-        let mut actor = robofft_rl::eval_actor::trainer_actor(&self.trainer.model, &self.start.io, protocol.denoise_steps, protocol.replan_steps);
+        let mut actor = robofft_rl::eval_actor::trainer_actor(&*self.trainer.model, &self.start.io, protocol.denoise_steps, protocol.replan_steps);
         let mut report = self.envs.evaluate(&mut actor, &protocol, &mut |_| {})?;
         let mut metrics = vec![(key::EVAL_SUCCESS.into(), report.success()), (key::EVAL_EPISODES.into(), report.n_episodes() as f64)];
         // An env with a protocol record (LIBERO) also keeps its eval_info.json, videos, episode lengths and
