@@ -2,7 +2,7 @@
 //! samplers, run through the trainer's own objective (`robofft_rl::algorithm`), so `bench rl` and
 //! `bench memory` measure exactly the loss code that training runs.
 
-use anyhow::{Context, Result};
+use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
 use robofft_model::flow::gaussian;
@@ -10,11 +10,12 @@ use robofft_model::init::random_weights;
 use robofft_model::weights::Precision;
 use robofft_model::{Observation, Params, Pi0, Pi0Config};
 use robofft_rl::algorithm::{objective, MicroBatch, Models, UpdateState};
+use robofft_rl::algorithms::{flow_noise::FlowNoiseSample, flow_sde::FlowSdeSample};
 use robofft_rl::config::{Algorithm, RlConfig, TrainScope};
 use robofft_rl::flow_policy::Conditioning;
 use robofft_rl::pi_rl::{flow_noise_log_prob_stepwise, flow_noise_rollout, flow_sde_rollout, ChainSample, NoiseHead};
 use robofft_rl::ppo::{clipped_objective, ClipConfig};
-use robofft_rl::rollout::executed_mask;
+use robofft_rl::rollout::{executed_mask, SampleRecord};
 
 /// Denoising steps of the π_RL chains the benchmarks record (RLinf's LIBERO setting).
 pub const BENCH_DENOISE_STEPS: usize = 4;
@@ -27,8 +28,10 @@ pub struct UpdateBench {
     obs: Observation,
     actions: Tensor,
     advantages: Tensor,
-    sde: ChainSample,
     noise_chain: ChainSample,
+    /// Each sample's record as the Flow-SDE and Flow-Noise objectives keep it from these rollouts.
+    sde_records: Vec<SampleRecord>,
+    noise_records: Vec<SampleRecord>,
     env_dims: usize,
 }
 
@@ -70,7 +73,8 @@ impl UpdateBench {
         let head = NoiseHead::new(cfg.action_expert.width, a, [0.08, 0.16], rng, device)?;
         let noise_chain = flow_noise_rollout(&model, &head, &cache, &obs.state, &noise, BENCH_DENOISE_STEPS, &mask, rng)?;
         let advantages = gaussian(rng, &[batch], device)?;
-        Ok(Self { model, reference, head, scope, obs, actions: noise, advantages, sde, noise_chain, env_dims })
+        let (sde_records, noise_records) = (FlowSdeSample::records(&sde)?, FlowNoiseSample::records(&noise_chain)?);
+        Ok(Self { model, reference, head, scope, obs, actions: noise, advantages, noise_chain, sde_records, noise_records, env_dims })
     }
 
     /// `rl` with the benchmark's shape: 5 executed steps, K = 4 chains, this scope.
@@ -99,22 +103,17 @@ impl UpdateBench {
             }
         };
         let b = self.obs.batch();
-        let (chain, log_prob, sde_steps) = match rl.algorithm {
-            Algorithm::FlowSde => {
-                let k = self.sde.sde_step.context("a Flow-SDE chain has its stochastic step")?;
-                (vec![self.sde.chain[k].clone(), self.sde.chain[k + 1].clone()], &self.sde.log_prob, vec![k; b])
-            }
-            Algorithm::FlowNoise => (self.noise_chain.chain.clone(), &self.noise_chain.log_prob, vec![0; b]),
-            _ => (vec![], &self.sde.log_prob, vec![0; b]),
+        // What the objective's own sampler would have kept (the surrogate objectives keep nothing).
+        let records = match rl.algorithm {
+            Algorithm::FlowSde => self.sde_records.clone(),
+            Algorithm::FlowNoise => self.noise_records.clone(),
+            _ => vec![SampleRecord::default(); b],
         };
-        let device = self.model.device();
         let mb = MicroBatch {
             obs: self.obs.clone(),
             actions: self.actions.clone(),
             advantages: self.advantages.clone(),
-            old_log_prob: Tensor::from_vec(log_prob.clone(), b, device)?,
-            chain,
-            sde_steps,
+            records,
             env_dims: self.env_dims,
             samples: (0..b).collect(),
         };

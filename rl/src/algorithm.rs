@@ -1,33 +1,33 @@
 //! The seam between the shared RL loop and the algorithms: each algorithm is one `PolicyObjective` (in
-//! `algorithms/`), which says what it needs from the rollout (its sampler), which extra heads it trains, and
-//! its policy loss with ratio statistics for one micro-batch. The trainer, the config check and
-//! `robofft bench rl` all go through it, so a benchmark times exactly the loss the trainer optimises.
+//! `algorithms/`), which samples the rollout's chunks (with the sampler its loss needs) and keeps what it needs
+//! of each sample (an opaque `SampleRecord`), says which extra heads it trains and what it needs of the
+//! configuration, and gives its policy loss with ratio statistics for one micro-batch. The trainer, the rollout,
+//! the config check and `robofft bench rl` all go through it, so a benchmark times exactly the loss the trainer
+//! optimises.
 
 use crate::algorithms::{drwr::Drwr, flow_noise::FlowNoise, flow_sde::FlowSde, surrogate_ppo::SurrogatePpo};
-use crate::config::{Algorithm, RlConfig};
+use crate::config::{Algorithm, RlConfig, RolloutConfig};
 use crate::flow_policy::{Conditioning, FlowPolicy};
 use crate::inputs::ModelInput;
 use crate::pi_rl::NoiseHead;
 use crate::ppo::RatioStats;
-use crate::rollout::ChunkSample;
+use crate::rollout::{plain_chunks, ChunkCall, ChunkSample, SampleRecord, SampledChunks};
 use anyhow::Result;
 use candle_core::{Device, Tensor};
 use rand::rngs::StdRng;
 use robofft_model::Observation;
+use serde::{Deserialize, Serialize};
 
-/// One micro-batch of rollout samples as tensors, in model space.
+/// One micro-batch of rollout samples as tensors, in model space: what every objective reads, and each
+/// sample's record for the objective to stack what it keeps (the π_RL chains) in its own file.
 pub struct MicroBatch {
     pub obs: Observation,
     /// a⁰ [B, H, A].
     pub actions: Tensor,
     /// Normalised advantages [B].
     pub advantages: Tensor,
-    /// The rollout's log-prob [B] (π_RL; zeros otherwise).
-    pub old_log_prob: Tensor,
-    /// The recorded chain states, each [B, H, A] (Flow-SDE: x_k*, x_k*+1; Flow-Noise: all K + 1).
-    pub chain: Vec<Tensor>,
-    /// Flow-SDE: the stochastic step of each sample.
-    pub sde_steps: Vec<usize>,
+    /// The objective's record of each sample (`PolicyObjective::sample_chunks` made them).
+    pub records: Vec<SampleRecord>,
     /// Action width of the environment (the first dims of the padded action).
     pub env_dims: usize,
     /// Each chunk's index in the iteration's rollout (what an objective's per-sample state is keyed by).
@@ -39,9 +39,9 @@ fn per_sample(batch: &[&ChunkSample], f: impl Fn(&ChunkSample) -> f32, dev: &Dev
     Tensor::from_vec(batch.iter().map(|s| f(s)).collect::<Vec<f32>>(), batch.len(), dev)
 }
 
-/// One [H·A] chunk per sample → [B, H, A].
-fn per_sample_chunk(batch: &[&ChunkSample], f: impl Fn(&ChunkSample) -> &[f32], h: usize, a: usize, dev: &Device) -> candle_core::Result<Tensor> {
-    Tensor::from_vec(batch.iter().flat_map(|s| f(s).to_vec()).collect::<Vec<f32>>(), (batch.len(), h, a), dev)
+/// One [H·A] chunk per item → [B, H, A] (a⁰ here; the objectives' kept chain states in their files).
+pub fn stack_chunks<T>(items: &[T], f: impl Fn(&T) -> &[f32], h: usize, a: usize, dev: &Device) -> candle_core::Result<Tensor> {
+    Tensor::from_vec(items.iter().flat_map(|s| f(s).to_vec()).collect::<Vec<f32>>(), (items.len(), h, a), dev)
 }
 
 impl MicroBatch {
@@ -50,14 +50,11 @@ impl MicroBatch {
     pub fn from_samples(batch: &[&ChunkSample], indices: &[usize], horizon: usize, action_dim: usize, env_dims: usize, dev: &Device) -> Result<Self> {
         let (h, a) = (horizon, action_dim);
         let inputs: Vec<&ModelInput> = batch.iter().map(|s| &s.input).collect();
-        let chain_len = batch.first().map_or(0, |s| s.chain.len());
         Ok(Self {
             obs: ModelInput::stack(&inputs, dev)?,
-            actions: per_sample_chunk(batch, |s| &s.actions, h, a, dev)?,
+            actions: stack_chunks(batch, |s| &s.actions, h, a, dev)?,
             advantages: per_sample(batch, |s| s.advantage, dev)?,
-            old_log_prob: per_sample(batch, |s| s.old_log_prob, dev)?,
-            chain: (0..chain_len).map(|j| per_sample_chunk(batch, |s| &s.chain[j], h, a, dev)).collect::<candle_core::Result<_>>()?,
-            sde_steps: batch.iter().map(|s| s.sde_step).collect(),
+            records: batch.iter().map(|s| s.record.clone()).collect(),
             env_dims,
             samples: indices.to_vec(),
         })
@@ -119,6 +116,12 @@ pub type UpdateState = Box<dyn std::any::Any + Send>;
 pub trait PolicyObjective: Sync {
     /// Problems with `cfg` for this algorithm (e.g. the rollout sampler its log-prob is of), each naming its key.
     fn check(&self, cfg: &RlConfig) -> Vec<String>;
+    /// One rollout call's chunks a⁰ from `call.noise`, with this objective's record of each sample; `rng` is
+    /// the rollout's stream, after the noise was drawn from it. The default runs the configured plain sampler
+    /// and keeps nothing (RoboFFT, FPO, DRWR: their losses need only a⁰).
+    fn sample_chunks(&self, cfg: &RolloutConfig, call: &ChunkCall, rng: &mut StdRng) -> Result<SampledChunks> {
+        Ok(SampledChunks { actions: plain_chunks(cfg, call, rng)?, records: vec![SampleRecord::default(); call.noise.dim(0)?] })
+    }
     /// Whether the algorithm trains a learned noise head beside the policy.
     fn needs_noise_head(&self) -> bool {
         false
@@ -142,19 +145,43 @@ pub trait PolicyObjective: Sync {
 }
 
 impl RlConfig {
-    /// Every problem with the values, each naming its key, the value and the valid range: the settings' own
-    /// ranges, what the configured objective needs of them, and LoRA's in its scope. Here rather than in
-    /// `config.rs`, so that the dependency runs one way (the objectives read the configuration; the
-    /// configuration knows no objective).
-    pub fn validate(&self) -> Result<(), String> {
-        let (mut bad, lora) = self.setting_problems();
-        bad.extend(objective(self.algorithm).check(self));
-        bad.extend(lora);
-        if bad.is_empty() {
-            Ok(())
-        } else {
-            Err(bad.join("; "))
-        }
+    /// The one check of a configuration: every problem with the values, each naming its key, the value and the
+    /// valid range — the settings' own ranges (`setting_problems`), then what the configured objective needs of
+    /// them — in one message, or the configuration as a `CheckedRlConfig`. Here rather than in `config.rs`, so
+    /// that the dependency runs one way (the objectives read the configuration; the configuration knows no
+    /// objective).
+    pub fn checked(self) -> Result<CheckedRlConfig> {
+        let mut bad = self.setting_problems();
+        bad.extend(objective(self.algorithm).check(&self));
+        anyhow::ensure!(bad.is_empty(), "{}", bad.join("; "));
+        Ok(CheckedRlConfig(self))
+    }
+}
+
+/// An `RlConfig` that passed `RlConfig::checked`: the trainer takes only this, so no unchecked configuration
+/// trains and none is checked twice. It reads as the `RlConfig` it wraps; a run config deserialises straight
+/// into it (the check runs once, as the `[rl]` table is read) and serialises as the plain table.
+#[derive(Debug, Clone, Serialize, Deserialize)]
+#[serde(try_from = "RlConfig", into = "RlConfig")]
+pub struct CheckedRlConfig(RlConfig);
+
+impl std::ops::Deref for CheckedRlConfig {
+    type Target = RlConfig;
+    fn deref(&self) -> &RlConfig {
+        &self.0
+    }
+}
+
+impl TryFrom<RlConfig> for CheckedRlConfig {
+    type Error = String;
+    fn try_from(cfg: RlConfig) -> Result<Self, String> {
+        cfg.checked().map_err(|e| e.to_string())
+    }
+}
+
+impl From<CheckedRlConfig> for RlConfig {
+    fn from(c: CheckedRlConfig) -> Self {
+        c.0
     }
 }
 

@@ -74,7 +74,7 @@ pub fn eval_success(model: &dyn FlowPolicy, io: &PolicyIo, episodes: usize, step
 pub fn finetune_builtin(start: &LoadedPolicy, cfg: RlConfig, device: &Device, mut on_iter: impl FnMut(&Trainer, &Metrics)) -> Result<Trainer> {
     let arena_cfg = arena_config(start.cfg());
     let mut env = Arena::new(arena_cfg, cfg.rollout.num_envs);
-    let mut trainer = Trainer::new(cfg.clone(), start.cfg(), start.params.clone(), device)?;
+    let mut trainer = Trainer::new(cfg.clone().checked()?, start.cfg(), start.params.clone(), device)?;
     for _ in 0..cfg.iterations {
         let m = trainer.iterate(&start.io, &mut env)?;
         on_iter(&trainer, &m);

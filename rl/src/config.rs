@@ -593,10 +593,10 @@ impl RlConfig {
     }
 
     /// Every problem with the settings' own values, each naming its key, the value and the valid range (NaN
-    /// fails every range), then LoRA's in its scope. What the algorithm needs of them (its rollout sampler…)
-    /// its objective checks: `RlConfig::validate` (in `algorithm.rs`) runs both, so that the configuration
-    /// does not call into the algorithms it configures.
-    pub(crate) fn setting_problems(&self) -> (Vec<String>, Vec<String>) {
+    /// fails every range), in the order of the sections (LoRA's only in its scope). What the algorithm needs of
+    /// them (its rollout sampler…) its objective checks: `RlConfig::checked` (in `algorithm.rs`) runs both,
+    /// so that the configuration does not call into the algorithms it configures.
+    pub(crate) fn setting_problems(&self) -> Vec<String> {
         let mut bad = Vec::new();
         let mut check = |key: &str, value: &dyn std::fmt::Display, ok: bool, range: &str| {
             if !ok {
@@ -662,7 +662,9 @@ impl RlConfig {
         check("optim.lr_min_ratio", &o.lr_min_ratio, (0.0..=1.0).contains(&o.lr_min_ratio), "[0, 1]");
         check("optim.max_nonfinite_updates", &o.max_nonfinite_updates, o.max_nonfinite_updates >= 1, "≥ 1");
         bad.extend(self.grpo.problems(self.advantage == Advantage::Grpo, r.num_envs));
-        let lora = if self.train_scope == TrainScope::Lora { self.lora.problems() } else { vec![] };
-        (bad, lora)
+        if self.train_scope == TrainScope::Lora {
+            bad.extend(self.lora.problems());
+        }
+        bad
     }
 }

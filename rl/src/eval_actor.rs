@@ -1,4 +1,4 @@
-//! The trainer's policy as the environment layer's `Actor` in evaluations (`rollout::evaluate`, a run's
+//! The trainer's policy as the environment layer's `Actor` in evaluations (`builtin::eval_success`, a run's
 //! evaluations): one ODE sample of an action chunk per call through the model interface, with the stop request
 //! checked before each policy call, as the rollouts check it. The same draws in the same order as the
 //! loaded bundle's `OdeActor` (`robofft_policy::actor`) and the rollout's ODE call: the noise [B, H, A] from

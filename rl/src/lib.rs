@@ -36,5 +36,6 @@ pub mod surrogate;
 pub mod trainer;
 pub mod training_state;
 
+pub use algorithm::CheckedRlConfig;
 pub use config::{Algorithm, RlConfig};
 pub use trainer::Trainer;

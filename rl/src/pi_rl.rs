@@ -82,6 +82,16 @@ pub struct ChainSample {
     pub log_prob: Vec<f32>,
 }
 
+impl ChainSample {
+    /// Chain states `steps` (indices into `chain`) as host rows [step][b][H·A], in one device → host copy for
+    /// all of them (what the objectives keep of a rollout call).
+    pub fn host_rows(&self, steps: &[usize]) -> Result<Vec<Vec<Vec<f32>>>> {
+        let states: Vec<&Tensor> = steps.iter().map(|&k| &self.chain[k]).collect();
+        let b = self.actions.dim(0)?;
+        Ok(robofft_model::host::to_vec3(&Tensor::stack(&states, 0)?.reshape((states.len(), b, ()))?)?)
+    }
+}
+
 fn masked_sum(lp: &Tensor, mask: &Tensor) -> Result<Tensor> {
     Ok(lp.broadcast_mul(mask)?.flatten_from(1)?.sum(1)?)
 }

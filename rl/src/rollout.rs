@@ -1,21 +1,52 @@
 //! Data collection: every environment runs its episodes to the end, one policy call per executed chunk.
-//! Each call records the observation's model inputs (pre-processed once, for every epoch of the update), the sampled chunk a⁰ (model space), the critic's value, and — for the
-//! π_RL baselines — the chain states their log-probs are recomputed from.
+//! Each call records the observation's model inputs (pre-processed once, for every epoch of the update), the
+//! sampled chunk a⁰ (model space), the critic's value, and whatever the configured objective keeps of the
+//! sample (its `SampleRecord`: the π_RL baselines' chain states and log-prob). How a chunk is sampled is the
+//! objective's (`PolicyObjective::sample_chunks`); `plain_chunks` here is the sampler of the objectives that
+//! keep nothing.
 
+use crate::algorithm::PolicyObjective;
 use crate::config::{RolloutConfig, RolloutSampler};
 use crate::critic::ValueHead;
-use crate::flow_policy::FlowPolicy;
+use crate::flow_policy::{Conditioning, FlowPolicy};
 use crate::gae::{chunk_advantage, ChunkStep};
 use crate::inputs::ModelInput;
-use crate::pi_rl::{flow_noise_rollout, flow_sde_rollout, NoiseHead};
+use crate::pi_rl::{flow_sde_rollout, NoiseHead};
 use crate::surrogate::element_weights;
-use anyhow::Result;
+use anyhow::{bail, ensure, Context, Result};
 use candle_core::{Device, Tensor};
-use rand::Rng;
+use rand::rngs::StdRng;
 pub use robofft_env::{success_rate, EpisodeRecord};
 use robofft_env::{EnvObservation, VecEnv};
 use robofft_model::flow::{gaussian, Sampler};
 use robofft_policy::policy_io::PolicyIo;
+use std::any::Any;
+use std::sync::Arc;
+
+/// What an objective keeps of one rollout sample for its loss, opaque to the shared loop (Flow-SDE: x_k*,
+/// x_k*+1, k* and the log-prob; Flow-Noise: the chain and its log-prob); empty for the objectives whose loss
+/// needs only a⁰ (RoboFFT, FPO, DRWR). Only the objective that made it reads it; cloning shares it.
+#[derive(Clone, Default)]
+pub struct SampleRecord(Option<Arc<dyn Any + Send + Sync>>);
+
+impl SampleRecord {
+    pub fn new<T: Any + Send + Sync>(record: T) -> Self {
+        Self(Some(Arc::new(record)))
+    }
+    /// The objective's own record; an error when the sample was collected by another objective's sampler.
+    pub fn get<T: Any>(&self) -> Result<&T> {
+        self.0
+            .as_ref()
+            .and_then(|r| r.downcast_ref::<T>())
+            .with_context(|| format!("a rollout sample carries no {} (it was collected by another objective's sampler)", std::any::type_name::<T>()))
+    }
+}
+
+impl std::fmt::Debug for SampleRecord {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(if self.0.is_some() { "SampleRecord(..)" } else { "SampleRecord(none)" })
+    }
+}
 
 /// One policy call of one environment.
 #[derive(Debug, Clone)]
@@ -25,10 +56,8 @@ pub struct ChunkSample {
     pub input: ModelInput,
     /// a⁰, model space, [H·A].
     pub actions: Vec<f32>,
-    /// π_RL: Flow-SDE keeps [x_k*, x_k*+1], Flow-Noise the whole chain (K+1 states), each [H·A].
-    pub chain: Vec<Vec<f32>>,
-    pub sde_step: usize,
-    pub old_log_prob: f32,
+    /// What the objective keeps of the sample (its `sample_chunks` made it).
+    pub record: SampleRecord,
     pub value: f32,
     pub reward: f32,
     pub terminated: bool,
@@ -44,6 +73,8 @@ pub struct Policy<'a> {
     pub io: &'a PolicyIo,
     pub value_head: Option<&'a ValueHead>,
     pub noise_head: Option<&'a NoiseHead>,
+    /// The configured objective: it samples the chunks (with the sampler its loss needs) and keeps its records.
+    pub objective: &'a dyn PolicyObjective,
 }
 
 /// Mask [H, A] of the executed steps × env action dims (1/0), for log-probs.
@@ -51,10 +82,35 @@ pub fn executed_mask(horizon: usize, action_dim: usize, steps: usize, dims: usiz
     Ok((element_weights(horizon, action_dim, steps, dims, device)? * dims as f64)?)
 }
 
-/// Chain steps [B, H, A] each → [step][b] flat rows, in one device → host copy for all the steps.
-fn flat_steps(steps: &[&Tensor]) -> Result<Vec<Vec<Vec<f32>>>> {
-    let b = steps[0].dim(0)?;
-    Ok(robofft_model::host::to_vec3(&Tensor::stack(steps, 0)?.reshape((steps.len(), b, ()))?)?)
+/// What a rollout call hands the objective's sampler: the policy, the observations' conditioning (detached) and
+/// state, the initial noise x_0 [B, H, A] (drawn before any of the sampler's own draws), and the mask [H, A] of
+/// the executed elements that log-probs sum over.
+pub struct ChunkCall<'a> {
+    pub policy: &'a Policy<'a>,
+    pub cache: &'a Conditioning,
+    pub state: &'a Tensor,
+    pub noise: &'a Tensor,
+    pub mask: &'a Tensor,
+}
+
+/// A rollout call's chunks a⁰ [B, H, A] and the objective's record of each.
+pub struct SampledChunks {
+    pub actions: Tensor,
+    pub records: Vec<SampleRecord>,
+}
+
+/// The configured sampler for the objectives that keep nothing per sample (RoboFFT, FPO, DRWR): ODE, the
+/// paper's SDE, or π_RL's Flow-SDE chain as exploration (its log-prob unused). Flow-Noise's sampler needs the
+/// Flow-Noise objective's noise head and records.
+pub fn plain_chunks(cfg: &RolloutConfig, call: &ChunkCall, rng: &mut StdRng) -> Result<Tensor> {
+    let m = call.policy.model;
+    let k = cfg.denoise_steps;
+    Ok(match cfg.sampler {
+        RolloutSampler::Ode => m.sample(call.cache, call.state, call.noise, Sampler::Ode { steps: k }, rng)?,
+        RolloutSampler::Sde { eta } => m.sample(call.cache, call.state, call.noise, Sampler::Sde { steps: k, eta }, rng)?,
+        RolloutSampler::FlowSde { noise_level } => flow_sde_rollout(m, call.cache, call.state, call.noise, k, noise_level, call.mask, rng)?.actions,
+        RolloutSampler::FlowNoise => bail!("rl.rollout.sampler = \"flow_noise\" goes with the flow_noise algorithm only"),
+    })
 }
 
 pub struct ChunkDecision {
@@ -62,13 +118,12 @@ pub struct ChunkDecision {
     pub inputs: Vec<ModelInput>,
     pub chunks: Tensor,
     pub values: Vec<f32>,
-    pub chain: Vec<Vec<Vec<f32>>>,
-    pub sde_step: usize,
-    pub log_prob: Vec<f32>,
+    /// The objective's record of each observation's sample.
+    pub records: Vec<SampleRecord>,
 }
 
-/// One policy call for a batch of observations with the configured rollout sampler.
-pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env_dims: usize, rng: &mut impl Rng) -> Result<ChunkDecision> {
+/// One policy call for a batch of observations with the configured objective's sampler.
+pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env_dims: usize, rng: &mut StdRng) -> Result<ChunkDecision> {
     let m = policy.model;
     let dev = m.device().clone();
     let o = policy.io.observation(obs, &dev)?;
@@ -81,28 +136,10 @@ pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env
     };
     let noise = gaussian(rng, &[b, h, a], &dev)?;
     let mask = executed_mask(h, a, cfg.replan_steps, env_dims, &dev)?;
-    let k = cfg.denoise_steps;
-    let (chunks, chain, sde_step, log_prob) = match cfg.sampler {
-        RolloutSampler::Ode => (m.sample(&cache, &o.state, &noise, Sampler::Ode { steps: k }, rng)?, vec![], 0, vec![0.0; b]),
-        RolloutSampler::Sde { eta } => (m.sample(&cache, &o.state, &noise, Sampler::Sde { steps: k, eta }, rng)?, vec![], 0, vec![0.0; b]),
-        RolloutSampler::FlowSde { noise_level } => {
-            let s = flow_sde_rollout(m, &cache, &o.state, &noise, k, noise_level, &mask, rng)?;
-            let ks = s.sde_step.unwrap_or(0);
-            let mut pair = flat_steps(&[&s.chain[ks], &s.chain[ks + 1]])?.into_iter();
-            let (xk, xn) = (pair.next().unwrap_or_default(), pair.next().unwrap_or_default());
-            let chain = xk.into_iter().zip(xn).map(|(a, b)| vec![a, b]).collect();
-            (s.actions, chain, ks, s.log_prob)
-        }
-        RolloutSampler::FlowNoise => {
-            let head = policy.noise_head.ok_or_else(|| anyhow::anyhow!("the flow_noise sampler needs a noise head"))?;
-            let s = flow_noise_rollout(m, head, &cache, &o.state, &noise, k, &mask, rng)?;
-            let per_step = flat_steps(&s.chain.iter().collect::<Vec<_>>())?;
-            let chain = (0..b).map(|i| per_step.iter().map(|st| st[i].clone()).collect()).collect();
-            (s.actions, chain, 0, s.log_prob)
-        }
-    };
-    let chain = if chain.is_empty() { vec![vec![]; b] } else { chain };
-    Ok(ChunkDecision { inputs: ModelInput::rows(&o)?, chunks, values, chain, sde_step, log_prob })
+    let call = ChunkCall { policy, cache: &cache, state: &o.state, noise: &noise, mask: &mask };
+    let SampledChunks { actions: chunks, records } = policy.objective.sample_chunks(cfg, &call, rng)?;
+    ensure!(records.len() == b, "the objective's sampler kept {} records for {b} observations", records.len());
+    Ok(ChunkDecision { inputs: ModelInput::rows(&o)?, chunks, values, records })
 }
 
 /// Runs `cfg.episodes_per_env` rounds of one episode per environment; `next_episode` gives each reset's
@@ -113,7 +150,7 @@ pub fn collect(
     cfg: &RolloutConfig,
     env: &mut dyn VecEnv,
     next_episode: &mut dyn FnMut() -> Option<u64>,
-    rng: &mut impl Rng,
+    rng: &mut StdRng,
     on_episode_end: &mut dyn FnMut(&EpisodeRecord),
 ) -> Result<(Vec<ChunkSample>, Vec<EpisodeRecord>)> {
     let n = env.num_envs();
@@ -176,9 +213,7 @@ pub fn collect(
                     env: i,
                     input: std::mem::take(&mut d.inputs[j]),
                     actions: chunks[j].clone(),
-                    chain: d.chain[j].clone(),
-                    sde_step: d.sde_step,
-                    old_log_prob: d.log_prob[j],
+                    record: std::mem::take(&mut d.records[j]),
                     value: d.values[j],
                     reward: reward[j],
                     terminated,
@@ -231,21 +266,4 @@ pub fn compute_advantages(samples: &mut [ChunkSample], gamma: f32, lambda: f32) 
             samples[k].ret = ret[j];
         }
     }
-}
-
-/// The records of the deterministic (ODE) policy on the given episodes; `steps` denoising steps (the
-/// environment layer's evaluation loop, driving the trainer's policy).
-#[allow(clippy::too_many_arguments)]
-pub fn evaluate(
-    model: &dyn FlowPolicy,
-    io: &PolicyIo,
-    env: &mut dyn VecEnv,
-    episodes: &[u64],
-    steps: usize,
-    replan: usize,
-    rng: &mut impl Rng,
-    on_episode_end: &mut dyn FnMut(&EpisodeRecord),
-) -> Result<Vec<EpisodeRecord>> {
-    let mut actor = crate::eval_actor::trainer_actor(model, io, steps, replan);
-    robofft_env::evaluation::run_episodes(&mut actor, env, episodes, rng, on_episode_end)
 }

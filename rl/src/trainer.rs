@@ -2,8 +2,7 @@
 //! over minibatches (micro-batches accumulate gradients) → metrics. One `Trainer` serves every algorithm:
 //! only the per-sample log-ratio (and its extra terms) differs between RoboFFT and the π_RL baselines.
 
-use crate::algorithm::{objective, MicroBatch, Models, PolicyLoss, UpdateState};
-use crate::config::RlConfig;
+use crate::algorithm::{objective, CheckedRlConfig, MicroBatch, Models, PolicyLoss, UpdateState};
 use crate::critic::{value_loss, ValueHead};
 use crate::flow_policy::{FlowPolicy, PolicyArchitecture};
 use crate::gae::{explained_variance, normalize};
@@ -37,7 +36,8 @@ pub struct Rollout {
 }
 
 pub struct Trainer {
-    pub cfg: RlConfig,
+    /// The configuration, checked once before the trainer could be built (`RlConfig::checked`).
+    pub cfg: CheckedRlConfig,
     pub params: Params,
     /// θ.
     pub model: Box<dyn FlowPolicy>,
@@ -96,9 +96,9 @@ impl Running {
 
 impl Trainer {
     /// `params` are the pretrained weights (constants); the train scope decides which become `Var`s.
-    /// `arch` is the policy's architecture (π0: its `Pi0Config`).
-    pub fn new(cfg: RlConfig, arch: &dyn PolicyArchitecture, mut params: Params, device: &Device) -> Result<Self> {
-        cfg.validate().map_err(|e| anyhow::anyhow!("rl config: {e}"))?;
+    /// `arch` is the policy's architecture (π0: its `Pi0Config`). `cfg`'s own values are checked already; what
+    /// depends on the model (the action horizon, memory) is checked here.
+    pub fn new(cfg: CheckedRlConfig, arch: &dyn PolicyArchitecture, mut params: Params, device: &Device) -> Result<Self> {
         let horizon = arch.action_horizon();
         if cfg.rollout.replan_steps > horizon {
             anyhow::bail!("rl.rollout.replan_steps = {} is out of range (1 to the model's action horizon, {horizon})", cfg.rollout.replan_steps);
@@ -183,7 +183,7 @@ impl Trainer {
     /// θ with its heads, as a rollout calls it.
     pub fn policy<'a>(&'a self, io: &'a PolicyIo) -> Policy<'a> {
         let value_head = self.cfg.uses_critic().then_some(&self.value_head);
-        Policy { model: self.model.as_ref(), io, value_head, noise_head: self.noise_head.as_ref() }
+        Policy { model: self.model.as_ref(), io, value_head, noise_head: self.noise_head.as_ref(), objective: objective(self.cfg.algorithm) }
     }
 
     /// One RL iteration: rollout and advantages, then the update epochs. Returns the iteration's metrics.

@@ -180,7 +180,7 @@ fn tiny_pi0_drives_real_libero_through_the_rollout() {
     use rand::SeedableRng;
     use robofft_model::{Pi0, Pi0Config};
     use robofft_policy::loaded_policy::LoadedPolicy;
-    use robofft_rl::rollout::{evaluate, success_rate};
+    use robofft_rl::rollout::success_rate;
 
     let mcfg = Pi0Config::tiny();
     let dev = Device::Cpu;
@@ -194,7 +194,8 @@ fn tiny_pi0_drives_real_libero_through_the_rollout() {
     assert_eq!((env.worker_of(0), env.worker_of(1), env.worker_of(2)), (0, 1, 0));
     let mut rng = rand::rngs::StdRng::seed_from_u64(0);
     // Episodes 0, 50, 100: tasks 0, 1, 2 from init state 0; 10 steps = two chunks of 5 (the tiny horizon).
-    let recs = evaluate(&model, &io, &mut env, &[0, 50, 100], 3, 5, &mut rng, &mut |_| {}).unwrap();
+    let mut actor = robofft_rl::eval_actor::trainer_actor(&model, &io, 3, 5);
+    let recs = robofft_env::evaluation::run_episodes(&mut actor, &mut env, &[0, 50, 100], &mut rng, &mut |_| {}).unwrap();
     assert_eq!(recs.len(), 3);
     for r in &recs {
         assert_eq!(r.length, 10, "{r:?}");

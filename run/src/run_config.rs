@@ -6,7 +6,7 @@
 use anyhow::{bail, Context, Result};
 pub use robofft_libero_bridge::factory::EnvSection;
 use robofft_libero_bridge::factory::RunFacts;
-use robofft_rl::RlConfig;
+use robofft_rl::{CheckedRlConfig, RlConfig};
 use serde::{Deserialize, Serialize};
 use std::path::{Path, PathBuf};
 
@@ -25,7 +25,8 @@ pub struct RunConfig {
     /// Behaviour cloning on the built-in task before RL (the quickstart's SFT stand-in).
     pub pretrain: Option<PretrainSection>,
     pub env: EnvSection,
-    pub rl: RlConfig,
+    /// Checked as it is read (`RlConfig::checked`): a loaded run config's `[rl]` is ready for the trainer.
+    pub rl: CheckedRlConfig,
     #[serde(default)]
     pub eval: EvalSection,
     #[serde(default)]
@@ -246,7 +247,6 @@ impl RunConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        self.rl.validate().map_err(|e| anyhow::anyhow!("{e}"))?;
         if self.name.is_empty() || self.name.contains('/') {
             bail!("name `{}` must be non-empty and contain no `/`", self.name);
         }

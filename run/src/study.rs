@@ -209,7 +209,6 @@ impl StudyFile {
         for arm in &self.arm {
             let seed = self.study.seeds.first().copied().unwrap_or(0);
             crate::run_config::RunConfig::load(&root.join(&self.study.base), &self.overrides(arm, seed))
-                .and_then(|c| c.rl.validate().map_err(|e| anyhow::anyhow!(e)))
                 .with_context(|| format!("{}: arm `{}`", path.display(), arm.name))?;
         }
         Ok(())

@@ -1,5 +1,7 @@
 //! RoboFFT (and FPO, the same objective with α = 1, no KL and ODE rollouts): PPO's clipped objective on the
 //! forward-process surrogate ratio ρ = exp(α·(L_old − L_θ)), plus β·KL(π_θ‖π_ref) from the same draws.
+//! Its rollouts take the plain samplers (`PolicyObjective::sample_chunks`' default: ODE, SDE, or the Flow-SDE
+//! chain as exploration) and keep nothing per sample: the loss needs only a⁰ (DRWR's likewise).
 //! The steps of one micro-batch, in order:
 //! 1. the N_mc pairs (t_i, ε_i) of each chunk, shared by θ, θ_old and θ_ref: by default fixed for the
 //!    iteration (each chunk's from its own seed, kept in this objective's `FixedDraws`), or drawn afresh each

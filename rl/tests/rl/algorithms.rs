@@ -23,11 +23,10 @@ fn every_algorithm_updates_pi0_and_pi05_through_the_trainer() -> R<()> {
     for model_cfg in [Pi0Config::tiny(), Pi0Config::tiny_pi05()] {
         for preset in ["robofft", "pi_rl_flow_sde", "pi_rl_flow_noise", "fpo", "drwr"] {
             let rl = small(preset);
-            rl.validate()?;
             let start = LoadedPolicy::random(model_cfg.clone(), 3, None, &dev())?;
             let before = start.params.snapshot()?.into_tensors();
             let mut env = Arena::new(arena_config(&model_cfg), rl.rollout.num_envs);
-            let mut trainer = Trainer::new(rl, &model_cfg, start.params.clone(), &dev())?;
+            let mut trainer = Trainer::new(rl.checked()?, &model_cfg, start.params.clone(), &dev())?;
             let m = trainer.iterate(&start.io, &mut env)?;
             let what = format!("{preset} on {}", model_cfg.variant_name());
             assert!(m.values().all(|v| v.is_finite()), "{what}: non-finite metrics {m:?}");
@@ -60,11 +59,10 @@ fn lora_scope_trains_adapters_and_projections_only() -> R<()> {
         (rl.train_scope, rl.ppo.update_epochs) = (TrainScope::Lora, 2);
         (rl.lora.rank, rl.lora.alpha) = (4, 8.0);
         rl.lora.experts = experts.iter().map(|s| s.to_string()).collect();
-        rl.validate()?;
         let start = LoadedPolicy::random(model_cfg.clone(), 3, None, &dev())?;
         let before = start.params.snapshot()?.into_tensors();
         let mut env = Arena::new(arena_config(&model_cfg), rl.rollout.num_envs);
-        let mut trainer = Trainer::new(rl, &model_cfg, start.params.clone(), &dev())?;
+        let mut trainer = Trainer::new(rl.checked()?, &model_cfg, start.params.clone(), &dev())?;
         let n_adapters = trainer.actor_vars.iter().filter(|(n, _)| n.contains(".lora_")).count();
         assert_eq!(n_adapters, 2 * 7 * 2 * experts.len(), "{preset}: two halves × seven linears × two layers per stack");
         let m = trainer.iterate(&start.io, &mut env)?;
@@ -106,7 +104,7 @@ fn host_copies_are_a_fixed_few_per_policy_call_and_per_micro_batch() -> R<()> {
     // log-prob and steps where the sampler has them.
     for (preset, at_most) in [("fpo", 2), ("robofft", 4), ("pi_rl_flow_noise", 4)] {
         let rl = small(preset);
-        let trainer = Trainer::new(rl.clone(), &cfg, start.params.clone(), &dev())?;
+        let trainer = Trainer::new(rl.clone().checked()?, &cfg, start.params.clone(), &dev())?;
         let mut counts = Vec::new();
         for (n_envs, steps) in [(2, 2), (6, 7)] {
             let mut env = Arena::new(arena_config(&cfg), n_envs);
@@ -133,7 +131,7 @@ fn host_copies_are_a_fixed_few_per_policy_call_and_per_micro_batch() -> R<()> {
         for epochs in [1, 2] {
             let mut rl = small("robofft");
             (rl.train_scope, rl.ppo.update_epochs) = (scope, epochs);
-            let mut trainer = Trainer::new(rl, &cfg, start.params.clone(), &dev())?;
+            let mut trainer = Trainer::new(rl.checked()?, &cfg, start.params.clone(), &dev())?;
             let mut env = Arena::new(arena_config(&cfg), 4);
             let rollout = trainer.collect(&start.io, &mut env)?;
             let micro_batches = rollout.samples.len().div_ceil(8);
@@ -167,7 +165,7 @@ fn per_iteration_draws_reuse_the_first_epochs_frozen_losses() -> R<()> {
         rl.optim.actor_lr = 1e-30;
         (rl.surrogate.redraw, rl.surrogate.shared_draws) = (redraw, shared);
         let mut env = Arena::new(arena_config(&model_cfg), rl.rollout.num_envs);
-        let mut trainer = Trainer::new(rl, &model_cfg, start.params.clone(), &dev())?;
+        let mut trainer = Trainer::new(rl.checked()?, &model_cfg, start.params.clone(), &dev())?;
         Ok(trainer.iterate(&start.io, &mut env)?)
     };
     let fixed = run(Redraw::PerIteration, true)?;

@@ -42,9 +42,7 @@ fn chunk(env: usize, ends: Option<bool>) -> ChunkSample {
         env,
         input: Default::default(),
         actions: vec![],
-        chain: vec![],
-        sde_step: 0,
-        old_log_prob: 0.0,
+        record: Default::default(),
         value: 0.0,
         reward: ends.is_some_and(|s| s) as u8 as f32,
         terminated: ends.is_some_and(|s| s),
@@ -186,7 +184,7 @@ fn the_g_resets_of_a_group_share_one_initial_state_and_groups_differ() -> R<()> 
         rl.grpo.group_size = 4;
         rl.rollout.denoise_steps = 2;
         let mut env = Logged { arena: Arena::new(arena_config(&cfg), 16), resets: vec![] };
-        let mut trainer = Trainer::new(rl, &cfg, start.params.clone(), &dev())?;
+        let mut trainer = Trainer::new(rl.checked()?, &cfg, start.params.clone(), &dev())?;
         let rollout = trainer.collect(&start.io, &mut env)?;
         assert_eq!(env.resets.len(), 32);
         let ids: std::collections::BTreeSet<u64> = env.resets.iter().map(|r| r.1).collect();
@@ -228,15 +226,15 @@ fn grpo_config_errors_name_the_key_the_value_and_the_range() {
     ];
     for (edit, want) in cases {
         let mut c = grpo("arena_robofft", 32, 2);
-        c.validate().unwrap();
+        c.clone().checked().unwrap();
         edit(&mut c);
-        let e = c.validate().expect_err(want);
+        let e = c.checked().expect_err(want).to_string();
         assert!(e.contains(want), "expected `{want}` in: {e}");
     }
     // Under GAE the env count need not be a multiple of G.
     let mut c = grpo("arena_robofft", 30, 2);
     c.advantage = Advantage::Gae;
-    c.validate().unwrap();
+    c.checked().unwrap();
     // The keys deserialise with RLinf's defaults, and an unknown one is refused by name.
     let d: GrpoConfig = serde_json::from_str("{}").unwrap();
     assert_eq!((d.group_size, d.success_band, d.eps), (8, [0.1, 0.9], 1e-6));
@@ -255,7 +253,7 @@ fn grpo_trains_with_the_robofft_surrogate_and_with_flow_sde() -> R<()> {
     let pre = LoadedPolicy::from_dir(Path::new(BC_START), &dev())?;
     for preset in ["arena_robofft", "arena_flow_sde"] {
         let rl = grpo(preset, 16, 1);
-        let mut trainer = Trainer::new(rl.clone(), pre.cfg(), pre.params.clone(), &dev())?;
+        let mut trainer = Trainer::new(rl.clone().checked()?, pre.cfg(), pre.params.clone(), &dev())?;
         assert_eq!(trainer.cfg.algorithm, if preset == "arena_robofft" { Algorithm::Robofft } else { Algorithm::FlowSde });
         let actor_before: Vec<Tensor> = trainer.actor_vars.iter().map(|(_, v)| v.as_tensor().copy()).collect::<candle_core::Result<_>>()?;
         let critic_before: Vec<Tensor> = trainer.value_head.mlp.vars.iter().map(|(_, v)| v.as_tensor().copy()).collect::<candle_core::Result<_>>()?;

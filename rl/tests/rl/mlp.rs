@@ -81,10 +81,9 @@ fn every_objective_trains_the_mlp_flow_policy_on_the_arena_state() -> R<()> {
     assert!(curve.iter().all(|l| l.is_finite()) && curve.len() == 20, "BC curve {curve:?}");
     for preset in ["robofft", "pi_rl_flow_sde", "pi_rl_flow_noise", "fpo", "drwr"] {
         let rl = small(preset);
-        rl.validate()?;
         let before = params.snapshot()?.into_tensors();
         let mut env = Arena::new(arena_config(&tiny), rl.rollout.num_envs);
-        let mut trainer = Trainer::new(rl, &cfg, params.clone(), &dev())?;
+        let mut trainer = Trainer::new(rl.checked()?, &cfg, params.clone(), &dev())?;
         let m = trainer.iterate(&io, &mut env)?;
         assert!(m.values().all(|v| v.is_finite()), "{preset}: non-finite metrics {m:?}");
         let after = trainer.params.snapshot()?.into_tensors();
@@ -94,7 +93,7 @@ fn every_objective_trains_the_mlp_flow_policy_on_the_arena_state() -> R<()> {
     // LoRA adapts π0's Gemma linears; the MLP has none, and says so instead of training nothing.
     let mut rl = small("robofft");
     rl.train_scope = robofft_rl::config::TrainScope::Lora;
-    let err = Trainer::new(rl, &cfg, params.clone(), &dev()).err().map(|e| e.to_string()).unwrap_or_default();
+    let err = Trainer::new(rl.checked()?, &cfg, params.clone(), &dev()).err().map(|e| e.to_string()).unwrap_or_default();
     assert!(err.contains("MLP flow policy"), "{err}");
     Ok(())
 }
