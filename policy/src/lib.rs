@@ -2,14 +2,17 @@
 //! into a `LoadedPolicy` through one call, [`load`] (device, precision: [`LoadOptions`]); `loaded_policy` is the bundle (weights, architecture, tokenizer, norm stats) and how
 //! it is written back; `bundle` is the same read without its weights (`info`, `tokenize`); `conventions` is
 //! which I/O conventions a checkpoint follows (`robofft_io.json`, openpi's LIBERO ones); `policy_io` applies
-//! them (environment observation → model inputs, model chunk → environment actions); `actor` drives a loaded
+//! them (environment observation → model inputs, model chunk → environment actions); `flow_policy` is the model interface
+//! every sampler and trainer calls (π0 / π0.5 in `pi0_flow`); `actor` drives a
 //! policy through the environment layer's evaluation loop (ODE sampling). Every command that loads a policy
 //! goes through here; training is elsewhere (`robofft_rl`).
 
 pub mod actor;
 pub mod bundle;
 pub mod conventions;
+pub mod flow_policy;
 pub mod loaded_policy;
+pub mod pi0_flow;
 pub mod policy_io;
 pub mod resolve;
 pub mod scratch;

@@ -1,91 +1,13 @@
-//! The model interface at the RL boundary: what rollout, critic and objectives need of a flow policy, so that
-//! the RL crate names no concrete model. A policy conditions on an observation once (π0: the prefix KV cache of
-//! images, prompt and state), then gives the velocity v_θ(x_t, t | o) of any number of noised action chunks
-//! against that conditioning, with the hidden features the critic and the Flow-Noise head read.
+//! How a policy family is built and trained, beside the model interface it implements
+//! (`robofft_policy::flow_policy`: `FlowPolicy`, `Conditioning`, `Velocity`, re-exported here).
 //! `PolicyArchitecture` builds θ, θ_old and θ_ref from `Params` and says which tensors each train scope trains.
-//! π0 / π0.5 implement both in `policies/pi0.rs`.
+//! π0 / π0.5 implement it in `policies/pi0.rs`, the MLP flow policy in `policies/mlp.rs`.
 
 use crate::config::{RlConfig, TrainScope};
-use anyhow::{Context, Result};
-use candle_core::{Device, Tensor};
-use rand::RngCore;
-use robofft_model::flow::Sampler;
-use robofft_model::{Observation, Params};
-use std::any::Any;
-use std::sync::Arc;
-
-/// An observation batch's conditioning (π0: its prefix cache), opaque to the RL code: only the policy that
-/// made it reads it. Cloning shares the tensors (candle tensors are reference-counted).
-#[derive(Clone)]
-pub struct Conditioning {
-    inner: Arc<dyn Any + Send + Sync>,
-    batch: usize,
-}
-
-impl Conditioning {
-    /// Wraps a policy's own conditioning of `batch` observations.
-    pub fn new<T: Any + Send + Sync>(inner: T, batch: usize) -> Self {
-        Self { inner: Arc::new(inner), batch }
-    }
-    /// Number of observations it conditions on.
-    pub fn batch(&self) -> usize {
-        self.batch
-    }
-    /// The policy's own conditioning; an error when it was made by a policy of another family.
-    pub fn get<T: Any>(&self) -> Result<&T> {
-        self.inner
-            .downcast_ref::<T>()
-            .with_context(|| format!("a conditioning of another policy family was given where {} was expected", std::any::type_name::<T>()))
-    }
-}
-
-/// What the policy's velocity field produced for a batch of noised chunks.
-pub struct Velocity {
-    /// [B_s, horizon, action_dim]: v_θ(x_t, t | o).
-    pub velocity: Tensor,
-    /// [B_s, horizon, feature_width]: the per-action-step hidden features (input of the critic and noise head).
-    pub action_hidden: Tensor,
-}
-
-/// A flow policy π_θ(a⁰ | o) as rollout, critic and objectives use it.
-pub trait FlowPolicy: Send + Sync {
-    fn device(&self) -> &Device;
-    /// H: steps per action chunk.
-    fn action_horizon(&self) -> usize;
-    /// A: the (padded) action width of the model.
-    fn action_dim(&self) -> usize;
-    /// Width of `Velocity::action_hidden` (the critic's and the noise head's input).
-    fn feature_width(&self) -> usize;
-    /// (camera slots, image side) of the observations it takes; the built-in task renders to them.
-    fn cameras(&self) -> (usize, usize);
-    /// The conditioning of a batch of pre-processed observations, with θ's graph.
-    fn condition(&self, obs: &Observation) -> Result<Conditioning>;
-    /// The same conditioning cut from the graph (a frozen prefix).
-    fn detach(&self, c: &Conditioning) -> Result<Conditioning>;
-    /// v_θ(x_t, t | o) for `x_t` [B_s, H, A] with B_s a multiple of the conditioning's batch (row r against
-    /// observation r / (B_s / B)); `t` one flow time per row.
-    fn velocity(&self, c: &Conditioning, state: &Tensor, x_t: &Tensor, t: &[f32]) -> Result<Velocity>;
-    /// The per-element flow-matching error (v_θ(x_t, t) − (ε − a⁰))², [B·N, H, A], of N noised copies of each
-    /// chunk `actions` [B, H, A] at times `t` [B·N] with noises `noise` [B·N, H, A].
-    fn flow_matching_error(&self, c: &Conditioning, state: &Tensor, actions: &Tensor, t: &[f32], noise: &Tensor) -> Result<Tensor>;
-    /// Integrates the flow from `noise` with `sampler`: the chunks a⁰ [B, H, A].
-    fn sample(&self, c: &Conditioning, state: &Tensor, noise: &Tensor, sampler: Sampler, rng: &mut dyn RngCore) -> Result<Tensor>;
-    /// Behaviour cloning's loss on a batch of demonstrations: the flow-matching error at the policy's own
-    /// training noise levels (π0: t ~ Beta(1.5, 1), one (t, ε) per chunk), weighted by `weights` [H, A],
-    /// summed per chunk and averaged over the batch. Keeps θ's graph (prefix included).
-    fn behaviour_cloning_loss(&self, obs: &Observation, actions: &Tensor, weights: &Tensor, rng: &mut dyn RngCore) -> Result<Tensor>;
-    /// The same architecture with other weights (θ_old from a snapshot of θ).
-    fn with_params(&self, params: &Params) -> Result<Box<dyn FlowPolicy>>;
-
-    /// Detached critic input for each observation: the action-step features, averaged, at a fixed query
-    /// (x = 0, t = 1), so that V depends on the observation only.
-    fn critic_features(&self, c: &Conditioning, state: &Tensor) -> Result<Tensor> {
-        let b = c.batch();
-        let x = Tensor::zeros((b, self.action_horizon(), self.action_dim()), candle_core::DType::F32, self.device())?;
-        let out = self.velocity(c, state, &x, &vec![1.0; b])?;
-        Ok(out.action_hidden.mean(1)?.detach())
-    }
-}
+use anyhow::Result;
+use candle_core::Device;
+use robofft_model::Params;
+pub use robofft_policy::flow_policy::{Conditioning, FlowPolicy, Velocity};
 
 /// A policy family's architecture: what the trainer and behaviour cloning need before a model exists.
 pub trait PolicyArchitecture {

@@ -3,7 +3,8 @@
 //!
 //! The environment interface (`VecEnv`, observations, episode records) and the built-in task (`arena`) are the
 //! `robofft_env` crate; the policy bundle and its I/O conventions are `robofft_policy`.
-//! The model is reached through `flow_policy.rs` (π0 / π0.5 implement it in `policies/pi0.rs`).
+//! The model is reached through the interface `robofft_policy::flow_policy` (π0 / π0.5 implement it in
+//! `robofft_policy::pi0_flow`); how each family is built and trained is `flow_policy.rs` / `policies/`.
 //! Where each idea of the paper lives: the surrogate ratio and KL in `surrogate.rs`, the clipped objective
 //! in `ppo.rs`, GAE in `gae.rs`, GRPO's group-relative advantages in `grpo.rs`, the value head in `critic.rs`, Flow-SDE / Flow-Noise in `pi_rl.rs`, the
 //! loop in `trainer.rs`, data collection in `rollout.rs`, behaviour-cloning

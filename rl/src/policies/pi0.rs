@@ -1,66 +1,12 @@
-//! π0 / π0.5 behind the model interface: the conditioning is the prefix KV cache (images, prompt; π0's
-//! state token rides in the suffix), the velocity and its action-token features come from the action expert,
-//! the train scopes name π0's tensors, and LoRA adapts its Gemma linears.
+//! π0 / π0.5 as a trainable family: the train scopes name π0's tensors, and LoRA adapts its Gemma linears.
+//! Its model interface (the prefix KV cache as the conditioning, the action expert's velocity and features) is
+//! `robofft_policy::pi0_flow`.
 
 use crate::config::{RlConfig, TrainScope};
-use crate::flow_policy::{Conditioning, FlowPolicy, PolicyArchitecture, Velocity};
+use crate::flow_policy::{FlowPolicy, PolicyArchitecture};
 use anyhow::Result;
-use candle_core::{Device, Tensor};
-use rand::RngCore;
-use robofft_model::flow::{flow_matching_loss, gaussian, sample_pi0_time, sample_with_cache, Sampler};
-use robofft_model::{Observation, Params, Pi0, Pi0Config, PrefixCache};
-
-impl From<PrefixCache> for Conditioning {
-    fn from(cache: PrefixCache) -> Self {
-        let batch = cache.batch();
-        Conditioning::new(cache, batch)
-    }
-}
-
-impl FlowPolicy for Pi0 {
-    fn device(&self) -> &Device {
-        Pi0::device(self)
-    }
-    fn action_horizon(&self) -> usize {
-        self.cfg.action_horizon
-    }
-    fn action_dim(&self) -> usize {
-        self.cfg.action_dim
-    }
-    fn feature_width(&self) -> usize {
-        self.cfg.action_expert.width
-    }
-    fn cameras(&self) -> (usize, usize) {
-        (self.cfg.num_cameras, self.cfg.vision.image_size)
-    }
-    fn condition(&self, obs: &Observation) -> Result<Conditioning> {
-        Ok(self.prefix_cache(obs)?.into())
-    }
-    fn detach(&self, c: &Conditioning) -> Result<Conditioning> {
-        Ok(c.get::<PrefixCache>()?.detach().into())
-    }
-    fn velocity(&self, c: &Conditioning, state: &Tensor, x_t: &Tensor, t: &[f32]) -> Result<Velocity> {
-        let out = Pi0::velocity(self, c.get::<PrefixCache>()?, state, x_t, t)?;
-        Ok(Velocity { velocity: out.velocity, action_hidden: out.action_hidden })
-    }
-    fn flow_matching_error(&self, c: &Conditioning, state: &Tensor, actions: &Tensor, t: &[f32], noise: &Tensor) -> Result<Tensor> {
-        Ok(flow_matching_loss(self, c.get::<PrefixCache>()?, state, actions, t, noise, None)?.per_element)
-    }
-    fn sample(&self, c: &Conditioning, state: &Tensor, noise: &Tensor, sampler: Sampler, mut rng: &mut dyn RngCore) -> Result<Tensor> {
-        Ok(sample_with_cache(self, c.get::<PrefixCache>()?, state, noise, sampler, &mut rng)?.actions)
-    }
-    fn behaviour_cloning_loss(&self, obs: &Observation, actions: &Tensor, weights: &Tensor, mut rng: &mut dyn RngCore) -> Result<Tensor> {
-        let (b, h, a) = actions.dims3()?;
-        let cache = self.prefix_cache(obs)?;
-        let t = sample_pi0_time(&mut rng, b);
-        let noise = gaussian(&mut rng, &[b, h, a], self.device())?;
-        let fm = flow_matching_loss(self, &cache, &obs.state, actions, &t, &noise, None)?;
-        Ok(fm.per_element.broadcast_mul(weights)?.flatten_from(1)?.sum(1)?.mean_all()?)
-    }
-    fn with_params(&self, params: &Params) -> Result<Box<dyn FlowPolicy>> {
-        Ok(Box::new(Pi0::new(&self.cfg, params, self.device())?))
-    }
-}
+use candle_core::Device;
+use robofft_model::{Params, Pi0, Pi0Config};
 
 impl PolicyArchitecture for Pi0Config {
     fn action_horizon(&self) -> usize {
