@@ -116,11 +116,6 @@ pub fn apply_precision(params: &mut Params, precision: Precision, trains: &dyn F
     Ok(())
 }
 
-/// `--precision f32|bf16|bf16-compute` of a command whose arguments are still strings (`eval`).
-pub fn parse_precision(s: &str) -> Result<Precision> {
-    Precision::parse(s).with_context(|| format!("--precision `{s}` is not one of f32, bf16, bf16-compute"))
-}
-
 /// The HF hub cache root: `$HF_HUB_CACHE`, `$HUGGINGFACE_HUB_CACHE`, `$HF_HOME/hub`, `$XDG_CACHE_HOME/huggingface/hub`,
 /// `~/.cache/huggingface/hub` (huggingface_hub's order).
 pub fn hf_cache_root() -> PathBuf {

@@ -16,14 +16,14 @@ use std::path::PathBuf;
 pub struct EvalArgs {
     /// Where the model runs: cpu, cuda or cuda:N (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
-    device: String,
+    device: crate::device::DeviceSpec,
     /// Checkpoint directory or Hugging Face hub id.
     #[arg(long)]
     checkpoint: String,
     /// `f32`; `bf16`: the weights' matrices kept in bf16 (half the memory; products in f32); `bf16-compute`:
     /// kept and multiplied in bf16, as openpi runs its frozen weights.
     #[arg(long, default_value = "f32")]
-    precision: String,
+    precision: crate::choices::PrecisionArg,
     #[arg(long, default_value = "main")]
     revision: String,
     /// libero_spatial | libero_object | libero_goal | libero_10 | libero_90
@@ -73,14 +73,14 @@ fn parse_tasks(s: &str) -> Result<Vec<usize>> {
 }
 
 pub fn run(args: EvalArgs) -> Result<()> {
-    let dev = crate::device::parse(&args.device)?;
+    let dev = args.device.open()?;
     crate::finetune::install_stop_handler();
     let suite = Suite::parse(&args.suite)?;
     let tasks = match &args.tasks {
         Some(t) => parse_tasks(t)?,
         None => (0..suite.num_tasks()).collect(),
     };
-    let precision = robofft_policy::resolve::parse_precision(&args.precision)?;
+    let precision = args.precision.into();
     let opts =
         robofft_policy::LoadOptions { revision: &args.revision, tokenizer: args.tokenizer.as_deref(), precision, ..robofft_policy::LoadOptions::new(&dev) };
     let mut policy = robofft_policy::load(&args.checkpoint, &opts)?;
