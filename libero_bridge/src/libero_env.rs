@@ -86,7 +86,7 @@ pub struct LiberoConfig {
     /// Keep every agentview frame of an episode in its record (videos).
     pub record_frames: bool,
     pub venv: Option<PathBuf>,
-    /// The executable that serves `libero-worker` (default: this one).
+    /// The executable that serves `sim-worker` (default: this one).
     pub worker_exe: Option<PathBuf>,
     pub mujoco_gl: String,
     pub step_timeout: Duration,

@@ -15,9 +15,8 @@ use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
-/// The hidden subcommand of the robofft binary that serves a simulator module (its name predates the
-/// generic worker; every simulator uses it).
-pub const WORKER_SUBCOMMAND: &str = "libero-worker";
+/// The hidden subcommand of the robofft binary that serves a simulator module (every simulator uses it).
+pub const WORKER_SUBCOMMAND: &str = "sim-worker";
 
 /// A Python simulator as the pool starts it: which executable serves the worker subcommand, which module
 /// (and where it comes from), which venv, which environment variables.

@@ -71,9 +71,10 @@ enum Command {
     Convert(convert::ConvertArgs),
     /// Behaviour-clone the tiny π0 on the built-in task's demonstrations and write the checkpoint.
     Pretrain(pretrain_cmd::PretrainArgs),
-    /// Internal: a LIBERO worker process (started by robofft itself; speaks the bridge protocol on stdio).
-    #[command(hide = true)]
-    LiberoWorker,
+    /// Internal: a simulator worker process serving one Python simulator module (started by robofft itself;
+    /// speaks the bridge protocol on stdio). `libero-worker` is its former name, kept for running workers.
+    #[command(hide = true, alias = "libero-worker")]
+    SimWorker,
 }
 
 fn main() {
@@ -121,7 +122,7 @@ fn parse_cli() -> Cli {
 
 fn run() -> Result<()> {
     let cli = parse_cli();
-    if !matches!(cli.command, Command::LiberoWorker) {
+    if !matches!(cli.command, Command::SimWorker) {
         tune_allocator();
     }
     match cli.command {
@@ -149,7 +150,7 @@ fn run() -> Result<()> {
         Command::Export(args) => export::run(args),
         Command::Convert(args) => convert::run(args),
         Command::Pretrain(args) => pretrain_cmd::run(args),
-        Command::LiberoWorker => robofft_libero_bridge::worker::run(),
+        Command::SimWorker => robofft_libero_bridge::worker::run(),
     }
 }
 
