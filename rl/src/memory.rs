@@ -3,7 +3,7 @@
 //!
 //! The estimate is a floor, not a ceiling: it counts what must be resident — the weights, each trainable
 //! tensor's master, θ_old copy, gradient and two AdamW moments (20 B per trainable parameter, the value and
-//! noise heads likewise), the rollout buffer (each chunk sample's observation images as u8, its actions, chain
+//! noise heads likewise), the rollout buffer (each chunk sample's model-input images, f32 at the model's resolution, its actions, chain
 //! states and Monte-Carlo draws, at least one chunk per episode), and the larger of the rollout's batched
 //! inference (`Pi0Config::inference_bytes_per_observation` per environment) and one micro-batch of the update
 //! (its prefixes, and its `micro_batch × n_mc` suffix rows at the activation count of each layer × 2.0, what
@@ -82,7 +82,8 @@ pub fn estimate(cfg: &RlConfig, model: &Pi0Config, frozen_bytes_per_param: f64, 
         RolloutSampler::Ode | RolloutSampler::Sde { .. } => 0.0,
     };
     let image = model.vision.image_size as f64;
-    let per_sample = f(model.num_cameras) * 3.0 * image * image
+    // A sample keeps its pre-processed model input (`inputs.rs`): every camera slot's image in f32.
+    let per_sample = 4.0 * f(model.num_cameras) * 3.0 * image * image
         + 4.0 * (f(model.state_dim) + h * a * (1.0 + chain_states))
         + 4.0 * f(cfg.surrogate.n_mc) * (h * a + 3.0)
         + 256.0;
