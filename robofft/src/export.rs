@@ -71,7 +71,7 @@ pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, d
             found
         }
     };
-    crate::convert::convert_dir(&dir.join("pretrained_model"), out, layout, dtype, None, replace).map_err(|e| {
+    robofft_policy::convert::convert_dir(&dir.join("pretrained_model"), out, layout, dtype, None, replace).map_err(|e| {
         if !dir.exists() {
             // A running run prunes its old checkpoints (`run.keep`): this one went while it was being read.
             anyhow::anyhow!(
