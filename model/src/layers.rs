@@ -38,24 +38,19 @@ impl Module for Linear {
         // A frozen weight may be stored in bf16 (half the memory); the product runs in the input's dtype, one
         // widened weight at a time.
         let x2 = x.reshape((rows, in_dim))?;
-        let y = if self.bf16_compute {
-            // openpi's frozen-weight products: bf16 operands; the result back in the activations' dtype, so
-            // norms, softmax, RoPE and the loss stay f32.
-            x2.to_dtype(DType::BF16)?.matmul(&self.weight.t()?)?.to_dtype(x.dtype())?
-        } else {
-            x2.matmul(&self.weight.to_dtype(x.dtype())?.t()?)?
+        let y = match &self.lora {
+            // The low-rank path costs r·(in + out) per row instead of a merged in·out weight per step; its
+            // product is one autograd node that keeps only x, A and B for the backward (`lora::low_rank_linear`).
+            Some((a, b, scale)) => crate::lora::low_rank_linear(&x2, &self.weight, a, b, *scale, self.bf16_compute)?,
+            None if self.bf16_compute => {
+                // openpi's frozen-weight products: bf16 operands; the result back in the activations' dtype, so
+                // norms, softmax, RoPE and the loss stay f32.
+                x2.to_dtype(DType::BF16)?.matmul(&self.weight.t()?)?.to_dtype(x.dtype())?
+            }
+            None => x2.matmul(&self.weight.to_dtype(x.dtype())?.t()?)?,
         };
         let y = match &self.bias {
             Some(b) => y.broadcast_add(b)?,
-            None => y,
-        };
-        // The low-rank path costs r·(in + out) per row instead of a merged in·out weight per step.
-        let y = match &self.lora {
-            Some((a, b, scale)) => {
-                // The scale goes on the small B, not on a [rows, out] product: one activation fewer kept per
-                // linear for the backward.
-                (y + x2.matmul(&a.t()?)?.matmul(&(b * *scale)?.t()?)?)?
-            }
             None => y,
         };
         let mut out_dims = dims.to_vec();

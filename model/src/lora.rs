@@ -143,3 +143,91 @@ impl LoraFile {
         Ok(Some(f))
     }
 }
+
+/// An adapted linear's product `y = x·Wᵀ + scale · (x·Aᵀ)·Bᵀ` as one autograd node whose backward keeps only
+/// its inputs. Written as plain tensor ops, candle's graph keeps for the backward both [rows, out] terms
+/// (x·Wᵀ and the low-rank one, held by the sum) and x·Aᵀ beside x, so a LoRA update held more activations than
+/// a full-scope one (BENCHMARKS.md "Memory"). This node keeps x, A and B (W is the frozen base, shared with the
+/// model) and recomputes the rank-r x·Aᵀ in its backward:
+///   ∂x = g·W + scale·(g·B)·A,   ∂A = scale·(g·B)ᵀ·x,   ∂B = scale·gᵀ·(x·Aᵀ).
+/// The forward runs the same tensor ops in the same order as the plain composition ([`low_rank_linear`]'s
+/// fallback), so its values are bit-identical to it. CPU only: on other devices, on a trainable base or on a
+/// non-f32 input the plain composition runs.
+struct LoraProduct {
+    /// The frozen base `W` [out, in] (f32, or bf16 with `bf16_compute`).
+    weight: Tensor,
+    scale: f64,
+    bf16_compute: bool,
+}
+
+impl LoraProduct {
+    /// The forward on tensors: the base product (in bf16 under `bf16_compute`, as `Linear` runs it) plus the
+    /// low-rank term, the scale on the small `B`.
+    fn product(&self, x: &Tensor, a: &Tensor, b: &Tensor) -> candle_core::Result<Tensor> {
+        let base = if self.bf16_compute {
+            x.to_dtype(DType::BF16)?.matmul(&self.weight.t()?)?.to_dtype(x.dtype())?
+        } else {
+            x.matmul(&self.weight.to_dtype(x.dtype())?.t()?)?
+        };
+        base + x.matmul(&a.t()?)?.matmul(&(b * self.scale)?.t()?)?
+    }
+}
+
+/// A CPU storage viewed through a contiguous f32 layout, copied into a tensor of its own.
+fn cpu_tensor(s: &candle_core::CpuStorage, l: &candle_core::Layout) -> candle_core::Result<Tensor> {
+    let Some((start, end)) = l.contiguous_offsets() else { candle_core::bail!("lora product: a non-contiguous input") };
+    let data = s.as_slice::<f32>()?;
+    Tensor::from_slice(&data[start..end], l.shape(), &Device::Cpu)
+}
+
+impl candle_core::CustomOp3 for LoraProduct {
+    fn name(&self) -> &'static str {
+        "lora-product"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &candle_core::CpuStorage,
+        l1: &candle_core::Layout,
+        s2: &candle_core::CpuStorage,
+        l2: &candle_core::Layout,
+        s3: &candle_core::CpuStorage,
+        l3: &candle_core::Layout,
+    ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+        // The copies are of x, A and B (x: rows × in floats against the product's rows × in × out operations).
+        let y = self.product(&cpu_tensor(s1, l1)?, &cpu_tensor(s2, l2)?, &cpu_tensor(s3, l3)?)?;
+        let shape = y.shape().clone();
+        let (storage, layout) = y.storage_and_layout();
+        match &*storage {
+            candle_core::Storage::Cpu(cpu) if layout.is_contiguous() && layout.start_offset() == 0 => Ok((cpu.clone(), shape)),
+            _ => candle_core::bail!("lora product: the result is not a contiguous CPU tensor"),
+        }
+    }
+
+    fn bwd(&self, x: &Tensor, a: &Tensor, b: &Tensor, _res: &Tensor, g: &Tensor) -> candle_core::Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let g_base =
+            if self.bf16_compute { g.to_dtype(DType::BF16)?.matmul(&self.weight)?.to_dtype(g.dtype())? } else { g.matmul(&self.weight.to_dtype(g.dtype())?)? };
+        // g·(scale·B) [rows, r]: the gradient of the rank-r activation x·Aᵀ.
+        let g_low = g.matmul(&(b * self.scale)?)?;
+        let gx = (g_base + g_low.matmul(a)?)?;
+        let ga = g_low.t()?.matmul(x)?;
+        let gb = (g.t()?.matmul(&x.matmul(&a.t()?)?)? * self.scale)?;
+        Ok((Some(gx), Some(ga), Some(gb)))
+    }
+}
+
+/// `x·Wᵀ + scale · (x·Aᵀ)·Bᵀ` for a 2-D `x` [rows, in], `W` [out, in], `A` [r, in], `B` [out, r]: through
+/// [`LoraProduct`]'s one node (its backward keeps only x, A and B) where that applies — CPU, f32 input and
+/// adapters, a frozen base — and as the plain composition of tensor ops otherwise (the same values).
+pub fn low_rank_linear(x: &Tensor, weight: &Tensor, a: &Tensor, b: &Tensor, scale: f64, bf16_compute: bool) -> candle_core::Result<Tensor> {
+    let op = LoraProduct { weight: weight.clone(), scale, bf16_compute };
+    let f32_in = [x, a, b].iter().all(|t| t.dtype() == DType::F32);
+    if !x.device().is_cpu() || !f32_in || weight.track_op() {
+        return op.product(x, a, b);
+    }
+    // Nothing upstream wants a gradient (sampling, a frozen prefix): no graph to keep, the plain ops are cheaper.
+    if !(x.track_op() || a.track_op() || b.track_op()) {
+        return op.product(x, a, b);
+    }
+    x.contiguous()?.apply_op3(&a.contiguous()?, &b.contiguous()?, op)
+}

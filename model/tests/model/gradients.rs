@@ -221,3 +221,37 @@ fn lora_adapters_start_at_the_base_merge_exactly_and_have_finite_difference_grad
     }
     Ok(())
 }
+
+/// The LoRA product's own backward (`lora::low_rank_linear`, the node that keeps only x, A and B) against the
+/// plain composition of candle ops it replaces: the same forward to the bit, and the same gradients of x, A and
+/// B up to f32 rounding (relative 1e-5 of the largest entry: the two sum the same products in another order),
+/// with the base kept and multiplied in f32 and in bf16 (`bf16_compute`), and rows of several leading axes.
+#[test]
+fn lora_product_backward_matches_the_plain_composition() -> R<()> {
+    use robofft_model::lora::low_rank_linear;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(21);
+    let (rows, din, dout, r, scale) = (7, 12, 9, 3, 2.5);
+    for bf16 in [false, true] {
+        let w = gaussian(&mut rng, &[dout, din], &dev())?;
+        let w = if bf16 { w.to_dtype(DType::BF16)? } else { w };
+        let x = Var::from_tensor(&gaussian(&mut rng, &[rows, din], &dev())?)?;
+        let a = Var::from_tensor(&gaussian(&mut rng, &[r, din], &dev())?)?;
+        let b = Var::from_tensor(&(gaussian(&mut rng, &[dout, r], &dev())? * 0.5)?)?;
+        let weights = gaussian(&mut rng, &[rows, dout], &dev())?;
+        let plain = {
+            let base = if bf16 { x.to_dtype(DType::BF16)?.matmul(&w.t()?)?.to_dtype(DType::F32)? } else { x.matmul(&w.t()?)? };
+            (base + x.matmul(&a.t()?)?.matmul(&(b.as_tensor() * scale)?.t()?)?)?
+        };
+        let fused = low_rank_linear(x.as_tensor(), &w, a.as_tensor(), b.as_tensor(), scale, bf16)?;
+        assert_eq!(fused.flatten_all()?.to_vec1::<f32>()?, plain.flatten_all()?.to_vec1::<f32>()?, "bf16 {bf16}: forward differs");
+        let gp = (&plain * &weights)?.sum_all()?.backward()?;
+        let gf = (&fused * &weights)?.sum_all()?.backward()?;
+        for (name, v) in [("x", &x), ("A", &a), ("B", &b)] {
+            let (p, f) = (gp.get(v.as_tensor()).expect("plain grad"), gf.get(v.as_tensor()).unwrap_or_else(|| panic!("{name}: no gradient")));
+            let scale_of = p.abs()?.max_all()?.to_scalar::<f32>()?;
+            let diff = (p - f)?.abs()?.max_all()?.to_scalar::<f32>()?;
+            assert!(scale_of > 1e-3 && diff <= 1e-5 * scale_of, "bf16 {bf16}: ∂{name} differs by {diff} (largest entry {scale_of})");
+        }
+    }
+    Ok(())
+}
