@@ -7,7 +7,7 @@
 //! how a family is built and trained (`PolicyArchitecture`) stays in the RL crate.
 
 use anyhow::{Context, Result};
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use rand::RngCore;
 use robofft_model::flow::Sampler;
 use robofft_model::{Observation, Params};
@@ -20,6 +20,12 @@ use std::sync::Arc;
 pub struct Conditioning {
     inner: Arc<dyn Any + Send + Sync>,
     batch: usize,
+}
+
+impl std::fmt::Debug for Conditioning {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(f, "Conditioning({} rows)", self.batch)
+    }
 }
 
 impl Conditioning {
@@ -76,6 +82,23 @@ pub trait FlowPolicy: Send + Sync {
     fn behaviour_cloning_loss(&self, obs: &Observation, actions: &Tensor, weights: &Tensor, rng: &mut dyn RngCore) -> Result<Tensor>;
     /// The same architecture with other weights (θ_old from a snapshot of θ).
     fn with_params(&self, params: &Params) -> Result<Box<dyn FlowPolicy>>;
+
+    /// Each observation's row of a detached conditioning, stored in `dtype` (f32, or bf16 for half the bytes),
+    /// to keep beside its rollout sample so that the update reads it instead of conditioning again
+    /// (`rl.update.prefix_cache`). The rows may share the batch's storage (views). `None`: this policy's
+    /// conditioning cannot be kept, and the update recomputes it.
+    fn conditioning_rows(&self, _c: &Conditioning, _dtype: DType) -> Result<Option<Vec<Conditioning>>> {
+        Ok(None)
+    }
+    /// Kept rows as one conditioning of their batch, in their order, in f32 (a micro-batch's: only its rows are
+    /// copied).
+    fn stack_conditioning(&self, _rows: &[&Conditioning]) -> Result<Conditioning> {
+        anyhow::bail!("this policy keeps no conditioning rows to stack")
+    }
+    /// Bytes one kept row of an observation takes in `dtype` (0 when rows cannot be kept).
+    fn conditioning_row_bytes(&self, _dtype: DType) -> usize {
+        0
+    }
 
     /// Detached critic input for each observation: the action-step features, averaged, at a fixed query
     /// (x = 0, t = 1), so that V depends on the observation only.

@@ -3,8 +3,9 @@
 
 use crate::flow_policy::{Conditioning, FlowPolicy, Velocity};
 use anyhow::Result;
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use rand::RngCore;
+use robofft_model::attention::LayerCache;
 use robofft_model::flow::{flow_matching_loss, gaussian, sample_pi0_time, sample_with_cache, Sampler};
 use robofft_model::{Observation, Params, Pi0, PrefixCache};
 
@@ -54,6 +55,34 @@ impl FlowPolicy for Pi0 {
         let noise = gaussian(&mut rng, &[b, h, a], self.device())?;
         let fm = flow_matching_loss(self, &cache, &obs.state, actions, &t, &noise, None)?;
         Ok(fm.per_element.broadcast_mul(weights)?.flatten_from(1)?.sum(1)?.mean_all()?)
+    }
+    /// The prefix KV cache per observation: each layer's K and V narrowed to the row (views of the batch's
+    /// tensors, converted to `dtype` first when it is not theirs) and its pad mask.
+    fn conditioning_rows(&self, c: &Conditioning, dtype: DType) -> Result<Option<Vec<Conditioning>>> {
+        let cache = c.get::<PrefixCache>()?;
+        let conv = |t: &Tensor| -> Result<Tensor> { Ok(if t.dtype() == dtype { t.detach() } else { t.detach().to_dtype(dtype)? }) };
+        let layers: Vec<(Tensor, Tensor)> = cache.layers.iter().map(|l| Ok((conv(&l.k)?, conv(&l.v)?))).collect::<Result<_>>()?;
+        let mut rows = Vec::with_capacity(cache.batch());
+        for (i, pad) in cache.pad.iter().enumerate() {
+            let layers = layers.iter().map(|(k, v)| Ok(LayerCache { k: k.narrow(0, i, 1)?, v: v.narrow(0, i, 1)? })).collect::<Result<Vec<_>>>()?;
+            rows.push(PrefixCache { layers, pad: vec![pad.clone()] }.into());
+        }
+        Ok(Some(rows))
+    }
+    fn stack_conditioning(&self, rows: &[&Conditioning]) -> Result<Conditioning> {
+        let caches: Vec<&PrefixCache> = rows.iter().map(|r| r.get::<PrefixCache>()).collect::<Result<_>>()?;
+        let first = caches.first().ok_or_else(|| anyhow::anyhow!("no prefix rows to stack"))?;
+        let cat = |f: &dyn Fn(&LayerCache) -> &Tensor, l: usize| -> Result<Tensor> {
+            let parts: Vec<&Tensor> = caches.iter().map(|c| f(&c.layers[l])).collect();
+            Ok(Tensor::cat(&parts, 0)?.to_dtype(DType::F32)?)
+        };
+        let layers = (0..first.layers.len()).map(|l| Ok(LayerCache { k: cat(&|c| &c.k, l)?, v: cat(&|c| &c.v, l)? })).collect::<Result<Vec<_>>>()?;
+        Ok(PrefixCache { layers, pad: caches.iter().flat_map(|c| c.pad.iter().cloned()).collect() }.into())
+    }
+    /// K and V of every prefix layer for one observation: 2 × depth × KV heads × prefix tokens × head dim.
+    fn conditioning_row_bytes(&self, dtype: DType) -> usize {
+        let g = &self.cfg.paligemma;
+        2 * g.depth * g.num_kv_heads * self.cfg.prefix_len() * g.head_dim * dtype.size_in_bytes()
     }
     fn with_params(&self, params: &Params) -> Result<Box<dyn FlowPolicy>> {
         Ok(Box::new(Pi0::new(&self.cfg, params, self.device())?))

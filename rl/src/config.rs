@@ -36,6 +36,63 @@ impl Advantage {
     }
 }
 
+/// `rl.update.prefix_cache`: where the update gets each sample's prefix (π0: the VLM's KV cache of images and
+/// prompt) from.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum PrefixCacheMode {
+    /// Reuse the rollout's where that is exact (the prefix frozen for the iteration) and the kept caches fit
+    /// `prefix_cache_budget` of the free memory; recompute otherwise. The run's first lines say which and why.
+    #[default]
+    Auto,
+    /// Always reuse the rollout's (an error where the prefix trains: it would not be exact).
+    Reuse,
+    /// Run the prefix again for every micro-batch of every epoch (before `[rl.update]` existed, always).
+    Recompute,
+}
+
+/// `rl.update.prefix_cache_dtype`: how a kept prefix cache is stored (f32: exact; bf16: half the bytes, the
+/// update then reads rounded keys and values).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum CacheDtype {
+    #[default]
+    F32,
+    Bf16,
+}
+
+impl CacheDtype {
+    pub fn dtype(self) -> candle_core::DType {
+        match self {
+            CacheDtype::F32 => candle_core::DType::F32,
+            CacheDtype::Bf16 => candle_core::DType::BF16,
+        }
+    }
+}
+
+/// `[rl.update]`: how the update epochs get what the rollout already computed.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct UpdateConfig {
+    pub prefix_cache: PrefixCacheMode,
+    pub prefix_cache_dtype: CacheDtype,
+    /// `auto`'s budget: the fraction of the memory free at the iteration's start (MemAvailable) that the
+    /// rollout's kept caches may take, in (0, 1].
+    pub prefix_cache_budget: f64,
+}
+
+impl Default for UpdateConfig {
+    fn default() -> Self {
+        Self { prefix_cache: PrefixCacheMode::Auto, prefix_cache_dtype: CacheDtype::F32, prefix_cache_budget: 0.5 }
+    }
+}
+
+impl UpdateConfig {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+}
+
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RolloutSampler {
@@ -88,6 +145,15 @@ impl TrainScope {
             "full" => TrainScope::Full,
             _ => return None,
         })
+    }
+
+    /// The scope's name as in the config.
+    pub fn name(self) -> &'static str {
+        match self {
+            TrainScope::Expert => "expert",
+            TrainScope::Full => "full",
+            TrainScope::Lora => "lora",
+        }
     }
 
     /// Whether the scope trains tensor `name` (canonical).
@@ -201,6 +267,9 @@ pub struct RlConfig {
     #[serde(default, skip_serializing_if = "crate::grpo::GrpoConfig::is_default")]
     pub grpo: crate::grpo::GrpoConfig,
     pub rollout: RolloutConfig,
+    /// Left out of a resolved config while it is the default, as `[rl.grpo]` is.
+    #[serde(default, skip_serializing_if = "UpdateConfig::is_default")]
+    pub update: UpdateConfig,
     pub surrogate: SurrogateConfig,
     pub ppo: PpoConfig,
     pub pi_rl: PiRlConfig,
@@ -419,6 +488,7 @@ impl RlConfig {
             train_scope: TrainScope::Expert,
             advantage: Advantage::Gae,
             grpo: crate::grpo::GrpoConfig::default(),
+            update: UpdateConfig::default(),
             rollout: RolloutConfig {
                 num_envs: 64,
                 episodes_per_env: 8,
@@ -617,6 +687,16 @@ impl RlConfig {
             RolloutSampler::FlowSde { noise_level } => check("rollout.sampler.flow_sde.noise_level", &noise_level, pos(noise_level), "> 0"),
             RolloutSampler::Ode | RolloutSampler::FlowNoise => {}
         }
+        let u = &self.update;
+        check("update.prefix_cache_budget", &u.prefix_cache_budget, u.prefix_cache_budget > 0.0 && u.prefix_cache_budget <= 1.0, "(0, 1]");
+        // Pushed after the range checks (whose closure holds `bad`).
+        let reuse_problem = (u.prefix_cache == PrefixCacheMode::Reuse && self.prefix_trains()).then(|| {
+            format!(
+                "rl.update.prefix_cache = \"reuse\" needs a prefix frozen for the iteration (train_scope = \"expert\", or \"lora\" with adapters on the action expert only); with train_scope = \"{}\"{} the prefix trains, so use \"auto\" or \"recompute\"",
+                self.train_scope.name(),
+                if self.train_scope == TrainScope::Lora { " and adapters on the prefix" } else { "" }
+            )
+        });
         let sc = &self.surrogate;
         check("surrogate.n_mc", &sc.n_mc, sc.n_mc <= 1024, "≤ 1024");
         check("surrogate.alpha_ratio", &sc.alpha_ratio, pos(sc.alpha_ratio), "> 0");
@@ -661,6 +741,7 @@ impl RlConfig {
         check("optim.max_grad_norm", &o.max_grad_norm, pos(o.max_grad_norm), "> 0");
         check("optim.lr_min_ratio", &o.lr_min_ratio, (0.0..=1.0).contains(&o.lr_min_ratio), "[0, 1]");
         check("optim.max_nonfinite_updates", &o.max_nonfinite_updates, o.max_nonfinite_updates >= 1, "≥ 1");
+        bad.extend(reuse_problem);
         bad.extend(self.grpo.problems(self.advantage == Advantage::Grpo, r.num_envs));
         if self.train_scope == TrainScope::Lora {
             bad.extend(self.lora.problems());

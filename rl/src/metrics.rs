@@ -12,6 +12,8 @@ pub const ENV_EPISODE_LEN: &str = "env/episode_len";
 pub const ENV_EPISODES: &str = "env/episodes";
 pub const ENV_INFRA_FAILURES: &str = "env/infra_failures";
 pub const ENV_CHUNK_SAMPLES: &str = "env/chunk_samples";
+/// 1 when the iteration's update read every sample's prefix from the rollout (`rl.update.prefix_cache`), 0 when it recomputed.
+pub const PREFIX_REUSED: &str = "update/prefix_reused";
 /// Environment steps of the iteration's counted episodes (the x-axis of curves accumulates it).
 pub const ENV_STEPS_ITER: &str = "env/steps";
 pub const ACTOR_LR: &str = "train/actor/lr";

@@ -58,6 +58,9 @@ pub struct ChunkSample {
     pub actions: Vec<f32>,
     /// What the objective keeps of the sample (its `sample_chunks` made it).
     pub record: SampleRecord,
+    /// The observation's prefix as the rollout computed it (π0: its row of the VLM's KV cache), kept for the
+    /// update when `rl.update.prefix_cache` reuses it; `None` when the update recomputes it.
+    pub prefix: Option<Conditioning>,
     pub value: f32,
     pub reward: f32,
     pub terminated: bool,
@@ -75,6 +78,17 @@ pub struct Policy<'a> {
     pub noise_head: Option<&'a NoiseHead>,
     /// The configured objective: it samples the chunks (with the sampler its loss needs) and keeps its records.
     pub objective: &'a dyn PolicyObjective,
+    /// Whether each sample keeps its prefix for the update, and within what budget.
+    pub keep_prefix: Option<KeepPrefix>,
+}
+
+/// What the rollout keeps of each call's prefix for the update (`rl.update.prefix_cache`): the rows' storage
+/// dtype, and the most bytes all kept rows may take (`None`: no limit). Past the budget every kept row is let go
+/// and the iteration's update recomputes its prefixes: an iteration reuses all of them or none.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct KeepPrefix {
+    pub dtype: candle_core::DType,
+    pub budget_bytes: Option<u64>,
 }
 
 /// Mask [H, A] of the executed steps × env action dims (1/0), for log-probs.
@@ -120,6 +134,8 @@ pub struct ChunkDecision {
     pub values: Vec<f32>,
     /// The objective's record of each observation's sample.
     pub records: Vec<SampleRecord>,
+    /// Each observation's row of the prefix, when the policy keeps them (`Policy::keep_prefix`).
+    pub prefixes: Vec<Option<Conditioning>>,
 }
 
 /// One policy call for a batch of observations with the configured objective's sampler.
@@ -139,7 +155,12 @@ pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env
     let call = ChunkCall { policy, cache: &cache, state: &o.state, noise: &noise, mask: &mask };
     let SampledChunks { actions: chunks, records } = policy.objective.sample_chunks(cfg, &call, rng)?;
     ensure!(records.len() == b, "the objective's sampler kept {} records for {b} observations", records.len());
-    Ok(ChunkDecision { inputs: ModelInput::rows(&o)?, chunks, values, records })
+    let prefixes = match policy.keep_prefix {
+        Some(k) => m.conditioning_rows(&cache, k.dtype)?.map(|rows| rows.into_iter().map(Some).collect()),
+        None => None,
+    };
+    let prefixes = prefixes.unwrap_or_else(|| vec![None; b]);
+    Ok(ChunkDecision { inputs: ModelInput::rows(&o)?, chunks, values, records, prefixes })
 }
 
 /// Runs `cfg.episodes_per_env` rounds of one episode per environment; `next_episode` gives each reset's
@@ -157,6 +178,10 @@ pub fn collect(
     let dims = env.action_dim();
     let mut samples: Vec<ChunkSample> = Vec::new();
     let mut episodes = Vec::new();
+    // The kept prefixes' bytes so far, against the budget.
+    let mut keep = policy.keep_prefix;
+    let row_bytes = keep.map_or(0, |k| policy.model.conditioning_row_bytes(k.dtype) as u64);
+    let mut kept_bytes = 0u64;
     for _round in 0..cfg.episodes_per_env {
         let ids: Vec<Option<u64>> = (0..n).map(|_| next_episode()).collect();
         let resets: Vec<(usize, u64)> = ids.iter().enumerate().filter_map(|(i, id)| id.map(|id| (i, id))).collect();
@@ -214,6 +239,7 @@ pub fn collect(
                     input: std::mem::take(&mut d.inputs[j]),
                     actions: chunks[j].clone(),
                     record: std::mem::take(&mut d.records[j]),
+                    prefix: if keep.is_some() { d.prefixes[j].take() } else { None },
                     value: d.values[j],
                     reward: reward[j],
                     terminated,
@@ -222,6 +248,16 @@ pub fn collect(
                     advantage: 0.0,
                     ret: 0.0,
                 });
+                if samples.last().is_some_and(|s| s.prefix.is_some()) {
+                    kept_bytes += row_bytes;
+                    if keep.is_some_and(|k| k.budget_bytes.is_some_and(|b| kept_bytes > b)) {
+                        // Over the budget: let every kept row go; this iteration's update recomputes.
+                        keep = None;
+                        for s in samples.iter_mut() {
+                            s.prefix = None;
+                        }
+                    }
+                }
                 if truncated {
                     truncated_last.push((samples.len() - 1, obs[i].clone()));
                 }

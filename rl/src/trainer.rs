@@ -4,12 +4,12 @@
 
 use crate::algorithm::{objective, CheckedRlConfig, MicroBatch, Models, PolicyLoss, UpdateState};
 use crate::critic::{value_loss, ValueHead};
-use crate::flow_policy::{FlowPolicy, PolicyArchitecture};
+use crate::flow_policy::{Conditioning, FlowPolicy, PolicyArchitecture};
 use crate::gae::{explained_variance, normalize};
 use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
 use crate::pi_rl::NoiseHead;
 use crate::ppo::RatioStats;
-use crate::rollout::{collect, compute_advantages, ChunkSample, Policy};
+use crate::rollout::{collect, compute_advantages, ChunkSample, KeepPrefix, Policy};
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
@@ -25,6 +25,16 @@ pub use crate::metrics::Metrics;
 
 /// A named scalar of a micro-batch, averaged over the iteration.
 type Metric = (String, f64);
+
+/// What `Trainer::prefix_plan` decided for an iteration's prefixes.
+pub struct PrefixPlan {
+    /// `Some`: the rollout keeps each sample's prefix (within the budget); `None`: the update recomputes.
+    pub keep: Option<KeepPrefix>,
+    /// The decision in words, for the run's first lines and `info`.
+    pub why: String,
+    /// Bytes one chunk sample's kept prefix takes (0: the policy keeps none).
+    pub row_bytes: usize,
+}
 
 /// One iteration's rollout, advantages filled in, ready for the update.
 pub struct Rollout {
@@ -183,7 +193,56 @@ impl Trainer {
     /// θ with its heads, as a rollout calls it.
     pub fn policy<'a>(&'a self, io: &'a PolicyIo) -> Policy<'a> {
         let value_head = self.cfg.uses_critic().then_some(&self.value_head);
-        Policy { model: self.model.as_ref(), io, value_head, noise_head: self.noise_head.as_ref(), objective: objective(self.cfg.algorithm) }
+        let keep_prefix = self.prefix_plan().keep;
+        Policy { model: self.model.as_ref(), io, value_head, noise_head: self.noise_head.as_ref(), objective: objective(self.cfg.algorithm), keep_prefix }
+    }
+
+    /// Whether this iteration's rollout keeps each sample's prefix for the update (`rl.update.prefix_cache`),
+    /// and why: only where that is exact — the prefix frozen for the whole iteration (expert scope, LoRA on the
+    /// action expert only), so θ, θ_old and θ_ref all have the rollout's — and, under `auto`, within
+    /// `prefix_cache_budget` of the memory free now (MemAvailable, capped by `ROBOFFT_MEMORY_GIB`).
+    pub fn prefix_plan(&self) -> PrefixPlan {
+        use crate::config::PrefixCacheMode;
+        let u = &self.cfg.update;
+        let dtype = u.prefix_cache_dtype.dtype();
+        let row = self.model.conditioning_row_bytes(dtype);
+        let mb = row as f64 / 1e6;
+        let plan = |keep, why: String| PrefixPlan { keep, why, row_bytes: row };
+        if u.prefix_cache == PrefixCacheMode::Recompute {
+            return plan(None, "recomputed for every micro-batch (rl.update.prefix_cache = \"recompute\")".into());
+        }
+        if self.cfg.prefix_trains() {
+            return plan(
+                None,
+                format!(
+                    "recomputed for every micro-batch: train_scope = \"{}\" trains the prefix, so each step's θ needs its own",
+                    self.cfg.train_scope.name()
+                ),
+            );
+        }
+        if row == 0 {
+            return plan(None, "recomputed for every micro-batch: this policy keeps no conditioning rows".into());
+        }
+        match u.prefix_cache {
+            PrefixCacheMode::Reuse => plan(
+                Some(KeepPrefix { dtype, budget_bytes: None }),
+                format!("reused from the rollout ({mb:.1} MB per chunk sample, {dtype:?}; rl.update.prefix_cache = \"reuse\")"),
+            ),
+            _ => match robofft_model::config::available_memory_gib() {
+                Some(gib) => {
+                    let budget = gib * f64::from(1u32 << 30) * u.prefix_cache_budget;
+                    plan(
+                        Some(KeepPrefix { dtype, budget_bytes: Some(budget as u64) }),
+                        format!(
+                            "reused from the rollout while the kept caches fit {:.1} GB ({} of the {gib:.1} GiB free; {mb:.1} MB per chunk sample, {dtype:?}), else recomputed",
+                            budget / 1e9,
+                            u.prefix_cache_budget
+                        ),
+                    )
+                }
+                None => plan(None, "recomputed for every micro-batch: the free memory is unknown (no MemAvailable), so auto keeps nothing".into()),
+            },
+        }
     }
 
     /// One RL iteration: rollout and advantages, then the update epochs. Returns the iteration's metrics.
@@ -233,6 +292,7 @@ impl Trainer {
         metrics.insert(key::ENV_EPISODES.into(), episodes.len() as f64);
         metrics.insert(key::ENV_INFRA_FAILURES.into(), (episodes.len() - counted.len()) as f64);
         metrics.insert(key::ENV_CHUNK_SAMPLES.into(), samples.len() as f64);
+        metrics.insert(key::PREFIX_REUSED.into(), f64::from(!samples.is_empty() && samples.iter().all(|s| s.prefix.is_some())));
 
         if cfg.uses_critic() {
             // GAE over chunk steps, advantages normalised over the batch.
@@ -379,8 +439,13 @@ impl Trainer {
             theta_is_old,
             prefix_trains: cfg.prefix_trains(),
         };
-        // With the VLM frozen the prefix is the same for θ, θ_old and θ_ref: computed once, without a graph.
-        let cache = models.theta_cache(&mb.obs)?;
+        // With the VLM frozen the prefix is the same for θ, θ_old and θ_ref: the rollout's, when it kept it
+        // (`prefix_plan`), else computed once per micro-batch, without a graph.
+        let kept: Option<Vec<&Conditioning>> = batch.iter().map(|s| s.prefix.as_ref()).collect();
+        let cache = match kept {
+            Some(rows) if !models.prefix_trains => m.stack_conditioning(&rows)?,
+            _ => models.theta_cache(&mb.obs)?,
+        };
         let PolicyLoss { loss: policy_loss, stats, mut extra } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, state, &mut self.rng)?;
         extra.push((key::POLICY_LOSS.into(), robofft_model::host::scalar(&policy_loss)?));
         if !cfg.uses_critic() {

@@ -131,6 +131,8 @@ impl Run {
         );
         let envs = robofft_libero_bridge::make_env(&cfg.env, cfg.rl.rollout.num_envs, start.cfg(), cfg.eval.videos > 0)?;
         let mut trainer = Trainer::new(cfg.rl.clone(), start.cfg(), start.params.clone(), &device)?;
+        // Decided again at every iteration's start (the free memory moves); this is the first decision.
+        println!("[finetune] prefix: {}", trainer.prefix_plan().why);
         let update_bar = crate::progress::steps_bar(0, "update");
         trainer.on_update_step = Some(Box::new(move |done, planned| {
             update_bar.set_length(planned as u64);

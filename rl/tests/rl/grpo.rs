@@ -43,6 +43,7 @@ fn chunk(env: usize, ends: Option<bool>) -> ChunkSample {
         input: Default::default(),
         actions: vec![],
         record: Default::default(),
+        prefix: None,
         value: 0.0,
         reward: ends.is_some_and(|s| s) as u8 as f32,
         terminated: ends.is_some_and(|s| s),

@@ -1,5 +1,6 @@
 //! RL core tests: the surrogate's identities and gradient, PPO clipping, GAE, the π_RL kernels against
-//! closed forms, the optimiser, the critic loss, GRPO's group-relative advantages, the MLP flow policy, and the built-in task.
+//! closed forms, the optimiser, the critic loss, GRPO's group-relative advantages, the MLP flow policy, the update's reuse of
+//! the rollout's prefix, and the built-in task.
 
 mod algorithms;
 mod arena;
@@ -10,4 +11,5 @@ mod loaded_policy;
 mod mlp;
 mod pi_rl;
 mod ppo;
+mod prefix_reuse;
 mod surrogate;
