@@ -307,7 +307,7 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
     enum Case {
         /// The trainer's objective: `theta_is_old` (first minibatch of an iteration), `frozen` (a later epoch
         /// of per-iteration draws: L_old and L_ref known).
-        Objective { rl: Box<RlConfig>, theta_is_old: bool, frozen: bool },
+        Objective { rl: Box<RlConfig>, theta_is_old: bool, frozen: bool, reuse: bool },
         /// Flow-Noise evaluated step by step (π_RL: one prefix; ReinFlow: the prefix per step).
         NoiseStepwise { prefix_per_step: bool },
         /// RoboFFT per iteration of `epochs` epochs with per-iteration draws: the mean of rows `first`
@@ -321,8 +321,11 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
         let b = args.batch;
         let noise_rl = bench.config(RlConfig::pi_rl_flow_noise());
         let mut cases: Vec<(String, Case)> = vec![
-            ("π_RL Flow-SDE   (1 step)".into(), Case::Objective { rl: Box::new(bench.config(RlConfig::pi_rl_flow_sde())), theta_is_old: false, frozen: false }),
-            ("Flow-Noise K=4, batched (robofft)".into(), Case::Objective { rl: Box::new(noise_rl.clone()), theta_is_old: false, frozen: false }),
+            (
+                "π_RL Flow-SDE   (1 step)".into(),
+                Case::Objective { rl: Box::new(bench.config(RlConfig::pi_rl_flow_sde())), theta_is_old: false, frozen: false, reuse: false },
+            ),
+            ("Flow-Noise K=4, batched (robofft)".into(), Case::Objective { rl: Box::new(noise_rl.clone()), theta_is_old: false, frozen: false, reuse: false }),
             ("Flow-Noise K=4, stepwise (π_RL)".into(), Case::NoiseStepwise { prefix_per_step: false }),
             ("Flow-Noise K=4, +prefix (ReinFlow)".into(), Case::NoiseStepwise { prefix_per_step: true }),
         ];
@@ -337,11 +340,43 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             let first = cases.len() + 1;
             cases.push((
                 format!("RoboFFT N_mc={n:<2} 1st mb (θ, θ_ref)"),
-                Case::Objective { rl: Box::new(per_epoch.clone()), theta_is_old: true, frozen: false },
+                Case::Objective { rl: Box::new(per_epoch.clone()), theta_is_old: true, frozen: false, reuse: false },
             ));
-            cases.push((format!("RoboFFT N_mc={n:<2} (θ, θ_old, θ_ref)"), Case::Objective { rl: Box::new(per_epoch), theta_is_old: false, frozen: false }));
-            cases.push((format!("RoboFFT N_mc={n:<2} epoch ≥ 2 (θ only)"), Case::Objective { rl: Box::new(rl), theta_is_old: false, frozen: true }));
+            cases.push((
+                format!("RoboFFT N_mc={n:<2} (θ, θ_old, θ_ref)"),
+                Case::Objective { rl: Box::new(per_epoch), theta_is_old: false, frozen: false, reuse: false },
+            ));
+            cases.push((
+                format!("RoboFFT N_mc={n:<2} epoch ≥ 2 (θ only)"),
+                Case::Objective { rl: Box::new(rl), theta_is_old: false, frozen: true, reuse: false },
+            ));
             cases.push((format!("RoboFFT N_mc={n:<2} per iteration, {epochs} ep"), Case::Amortised { first, later: first + 1 }));
+        }
+        // Every row again with the micro-batch's prefix read from the rollout's kept cache (`rl.update.prefix_cache`),
+        // where the scope keeps the prefix frozen; `reused[i]` is the row of case i with reuse.
+        let mut reused: Vec<(usize, usize)> = Vec::new();
+        if !(RlConfig { train_scope: scope, ..RlConfig::robofft_vla() }).prefix_trains() {
+            let n_before = cases.len();
+            for i in 0..n_before {
+                let again = match &cases[i].1 {
+                    Case::Objective { rl, theta_is_old, frozen, .. } => {
+                        Some(Case::Objective { rl: rl.clone(), theta_is_old: *theta_is_old, frozen: *frozen, reuse: true })
+                    }
+                    Case::Amortised { first, later } => {
+                        let at = |r: usize| reused.iter().find(|(s, _)| *s == r).map(|(_, t)| *t);
+                        match (at(*first), at(*later)) {
+                            (Some(f), Some(l)) => Some(Case::Amortised { first: f, later: l }),
+                            _ => None,
+                        }
+                    }
+                    Case::NoiseStepwise { .. } => None,
+                };
+                if let Some(c) = again {
+                    reused.push((i, cases.len()));
+                    let label = format!("{} ↺", cases[i].0);
+                    cases.push((label, c));
+                }
+            }
         }
         println!("\n[{name}]");
         // Every case twice: with the fused CPU kernels (split softmax, GELU) and with candle's composed ops.
@@ -352,13 +387,13 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
             robofft_model::kernels::set_enabled(fused);
             for (row, (_, case)) in cases.iter().enumerate() {
                 table[row].1[col] = match case {
-                    Case::Objective { rl, theta_is_old, frozen } => {
+                    Case::Objective { rl, theta_is_old, frozen, reuse } => {
                         // A later epoch: the first call keeps the frozen losses in the objective's state, the timed ones reuse them.
                         let mut state = if *frozen { Some(bench.update_state(rl, &mut rng)?) } else { None };
                         if let Some(s) = state.as_mut() {
-                            bench.step_with(rl, true, Some(s), &mut rng)?;
+                            bench.step_with(rl, true, Some(s), *reuse, &mut rng)?;
                         }
-                        median_secs(args.reps, device, || bench.step_with(rl, *theta_is_old, state.as_mut(), &mut rng))?
+                        median_secs(args.reps, device, || bench.step_with(rl, *theta_is_old, state.as_mut(), *reuse, &mut rng))?
                     }
                     Case::NoiseStepwise { prefix_per_step } => median_secs(args.reps, device, || bench.step_flow_noise_stepwise(&noise_rl, *prefix_per_step))?,
                     Case::Amortised { first, later } => (table[*first].1[col] + (epochs - 1) as f64 * table[*later].1[col]) / epochs as f64,
@@ -382,6 +417,17 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
         for (label, t) in &table {
             let ratios = |c: usize| base.iter().map(|r| format!("{:>6.2}", t[c] / r[c])).collect::<Vec<_>>().join(" ");
             println!("  {label:<40} {:>11.2} {}   {:>11.2} {}", t[0] * 1e3 / b as f64, ratios(0), t[1] * 1e3 / b as f64, ratios(1));
+        }
+        if !reused.is_empty() {
+            println!("  ↺: the prefix read from the rollout's kept cache (rl.update.prefix_cache), the row against the same row recomputing it:");
+            for &(src, row) in &reused {
+                println!(
+                    "    {:<40} reused / recomputed {:.3} (fused), {:.3} (composed)",
+                    cases[src].0,
+                    table[row].1[0] / table[src].1[0],
+                    table[row].1[1] / table[src].1[1]
+                );
+            }
         }
         println!("  (/Nb: robofft's batched Flow-Noise; /Nπ: stepwise as π_RL; /NRF: stepwise with the prefix per step as ReinFlow; per iteration = (epoch 1 + {} × epoch ≥ 2) / {epochs}, epoch 1 timed as its (θ, θ_old, θ_ref) minibatches)", epochs - 1);
         for (side, r) in [cfg.vision.image_size, 256].iter().zip(inputs) {
@@ -422,6 +468,14 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
                     per_iter / reinflow,
                     later / sde,
                     per_epoch / sde
+                );
+                // Reused (↺): the prefix term leaves every row of the update; the suffix rows stay.
+                let (later_r, per_iter_r, sde_r) = (3.0 * n * s, 3.0 * n * s + 2.0 * n * s / epochs as f64, 3.0 * s);
+                println!(
+                    "    RoboFFT N_mc={n:<2} ↺: per iteration {:.3}× of recomputed, epoch ≥ 2 {:.3}×; per iteration /SDE↺ {:.2}",
+                    per_iter_r / per_iter,
+                    later_r / later,
+                    per_iter_r / sde_r
                 );
             }
         }

@@ -396,11 +396,11 @@ pub fn update(presets: &str, scope: TrainScope, precision: Precision, n_mc: usiz
                 rl.surrogate.n_mc = n_mc;
                 let mut every = rl.clone();
                 every.surrogate.redraw = Redraw::PerEpoch;
-                let t_sde = timed(reps, device, || bench.step_with(&sde, false, None, &mut rng))?;
-                let t_all = timed(reps, device, || bench.step_with(&every, false, None, &mut rng))?;
+                let t_sde = timed(reps, device, || bench.step_with(&sde, false, None, false, &mut rng))?;
+                let t_all = timed(reps, device, || bench.step_with(&every, false, None, false, &mut rng))?;
                 let mut state = bench.update_state(&rl, &mut rng)?;
-                bench.step_with(&rl, true, Some(&mut state), &mut rng)?;
-                let t_theta = timed(reps, device, || bench.step_with(&rl, false, Some(&mut state), &mut rng))?;
+                bench.step_with(&rl, true, Some(&mut state), false, &mut rng)?;
+                let t_theta = timed(reps, device, || bench.step_with(&rl, false, Some(&mut state), false, &mut rng))?;
                 Ok([t_sde, t_all, t_theta])
             };
             match run() {

@@ -12,7 +12,7 @@ use robofft_model::{Observation, Params, Pi0, Pi0Config};
 use robofft_rl::algorithm::{objective, MicroBatch, Models, UpdateState};
 use robofft_rl::algorithms::{flow_noise::FlowNoiseSample, flow_sde::FlowSdeSample};
 use robofft_rl::config::{Algorithm, RlConfig, TrainScope};
-use robofft_rl::flow_policy::Conditioning;
+use robofft_rl::flow_policy::{Conditioning, FlowPolicy};
 use robofft_rl::pi_rl::{flow_noise_log_prob_stepwise, flow_noise_rollout, flow_sde_rollout, ChainSample, NoiseHead};
 use robofft_rl::ppo::{clipped_objective, ClipConfig};
 use robofft_rl::rollout::{executed_mask, SampleRecord};
@@ -32,6 +32,9 @@ pub struct UpdateBench {
     /// Each sample's record as the Flow-SDE and Flow-Noise objectives keep it from these rollouts.
     sde_records: Vec<SampleRecord>,
     noise_records: Vec<SampleRecord>,
+    /// The rollout's prefix cache, one row per chunk sample, as a rollout that keeps it hands it to the update
+    /// (`rl.update.prefix_cache`); `None` where the policy keeps none.
+    prefix_rows: Option<Vec<Conditioning>>,
     env_dims: usize,
 }
 
@@ -74,7 +77,8 @@ impl UpdateBench {
         let noise_chain = flow_noise_rollout(&model, &head, &cache, &obs.state, &noise, BENCH_DENOISE_STEPS, &mask, rng)?;
         let advantages = gaussian(rng, &[batch], device)?;
         let (sde_records, noise_records) = (FlowSdeSample::records(&sde)?, FlowNoiseSample::records(&noise_chain)?);
-        Ok(Self { model, reference, head, scope, obs, actions: noise, advantages, noise_chain, sde_records, noise_records, env_dims })
+        let prefix_rows = model.conditioning_rows(&cache, candle_core::DType::F32)?;
+        Ok(Self { model, reference, head, scope, obs, actions: noise, advantages, noise_chain, sde_records, noise_records, prefix_rows, env_dims })
     }
 
     /// `rl` with the benchmark's shape: 5 executed steps, K = 4 chains, this scope.
@@ -88,12 +92,14 @@ impl UpdateBench {
     /// One forward + backward of `rl`'s policy loss through the trainer's objective. `theta_is_old`: θ has
     /// not moved yet in the iteration, so no separate θ_old pass.
     pub fn step(&self, rl: &RlConfig, theta_is_old: bool, rng: &mut StdRng) -> Result<()> {
-        self.step_with(rl, theta_is_old, None, rng)
+        self.step_with(rl, theta_is_old, None, false, rng)
     }
 
     /// `step` within an update whose objective state `state` carries over calls (a later epoch of per-iteration
     /// draws: the first call keeps L_old / L_ref, the later ones pay θ's pass only); `None`: a fresh update.
-    pub fn step_with(&self, rl: &RlConfig, theta_is_old: bool, state: Option<&mut UpdateState>, rng: &mut StdRng) -> Result<()> {
+    /// `reuse_prefix`: the micro-batch's prefix is the rollout's kept rows, stacked (as the trainer does under
+    /// `rl.update.prefix_cache` where the prefix is frozen), instead of computed again.
+    pub fn step_with(&self, rl: &RlConfig, theta_is_old: bool, state: Option<&mut UpdateState>, reuse_prefix: bool, rng: &mut StdRng) -> Result<()> {
         let mut fresh;
         let state = match state {
             Some(s) => s,
@@ -125,8 +131,12 @@ impl UpdateBench {
             theta_is_old,
             prefix_trains: rl.prefix_trains(),
         };
-        // A frozen prefix once, without a graph; a training one (full, LoRA on the prefix) keeps θ's graph.
-        let cache = models.theta_cache(&mb.obs)?;
+        // A frozen prefix once, without a graph (or the rollout's, kept); a training one (full, LoRA on the
+        // prefix) keeps θ's graph.
+        let cache = match (&self.prefix_rows, reuse_prefix && !rl.prefix_trains()) {
+            (Some(rows), true) => self.model.stack_conditioning(&rows.iter().collect::<Vec<_>>())?,
+            _ => models.theta_cache(&mb.obs)?,
+        };
         let pl = objective(rl.algorithm).policy_loss(rl, &models, &cache, &mb, state, rng)?;
         pl.loss.backward()?;
         Ok(())
