@@ -4,7 +4,8 @@
 //! The estimate is a floor, not a ceiling: it counts what must be resident — the weights, each trainable
 //! tensor's master, θ_old copy, gradient and two AdamW moments (20 B per trainable parameter, the value and
 //! noise heads likewise), the rollout buffer (each chunk sample's model-input images, f32 at the model's resolution, its actions, chain
-//! states and Monte-Carlo draws, at least one chunk per episode), and the larger of the rollout's batched
+//! states and Monte-Carlo draws, and its prefix KV cache under `rl.update.prefix_cache = "reuse"`, at least one
+//! chunk per episode), and the larger of the rollout's batched
 //! inference (`Pi0Config::inference_bytes_per_observation` per environment) and one micro-batch of the update
 //! (its prefixes, and its `micro_batch × n_mc` suffix rows at the activation count of each layer × 2.0, what
 //! candle keeps per saved float: 1.58 measured at `mid`, about 2.2 at `tiny`; see BENCHMARKS.md "Memory").
@@ -14,7 +15,7 @@
 //! a run it refuses cannot fit. Refusing only what surely does not fit is the point: it must never stop a
 //! run that works today.
 
-use crate::config::{Algorithm, RlConfig, RolloutSampler, TrainScope};
+use crate::config::{Algorithm, PrefixCacheMode, RlConfig, TrainScope};
 use robofft_model::config::{available_memory_gib, gib, largest_fitting, GemmaConfig};
 use robofft_model::Pi0Config;
 
@@ -76,16 +77,27 @@ pub fn estimate(cfg: &RlConfig, model: &Pi0Config, frozen_bytes_per_param: f64, 
     let width = model.action_expert.width;
     let noise_head = if cfg.algorithm == Algorithm::FlowNoise { mlp_params(width, &[width, width]) + f(width) * f(model.action_dim) } else { 0.0 };
     let (h, a, k) = (f(model.action_horizon), f(model.action_dim), f(cfg.rollout.denoise_steps));
-    let chain_states = match cfg.rollout.sampler {
-        RolloutSampler::FlowSde { .. } => 2.0,
-        RolloutSampler::FlowNoise => k + 1.0,
-        RolloutSampler::Ode | RolloutSampler::Sde { .. } => 0.0,
+    // The chain states an objective keeps per sample (its `SampleRecord`): Flow-SDE x_k*, x_k*+1; Flow-Noise the
+    // whole chain; the surrogate objectives none, whatever their exploration sampler.
+    let chain_states = match cfg.algorithm {
+        Algorithm::FlowSde => 2.0,
+        Algorithm::FlowNoise => k + 1.0,
+        Algorithm::Robofft | Algorithm::Fpo | Algorithm::Drwr => 0.0,
     };
     let image = model.vision.image_size as f64;
     // A sample keeps its pre-processed model input (`inputs.rs`): every camera slot's image in f32.
+    // `rl.update.prefix_cache = "reuse"` keeps each sample's prefix KV cache (`auto` keeps it only within its
+    // budget of the free memory, so it never makes a run fit less).
+    let g = &model.paligemma;
+    let kept_prefix = if cfg.update.prefix_cache == PrefixCacheMode::Reuse && !cfg.prefix_trains() {
+        2.0 * f(g.depth) * f(g.num_kv_heads) * f(model.prefix_len()) * f(g.head_dim) * f(cfg.update.prefix_cache_dtype.dtype().size_in_bytes())
+    } else {
+        0.0
+    };
     let per_sample = 4.0 * f(model.num_cameras) * 3.0 * image * image
         + 4.0 * (f(model.state_dim) + h * a * (1.0 + chain_states))
         + 4.0 * f(cfg.surrogate.n_mc) * (h * a + 3.0)
+        + kept_prefix
         + 256.0;
     let episodes = f(cfg.rollout.num_envs) * f(cfg.rollout.episodes_per_env);
     let samples = episodes * f(chunks_per_episode.max(1));
