@@ -5,6 +5,10 @@
 //! Vision and language both matter: colours and slots are reshuffled every episode.
 //!
 //! It runs in microseconds per step, so learning can be shown in CI where real LIBERO (≈4 steps/s) cannot.
+//!
+//! The state-only variant (`ArenaObservation::State`, for state-input policies) plays the same episodes but
+//! observes no image: its state lists the agent, each target's position and colour, and which of the three
+//! listed targets the instruction names (a one-hot over them).
 
 use crate::{EnvObservation, StepOutcome, VecEnv};
 use rand::seq::SliceRandom;
@@ -24,11 +28,31 @@ pub struct ArenaConfig {
     /// Largest displacement per step along each axis.
     pub max_step: f32,
     pub reach_radius: f32,
+    pub observation: ArenaObservation,
 }
+
+/// What an arena observation holds.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ArenaObservation {
+    /// The rendered image, the instruction as a prompt, the agent's position as the state.
+    #[default]
+    Image,
+    /// No image: the state is [`STATE_DIM`] numbers (agent position; per target its position and a one-hot
+    /// of its colour; a one-hot over the three targets of the one the instruction names). The prompt is
+    /// still given, for records. The instruction names a target, not a colour: with the colour as a one-hot
+    /// the MLP flow policy has to learn to match colour to target, which behaviour cloning did in 10 000 steps
+    /// (96.5 % from full-speed demonstrations) but RoboFFT then lifted only 65 → 70–75 % in 60–80 iterations
+    /// (lr, α, N_mc, KL varied), against 68 → 92 % with this encoding (`results/mlp_state_arena`).
+    State,
+}
+
+/// Width of the state-only variant's state: agent (2) + 3 targets × (position 2 + colour one-hot 4) +
+/// the named target as a one-hot over the 3.
+pub const STATE_DIM: usize = 2 + 3 * (2 + COLOURS.len()) + 3;
 
 impl Default for ArenaConfig {
     fn default() -> Self {
-        Self { image_size: 56, num_cameras: 3, max_steps: 15, max_step: 0.15, reach_radius: 0.2 }
+        Self { image_size: 56, num_cameras: 3, max_steps: 15, max_step: 0.15, reach_radius: 0.2, observation: ArenaObservation::Image }
     }
 }
 
@@ -60,6 +84,19 @@ impl ArenaEpisode {
 
     pub fn prompt(&self) -> String {
         format!("reach the {} target", COLOURS[self.targets[self.goal].0].0)
+    }
+
+    /// The state-only variant's state ([`ArenaObservation::State`]).
+    pub fn full_state(&self) -> Vec<f32> {
+        let one_hot = |c: usize| (0..COLOURS.len()).map(move |i| (i == c) as u8 as f32);
+        let mut s = Vec::with_capacity(STATE_DIM);
+        s.extend(self.agent);
+        for &(colour, pos) in &self.targets {
+            s.extend(pos);
+            s.extend(one_hot(colour));
+        }
+        s.extend((0..self.targets.len()).map(|k| (k == self.goal) as u8 as f32));
+        s
     }
 }
 
@@ -104,6 +141,9 @@ impl Arena {
 
     pub fn observe(&self, i: usize) -> EnvObservation {
         let ep = &self.episodes[i];
+        if self.cfg.observation == ArenaObservation::State {
+            return EnvObservation { images: vec![], image_masks: vec![], prompt: ep.prompt(), state: ep.full_state() };
+        }
         let s = self.cfg.image_size;
         let blank = RgbImage { height: s, width: s, data: vec![0; s * s * 3] };
         let mut images = vec![self.render(ep)];
@@ -158,6 +198,7 @@ impl VecEnv for Arena {
 /// A scripted but imperfect demonstrator: it always heads for the named target (so behaviour cloning can
 /// learn the grounding), with Gaussian noise, but in a `p_hesitant` fraction of its episodes it moves at
 /// `hesitant_speed` instead of the arena's full speed, and those episodes mostly run out of time.
+#[derive(Debug, Clone)]
 pub struct Demonstrator {
     pub p_hesitant: f64,
     pub hesitant_speed: f32,

@@ -1,16 +1,18 @@
 //! The built-in arena as a run's environment: its training batch, and its held-out evaluation (episodes
 //! from `ARENA_EVAL_EPISODE_BASE` on, ODE sampling, `ARENA_EVAL_ENVS` envs at a time).
 
-use crate::arena::{Arena, ArenaConfig};
+use crate::arena::{Arena, ArenaConfig, ArenaObservation};
 use crate::evaluation::{run_episodes, Actor, EvalProtocol, EvalRequest, ARENA_EVAL_ENVS, ARENA_EVAL_EPISODE_BASE, EVAL_DENOISE_STEPS};
 use crate::report::EvalReport;
 use crate::{EpisodeRecord, RunEnv, VecEnv};
 use anyhow::Result;
 use rand::SeedableRng;
 
-/// The arena rendered at a model's image resolution, with its camera slots.
+/// The arena rendered at a model's image resolution, with its camera slots; for a model that reads no camera
+/// (a state-input policy), the state-only variant. The one place that picks the variant from the policy.
 pub fn arena_for_model(image_size: usize, num_cameras: usize) -> ArenaConfig {
-    ArenaConfig { image_size, num_cameras, ..Default::default() }
+    let observation = if num_cameras == 0 { ArenaObservation::State } else { ArenaObservation::Image };
+    ArenaConfig { image_size, num_cameras, observation, ..Default::default() }
 }
 
 pub struct ArenaRun {

@@ -8,6 +8,7 @@ use crate::libero_env::{LiberoConfig, LiberoEnv};
 use crate::libero_eval::evaluate_libero;
 use crate::suite::{StepLimit, Suite};
 use anyhow::{bail, Context, Result};
+use robofft_env::arena::ArenaObservation;
 use robofft_env::arena_run::{arena_for_model, ArenaRun};
 use robofft_env::evaluation::{Actor, EvalProtocol, EvalRequest, EVAL_DENOISE_STEPS, LIBERO_EVAL_SEED, LIBERO_TRIALS};
 use robofft_env::report::EvalReport;
@@ -49,6 +50,10 @@ pub struct EnvSection {
     /// No shadows/reflections/MSAA: for smoke tests only.
     #[serde(default)]
     pub fast_render: bool,
+    /// Arena only: "image" (rendered image + prompt, the default) or "state" (the state-only variant for
+    /// state-input policies: agent and target positions, target colours and the instruction as one-hots).
+    #[serde(default)]
+    pub observation: Option<String>,
 }
 
 fn one() -> usize {
@@ -87,8 +92,21 @@ impl EnvSection {
         }
     }
 
+    /// `env.observation`, checked: the arena's variant.
+    pub fn observation(&self) -> Result<ArenaObservation> {
+        match self.observation.as_deref() {
+            None | Some("image") => Ok(ArenaObservation::Image),
+            Some("state") => Ok(ArenaObservation::State),
+            Some(v) => bail!("env.observation = \"{v}\" is not an arena observation (valid: \"image\", \"state\")"),
+        }
+    }
+
     /// The section's checks against the rest of the run config, before any work.
     pub fn validate(&self, run: &RunFacts) -> Result<()> {
+        if self.observation.is_some() && self.kind != EnvKind::Arena {
+            bail!("env.observation applies to env.kind = \"arena\" only");
+        }
+        self.observation()?;
         match self.kind {
             EnvKind::Libero => {
                 let suite = self.suite()?;
@@ -138,8 +156,26 @@ impl EnvSection {
 /// frames of evaluation episodes when `record_frames` (videos). One pool of workers serves the run's
 /// rollouts and its evaluations.
 pub fn make_env(section: &EnvSection, num_envs: usize, model: &Pi0Config, record_frames: bool) -> Result<Box<dyn RunEnv>> {
+    make_env_for(section, num_envs, (model.num_cameras, model.vision.image_size), record_frames)
+}
+
+/// [`make_env`] for a policy that reads `cameras` = (camera slots, image side); a state-input policy reads
+/// (0, 0) and takes the arena's state-only variant, which must then be the section's `env.observation`.
+pub fn make_env_for(section: &EnvSection, num_envs: usize, cameras: (usize, usize), record_frames: bool) -> Result<Box<dyn RunEnv>> {
+    let (num_cameras, image_size) = cameras;
     Ok(match section.kind {
-        EnvKind::Arena => Box::new(ArenaRun::new(arena_for_model(model.vision.image_size, model.num_cameras), num_envs)),
+        EnvKind::Arena => {
+            let cfg = arena_for_model(image_size, num_cameras);
+            let asked = section.observation()?;
+            if asked != cfg.observation {
+                bail!(
+                    "env.observation = \"{}\" does not fit the policy, which reads {num_cameras} camera images (set env.observation = \"{}\")",
+                    section.observation.as_deref().unwrap_or("image"),
+                    if num_cameras == 0 { "state" } else { "image" }
+                );
+            }
+            Box::new(ArenaRun::new(cfg, num_envs))
+        }
         EnvKind::Libero => Box::new(LiberoRun {
             train_tasks: section.tasks.clone(),
             env: LiberoEnv::new(LiberoConfig {
@@ -150,7 +186,7 @@ pub fn make_env(section: &EnvSection, num_envs: usize, model: &Pi0Config, record
                 step_limit: section.step_limit()?,
                 num_steps_wait: section.num_steps_wait,
                 fast_render: section.fast_render,
-                num_cameras: model.num_cameras,
+                num_cameras,
                 record_frames,
                 ..Default::default()
             })?,

@@ -27,7 +27,7 @@ pub mod suite;
 pub mod venv;
 pub mod worker;
 
-pub use factory::{make_env, EnvKind, EnvSection};
+pub use factory::{make_env, make_env_for, EnvKind, EnvSection};
 pub use libero_env::{libero_venv, EvalSession, EvalSettings, LiberoConfig, LiberoEnv, LiberoEpisode, TaskInfo};
 pub use libero_eval::evaluate_libero;
 pub use suite::{StepLimit, Suite};

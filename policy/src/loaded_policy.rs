@@ -33,7 +33,13 @@ pub struct LoadedPolicy {
 
 impl LoadedPolicy {
     pub fn cfg(&self) -> &Pi0Config {
-        &self.io.cfg
+        &self.pi0_reads().cfg
+    }
+
+    /// The bundle's π0 inputs: every constructor below builds its I/O with `PolicyIo::new` (a bundle is π0's;
+    /// a state-input policy keeps a bare `PolicyIo::state_only` beside its weights, not a `LoadedPolicy`).
+    fn pi0_reads(&self) -> &crate::policy_io::Pi0Reads {
+        self.io.pi0().expect("a LoadedPolicy's I/O is π0's (PolicyIo::new)")
     }
 
     /// A checkpoint directory (robofft, lerobot or openpi-converted): weights, tokenizer, norm stats.
@@ -128,8 +134,9 @@ impl LoadedPolicy {
         let fresh = tensors.len() - kept;
         let source = format!("{} carried into {} ({kept} tensors kept, {fresh} fresh)", self.source, cfg.variant_name());
         let io_report = format!("tokenizer kept; norm stats replaced; normalisation {}, absolute actions", NormMode::default_for(&cfg).name());
+        let crate::policy_io::ModelReads::Pi0(reads) = self.io.reads else { anyhow::bail!("only a π0 bundle carries over into another π0 variant") };
         let policy =
-            Self { params: Params::new(tensors), io: PolicyIo::new(cfg, self.io.tokenizer, norm), source, io_report, base_weights: None, overlaid: vec![] };
+            Self { params: Params::new(tensors), io: PolicyIo::new(cfg, reads.tokenizer, norm), source, io_report, base_weights: None, overlaid: vec![] };
         Ok((policy, kept, fresh))
     }
 
@@ -182,7 +189,7 @@ impl LoadedPolicy {
                 weights,
                 layout,
                 dtype,
-                tokenizer: Some((self.io.tokenizer.file_name(), self.io.tokenizer.file_bytes())),
+                tokenizer: Some((self.pi0_reads().tokenizer.file_name(), self.pi0_reads().tokenizer.file_bytes())),
                 conventions: Some(conventions_out(&settings, &bytes, self.cfg())),
                 norm_stats: Some(&self.io.norm),
                 asset_id,

@@ -1,10 +1,11 @@
-//! The policy's side of the environment boundary: environment observations → π0 / π0.5 inputs (images
-//! resized and scaled to [−1, 1], prompt tokens — with π0.5's discrete state in them when the model takes it
-//! — normalised padded state), and model-space action chunks →
-//! environment actions (unnormalised, cut to the environment's action width and executed steps).
+//! The policy's side of the environment boundary: environment observations → model inputs, and model-space
+//! action chunks → environment actions (unnormalised, cut to the environment's action width and executed
+//! steps). π0 / π0.5 read images resized and scaled to [−1, 1], prompt tokens (with π0.5's discrete state in
+//! them when the model takes it) and the normalised padded state; a state-input policy (the MLP flow policy)
+//! reads the normalised padded state only. `ModelReads` is the one place that tells the two apart.
 
 use anyhow::{ensure, Result};
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use robofft_env::EnvObservation;
 use robofft_model::norm_stats::{delta_to_absolute, NormMode, NormStats};
 use robofft_model::preprocess::to_model_input;
@@ -14,25 +15,35 @@ use std::collections::HashMap;
 use std::sync::Mutex;
 
 pub struct PolicyIo {
-    pub cfg: Pi0Config,
-    pub tokenizer: PromptTokenizer,
+    /// What the model reads of an observation.
+    pub reads: ModelReads,
     pub norm: NormStats,
-    /// z-score for π0 (openpi's default), quantile for π0.5.
+    /// z-score for π0 (openpi's default) and state-input policies, quantile for π0.5.
     pub norm_mode: NormMode,
     /// Action dims the model makes relative to the state (openpi's `extra_delta_transform`); empty = none.
     pub delta_action_mask: Vec<bool>,
+}
+
+/// What a model reads of an observation.
+pub enum ModelReads {
+    /// π0 / π0.5: the camera images, the tokenised prompt and the state.
+    Pi0(Box<Pi0Reads>),
+    /// A state-input policy: the state only, normalised and zero-padded to `state_dim`; its observation batch
+    /// has no camera and no token (zero-width image and token tensors). Actions are `action_dim` wide.
+    State { state_dim: usize, action_dim: usize },
+}
+
+/// π0's inputs: its architecture (image side, cameras, prompt length) and prompt tokenizer.
+pub struct Pi0Reads {
+    pub cfg: Pi0Config,
+    pub tokenizer: PromptTokenizer,
     prompt_cache: Mutex<HashMap<String, PromptTokens>>,
 }
 
 /// A prompt's token ids and the mask of its real tokens, at the model's prompt length.
 type PromptTokens = (Vec<u32>, Vec<bool>);
 
-impl PolicyIo {
-    pub fn new(cfg: Pi0Config, tokenizer: PromptTokenizer, norm: NormStats) -> Self {
-        let norm_mode = NormMode::default_for(&cfg);
-        Self { cfg, tokenizer, norm, norm_mode, delta_action_mask: vec![], prompt_cache: Mutex::new(HashMap::new()) }
-    }
-
+impl Pi0Reads {
     /// The prompt's tokens; π0.5 with `discrete_state_input` writes the normalised (unpadded) state into it,
     /// so those prompts are not cached.
     fn tokens(&self, prompt: &str, normalized_state: &[f32]) -> Result<(Vec<u32>, Vec<bool>)> {
@@ -67,7 +78,7 @@ impl PolicyIo {
         Ok(())
     }
 
-    pub fn observation(&self, batch: &[&EnvObservation], device: &Device) -> Result<Observation> {
+    fn observation(&self, norm: &NormStats, norm_mode: NormMode, batch: &[&EnvObservation], device: &Device) -> Result<Observation> {
         let cfg = &self.cfg;
         let s = cfg.vision.image_size;
         let b = batch.len();
@@ -82,7 +93,7 @@ impl PolicyIo {
                 images.extend(to_model_input(img, s));
             }
             image_masks.push(o.image_masks.clone());
-            let mut normalized = self.norm.state.normalize_padded(&o.state, cfg.state_dim, self.norm_mode)?;
+            let mut normalized = norm.state.normalize_padded(&o.state, cfg.state_dim, norm_mode)?;
             let (ids, mask) = self.tokens(&o.prompt, &normalized[..o.state.len()])?;
             tokens.extend(ids);
             token_masks.push(mask);
@@ -94,6 +105,65 @@ impl PolicyIo {
             tokens: Tensor::from_vec(tokens, (b, cfg.max_token_len), device)?,
             token_masks,
             state: Tensor::from_vec(state, (b, cfg.state_dim), device)?,
+        })
+    }
+}
+
+impl PolicyIo {
+    /// π0 / π0.5's I/O: images, prompt tokens and state.
+    pub fn new(cfg: Pi0Config, tokenizer: PromptTokenizer, norm: NormStats) -> Self {
+        let norm_mode = NormMode::default_for(&cfg);
+        Self {
+            reads: ModelReads::Pi0(Box::new(Pi0Reads { cfg, tokenizer, prompt_cache: Mutex::new(HashMap::new()) })),
+            norm,
+            norm_mode,
+            delta_action_mask: vec![],
+        }
+    }
+
+    /// A state-input policy's I/O: the state z-scored with `norm` and padded to `state_dim`, actions
+    /// `action_dim` wide (absolute).
+    pub fn state_only(state_dim: usize, action_dim: usize, norm: NormStats) -> Self {
+        Self { reads: ModelReads::State { state_dim, action_dim }, norm, norm_mode: NormMode::Zscore, delta_action_mask: vec![] }
+    }
+
+    /// π0's inputs; `None` for a state-input policy.
+    pub fn pi0(&self) -> Option<&Pi0Reads> {
+        match &self.reads {
+            ModelReads::Pi0(p) => Some(p),
+            ModelReads::State { .. } => None,
+        }
+    }
+
+    /// The model's (padded) action width.
+    pub fn action_dim(&self) -> usize {
+        match &self.reads {
+            ModelReads::Pi0(p) => p.cfg.action_dim,
+            ModelReads::State { action_dim, .. } => *action_dim,
+        }
+    }
+
+    pub fn observation(&self, batch: &[&EnvObservation], device: &Device) -> Result<Observation> {
+        let state_dim = match &self.reads {
+            ModelReads::Pi0(p) => return p.observation(&self.norm, self.norm_mode, batch, device),
+            ModelReads::State { state_dim, .. } => *state_dim,
+        };
+        let b = batch.len();
+        let mut state = Vec::with_capacity(b * state_dim);
+        for o in batch {
+            ensure!(
+                o.images.is_empty(),
+                "the environment gives {} camera images, but this policy reads only the state (use the arena's state-only variant, env.observation = \"state\")",
+                o.images.len()
+            );
+            state.extend(self.norm.state.normalize_padded(&o.state, state_dim, self.norm_mode)?);
+        }
+        Ok(Observation {
+            images: Tensor::zeros((b, 0, 3, 0, 0), DType::F32, device)?,
+            image_masks: vec![vec![]; b],
+            tokens: Tensor::zeros((b, 0), DType::U32, device)?,
+            token_masks: vec![vec![]; b],
+            state: Tensor::from_vec(state, (b, state_dim), device)?,
         })
     }
 
@@ -134,6 +204,6 @@ impl PolicyIo {
                 a[i] -= state[i];
             }
         }
-        Ok(self.norm.actions.normalize_padded(&a, self.cfg.action_dim, self.norm_mode)?)
+        Ok(self.norm.actions.normalize_padded(&a, self.action_dim(), self.norm_mode)?)
     }
 }

@@ -11,10 +11,11 @@
 //! One RL run per test, so that libtest's two threads share them evenly on 2 cores (tests start in name order).
 
 use candle_core::Device;
-use robofft_env::arena::Demonstrator;
+use robofft_env::arena::{ArenaObservation, Demonstrator};
+use robofft_env::arena_run::{arena_for_model, ArenaRun};
 use robofft_model::{Pi0, Pi0Config};
 use robofft_policy::loaded_policy::LoadedPolicy;
-use robofft_rl::builtin::{eval_success, finetune_builtin, pretrain_builtin};
+use robofft_rl::builtin::{eval_success, finetune_builtin, pretrain_builtin, run_state_arena, StateArenaJob};
 use robofft_rl::pretrain::PretrainConfig;
 use robofft_rl::RlConfig;
 use std::path::Path;
@@ -146,3 +147,27 @@ fn robofft_lifts_the_tiny_pi05_from_its_bc_start() {
 }
 
 const BC_START_PI05: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc_pi05");
+
+/// The second policy family through the same pipeline: the state-input MLP flow policy behaviour-cloned from
+/// random weights on the state-only arena's dawdling demonstrations, then RoboFFT through the unchanged
+/// trainer, judged on held-out episodes by the evaluation protocol: `robofft quickstart --policy mlp`'s job
+/// (`StateArenaJob::default()`, figure in `results/mlp_state_arena`) for seed 0 with 200 evaluation episodes.
+#[test]
+fn robofft_lifts_the_mlp_flow_policy_on_the_state_only_arena() {
+    let t = std::time::Instant::now();
+    let job = StateArenaJob { eval_every: 20, eval_episodes: 200, ..StateArenaJob::default() };
+    let cfg = arena_for_model(0, 0);
+    assert_eq!(cfg.observation, ArenaObservation::State);
+    let mut env = ArenaRun::new(cfg, job.rl.rollout.num_envs);
+    let run = run_state_arena(&job, 0, &mut env, &Device::Cpu, &mut |p| {
+        println!("MLP state arena: iteration {:>3}, {:>6} env steps: {:.1}% held-out success", p.iteration, p.env_steps, p.success * 100.0)
+    })
+    .unwrap();
+    let (bc, rl) = (run.curve[0].success, run.curve.last().unwrap().success);
+    println!("MLP flow policy, state-only arena: BC {:.1}% → RoboFFT {:.1}% ({:.0}s)", bc * 100.0, rl * 100.0, t.elapsed().as_secs_f64());
+    // Chance is one target in three (33 %) even at full speed; BC measured 68 % here (the demonstrator dawdles
+    // in half its episodes). RoboFFT measured 92 % after 60 iterations; 15 points of lift is ~4 standard errors
+    // of a paired 200-episode difference, and well below the measured 24.
+    assert!(bc >= 0.5, "BC of the MLP should succeed well above chance (1/3): {bc}");
+    assert!(rl >= bc + 0.15, "RoboFFT did not lift the MLP clearly: {bc} → {rl}");
+}

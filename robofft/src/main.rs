@@ -59,7 +59,8 @@ enum Command {
     /// and one plot of held-out success against env steps and training seconds (`configs/study_*.toml`).
     Study(study::StudyArgs),
     /// The embedded default: finetune the compiled-in BC policy of the built-in task (`builtin:arena_bc`)
-    /// with RoboFFT, print the before/after success table and write the finetuned checkpoint.
+    /// with RoboFFT, print the before/after success table and write the finetuned checkpoint (`--policy mlp`:
+    /// the state-input MLP flow policy, BC then RoboFFT on the arena's state-only variant, with a figure).
     Quickstart(quickstart::QuickstartArgs),
     /// Finetune a policy with RL from a TOML config (`configs/*.toml`), or resume a run.
     Finetune(finetune::FinetuneArgs),

@@ -41,13 +41,20 @@ pub fn write_plots(rd: &RunDir) -> Result<()> {
         if series.is_empty() {
             continue;
         }
-        let path = dir.join(format!("{stem}.png"));
-        let tmp = dir.join(format!(".{stem}.tmp.png"));
-        // The drawing library opens its path as given: a link planted under the temp name is removed first.
-        let _ = std::fs::remove_file(&tmp);
-        draw(&tmp, title, &series).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-        std::fs::rename(&tmp, &path)?;
+        write_figure(&dir.join(format!("{stem}.png")), title, &series)?;
     }
+    Ok(())
+}
+
+/// One figure at `path` (a PNG): each series (name, points (environment steps, y)) as a line.
+pub fn write_figure(path: &std::path::Path, title: &str, series: &[(&str, Vec<(f64, f64)>)]) -> Result<()> {
+    register_font();
+    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
+    let tmp = path.with_file_name(format!(".{stem}.tmp.png"));
+    // The drawing library opens its path as given: a link planted under the temp name is removed first.
+    let _ = std::fs::remove_file(&tmp);
+    draw(&tmp, title, series).map_err(|e| anyhow!("{}: {e}", path.display()))?;
+    std::fs::rename(&tmp, path)?;
     Ok(())
 }
 

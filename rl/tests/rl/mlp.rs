@@ -2,10 +2,11 @@
 
 use super::algorithms::small;
 use super::common::*;
-use robofft_policy::loaded_policy::LoadedPolicy;
-use robofft_rl::builtin::arena_config;
+use robofft_env::arena::{ArenaObservation, COLOURS, STATE_DIM};
+use robofft_env::arena_run::arena_for_model;
+use robofft_rl::builtin::{mlp_for_state_arena, pretrain_state_policy};
 use robofft_rl::policies::mlp::{MlpFlowConfig, MlpFlowPolicy};
-use robofft_rl::pretrain::{collect_demos, pretrain, PretrainConfig};
+use robofft_rl::pretrain::PretrainConfig;
 use robofft_rl::trainer::Trainer;
 
 /// An MLP policy for the observations and actions of π0's `tiny` bundle (the arena at its resolution).
@@ -66,24 +67,54 @@ fn mlp_flow_policy_gradient_matches_finite_differences() -> R<()> {
     Ok(())
 }
 
-/// BC on the arena's demonstrations, then one iteration of every objective through the unchanged trainer,
-/// the arena's state as the observation: finite metrics and moved weights.
+/// The state-only arena plays the image arena's episodes (same draws for the same id) and observes them as
+/// numbers: the agent as the image arena's state, each target's position and colour, the named colour.
 #[test]
-fn every_objective_trains_the_mlp_flow_policy_on_the_arena_state() -> R<()> {
-    let tiny = Pi0Config::tiny();
-    let cfg = mlp_for(&tiny);
-    // The bundle's I/O (state normalisation and padding, action conventions) is the tiny π0's; the MLP reads
-    // only the state of each observation.
-    let io = LoadedPolicy::random(tiny.clone(), 3, None, &dev())?.io;
-    let demos = collect_demos(&arena_config(&tiny), &Demonstrator::default(), 4, 0, cfg.action_horizon, 0);
+fn the_state_only_arena_observes_the_image_arenas_episodes() -> R<()> {
+    let image = ArenaConfig::default();
+    let state = arena_for_model(0, 0);
+    assert_eq!((image.observation, state.observation), (ArenaObservation::Image, ArenaObservation::State));
+    let (mut a, mut b) = (Arena::new(image, 2), Arena::new(state, 2));
+    for id in [0u64, 7, 1 << 50] {
+        let (oa, ob) = (a.reset(0, id)?, b.reset(0, id)?);
+        let ep = ArenaEpisode::sample(id);
+        assert!(ob.images.is_empty() && ob.image_masks.is_empty() && !oa.images.is_empty());
+        assert_eq!((ob.state.len(), &ob.state[..2], &ob.prompt), (STATE_DIM, oa.state.as_slice(), &oa.prompt));
+        for (k, &(colour, pos)) in ep.targets.iter().enumerate() {
+            let at = &ob.state[2 + 6 * k..2 + 6 * (k + 1)];
+            assert_eq!(&at[..2], pos.as_slice());
+            assert_eq!(at[2..].iter().position(|&x| x == 1.0), Some(colour));
+        }
+        let named = ob.state[STATE_DIM - 3..].iter().position(|&x| x == 1.0).unwrap();
+        assert_eq!(named, ep.goal);
+        assert!(oa.prompt.contains(COLOURS[ep.targets[named].0].0), "{} names target {named}", oa.prompt);
+        // The same actions give the same outcomes and agent positions.
+        let (sa, sb) = (a.step(&[0], &[vec![0.1, -0.05]])?, b.step(&[0], &[vec![0.1, -0.05]])?);
+        assert_eq!((sa[0].1.success, sa[0].1.truncated, sa[0].0.state.as_slice()), (sb[0].1.success, sb[0].1.truncated, &sb[0].0.state[..2]));
+    }
+    Ok(())
+}
+
+/// BC on the state-only arena's demonstrations, then one iteration of every objective through the unchanged
+/// trainer with the state-only I/O: finite metrics and moved weights. The state-only I/O refuses an image
+/// observation with a message that names the state-only variant.
+#[test]
+fn every_objective_trains_the_mlp_flow_policy_on_the_state_only_arena() -> R<()> {
+    let cfg = MlpFlowConfig { width: 24, depth: 1, time_features: 8, ..mlp_for_state_arena() };
     let pcfg = PretrainConfig { steps: 20, batch_size: 8, lr: 3e-3, warmup: 2, seed: 0 };
-    let (params, curve) = pretrain(&cfg, cfg.random_params(3, &dev())?, &io, &demos, 2, &pcfg, &dev(), &|_, _| {})?;
+    let (policy, curve) = pretrain_state_policy(&cfg, &Demonstrator::default(), 4, &pcfg, &dev(), &|_, _| {})?;
     assert!(curve.iter().all(|l| l.is_finite()) && curve.len() == 20, "BC curve {curve:?}");
+    let (params, io) = (policy.params, policy.io);
+    let o = io.observation(&[&Arena::new(arena_for_model(0, 0), 1).observe(0)], &dev())?;
+    assert_eq!((o.state.dims(), o.images.dims(), o.tokens.dims()), (&[1, STATE_DIM][..], &[1, 0, 3, 0, 0][..], &[1, 0][..]));
+    let image_obs = Arena::new(ArenaConfig::default(), 1).observe(0);
+    let err = io.observation(&[&image_obs], &dev()).err().map(|e| e.to_string()).unwrap_or_default();
+    assert!(err.contains("env.observation = \"state\""), "{err}");
     for preset in ["robofft", "pi_rl_flow_sde", "pi_rl_flow_noise", "fpo", "drwr"] {
         let rl = small(preset);
         rl.validate()?;
         let before = params.snapshot()?.into_tensors();
-        let mut env = Arena::new(arena_config(&tiny), rl.rollout.num_envs);
+        let mut env = Arena::new(arena_for_model(0, 0), rl.rollout.num_envs);
         let mut trainer = Trainer::new(rl, &cfg, params.clone(), &dev())?;
         let m = trainer.iterate(&io, &mut env)?;
         assert!(m.values().all(|v| v.is_finite()), "{preset}: non-finite metrics {m:?}");
