@@ -42,7 +42,7 @@ pub enum ArenaObservation {
     /// still given, for records. The instruction names a target, not a colour: with the colour as a one-hot
     /// the MLP flow policy has to learn to match colour to target, which behaviour cloning did in 10 000 steps
     /// (96.5 % from full-speed demonstrations) but RoboFFT then lifted only 65 → 70–75 % in 60–80 iterations
-    /// (lr, α, N_mc, KL varied), against 68 → 92 % with this encoding (`results/mlp_state_arena`).
+    /// (lr, α, N_mc, KL varied), against 69 → 91.5 % with this encoding (seed 0, `rl/tests/learning.rs`).
     State,
 }
 

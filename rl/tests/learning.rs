@@ -165,9 +165,10 @@ fn robofft_lifts_the_mlp_flow_policy_on_the_state_only_arena() {
     .unwrap();
     let (bc, rl) = (run.curve[0].success, run.curve.last().unwrap().success);
     println!("MLP flow policy, state-only arena: BC {:.1}% → RoboFFT {:.1}% ({:.0}s)", bc * 100.0, rl * 100.0, t.elapsed().as_secs_f64());
-    // Chance is one target in three (33 %) even at full speed; BC measured 68 % here (the demonstrator dawdles
-    // in half its episodes). RoboFFT measured 92 % after 60 iterations; 15 points of lift is ~4 standard errors
-    // of a paired 200-episode difference, and well below the measured 24.
+    // Chance is one target in three (33 %) even at full speed; BC measured 69.0 % here (the demonstrator dawdles
+    // in half its episodes), 66.7–75.0 % over seeds 0–2 on 300 episodes (`results/mlp_state_arena`). RoboFFT
+    // measured 91.5 % after 60 iterations (lift 22.5; 17.3–25.3 over the seeds): 15 points of lift is ~4
+    // standard errors of a paired 200-episode difference, and below every measured lift.
     assert!(bc >= 0.5, "BC of the MLP should succeed well above chance (1/3): {bc}");
     assert!(rl >= bc + 0.15, "RoboFFT did not lift the MLP clearly: {bc} → {rl}");
 }
