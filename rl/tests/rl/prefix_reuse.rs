@@ -100,7 +100,7 @@ fn an_iteration_with_reuse_trains_as_one_recomputing() -> R<()> {
     Ok(())
 }
 
-/// `auto` reuses in expert scope and recomputes where the prefix trains (full scope), saying why; `reuse`
+/// `recompute` is the default; `auto` reuses in expert scope and recomputes where the prefix trains (full scope), saying why; `reuse`
 /// with a training prefix is refused naming the key; bf16 storage halves the bytes per sample; a budget too
 /// small for one sample falls back to recomputing for the whole iteration.
 #[test]
@@ -112,20 +112,22 @@ fn auto_reuses_only_where_exact_and_within_budget() -> R<()> {
         f(&mut rl);
         Ok(Trainer::new(rl.checked()?, &model_cfg, start.params.clone(), &dev())?)
     };
-    let auto = trainer_with(&|_| {})?.prefix_plan();
+    let default = trainer_with(&|_| {})?.prefix_plan();
+    assert!(default.keep.is_none() && default.why.contains("recompute"), "the default: {}", default.why);
+    let auto = trainer_with(&|rl| rl.update.prefix_cache = PrefixCacheMode::Auto)?.prefix_plan();
     assert!(auto.keep.is_some() && auto.why.starts_with("reused"), "auto in expert scope: {}", auto.why);
-    let full = trainer_with(&|rl| rl.train_scope = TrainScope::Full)?.prefix_plan();
+    let full = trainer_with(&|rl| (rl.train_scope, rl.update.prefix_cache) = (TrainScope::Full, PrefixCacheMode::Auto))?.prefix_plan();
     assert!(full.keep.is_none() && full.why.contains("trains the prefix"), "auto in full scope: {}", full.why);
     let mut rl = small("robofft");
     (rl.train_scope, rl.update.prefix_cache) = (TrainScope::Full, PrefixCacheMode::Reuse);
     let err = rl.checked().err().map(|e| e.to_string()).unwrap_or_default();
     assert!(err.contains("rl.update.prefix_cache = \"reuse\"") && err.contains("full"), "reuse in full scope: {err}");
     let f32_bytes = auto.row_bytes;
-    let bf16 = trainer_with(&|rl| rl.update.prefix_cache_dtype = CacheDtype::Bf16)?.prefix_plan();
+    let bf16 = trainer_with(&|rl| (rl.update.prefix_cache, rl.update.prefix_cache_dtype) = (PrefixCacheMode::Auto, CacheDtype::Bf16))?.prefix_plan();
     assert_eq!(2 * bf16.row_bytes, f32_bytes, "bf16 rows take half the bytes");
     // A budget below one sample's row: the rollout lets the rows go and the update recomputes.
     let mut rl = small("robofft");
-    rl.update.prefix_cache_budget = 1e-12;
+    (rl.update.prefix_cache, rl.update.prefix_cache_budget) = (PrefixCacheMode::Auto, 1e-12);
     let mut trainer = Trainer::new(rl.checked()?, &model_cfg, start.params.clone(), &dev())?;
     let mut env = Arena::new(arena_config(&model_cfg), 4);
     let rollout = trainer.collect(&start.io, &mut env)?;
