@@ -489,7 +489,13 @@ fn bench_rl(args: &BenchArgs, device: &Device) -> Result<()> {
 /// stacked from the rows the rollout keeps.
 fn micro_batch_inputs(cfg: &Pi0Config, b: usize, side: usize, reps: usize, device: &Device) -> Result<(f64, f64)> {
     use robofft_env::VecEnv;
-    let io = robofft_policy::loaded_policy::LoadedPolicy::random(cfg.clone(), 0, None, device)?.io;
+    // The I/O alone (built-in tokenizer, neutral norm stats): no second set of weights beside the benchmark's
+    // model (14 GB more at the real size).
+    let io = robofft_policy::PolicyIo::new(
+        cfg.clone(),
+        robofft_model::tokenizer::PromptTokenizer::tiny(cfg.vocab_size)?,
+        robofft_model::norm_stats::NormStats::neutral(cfg.state_dim, cfg.action_dim),
+    );
     let mut env = robofft_env::arena::Arena::new(robofft_env::arena::ArenaConfig { image_size: side, ..robofft_rl::builtin::arena_config(cfg) }, b);
     let env_obs = env.reset_batch(&(0..b).map(|i| (i, i as u64)).collect::<Vec<_>>())?;
     let refs: Vec<&robofft_env::EnvObservation> = env_obs.iter().collect();

@@ -138,8 +138,17 @@ pub struct ChunkDecision {
     pub prefixes: Vec<Option<Conditioning>>,
 }
 
-/// One policy call for a batch of observations with the configured objective's sampler.
-pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env_dims: usize, rng: &mut StdRng) -> Result<ChunkDecision> {
+/// One policy call for a batch of observations with the configured objective's sampler; `keep` says whether
+/// (and how) the observations' prefix rows are kept for the update (`Policy::keep_prefix` until the rollout's
+/// budget lets them go).
+pub fn decide(
+    policy: &Policy,
+    cfg: &RolloutConfig,
+    obs: &[&EnvObservation],
+    env_dims: usize,
+    keep: Option<KeepPrefix>,
+    rng: &mut StdRng,
+) -> Result<ChunkDecision> {
     let m = policy.model;
     let dev = m.device().clone();
     let o = policy.io.observation(obs, &dev)?;
@@ -155,7 +164,7 @@ pub fn decide(policy: &Policy, cfg: &RolloutConfig, obs: &[&EnvObservation], env
     let call = ChunkCall { policy, cache: &cache, state: &o.state, noise: &noise, mask: &mask };
     let SampledChunks { actions: chunks, records } = policy.objective.sample_chunks(cfg, &call, rng)?;
     ensure!(records.len() == b, "the objective's sampler kept {} records for {b} observations", records.len());
-    let prefixes = match policy.keep_prefix {
+    let prefixes = match keep {
         Some(k) => m.conditioning_rows(&cache, k.dtype)?.map(|rows| rows.into_iter().map(Some).collect()),
         None => None,
     };
@@ -200,7 +209,7 @@ pub fn collect(
             // A stop request is honoured before each policy call: the rollout is discarded, nothing is trained on it.
             crate::interrupt::check()?;
             let batch: Vec<&EnvObservation> = active.iter().map(|&i| &obs[i]).collect();
-            let mut d = decide(policy, cfg, &batch, dims, rng)?;
+            let mut d = decide(policy, cfg, &batch, dims, keep, rng)?;
             let states: Vec<&[f32]> = batch.iter().map(|o| o.state.as_slice()).collect();
             // One copy of the chunks serves the env actions and the stored samples.
             let rows: Vec<Vec<Vec<f32>>> = robofft_model::host::to_vec3(&d.chunks)?;
@@ -239,6 +248,7 @@ pub fn collect(
                     input: std::mem::take(&mut d.inputs[j]),
                     actions: chunks[j].clone(),
                     record: std::mem::take(&mut d.records[j]),
+                    // A row of this call after the budget let the others go is dropped too.
                     prefix: if keep.is_some() { d.prefixes[j].take() } else { None },
                     value: d.values[j],
                     reward: reward[j],

@@ -116,7 +116,7 @@ fn host_copies_are_a_fixed_few_per_policy_call_and_per_micro_batch() -> R<()> {
             let policy = trainer.policy(&start.io);
             let mut rng = rand::rngs::StdRng::seed_from_u64(0);
             let before = copies();
-            let d = decide(&policy, &rc, &refs, 2, &mut rng)?;
+            let d = decide(&policy, &rc, &refs, 2, policy.keep_prefix, &mut rng)?;
             policy.io.env_actions(&d.chunks, &states, rc.replan_steps, 2)?;
             counts.push(copies() - before);
         }
