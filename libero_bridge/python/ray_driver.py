@@ -243,7 +243,7 @@ class Driver:
             if unplaced:
                 raise DriverError(
                     f"not enough resources to place {cfg['actors']} actors with {json.dumps(cfg['resources'])} and 1 CPU each within "
-                    f"{cfg['startup_timeout_s']:g} s: {len(unplaced)} still wait for a node; the cluster has {_resources(ray.cluster_resources())}, "
+                    f"{cfg['startup_timeout_s']:g} s: {len(unplaced)} of them found no node with room; the cluster has {_resources(ray.cluster_resources())}, "
                     f"of which {_resources(ray.available_resources())} are free")
             raise DriverError(f"actors {waiting} did not start within {cfg['startup_timeout_s']:g} s (Ray states {states})")
         return [self.endpoints[i] for i in range(len(self.actors))]

@@ -138,6 +138,8 @@ def main():
         times["cluster start"] = time.monotonic() - t
         address = info["address"]
         check(address.startswith("127."), f"the cluster is up at {address} ({times['cluster start']:.1f} s)")
+        time.sleep(1.0)  # the prestarted idle workers come up just after the nodes register
+        times["RSS idle 2-node cluster MB"] = rss_mb(descendants([cluster.pid]))
 
         print("[2] the driver places 2 actors with {\"sim\": 1}", flush=True)
         cfg = {"address": address, "actors": 2, "resources": {"sim": 1}, "max_restarts": 3, "host": "node", "env": {"MUJOCO_GL": "egl"},
@@ -184,10 +186,18 @@ def main():
                       f"actor {ep['actor']}: step ({step_s[-1] * 1000:.0f} ms, in Python {out['python_seconds'] * 1000:.0f} ms)")
             times[f"step actor {ep['actor']}"] = min(step_s)
             sessions.append(c)
+        times["RSS cluster + 2 actors with LIBERO MB"] = rss_mb(descendants([cluster.pid]))
         # Determinism across nodes: both actors reset the same episode; their observations must agree exactly.
         a = value(sessions[0].call("raw_state", 0), "raw_state")[0]
         b = value(sessions[1].call("raw_state", 0), "raw_state")[0]
         check(a == b, "the same episode gives the same state on both nodes, to the last bit")
+        # What TCP adds to a step: wall time at the client minus the time inside env.step (packing, JSON, socket).
+        over = []
+        for _ in range(10):
+            t = time.monotonic()
+            out, _, _ = value(sessions[0].call("step", 0, NOOP), "step")
+            over.append(time.monotonic() - t - out["python_seconds"])
+        times["TCP overhead per step, median of 10 (ms)"] = sorted(over)[5] * 1000
 
         print("[4] a connection without the secret and a corrupt frame are closed; the good session goes on", flush=True)
         ep0 = eps[0]
@@ -250,18 +260,21 @@ def main():
         out, _, _ = value(c.call("step", 0, NOOP), "step on the restarted actor")
         check(v["pid"] == new1["pid"] and out["done"] is False, "a session on the restarted actor resets and steps")
         c.close()
+        # A hung actor (a stopped process answers nothing, as a render deadlock would): endpoint times out in words,
+        # restart kills it and Ray starts a fresh one.
+        os.kill(ep0["pid"], signal.SIGSTOP)
+        r = command({"op": "endpoint", "actor": 0, "timeout_s": 3})
+        check(r.get("ok") is False and "did not answer within 3 s" in r.get("error", ""), f"a hung actor: endpoint times out ({r.get('error')})")
         t = time.monotonic()
         r = command({"op": "restart", "actor": 0, "timeout_s": 120})
-        times["restart command"] = time.monotonic() - t
-        check(r.get("ok") and r["endpoint"]["pid"] != ep0["pid"], f"restart (the hung-actor path) gives a new process ({times['restart command']:.1f} s)")
+        times["restart of a hung actor"] = time.monotonic() - t
+        check(r.get("ok") and r["endpoint"]["pid"] != ep0["pid"], f"restart of the hung actor gives a new process ({times['restart of a hung actor']:.1f} s)")
         new0 = r["endpoint"]
         check(not alive(ep0["pid"]) and not alive(old["pid"]), "the killed processes are gone")
         r = command({"op": "endpoint", "actor": 5, "timeout_s": 1})
         check(r.get("ok") is False and "actor index" in r.get("error", ""), f"a bad actor index is an error in words: {r.get('error')}")
 
         actor_pids = [new0["pid"], new1["pid"]]
-        cluster_family = descendants([cluster.pid]) | {cluster.pid}
-        times["RSS cluster+actors MB (LIBERO loaded in 1 actor)"] = rss_mb(cluster_family)
         times["RSS driver MB"] = rss_mb([driver.pid])
 
         print("[6] shutdown: no actor and no listener of the run remain", flush=True)
@@ -290,7 +303,45 @@ def main():
             ray.shutdown()
         check(not live, "the cluster's actor table has no live RobofftSimActor")
 
-        print("[7] the cluster stops and leaves no Ray process", flush=True)
+        print("[7] the driver's errors are sentences; SIGTERM and end of stdin leave no actor", flush=True)
+
+        def start_driver(**over):
+            c = dict(cfg, **over)
+            p = subprocess.Popen([py, os.path.join(HERE, "ray_driver.py")], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=driver_err,
+                                 text=True, env=dict(os.environ, ROBOFFT_SIM_SECRET=secret.hex()))
+            p.stdin.write(json.dumps(c) + "\n")
+            p.stdin.flush()
+            return p, read_line(p, 120, "a driver's first line")
+
+        p, r = start_driver(actors=3, startup_timeout_s=4)
+        check(r.get("ok") is False and "not enough resources to place 3 actors" in r["error"] and "sim: 2" in r["error"] and p.wait(30) == 1,
+              f"3 actors on 2 sim slots: {r.get('error')}")
+        p, r = start_driver(venv="/nonexistent/venv")
+        check(r.get("ok") is False and "has no simulator venv at /nonexistent/venv" in r["error"] and "setup_libero.sh" in r["error"] and p.wait(30) == 1,
+              f"a node without the venv: {r.get('error')}")
+        p, r = start_driver(address="127.0.0.2:1")
+        check(r.get("ok") is False and "cannot connect to the Ray cluster at 127.0.0.2:1" in r["error"] and p.wait(30) == 1, f"a wrong address: {r.get('error')}")
+        for how in ("SIGTERM", "end of stdin"):
+            p, r = start_driver()
+            check(r.get("ok") is True, f"a driver for the {how} check is up")
+            pids = [e["pid"] for e in r["actors"]]
+            if how == "SIGTERM":
+                p.send_signal(signal.SIGTERM)
+            else:
+                p.stdin.close()
+            code = p.wait(timeout=60)
+            deadline = time.monotonic() + 15
+            while time.monotonic() < deadline and any(alive(q) for q in pids):
+                time.sleep(0.2)
+            check(code == 0 and not any(alive(q) for q in pids), f"{how}: the driver exits 0 and its actors' processes are gone")
+        ray.init(address=address, logging_level="ERROR", log_to_driver=False)
+        try:
+            live = [a for a in ray._private.state.actors().values() if a["ActorClassName"] == "RobofftSimActor" and a["State"] != "DEAD"]
+        finally:
+            ray.shutdown()
+        check(not live, "after all drivers: no live RobofftSimActor in the cluster")
+
+        print("[8] the cluster stops and leaves no Ray process", flush=True)
         cluster_family = descendants([cluster.pid]) | {cluster.pid}
         t = time.monotonic()
         cluster.stdin.close()
@@ -329,7 +380,7 @@ def main():
                 print(f"--- {name} (last 3000 chars) ---\n{text[-3000:]}")
     print("timings:")
     for k, v in times.items():
-        print(f"  {k}: {v:.3f}" if "MB" not in k else f"  {k}: {v:.0f}")
+        print(f"  {k}: {v:.0f}" if "MB" in k else f"  {k}: {v:.2f}" if "ms" in k else f"  {k}: {v:.2f} s")
     print("selftest: " + ("1 passed, 0 failed" if ok else "0 passed, 1 failed"))
     sys.exit(0 if ok else 1)
 
