@@ -256,8 +256,11 @@ class Driver:
         while True:
             left = deadline - time.monotonic()
             if left <= 0:
-                st = self._state(i)
-                raise DriverError(f"actor {i} did not answer within {timeout:g} s (Ray state {st.get('State', '?')}, {last})")
+                state = self._state(i).get("State", "?")
+                hint = ""
+                if state in ("RESTARTING", "PENDING_CREATION"):
+                    hint = f"; Ray is restarting it but found no node with {json.dumps(self.cfg['resources'])} and a CPU free (a node gone?)"
+                raise DriverError(f"actor {i} did not answer within {timeout:g} s (Ray state {state}, {last}){hint}")
             try:
                 ep = ray.get(self.actors[i].endpoint.remote(), timeout=left)
             except ray.exceptions.GetTimeoutError:
@@ -265,8 +268,9 @@ class Driver:
             except ray.exceptions.RayActorError as e:
                 st = self._state(i)
                 if st.get("State") == "DEAD":
-                    restarts = st.get("NumRestarts", 0)
-                    raise DriverError(f"actor {i} is gone: {_first_words(e)} (restarted {restarts} times of max_restarts {self.cfg['max_restarts']})") from None
+                    why = " ".join(ANSI.sub("", str(e)).split())
+                    raise DriverError(f"actor {i} is gone: Ray will not restart it (restarted {st.get('NumRestarts', 0)} times, max_restarts "
+                                      f"{self.cfg['max_restarts']}); Ray says: {why[:400]}") from None
                 last = _first_words(e)
                 time.sleep(0.1)  # Ray is restarting it; ask again
                 continue
