@@ -42,7 +42,7 @@ stamp="$VENV/.robofft-lock-sha256"
 if [ -x "$VENV/bin/python" ] && [ "$(cat "$stamp" 2>/dev/null)" = "$want" ]; then
   say "$VENV is ready"
 else
-  say "creating $VENV from $LOCK (about 40 s and 2.2 GB on a fresh machine)"
+  say "creating $VENV from $LOCK (about 60 s and 2.4 GB on a fresh machine, Ray included)"
   "$PY" -m venv "$VENV"
   "$VENV/bin/pip" install --quiet --disable-pip-version-check -r "$LOCK"
   echo "$want" > "$stamp"

@@ -174,6 +174,7 @@ def _first_words(e):
 class Driver:
     def __init__(self, cfg, secret_hex, reply):
         self.cfg, self.secret_hex, self.reply = cfg, secret_hex, reply
+        self.server_source = _server_source(cfg)  # before connecting: a missing sim_server.py fails fast
         self.actors = []
         self.endpoints = {}
         self.ray = None
@@ -216,7 +217,7 @@ class Driver:
     def start(self):
         ray, cfg = self.ray, self.cfg
         cls = ray.remote(RobofftSimActor)
-        source = _server_source(cfg)
+        source = self.server_source
         opts = dict(num_cpus=1, resources=cfg["resources"], max_restarts=cfg["max_restarts"], max_task_retries=0)
         for i in range(cfg["actors"]):
             a = cls.options(**opts).remote(i, source, cfg["host"], cfg["env"], cfg["venv"], self.secret_hex)

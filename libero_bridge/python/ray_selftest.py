@@ -12,6 +12,7 @@ exits non-zero on the first failure.
 import json
 import os
 import select
+import shutil
 import signal
 import socket
 import struct
@@ -386,7 +387,9 @@ def main():
         if not ok:
             for name in ("driver.err", "cluster.err"):
                 text = open(os.path.join(work, name), encoding="utf-8", errors="replace").read()
-                print(f"--- {name} (last 3000 chars) ---\n{text[-3000:]}")
+                print(f"--- {name} (last 3000 chars; all of it in {work}) ---\n{text[-3000:]}")
+        else:
+            shutil.rmtree(work, ignore_errors=True)
     print("timings:")
     for k, v in times.items():
         print(f"  {k}: {v:.0f}" if "MB" in k else f"  {k}: {v:.2f}" if "ms" in k else f"  {k}: {v:.2f} s")
