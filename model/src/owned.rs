@@ -23,6 +23,9 @@ pub enum Kind {
     Run,
     /// A process's temporary directory (`robofft-<what>-<pid>`, a checkpoint being written).
     Scratch,
+    /// A directory of figures and tables (`study --out`, `quickstart --policy mlp --out`); its marker lists
+    /// the files robofft wrote at its top level.
+    Report,
 }
 
 impl Kind {
@@ -31,6 +34,7 @@ impl Kind {
             Kind::Checkpoint => "checkpoint",
             Kind::Run => "run",
             Kind::Scratch => "scratch",
+            Kind::Report => "report",
         }
     }
 }
@@ -40,7 +44,8 @@ impl Kind {
 #[serde(deny_unknown_fields)]
 pub struct Marker {
     pub kind: Kind,
-    /// The files robofft wrote, relative to the directory (checkpoints; empty for the other kinds).
+    /// The files robofft wrote, relative to the directory (checkpoints; a report's top-level files; empty for
+    /// the other kinds).
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub files: Vec<String>,
 }
@@ -57,16 +62,16 @@ pub fn read_marker(dir: &Path) -> Option<Marker> {
 }
 
 /// Writes `dir`'s marker (atomically). For a checkpoint, the files are every regular file under `dir` at this
-/// moment: call it last, once everything else is written.
+/// moment, for a report every regular file at its top level: call it last, once everything else is written.
 pub fn write_marker(dir: &Path, kind: Kind) -> Result<()> {
-    let files = if kind == Kind::Checkpoint {
-        let mut f: Vec<String> =
-            walk(dir)?.into_iter().filter(|(rel, t)| t.is_file() && rel != Path::new(MARKER)).map(|(rel, _)| rel.to_string_lossy().into_owned()).collect();
-        f.sort();
-        f
-    } else {
-        vec![]
+    let listed = |(rel, t): &(PathBuf, FileType)| match kind {
+        Kind::Checkpoint => t.is_file(),
+        Kind::Report => t.is_file() && rel.components().count() == 1,
+        Kind::Run | Kind::Scratch => false,
     };
+    let mut files: Vec<String> =
+        walk(dir)?.into_iter().filter(|e| listed(e) && e.0 != Path::new(MARKER)).map(|(rel, _)| rel.to_string_lossy().into_owned()).collect();
+    files.sort();
     let json = serde_json::to_vec_pretty(&Marker { kind, files }).expect("serialisable");
     crate::fsio::write_atomic(&dir.join(MARKER), &json)
 }
@@ -219,6 +224,37 @@ pub fn remove_empty_dirs(dir: &Path) -> Result<()> {
         let _ = std::fs::remove_dir(dir.join(d));
     }
     Ok(())
+}
+
+/// The entries at a report directory's top level that robofft did not write there: everything but the marker,
+/// the regular files its marker lists, and the real directories named in `own_dirs` (a study's `runs/`, whose
+/// runs carry their own markers).
+pub fn report_foreign(dir: &Path, own_dirs: &[&str]) -> Result<Vec<PathBuf>> {
+    let listed = read_marker(dir).filter(|m| m.kind == Kind::Report).map(|m| m.files).unwrap_or_default();
+    Ok(walk(dir)?
+        .into_iter()
+        .filter(|(rel, t)| {
+            rel.components().count() == 1
+                && rel != Path::new(MARKER)
+                && !(t.is_file() && listed.iter().any(|f| Path::new(f) == rel))
+                && !(t.is_dir() && own_dirs.iter().any(|d| Path::new(d) == rel))
+        })
+        .map(|(rel, _)| rel)
+        .collect())
+}
+
+/// Makes `dir` a report directory robofft may write its figures and tables into: creates it (with its
+/// parents) when absent, takes over an empty one, and accepts one that is already a robofft report holding
+/// nothing foreign ([`report_foreign`]); refuses anything else, naming what is there. Its files are replaced
+/// on the next run (temp + rename); call [`write_marker`]`(dir, Kind::Report)` once they are written.
+pub fn prepare_report_dir(dir: &Path, own_dirs: &[&str]) -> Result<()> {
+    match check_writable(dir, Kind::Report, true, "", &|d| report_foreign(d, own_dirs))? {
+        Existing::Owned => Ok(()),
+        Existing::Absent | Existing::Empty => {
+            std::fs::create_dir_all(dir).map_err(io_err(dir))?;
+            write_marker(dir, Kind::Report)
+        }
+    }
 }
 
 /// Makes `dir` (one level; its parent must exist) as a marked scratch directory, or takes over an empty one.

@@ -5,7 +5,7 @@
 //! MLP flow policy behaviour-cloned from random weights on the arena's state-only variant, then RoboFFT through
 //! the same trainer (`robofft_rl::builtin::StateArenaJob`), over several seeds, with a table and a figure.
 
-use anyhow::{bail, Context, Result};
+use anyhow::{bail, Result};
 use robofft_rl::builtin::{run_state_arena, CurvePoint, StateArenaJob, StateArenaRun};
 use robofft_run::run_config::RunConfig;
 use robofft_run::run_dir::{utc_timestamp, RunDir};
@@ -57,7 +57,7 @@ pub fn run(args: QuickstartArgs) -> Result<()> {
     Ok(())
 }
 
-/// Files `--policy mlp` writes into its `--out` directory; it replaces only these.
+/// Files `--policy mlp` writes into its `--out` directory, a robofft report directory (`owned::prepare_report_dir`).
 const MLP_FIGURE: &str = "curves.png";
 const MLP_SUMMARY: &str = "summary.md";
 
@@ -76,7 +76,9 @@ fn run_mlp(args: QuickstartArgs) -> Result<()> {
     let facts =
         robofft_libero_bridge::factory::RunFacts { num_envs: job.rl.rollout.num_envs, eval_tasks: &[], eval_episodes: job.eval_episodes, pretrain: true };
     section.validate(&facts)?;
-    std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
+    // A report directory: refused unless absent, empty, or a report robofft wrote with nothing else in it, so
+    // a user's own `curves.png` or `summary.md` there is never replaced.
+    robofft_model::owned::prepare_report_dir(&out, &[])?;
     let t0 = std::time::Instant::now();
     let mut runs = Vec::new();
     for seed in 0..args.seeds {
@@ -99,6 +101,7 @@ fn run_mlp(args: QuickstartArgs) -> Result<()> {
         t0.elapsed().as_secs_f64()
     );
     robofft_model::fsio::write_atomic(&out.join(MLP_SUMMARY), summary.as_bytes())?;
+    robofft_model::owned::write_marker(&out, robofft_model::owned::Kind::Report)?;
     println!("wrote {} and {} in {}", MLP_FIGURE, MLP_SUMMARY, out.display());
     Ok(())
 }

@@ -261,6 +261,9 @@ pub fn run(args: StudyArgs) -> Result<()> {
     }
     let stem = args.config.file_stem().and_then(|s| s.to_str()).unwrap_or("study").to_string();
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("results").join(&stem));
+    // A report directory (its table, its figure, `runs/`): refused unless robofft wrote it or it is new, so a
+    // user's own files of those names are never replaced.
+    robofft_model::owned::prepare_report_dir(&out, &["runs"])?;
     std::fs::create_dir_all(out.join("runs"))?;
     let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) / jobs).max(1);
     let exe = std::env::current_exe()?;
@@ -318,7 +321,13 @@ pub fn run(args: StudyArgs) -> Result<()> {
             }
             cmd.arg("--run-dir").arg(&dir).arg("--overwrite");
             std::fs::create_dir_all(&dir)?;
-            let log = std::fs::File::create(out.join("runs").join(format!("{}-s{seed}.log", slug(&arm.name))))?;
+            let log_path = out.join("runs").join(format!("{}-s{seed}.log", slug(&arm.name)));
+            // Never through a link planted at the log's name.
+            let log = {
+                use std::os::unix::fs::OpenOptionsExt;
+                std::fs::OpenOptions::new().write(true).create(true).truncate(true).custom_flags(libc::O_NOFOLLOW).open(&log_path)
+            }
+            .with_context(|| format!("opening the run log {} (a link there is refused)", log_path.display()))?;
             cmd.stdout(log.try_clone()?).stderr(log).env("RAYON_NUM_THREADS", threads.to_string());
             let child = cmd.spawn().with_context(|| format!("starting {}", exe.display()))?;
             running.push((format!("{} seed {seed}", arm.name), child, std::time::Instant::now()));
@@ -376,6 +385,7 @@ pub fn run(args: StudyArgs) -> Result<()> {
     robofft_model::fsio::write_atomic(&out.join("study.md"), table.as_bytes())?;
     let plot = out.join("curves.png");
     draw_curves(&plot, &st.title, &results).map_err(|e| anyhow::anyhow!("{}: {e}", plot.display()))?;
+    robofft_model::owned::write_marker(&out, robofft_model::owned::Kind::Report)?;
     println!("{table}");
     println!("[study] wrote {} and {} ({:.0} s)", out.join("study.md").display(), plot.display(), t0.elapsed().as_secs_f64());
     Ok(())

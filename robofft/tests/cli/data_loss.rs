@@ -96,6 +96,28 @@ fn outputs_never_replace_a_directory_robofft_did_not_write() {
     assert!(e.contains("thesis.txt"), "{e}");
     assert_eq!(snapshot(&user), before);
 
+    // The report writers (quickstart --policy mlp, study): a directory of the user's own `summary.md` /
+    // `study.md` is not theirs to replace, and a planted link in a report robofft wrote is refused too.
+    let report = dir.path().join("report");
+    std::fs::create_dir_all(&report).unwrap();
+    std::fs::write(report.join("summary.md"), "my summary").unwrap();
+    std::fs::write(report.join("study.md"), "my study").unwrap();
+    let before_report = snapshot(&report);
+    let e = err_of(&robofft(&["quickstart", "--policy", "mlp", "--seeds", "1", "--out", report.to_str().unwrap()]));
+    assert!(e.contains("summary.md") && e.contains("no .robofft marker"), "{e}");
+    let study = dir.path().join("study.toml");
+    write_two_arm_study(&study, "refused study", "[0]", 2, 1, "");
+    let e = err_of(&robofft(&["study", "--config", study.to_str().unwrap(), "--out", report.to_str().unwrap()]));
+    assert!(e.contains("study.md") && e.contains("no .robofft marker"), "{e}");
+    assert_eq!(snapshot(&report), before_report);
+    let marked = dir.path().join("marked");
+    std::fs::create_dir_all(&marked).unwrap();
+    std::fs::write(marked.join(".robofft"), r#"{"kind": "report", "files": ["curves.png"]}"#).unwrap();
+    std::os::unix::fs::symlink(&study, marked.join("curves.png")).unwrap();
+    let e = err_of(&robofft(&["quickstart", "--policy", "mlp", "--seeds", "1", "--out", marked.to_str().unwrap()]));
+    assert!(e.contains("curves.png") && e.contains("did not write there"), "{e}");
+    assert!(std::fs::symlink_metadata(marked.join("curves.png")).unwrap().file_type().is_symlink());
+
     // An export replaces its own earlier export.
     let out = dir.path().join("exported");
     ok(&robofft(&["export", "--run", run.to_str().unwrap(), "--out", out.to_str().unwrap()]));
