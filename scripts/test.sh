@@ -18,8 +18,9 @@ export PYO3_PYTHON="${PYO3_PYTHON:-${ROBOFFT_LIBERO_VENV:-$PWD/.venv-libero}/bin
 export RAYON_NUM_THREADS="${RAYON_NUM_THREADS:-1}"
 # The habits first: formatting (rustfmt.toml), then clippy with every warning an error — run on the GPU build
 # (`--features cuda`) by scripts/check_cuda.sh against CUDA 13.4 from PyPI, so one pass both lints the code and
-# proves a GPU user's build compiles. robofft has no `cfg(feature = "cuda")` code of its own (the feature only
-# switches candle's backend on), so this lints exactly the code the CPU build compiles. Its check artifacts
+# proves a GPU user's build compiles. robofft's one `cfg(feature = "cuda")` branch is the GPU's free memory
+# (`model/src/config.rs::free_memory_gib`); otherwise the feature only switches candle's backend on, so this lints
+# the code the CPU build compiles plus that branch. Its check artifacts
 # share target/ (build scripts, proc macros) with the release tests below.
 cargo fmt --all -- --check
 bash scripts/check_cuda.sh

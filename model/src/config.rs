@@ -622,6 +622,21 @@ pub fn available_memory_gib() -> Option<f64> {
     }
 }
 
+/// Memory free for tensors on `device`, in GiB: the CUDA driver's free device memory on a GPU, the
+/// machine's `MemAvailable` on the CPU; both capped by `ROBOFFT_MEMORY_GIB`. `None` when it cannot be read.
+pub fn free_memory_gib(device: &candle_core::Device) -> Option<f64> {
+    match device {
+        #[cfg(feature = "cuda")]
+        candle_core::Device::Cuda(dev) => {
+            let (free, _total) = dev.cuda_stream().context().mem_get_info().ok()?;
+            let free = free as f64 / f64::from(1u32 << 30);
+            let cap = std::env::var("ROBOFFT_MEMORY_GIB").ok().and_then(|v| v.trim().parse::<f64>().ok()).filter(|c| *c >= 0.0);
+            Some(cap.map_or(free, |c| free.min(c)))
+        }
+        _ => available_memory_gib(),
+    }
+}
+
 /// Bytes as GiB with one decimal, as MiB below 1 GiB.
 pub fn gib(bytes: f64) -> String {
     let g = bytes / f64::from(1u32 << 30);

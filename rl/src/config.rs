@@ -41,15 +41,16 @@ impl Advantage {
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum PrefixCacheMode {
-    /// Reuse the rollout's where the prefix is frozen for the iteration and the kept caches fit
+    /// The default. Reuse the rollout's where the prefix is frozen for the iteration and the kept caches fit
     /// `prefix_cache_budget` of the free memory; recompute otherwise. The run's first lines say which and why.
+    /// Reuse equals recomputation to f32 rounding, not bit for bit: candle's CPU products depend on the
+    /// batch's row count, and the rollout's batch is not the micro-batch (bound: `rl/tests/rl/prefix_reuse.rs`).
+    #[default]
     Auto,
     /// Always reuse the rollout's (an error where the prefix trains: it would not be exact).
     Reuse,
-    /// Run the prefix again for every micro-batch of every epoch. The default for now: reuse equals it only to
-    /// f32 rounding (candle's CPU products depend on the batch's row count), so turning reuse on by default
-    /// moves every recorded learning figure by rounding; that switch waits for its real-size measurement.
-    #[default]
+    /// Run the prefix again for every micro-batch of every epoch (what every run did before `auto`; the
+    /// figures recorded before then are reproduced bit for bit with this).
     Recompute,
 }
 
@@ -85,7 +86,7 @@ pub struct UpdateConfig {
 
 impl Default for UpdateConfig {
     fn default() -> Self {
-        Self { prefix_cache: PrefixCacheMode::Recompute, prefix_cache_dtype: CacheDtype::F32, prefix_cache_budget: 0.5 }
+        Self { prefix_cache: PrefixCacheMode::Auto, prefix_cache_dtype: CacheDtype::F32, prefix_cache_budget: 0.5 }
     }
 }
 

@@ -157,7 +157,11 @@ fn with_value(cfg: &RlConfig, key: &str, v: usize) -> RlConfig {
 /// the memory available and the largest value that fits with the other settings as they are.
 pub fn check(cfg: &RlConfig, model: &Pi0Config, frozen_bytes_per_param: f64, chunks_per_episode: usize) -> Result<(), String> {
     let Some(avail) = available_memory_gib() else { return Ok(()) };
-    let avail = avail * f64::from(1u32 << 30);
+    check_against(cfg, model, frozen_bytes_per_param, chunks_per_episode, avail * f64::from(1u32 << 30))
+}
+
+/// [`check`] against `avail` bytes.
+fn check_against(cfg: &RlConfig, model: &Pi0Config, frozen_bytes_per_param: f64, chunks_per_episode: usize, avail: f64) -> Result<(), String> {
     let est = estimate(cfg, model, frozen_bytes_per_param, chunks_per_episode);
     if est.total() <= avail {
         return Ok(());
@@ -191,13 +195,33 @@ pub fn check(cfg: &RlConfig, model: &Pi0Config, frozen_bytes_per_param: f64, chu
         gib(est.update)
     );
     let head = format!("this run needs about {} ({parts}), {} is available", gib(est.total()), gib(avail));
-    Err(if fixes.is_empty() {
-        format!(
+    // A scope that trains the prefix keeps its activations for the backward through the VLM; freezing it drops
+    // them (and lets the update reuse the rollout's prefix), which no size setting does.
+    let frozen_prefix = cfg.prefix_trains().then(|| {
+        let mut c = cfg.clone();
+        let key = match cfg.train_scope {
+            TrainScope::Lora => {
+                c.lora.experts = vec!["action".into()];
+                "rl.lora.experts = [\"action\"]"
+            }
+            _ => {
+                c.train_scope = TrainScope::Expert;
+                "rl.train_scope = \"expert\""
+            }
+        };
+        (bytes(&c) <= avail).then(|| format!("{key} (the prefix frozen: about {})", gib(bytes(&c))))
+    });
+    let frozen_prefix = frozen_prefix.flatten();
+    Err(match (fixes.is_empty(), frozen_prefix) {
+        (true, None) => format!(
             "{head}, and no rl setting brings it within reach: the model itself is too large for this machine (policy.precision = \"bf16\" halves the weights)"
-        )
-    } else {
-        let list: Vec<String> = fixes.into_iter().map(|(_, t)| t).collect();
-        format!("{head}: lower {} (each with the other settings as they are)", list.join(", or "))
+        ),
+        (true, Some(f)) => format!("{head}; no size setting brings it within reach, freezing the prefix does: {f}"),
+        (false, f) => {
+            let list: Vec<String> = fixes.into_iter().map(|(_, t)| t).collect();
+            let or_scope = f.map(|f| format!("; or freeze the prefix: {f}")).unwrap_or_default();
+            format!("{head}: lower {} (each with the other settings as they are){or_scope}", list.join(", or "))
+        }
     })
 }
 
@@ -214,6 +238,19 @@ mod tests {
         (c.ppo.update_epochs, c.ppo.minibatch_size, c.ppo.micro_batch_size) = (1, 2, 1);
         c.critic.hidden = vec![32, 32];
         c
+    }
+
+    /// The real π0 with LoRA on both experts does not fit 23 GiB at any size setting (measured: refused at 28.4
+    /// GiB, BENCHMARKS "Memory"); the message names the way that does fit, LoRA on the action expert only.
+    #[test]
+    fn a_prefix_that_trains_out_of_reach_names_freezing_it() {
+        let mut c = real_size_smoke();
+        c.surrogate.n_mc = 8;
+        c.train_scope = TrainScope::Lora;
+        let e = check_against(&c, &Pi0Config::pi0(), 2.0, 2, 23.0 * GIB).unwrap_err();
+        assert!(e.contains("freezing the prefix does: rl.lora.experts = [\"action\"]"), "{e}");
+        c.lora.experts = vec!["action".into()];
+        assert!(check_against(&c, &Pi0Config::pi0(), 2.0, 2, 23.0 * GIB).is_ok());
     }
 
     #[test]

@@ -46,6 +46,11 @@ pub const GRPO_KEPT_SAMPLES: &str = "train/grpo/kept_samples";
 pub const GRPO_RETURN_STD: &str = "train/grpo/return_std";
 pub const TIME_ROLLOUT: &str = "time/rollout_s";
 pub const TIME_UPDATE: &str = "time/update_s";
+/// Parts of `time/rollout_s`: the policy calls' prefixes (pre-processing + VLM), their samplers (denoising),
+/// the environments' resets and steps.
+pub const TIME_ROLLOUT_PREFIX: &str = "time/rollout_prefix_s";
+pub const TIME_ROLLOUT_DENOISE: &str = "time/rollout_denoise_s";
+pub const TIME_ROLLOUT_ENV: &str = "time/rollout_env_s";
 pub const ITERATION: &str = "iteration";
 /// Cumulative environment steps of the run (a `metrics.jsonl` field).
 pub const ENV_STEPS: &str = "env_steps";

@@ -136,6 +136,19 @@ pub struct ChunkDecision {
     pub records: Vec<SampleRecord>,
     /// Each observation's row of the prefix, when the policy keeps them (`Policy::keep_prefix`).
     pub prefixes: Vec<Option<Conditioning>>,
+    /// Seconds in the call's prefix (pre-processing and the VLM) and in its sampler (value head, denoising).
+    pub prefix_seconds: f64,
+    pub denoise_seconds: f64,
+}
+
+/// Where a rollout's time went (`time/rollout_*_s`): the prefixes (the policy calls' and the bootstrap values'
+/// at a time limit), the calls' denoising, and the environments' resets and steps; the rest of
+/// `time/rollout_s` is bookkeeping.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct RolloutTimes {
+    pub prefix: f64,
+    pub denoise: f64,
+    pub env: f64,
 }
 
 /// One policy call for a batch of observations with the configured objective's sampler; `keep` says whether
@@ -151,8 +164,10 @@ pub fn decide(
 ) -> Result<ChunkDecision> {
     let m = policy.model;
     let dev = m.device().clone();
+    let t0 = std::time::Instant::now();
     let o = policy.io.observation(obs, &dev)?;
     let cache = m.detach(&m.condition(&o)?)?;
+    let prefix_seconds = t0.elapsed().as_secs_f64();
     let b = obs.len();
     let (h, a) = (m.action_horizon(), m.action_dim());
     let values = match policy.value_head {
@@ -169,7 +184,8 @@ pub fn decide(
         None => None,
     };
     let prefixes = prefixes.unwrap_or_else(|| vec![None; b]);
-    Ok(ChunkDecision { inputs: ModelInput::rows(&o)?, chunks, values, records, prefixes })
+    let denoise_seconds = t0.elapsed().as_secs_f64() - prefix_seconds;
+    Ok(ChunkDecision { inputs: ModelInput::rows(&o)?, chunks, values, records, prefixes, prefix_seconds, denoise_seconds })
 }
 
 /// Runs `cfg.episodes_per_env` rounds of one episode per environment; `next_episode` gives each reset's
@@ -182,7 +198,8 @@ pub fn collect(
     next_episode: &mut dyn FnMut() -> Option<u64>,
     rng: &mut StdRng,
     on_episode_end: &mut dyn FnMut(&EpisodeRecord),
-) -> Result<(Vec<ChunkSample>, Vec<EpisodeRecord>)> {
+) -> Result<(Vec<ChunkSample>, Vec<EpisodeRecord>, RolloutTimes)> {
+    let mut times = RolloutTimes::default();
     let n = env.num_envs();
     let dims = env.action_dim();
     let mut samples: Vec<ChunkSample> = Vec::new();
@@ -199,9 +216,11 @@ pub fn collect(
         }
         // Idle environments keep a placeholder observation that is never shown to the policy.
         let mut obs: Vec<EnvObservation> = vec![EnvObservation { images: vec![], image_masks: vec![], prompt: String::new(), state: vec![] }; n];
+        let t_env = std::time::Instant::now();
         for ((i, _), o) in resets.iter().zip(env.reset_batch(&resets)?) {
             obs[*i] = o;
         }
+        times.env += t_env.elapsed().as_secs_f64();
         let mut records: Vec<EpisodeRecord> = ids.iter().map(|id| EpisodeRecord { episode: id.unwrap_or(u64::MAX), ..Default::default() }).collect();
         let mut active: Vec<usize> = resets.iter().map(|&(i, _)| i).collect();
         let mut truncated_last: Vec<(usize, EnvObservation)> = Vec::new();
@@ -210,6 +229,8 @@ pub fn collect(
             crate::interrupt::check()?;
             let batch: Vec<&EnvObservation> = active.iter().map(|&i| &obs[i]).collect();
             let mut d = decide(policy, cfg, &batch, dims, keep, rng)?;
+            times.prefix += d.prefix_seconds;
+            times.denoise += d.denoise_seconds;
             let states: Vec<&[f32]> = batch.iter().map(|o| o.state.as_slice()).collect();
             // One copy of the chunks serves the env actions and the stored samples.
             let rows: Vec<Vec<Vec<f32>>> = robofft_model::host::to_vec3(&d.chunks)?;
@@ -226,7 +247,10 @@ pub fn collect(
                 }
                 let ids: Vec<usize> = live.iter().map(|&j| active[j]).collect();
                 let acts: Vec<Vec<f32>> = live.iter().map(|&j| plan[j][step].clone()).collect();
-                for (&j, (o, out)) in live.iter().zip(env.step(&ids, &acts)?) {
+                let t_env = std::time::Instant::now();
+                let stepped = env.step(&ids, &acts)?;
+                times.env += t_env.elapsed().as_secs_f64();
+                for (&j, (o, out)) in live.iter().zip(stepped) {
                     let i = active[j];
                     reward[j] += out.reward;
                     let r = &mut records[i];
@@ -280,8 +304,10 @@ pub fn collect(
         // A time limit is not a failure of the state: bootstrap with V(last observation).
         if let (Some(vh), false) = (policy.value_head, truncated_last.is_empty()) {
             let batch: Vec<&EnvObservation> = truncated_last.iter().map(|(_, o)| o).collect();
+            let t_prefix = std::time::Instant::now();
             let o = policy.io.observation(&batch, policy.model.device())?;
             let cache = policy.model.detach(&policy.model.condition(&o)?)?;
+            times.prefix += t_prefix.elapsed().as_secs_f64();
             let v: Vec<f32> = robofft_model::host::to_vec1(&vh.forward(&policy.model.critic_features(&cache, &o.state)?)?)?;
             for ((idx, _), v) in truncated_last.iter().zip(v) {
                 samples[*idx].bootstrap_value = v;
@@ -289,7 +315,7 @@ pub fn collect(
         }
         episodes.extend(records.into_iter().zip(&ids).filter(|(_, id)| id.is_some()).map(|(r, _)| r));
     }
-    Ok((samples, episodes))
+    Ok((samples, episodes, times))
 }
 
 /// Fills `advantage` and `ret` per environment trajectory (samples of one env are in time order).

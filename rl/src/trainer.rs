@@ -200,7 +200,8 @@ impl Trainer {
     /// Whether this iteration's rollout keeps each sample's prefix for the update (`rl.update.prefix_cache`),
     /// and why: only where that is exact — the prefix frozen for the whole iteration (expert scope, LoRA on the
     /// action expert only), so θ, θ_old and θ_ref all have the rollout's — and, under `auto`, within
-    /// `prefix_cache_budget` of the memory free now (MemAvailable, capped by `ROBOFFT_MEMORY_GIB`).
+    /// `prefix_cache_budget` of the memory free now on the policy's device (free device memory on a GPU,
+    /// MemAvailable on the CPU; capped by `ROBOFFT_MEMORY_GIB`).
     pub fn prefix_plan(&self) -> PrefixPlan {
         use crate::config::PrefixCacheMode;
         let u = &self.cfg.update;
@@ -228,19 +229,24 @@ impl Trainer {
                 Some(KeepPrefix { dtype, budget_bytes: None }),
                 format!("reused from the rollout ({mb:.1} MB per chunk sample, {dtype:?}; rl.update.prefix_cache = \"reuse\")"),
             ),
-            _ => match robofft_model::config::available_memory_gib() {
+            _ => match robofft_model::config::free_memory_gib(self.model.device()) {
                 Some(gib) => {
                     let budget = gib * f64::from(1u32 << 30) * u.prefix_cache_budget;
                     plan(
                         Some(KeepPrefix { dtype, budget_bytes: Some(budget as u64) }),
                         format!(
-                            "reused from the rollout while the kept caches fit {:.1} GB ({} of the {gib:.1} GiB free; {mb:.1} MB per chunk sample, {dtype:?}), else recomputed",
+                            "reused from the rollout while the kept caches fit {:.1} GB ({} of the {gib:.1} GiB free on {}; {mb:.1} MB per chunk sample, {dtype:?}), else recomputed",
                             budget / 1e9,
-                            u.prefix_cache_budget
+                            u.prefix_cache_budget,
+                            if self.model.device().is_cuda() { "the GPU" } else { "this machine" }
                         ),
                     )
                 }
-                None => plan(None, "recomputed for every micro-batch: the free memory is unknown (no MemAvailable), so auto keeps nothing".into()),
+                None => plan(
+                    None,
+                    "recomputed for every micro-batch: the free memory is unknown (no MemAvailable, or the CUDA driver did not say), so auto keeps nothing"
+                        .into(),
+                ),
             },
         }
     }
@@ -280,7 +286,10 @@ impl Trainer {
             resets += 1;
             Some(base + counter)
         };
-        let (mut samples, episodes) = collect(&self.policy(io), &cfg.rollout, env, &mut next, &mut rng, &mut on_end).context("rollout")?;
+        let (mut samples, episodes, times) = collect(&self.policy(io), &cfg.rollout, env, &mut next, &mut rng, &mut on_end).context("rollout")?;
+        metrics.insert(key::TIME_ROLLOUT_PREFIX.into(), times.prefix);
+        metrics.insert(key::TIME_ROLLOUT_DENOISE.into(), times.denoise);
+        metrics.insert(key::TIME_ROLLOUT_ENV.into(), times.env);
         self.episode_counter = counter;
         let counted: Vec<_> = episodes.iter().filter(|e| !e.infra_failure).collect();
         let n_ep = counted.len().max(1) as f64;
