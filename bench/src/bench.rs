@@ -39,9 +39,18 @@ pub struct BenchArgs {
     /// libero: timed steps per env.
     #[arg(long, default_value_t = 30)]
     steps: usize,
-    /// libero: comma-separated worker counts (one env per worker).
-    #[arg(long, default_value = "1,2")]
+    /// libero: comma-separated worker counts (one env per worker; with `--backend ray`, actors).
+    #[arg(long, visible_alias = "actors", default_value = "1,2")]
     workers: String,
+    /// libero: `local` (worker processes) or `ray` (each count also as Ray actors, beside the local row).
+    #[arg(long, default_value = "local")]
+    backend: String,
+    /// libero with `--backend ray`: the cluster (the head's `host:port`, or `auto`).
+    #[arg(long)]
+    ray_address: Option<String>,
+    /// libero with `--backend ray`: where actors listen (`node`, `loopback` or an IP address).
+    #[arg(long, default_value = "node")]
+    ray_host: String,
     /// libero: no shadows/reflections/MSAA.
     #[arg(long)]
     fast_render: bool,
@@ -176,6 +185,14 @@ pub fn run(args: BenchArgs) -> Result<()> {
             steps: args.steps,
             workers,
             fast_render: args.fast_render,
+            ray: match args.backend.as_str() {
+                "local" => None,
+                "ray" => Some((
+                    args.ray_address.clone().ok_or_else(|| anyhow::anyhow!("--backend ray needs --ray-address (the head's host:port, or auto)"))?,
+                    args.ray_host.clone(),
+                )),
+                b => bail!("--backend {b:?}: valid are local, ray"),
+            },
         });
     }
     if args.what != "model" {

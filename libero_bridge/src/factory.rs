@@ -6,6 +6,7 @@
 
 use crate::libero_env::{LiberoConfig, LiberoEnv};
 use crate::libero_eval::evaluate_libero;
+use crate::ray::RayConfig;
 use crate::suite::{StepLimit, Suite};
 use anyhow::{bail, Context, Result};
 use robofft_env::arena::ArenaObservation;
@@ -15,6 +16,7 @@ use robofft_env::report::EvalReport;
 use robofft_env::{EpisodeRecord, RunEnv, VecEnv};
 use robofft_model::Pi0Config;
 use serde::{Deserialize, Serialize};
+use std::collections::BTreeMap;
 
 /// What an arena evaluation holds per episode, at least: its id and its record.
 const EVAL_BYTES_PER_EPISODE: f64 = 128.0;
@@ -54,6 +56,112 @@ pub struct EnvSection {
     /// state-input policies: agent and target positions, target colours and the instruction as one-hots).
     #[serde(default)]
     pub observation: Option<String>,
+    /// Where LIBERO's workers run: "local" (processes on this machine, the default) or "ray" (actors on a Ray
+    /// cluster, `[env.ray]`).
+    #[serde(default, skip_serializing_if = "Backend::is_local")]
+    pub backend: Backend,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ray: Option<RaySection>,
+}
+
+/// `env.backend`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Backend {
+    #[default]
+    Local,
+    Ray,
+}
+
+impl Backend {
+    fn is_local(&self) -> bool {
+        *self == Backend::Local
+    }
+}
+
+/// `[env.ray]`: the Ray cluster and its env-pool actors (`ray.rs`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RaySection {
+    /// `ray.init(address=…)`: the head's `host:port`, or "auto" (the cluster this machine belongs to).
+    pub address: String,
+    /// Actors (each one simulator process owning `envs_per_actor` envs); give this or `envs_per_actor`, or
+    /// neither for as many as `env.num_workers`.
+    #[serde(default)]
+    pub actors: Option<usize>,
+    #[serde(default)]
+    pub envs_per_actor: Option<usize>,
+    /// Custom resources each actor needs, e.g. `{ sim = 1 }` to keep actors on nodes started with
+    /// `--resources '{"sim": N}'`.
+    #[serde(default)]
+    pub resources: BTreeMap<String, f64>,
+    /// How often Ray may restart each actor.
+    #[serde(default = "default_restarts")]
+    pub max_restarts: u32,
+    /// Where actors listen: "node" (their node's cluster address, the default), "loopback", or an IP address.
+    #[serde(default = "default_host")]
+    pub host: String,
+}
+
+fn default_restarts() -> u32 {
+    3
+}
+fn default_host() -> String {
+    "node".into()
+}
+
+impl RaySection {
+    /// The actors for `num_envs` envs: `actors`, or one per `envs_per_actor` envs, or else as many as the local
+    /// backend's `env.num_workers` (so a config written for local workers runs on Ray with one `--set`). Both
+    /// given must agree.
+    pub fn actors_for(&self, num_envs: usize, num_workers: usize) -> Result<usize> {
+        let per = |n: usize| num_envs.div_ceil(n);
+        let actors = match (self.actors, self.envs_per_actor) {
+            (_, Some(0)) => bail!("env.ray.envs_per_actor = 0: each actor owns at least one env"),
+            (Some(a), Some(e)) if a != per(e) => bail!(
+                "env.ray.actors = {a} and env.ray.envs_per_actor = {e} disagree: {num_envs} envs (rl.rollout.num_envs) at {e} per actor are {} actors; give one of the two",
+                per(e)
+            ),
+            (Some(a), _) => a,
+            (None, Some(e)) => per(e),
+            (None, None) => num_workers,
+        };
+        if actors == 0 || actors > num_envs {
+            bail!("env.ray.actors = {actors} must be in 1..=rl.rollout.num_envs ({num_envs})");
+        }
+        Ok(actors)
+    }
+
+    pub fn validate(&self, num_envs: usize, num_workers: usize) -> Result<()> {
+        if self.address.trim().is_empty() {
+            bail!("env.ray.address is empty: give the head's \"host:port\" (what `ray start --head` printed) or \"auto\"");
+        }
+        self.actors_for(num_envs, num_workers)?;
+        for (k, v) in &self.resources {
+            if k.is_empty() || !v.is_finite() || *v <= 0.0 {
+                bail!("env.ray.resources: {k:?} = {v} must be a resource name with a positive amount (e.g. {{ sim = 1 }})");
+            }
+        }
+        if self.max_restarts > 1000 {
+            bail!("env.ray.max_restarts = {} is out of range (0 to 1000)", self.max_restarts);
+        }
+        if !matches!(self.host.as_str(), "node" | "loopback") && self.host.parse::<std::net::IpAddr>().is_err() {
+            bail!("env.ray.host = {:?} must be \"node\", \"loopback\" or an IP address", self.host);
+        }
+        Ok(())
+    }
+
+    /// The resolved settings for a run of `num_envs` envs; `namespace` keeps the run's actors apart.
+    pub fn config(&self, num_envs: usize, num_workers: usize, namespace: String) -> Result<RayConfig> {
+        Ok(RayConfig {
+            address: self.address.clone(),
+            actors: self.actors_for(num_envs, num_workers)?,
+            resources: self.resources.clone(),
+            max_restarts: self.max_restarts,
+            host: self.host.clone(),
+            namespace,
+        })
+    }
 }
 
 fn one() -> usize {
@@ -107,6 +215,19 @@ impl EnvSection {
             bail!("env.observation applies to env.kind = \"arena\" only");
         }
         self.observation()?;
+        match (self.backend, &self.ray) {
+            (Backend::Local, Some(_)) => bail!("[env.ray] is read only with env.backend = \"ray\" (env.backend is \"local\")"),
+            (Backend::Ray, None) => {
+                bail!("env.backend = \"ray\" needs env.ray.address: the head's \"host:port\" (what `ray start --head` printed) or \"auto\"")
+            }
+            (Backend::Ray, Some(r)) => {
+                if self.kind != EnvKind::Libero {
+                    bail!("env.backend = \"ray\" runs LIBERO's simulator workers as Ray actors; env.kind = \"arena\" runs inside robofft");
+                }
+                r.validate(run.num_envs, self.num_workers)?;
+            }
+            (Backend::Local, None) => {}
+        }
         match self.kind {
             EnvKind::Libero => {
                 let suite = self.suite()?;
@@ -188,6 +309,10 @@ pub fn make_env_for(section: &EnvSection, num_envs: usize, cameras: (usize, usiz
                 fast_render: section.fast_render,
                 num_cameras,
                 record_frames,
+                ray: match &section.ray {
+                    Some(r) if section.backend == Backend::Ray => Some(r.config(num_envs, section.num_workers, crate::ray::run_namespace())?),
+                    _ => None,
+                },
                 ..Default::default()
             })?,
         }),

@@ -4,7 +4,8 @@
 //! - `protocol`: the framed pipe protocol (JSON header + raw blob; `Hello` names the module, `Call`s its functions);
 //! - `worker`: the worker process (robofft's hidden worker subcommand embedding CPython, serving one module);
 //! - `pool`: starting, calling, timing out and restarting workers ([`pool::SimSpec`] describes a simulator);
-//! - `venv`: finding a simulator's venv.
+//! - `venv`: finding a simulator's venv;
+//! - `ray`: the workers as Ray actors on other machines (a Python driver, TCP with an HMAC challenge).
 //!
 //! LIBERO (robosuite 1.4 + MuJoCo), its first client — `python/libero_worker.py` plus:
 //! - `suite`: suite names and episode limits;
@@ -23,6 +24,7 @@ pub mod libero_eval;
 pub mod observation;
 pub mod pool;
 pub mod protocol;
+pub mod ray;
 pub mod suite;
 pub mod venv;
 pub mod worker;

@@ -94,6 +94,8 @@ pub struct LiberoConfig {
     pub reset_timeout: Duration,
     pub gib_per_env: f64,
     pub verbose: bool,
+    /// The workers as Ray actors (`env.backend = "ray"`); `num_workers` is then their number.
+    pub ray: Option<crate::ray::RayConfig>,
 }
 
 impl Default for LiberoConfig {
@@ -117,6 +119,7 @@ impl Default for LiberoConfig {
             reset_timeout: Duration::from_secs(300),
             gib_per_env: 2.0,
             verbose: std::env::var("ROBOFFT_LIBERO_VERBOSE").is_ok_and(|v| v == "1"),
+            ray: None,
         }
     }
 }
@@ -236,11 +239,15 @@ impl VecEnv for EvalSession<'_> {
 }
 
 impl LiberoEnv {
-    pub fn new(cfg: LiberoConfig) -> Result<Self> {
+    pub fn new(mut cfg: LiberoConfig) -> Result<Self> {
+        if let Some(r) = &cfg.ray {
+            cfg.num_workers = r.actors;
+        }
         ensure!(cfg.num_envs >= 1, "num_envs must be at least 1");
         ensure!(cfg.num_workers >= 1 && cfg.num_workers <= cfg.num_envs, "num_workers must be in 1..=num_envs ({}), got {}", cfg.num_envs, cfg.num_workers);
         ensure!(cfg.resolution >= 32, "resolution {} is too small", cfg.resolution);
-        if let Some(avail) = available_memory_gib() {
+        // Ray's envs render on their own nodes: this machine's memory is not theirs to check.
+        if let Some(avail) = available_memory_gib().filter(|_| cfg.ray.is_none()) {
             let need = cfg.num_envs as f64 * cfg.gib_per_env + 0.5;
             if need > avail {
                 let fit = ((avail - 0.5) / cfg.gib_per_env).floor().max(0.0) as usize;
@@ -256,7 +263,18 @@ impl LiberoEnv {
             Some(p) => p.clone(),
             None => std::env::current_exe().context("locating the robofft executable for the workers")?,
         };
-        let mut pool = Pool::start(libero_sim(exe, &venv, &cfg.mujoco_gl, cfg.verbose), cfg.num_workers, cfg.reset_timeout)?;
+        let spec = libero_sim(exe, &venv, &cfg.mujoco_gl, cfg.verbose);
+        let mut pool = match &cfg.ray {
+            None => Pool::start(spec, cfg.num_workers, cfg.reset_timeout)?,
+            Some(r) => {
+                let pool = Pool::start_ray(spec, r, &venv.root, cfg.reset_timeout)?;
+                // The run's first lines say where its simulators are (and let a test find the actors).
+                for p in pool.places() {
+                    eprintln!("[env] ray: {p}");
+                }
+                pool
+            }
+        };
         let (reply, _) = pool
             .call(0, &Request::call("describe_suite", vec![json!(cfg.suite.name())]), cfg.reset_timeout)
             .map_err(|e| anyhow::anyhow!("describing {}: {e}", cfg.suite.name()))?;
@@ -329,6 +347,21 @@ impl LiberoEnv {
 
     pub fn worker_pids(&self) -> Vec<u32> {
         self.pool.pids()
+    }
+
+    /// Where each worker runs (a local pid, or a Ray actor's node and port).
+    pub fn worker_places(&self) -> Vec<String> {
+        self.pool.places()
+    }
+
+    /// The Ray actors' endpoints (`env.backend = "ray"`).
+    pub fn ray_endpoints(&self) -> Option<Vec<crate::ray::Endpoint>> {
+        self.pool.endpoints().map(|e| e.to_vec())
+    }
+
+    /// The run's secret for its Ray actors, for a tool or test in this process that talks to them itself.
+    pub fn ray_secret(&self) -> Option<&[u8]> {
+        self.pool.secret()
     }
 
     pub fn worker_versions(&self) -> &serde_json::Value {

@@ -6,11 +6,13 @@
 //! a [`SimSpec`]; nothing here knows LIBERO.
 
 use crate::protocol::{read_frame, write_frame, Reply, Request};
+use crate::ray::{Endpoint, RayCluster, RayConfig};
 use anyhow::{anyhow, bail, Context, Result};
 use std::collections::VecDeque;
 use std::io::{BufRead, BufReader, BufWriter, Write};
-use std::path::PathBuf;
-use std::process::{Child, ChildStdin, Command, Stdio};
+use std::net::TcpStream;
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Stdio};
 use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
 use std::sync::{Arc, Mutex};
 use std::time::Duration;
@@ -43,14 +45,46 @@ pub struct SimSpec {
     pub setup_hint: String,
 }
 
+/// How a worker is reached: the pipes of a child process on this machine, or an authenticated TCP connection
+/// to a remote env-pool actor (`ray`), which serves the same frames.
+enum Link {
+    Process(Child),
+    Remote { stream: TcpStream },
+}
+
 pub struct Worker {
-    child: Child,
-    stdin: BufWriter<ChildStdin>,
+    link: Link,
+    stdin: BufWriter<Box<dyn Write + Send>>,
     replies: Receiver<Result<(Reply, Vec<u8>)>>,
     stderr_tail: Arc<Mutex<VecDeque<String>>>,
     pub pid: u32,
+    /// Where it runs, for messages: `pid 123`, or `Ray actor 1 (pid 123 on 10.0.0.2)`.
+    pub place: String,
     /// The interpreter's and simulator's versions, from the handshake.
     pub versions: serde_json::Value,
+}
+
+/// A thread that turns a worker's reply stream into a channel, so a reply can be awaited with a timeout.
+fn reply_channel(mut stream: impl std::io::Read + Send + 'static) -> Receiver<Result<(Reply, Vec<u8>)>> {
+    let (tx, replies) = channel();
+    std::thread::spawn(move || loop {
+        match read_frame::<_, Reply>(&mut stream) {
+            Ok(Some(r)) => {
+                if tx.send(Ok(r)).is_err() {
+                    return;
+                }
+            }
+            Ok(None) => {
+                let _ = tx.send(Err(anyhow!("the worker closed its output (process exited or connection closed)")));
+                return;
+            }
+            Err(e) => {
+                let _ = tx.send(Err(e));
+                return;
+            }
+        }
+    });
+    replies
 }
 
 /// Why a reply did not come.
@@ -82,27 +116,9 @@ impl Worker {
             .spawn()
             .with_context(|| format!("starting the {} worker {} {WORKER_SUBCOMMAND}", spec.name, spec.exe.display()))?;
         let pid = child.id();
-        let stdin = BufWriter::new(child.stdin.take().expect("piped"));
-        let mut stdout = BufReader::new(child.stdout.take().expect("piped"));
+        let stdin: Box<dyn Write + Send> = Box::new(child.stdin.take().expect("piped"));
+        let replies = reply_channel(BufReader::new(child.stdout.take().expect("piped")));
         let stderr = child.stderr.take().expect("piped");
-        let (tx, replies) = channel();
-        std::thread::spawn(move || loop {
-            match read_frame::<_, Reply>(&mut stdout) {
-                Ok(Some(r)) => {
-                    if tx.send(Ok(r)).is_err() {
-                        return;
-                    }
-                }
-                Ok(None) => {
-                    let _ = tx.send(Err(anyhow!("the worker closed its output (process exited)")));
-                    return;
-                }
-                Err(e) => {
-                    let _ = tx.send(Err(e));
-                    return;
-                }
-            }
-        });
         let stderr_tail = Arc::new(Mutex::new(VecDeque::new()));
         let tail = stderr_tail.clone();
         let verbose = spec.verbose;
@@ -118,20 +134,16 @@ impl Worker {
                 t.push_back(line);
             }
         });
-        let mut w = Worker { child, stdin, replies, stderr_tail, pid, versions: serde_json::Value::Null };
-        let hello = Request::Hello {
-            module: spec.module.clone(),
-            source: spec.source.clone(),
-            sys_path: spec.sys_path.iter().map(|p| p.display().to_string()).collect(),
-            site: spec.site_packages.as_ref().map(|p| p.display().to_string()),
+        let mut w = Worker {
+            link: Link::Process(child),
+            stdin: BufWriter::new(stdin),
+            replies,
+            stderr_tail,
+            pid,
+            place: format!("pid {pid}"),
+            versions: serde_json::Value::Null,
         };
-        w.send(&hello).context("sending the handshake")?;
-        let (name, hint) = (&spec.name, &spec.setup_hint);
-        match w.recv(startup_timeout) {
-            Ok((r, _)) => w.versions = r.value.unwrap_or_default(),
-            Err(WorkerFailure::Python(m)) => bail!("the {name} worker could not start its Python side: {m}\n{hint}"),
-            Err(WorkerFailure::Dead(m)) => bail!("the {name} worker died during start-up: {m}\n{hint}"),
-        }
+        w.handshake(spec, startup_timeout)?;
         let got = w.versions.get("python").and_then(|v| v.as_str()).unwrap_or("").to_string();
         if let (Some(want), Some(venv)) = (&spec.python, &spec.site_packages) {
             if !got.starts_with(&format!("{want}.")) {
@@ -143,6 +155,49 @@ impl Worker {
             }
         }
         Ok(w)
+    }
+
+    /// Connects to a remote env-pool actor at `ep`, proves the run's `secret` (`ray::client_auth`) before any
+    /// frame, and loads the simulator's module there as a local worker would.
+    pub fn connect(spec: &SimSpec, ep: &Endpoint, secret: &[u8], startup_timeout: Duration) -> Result<Self> {
+        let place = ep.describe();
+        let stream = crate::ray::connect_authenticated(ep, secret, startup_timeout).with_context(|| format!("connecting to the {} {place}", spec.name))?;
+        let replies = reply_channel(BufReader::new(stream.try_clone().context("cloning the actor's socket")?));
+        let writer: Box<dyn Write + Send> = Box::new(stream.try_clone().context("cloning the actor's socket")?);
+        let mut w = Worker {
+            link: Link::Remote { stream },
+            stdin: BufWriter::new(writer),
+            replies,
+            stderr_tail: Arc::new(Mutex::new(VecDeque::new())),
+            pid: ep.pid,
+            place,
+            versions: serde_json::Value::Null,
+        };
+        w.handshake(spec, startup_timeout)?;
+        Ok(w)
+    }
+
+    /// The first request: which module to serve; its reply carries the versions.
+    fn handshake(&mut self, spec: &SimSpec, startup_timeout: Duration) -> Result<()> {
+        let hello = Request::Hello {
+            module: spec.module.clone(),
+            source: spec.source.clone(),
+            // A remote actor loads from its own node's venv (the same path on every node): only the module's
+            // source travels, not this machine's site-packages.
+            sys_path: spec.sys_path.iter().map(|p| p.display().to_string()).collect(),
+            site: match self.link {
+                Link::Process(_) => spec.site_packages.as_ref().map(|p| p.display().to_string()),
+                Link::Remote { .. } => None,
+            },
+        };
+        self.send(&hello).context("sending the handshake")?;
+        let (name, hint, place) = (&spec.name, &spec.setup_hint, self.place.clone());
+        match self.recv(startup_timeout) {
+            Ok((r, _)) => self.versions = r.value.unwrap_or_default(),
+            Err(WorkerFailure::Python(m)) => bail!("the {name} worker ({place}) could not start its Python side: {m}\n{hint}"),
+            Err(WorkerFailure::Dead(m)) => bail!("the {name} worker ({place}) died during start-up: {m}\n{hint}"),
+        }
+        Ok(())
     }
 
     pub fn send(&mut self, req: &Request) -> Result<()> {
@@ -181,9 +236,18 @@ impl Worker {
         }
     }
 
+    /// Ends the worker: kills a local process; closes a remote actor's connection (the actor itself is
+    /// Ray's to restart or stop, through the pool's `RayCluster`).
     pub fn kill(&mut self) {
-        let _ = self.child.kill();
-        let _ = self.child.wait();
+        match &mut self.link {
+            Link::Process(child) => {
+                let _ = child.kill();
+                let _ = child.wait();
+            }
+            Link::Remote { stream } => {
+                let _ = stream.shutdown(std::net::Shutdown::Both);
+            }
+        }
     }
 }
 
@@ -191,11 +255,13 @@ impl Drop for Worker {
     fn drop(&mut self) {
         if self.send(&Request::Exit).is_ok() {
             let _ = self.stdin.flush();
-            for _ in 0..50 {
-                if let Ok(Some(_)) = self.child.try_wait() {
-                    return;
+            if let Link::Process(child) = &mut self.link {
+                for _ in 0..50 {
+                    if let Ok(Some(_)) = child.try_wait() {
+                        return;
+                    }
+                    std::thread::sleep(Duration::from_millis(20));
                 }
-                std::thread::sleep(Duration::from_millis(20));
             }
         }
         self.kill();
@@ -205,11 +271,15 @@ impl Drop for Worker {
 /// A call's reply (value and blob), or why there is none.
 pub type CallResult = std::result::Result<(Reply, Vec<u8>), WorkerFailure>;
 
-/// The workers of one simulator. Env slot `i` lives in worker `i % len()`.
+/// The workers of one simulator. Env slot `i` lives in worker `i % len()`. The workers are processes on this
+/// machine, or Ray actors anywhere in a cluster (`ray`), which Ray places and restarts; either way the same
+/// frames, the same requests in the same order.
 pub struct Pool {
     spec: SimSpec,
     workers: Vec<Worker>,
     startup_timeout: Duration,
+    /// The Ray driver that owns the actors, when the workers are remote.
+    cluster: Option<RayCluster>,
     /// Workers restarted so far (crashed or hung).
     pub restarts: usize,
 }
@@ -227,7 +297,43 @@ impl Pool {
         for h in handles {
             workers.push(h.join().map_err(|_| anyhow!("worker start-up thread panicked"))??);
         }
-        Ok(Self { spec, workers, startup_timeout, restarts: 0 })
+        Ok(Self { spec, workers, startup_timeout, cluster: None, restarts: 0 })
+    }
+
+    /// Starts `cfg.actors` env-pool actors on a Ray cluster (`ray::RayCluster`) and connects to each; the
+    /// workers are then driven exactly as local ones.
+    pub fn start_ray(spec: SimSpec, cfg: &RayConfig, venv: &Path, startup_timeout: Duration) -> Result<Self> {
+        let cluster = RayCluster::start(cfg, venv, &spec.env, startup_timeout)?;
+        let secret = cluster.secret().to_vec();
+        let handles: Vec<_> = cluster
+            .endpoints
+            .iter()
+            .cloned()
+            .map(|ep| {
+                let (spec, secret) = (spec.clone(), secret.clone());
+                std::thread::spawn(move || Worker::connect(&spec, &ep, &secret, startup_timeout))
+            })
+            .collect();
+        let mut workers = Vec::new();
+        for h in handles {
+            workers.push(h.join().map_err(|_| anyhow!("actor connection thread panicked"))??);
+        }
+        Ok(Self { spec, workers, startup_timeout, cluster: Some(cluster), restarts: 0 })
+    }
+
+    /// Where each worker runs (`pid …`, or the Ray actor's node and port).
+    pub fn places(&self) -> Vec<String> {
+        self.workers.iter().map(|w| w.place.clone()).collect()
+    }
+
+    /// The Ray actors' endpoints, when the workers are remote.
+    pub fn endpoints(&self) -> Option<&[Endpoint]> {
+        self.cluster.as_ref().map(|c| c.endpoints.as_slice())
+    }
+
+    /// The secret the Ray actors ask for, when the workers are remote.
+    pub fn secret(&self) -> Option<&[u8]> {
+        self.cluster.as_ref().map(|c| c.secret())
     }
 
     pub fn len(&self) -> usize {
@@ -259,9 +365,19 @@ impl Pool {
 
     /// Kills worker `w` and starts a fresh one in its place.
     pub fn restart(&mut self, w: usize, why: &str) -> Result<()> {
-        tracing::warn!("{} worker {} (pid {}) failed, restarting it: {why}", self.spec.name, w, self.workers[w].pid);
+        tracing::warn!("{} worker {} ({}) failed, restarting it: {why}", self.spec.name, w, self.workers[w].place);
         self.workers[w].kill();
-        self.workers[w] = Worker::spawn(&self.spec, self.startup_timeout).with_context(|| format!("restarting a {} worker", self.spec.name))?;
+        self.workers[w] = match &mut self.cluster {
+            None => Worker::spawn(&self.spec, self.startup_timeout).with_context(|| format!("restarting a {} worker", self.spec.name))?,
+            // Ray restarts a dead actor itself; a live one that failed us (hung, or its connection broke) is
+            // killed so that Ray restarts it. Then a fresh, authenticated connection.
+            Some(c) => {
+                let ep = c.recover(w, self.workers[w].pid, self.startup_timeout)?;
+                let secret = c.secret().to_vec();
+                Worker::connect(&self.spec, &ep, &secret, self.startup_timeout)
+                    .with_context(|| format!("reconnecting to the restarted {} actor {w}", self.spec.name))?
+            }
+        };
         self.restarts += 1;
         Ok(())
     }

@@ -485,3 +485,226 @@ fn the_generic_worker_serves_a_second_simulator_and_restarts_crashed_or_hung_wor
     let e = Pool::start(SimSpec { module: "no_such_sim".into(), ..spec }, 1, t).err().expect("no such module").to_string();
     assert!(e.contains("no_such_sim") && e.contains("(a test simulator)"), "{e}");
 }
+
+// ---- Ray: simulator workers as Ray actors on a local two-node cluster (loopback only) --------------------
+
+/// A local Ray cluster of two nodes (a head and a second raylet) on this machine, each offering `sim` units of
+/// the custom resource `sim`; stopped when dropped, also when the test fails.
+struct LocalRay {
+    child: std::process::Child,
+    address: String,
+}
+
+impl LocalRay {
+    fn start(sim: usize) -> Self {
+        use std::io::BufRead;
+        let venv = robofft_libero_bridge::libero_venv(None).expect("the LIBERO venv (scripts/setup_libero.sh)");
+        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../libero_bridge/python/ray_local_cluster.py");
+        let mut child = std::process::Command::new(venv.root.join("bin/python"))
+            .arg(&script)
+            .arg(sim.to_string())
+            .stdin(std::process::Stdio::piped())
+            .stdout(std::process::Stdio::piped())
+            .spawn()
+            .expect("starting the local Ray cluster");
+        let mut line = String::new();
+        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
+        let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("the cluster script said {line:?}: {e}"));
+        LocalRay { child, address: v["address"].as_str().expect("an address").to_string() }
+    }
+
+    fn ray(&self, actors: usize) -> robofft_libero_bridge::ray::RayConfig {
+        robofft_libero_bridge::ray::RayConfig {
+            address: self.address.clone(),
+            actors,
+            resources: [("sim".to_string(), 1.0)].into(),
+            max_restarts: 3,
+            host: "loopback".into(),
+            namespace: robofft_libero_bridge::ray::run_namespace(),
+        }
+    }
+}
+
+impl Drop for LocalRay {
+    fn drop(&mut self) {
+        drop(self.child.stdin.take());
+        for _ in 0..600 {
+            if let Ok(Some(_)) = self.child.try_wait() {
+                return;
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+    }
+}
+
+/// The TCP ports listening on this machine (IPv4 and IPv6), from /proc/net.
+fn listening_ports() -> std::collections::HashSet<u16> {
+    let mut ports = std::collections::HashSet::new();
+    for f in ["/proc/net/tcp", "/proc/net/tcp6"] {
+        for line in std::fs::read_to_string(f).unwrap_or_default().lines().skip(1) {
+            let cols: Vec<&str> = line.split_whitespace().collect();
+            // State 0A is LISTEN.
+            if cols.len() > 3 && cols[3] == "0A" {
+                if let Some(port) = cols[1].rsplit(':').next().and_then(|p| u16::from_str_radix(p, 16).ok()) {
+                    ports.insert(port);
+                }
+            }
+        }
+    }
+    ports
+}
+
+fn process_alive(pid: u32) -> bool {
+    // A zombie counts as gone: its listener and memory are released.
+    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.rsplit(')').next().is_some_and(|r| !r.trim_start().starts_with('Z')))
+}
+
+/// Metrics of a run with the timings left out (they differ between any two runs).
+fn metrics_without_timings(run: &std::path::Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object_mut().unwrap().retain(|k, _| !(k.starts_with("time/") || k.ends_with("_s") || k.contains("seconds")));
+            v
+        })
+        .collect()
+}
+
+/// The five checks of #26 on one cluster (start-up is most of their cost): an evaluation and the
+/// `libero_smoke` finetune over 2 actors on 2 nodes equal the local pool's; an actor killed mid-episode is
+/// restarted by Ray and its episode counted as an infrastructure failure; an unauthenticated connection and a
+/// corrupt frame are refused without harm; nothing of the run is left afterwards.
+#[test]
+fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing() {
+    let cluster = LocalRay::start(1);
+    let dir = tempfile::tempdir().unwrap();
+    let ck = dir.path().join("tiny");
+    ok(&robofft(&["init", "--out", ck.to_str().unwrap()]));
+
+    // 1. An evaluation: the same per-task results as the local pool, same seeds.
+    let eval = |out: &std::path::Path, ray: bool| {
+        let mut args = vec!["eval", "--checkpoint", ck.to_str().unwrap(), "--suite", "libero_object", "--tasks", "2,5", "--trials", "2", "--workers", "2"];
+        args.extend(["--max-steps", "6", "--denoise-steps", "2", "--fast-render", "--out", out.to_str().unwrap()]);
+        if ray {
+            args.extend(["--ray-address", &cluster.address, "--ray-host", "loopback", "--ray-resources", r#"{"sim": 1}"#]);
+        }
+        let o = robofft(&args);
+        ok(&o);
+        let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("eval_info.json")).unwrap()).unwrap();
+        let per_task: Vec<serde_json::Value> = info["per_task"]
+            .as_array()
+            .unwrap()
+            .iter()
+            .map(|t| {
+                let m = &t["metrics"];
+                serde_json::json!([t["task_id"], m["init_states"], m["episode_lengths"], m["successes"], m["sum_rewards"], t["pc_success"]])
+            })
+            .collect();
+        (per_task, String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let (local, _) = eval(&dir.path().join("eval-local"), false);
+    let (remote, stderr) = eval(&dir.path().join("eval-ray"), true);
+    assert_eq!(local, remote, "Ray actors give the local pool's per-task results");
+    let places: Vec<&str> = stderr.lines().filter(|l| l.starts_with("[env] ray: ")).collect();
+    assert_eq!(places.len(), 2, "{stderr}");
+    let node = |l: &str| l.split(" node ").nth(1).map(|s| s.trim_end_matches(')').to_string());
+    assert_ne!(node(places[0]), node(places[1]), "one actor per node ({{\"sim\": 1}} each): {places:?}");
+
+    // 2. The libero_smoke finetune: the same metrics over Ray as over the local pool.
+    let smoke = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/libero_smoke.toml");
+    let finetune = |run: &std::path::Path, extra: &[String]| {
+        let mut args: Vec<String> =
+            vec!["finetune".into(), "--config".into(), smoke.to_str().unwrap().into(), "--run-dir".into(), run.to_str().unwrap().into()];
+        for s in extra {
+            args.extend(["--set".into(), s.clone()]);
+        }
+        let args: Vec<&str> = args.iter().map(|s| s.as_str()).collect();
+        robofft(&args)
+    };
+    let ray_sets = vec![
+        "env.backend=\"ray\"".to_string(),
+        format!("env.ray.address=\"{}\"", cluster.address),
+        "env.ray.host=\"loopback\"".to_string(),
+        "env.ray.resources={ sim = 1 }".to_string(),
+    ];
+    ok(&finetune(&dir.path().join("ft-local"), &[]));
+    let out = finetune(&dir.path().join("ft-ray"), &ray_sets);
+    ok(&out);
+    assert_eq!(metrics_without_timings(&dir.path().join("ft-local")), metrics_without_timings(&dir.path().join("ft-ray")));
+    let ray_lines: Vec<String> = String::from_utf8_lossy(&out.stderr).lines().filter(|l| l.starts_with("[env] ray: ")).map(|l| l.to_string()).collect();
+    assert_eq!(ray_lines.len(), 2);
+
+    // 5 (for the runs above). Nothing of a finished run remains: its actor processes and their listeners.
+    let finished: Vec<(u32, u16)> = places
+        .iter()
+        .chain(ray_lines.iter().map(|s| s.as_str()).collect::<Vec<_>>().iter())
+        .map(|l| {
+            let port = l.split(" at ").nth(1).unwrap().split(' ').next().unwrap().rsplit(':').next().unwrap().parse().unwrap();
+            let pid = l.split("(pid ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+            (pid, port)
+        })
+        .collect();
+    std::thread::sleep(Duration::from_secs(3));
+    let listening = listening_ports();
+    for (pid, port) in &finished {
+        assert!(!process_alive(*pid), "actor pid {pid} outlived its run");
+        assert!(!listening.contains(port), "port {port} still listens after its run");
+    }
+
+    // 3 and 4, in-process: real episodes on two actors.
+    let mut cfg = config(Suite::Spatial, 2, 2);
+    cfg.fast_render = true;
+    cfg.ray = Some(cluster.ray(2));
+    let mut env = LiberoEnv::new(cfg).unwrap();
+    env.reset_batch(&[(0, 0), (1, 51)]).unwrap();
+    let a = vec![vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]; 2];
+    assert!(env.step(&[0, 1], &a).unwrap().iter().all(|(_, o)| !o.done()));
+
+    // 4. A connection without the secret, and an authenticated one sending a corrupt frame: both closed by the
+    // actor, and the run's own connection goes on.
+    use std::io::{Read, Write};
+    let eps = env.ray_endpoints().unwrap();
+    let mut stranger = std::net::TcpStream::connect((eps[0].host.as_str(), eps[0].port)).unwrap();
+    stranger.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    let mut challenge = [0u8; 13 + 32];
+    stranger.read_exact(&mut challenge).unwrap();
+    stranger.write_all(&[0u8; 32]).unwrap();
+    let mut rest = Vec::new();
+    assert!(matches!(stranger.read_to_end(&mut rest), Ok(0) | Err(_)) && rest.is_empty(), "a wrong MAC gets no OK: {rest:?}");
+    let secret = env.ray_secret().unwrap().to_vec();
+    let mut corrupt = robofft_libero_bridge::ray::connect_authenticated(&eps[0], &secret, Duration::from_secs(20)).unwrap();
+    corrupt.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+    corrupt.write_all(&u32::MAX.to_le_bytes()).unwrap();
+    let mut rest = Vec::new();
+    assert!(matches!(corrupt.read_to_end(&mut rest), Ok(0) | Err(_)) && rest.is_empty(), "a corrupt frame closes its connection: {rest:?}");
+    let out = env.step(&[0, 1], &a).unwrap();
+    assert!(out.iter().all(|(_, o)| !o.done() && !o.infra_failure), "the run is unaffected: {:?}", out.iter().map(|o| o.1).collect::<Vec<_>>());
+    assert_eq!(env.restarts(), 0);
+
+    // 3. An actor process killed mid-episode: Ray restarts it, robofft reconnects, the episode it held is an
+    // infrastructure failure, and the batch goes on.
+    let pids = env.worker_pids();
+    unsafe { libc::kill(pids[1] as i32, libc::SIGKILL) };
+    let out = env.step(&[0, 1], &a).unwrap();
+    assert!(!out[0].1.done(), "env 0's actor is untouched");
+    assert!(out[1].1.infra_failure && !out[1].1.success, "{:?}", out[1].1);
+    assert_eq!(env.restarts(), 1);
+    assert_ne!(env.worker_pids()[1], pids[1], "Ray restarted the actor: a new process");
+    let eps_now = env.ray_endpoints().unwrap();
+    assert!(env.take_episodes().iter().any(|e| e.record.infra_failure && e.record.episode == 51));
+    env.reset_batch(&[(1, 52)]).unwrap();
+    assert!(env.step(&[0, 1], &a).unwrap().iter().all(|(_, o)| !o.done()));
+
+    // 5. Dropping the env stops its actors: no process, no listener.
+    drop(env);
+    std::thread::sleep(Duration::from_secs(3));
+    let listening = listening_ports();
+    for ep in eps.iter().chain(&eps_now) {
+        assert!(!process_alive(ep.pid), "actor pid {} outlived its env", ep.pid);
+        assert!(!listening.contains(&ep.port), "port {} still listens", ep.port);
+    }
+}

@@ -40,6 +40,19 @@ pub struct EvalArgs {
     workers: usize,
     #[arg(long)]
     envs: Option<usize>,
+    /// Run the workers as Ray actors on this cluster (the head's `host:port`, or `auto`); `--workers` is then
+    /// the number of actors (README "Many machines").
+    #[arg(long)]
+    ray_address: Option<String>,
+    /// With --ray-address: custom resources each actor needs, as JSON (e.g. `{"sim": 1}`).
+    #[arg(long, default_value = "{}")]
+    ray_resources: String,
+    /// With --ray-address: where actors listen, `node` (their node's cluster address), `loopback` or an IP.
+    #[arg(long, default_value = "node")]
+    ray_host: String,
+    /// With --ray-address: how often Ray may restart each actor.
+    #[arg(long, default_value_t = 3)]
+    ray_max_restarts: u32,
     /// Videos kept per task.
     #[arg(long, default_value_t = 0)]
     video: usize,
@@ -99,6 +112,22 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("eval-{}-{}", suite.name(), crate::run_dir::utc_timestamp())));
     let envs = args.envs.unwrap_or(args.workers);
     let step_limit = args.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval);
+    let ray = match &args.ray_address {
+        None => None,
+        Some(address) => {
+            let section = robofft_libero_bridge::factory::RaySection {
+                address: address.clone(),
+                actors: Some(args.workers),
+                envs_per_actor: None,
+                resources: serde_json::from_str(&args.ray_resources)
+                    .with_context(|| format!("--ray-resources {:?} is not a JSON object of resource amounts (e.g. {{\"sim\": 1}})", args.ray_resources))?,
+                max_restarts: args.ray_max_restarts,
+                host: args.ray_host.clone(),
+            };
+            section.validate(envs, args.workers).context("--ray-address / --ray-* / --workers")?;
+            Some(section.config(envs, args.workers, robofft_libero_bridge::ray::run_namespace())?)
+        }
+    };
     let cfg = LiberoConfig {
         suite,
         tasks: tasks.clone(),
@@ -109,6 +138,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         fast_render: args.fast_render,
         num_cameras: policy.cfg().num_cameras,
         record_frames: args.video > 0,
+        ray,
         ..Default::default()
     };
     let mut env = LiberoEnv::new(cfg)?;

@@ -1,5 +1,14 @@
 use super::common::*;
 
+/// LIBERO over Ray, every key valid: the Ray cases below add one bad key each.
+const LIBERO_RAY: [&str; 8] =
+    ["--set", "env.kind=\"libero\"", "--set", "env.suite=\"libero_spatial\"", "--set", "env.backend=\"ray\"", "--set", "env.ray.address=\"127.0.0.2:6390\""];
+
+/// `LIBERO_RAY` plus `extra`.
+fn libero_ray(extra: &[&'static str]) -> &'static [&'static str] {
+    Box::leak([&LIBERO_RAY[..], extra].concat().into_boxed_slice())
+}
+
 #[test]
 fn run_config_errors_name_the_problem() {
     let dir = tempfile::tempdir().unwrap();
@@ -41,6 +50,18 @@ fn run_config_errors_name_the_problem() {
         (&["--set", "rl.grpo.success_band=[0.9, 0.1]"], "rl.grpo.success_band = [0.9, 0.1] is out of range (0 ≤ lower ≤ upper ≤ 1)"),
         (&["--set", "rl.grpo.groupsize=8"], "unknown field `groupsize`"),
         (&["--set", "rl.advantage=\"vtrace\""], "unknown variant `vtrace`"),
+        // The Ray backend's keys (libero_bridge/src/factory.rs).
+        (&["--set", "env.backend=\"slurm\""], "unknown variant `slurm`"),
+        (&["--set", "env.backend=\"ray\""], "env.backend = \"ray\" needs env.ray.address"),
+        (&["--set", "env.ray.address=\"127.0.0.2:6390\""], "[env.ray] is read only with env.backend = \"ray\""),
+        (&["--set", "env.backend=\"ray\"", "--set", "env.ray.address=\"auto\""], "env.backend = \"ray\" runs LIBERO's simulator workers"),
+        (
+            libero_ray(&["--set", "rl.rollout.num_envs=8", "--set", "env.ray.actors=3", "--set", "env.ray.envs_per_actor=1"]),
+            "env.ray.actors = 3 and env.ray.envs_per_actor = 1 disagree: 8 envs",
+        ),
+        (libero_ray(&["--set", "env.ray.host=\"everywhere\""]), "env.ray.host = \"everywhere\" must be \"node\", \"loopback\" or an IP address"),
+        (libero_ray(&["--set", "env.ray.resources={ sim = -1 }"]), "env.ray.resources: \"sim\" = -1 must be a resource name with a positive amount"),
+        (libero_ray(&["--set", "env.ray.portt=1"]), "unknown field `portt`"),
     ];
     for (sets, want) in cases {
         let mut args = vec!["finetune", "--config", q];
