@@ -1,9 +1,11 @@
 //! Worker processes of a Python simulator: each runs the robofft binary's hidden worker subcommand, one
-//! embedded interpreter serving one module (see `worker`). The parent writes requests to a worker's stdin
-//! and a reader thread turns its stdout into a channel, so a reply is awaited with a timeout: a crashed
-//! worker (EOF) is seen at once, a hung one (render deadlock, stopped process) when its timeout expires.
-//! Either way [`Pool`] kills it and starts a fresh one in its place. A simulator is described to the pool by
-//! a [`SimSpec`]; nothing here knows LIBERO.
+//! embedded interpreter serving one module (see `worker`), or — with `env.backend = "ray"` — a Ray actor on
+//! any node serving the same frames over an authenticated TCP connection (`ray`). The parent writes requests to
+//! a worker's stdin (or socket) and a reader thread turns its replies into a channel, so a reply is awaited
+//! with a timeout: a crashed worker (EOF) is seen at once, a hung one (render deadlock, stopped process) when
+//! its timeout expires. Either way [`Pool`] kills it and starts a fresh one in its place (for an actor: Ray
+//! restarts it and the pool reconnects). A simulator is described to the pool by a [`SimSpec`]; nothing here
+//! knows LIBERO.
 
 use crate::protocol::{read_frame, write_frame, Reply, Request};
 use crate::ray::{Endpoint, RayCluster, RayConfig};

@@ -413,30 +413,12 @@ fn delta_actions_follow_openpi_pi0_libero_on_real_libero() {
 /// The generic Python-simulator worker with a second client described in a few lines: a pure-Python fake
 /// simulator (`libero_bridge/python/fake_sim.py`) imported by name. Framing both ways (floats exactly, byte
 /// arrays as the blob), Python errors that leave the worker alive, and the restart of a crashed or hung worker.
-#[test]
-fn the_generic_worker_serves_a_second_simulator_and_restarts_crashed_or_hung_workers() {
-    use robofft_libero_bridge::pool::{Pool, SimSpec, WorkerFailure};
+/// The frame contract every worker honours, in-process (`worker.rs`) or as a Ray actor (`sim_server.py`):
+/// JSON values both ways, floats exactly, byte arrays as the blob, Python errors failing only the request.
+fn frames_cross_exactly(pool: &mut robofft_libero_bridge::pool::Pool, t: Duration) {
+    use robofft_libero_bridge::pool::WorkerFailure;
     use robofft_libero_bridge::protocol::Request;
     use serde_json::json;
-
-    let python_dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../libero_bridge/python");
-    let spec = SimSpec {
-        name: "fake".into(),
-        exe: env!("CARGO_BIN_EXE_robofft").into(),
-        module: "fake_sim".into(),
-        source: None,
-        sys_path: vec![python_dir.clone()],
-        site_packages: None,
-        python: None,
-        env: vec![],
-        verbose: false,
-        setup_hint: "(a test simulator)".into(),
-    };
-    let t = Duration::from_secs(60);
-    let mut pool = Pool::start(spec.clone(), 2, t).unwrap();
-    assert_eq!(pool.versions()["fake_sim"], json!("1"));
-    assert!(pool.versions()["python"].as_str().unwrap().starts_with("3."));
-
     // Slots 0 and 2 live in worker 0, slot 1 in worker 1; each worker answers its requests in order.
     let resets: Vec<(usize, Request)> = [(0, 10), (1, 11), (2, 12)].iter().map(|&(s, seed)| (s, Request::call("reset", vec![json!(s), json!(seed)]))).collect();
     let (replies, restarted) = pool.batch(&resets, t).unwrap();
@@ -464,6 +446,33 @@ fn the_generic_worker_serves_a_second_simulator_and_restarts_crashed_or_hung_wor
         other => panic!("expected a Python error, got {other:?}"),
     }
     assert_eq!(pool.call(0, &Request::call("pid", vec![]), t).unwrap().0.value.unwrap().as_u64(), Some(pid0 as u64));
+}
+
+#[test]
+fn the_generic_worker_serves_a_second_simulator_and_restarts_crashed_or_hung_workers() {
+    use robofft_libero_bridge::pool::{Pool, SimSpec, WorkerFailure};
+    use robofft_libero_bridge::protocol::Request;
+    use serde_json::json;
+
+    let python_dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../libero_bridge/python");
+    let spec = SimSpec {
+        name: "fake".into(),
+        exe: env!("CARGO_BIN_EXE_robofft").into(),
+        module: "fake_sim".into(),
+        source: None,
+        sys_path: vec![python_dir.clone()],
+        site_packages: None,
+        python: None,
+        env: vec![],
+        verbose: false,
+        setup_hint: "(a test simulator)".into(),
+    };
+    let t = Duration::from_secs(60);
+    let mut pool = Pool::start(spec.clone(), 2, t).unwrap();
+    assert_eq!(pool.versions()["fake_sim"], json!("1"));
+    assert!(pool.versions()["python"].as_str().unwrap().starts_with("3."));
+
+    frames_cross_exactly(&mut pool, t);
 
     // A crash (EOF) fails that worker's requests of the batch at once; the other worker's complete.
     let pids = pool.pids();
@@ -653,6 +662,42 @@ fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing
     for (pid, port) in &finished {
         assert!(!process_alive(*pid), "actor pid {pid} outlived its run");
         assert!(!listening.contains(port), "port {port} still listens after its run");
+    }
+
+    // The frame contract, now served by sim_server.py on the actors (the fake simulator's source travels in the
+    // handshake), and Ray's two ways back: a crashed actor restarted by Ray, a hung one killed, then restarted.
+    {
+        use robofft_libero_bridge::pool::{Pool, SimSpec, WorkerFailure};
+        use robofft_libero_bridge::protocol::Request;
+        use serde_json::json;
+        let spec = SimSpec {
+            name: "fake".into(),
+            exe: env!("CARGO_BIN_EXE_robofft").into(),
+            module: "fake_sim".into(),
+            source: Some(include_str!("../../libero_bridge/python/fake_sim.py").into()),
+            sys_path: vec![],
+            site_packages: None,
+            python: None,
+            env: vec![],
+            verbose: false,
+            setup_hint: "(a test simulator)".into(),
+        };
+        let venv = robofft_libero_bridge::libero_venv(None).unwrap();
+        let t = Duration::from_secs(60);
+        let mut pool = Pool::start_ray(spec, &cluster.ray(2), &venv.root, t).unwrap();
+        assert_eq!(pool.versions()["fake_sim"], json!("1"));
+        frames_cross_exactly(&mut pool, t);
+        let pids = pool.pids();
+        let (replies, restarted) = pool.batch(&[(1, Request::call("crash", vec![])), (0, Request::call("pid", vec![]))], t).unwrap();
+        assert!(matches!(&replies[0], Err(WorkerFailure::Dead(_))), "{:?}", replies[0]);
+        assert_eq!(replies[1].as_ref().unwrap().0.value.as_ref().unwrap().as_u64(), Some(pids[0] as u64));
+        assert_eq!((restarted, pool.restarts), (vec![1], 1));
+        assert_ne!(pool.pids()[1], pids[1], "Ray restarted the crashed actor");
+        let (replies, restarted) = pool.batch(&[(0, Request::call("hang", vec![json!(60)]))], Duration::from_secs(2)).unwrap();
+        assert!(matches!(&replies[0], Err(WorkerFailure::Dead(m)) if m.contains("no reply within")), "{:?}", replies[0]);
+        assert_eq!((restarted, pool.restarts), (vec![0], 2));
+        assert_ne!(pool.pids()[0], pids[0], "the hung actor was killed and Ray restarted it");
+        assert!(pool.call(0, &Request::call("pid", vec![]), t).is_ok());
     }
 
     // 3 and 4, in-process: real episodes on two actors.
