@@ -100,7 +100,8 @@ fn an_iteration_with_reuse_trains_as_one_recomputing() -> R<()> {
     Ok(())
 }
 
-/// `recompute` is the default; `auto` reuses in expert scope and recomputes where the prefix trains (full scope), saying why; `reuse`
+/// `auto` is the default and reuses in expert scope; it recomputes where the prefix trains (full scope), saying
+/// why, as `recompute` always does; `reuse`
 /// with a training prefix is refused naming the key; bf16 storage halves the bytes per sample; a budget too
 /// small for one sample falls back to recomputing for the whole iteration.
 #[test]
@@ -112,10 +113,11 @@ fn auto_reuses_only_where_exact_and_within_budget() -> R<()> {
         f(&mut rl);
         Ok(Trainer::new(rl.checked()?, &model_cfg, start.params.clone(), &dev())?)
     };
-    let default = trainer_with(&|_| {})?.prefix_plan();
-    assert!(default.keep.is_none() && default.why.contains("recompute"), "the default: {}", default.why);
-    let auto = trainer_with(&|rl| rl.update.prefix_cache = PrefixCacheMode::Auto)?.prefix_plan();
+    assert_eq!(small("robofft").update.prefix_cache, PrefixCacheMode::Auto, "auto is the default");
+    let auto = trainer_with(&|_| {})?.prefix_plan();
     assert!(auto.keep.is_some() && auto.why.starts_with("reused"), "auto in expert scope: {}", auto.why);
+    let recompute = trainer_with(&|rl| rl.update.prefix_cache = PrefixCacheMode::Recompute)?.prefix_plan();
+    assert!(recompute.keep.is_none() && recompute.why.contains("\"recompute\""), "recompute: {}", recompute.why);
     let full = trainer_with(&|rl| (rl.train_scope, rl.update.prefix_cache) = (TrainScope::Full, PrefixCacheMode::Auto))?.prefix_plan();
     assert!(full.keep.is_none() && full.why.contains("trains the prefix"), "auto in full scope: {}", full.why);
     let mut rl = small("robofft");
