@@ -647,6 +647,63 @@ fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing
     let ray_lines: Vec<String> = String::from_utf8_lossy(&out.stderr).lines().filter(|l| l.starts_with("[env] ray: ")).map(|l| l.to_string()).collect();
     assert_eq!(ray_lines.len(), 2);
 
+    // 3, as a run: an actor killed by SIGKILL in the second iteration's rollout. The run completes (exit 0, every
+    // iteration in its metrics), the actor was restarted, and nothing hangs (a run left hanging fails here).
+    let faulted = dir.path().join("ft-ray-kill");
+    let mut sets = ray_sets.clone();
+    sets.extend(["rl.iterations=3".to_string(), "env.step_limit=40".to_string(), "eval.every=0".to_string()]);
+    let mut args: Vec<String> =
+        vec!["finetune".into(), "--config".into(), smoke.to_str().unwrap().into(), "--run-dir".into(), faulted.to_str().unwrap().into()];
+    for s in &sets {
+        args.extend(["--set".into(), s.clone()]);
+    }
+    let mut child = std::process::Command::new(env!("CARGO_BIN_EXE_robofft"))
+        .args(&args)
+        .stdout(std::process::Stdio::piped())
+        .stderr(std::process::Stdio::piped())
+        .spawn()
+        .unwrap();
+    let stderr = child.stderr.take().unwrap();
+    let err_text = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+    let sink = err_text.clone();
+    let err_thread = std::thread::spawn(move || {
+        use std::io::BufRead;
+        for line in std::io::BufReader::new(stderr).lines().map_while(|l| l.ok()) {
+            let mut t = sink.lock().unwrap();
+            t.push_str(&line);
+            t.push('\n');
+        }
+    });
+    {
+        use std::io::BufRead;
+        let stdout = std::io::BufReader::new(child.stdout.take().unwrap());
+        let mut lines = stdout.lines().map_while(|l| l.ok());
+        assert!(lines.any(|l| l.starts_with("[it    1/3]")), "the run reached its first iteration: {}", err_text.lock().unwrap());
+        std::thread::sleep(Duration::from_millis(2500));
+        let text = err_text.lock().unwrap().clone();
+        let line = text.lines().filter(|l| l.starts_with("[env] ray: Ray actor 1 ")).last().expect("actor 1's line").to_string();
+        let pid: i32 = line.split("(pid ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+        unsafe { libc::kill(pid, libc::SIGKILL) };
+        lines.for_each(drop);
+    }
+    let deadline = std::time::Instant::now() + Duration::from_secs(300);
+    let status = loop {
+        if let Some(st) = child.try_wait().unwrap() {
+            break st;
+        }
+        if std::time::Instant::now() > deadline {
+            let _ = child.kill();
+            panic!("the run hung after its actor was killed");
+        }
+        std::thread::sleep(Duration::from_millis(200));
+    };
+    err_thread.join().unwrap();
+    let text = err_text.lock().unwrap().clone();
+    assert!(status.success(), "the run completes after losing an actor: {text}");
+    assert!(text.contains("failed, restarting it"), "the actor was restarted: {text}");
+    let iterations: Vec<u64> = metrics_without_timings(&faulted).iter().map(|m| m["iteration"].as_u64().unwrap()).collect();
+    assert!(iterations.ends_with(&[1, 2, 3]), "every iteration in the metrics: {iterations:?}");
+
     // 5 (for the runs above). Nothing of a finished run remains: its actor processes and their listeners.
     let finished: Vec<(u32, u16)> = places
         .iter()
