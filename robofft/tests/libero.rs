@@ -681,7 +681,7 @@ fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing
         assert!(lines.any(|l| l.starts_with("[it    1/3]")), "the run reached its first iteration: {}", err_text.lock().unwrap());
         std::thread::sleep(Duration::from_millis(2500));
         let text = err_text.lock().unwrap().clone();
-        let line = text.lines().filter(|l| l.starts_with("[env] ray: Ray actor 1 ")).last().expect("actor 1's line").to_string();
+        let line = text.lines().rfind(|l| l.starts_with("[env] ray: Ray actor 1 ")).expect("actor 1's line").to_string();
         let pid: i32 = line.split("(pid ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
         unsafe { libc::kill(pid, libc::SIGKILL) };
         lines.for_each(drop);
