@@ -35,6 +35,17 @@ class Failed(Exception):
     pass
 
 
+
+def live_actors(address):
+    """The cluster's live robofft actors, from its actor table (core Ray has no state API without the dashboard)."""
+    import ray
+
+    ray.init(address=address, logging_level="ERROR", log_to_driver=False)
+    try:
+        return [a for a in ray._private.state.actors().values() if a["ActorClassName"] == "RobofftSimActor" and a["State"] != "DEAD"]
+    finally:
+        ray.shutdown()
+
 def check(cond, what):
     if not cond:
         raise Failed(what)
@@ -295,14 +306,7 @@ def main():
             except OSError:
                 refused = True
             check(refused, f"nothing accepts on {ep['host']}:{ep['port']} any more")
-        import ray
-
-        ray.init(address=address, logging_level="ERROR", log_to_driver=False)
-        try:
-            live = [a for a in ray._private.state.actors().values() if a["ActorClassName"] == "RobofftSimActor" and a["State"] != "DEAD"]
-        finally:
-            ray.shutdown()
-        check(not live, "the cluster's actor table has no live RobofftSimActor")
+        check(not live_actors(address), "the cluster's actor table has no live RobofftSimActor")
 
         print("[7] the driver's errors are sentences; SIGTERM and end of stdin leave no actor", flush=True)
 
@@ -344,12 +348,7 @@ def main():
             while time.monotonic() < deadline and any(alive(q) for q in pids):
                 time.sleep(0.2)
             check(code == 0 and not any(alive(q) for q in pids), f"{how}: the driver exits 0 and its actors' processes are gone")
-        ray.init(address=address, logging_level="ERROR", log_to_driver=False)
-        try:
-            live = [a for a in ray._private.state.actors().values() if a["ActorClassName"] == "RobofftSimActor" and a["State"] != "DEAD"]
-        finally:
-            ray.shutdown()
-        check(not live, "after all drivers: no live RobofftSimActor in the cluster")
+        check(not live_actors(address), "after all drivers: no live RobofftSimActor in the cluster")
 
         print("[8] the cluster stops and leaves no Ray process", flush=True)
         cluster_family = descendants([cluster.pid]) | {cluster.pid}

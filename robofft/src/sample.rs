@@ -190,7 +190,16 @@ pub fn run(args: SampleArgs) -> Result<()> {
         let _ = std::fs::remove_file(&tmp);
         return Err(anyhow::anyhow!("writing {}: {e}", args.out.display()));
     }
-    std::fs::rename(&tmp, &args.out).with_context(|| format!("writing {}", args.out.display()))?;
+    // Without --force, never over a file that appeared while the model ran (the check at the start is not
+    // enough): the rename itself refuses to replace.
+    let placed = if args.force { std::fs::rename(&tmp, &args.out) } else { robofft_model::owned::rename_noreplace(&tmp, &args.out) };
+    if let Err(e) = placed {
+        let _ = std::fs::remove_file(&tmp);
+        if e.kind() == std::io::ErrorKind::AlreadyExists {
+            bail!("--out {} appeared while sampling; nothing was replaced (pass --force to replace it)", args.out.display());
+        }
+        return Err(anyhow::anyhow!("writing {}: {e}", args.out.display()));
+    }
     let keys: Vec<&String> = out.keys().collect();
     println!("wrote {keys:?} for {b} observations to {}", args.out.display());
     Ok(())

@@ -56,7 +56,8 @@ pub struct EvalArgs {
     /// Videos kept per task.
     #[arg(long, default_value_t = 0)]
     video: usize,
-    /// Output directory (default: runs/eval-<suite>-<timestamp>).
+    /// Output directory (default: runs/eval-<suite>-<timestamp>): new, empty, or an earlier `eval --out`
+    /// holding nothing else (a robofft report directory).
     #[arg(long)]
     out: Option<PathBuf>,
     /// Denoising steps of the ODE sampler.
@@ -110,6 +111,9 @@ pub fn run(args: EvalArgs) -> Result<()> {
     );
     let model = robofft_model::Pi0::new(policy.cfg(), &policy.params, &dev)?;
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("eval-{}-{}", suite.name(), crate::run_dir::utc_timestamp())));
+    // A report directory (its table and videos), checked before any work: a user's directory is never
+    // written into, and a report robofft wrote is replaced only where it holds nothing else.
+    robofft_model::owned::prepare_report_dir(&out, &["videos"])?;
     let envs = args.envs.unwrap_or(args.workers);
     let step_limit = args.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval);
     let ray = match &args.ray_address {
@@ -177,6 +181,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     print_table(&report);
     std::fs::create_dir_all(&out)?;
     robofft_model::fsio::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&report.to_json())?.as_bytes())?;
+    robofft_model::owned::write_marker(&out, robofft_model::owned::Kind::Report)?;
     println!("wrote {}", out.join("eval_info.json").display());
     Ok(())
 }

@@ -94,6 +94,9 @@ fn outputs_never_replace_a_directory_robofft_did_not_write() {
     assert!(e.contains("thesis.txt"), "{e}");
     let e = err_of(&robofft(&["quickstart", "--out", user.to_str().unwrap()]));
     assert!(e.contains("thesis.txt"), "{e}");
+    // eval --out: refused before the simulator starts.
+    let e = err_of(&robofft(&["eval", "--checkpoint", ck.to_str().unwrap(), "--suite", "libero_spatial", "--out", user.to_str().unwrap()]));
+    assert!(e.contains("thesis.txt") && e.contains("no .robofft marker"), "{e}");
     assert_eq!(snapshot(&user), before);
 
     // The report writers (quickstart --policy mlp, study): a directory of the user's own `summary.md` /
