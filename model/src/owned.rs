@@ -243,12 +243,18 @@ pub fn report_foreign(dir: &Path, own_dirs: &[&str]) -> Result<Vec<PathBuf>> {
         .collect())
 }
 
+/// Whether robofft may write a report at `dir` (see [`prepare_report_dir`]), without making anything: for a
+/// command's first check, before its work, so that a run that fails leaves no directory behind.
+pub fn check_report_dir(dir: &Path, own_dirs: &[&str]) -> Result<Existing> {
+    check_writable(dir, Kind::Report, true, "", &|d| report_foreign(d, own_dirs))
+}
+
 /// Makes `dir` a report directory robofft may write its figures and tables into: creates it (with its
 /// parents) when absent, takes over an empty one, and accepts one that is already a robofft report holding
 /// nothing foreign ([`report_foreign`]); refuses anything else, naming what is there. Its files are replaced
 /// on the next run (temp + rename); call [`write_marker`]`(dir, Kind::Report)` once they are written.
 pub fn prepare_report_dir(dir: &Path, own_dirs: &[&str]) -> Result<()> {
-    match check_writable(dir, Kind::Report, true, "", &|d| report_foreign(d, own_dirs))? {
+    match check_report_dir(dir, own_dirs)? {
         Existing::Owned => Ok(()),
         Existing::Absent | Existing::Empty => {
             std::fs::create_dir_all(dir).map_err(io_err(dir))?;

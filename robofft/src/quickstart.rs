@@ -78,7 +78,7 @@ fn run_mlp(args: QuickstartArgs) -> Result<()> {
     section.validate(&facts)?;
     // A report directory: refused unless absent, empty, or a report robofft wrote with nothing else in it, so
     // a user's own `curves.png` or `summary.md` there is never replaced.
-    robofft_model::owned::prepare_report_dir(&out, &[])?;
+    robofft_model::owned::check_report_dir(&out, &[])?;
     let t0 = std::time::Instant::now();
     let mut runs = Vec::new();
     for seed in 0..args.seeds {
@@ -93,6 +93,8 @@ fn run_mlp(args: QuickstartArgs) -> Result<()> {
     let series: Vec<(String, Vec<(f64, f64)>)> =
         runs.iter().map(|r| (format!("seed {}", r.seed), r.curve.iter().map(|p| (p.env_steps as f64, p.success * 100.0)).collect())).collect();
     let series: Vec<(&str, Vec<(f64, f64)>)> = series.iter().map(|(n, p)| (n.as_str(), p.clone())).collect();
+    // Checked again now that there is something to write, and made.
+    robofft_model::owned::prepare_report_dir(&out, &[])?;
     robofft_run::plots::write_figure(&out.join(MLP_FIGURE), "MLP flow policy, state-only arena: held-out success (%)", &series)?;
     let summary = format!(
         "# MLP flow policy on the state-only arena\n\nWritten by `robofft quickstart --policy mlp --seeds {} --out {}` ({:.0} s on this machine).\n\n{table}\n![held-out success against env steps]({MLP_FIGURE})\n",

@@ -316,6 +316,12 @@ fn robofft_eval_writes_the_openpi_protocol_results() {
     assert!(String::from_utf8_lossy(&e.stderr).contains("libero_spatial"));
     let e = robofft(&["eval", "--checkpoint", ck.to_str().unwrap(), "--suite", "libero_goal", "--tasks", "10", "--fast-render"]);
     assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("not 10"), "{}", String::from_utf8_lossy(&e.stderr));
+    // A refused or failed evaluation leaves no output directory behind (the default is under ./runs).
+    let runs = std::path::Path::new("runs");
+    let left: Vec<_> = std::fs::read_dir(runs)
+        .map(|d| d.filter_map(|e| e.ok()).map(|e| e.file_name()).filter(|n| n.to_string_lossy().starts_with("eval-libero_goal")).collect())
+        .unwrap_or_default();
+    assert!(left.is_empty(), "a failed eval left {left:?} under {}", runs.display());
 }
 
 #[test]
