@@ -58,12 +58,47 @@ pub struct Worker {
     link: Link,
     stdin: BufWriter<Box<dyn Write + Send>>,
     replies: Receiver<Result<(Reply, Vec<u8>)>>,
-    stderr_tail: Arc<Mutex<VecDeque<String>>>,
+    stderr_tail: StderrTail,
     pub pid: u32,
     /// Where it runs, for messages: `pid 123`, or `Ray actor 1 (pid 123 on 10.0.0.2)`.
     pub place: String,
     /// The interpreter's and simulator's versions, from the handshake.
     pub versions: serde_json::Value,
+}
+
+/// The last 40 lines of a child process's stderr, kept by a reader thread for the message that reports its
+/// failure (a worker's, the Ray driver's). A remote actor's stays empty: its output is Ray's.
+#[derive(Clone, Default)]
+pub struct StderrTail(Arc<Mutex<VecDeque<String>>>);
+
+impl StderrTail {
+    /// Reads `stderr` to its end in a thread, showing each line to `log` and keeping the last 40.
+    pub fn follow(stderr: impl std::io::Read + Send + 'static, log: impl Fn(&str) + Send + 'static) -> Self {
+        let tail = Self::default();
+        let kept = tail.0.clone();
+        std::thread::spawn(move || {
+            for line in BufReader::new(stderr).lines().map_while(|l| l.ok()) {
+                log(&line);
+                let mut t = kept.lock().expect("stderr tail");
+                if t.len() == 40 {
+                    t.pop_front();
+                }
+                t.push_back(line);
+            }
+        });
+        tail
+    }
+
+    /// The last 12 lines (Mesa's "No private macro file" noise left out) as `\nlast <what> stderr:\n  …`, or
+    /// nothing when there are none.
+    pub fn render(&self, what: &str) -> String {
+        let t = self.0.lock().expect("stderr tail");
+        let lines: Vec<&str> = t.iter().map(|l| l.as_str()).filter(|l| !l.contains("No private macro file")).collect();
+        if lines.is_empty() {
+            return String::new();
+        }
+        format!("\nlast {what} stderr:\n  {}", lines[lines.len().saturating_sub(12)..].join("\n  "))
+    }
 }
 
 /// A thread that turns a worker's reply stream into a channel, so a reply can be awaited with a timeout.
@@ -120,20 +155,10 @@ impl Worker {
         let pid = child.id();
         let stdin: Box<dyn Write + Send> = Box::new(child.stdin.take().expect("piped"));
         let replies = reply_channel(BufReader::new(child.stdout.take().expect("piped")));
-        let stderr = child.stderr.take().expect("piped");
-        let stderr_tail = Arc::new(Mutex::new(VecDeque::new()));
-        let tail = stderr_tail.clone();
         let verbose = spec.verbose;
-        std::thread::spawn(move || {
-            for line in BufReader::new(stderr).lines().map_while(|l| l.ok()) {
-                if verbose {
-                    tracing::info!(target: "sim_worker", "[pid {pid}] {line}");
-                }
-                let mut t = tail.lock().expect("stderr tail");
-                if t.len() == 40 {
-                    t.pop_front();
-                }
-                t.push_back(line);
+        let stderr_tail = StderrTail::follow(child.stderr.take().expect("piped"), move |line| {
+            if verbose {
+                tracing::info!(target: "sim_worker", "[pid {pid}] {line}");
             }
         });
         let mut w = Worker {
@@ -170,7 +195,7 @@ impl Worker {
             link: Link::Remote { stream },
             stdin: BufWriter::new(writer),
             replies,
-            stderr_tail: Arc::new(Mutex::new(VecDeque::new())),
+            stderr_tail: StderrTail::default(),
             pid: ep.pid,
             place,
             versions: serde_json::Value::Null,
@@ -228,14 +253,7 @@ impl Worker {
     }
 
     fn tail(&self) -> String {
-        let t = self.stderr_tail.lock().expect("stderr tail");
-        let lines: Vec<&String> = t.iter().filter(|l| !l.contains("No private macro file")).collect();
-        if lines.is_empty() {
-            String::new()
-        } else {
-            let start = lines.len().saturating_sub(12);
-            format!("\nlast worker stderr:\n  {}", lines[start..].iter().map(|s| s.as_str()).collect::<Vec<_>>().join("\n  "))
-        }
+        self.stderr_tail.render("worker")
     }
 
     /// Ends the worker: kills a local process; closes a remote actor's connection (the actor itself is

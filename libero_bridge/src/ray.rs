@@ -10,15 +10,15 @@
 //! unless an address says so. Lifecycle: the actors belong to the driver's Ray job, so they end with it; the
 //! driver ends when robofft shuts it down or when its stdin closes (robofft gone, however it ended).
 
+use crate::pool::StderrTail;
 use anyhow::{anyhow, bail, Context, Result};
 use serde::{Deserialize, Serialize};
-use std::collections::{BTreeMap, VecDeque};
+use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpStream, ToSocketAddrs};
 use std::path::Path;
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
-use std::sync::{Arc, Mutex};
 use std::time::Duration;
 
 /// The driver, run with the venv's interpreter; it sends the server's source to the actors, so a simulator
@@ -130,7 +130,7 @@ pub struct RayCluster {
     child: Child,
     stdin: Option<ChildStdin>,
     lines: Receiver<String>,
-    stderr_tail: Arc<Mutex<VecDeque<String>>>,
+    stderr_tail: StderrTail,
     secret: Vec<u8>,
     pub endpoints: Vec<Endpoint>,
 }
@@ -159,19 +159,7 @@ impl RayCluster {
                 }
             }
         });
-        let stderr = child.stderr.take().expect("piped");
-        let stderr_tail = Arc::new(Mutex::new(VecDeque::new()));
-        let tail = stderr_tail.clone();
-        std::thread::spawn(move || {
-            for line in BufReader::new(stderr).lines().map_while(|l| l.ok()) {
-                tracing::debug!(target: "ray_driver", "{line}");
-                let mut t = tail.lock().expect("stderr tail");
-                if t.len() == 40 {
-                    t.pop_front();
-                }
-                t.push_back(line);
-            }
-        });
+        let stderr_tail = StderrTail::follow(child.stderr.take().expect("piped"), |line| tracing::debug!(target: "ray_driver", "{line}"));
         let stdin = child.stdin.take();
         let mut c = RayCluster { child, stdin, lines, stderr_tail, secret, endpoints: vec![] };
         let env: BTreeMap<&str, &str> = env.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
@@ -217,13 +205,7 @@ impl RayCluster {
     }
 
     fn tail(&self) -> String {
-        let t = self.stderr_tail.lock().expect("stderr tail");
-        if t.is_empty() {
-            String::new()
-        } else {
-            let start = t.len().saturating_sub(12);
-            format!("\nlast Ray driver stderr:\n  {}", t.iter().skip(start).cloned().collect::<Vec<_>>().join("\n  "))
-        }
+        self.stderr_tail.render("Ray driver")
     }
 
     /// Actor `actor` answering again after a failure of its process `failed_pid`: Ray restarts a dead actor

@@ -615,11 +615,15 @@ pub fn available_memory_gib() -> Option<f64> {
         let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
         Some(kb / (1024.0 * 1024.0))
     });
-    let cap = std::env::var("ROBOFFT_MEMORY_GIB").ok().and_then(|v| v.trim().parse::<f64>().ok()).filter(|c| *c >= 0.0);
-    match (avail, cap) {
+    match (avail, memory_cap_gib()) {
         (Some(a), Some(c)) => Some(a.min(c)),
         (a, c) => a.or(c),
     }
+}
+
+/// `ROBOFFT_MEMORY_GIB`: a cap on the memory robofft counts as free (a share of a machine, or a test's limit).
+fn memory_cap_gib() -> Option<f64> {
+    std::env::var("ROBOFFT_MEMORY_GIB").ok().and_then(|v| v.trim().parse::<f64>().ok()).filter(|c| *c >= 0.0)
 }
 
 /// Memory free for tensors on `device`, in GiB: the CUDA driver's free device memory on a GPU, the
@@ -630,8 +634,7 @@ pub fn free_memory_gib(device: &candle_core::Device) -> Option<f64> {
         candle_core::Device::Cuda(dev) => {
             let (free, _total) = dev.cuda_stream().context().mem_get_info().ok()?;
             let free = free as f64 / f64::from(1u32 << 30);
-            let cap = std::env::var("ROBOFFT_MEMORY_GIB").ok().and_then(|v| v.trim().parse::<f64>().ok()).filter(|c| *c >= 0.0);
-            Some(cap.map_or(free, |c| free.min(c)))
+            Some(memory_cap_gib().map_or(free, |c| free.min(c)))
         }
         _ => available_memory_gib(),
     }
