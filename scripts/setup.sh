@@ -15,5 +15,6 @@ echo "[setup] building robofft (release)"
 cargo build --release
 BIN=target/release/robofft
 echo "[setup] the main job on the embedded default: robofft quickstart"
-"$BIN" quickstart
+# --force: a second setup replaces the checkpoint the first one exported (robofft's own, nothing else).
+"$BIN" quickstart --force
 "$BIN" info checkpoints/quickstart

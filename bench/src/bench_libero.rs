@@ -61,8 +61,8 @@ fn time_steps(a: &LiberoBenchArgs, cfg: LiberoConfig) -> Result<Row> {
 fn python_loop(a: &LiberoBenchArgs, suite: Suite, processes: usize) -> Result<f64> {
     let venv = robofft_libero_bridge::libero_venv(None)?;
     let dir = robofft_policy::scratch::temp_dir("bench")?;
-    std::fs::write(dir.join("libero_worker.py"), robofft_libero_bridge::libero_env::WORKER_PY)?;
-    std::fs::write(dir.join("bench_loop.py"), include_str!("../../libero_bridge/python/bench_loop.py"))?;
+    robofft_model::fsio::write_new(&dir.join("libero_worker.py"), robofft_libero_bridge::libero_env::WORKER_PY.as_bytes())?;
+    robofft_model::fsio::write_new(&dir.join("bench_loop.py"), include_str!("../../libero_bridge/python/bench_loop.py").as_bytes())?;
     let out = std::process::Command::new(venv.root.join("bin/python"))
         .arg(dir.join("bench_loop.py"))
         .args([suite.name(), "0", &a.steps.to_string(), if a.fast_render { "1" } else { "0" }, &processes.to_string()])

@@ -109,12 +109,16 @@ impl EvalReport {
 
     /// Writes the kept frames as `dir/<group>_<task>/eval_episode_<init state>_<success|failure>` with
     /// `write` (which picks the container and returns the file), records the paths, and frees the frames.
-    pub fn write_videos(&mut self, dir: &Path, write: &dyn Fn(&Path, &[RgbImage]) -> Result<PathBuf>) -> Result<()> {
+    /// `dir` lies inside `root`, an output directory robofft owns: every level from `root` down is made as a
+    /// real directory, and a link found at any of them is refused.
+    pub fn write_videos(&mut self, root: &Path, dir: &Path, write: &dyn Fn(&Path, &[RgbImage]) -> Result<PathBuf>) -> Result<()> {
         let group = self.protocol.as_ref().map(|p| p.group.clone()).unwrap_or_default();
+        let rel = dir.strip_prefix(root).map_err(|_| anyhow::anyhow!("{} is not inside {}", dir.display(), root.display()))?.to_path_buf();
         for t in &mut self.tasks {
             for e in t.episodes.iter_mut().filter(|e| !e.frames.is_empty()) {
                 let outcome = if e.record.success { "success" } else { "failure" };
-                let stem = dir.join(format!("{group}_{}", t.task_id)).join(format!("eval_episode_{}_{outcome}", e.init_state));
+                let task_dir = robofft_model::fsio::create_dirs_below(root, &rel.join(format!("{group}_{}", t.task_id)))?;
+                let stem = task_dir.join(format!("eval_episode_{}_{outcome}", e.init_state));
                 e.video = Some(write(&stem, &e.frames)?);
                 e.frames = vec![];
             }

@@ -445,6 +445,8 @@ impl Pool {
 
 /// Memory available to new processes, from /proc/meminfo (`MemAvailable`), in GiB.
 pub fn available_memory_gib() -> Option<f64> {
+    // The kernel's own file: neither a FIFO nor unbounded.
+    #[allow(clippy::disallowed_methods)]
     let text = std::fs::read_to_string("/proc/meminfo").ok()?;
     let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
     let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;

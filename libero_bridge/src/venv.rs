@@ -61,7 +61,8 @@ impl PyVenv {
     pub fn open(rule: &VenvRule, root: &Path) -> Result<Self> {
         let cfg = root.join("pyvenv.cfg");
         let hint = rule.setup_hint;
-        let text = std::fs::read_to_string(&cfg).with_context(|| format!("{} is not a Python venv (no readable pyvenv.cfg): {hint}", root.display()))?;
+        let text = robofft_model::fsio::read_text(&cfg, 1 << 20)
+            .with_context(|| format!("{} is not a Python venv (no readable pyvenv.cfg): {hint}", root.display()))?;
         let version = text
             .lines()
             .filter_map(|l| l.split_once('='))

@@ -310,16 +310,10 @@ pub fn write_checkpoint_dir(dir: &Path, files: &CheckpointFiles, replace: bool) 
     std::fs::create_dir_all(parent).map_err(io_err(parent))?;
     let (tmp_prefix, old_prefix) = (format!(".{name}.tmp"), format!(".{name}.old"));
     remove_dead_temps(parent, &tmp_prefix);
-    let tmp = parent.join(format!("{tmp_prefix}{}", std::process::id()));
-    if std::fs::symlink_metadata(&tmp).is_ok() {
-        // This pid's own leftover (a pid reused after a kill), marked, or a stranger's: never deleted blindly.
-        if owned::read_marker(&tmp).is_none() {
-            return Err(Error::Input(format!("{} exists and is not robofft's temporary directory; move it away", tmp.display())));
-        }
-        std::fs::remove_dir_all(&tmp).map_err(io_err(&tmp))?;
-    }
-    // Marked as scratch from the start, so that a kill leaves a directory a later run can prove is its own.
-    let written = owned::make_scratch(&tmp).and_then(|_| write_checkpoint_files(&tmp, files)).and_then(|_| owned::write_marker(&tmp, owned::Kind::Checkpoint));
+    // A fresh name made exclusively and marked as scratch from the start: nothing already there is reused or
+    // deleted, and a kill leaves a directory a later run can prove is its own.
+    let tmp = owned::make_fresh_scratch(parent, &tmp_prefix, false)?;
+    let written = write_checkpoint_files(&tmp, files).and_then(|_| owned::write_marker(&tmp, owned::Kind::Checkpoint));
     if let Err(e) = written {
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(e);

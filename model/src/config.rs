@@ -610,6 +610,8 @@ pub fn largest_fitting(current: usize, fits: impl Fn(usize) -> bool) -> Option<u
 /// The memory this process may plan to use, in GiB: the kernel's `MemAvailable`, capped by
 /// `ROBOFFT_MEMORY_GIB` (a shared machine, a container limit). `None` when neither is known.
 pub fn available_memory_gib() -> Option<f64> {
+    // The kernel's own file: neither a FIFO nor unbounded.
+    #[allow(clippy::disallowed_methods)]
     let avail = std::fs::read_to_string("/proc/meminfo").ok().and_then(|text| {
         let line = text.lines().find(|l| l.starts_with("MemAvailable:"))?;
         let kb: f64 = line.split_whitespace().nth(1)?.parse().ok()?;
@@ -622,8 +624,24 @@ pub fn available_memory_gib() -> Option<f64> {
 }
 
 /// `ROBOFFT_MEMORY_GIB`: a cap on the memory robofft counts as free (a share of a machine, or a test's limit).
+/// Read where memory is estimated; [`check_memory_cap_env`] has refused a value that does not parse before.
 fn memory_cap_gib() -> Option<f64> {
-    std::env::var("ROBOFFT_MEMORY_GIB").ok().and_then(|v| v.trim().parse::<f64>().ok()).filter(|c| *c >= 0.0)
+    std::env::var("ROBOFFT_MEMORY_GIB").ok().and_then(|v| v.trim().parse::<f64>().ok()).filter(|c| c.is_finite() && *c > 0.0)
+}
+
+/// Refuses a `ROBOFFT_MEMORY_GIB` that is set but is not a positive, finite number of GiB (`4G`, `-1`, `nan`):
+/// ignoring it would run uncapped a job its user meant to limit. Called once when robofft starts.
+pub fn check_memory_cap_env() -> Result<()> {
+    // Set but empty (`ROBOFFT_MEMORY_GIB= robofft …`) reads as unset, as the shell idiom means.
+    let Some(v) = std::env::var_os("ROBOFFT_MEMORY_GIB").filter(|v| !v.is_empty()) else { return Ok(()) };
+    let ok = v.to_str().and_then(|s| s.trim().parse::<f64>().ok()).filter(|c| c.is_finite() && *c > 0.0);
+    if ok.is_none() {
+        return Err(Error::Input(format!(
+            "ROBOFFT_MEMORY_GIB = {:?} is not a memory size: give a positive number of GiB, e.g. ROBOFFT_MEMORY_GIB=4 or 0.5 (no unit), or unset it",
+            v.to_string_lossy()
+        )));
+    }
+    Ok(())
 }
 
 /// Memory free for tensors on `device`, in GiB: the CUDA driver's free device memory on a GPU, the

@@ -46,6 +46,8 @@ pub fn check_regular(path: &Path) -> Result<std::fs::Metadata> {
 /// path may have been swapped in between). Returns the file and its length.
 pub fn open_regular(path: &Path) -> Result<(std::fs::File, u64)> {
     check_regular(path)?;
+    // The one open of a file robofft did not write: checked before, and again on the handle below.
+    #[allow(clippy::disallowed_methods)]
     let f = std::fs::File::open(path).map_err(crate::error::io_err(path))?;
     let meta = f.metadata().map_err(crate::error::io_err(path))?;
     if !meta.is_file() {
@@ -79,24 +81,114 @@ pub fn read_text(path: &Path, max_bytes: u64) -> Result<String> {
         .map_err(|e| Error::Io { path: path.into(), io: std::io::Error::new(std::io::ErrorKind::InvalidData, format!("not UTF-8 text ({e})")) })
 }
 
+/// A new temp file beside `path` (`<name>.tmp<pid>`, or `<name>.tmp<pid>-<k>` when that name is taken), made
+/// with exclusive create: a file or link already there — a user's, a planted one, a killed process's — is never
+/// opened, replaced or deleted; the next name is taken instead. Returns its path and the open file.
+pub fn create_temp_beside(path: &Path) -> Result<(std::path::PathBuf, std::fs::File)> {
+    let name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
+    let mut last = None;
+    for k in 0..64u32 {
+        let mut n = name.clone();
+        n.push(if k == 0 { format!(".tmp{}", std::process::id()) } else { format!(".tmp{}-{k}", std::process::id()) });
+        let tmp = path.with_file_name(n);
+        // O_CREAT|O_EXCL: fails on any existing entry, a dangling link included (never followed).
+        match std::fs::OpenOptions::new().write(true).create_new(true).open(&tmp) {
+            Ok(f) => return Ok((tmp, f)),
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => last = Some(tmp),
+            Err(e) => return Err(Error::Io { path: tmp, io: e }),
+        }
+    }
+    let tmp = last.unwrap_or_else(|| path.to_path_buf());
+    Err(Error::Io { path: tmp, io: std::io::Error::new(std::io::ErrorKind::AlreadyExists, "64 temp names beside it are taken; remove them") })
+}
+
 /// Writes `bytes` to `path` through a temp file in the same directory and a rename, so a crash leaves either
-/// the old file or the new one, never half of one. The temp file is created new (`O_EXCL`: a link planted
-/// under its name is never written through) and the rename replaces a link at `path` itself, not its target.
+/// the old file or the new one, never half of one. The temp file is created new ([`create_temp_beside`]: a link
+/// planted under its name is never written through) and the rename replaces a link at `path` itself, not its
+/// target.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
     use std::io::Write;
-    let tmp = crate::weights::tmp_path(path);
-    // A leftover of a process that had this pid: removing a link removes the link, not what it points to.
-    if std::fs::symlink_metadata(&tmp).is_ok_and(|m| !m.is_dir()) {
-        let _ = std::fs::remove_file(&tmp);
-    }
-    let write = || -> std::io::Result<()> {
-        let mut f = std::fs::OpenOptions::new().write(true).create_new(true).open(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_data()
-    };
-    if let Err(e) = write() {
+    let (tmp, mut f) = create_temp_beside(path)?;
+    if let Err(e) = f.write_all(bytes).and_then(|_| f.sync_data()) {
+        drop(f);
         let _ = std::fs::remove_file(&tmp);
         return Err(Error::Io { path: tmp, io: e });
     }
-    std::fs::rename(&tmp, path).map_err(crate::error::io_err(path))
+    drop(f);
+    std::fs::rename(&tmp, path).map_err(|e| {
+        let _ = std::fs::remove_file(&tmp);
+        Error::Io { path: path.into(), io: e }
+    })
+}
+
+/// `root/rel`, made where missing, each level a real directory: a link or a file met at any level below `root`
+/// is refused, so nothing written there lands outside `root`. `root` itself must already be a real directory
+/// (the caller checked or made it).
+pub fn create_dirs_below(root: &Path, rel: &Path) -> Result<std::path::PathBuf> {
+    let mut p = root.to_path_buf();
+    let refuse = |p: &Path, what: &str| {
+        Error::Input(format!("{} is {what}; robofft never writes through a link or over a file below its own output directory — remove it", p.display()))
+    };
+    match std::fs::symlink_metadata(root) {
+        Ok(m) if m.is_dir() => {}
+        Ok(m) if m.file_type().is_symlink() => return Err(refuse(root, "a symbolic link")),
+        Ok(_) => return Err(refuse(root, "not a directory")),
+        Err(e) => return Err(Error::Io { path: root.into(), io: e }),
+    }
+    for part in rel.components() {
+        if !matches!(part, std::path::Component::Normal(_)) {
+            return Err(Error::Input(format!("{} climbs out of {} (`{}`)", rel.display(), root.display(), part.as_os_str().to_string_lossy())));
+        }
+        p.push(part);
+        match std::fs::symlink_metadata(&p) {
+            Ok(m) if m.is_dir() => {}
+            Ok(m) if m.file_type().is_symlink() => return Err(refuse(&p, "a symbolic link")),
+            Ok(_) => return Err(refuse(&p, "not a directory")),
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => match std::fs::create_dir(&p) {
+                Ok(()) => {}
+                // Made meanwhile by another writer: accepted only if it is a real directory.
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && std::fs::symlink_metadata(&p).is_ok_and(|m| m.is_dir()) => {}
+                Err(e) => return Err(Error::Io { path: p, io: e }),
+            },
+            Err(e) => return Err(Error::Io { path: p, io: e }),
+        }
+    }
+    Ok(p)
+}
+
+/// Whether a directory could be made at `dir` (it need not exist): its nearest existing ancestor is a
+/// directory this process may create entries in. Checked before a command's work, so that an output that
+/// cannot be made is reported before hours of evaluation, not after.
+pub fn check_creatable(dir: &Path) -> Result<()> {
+    let abs = if dir.is_absolute() { dir.to_path_buf() } else { std::env::current_dir().map_err(crate::error::io_err("."))?.join(dir) };
+    let mut cur = abs.as_path();
+    loop {
+        match std::fs::metadata(cur) {
+            Ok(m) if m.is_dir() => break,
+            Ok(_) => {
+                return Err(Error::Input(format!("{} cannot be made: {} is a file, not a directory", dir.display(), cur.display())));
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound || e.raw_os_error() == Some(libc::ENOTDIR) => {
+                cur = cur.parent().ok_or_else(|| Error::Input(format!("{} cannot be made: no existing directory above it", dir.display())))?;
+            }
+            Err(e) => return Err(Error::Io { path: cur.into(), io: e }),
+        }
+    }
+    use std::os::unix::ffi::OsStrExt;
+    let c = std::ffi::CString::new(cur.as_os_str().as_bytes()).map_err(|_| Error::Input(format!("{} has a NUL byte in its name", dir.display())))?;
+    // SAFETY: a NUL-terminated path that lives for the call. access() answers for this process's real ids and
+    // says EROFS for a read-only file system, which a metadata check would not.
+    if unsafe { libc::access(c.as_ptr(), libc::W_OK | libc::X_OK) } != 0 {
+        let e = std::io::Error::last_os_error();
+        return Err(Error::Input(format!("{} cannot be made: {} does not let this process create entries ({e})", dir.display(), cur.display())));
+    }
+    Ok(())
+}
+
+/// Writes `bytes` to a file that must not exist yet (exclusive create: an entry already there, a link
+/// included, is an error, never written through).
+pub fn write_new(path: &Path, bytes: &[u8]) -> Result<()> {
+    use std::io::Write;
+    let mut f = std::fs::OpenOptions::new().write(true).create_new(true).open(path).map_err(crate::error::io_err(path))?;
+    f.write_all(bytes).map_err(crate::error::io_err(path))
 }

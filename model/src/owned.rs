@@ -26,6 +26,9 @@ pub enum Kind {
     /// A directory of figures and tables (`study --out`, `quickstart --policy mlp --out`); its marker lists
     /// the files robofft wrote at its top level.
     Report,
+    /// An unusable checkpoint a resume moved aside (`checkpoints/<iteration>.unusable-<time>`); its marker
+    /// lists the files robofft had written there.
+    SetAside,
 }
 
 impl Kind {
@@ -35,6 +38,7 @@ impl Kind {
             Kind::Run => "run",
             Kind::Scratch => "scratch",
             Kind::Report => "report",
+            Kind::SetAside => "set-aside checkpoint",
         }
     }
 }
@@ -55,22 +59,28 @@ pub struct Marker {
 pub fn read_marker(dir: &Path) -> Option<Marker> {
     let p = dir.join(MARKER);
     let meta = std::fs::symlink_metadata(&p).ok()?;
-    if !meta.file_type().is_file() || meta.len() > 16 << 20 {
+    if !meta.file_type().is_file() {
         return None;
     }
-    serde_json::from_slice(&std::fs::read(&p).ok()?).ok()
+    serde_json::from_slice(&crate::fsio::read_regular(&p, 16 << 20).ok()?).ok()
 }
 
 /// Writes `dir`'s marker (atomically). For a checkpoint, the files are every regular file under `dir` at this
 /// moment, for a report every regular file at its top level: call it last, once everything else is written.
 pub fn write_marker(dir: &Path, kind: Kind) -> Result<()> {
     let listed = |(rel, t): &(PathBuf, FileType)| match kind {
-        Kind::Checkpoint => t.is_file(),
+        Kind::Checkpoint | Kind::SetAside => t.is_file(),
         Kind::Report => t.is_file() && rel.components().count() == 1,
         Kind::Run | Kind::Scratch => false,
     };
-    let mut files: Vec<String> =
-        walk(dir)?.into_iter().filter(|e| listed(e) && e.0 != Path::new(MARKER)).map(|(rel, _)| rel.to_string_lossy().into_owned()).collect();
+    let files: Vec<PathBuf> = walk(dir)?.into_iter().filter(|e| listed(e) && e.0 != Path::new(MARKER)).map(|(rel, _)| rel).collect();
+    write_marker_listing(dir, kind, &files)
+}
+
+/// Writes `dir`'s marker (atomically) listing exactly `files` (relative to `dir`): for a kind whose files the
+/// caller has already sorted into robofft's and a stranger's.
+pub fn write_marker_listing(dir: &Path, kind: Kind, files: &[PathBuf]) -> Result<()> {
+    let mut files: Vec<String> = files.iter().map(|rel| rel.to_string_lossy().into_owned()).collect();
     files.sort();
     let json = serde_json::to_vec_pretty(&Marker { kind, files }).expect("serialisable");
     crate::fsio::write_atomic(&dir.join(MARKER), &json)
@@ -136,7 +146,8 @@ pub fn foreign_in_checkpoint(dir: &Path) -> Result<Option<Vec<PathBuf>>> {
 pub fn check_writable(dir: &Path, kind: Kind, replace: bool, flag: &str, foreign: &dyn Fn(&Path) -> Result<Vec<PathBuf>>) -> Result<Existing> {
     let meta = match std::fs::symlink_metadata(dir) {
         Ok(m) => m,
-        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(Existing::Absent),
+        // ENOTDIR: a file on the way; absent for this check, and the creatability check says what is wrong.
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound || e.raw_os_error() == Some(libc::ENOTDIR) => return Ok(Existing::Absent),
         Err(e) => return Err(Error::Io { path: dir.into(), io: e }),
     };
     if meta.file_type().is_symlink() {
@@ -246,7 +257,11 @@ pub fn report_foreign(dir: &Path, own_dirs: &[&str]) -> Result<Vec<PathBuf>> {
 /// Whether robofft may write a report at `dir` (see [`prepare_report_dir`]), without making anything: for a
 /// command's first check, before its work, so that a run that fails leaves no directory behind.
 pub fn check_report_dir(dir: &Path, own_dirs: &[&str]) -> Result<Existing> {
-    check_writable(dir, Kind::Report, true, "", &|d| report_foreign(d, own_dirs))
+    let existing = check_writable(dir, Kind::Report, true, "", &|d| report_foreign(d, own_dirs))?;
+    if existing == Existing::Absent {
+        crate::fsio::check_creatable(dir)?;
+    }
+    Ok(existing)
 }
 
 /// Makes `dir` a report directory robofft may write its figures and tables into: creates it (with its
@@ -263,28 +278,42 @@ pub fn prepare_report_dir(dir: &Path, own_dirs: &[&str]) -> Result<()> {
     }
 }
 
-/// Makes `dir` (one level; its parent must exist) as a marked scratch directory, or takes over an empty one.
-pub fn make_scratch(dir: &Path) -> Result<()> {
-    match std::fs::create_dir(dir) {
-        Ok(()) => {}
-        Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists && std::fs::symlink_metadata(dir).is_ok_and(|m| m.is_dir()) => {}
-        Err(e) => return Err(Error::Io { path: dir.into(), io: e }),
+/// Makes a new marked scratch directory in `parent`, `<prefix><pid>-<random>`, with exclusive create: never a
+/// name that exists (a user's directory, a planted link, a killed process's leftover), so nobody can choose in
+/// advance where robofft's files land. `private`: readable by this user only (for a shared `$TMPDIR`).
+pub fn make_fresh_scratch(parent: &Path, prefix: &str, private: bool) -> Result<PathBuf> {
+    use std::os::unix::fs::DirBuilderExt;
+    for _ in 0..16 {
+        let dir = parent.join(format!("{prefix}{}-{:016x}", std::process::id(), rand::random::<u64>()));
+        match std::fs::DirBuilder::new().mode(if private { 0o700 } else { 0o777 }).create(&dir) {
+            Ok(()) => {
+                write_marker(&dir, Kind::Scratch)?;
+                return Ok(dir);
+            }
+            Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+            Err(e) => return Err(Error::Io { path: dir, io: e }),
+        }
     }
-    write_marker(dir, Kind::Scratch)
+    Err(Error::Input(format!("could not make a new scratch directory in {} (16 random names taken)", parent.display())))
 }
 
-/// Removes the entries of `dir` named `<prefix><pid>` whose process is gone — only real directories that
-/// carry a marker (what a killed robofft left), never a user's file or a link that happens to match.
+/// Removes the entries of `dir` named `<prefix><pid>-…` whose process is gone — only real directories of this
+/// user that carry a robofft marker (what a killed robofft left), never a user's file, a link, another user's
+/// directory, or a live process's.
 pub fn remove_dead_temps(dir: &Path, prefix: &str) {
+    use std::os::unix::fs::MetadataExt;
     let Ok(entries) = std::fs::read_dir(dir) else { return };
+    // SAFETY: geteuid has no preconditions.
+    let me = unsafe { libc::geteuid() };
     for e in entries.filter_map(|e| e.ok()) {
         let name = e.file_name().to_string_lossy().into_owned();
-        let Some(pid) = name.strip_prefix(prefix).and_then(|p| p.parse::<u32>().ok()) else { continue };
-        if !e.file_type().is_ok_and(|t| t.is_dir()) || pid == std::process::id() || process_alive(pid) {
+        let Some(pid) = name.strip_prefix(prefix).and_then(|p| p.split('-').next()).and_then(|p| p.parse::<u32>().ok()) else { continue };
+        let p = e.path();
+        let mine = std::fs::symlink_metadata(&p).is_ok_and(|m| m.is_dir() && m.uid() == me);
+        if !mine || pid == std::process::id() || process_alive(pid) {
             continue;
         }
-        let p = e.path();
-        if read_marker(&p).is_some() {
+        if read_marker(&p).is_some_and(|m| matches!(m.kind, Kind::Scratch | Kind::Checkpoint)) {
             let _ = std::fs::remove_dir_all(&p);
         }
     }
@@ -317,6 +346,28 @@ pub fn rename_noreplace(from: &Path, to: &Path) -> std::io::Result<()> {
         return Err(std::io::Error::new(std::io::ErrorKind::AlreadyExists, format!("{} exists", to.display())));
     }
     std::fs::rename(from, to)
+}
+
+/// Refuses an output that is, holds, or lies inside one of the command's inputs (`(how the command names it,
+/// path)`): replacing or filling it would delete or alter what the command reads — a run's checkpoint exported
+/// over itself (and its trained tensors rounded in place), weights replaced by their own conversion. Every
+/// writer calls this before its work, with all of its inputs.
+pub fn refuse_overlap(out: &Path, out_name: &str, inputs: &[(&str, &Path)]) -> Result<()> {
+    for (name, input) in inputs {
+        let how = if contains(out, input) {
+            "is or holds"
+        } else if contains(input, out) {
+            "lies inside"
+        } else {
+            continue;
+        };
+        return Err(Error::Input(format!(
+            "{out_name} {} {how} {name} {}, which this command reads; robofft never writes an output over or into its own input — write it elsewhere",
+            out.display(),
+            input.display()
+        )));
+    }
+    Ok(())
 }
 
 /// Whether `inner` is `outer` or lies inside it, after resolving both (a path that does not exist yet is

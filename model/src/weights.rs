@@ -490,10 +490,10 @@ pub fn save_sources(sources: Vec<(String, Source)>, path: &Path, layout: Layout,
     while !(8 + header_bytes.len()).is_multiple_of(8) {
         header_bytes.push(b' ');
     }
-    let tmp = tmp_path(path);
+    // A fresh temp name made exclusively: never a file or link that is already there.
+    let (tmp, file) = crate::fsio::create_temp_beside(path)?;
     let write = || -> Result<()> {
         use std::io::Write;
-        let file = std::fs::File::create(&tmp).map_err(io_err(&tmp))?;
         let mut w = std::io::BufWriter::with_capacity(1 << 20, file);
         w.write_all(&(header_bytes.len() as u64).to_le_bytes()).map_err(io_err(&tmp))?;
         w.write_all(&header_bytes).map_err(io_err(&tmp))?;
@@ -589,12 +589,6 @@ pub(crate) fn release_pages(mmap: &memmap2::Mmap, data: &[u8]) {
         // file, and nothing reads this range again.
         let _ = unsafe { mmap.unchecked_advise_range(memmap2::UncheckedAdvice::DontNeed, offset, data.len()) };
     }
-}
-
-pub(crate) fn tmp_path(path: &Path) -> PathBuf {
-    let mut name = path.file_name().map(|n| n.to_os_string()).unwrap_or_default();
-    name.push(format!(".tmp{}", std::process::id()));
-    path.with_file_name(name)
 }
 
 /// Little-endian raw bytes of a contiguous CPU tensor.

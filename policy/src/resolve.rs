@@ -23,8 +23,11 @@ fn builtin_arena_bc(device: &Device) -> Result<LoadedPolicy> {
     let dir = crate::scratch::temp_dir("arena_bc")?;
     for (name, bytes) in ARENA_BC_FILES {
         let path = dir.join(name);
-        std::fs::create_dir_all(path.parent().expect("relative file name"))
-            .and_then(|_| std::fs::write(&path, bytes))
+        // The directory is new and private (`scratch`); its sub-directories are made here, refusing links.
+        let parent = Path::new(name).parent().unwrap_or(Path::new(""));
+        robofft_model::fsio::create_dirs_below(&dir, parent)
+            .map_err(anyhow::Error::from)
+            .and_then(|_| robofft_model::fsio::write_new(&path, bytes).map_err(anyhow::Error::from))
             .with_context(|| format!("writing the built-in checkpoint to {}", path.display()))?;
     }
     let loaded = LoadedPolicy::from_dir(&dir, device);

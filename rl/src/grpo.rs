@@ -68,6 +68,19 @@ impl GrpoConfig {
         let [lo, hi] = self.success_band;
         if !(lo.is_finite() && hi.is_finite() && 0.0 <= lo && lo <= hi && hi <= 1.0) {
             bad.push(format!("rl.grpo.success_band = [{lo}, {hi}] is out of range (0 ≤ lower ≤ upper ≤ 1)"));
+        } else if (2..=65_536).contains(&g) && !(1..g).any(|k| in_band(k as f64 / g as f64, self.success_band)) {
+            // A group of G episodes has a mean k/G; only 0 < k < G has a spread to learn from (all-fail and
+            // all-succeed groups have A = 0). A band holding none of those drops every group, every iteration.
+            let near: Vec<String> = (1..g)
+                .map(|k| k as f64 / g as f64)
+                .filter(|m| (m - lo).abs() <= 1.5 / g as f64 || (m - hi).abs() <= 1.5 / g as f64)
+                .take(4)
+                .map(|m| format!("{m:.4}"))
+                .collect();
+            bad.push(format!(
+                "rl.grpo.success_band = [{lo}, {hi}] holds no success rate a group of rl.grpo.group_size = {g} episodes can have with a spread to learn from (k/{g} for 0 < k < {g}; nearest: {}), so every group would be dropped and nothing trained; widen the band",
+                near.join(", ")
+            ));
         }
         if !(self.eps > 0.0 && self.eps.is_finite()) {
             bad.push(format!("rl.grpo.eps = {} is out of range (> 0)", self.eps));

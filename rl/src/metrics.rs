@@ -35,6 +35,9 @@ pub const TARGET_KL_STOP: &str = "train/actor/target_kl_stop";
 pub const FROZEN_REUSED: &str = "train/actor/frozen_reused";
 /// Optimiser steps of the iteration skipped for a non-finite loss or gradient norm.
 pub const SKIPPED_UPDATES: &str = "train/skipped_updates";
+/// Optimiser steps the iteration made. 0 means it trained nothing (GRPO with every group outside its success
+/// band, every step skipped): said in a warning, and a run none of whose iterations trained fails.
+pub const OPTIMIZER_STEPS: &str = "train/optimizer_steps";
 pub const VALUE_LOSS: &str = "train/critic/value_loss";
 pub const VALUE_CLIP_RATIO: &str = "train/critic/value_clip_ratio";
 pub const EXPLAINED_VARIANCE: &str = "train/critic/explained_variance";

@@ -418,6 +418,21 @@ impl Trainer {
             }
         }
         run.into_metrics(&mut metrics);
+        if done_steps == 0 {
+            let why = if samples.is_empty() {
+                match (metrics.get(key::GRPO_GROUPS), metrics.get(key::GRPO_KEPT_GROUPS)) {
+                    (Some(g), Some(_)) => format!(
+                        "GRPO kept none of the rollout's {g} groups: every group's success rate lies outside rl.grpo.success_band = [{}, {}]",
+                        cfg.grpo.success_band[0], cfg.grpo.success_band[1]
+                    ),
+                    _ => "the rollout gave no samples to train on".to_string(),
+                }
+            } else {
+                format!("all {skipped} optimiser steps were skipped")
+            };
+            tracing::warn!("iteration {}: trained nothing ({why}); θ and the critic are unchanged", self.iteration + 1);
+        }
+        metrics.insert(key::OPTIMIZER_STEPS.into(), done_steps as f64);
         metrics.insert(key::SKIPPED_UPDATES.into(), skipped as f64);
         metrics.insert(key::TARGET_KL_STOP.into(), stopped_early);
         metrics.insert(key::TIME_UPDATE.into(), t1.elapsed().as_secs_f64());

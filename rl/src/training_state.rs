@@ -77,7 +77,7 @@ impl Trainer {
         let (tensors, counters) = self.training_state(env_steps);
         let map: HashMap<String, Tensor> = tensors.into_iter().collect();
         candle_core::safetensors::save(&map, dir.join("state.safetensors")).with_context(|| format!("writing {}", dir.join("state.safetensors").display()))?;
-        std::fs::write(dir.join("state.json"), serde_json::to_vec_pretty(&counters)?)?;
+        robofft_model::fsio::write_atomic(&dir.join("state.json"), &serde_json::to_vec_pretty(&counters)?)?;
         Ok(())
     }
 

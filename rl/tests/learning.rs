@@ -9,6 +9,8 @@
 //!   same preset and budget lifts it at least as much as it lifts π0 (`PI0_LIFT`, which the π0 tests pin).
 //!
 //! One RL run per test, so that libtest's two threads share them evenly on 2 cores (tests start in name order).
+// Tests plant and read files freely (links, FIFOs, a user's files): the std calls robofft itself avoids.
+#![allow(clippy::disallowed_methods)]
 
 use candle_core::Device;
 use robofft_env::arena::{ArenaObservation, Demonstrator};

@@ -5,7 +5,7 @@
 //! and `robofft_io.json` with the conventions in force. `robofft export` writes a run's checkpoint the same way
 //! (`robofft_policy::convert`).
 
-use anyhow::{bail, Result};
+use anyhow::Result;
 use candle_core::DType;
 use robofft_model::weights::Layout;
 use robofft_policy::convert::convert_dir;
@@ -33,10 +33,10 @@ pub struct ConvertArgs {
 
 pub fn run(a: ConvertArgs) -> Result<()> {
     let (layout, dtype): (Layout, DType) = (a.layout.into(), a.dtype.into());
-    // Replacing an output that is, or holds, the input would delete what is being read.
-    if robofft_model::owned::contains(&a.out, &a.input) {
-        bail!("the output {} is or contains the input {}; write the conversion elsewhere", a.out.display(), a.input.display());
-    }
+    // Replacing an output that is, holds or lies in an input would delete or alter what is being read.
+    let mut inputs = vec![("the input", a.input.as_path())];
+    inputs.extend(a.tokenizer.as_deref().map(|t| ("--tokenizer", t)));
+    robofft_model::owned::refuse_overlap(&a.out, "the output", &inputs)?;
     crate::export::check_out_dir(&a.out, a.force)?;
     let summary = convert_dir(&a.input, &a.out, layout, dtype, a.tokenizer.as_deref(), a.force)?;
     println!("{summary}");

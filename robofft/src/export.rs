@@ -51,9 +51,8 @@ pub fn export_run(run: &Path, step: Option<usize>, out: &Path, layout: Layout, d
     if !run.join("config.toml").is_file() {
         bail!("{} is not a robofft run directory (no config.toml); to convert a checkpoint directory, give the run that holds it", run.display());
     }
-    if owned::contains(out, run) {
-        bail!("the output {} contains the run {} it would be exported from; write it elsewhere", out.display(), run.display());
-    }
+    // Neither over the run (nor any of its checkpoints) nor into it: the run is the input.
+    owned::refuse_overlap(out, "--out", &[("the run", run)])?;
     check_out_dir(out, replace)?;
     let rd = RunDir { root: run.to_path_buf() };
     let (it, dir) = match step {

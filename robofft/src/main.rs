@@ -126,6 +126,8 @@ fn run() -> Result<()> {
     if !matches!(cli.command, Command::SimWorker) {
         tune_allocator();
     }
+    // Before any work: a memory cap that does not parse would otherwise be ignored and the job run uncapped.
+    robofft_model::config::check_memory_cap_env()?;
     match cli.command {
         Command::Init { preset, arch, out, seed, layout, force } => {
             let cfg = match arch {
@@ -165,13 +167,21 @@ fn info(dir: &std::path::Path, bundle: &robofft_policy::Bundle) -> Result<()> {
     println!("weights         {} ({} layout)", ck.weights_path.display(), loaded.layout.name());
     let dtypes: Vec<String> = loaded.stored_dtypes.iter().map(|(d, n)| format!("{d} ×{n}")).collect();
     println!("stored dtype    {}", dtypes.join(", "));
+    // A run checkpoint: what it trained, over which base. The base is checked here as `eval` and `export` check
+    // it (its size, then its BLAKE3 hash): a base changed in place makes the checkpoint unusable, and info must
+    // not describe it as if it were whole.
+    let base_check = ck.trained.as_ref().map(|(_, base)| base.verify(dir));
     if let Some((trained, base)) = &ck.trained {
-        // A run checkpoint: what it trained, over which base (checked by hash when loaded, not here).
         println!(
-            "run checkpoint  the trained tensors in {} over the base weights above ({:.2} GB, blake3 {}…); `robofft export` writes them as one file",
+            "run checkpoint  the trained tensors in {} over the base weights above ({:.2} GB, blake3 {}…, {}); `robofft export` writes them as one file",
             trained.display(),
             base.bytes as f64 / 1e9,
-            &base.blake3[..16.min(base.blake3.len())]
+            &base.blake3[..16.min(base.blake3.len())],
+            if base_check.as_ref().is_some_and(|r| r.is_ok()) {
+                "verified: the file has that size and hash"
+            } else {
+                "NOT the file it was trained on: see below"
+            }
         );
     }
     let v = &cfg.vision;
@@ -219,6 +229,9 @@ fn info(dir: &std::path::Path, bundle: &robofft_policy::Bundle) -> Result<()> {
         None => println!("norm stats      none"),
     }
     println!("conventions     {}", bundle.conventions.why);
+    if let Some(Err(e)) = base_check {
+        return Err(anyhow::Error::from(e).context(format!("{} is unusable: `eval` and `export` refuse it", dir.display())));
+    }
     Ok(())
 }
 

@@ -69,6 +69,9 @@ pub fn run(a: PretrainArgs) -> Result<()> {
         bail!("--hesitant-speed = {} is out of range (≥ 0)", a.hesitant_speed);
     }
     // Checked before minutes of training, and again when writing (the directory may change meanwhile).
+    if let Some(init) = &a.init {
+        robofft_model::owned::refuse_overlap(&a.out, "--out", &[("--init", init)])?;
+    }
     crate::export::check_out_dir(&a.out, a.force)?;
     let dev = a.device.open()?;
     robofft_run::finetune::install_stop_handler();

@@ -26,9 +26,13 @@ pub struct QuickstartArgs {
     /// arena's state-only variant.
     #[arg(long, value_enum, default_value_t = QuickstartPolicy::Pi0)]
     policy: QuickstartPolicy,
-    /// `--policy mlp`: seeds run one after the other (0, 1, …), BC's and RL's.
-    #[arg(long, default_value_t = 3)]
-    seeds: u64,
+    /// `--policy mlp`: seeds run one after the other (0, 1, …), BC's and RL's [default: 3]. π0's job runs one
+    /// seed, `rl.seed` (`--set rl.seed=N`).
+    #[arg(long)]
+    seeds: Option<u64>,
+    /// Replace what an earlier quickstart wrote at --out (a robofft checkpoint or report, nothing else).
+    #[arg(long)]
+    force: bool,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -41,18 +45,21 @@ pub fn run(args: QuickstartArgs) -> Result<()> {
     if args.policy == QuickstartPolicy::Mlp {
         return run_mlp(args);
     }
+    if let Some(n) = args.seeds {
+        bail!("--seeds {n} is read by --policy mlp only; π0's quickstart runs one seed: give it with --set rl.seed=N");
+    }
     let out = args.out.unwrap_or_else(|| PathBuf::from("checkpoints/quickstart"));
     let cfg = RunConfig::parse(QUICKSTART_TOML, &args.set)?;
     // Checked before the run, not after it: the export replaces only a checkpoint robofft wrote there (an
-    // earlier quickstart's), never a directory of other files.
-    crate::export::check_out_dir(&out, true)?;
+    // earlier quickstart's), and only with --force, never a directory of other files.
+    crate::export::check_out_dir(&out, args.force)?;
     let root = cfg.run.out_dir.join(format!("{}-{}", cfg.name, utc_timestamp()));
     std::fs::create_dir_all(&root).map_err(|e| anyhow::anyhow!("creating {}: {e}", root.display()))?;
     let rd = RunDir { root: root.clone() };
     let lock = rd.lock()?;
     rd.mark()?;
     robofft_run::finetune::run_in(cfg, rd, false, lock)?;
-    crate::export::export_run(&root, None, &out, robofft_model::weights::Layout::Lerobot, candle_core::DType::F32, true)?;
+    crate::export::export_run(&root, None, &out, robofft_model::weights::Layout::Lerobot, candle_core::DType::F32, args.force)?;
     println!("exported the finetuned policy to {} (lerobot layout); run directory {}", out.display(), root.display());
     Ok(())
 }
@@ -67,7 +74,8 @@ fn run_mlp(args: QuickstartArgs) -> Result<()> {
     if !args.set.is_empty() {
         bail!("--set overrides configs/quickstart.toml, π0's job; --policy mlp runs the built-in StateArenaJob (rl/src/builtin.rs) and takes no --set");
     }
-    if args.seeds == 0 {
+    let seeds = args.seeds.unwrap_or(3);
+    if seeds == 0 {
         bail!("--seeds = 0: at least one seed is needed");
     }
     let out = args.out.unwrap_or_else(|| PathBuf::from("runs/quickstart_mlp"));
@@ -78,10 +86,12 @@ fn run_mlp(args: QuickstartArgs) -> Result<()> {
     section.validate(&facts)?;
     // A report directory: refused unless absent, empty, or a report robofft wrote with nothing else in it, so
     // a user's own `curves.png` or `summary.md` there is never replaced.
-    robofft_model::owned::check_report_dir(&out, &[])?;
+    if robofft_model::owned::check_report_dir(&out, &[])? == robofft_model::owned::Existing::Owned && !args.force {
+        bail!("{} already holds a robofft report (an earlier quickstart's); pass --force to replace it", out.display());
+    }
     let t0 = std::time::Instant::now();
     let mut runs = Vec::new();
-    for seed in 0..args.seeds {
+    for seed in 0..seeds {
         let mut env = robofft_libero_bridge::make_env_for(&section, job.rl.rollout.num_envs, job.mlp.cameras, false)?;
         let run = run_state_arena(&job, seed, &mut *env, &candle_core::Device::Cpu, &mut |p: &CurvePoint| {
             println!("[mlp seed {seed}] iteration {:>3}  {:>6} env steps  held-out success {:.1}%", p.iteration, p.env_steps, p.success * 100.0)
@@ -98,7 +108,7 @@ fn run_mlp(args: QuickstartArgs) -> Result<()> {
     robofft_run::plots::write_figure(&out.join(MLP_FIGURE), "MLP flow policy, state-only arena: held-out success (%)", &series)?;
     let summary = format!(
         "# MLP flow policy on the state-only arena\n\nWritten by `robofft quickstart --policy mlp --seeds {} --out {}` ({:.0} s on this machine).\n\n{table}\n![held-out success against env steps]({MLP_FIGURE})\n",
-        args.seeds,
+        seeds,
         out.display(),
         t0.elapsed().as_secs_f64()
     );

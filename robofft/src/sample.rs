@@ -67,6 +67,7 @@ fn bool_rows(t: &Tensor, key: &str) -> Result<Vec<Vec<bool>>> {
 }
 
 pub fn run(args: SampleArgs) -> Result<()> {
+    robofft_model::owned::refuse_overlap(&args.out, "--out", &[("--checkpoint", &args.checkpoint), ("--inputs", &args.inputs)])?;
     if args.out.exists() && !args.force {
         bail!("--out {} already exists; pass --force to replace it", args.out.display());
     }

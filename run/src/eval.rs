@@ -113,6 +113,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("eval-{}-{}", suite.name(), crate::run_dir::utc_timestamp())));
     // A report directory (its table and videos), checked before any work: a user's directory is never
     // written into, and a report robofft wrote is replaced only where it holds nothing else.
+    robofft_model::owned::refuse_overlap(&out, "--out", &[("--checkpoint", std::path::Path::new(&args.checkpoint))])?;
     robofft_model::owned::check_report_dir(&out, &["videos"])?;
     let envs = args.envs.unwrap_or(args.workers);
     let step_limit = args.max_steps.map(StepLimit::Custom).unwrap_or(StepLimit::Eval);
@@ -177,10 +178,11 @@ pub fn run(args: EvalArgs) -> Result<()> {
     let report = evaluate_libero(&mut env, &mut actor, &protocol, &mut on_end);
     bar.finish_and_clear();
     let mut report = report?;
+    // The results first: whatever happens to the directory now, the table has been seen.
+    print_table(&report);
     // Checked again now that there is something to write (the directory may have changed meanwhile).
     robofft_model::owned::prepare_report_dir(&out, &["videos"])?;
-    report.write_videos(&out.join("videos"), &write_video)?;
-    print_table(&report);
+    report.write_videos(&out, &out.join("videos"), &write_video)?;
     robofft_model::fsio::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&report.to_json())?.as_bytes())?;
     robofft_model::owned::write_marker(&out, robofft_model::owned::Kind::Report)?;
     println!("wrote {}", out.join("eval_info.json").display());

@@ -78,7 +78,18 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
             if root.exists() && !root.is_dir() {
                 bail!("--run-dir {} is a file, not a directory", root.display());
             }
+            // The run directory is replaced with --overwrite and written into: never the start policy's home.
+            if !cfg.policy.checkpoint.starts_with("builtin:") {
+                owned::refuse_overlap(&root, "the run directory", &[("policy.checkpoint", std::path::Path::new(&cfg.policy.checkpoint))])?;
+            }
             let existed = root.exists();
+            if let Some(pid) = crate::run_dir::lock_holder(&root) {
+                bail!(
+                    "{} is in use by another robofft process{}; wait for it to finish (or stop it), or choose another --run-dir",
+                    root.display(),
+                    if pid.is_empty() { String::new() } else { format!(" (pid {pid})") }
+                );
+            }
             // Checked before anything is made there: a directory of other files is never touched, and only a run
             // robofft wrote (its marker) with nothing foreign in it is replaced, and only with --overwrite.
             let existing = owned::check_writable(&root, owned::Kind::Run, args.overwrite, "--overwrite", &RunDir::foreign).map_err(|e| {
@@ -196,7 +207,7 @@ pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool, lock: RunLock) -> Result
     install_stop_handler();
     let mut run = Run::open(cfg, rd)?;
     run.resume_or_start(resume)?;
-    if resume && std::fs::read_to_string(&config_path).ok().as_deref() != Some(resolved.as_str()) {
+    if resume && robofft_model::fsio::read_text(&config_path, robofft_model::fsio::MAX_TEXT_BYTES).ok().as_deref() != Some(resolved.as_str()) {
         robofft_model::fsio::write_atomic(&config_path, resolved.as_bytes())?;
     }
     let ended = run.run()?;

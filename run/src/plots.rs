@@ -49,17 +49,34 @@ pub fn write_plots(rd: &RunDir) -> Result<()> {
 /// One figure at `path` (a PNG): each series (name, points (environment steps, y)) as a line.
 pub fn write_figure(path: &std::path::Path, title: &str, series: &[(&str, Vec<(f64, f64)>)]) -> Result<()> {
     register_font();
-    let stem = path.file_stem().map(|s| s.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{stem}.tmp.png"));
-    // The drawing library opens its path as given: a link planted under the temp name is removed first.
-    let _ = std::fs::remove_file(&tmp);
-    draw(&tmp, title, series).map_err(|e| anyhow!("{}: {e}", path.display()))?;
-    std::fs::rename(&tmp, path)?;
+    save_png(path, (720, 420), &|root| draw(root, title, series)).map_err(|e| anyhow!("{}: {e}", path.display()))
+}
+
+/// The drawing area figures are drawn on: an in-memory RGB bitmap.
+pub type Canvas<'a> = plotters::drawing::DrawingArea<BitMapBackend<'a>, plotters::coord::Shift>;
+type DrawResult = std::result::Result<(), Box<dyn std::error::Error>>;
+
+/// Draws a `size` figure in memory and writes it to `path` as a PNG with `fsio::write_atomic` (a new temp file
+/// and a rename). The drawing library's own file output opens its path as given, following a link planted
+/// there; drawing in memory leaves the file to robofft's writer.
+pub fn save_png(path: &std::path::Path, size: (u32, u32), draw: &dyn Fn(Canvas<'_>) -> DrawResult) -> DrawResult {
+    let mut rgb = vec![0u8; size.0 as usize * size.1 as usize * 3];
+    {
+        let root = BitMapBackend::with_buffer(&mut rgb, size).into_drawing_area();
+        draw(root)?;
+    }
+    let mut bytes = Vec::new();
+    {
+        let mut enc = png::Encoder::new(&mut bytes, size.0, size.1);
+        enc.set_color(png::ColorType::Rgb);
+        enc.set_depth(png::BitDepth::Eight);
+        enc.write_header()?.write_image_data(&rgb)?;
+    }
+    robofft_model::fsio::write_atomic(path, &bytes)?;
     Ok(())
 }
 
-fn draw(path: &std::path::Path, title: &str, series: &[(&str, Vec<(f64, f64)>)]) -> std::result::Result<(), Box<dyn std::error::Error>> {
-    let root = BitMapBackend::new(path, (720, 420)).into_drawing_area();
+fn draw(root: Canvas<'_>, title: &str, series: &[(&str, Vec<(f64, f64)>)]) -> DrawResult {
     root.fill(&WHITE)?;
     let xs = series.iter().flat_map(|(_, p)| p.iter().map(|q| q.0));
     let ys = series.iter().flat_map(|(_, p)| p.iter().map(|q| q.1));

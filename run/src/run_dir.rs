@@ -116,16 +116,27 @@ impl RunDir {
             .map(|k| self.checkpoints().join(if k == 0 { format!("{name}.unusable-{stamp}") } else { format!("{name}.unusable-{stamp}-{k}") }))
             .find(|p| !p.exists())
             .expect("an unused name");
-        std::fs::rename(dir, &aside).with_context(|| format!("moving {} aside to {}", dir.display(), aside.display()))?;
+        // What robofft wrote there, sorted from anything a stranger put in it before the move: the marker
+        // written after the move lists only the former, so `--overwrite` can later prove what it may delete.
+        let rel = dir.strip_prefix(&self.root).unwrap_or(dir).to_path_buf();
+        let strangers: Vec<PathBuf> = Self::foreign(&self.root)?.into_iter().filter_map(|f| f.strip_prefix(&rel).ok().map(Path::to_path_buf)).collect();
+        robofft_model::owned::rename_noreplace(dir, &aside).with_context(|| format!("moving {} aside to {}", dir.display(), aside.display()))?;
+        let ours: Vec<PathBuf> = robofft_model::owned::walk(&aside)?
+            .into_iter()
+            .filter(|(r, t)| t.is_file() && !strangers.iter().any(|s| r.starts_with(s)))
+            .map(|(r, _)| r)
+            .collect();
+        robofft_model::owned::write_marker_listing(&aside, robofft_model::owned::Kind::SetAside, &ours)?;
         Ok(aside)
     }
 
-    /// Removes what a killed process left half-written: checkpoint temp directories, the `last` link's temp
-    /// file, temp files of atomic writes (`*.tmp<pid>` of a process that is gone), the initial policy's temp
-    /// directory. Only real files and directories of those names in the run's own (real) directories: a link
-    /// is never followed, a live process's temp file never touched.
-    pub fn clean_leftovers(&self) -> Result<Vec<PathBuf>> {
-        let mut removed = Vec::new();
+    /// Removes what a killed process of this run left half-written and can be proved robofft's: checkpoint
+    /// temp directories that carry their scratch marker (made exclusively by the lock holder, marked at once).
+    /// Anything else with a temp-like name — an atomic write's `*.tmp<pid>`, a `.last.tmp*` link, an unmarked
+    /// `.tmp-*` directory — is not robofft's by proof, only by name: it is left where it is and returned as
+    /// the second list, for the caller to name. Links are never followed.
+    pub fn clean_leftovers(&self) -> Result<(Vec<PathBuf>, Vec<PathBuf>)> {
+        let (mut removed, mut left) = (Vec::new(), Vec::new());
         for dir in [self.root.clone(), self.checkpoints()] {
             if dir != self.root && !std::fs::symlink_metadata(&dir).is_ok_and(|m| m.is_dir()) {
                 continue;
@@ -135,44 +146,21 @@ impl RunDir {
                 let name = e.file_name().to_string_lossy().into_owned();
                 let Ok(t) = e.file_type() else { continue };
                 let p = e.path();
-                let ours = if name.starts_with(".tmp-") {
-                    // A checkpoint being written: only this run's lock holder writes one, and the lock is held.
-                    t.is_dir()
-                } else if name == ".last.tmp" {
-                    t.is_symlink()
-                } else if let Some(pid) = atomic_temp_pid(&name) {
-                    let dead = pid != std::process::id() && !robofft_model::owned::process_alive(pid);
-                    dead && (t.is_file() || (t.is_dir() && robofft_model::owned::read_marker(&p).is_some()))
-                } else {
-                    false
-                };
-                if ours {
-                    let r = if t.is_dir() { std::fs::remove_dir_all(&p) } else { std::fs::remove_file(&p) };
-                    r.with_context(|| format!("removing the leftover {}", p.display()))?;
+                if name.starts_with(".tmp-") && t.is_dir() && is_scratch(&p) {
+                    std::fs::remove_dir_all(&p).with_context(|| format!("removing the leftover {}", p.display()))?;
                     removed.push(p);
+                } else if name.starts_with(".tmp-") || name.starts_with(".last.tmp") || atomic_temp_pid(&name).is_some() {
+                    left.push(p);
                 }
             }
         }
-        Ok(removed)
+        Ok((removed, left))
     }
 
     /// `root/rel`, made if missing, as a real directory: a link (or a file) planted anywhere on the way is
     /// refused, so nothing the run writes lands outside it.
     pub fn subdir(&self, rel: &str) -> Result<PathBuf> {
-        let mut p = self.root.clone();
-        for part in Path::new(rel).components() {
-            p.push(part);
-            match std::fs::symlink_metadata(&p) {
-                Ok(m) if m.is_dir() => {}
-                Ok(m) if m.file_type().is_symlink() => {
-                    bail!("{} is a symbolic link; robofft never writes through a link in a run directory — remove it", p.display())
-                }
-                Ok(_) => bail!("{} is not a directory; robofft writes a directory there — move it away", p.display()),
-                Err(e) if e.kind() == std::io::ErrorKind::NotFound => std::fs::create_dir(&p).with_context(|| format!("creating {}", p.display()))?,
-                Err(e) => return Err(e).with_context(|| format!("reading {}", p.display())),
-            }
-        }
-        Ok(p)
+        Ok(robofft_model::fsio::create_dirs_below(&self.root, Path::new(rel))?)
     }
 
     /// Refuses a run directory whose own sub-directories (checkpoints, the initial policy, evaluations, videos,
@@ -190,13 +178,13 @@ impl RunDir {
     /// Writes a checkpoint through `fill(tmp_dir)`, renames it into place and re-points `last`.
     pub fn save_checkpoint(&self, iteration: usize, fill: impl FnOnce(&Path) -> Result<()>) -> Result<PathBuf> {
         let cks = self.subdir("checkpoints")?;
-        let tmp = cks.join(format!(".tmp-{iteration:06}"));
-        if let Ok(m) = std::fs::symlink_metadata(&tmp) {
-            // remove_dir_all removes a link itself, never what it points to.
-            if m.is_dir() { std::fs::remove_dir_all(&tmp) } else { std::fs::remove_file(&tmp) }.with_context(|| format!("removing {}", tmp.display()))?;
+        // A new name, made exclusively and marked at once: whatever is already in checkpoints/ is never reused
+        // or deleted, and a kill leaves a directory the next resume can prove is its own (`clean_leftovers`).
+        let tmp = robofft_model::owned::make_fresh_scratch(&cks, &format!(".tmp-{iteration:06}-"), false)?;
+        if let Err(e) = fill(&tmp).and_then(|_| Ok(std::fs::remove_file(tmp.join(robofft_model::owned::MARKER))?)) {
+            let _ = std::fs::remove_dir_all(&tmp);
+            return Err(e);
         }
-        std::fs::create_dir(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
-        fill(&tmp)?;
         let dst = self.checkpoint(iteration);
         // Resume continues from the newest valid checkpoint and sets unusable ones aside, so an existing
         // directory here is another run's work or a newer checkpoint: never written over (no-clobber rename).
@@ -207,12 +195,33 @@ impl RunDir {
             }
             return Err(e).with_context(|| format!("moving the checkpoint into {}", dst.display()));
         }
-        let link_tmp = cks.join(".last.tmp");
-        let _ = std::fs::remove_file(&link_tmp);
-        std::os::unix::fs::symlink(format!("{iteration:06}"), &link_tmp)?;
-        std::fs::rename(&link_tmp, cks.join("last"))?;
+        self.point_last(&cks, iteration)?;
         sync_dir(&cks);
         Ok(dst)
+    }
+
+    /// Re-points `checkpoints/last` at `iteration` with an atomic rename of a new link (made under a fresh
+    /// name: `symlink` never replaces). A `last` that is not a link is a stranger's file: it is left as it is.
+    fn point_last(&self, cks: &Path, iteration: usize) -> Result<()> {
+        let last = cks.join("last");
+        if std::fs::symlink_metadata(&last).is_ok_and(|m| !m.file_type().is_symlink()) {
+            eprintln!("warning: {} is not a link robofft made; left as it is (resume finds checkpoints by scanning)", last.display());
+            return Ok(());
+        }
+        for k in 0..64 {
+            let tmp = cks.join(format!(".last.tmp{}-{k}", std::process::id()));
+            match std::os::unix::fs::symlink(format!("{iteration:06}"), &tmp) {
+                Ok(()) => {
+                    return std::fs::rename(&tmp, &last).map_err(|e| {
+                        let _ = std::fs::remove_file(&tmp);
+                        anyhow::anyhow!("re-pointing {}: {e}", last.display())
+                    })
+                }
+                Err(e) if e.kind() == std::io::ErrorKind::AlreadyExists => continue,
+                Err(e) => return Err(e).with_context(|| format!("making {}", tmp.display())),
+            }
+        }
+        bail!("could not re-point {}: 64 temp link names are taken in {}", last.display(), cks.display())
     }
 
     /// Deletes the oldest iteration checkpoints beyond `keep` (0 = keep all); the newest valid one is never
@@ -227,8 +236,32 @@ impl RunDir {
         let n = its.len();
         for &it in its.iter().take(n.saturating_sub(keep)) {
             if Some(it) != last {
-                std::fs::remove_dir_all(self.checkpoint(it))?;
+                self.remove_iteration(it)?;
             }
+        }
+        Ok(())
+    }
+
+    /// Deletes what robofft wrote of one iteration checkpoint, and nothing else: its policy directory by the
+    /// policy's marker, the training state's own files, then the directories left empty. A stranger's file
+    /// found there stays (with the directories above it), named in a warning.
+    fn remove_iteration(&self, it: usize) -> Result<()> {
+        let dir = self.checkpoint(it);
+        robofft_model::owned::remove_checkpoint(&dir.join("pretrained_model"))?;
+        for f in ["state.json", "state.safetensors"] {
+            let p = dir.join("training_state").join(f);
+            if std::fs::symlink_metadata(&p).is_ok_and(|m| m.is_file()) {
+                std::fs::remove_file(&p).with_context(|| format!("removing {}", p.display()))?;
+            }
+        }
+        robofft_model::owned::remove_empty_dirs(&dir)?;
+        if std::fs::remove_dir(&dir).is_err() {
+            let strangers: Vec<PathBuf> = robofft_model::owned::walk(&dir)?.into_iter().filter(|(_, t)| !t.is_dir()).map(|(p, _)| p).collect();
+            eprintln!(
+                "warning: pruned checkpoint {} holds files robofft did not write ({}); they are kept",
+                dir.display(),
+                robofft_model::owned::describe(&strangers)
+            );
         }
         Ok(())
     }
@@ -255,11 +288,40 @@ impl RunDir {
                 && parts[2] == "pretrained_model"
                 && parts[1].len() == 6
                 && parts[1].to_string_lossy().bytes().all(|b| b.is_ascii_digit());
+            let (temp, aside) = match parts.as_slice() {
+                [c, n] if *c == "checkpoints" => {
+                    let n = n.to_string_lossy();
+                    (n.starts_with(".tmp-"), n.contains(".unusable-"))
+                }
+                _ => (false, false),
+            };
             if t.is_dir() && (rel == Path::new("initial_policy") || iteration_policy) {
                 checkpoint_dirs.push(rel.clone());
                 match robofft_model::owned::foreign_in_checkpoint(&root.join(rel))? {
                     Some(f) => foreign.extend(f.into_iter().map(|f| rel.join(f))),
                     None => foreign.push(rel.clone()),
+                }
+            } else if t.is_dir() && (temp || aside) {
+                // Robofft's by its marker only, never by the name: a checkpoint being written (scratch: all of
+                // it), or one set aside (the files its marker lists).
+                checkpoint_dirs.push(rel.clone());
+                let d = root.join(rel);
+                match robofft_model::owned::read_marker(&d) {
+                    Some(m) if temp && m.kind == robofft_model::owned::Kind::Scratch => {}
+                    Some(m) if aside && m.kind == robofft_model::owned::Kind::SetAside => {
+                        let listed: std::collections::HashSet<&str> = m.files.iter().map(String::as_str).collect();
+                        foreign.extend(
+                            robofft_model::owned::walk(&d)?
+                                .into_iter()
+                                .filter(|(r, t)| {
+                                    !t.is_dir()
+                                        && r != Path::new(robofft_model::owned::MARKER)
+                                        && !(t.is_file() && listed.contains(r.to_string_lossy().as_ref()))
+                                })
+                                .map(|(r, _)| rel.join(r)),
+                        );
+                    }
+                    _ => foreign.push(rel.clone()),
                 }
             }
         }
@@ -406,7 +468,7 @@ impl RunDir {
         use std::os::fd::AsRawFd;
         // SAFETY: flock on a file descriptor this process owns; no memory is shared.
         if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
-            let holder = std::fs::read_to_string(&p).unwrap_or_default();
+            let holder = robofft_model::fsio::read_text(&p, 64).unwrap_or_default();
             bail!(
                 "{} is in use by another robofft process{}; wait for it to finish (or stop it) before resuming or overwriting this run",
                 self.root.display(),
@@ -418,6 +480,24 @@ impl RunDir {
         let _ = write!(f, "{}", std::process::id());
         Ok(RunLock { _file: f })
     }
+}
+
+/// The pid in `root/.lock` when another process holds that lock now (a run racing for the same new
+/// directory, or one still going): for saying "in use" instead of describing the directory's contents. Opened
+/// read-only and never through a link; a shared lock attempt fails only while an exclusive one is held.
+pub fn lock_holder(root: &Path) -> Option<String> {
+    use std::os::fd::AsRawFd;
+    use std::os::unix::fs::OpenOptionsExt;
+    let p = root.join(".lock");
+    let f = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK).open(&p).ok()?;
+    if !f.metadata().is_ok_and(|m| m.is_file()) {
+        return None;
+    }
+    // SAFETY: flock on a file descriptor this process owns; released when `f` closes.
+    if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_SH | libc::LOCK_NB) } == 0 {
+        return None;
+    }
+    Some(robofft_model::fsio::read_text(&p, 64).unwrap_or_default().trim().to_string())
 }
 
 /// Holds a run directory's lock until dropped.
@@ -453,9 +533,16 @@ fn open_append(p: &Path) -> Result<std::fs::File> {
     })
 }
 
-/// The pid of `name.tmp<pid>`, as `write_atomic` and the weight writer leave behind when killed.
+/// Whether `dir` carries robofft's scratch marker.
+fn is_scratch(dir: &Path) -> bool {
+    robofft_model::owned::read_marker(dir).is_some_and(|m| m.kind == robofft_model::owned::Kind::Scratch)
+}
+
+/// The pid of `name.tmp<pid>` or `name.tmp<pid>-<k>`, as `write_atomic` and the weight writer leave behind when killed.
 fn atomic_temp_pid(name: &str) -> Option<u32> {
-    name.rsplit_once(".tmp").filter(|(_, pid)| !pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit())).and_then(|(_, pid)| pid.parse().ok())
+    let (_, tail) = name.rsplit_once(".tmp")?;
+    let pid = tail.split_once('-').map_or(tail, |(pid, k)| if !k.is_empty() && k.bytes().all(|b| b.is_ascii_digit()) { pid } else { "" });
+    (!pid.is_empty() && pid.bytes().all(|b| b.is_ascii_digit())).then(|| pid.parse().ok()).flatten()
 }
 
 /// Whether a run writes an entry of this name at this place (relative to the run directory).
@@ -464,21 +551,18 @@ fn run_owns(rel: &Path, t: &std::fs::FileType) -> bool {
     let p: Vec<&str> = parts.iter().map(String::as_str).collect();
     let digits = |s: &str, n: usize| s.len() == n && s.bytes().all(|b| b.is_ascii_digit());
     let iteration_dir = |s: &str| s.strip_prefix("iteration_").is_some_and(|d| !d.is_empty() && d.bytes().all(|b| b.is_ascii_digit()));
-    let temp = |s: &str| atomic_temp_pid(s).is_some();
     let (dir, file) = (t.is_dir(), t.is_file());
     match p.as_slice() {
         [".lock" | ".robofft" | "config.toml" | "metrics.jsonl" | METRICS_SET_ASIDE] => file,
-        [n] if temp(n) => file,
         ["checkpoints" | "eval" | "videos" | "plots"] => dir,
-        ["checkpoints", "last" | ".last.tmp"] => t.is_symlink(),
-        ["checkpoints", n] => dir && (digits(n, 6) || n.starts_with(".tmp-") || n.contains(".unusable-")),
-        ["checkpoints", n, ..] if n.starts_with(".tmp-") || n.contains(".unusable-") => true,
+        ["checkpoints", "last"] => t.is_symlink(),
+        ["checkpoints", n] => dir && digits(n, 6),
         ["checkpoints", n, "training_state"] => dir && digits(n, 6),
-        ["checkpoints", n, "training_state", f] => file && digits(n, 6) && (matches!(*f, "state.json" | "state.safetensors") || temp(f)),
+        ["checkpoints", n, "training_state", f] => file && digits(n, 6) && matches!(*f, "state.json" | "state.safetensors"),
         ["eval", it] | ["videos", it] => dir && iteration_dir(it),
-        ["eval", it, f] => file && iteration_dir(it) && (*f == "eval_info.json" || temp(f)),
+        ["eval", it, f] => file && iteration_dir(it) && *f == "eval_info.json",
         ["videos", it, _task] => dir && iteration_dir(it),
-        ["videos", it, _task, f] => file && iteration_dir(it) && [".mp4", ".gif", ".tmp"].iter().any(|e| f.ends_with(e)),
+        ["videos", it, _task, f] => file && iteration_dir(it) && [".mp4", ".gif"].iter().any(|e| f.ends_with(e)),
         ["plots", f] => file && f.ends_with(".png"),
         _ => false,
     }
@@ -531,6 +615,8 @@ fn check_safetensors_size(path: &Path) -> Result<()> {
 }
 
 fn sync_dir(d: &Path) {
+    // A directory this run made (checked real by `subdir`), opened only to fsync it.
+    #[allow(clippy::disallowed_methods)]
     if let Ok(f) = std::fs::File::open(d) {
         let _ = f.sync_all();
     }

@@ -153,10 +153,17 @@ impl Run {
     /// With `resume`, continues from the newest checkpoint that verifies (training state, env steps,
     /// metrics cut back to it), setting unusable newer ones aside with a message; otherwise — or when there
     /// is no checkpoint yet — starts at iteration 0 with a baseline evaluation when evaluations are on.
-    /// Leftovers of a killed process (temp files and directories) are removed first.
+    /// Leftovers of a killed process that carry robofft's marker are removed first; others are only named.
     pub fn resume_or_start(&mut self, resume: bool) -> Result<()> {
-        for p in self.rd.clean_leftovers()? {
+        let (removed, left) = self.rd.clean_leftovers()?;
+        for p in removed {
             println!("[finetune] removed {}, left half-written by an interrupted process", p.display());
+        }
+        if !left.is_empty() {
+            eprintln!(
+                "warning: {} look like temp files of an interrupted write but carry no proof that robofft made them; left as they are (remove them yourself if they are leftovers)",
+                robofft_model::owned::describe(&left)
+            );
         }
         if resume {
             let (found, unusable) = self.rd.newest_valid_checkpoint()?;
@@ -252,12 +259,9 @@ impl Run {
         // An env with a protocol record (LIBERO) also keeps its eval_info.json, videos, episode lengths and
         // infrastructure failures; the arena's evaluation records its success and episode count only.
         if report.protocol.is_some() {
-            let videos = if cfg.eval.videos > 0 {
-                self.rd.subdir(&format!("videos/iteration_{iteration:06}"))?
-            } else {
-                self.rd.root.join("videos").join(format!("iteration_{iteration:06}"))
-            };
-            report.write_videos(&videos, &crate::video::write_video)?;
+            // Every level below the run directory is made (or checked) as a real directory, refusing links.
+            let videos = self.rd.root.join("videos").join(format!("iteration_{iteration:06}"));
+            report.write_videos(&self.rd.root, &videos, &crate::video::write_video)?;
             let out = self.rd.subdir(&format!("eval/iteration_{iteration:06}"))?;
             robofft_model::fsio::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&report.to_json())?.as_bytes())?;
             metrics.push((key::EVAL_EPISODE_LEN.into(), report.episode_len_mean()));
@@ -469,6 +473,20 @@ fn dir_bytes(dir: &std::path::Path) -> u64 {
 fn summary(rd: &RunDir) -> Result<()> {
     let recs = rd.read_metrics()?;
     let evals: Vec<(u64, f64)> = recs.iter().filter_map(|r| Some((r[key::ITERATION].as_u64()?, r.get(key::EVAL_SUCCESS)?.as_f64()?))).collect();
+    // Iterations that made no optimiser step (recorded from this change on): a run in which none trained
+    // must not look like a finished finetune.
+    let steps: Vec<f64> = recs.iter().filter_map(|r| r.get(key::OPTIMIZER_STEPS)?.as_f64()).collect();
+    let idle = steps.iter().filter(|&&n| n == 0.0).count();
+    if !steps.is_empty() && idle == steps.len() {
+        bail!(
+            "{}: none of the run's {} iterations trained anything (train/optimizer_steps = 0 in every one; the warnings above say why) — the policy is the one it started from",
+            rd.root.display(),
+            steps.len()
+        );
+    }
+    if idle > 0 {
+        eprintln!("warning: {idle} of the run's {} iterations trained nothing (train/optimizer_steps = 0); see the warnings above", steps.len());
+    }
     println!("[finetune] done: {}", rd.root.display());
     if let (Some(first), Some(last)) = (evals.first(), evals.last()) {
         println!("      | policy                 | held-out success |");

@@ -264,7 +264,7 @@ pub fn run(args: StudyArgs) -> Result<()> {
     // A report directory (its table, its figure, `runs/`): refused unless robofft wrote it or it is new, so a
     // user's own files of those names are never replaced.
     robofft_model::owned::prepare_report_dir(&out, &["runs"])?;
-    std::fs::create_dir_all(out.join("runs"))?;
+    robofft_model::fsio::create_dirs_below(&out, Path::new("runs"))?;
     let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) / jobs).max(1);
     let exe = std::env::current_exe()?;
 
@@ -276,7 +276,8 @@ pub fn run(args: StudyArgs) -> Result<()> {
             // Kept only when finished *and* made by this arm's settings as they are now: a run whose resolved
             // config differs (the study file was edited) is run again.
             let expected = crate::run_config::RunConfig::load(&st.base, &file.overrides(a, seed))?.to_resolved_toml()?;
-            let same_config = std::fs::read_to_string(dir.join("config.toml")).is_ok_and(|c| c == expected);
+            // Bounded, and never opening a FIFO or device planted in the config's place.
+            let same_config = robofft_model::fsio::read_text(&dir.join("config.toml"), robofft_model::fsio::MAX_TEXT_BYTES).is_ok_and(|c| c == expected);
             if args.rerun || !same_config || read_run(&dir, st.iterations)?.is_none() {
                 todo.push((a.clone(), seed, dir));
             }
@@ -320,7 +321,7 @@ pub fn run(args: StudyArgs) -> Result<()> {
                 cmd.arg("--set").arg(s);
             }
             cmd.arg("--run-dir").arg(&dir).arg("--overwrite");
-            std::fs::create_dir_all(&dir)?;
+            robofft_model::fsio::create_dirs_below(&out, &Path::new("runs").join(dir.file_name().expect("a run name")))?;
             let log_path = out.join("runs").join(format!("{}-s{seed}.log", slug(&arm.name)));
             // Never through a link planted at the log's name.
             let log = {
@@ -382,11 +383,12 @@ pub fn run(args: StudyArgs) -> Result<()> {
         results.push((a.name.clone(), runs));
     }
     let table = render_table(st, &results, &args.config);
+    // The results first: whatever happens to the directory now, the table has been seen.
+    println!("{table}");
     robofft_model::fsio::write_atomic(&out.join("study.md"), table.as_bytes())?;
     let plot = out.join("curves.png");
     draw_curves(&plot, &st.title, &results).map_err(|e| anyhow::anyhow!("{}: {e}", plot.display()))?;
     robofft_model::owned::write_marker(&out, robofft_model::owned::Kind::Report)?;
-    println!("{table}");
     println!("[study] wrote {} and {} ({:.0} s)", out.join("study.md").display(), plot.display(), t0.elapsed().as_secs_f64());
     Ok(())
 }
@@ -479,9 +481,7 @@ fn render_table(st: &Section, results: &[(String, Vec<RunResult>)], file: &Path)
 /// min–max band over seeds.
 fn draw_curves(path: &Path, title: &str, results: &[(String, Vec<RunResult>)]) -> std::result::Result<(), Box<dyn std::error::Error>> {
     crate::plots::register_font();
-    let tmp = path.with_extension("tmp.png");
-    {
-        let root = BitMapBackend::new(&tmp, (1580, 560)).into_drawing_area();
+    crate::plots::save_png(path, (1580, 560), &|root| {
         root.fill(&WHITE)?;
         let root = root.titled(title, ("sans-serif", 22))?;
         // The legend gets its own column: with many arms it would cover the curves.
@@ -545,9 +545,8 @@ fn draw_curves(path: &Path, title: &str, results: &[(String, Vec<RunResult>)]) -
             }
         }
         root.present()?;
-    }
-    std::fs::rename(&tmp, path)?;
-    Ok(())
+        Ok(())
+    })
 }
 
 #[cfg(test)]

@@ -14,21 +14,23 @@ fn ffmpeg() -> Option<PathBuf> {
     std::env::split_paths(&path).map(|d| d.join("ffmpeg")).find(|p| p.is_file())
 }
 
-/// Writes `frames` to `stem.mp4` or `stem.gif`; returns the path written.
+/// Writes `frames` to `stem.mp4` or `stem.gif`; returns the path written. The directory of `stem` must exist
+/// (the caller makes it below its output directory, refusing links: `fsio::create_dirs_below`). The video is
+/// written to a new temp file (exclusive create) and renamed into place, so a link planted at the video's
+/// name is replaced, never written through.
 pub fn write_video(stem: &Path, frames: &[RgbImage]) -> Result<PathBuf> {
     if frames.is_empty() {
         bail!("no frames to write for {}", stem.display());
     }
-    if let Some(parent) = stem.parent() {
-        std::fs::create_dir_all(parent)?;
-    }
     let (h, w) = (frames[0].height, frames[0].width);
     if let Some(ff) = ffmpeg() {
         let out = stem.with_extension("mp4");
+        let (tmp, file) = robofft_model::fsio::create_temp_beside(&out)?;
+        drop(file);
         let mut child = Command::new(ff)
             .args(["-loglevel", "error", "-y", "-f", "rawvideo", "-pix_fmt", "rgb24", "-s", &format!("{w}x{h}"), "-r", &FPS.to_string(), "-i", "-"])
-            .args(["-pix_fmt", "yuv420p", "-vcodec", "libx264"])
-            .arg(&out)
+            .args(["-pix_fmt", "yuv420p", "-vcodec", "libx264", "-f", "mp4"])
+            .arg(&tmp)
             .stdin(Stdio::piped())
             .spawn()
             .context("starting ffmpeg")?;
@@ -39,14 +41,15 @@ pub fn write_video(stem: &Path, frames: &[RgbImage]) -> Result<PathBuf> {
             }
         }
         if child.wait()?.success() {
+            std::fs::rename(&tmp, &out).with_context(|| format!("moving the video into {}", out.display()))?;
             return Ok(out);
         }
+        let _ = std::fs::remove_file(&tmp);
         tracing::warn!("ffmpeg failed for {}; writing a GIF instead", out.display());
     }
     let out = stem.with_extension("gif");
-    let tmp = out.with_extension("gif.tmp");
+    let (tmp, file) = robofft_model::fsio::create_temp_beside(&out)?;
     {
-        let file = std::fs::File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
         let mut enc = gif::Encoder::new(std::io::BufWriter::new(file), w as u16, h as u16, &[])?;
         enc.set_repeat(gif::Repeat::Infinite)?;
         for f in frames {

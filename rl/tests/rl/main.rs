@@ -1,6 +1,8 @@
 //! RL core tests: the surrogate's identities and gradient, PPO clipping, GAE, the π_RL kernels against
 //! closed forms, the optimiser, the critic loss, GRPO's group-relative advantages, the MLP flow policy, the update's reuse of
 //! the rollout's prefix, and the built-in task.
+// Tests plant and read files freely (links, FIFOs, a user's files): the std calls robofft itself avoids.
+#![allow(clippy::disallowed_methods)]
 
 mod algorithms;
 mod arena;

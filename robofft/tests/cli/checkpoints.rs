@@ -195,7 +195,7 @@ fn convert_round_trips_pi0_and_pi05_with_identical_actions() {
     );
     // Refusals name the problem.
     let e = robofft(&["convert", out.to_str().unwrap(), out.to_str().unwrap(), "--layout", "openpi", "--force"]);
-    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("is or contains the input"));
+    assert!(!e.status.success() && String::from_utf8_lossy(&e.stderr).contains("is or holds the input"));
     let e = robofft(&["convert", out.to_str().unwrap(), dir.path().join("x").to_str().unwrap(), "--layout", "jax"]);
     assert!(
         !e.status.success() && String::from_utf8_lossy(&e.stderr).contains("invalid value 'jax' for '--layout <LAYOUT>'\n  [possible values: lerobot, openpi]")

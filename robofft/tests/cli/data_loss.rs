@@ -157,14 +157,14 @@ fn an_output_that_holds_its_input_is_refused() {
     // OUT is IN, OUT is IN's parent (with --force: it would be replaced, deleting IN).
     for out in [&ck, &parent] {
         let e = err_of(&robofft(&["convert", ck.to_str().unwrap(), out.to_str().unwrap(), "--layout", "openpi", "--force"]));
-        assert!(e.contains("is or contains the input"), "{e}");
+        assert!(e.contains("is or holds the input"), "{e}");
     }
     assert_eq!(snapshot(&parent), before);
     // export: an output holding the run.
     let runs = dir.path().join("runs");
     let run = small_run(&runs.join("r"));
     let e = err_of(&robofft(&["export", "--run", run.to_str().unwrap(), "--out", runs.to_str().unwrap(), "--force"]));
-    assert!(e.contains("contains the run"), "{e}");
+    assert!(e.contains("is or holds the run"), "{e}");
     assert!(run.join("checkpoints/000004").is_dir());
 }
 
@@ -280,13 +280,16 @@ fn nothing_is_written_through_a_link_planted_in_a_run_directory() {
     std::fs::remove_file(run.join("checkpoints")).unwrap();
     std::fs::rename(&elsewhere, run.join("checkpoints")).unwrap();
 
-    // A live process's atomic temp file is never cleaned; a dead one's is.
+    // An atomic write's temp file, a live process's or a dead one's, is never cleaned by its name (it carries no
+    // proof that robofft made it): both are named and kept.
     let live = run.join(format!("config.toml.tmp{}", std::process::id()));
     let dead = run.join("config.toml.tmp4194303");
     std::fs::write(&live, "in use").unwrap();
-    std::fs::write(&dead, "left by a kill").unwrap();
-    let out = ok(&robofft(&["finetune", "--resume", run.to_str().unwrap()]));
-    assert!(live.exists() && !dead.exists() && out.contains(&format!("removed {}", dead.display())), "{out}");
+    std::fs::write(&dead, "left by a kill, or a user's").unwrap();
+    let res = robofft(&["finetune", "--resume", run.to_str().unwrap()]);
+    ok(&res);
+    let err = String::from_utf8_lossy(&res.stderr);
+    assert!(live.exists() && dead.exists() && err.contains(&dead.display().to_string()), "{err}");
 }
 
 #[test]

@@ -39,21 +39,31 @@ fn resume_never_goes_back_nor_mixes_runs() {
     ok(&robofft(&small_run_args(a.to_str().unwrap(), q)));
     let done = final_files(&a, 4);
 
-    // 1. No `last` link: resume finds iteration 4 by scanning and has nothing left to do. What a killed
-    // process left half-written (a checkpoint temp dir, the link's temp file, an atomic write's temp file) is
-    // removed and named.
+    // 1. No `last` link: resume finds iteration 4 by scanning and has nothing left to do. A checkpoint temp
+    // directory a killed process left (its scratch marker proves it robofft's) is removed and named; what only
+    // looks like a leftover by its name (an unmarked `.tmp-*` directory, a `.last.tmp*` link, an atomic write's
+    // `*.tmp<pid>`) is named and left where it is.
     let b = dir.path().join("b");
     copy_tree(&a, &b);
     std::fs::remove_file(b.join("checkpoints/last")).unwrap();
-    let leftovers = [b.join("checkpoints/.tmp-000005"), b.join("checkpoints/.last.tmp"), b.join("metrics.jsonl.tmp4242")];
-    std::fs::create_dir_all(&leftovers[0]).unwrap();
-    std::os::unix::fs::symlink("000005", &leftovers[1]).unwrap(); // what a kill between symlink and rename leaves
-    std::fs::write(&leftovers[2], "x").unwrap();
-    let out = ok(&robofft(&["finetune", "--resume", b.to_str().unwrap()]));
+    let marked = b.join("checkpoints/.tmp-000005-4242-00000000deadbeef");
+    std::fs::create_dir_all(marked.join("pretrained_model")).unwrap();
+    std::fs::write(marked.join(".robofft"), r#"{"kind": "scratch"}"#).unwrap();
+    let look_alikes = [b.join("checkpoints/.tmp-000005"), b.join("checkpoints/.last.tmp"), b.join("metrics.jsonl.tmp4242")];
+    std::fs::create_dir_all(&look_alikes[0]).unwrap();
+    std::os::unix::fs::symlink("000005", &look_alikes[1]).unwrap();
+    std::fs::write(&look_alikes[2], "x").unwrap();
+    let res = robofft(&["finetune", "--resume", b.to_str().unwrap()]);
+    let (out, err) = (ok(&res), String::from_utf8_lossy(&res.stderr).into_owned());
     assert!(out.contains("resumed from") && out.contains("iteration 4"), "{out}");
-    for l in &leftovers {
-        assert!(!l.exists() && out.contains(&format!("removed {}", l.display())), "{}: {out}", l.display());
+    assert!(!marked.exists() && out.contains(&format!("removed {}", marked.display())), "{out}");
+    for l in &look_alikes {
+        assert!(std::fs::symlink_metadata(l).is_ok() && err.contains(&l.display().to_string()), "{}: {err}", l.display());
     }
+    assert!(err.contains("left as they are"), "{err}");
+    std::fs::remove_dir(&look_alikes[0]).unwrap();
+    std::fs::remove_file(&look_alikes[1]).unwrap();
+    std::fs::remove_file(&look_alikes[2]).unwrap();
     assert_eq!(final_files(&b, 4), done);
     assert_eq!(iterations(&b), vec![1, 2, 3, 4]);
 
@@ -98,7 +108,7 @@ fn resume_never_goes_back_nor_mixes_runs() {
     assert!(!limited(&f, true).status.success());
     ok(&robofft(&["info", f.to_str().unwrap()]));
     let e = err_of(&robofft(&["export", "--run", b.to_str().unwrap(), "--out", dir.path().to_str().unwrap(), "--force"]));
-    assert!(e.contains("contains the run"), "an output holding the run is never replaced: {e}");
+    assert!(e.contains("is or holds the run"), "an output holding the run is never replaced: {e}");
     let other = dir.path().join("other");
     std::fs::create_dir_all(&other).unwrap();
     std::fs::write(other.join("notes.txt"), "mine").unwrap();

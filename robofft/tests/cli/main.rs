@@ -1,11 +1,14 @@
 //! The `robofft` binary end to end on the tiny model: init → info → sample, error paths, and parity of
 //! `robofft sample` with the independent float64 numpy re-derivation in `tests/reference/pi0_reference.py`.
+// Tests plant and read files freely (links, FIFOs, a user's files): the std calls robofft itself avoids.
+#![allow(clippy::disallowed_methods)]
 
 mod checkpoints;
 mod common;
 mod data_loss;
 mod faults;
 mod gpu_bench;
+mod ownership;
 mod planted;
 mod runs;
 mod sample;
