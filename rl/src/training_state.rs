@@ -76,7 +76,10 @@ impl Trainer {
         std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
         let (tensors, counters) = self.training_state(env_steps);
         let map: HashMap<String, Tensor> = tensors.into_iter().collect();
-        candle_core::safetensors::save(&map, dir.join("state.safetensors")).with_context(|| format!("writing {}", dir.join("state.safetensors").display()))?;
+        // robofft's own streamed writer (a new temp file, then a rename; its errors name the file and the OS
+        // error once), not candle's, which writes through a link at the name and repeats the OS error in its
+        // chain. The names are prefixed (`heads.`, `actor_opt.`…), so the canonical layout leaves them as they are.
+        robofft_model::weights::save(&map, &dir.join("state.safetensors"), robofft_model::weights::Layout::OpenpiConverted, candle_core::DType::F32)?;
         robofft_model::fsio::write_atomic(&dir.join("state.json"), &serde_json::to_vec_pretty(&counters)?)?;
         Ok(())
     }

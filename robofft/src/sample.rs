@@ -185,12 +185,18 @@ pub fn run(args: SampleArgs) -> Result<()> {
             );
         }
     }
-    // Written beside the target and renamed over it: a failed write never leaves half a file.
-    let tmp = args.out.with_file_name(format!(".{}.tmp{}", args.out.file_name().and_then(|n| n.to_str()).unwrap_or("out"), std::process::id()));
-    if let Err(e) = candle_core::safetensors::save(&out, &tmp) {
+    // Serialised in memory (a few chunks of actions), written to a new temp file beside the target (exclusive
+    // create: nothing already there is written through or removed) and renamed over it: a failed write never
+    // leaves half a file.
+    let bytes = safetensors::serialize(out.iter().map(|(k, t)| (k.as_str(), t)), None).map_err(|e| anyhow::anyhow!("serialising the outputs: {e}"))?;
+    let (tmp, mut f) = robofft_model::fsio::create_temp_beside(&args.out)?;
+    use std::io::Write;
+    if let Err(e) = f.write_all(&bytes).and_then(|_| f.sync_data()) {
+        drop(f);
         let _ = std::fs::remove_file(&tmp);
-        return Err(anyhow::anyhow!("writing {}: {e}", args.out.display()));
+        bail!("writing {}: {e}", args.out.display());
     }
+    drop(f);
     // Without --force, never over a file that appeared while the model ran (the check at the start is not
     // enough): the rename itself refuses to replace.
     let placed = if args.force { std::fs::rename(&tmp, &args.out) } else { robofft_model::owned::rename_noreplace(&tmp, &args.out) };

@@ -320,3 +320,28 @@ fn a_run_directory_held_by_another_process_is_in_use() {
     assert!(e.contains("is in use by another robofft process (pid 12345)"), "{e}");
     drop(lock);
 }
+
+/// Also seen — a save that runs out of disk says the OS error once, exits 1 and leaves no temp directory: the
+/// run directory on a 1.5 MB tmpfs (in a private mount namespace, so nothing outside the test sees it) holds
+/// the initial policy but not the first checkpoint.
+#[test]
+fn a_disk_full_save_says_so_once_and_leaves_nothing_half_written() {
+    let dir = tempfile::tempdir().unwrap();
+    let quick = workspace_root().join("configs/quickstart.toml");
+    let mut args: Vec<String> = small_run_args("r", quick.to_str().unwrap()).iter().map(|s| s.to_string()).collect();
+    args.extend(["--set".into(), "pretrain.steps=5".into(), "--set".into(), "rl.iterations=1".into()]);
+    let script = format!(
+        "mount -t tmpfs -o size=1500k tmpfs {d} && cd {d} && {exe} {a}; rc=$?; echo \"rc=$rc\"; ls -A r/checkpoints",
+        d = dir.path().display(),
+        exe = env!("CARGO_BIN_EXE_robofft"),
+        a = args.iter().map(|a| format!("'{a}'")).collect::<Vec<_>>().join(" ")
+    );
+    let out = Command::new("unshare").args(["--mount", "--propagation", "private", "bash", "-c", &script]).output().unwrap();
+    let (stdout, stderr) = (String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    assert!(stdout.contains("rc=1"), "{stdout}\n{stderr}");
+    let errors: Vec<&str> = stderr.lines().filter(|l| l.starts_with("error:")).collect();
+    assert_eq!(errors.len(), 1, "{stderr}");
+    assert_eq!(errors[0].matches("No space left on device").count(), 1, "the OS error once: {}", errors[0]);
+    let listing: Vec<&str> = stdout.lines().skip_while(|l| !l.starts_with("rc=")).skip(1).collect();
+    assert!(listing.iter().all(|l| !l.starts_with(".tmp-")), "no half-written checkpoint left: {listing:?}");
+}
