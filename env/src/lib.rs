@@ -8,6 +8,7 @@ pub mod arena;
 pub mod arena_run;
 pub mod episode;
 pub mod evaluation;
+pub mod interrupt;
 pub mod report;
 
 use robofft_model::preprocess::RgbImage;

@@ -5,12 +5,18 @@ secret in ROBOFFT_SIM_SECRET (hex), and one JSON line on stdin:
     {"address", "actors", "resources", "max_restarts", "host": "node"|"loopback"|IP, "env", "venv", "namespace",
      "startup_timeout_s"}  (and optionally "sim_server_source", the text of sim_server.py, when this file is run
      through `python -c` and has no directory of its own)
-It answers ONE JSON line: {"ok": true, "actors": [{"actor", "host", "port", "pid", "node_ip", "node_id"}, ...]} or
+Once connected it says which cluster it joined, {"progress": "joined", "address", "gcs", "nodes"} (not an answer), then
+answers ONE JSON line: {"ok": true, "actors": [{"actor", "host", "port", "pid", "node_ip", "node_id"}, ...]} or
 {"ok": false, "error": ...} (then exits 1), and then one JSON reply line per command line:
     {"op": "endpoint", "actor": i, "timeout_s": T}   wait until actor i answers (Ray restarts a dead one)
     {"op": "restart", "actor": i, "timeout_s": T}    kill a hung actor i so Ray restarts it, then as endpoint
     {"op": "shutdown"}                               kill every actor, leave the cluster, exit 0
-End of stdin, SIGTERM and SIGINT shut down the same way: robofft gone means no actor of this run stays.
+End of stdin, SIGTERM and SIGINT shut down the same way: robofft gone means no actor of this run stays. robofft starts
+the driver in a process group of its own, so a Ctrl-C in robofft's terminal (which reaches the terminal's whole
+foreground group) stops robofft at its next safe point and not the actors under it.
+
+An actor listens where `host` says; a wildcard (0.0.0.0, ::) listens on every interface of its node and is advertised
+as the node's cluster address (robofft must reach that node, not its own machine).
 
 Ray does placement, restarts and lifecycle only: each actor runs a sim_server (the frame protocol over TCP, behind an
 HMAC challenge) that robofft drives directly, so observations never pass through Ray's object store. The driver
@@ -21,10 +27,12 @@ started from it, not a copy of the repository.
 import ipaddress
 import json
 import logging
+import math
 import os
 import re
 import signal
 import socket
+import struct
 import sys
 import threading
 import time
@@ -33,6 +41,41 @@ import time
 # Markers that let the driver pick an actor's own explanation out of Ray's error text (which wraps it in a traceback).
 INIT_MARK = "ROBOFFT-ACTOR-INIT:"
 ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+# Ray's limits on a resource request (Ray 2.60: ray/_private/ray_constants.py, ray/_common/ray_option_utils.py). Ray
+# keeps amounts as fixed-point integers of 1/10000 (RESOURCE_UNIT_SCALING) in an int64, so an amount above ~9.2e14
+# wraps around and the request asks for nothing; Ray caps what a node may offer at MAX_RESOURCE_QUANTITY = 1e14, so
+# a request above it could never be met either. The same checks as factory.rs (RaySection), which runs first: this
+# copy keeps the driver safe when it is started by hand.
+RESOURCE_GRANULARITY = 1e-4
+RESOURCE_MAX = 1e14
+# Names Ray manages itself: it refuses CPU and GPU (num_cpus/num_gpus instead) and memory/object_store_memory in an
+# actor's `resources`; `*_group_*` names are the resources Ray makes for placement-group bundles.
+RESERVED_RESOURCES = ("CPU", "GPU", "memory", "object_store_memory")
+
+
+def resource_problem(name, amount):
+    """Why `env.ray.resources.<name> = amount` is not a request Ray can honour, or None."""
+    key = f"env.ray.resources.{name}"
+    if not isinstance(name, str) or not name or not name.isascii() or not all(c.isprintable() and not c.isspace() for c in name):
+        return (f"{key}: {name!r} is not a Ray resource name: Ray takes names of printable ASCII characters without spaces "
+                "(e.g. sim), as `ray start --resources '{\"sim\": 2}'` gives them")
+    if name in RESERVED_RESOURCES or "_group_" in name:
+        return (f"{key}: `{name}` is one of Ray's own resources, not a custom one (each actor takes 1 CPU and no GPU); "
+                "use a custom resource that the simulator nodes offer, e.g. { sim = 1 } with `ray start --resources '{\"sim\": N}'`")
+    if isinstance(amount, bool) or not isinstance(amount, (int, float)) or not math.isfinite(amount):
+        return f"{key} = {amount!r} must be a number from {RESOURCE_GRANULARITY:g} to {RESOURCE_MAX:g}"
+    if not RESOURCE_GRANULARITY <= amount <= RESOURCE_MAX:
+        return (f"{key} = {amount!r} is outside Ray's range {RESOURCE_GRANULARITY:g} to {RESOURCE_MAX:g} (Ray counts amounts in steps "
+                f"of {RESOURCE_GRANULARITY:g} in a 64-bit integer; beyond that the request would be void)")
+    units = amount / RESOURCE_GRANULARITY
+    if abs(units - round(units)) > 1e-6 * max(1.0, units):
+        return (f"{key} = {amount!r} is not a multiple of {RESOURCE_GRANULARITY:g}, the step Ray counts resources in "
+                f"(it would ask for {round(units) * RESOURCE_GRANULARITY:g})")
+    if name.startswith("node:") and amount > 1:
+        return f"{key} = {amount!r}: Ray gives each node exactly 1 of its `{name}` resource, so ask for at most 1"
+    return None
 
 
 class DriverError(Exception):
@@ -78,8 +121,9 @@ def _config(line):
     if not out["startup_timeout_s"] > 0:
         raise DriverError(f"`startup_timeout_s` must be positive, not {out['startup_timeout_s']}")
     for k, v in out["resources"].items():
-        if isinstance(v, bool) or not isinstance(v, (int, float)) or v < 0:
-            raise DriverError(f"resource `{k}` must be a non-negative number, not {v!r}")
+        problem = resource_problem(k, v)
+        if problem:
+            raise DriverError(problem)
     for k, v in out["env"].items():
         if not isinstance(v, str):
             raise DriverError(f"environment variable `{k}` must be a string, not {v!r}")
@@ -150,7 +194,10 @@ class RobofftSimActor:
             self.server = server.SimServer(bind, bytes.fromhex(secret_hex), allow_all_interfaces=host not in ("node", "loopback"))
         except OSError as e:
             raise RuntimeError(f"{INIT_MARK} node {node_ip}: cannot listen on {bind}: {e}") from None
-        self.info = {"actor": index, "host": self.server.host, "port": self.server.port, "pid": os.getpid(), "node_ip": node_ip,
+        # A wildcard (0.0.0.0, ::) is where to listen, not an address to reach: robofft would connect to its own
+        # machine. Advertise the node's cluster address, which the wildcard listener also answers on.
+        advertised = node_ip if _is_wildcard(self.server.host) else self.server.host
+        self.info = {"actor": index, "host": advertised, "port": self.server.port, "pid": os.getpid(), "node_ip": node_ip,
                      "node_id": ray.get_runtime_context().get_node_id()}
 
     def endpoint(self):
@@ -158,6 +205,83 @@ class RobofftSimActor:
 
     def ping(self):
         return os.getpid()
+
+
+def _is_wildcard(host):
+    try:
+        return ipaddress.ip_address(host).is_unspecified
+    except ValueError:
+        return host == ""
+
+
+# An HTTP/2 exchange by hand (standard library only; the venv has no grpcio): the client preface, an empty SETTINGS
+# frame, then one gRPC call of the GCS, NodeInfoGcsService.GetClusterId (an empty request). Ray's GCS answers with a
+# DATA frame on stream 1; another gRPC server answers with trailers only (UNIMPLEMENTED); anything else (a web server,
+# a database, a silent service) does not speak HTTP/2 at all. ray.init itself would retry such an address for
+# minutes before it says anything.
+H2_PREFACE = b"PRI * HTTP/2.0\r\n\r\nSM\r\n\r\n"
+GCS_PROBE_S = 5.0
+
+
+def _h2_frame(kind, flags, stream, payload=b""):
+    return struct.pack(">I", len(payload))[1:] + bytes([kind, flags]) + struct.pack(">I", stream) + payload
+
+
+def _hpack_literal(name, value):
+    # A literal header field without indexing and with a new name, no Huffman coding (RFC 7541, 6.2.2).
+    def string(b):
+        return bytes([len(b)]) + b  # every string here is under 127 bytes: a one-byte length
+
+    return b"\x00" + string(name) + string(value)
+
+
+def _probe_gcs(host, port, wait):
+    """None when a Ray GCS answers at host:port; else what was found there, in words."""
+    s = socket.create_connection((host, port), timeout=wait)
+    try:
+        headers = b"".join(_hpack_literal(k, v) for k, v in (
+            (b":method", b"POST"), (b":scheme", b"http"), (b":path", b"/ray.rpc.NodeInfoGcsService/GetClusterId"),
+            (b":authority", f"{host}:{port}".encode()[:120]), (b"content-type", b"application/grpc"), (b"te", b"trailers")))
+        # SETTINGS; HEADERS (END_HEADERS) and DATA (END_STREAM) of stream 1: a gRPC message of 0 bytes, uncompressed.
+        s.sendall(H2_PREFACE + _h2_frame(4, 0, 0) + _h2_frame(1, 4, 1, headers) + _h2_frame(0, 1, 1, b"\0\0\0\0\0"))
+        buf, http2 = b"", False
+        deadline = time.monotonic() + min(wait, GCS_PROBE_S)
+        while True:
+            left = deadline - time.monotonic()
+            if left <= 0:
+                break
+            s.settimeout(left)
+            try:
+                chunk = s.recv(65536)
+            except socket.timeout:
+                break
+            except OSError as e:
+                return f"it closed the connection ({e.strerror or e})" + (f" after answering {buf[:60]!r}" if buf and not http2 else "")
+            if not chunk:
+                break
+            buf += chunk
+            while len(buf) >= 9:
+                n, kind, flags = int.from_bytes(buf[:3], "big"), buf[3], buf[4]
+                stream = int.from_bytes(buf[5:9], "big") & 0x7FFFFFFF
+                if kind > 9 or (not http2 and kind != 4):
+                    return f"it does not speak HTTP/2 (gRPC), as a GCS does: it answered {buf[:60]!r}"
+                http2 = True
+                if len(buf) < 9 + n:
+                    break
+                payload, buf = buf[9:9 + n], buf[9 + n:]
+                if kind == 4 and not flags & 1:
+                    s.sendall(_h2_frame(4, 1, 0))  # acknowledge the server's settings
+                if stream == 1 and kind == 0 and len(payload) >= 5:
+                    return None  # the GCS's reply: a gRPC message
+                if stream == 1 and (flags & 1 or kind == 3):
+                    return "a gRPC service that is not Ray's GCS (it does not know NodeInfoGcsService/GetClusterId): a raylet's or Ray Client's port?"
+        if http2:
+            return f"an HTTP/2 server that did not answer a GCS call within {min(wait, GCS_PROBE_S):g} s"
+        if buf:
+            return f"it does not speak HTTP/2 (gRPC), as a GCS does: it answered {buf[:60]!r}"
+        return f"it accepts connections but answered nothing within {min(wait, GCS_PROBE_S):g} s, as no GCS would"
+    finally:
+        s.close()
 
 
 def _first_words(e):
@@ -184,14 +308,34 @@ class Driver:
 
         self.ray = ray
         addr, wait = self.cfg["address"], self.cfg["startup_timeout_s"]
-        # ray.init retries an address where nothing answers for minutes; a plain TCP probe of the GCS port says so
-        # at once, and a watchdog bounds the rest of the connection by the startup timeout.
-        host, sep, port = addr.rpartition(":")
-        if sep and port.isdigit() and "://" not in addr:
+        where = f"{addr} (env.ray.address)"
+        # ray.init retries an address where nothing answers, or where something else listens, for minutes; probing the
+        # GCS first says so at once, and a watchdog bounds the rest of the connection by the startup timeout.
+        target = addr
+        if "://" not in addr:
             try:
-                socket.create_connection((host.strip("[]"), int(port)), timeout=min(wait, 10.0)).close()
+                # What ray.init would connect to: `auto` resolved (RAY_ADDRESS, the last `ray start`), 127.0.0.1 replaced.
+                target = ray._private.services.canonicalize_bootstrap_address(addr) or addr
+            except Exception as e:
+                raise DriverError(f"cannot connect to the Ray cluster at {where}: {_first_words(e)}") from None
+            if target != addr:
+                where = f"{addr} (env.ray.address, here {target})"
+        host, sep, port = target.rpartition(":")
+        if sep and port.isdigit() and "://" not in target:
+            host = host.strip("[]")
+            try:
+                socket.create_connection((host, int(port)), timeout=min(wait, 10.0)).close()
             except OSError as e:
-                raise DriverError(f"cannot connect to the Ray cluster at {addr}: {e.strerror or e} (is `ray start --head` running there?)") from None
+                raise DriverError(f"cannot connect to the Ray cluster at {where}: {e.strerror or e} (is `ray start --head` running there?)") from None
+            # With TLS (RAY_USE_TLS) the GCS speaks TLS first: the plain-text probe would misjudge it.
+            if os.environ.get("RAY_USE_TLS", "0").lower() not in ("1", "true"):
+                try:
+                    found = _probe_gcs(host, int(port), wait)
+                except OSError as e:
+                    found = f"the probe failed ({e.strerror or e})"
+                if found:
+                    raise DriverError(f"cannot connect to the Ray cluster at {where}: something listens there but it is not a Ray GCS: {found}. "
+                                      "Give the address `ray start --head` printed (its --port, 6379 by default), not the dashboard's or another service's")
 
         def too_slow():
             self.reply({"ok": False, "error": f"cannot connect to the Ray cluster at {addr}: ray.init did not finish within {wait:g} s"})
@@ -203,9 +347,19 @@ class Driver:
         try:
             ray.init(address=self.cfg["address"], namespace=self.cfg["namespace"], logging_level=logging.WARNING, log_to_driver=True)
         except Exception as e:
-            raise DriverError(f"cannot connect to the Ray cluster at {addr}: {_first_words(e)}") from None
+            raise DriverError(f"cannot connect to the Ray cluster at {where}: {_first_words(e)}") from None
         finally:
             watchdog.cancel()
+        # Which cluster this is (`auto` joins whichever runs here): robofft prints it on its `[env] ray:` lines.
+        try:
+            gcs = ray.get_runtime_context().gcs_address
+        except Exception:
+            gcs = target
+        try:
+            nodes = sum(1 for n in ray.nodes() if n.get("Alive"))
+        except Exception:
+            nodes = None
+        return {"address": addr, "gcs": gcs, "nodes": nodes}
 
     def _state(self, i):
         try:
@@ -220,7 +374,12 @@ class Driver:
         source = self.server_source
         opts = dict(num_cpus=1, resources=cfg["resources"], max_restarts=cfg["max_restarts"], max_task_retries=0)
         for i in range(cfg["actors"]):
-            a = cls.options(**opts).remote(i, source, cfg["host"], cfg["env"], cfg["venv"], self.secret_hex)
+            try:
+                a = cls.options(**opts).remote(i, source, cfg["host"], cfg["env"], cfg["venv"], self.secret_hex)
+            except (ValueError, TypeError, UnicodeError) as e:
+                # Ray's own check of the options (a limit _config does not know of): name the setting, not a traceback.
+                raise DriverError(f"Ray refused the actors' options (env.ray.resources = {json.dumps(cfg['resources'])}, env.ray.max_restarts = "
+                                  f"{cfg['max_restarts']}): {_first_words(e)}") from None
             self.actors.append(a)
         refs = {a.endpoint.remote(): i for i, a in enumerate(self.actors)}
         deadline = time.monotonic() + cfg["startup_timeout_s"]
@@ -333,6 +492,8 @@ def _resources(r):
 
 
 def main():
+    # Ray wraps the actors' forwarded log lines in colour codes, which robofft would show verbatim in an error's tail.
+    os.environ["RAY_COLOR_PREFIX"] = "0"
     # The protocol owns the real stdout; everything else that writes to fd 1 (Ray's log forwarding of the actors'
     # prints, LIBERO's messages) lands on stderr, so a reply line can never be interleaved with stray text.
     proto = os.fdopen(os.dup(1), "w", buffering=1)
@@ -362,8 +523,9 @@ def main():
             raise DriverError("no configuration line on stdin")
         cfg = _config(line)
         driver = Driver(cfg, _secret(), reply)
-        driver.connect()
+        joined = driver.connect()
         install_handlers()  # again: ray.init puts its own crash handler (a stack dump) on SIGTERM
+        reply({"progress": "joined", **joined})  # not the answer: robofft prints it and waits on
         reply({"ok": True, "actors": driver.start()})
         for line in sys.stdin:
             if not line.strip():

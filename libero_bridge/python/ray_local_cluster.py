@@ -1,24 +1,37 @@
 """A two-node Ray cluster on this machine, for robofft's Ray tests and the README's walk-through.
 
-    <venv>/bin/python ray_local_cluster.py K [--num-cpus N] [--ip 127.0.0.2]
+    <venv>/bin/python ray_local_cluster.py K [--num-cpus N] [--ip 127.0.0.2] [--net private|host]
 
 starts a head and a second node with Ray's own `ray start` (the venv's `ray`), each offering {"sim": K} and N CPUs,
-prints one JSON line {"address": "IP:PORT", "temp_dir": ...} once both nodes are in the cluster, and stays until stdin
-ends or it gets SIGTERM/SIGINT; then it stops both nodes and every process they started, also after an error.
+prints one JSON line {"address": "IP:PORT", "temp_dir": ..., "netns": ...} once both nodes are in the cluster, and
+stays until stdin ends or it gets SIGTERM/SIGINT; then it stops both nodes and every process they started, also after
+an error.
+
+Unreachable from outside (`--net private`, the default): Ray 2.60 has no setting that binds its services to one
+address. `--node-ip-address` is only the address a node advertises: the GCS, each raylet (node manager and object
+manager) and every worker process (its core-worker gRPC server) listen on every interface ([::]), whatever it says.
+So this script first moves itself into a network namespace of its own, with nothing but a loopback interface
+(unshare(CLONE_NEWNET), which needs root / CAP_SYS_ADMIN, as in CI), and starts the nodes there: nothing off this
+namespace's loopback can reach any of them. A client joins the namespace to use the cluster: `"netns"` is its path
+(/proc/PID/ns/net), for `nsenter --net=PATH <command>` or setns(2) (robofft's tests do that per test thread).
+`--net host` starts the nodes in the machine's own network, where Ray's services are open on every interface.
 
 Why 127.0.0.2 and not 127.0.0.1: Ray replaces 127.0.0.1 and localhost given as a node address by the machine's
-outward address (ray._private.services.resolve_ip_for_localhost), so the nodes would register, and be reached, on
-the network interface. Any other loopback address is kept as given, and the whole cluster stays on loopback.
+outward address (ray._private.services.resolve_ip_for_localhost), so with `--net host` the nodes would register, and
+be reached, on the network interface. Any other loopback address is kept as given.
 Both nodes run `ray start --block`, so each node's services are children of a process this script owns and stop
 with it; this script never runs `ray stop`, which would end every Ray cluster on the machine.
 """
 
 import argparse
+import ctypes
+import fcntl
 import json
 import os
 import shutil
 import signal
 import socket
+import struct
 import subprocess
 import sys
 import tempfile
@@ -29,6 +42,26 @@ OBJECT_STORE_BYTES = 100 * 1000 * 1000  # Ray's minimum is 75 MB; the default (3
 
 class Stop(BaseException):
     pass
+
+
+CLONE_NEWNET = 0x40000000
+SIOCGIFFLAGS, SIOCSIFFLAGS, IFF_UP = 0x8913, 0x8914, 0x1
+
+
+def enter_private_network():
+    """Moves this process (and all it starts from now on) into a new network namespace whose only interface is
+    loopback, brought up here. Raises SystemExit with the reason when the kernel refuses."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    if libc.unshare(CLONE_NEWNET) != 0:
+        err = ctypes.get_errno()
+        raise SystemExit(f"ray_local_cluster: cannot make a private network namespace ({os.strerror(err)}): that needs root "
+                         "(CAP_SYS_ADMIN). Run as root, or pass --net host to accept Ray's services listening on every interface")
+    # A new namespace's loopback starts down: up it goes (the ioctls of `ip link set lo up`, with no iproute2 needed).
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        ifreq = struct.pack("16sH22x", b"lo", 0)
+        flags = struct.unpack("16sH22x", fcntl.ioctl(s, SIOCGIFFLAGS, ifreq))[1]
+        fcntl.ioctl(s, SIOCSIFFLAGS, struct.pack("16sH22x", b"lo", flags | IFF_UP))
+    return f"/proc/{os.getpid()}/ns/net"
 
 
 def free_port(ip):
@@ -173,20 +206,30 @@ def main():
     ap.add_argument("sim", type=float, help="the `sim` resource each node offers (actors per node)")
     ap.add_argument("--num-cpus", type=int, default=2, help="CPUs each node offers to Ray (default 2)")
     ap.add_argument("--ip", default="127.0.0.2", help="the loopback address both nodes use (default 127.0.0.2; not 127.0.0.1, see the top of this file)")
+    ap.add_argument("--net", choices=("private", "host"), default="private",
+                    help="private (default): the nodes in a network namespace of their own with only loopback (needs root); "
+                         "host: in this machine's network, where Ray's services listen on every interface")
     a = ap.parse_args()
     if not a.ip.startswith("127.") or a.ip == "127.0.0.1":
         ap.error(f"--ip must be a loopback address other than 127.0.0.1, not {a.ip}")
+    netns = enter_private_network() if a.net == "private" else None
 
     def on_signal(signum, _frame):
         raise Stop()
 
-    signal.signal(signal.SIGTERM, on_signal)
-    signal.signal(signal.SIGINT, on_signal)
+    def install_handlers():
+        signal.signal(signal.SIGTERM, on_signal)
+        signal.signal(signal.SIGINT, on_signal)
+
+    install_handlers()
     c = LocalCluster(a.sim, a.num_cpus, a.ip)
     code = 0
     try:
         seconds = c.start()
-        print(json.dumps({"address": c.address, "temp_dir": c.temp_dir, "start_s": round(seconds, 2)}), flush=True)
+        # Again: start()'s ray.init/ray.shutdown leave SIGTERM at its default, which would kill this script and
+        # orphan both nodes (they run in sessions of their own).
+        install_handlers()
+        print(json.dumps({"address": c.address, "temp_dir": c.temp_dir, "netns": netns, "pid": os.getpid(), "start_s": round(seconds, 2)}), flush=True)
         sys.stdin.read()  # until robofft / the test closes our stdin
     except Stop:
         pass

@@ -2,13 +2,16 @@
 
     <venv>/bin/python libero_bridge/python/ray_selftest.py
 
-Starts ray_local_cluster.py (two nodes, {"sim": 1} each), ray_driver.py with two actors, and drives each actor with
-the protocol's Python client; checks placement on two nodes, LIBERO reset/step over TCP, refusal of a connection
-without the secret and of a corrupt frame (with a good session on the same actor unharmed), the restart of a killed
-and of a "hung" actor, and that nothing of the run or the cluster is left afterwards. Prints timings and memory;
-exits non-zero on the first failure.
+Starts ray_local_cluster.py (two nodes, {"sim": 1} each, in a network namespace of their own: run as root), joins
+that namespace, starts ray_driver.py with two actors, and drives each actor with the protocol's Python client; checks
+that nothing of the cluster listens outside its namespace, placement on two nodes, LIBERO reset/step over TCP, refusal
+of a connection without the secret and of a corrupt frame (with a good session on the same actor unharmed), the
+restart of a killed and of a "hung" actor, the driver's errors (an address that is no GCS, resources Ray cannot
+honour), a wildcard host advertised as the node's address, and that nothing of the run or the cluster is left
+afterwards. Prints timings and memory; exits non-zero on the first failure.
 """
 
+import ctypes
 import json
 import os
 import select
@@ -45,6 +48,17 @@ def live_actors(address):
         return [a for a in ray._private.state.actors().values() if a["ActorClassName"] == "RobofftSimActor" and a["State"] != "DEAD"]
     finally:
         ray.shutdown()
+
+def join_netns(path):
+    """Moves this process into the network namespace at `path` (setns(2); Python 3.11 has no os.setns)."""
+    libc = ctypes.CDLL(None, use_errno=True)
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        if libc.setns(fd, 0x40000000) != 0:  # CLONE_NEWNET
+            raise Failed(f"cannot join the cluster's network namespace {path}: {os.strerror(ctypes.get_errno())}")
+    finally:
+        os.close(fd)
+
 
 def check(cond, what):
     if not cond:
@@ -150,6 +164,14 @@ def main():
         times["cluster start"] = time.monotonic() - t
         address = info["address"]
         check(address.startswith("127."), f"the cluster is up at {address} ({times['cluster start']:.1f} s)")
+        host_ns = os.readlink("/proc/self/ns/net")
+        family = descendants([cluster.pid]) | {cluster.pid}
+        namespaces = {os.readlink(f"/proc/{q}/ns/net") for q in family if alive(q)}
+        with open(f"/proc/{cluster.pid}/net/dev") as f:
+            interfaces = [l.split(":")[0].strip() for l in f.readlines()[2:]]
+        check(host_ns not in namespaces and len(namespaces) == 1 and interfaces == ["lo"],
+              f"all {len(family)} processes of the cluster run in one network namespace with only {interfaces}")
+        join_netns(info["netns"])
         time.sleep(1.0)  # the prestarted idle workers come up just after the nodes register
         times["RSS idle 2-node cluster MB"] = rss_mb(descendants([cluster.pid]))
 
@@ -161,7 +183,10 @@ def main():
                                   text=True, env=dict(os.environ, ROBOFFT_SIM_SECRET=secret.hex()))
         driver.stdin.write(json.dumps(cfg) + "\n")
         driver.stdin.flush()
-        up = read_line(driver, 180, "ray_driver.py's first line")
+        joined = read_line(driver, 180, "ray_driver.py's first line")
+        check(joined.get("progress") == "joined" and joined.get("gcs") == address and joined.get("nodes") == 2,
+              f"the driver says which cluster it joined: {joined}")
+        up = read_line(driver, 180, "ray_driver.py's answer")
         times["actors start"] = time.monotonic() - t
         check(up.get("ok") is True, f"the driver reports its actors ({times['actors start']:.1f} s): {up.get('error', '')}")
         eps = up["actors"]
@@ -316,7 +341,8 @@ def main():
                                  text=True, env=dict(os.environ, ROBOFFT_SIM_SECRET=secret.hex()))
             p.stdin.write(json.dumps(c) + "\n")
             p.stdin.flush()
-            return p, read_line(p, 120, "a driver's first line")
+            r = read_line(p, 120, "a driver's first line")
+            return p, (read_line(p, 120, "a driver's answer") if r.get("progress") else r)
 
         p, r = start_driver(actors=3, startup_timeout_s=4)
         check(r.get("ok") is False and "not enough resources to place 3 actors" in r["error"] and "sim: 2" in r["error"] and p.wait(30) == 1,
@@ -326,6 +352,22 @@ def main():
               f"a node without the venv: {r.get('error')}")
         p, r = start_driver(address="127.0.0.2:1")
         check(r.get("ok") is False and "cannot connect to the Ray cluster at 127.0.0.2:1" in r["error"] and p.wait(30) == 1, f"a wrong address: {r.get('error')}")
+        silent = socket.socket()
+        silent.bind(("127.0.0.2", 0))
+        silent.listen(4)
+        t = time.monotonic()
+        p, r = start_driver(address="127.0.0.2:%d" % silent.getsockname()[1])
+        check(r.get("ok") is False and "not a Ray GCS" in r["error"] and "env.ray.address" in r["error"] and time.monotonic() - t < 30 and p.wait(30) == 1,
+              f"an address where a silent service listens, named within {time.monotonic() - t:.0f} s: {r.get('error')}")
+        silent.close()
+        for res, words in (({"s\u00efm": 1}, "env.ray.resources.s\u00efm"), ({"sim": 1e15}, "outside Ray's range"), ({"memory": 1}, "one of Ray's own")):
+            p, r = start_driver(resources=res)
+            check(r.get("ok") is False and words in r["error"] and p.wait(30) == 1, f"resources {res}: {r.get('error')}")
+        p, r = start_driver(host="0.0.0.0")
+        check(r.get("ok") is True and all(e["host"] == e["node_ip"] for e in r["actors"]),
+              f"a wildcard host is advertised at the node's address: {[(e['host'], e['port']) for e in r.get('actors', [])]}")
+        p.stdin.close()
+        check(p.wait(timeout=60) == 0, "that driver shuts down cleanly")
         p, r = start_driver(actors=1, max_restarts=0)
         check(r.get("ok") is True, "a driver with max_restarts 0 is up")
         os.kill(r["actors"][0]["pid"], signal.SIGKILL)

@@ -306,6 +306,10 @@ class SimServer:
         self.log = log or (lambda line: print(f"[sim_server pid {os.getpid()}] {line}", file=sys.stderr, flush=True))
         family = socket.AF_INET6 if ":" in host else socket.AF_INET
         self.sock = socket.socket(family, socket.SOCK_STREAM)
+        if host == "::":
+            # Every interface means IPv4 too: the actor is advertised at its node's (often IPv4) cluster address,
+            # whatever net.ipv6.bindv6only says.
+            self.sock.setsockopt(socket.IPPROTO_IPV6, socket.IPV6_V6ONLY, 0)
         self.sock.bind((host, 0))
         self.sock.listen(64)
         self.host, self.port = self.sock.getsockname()[:2]

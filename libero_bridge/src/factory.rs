@@ -98,9 +98,52 @@ pub struct RaySection {
     /// How often Ray may restart each actor.
     #[serde(default = "default_restarts")]
     pub max_restarts: u32,
-    /// Where actors listen: "node" (their node's cluster address, the default), "loopback", or an IP address.
+    /// Where actors listen: "node" (their node's cluster address, the default), "loopback", or an IP address
+    /// (a wildcard, 0.0.0.0 or ::, listens on every interface of the node and is advertised as its address).
     #[serde(default = "default_host")]
     pub host: String,
+}
+
+/// The step Ray counts resource amounts in: it keeps them as fixed-point integers of 1/10000 (Ray 2.60:
+/// `ray._raylet.RESOURCE_UNIT_SCALING`, `MIN_RESOURCE_GRANULARITY` in ray/_private/ray_constants.py).
+pub const RAY_RESOURCE_STEP: f64 = 1e-4;
+/// The most of a resource a Ray node may offer (`MAX_RESOURCE_QUANTITY`, ray/_private/ray_constants.py), so the
+/// most an actor can usefully ask for. Ray keeps the fixed-point amount in an int64: above ~9.2e14 it wraps
+/// around, and the actor is placed as if it had asked for nothing.
+pub const RAY_RESOURCE_MAX: f64 = 1e14;
+/// Ray's own resources, which an actor's `resources` may not name (Ray refuses CPU and GPU there, and memory and
+/// object_store_memory; each actor takes 1 CPU and no GPU).
+const RAY_RESERVED_RESOURCES: [&str; 4] = ["CPU", "GPU", "memory", "object_store_memory"];
+
+/// `env.ray.resources.<name> = amount`, checked against what Ray can represent and honour.
+pub fn check_resource(name: &str, amount: f64) -> Result<()> {
+    let key = format!("env.ray.resources.{name}");
+    if name.is_empty() || !name.chars().all(|c| c.is_ascii_graphic()) {
+        bail!(
+            "{key:?}: {name:?} is not a Ray resource name: Ray takes names of printable ASCII characters without spaces (e.g. sim), as `ray start --resources '{{\"sim\": 2}}'` gives them"
+        );
+    }
+    if RAY_RESERVED_RESOURCES.contains(&name) || name.contains("_group_") {
+        bail!(
+            "{key}: `{name}` is one of Ray's own resources, not a custom one (each actor takes 1 CPU and no GPU); use a custom resource that the simulator nodes offer, e.g. {{ sim = 1 }} with `ray start --resources '{{\"sim\": N}}'`"
+        );
+    }
+    if !amount.is_finite() || !(RAY_RESOURCE_STEP..=RAY_RESOURCE_MAX).contains(&amount) {
+        bail!(
+            "{key} = {amount} is outside Ray's range {RAY_RESOURCE_STEP} to {RAY_RESOURCE_MAX:e} (Ray counts amounts in steps of {RAY_RESOURCE_STEP} in a 64-bit integer; beyond that the request would be void)"
+        );
+    }
+    let units = amount / RAY_RESOURCE_STEP;
+    if (units - units.round()).abs() > 1e-6 * units.max(1.0) {
+        bail!(
+            "{key} = {amount} is not a multiple of {RAY_RESOURCE_STEP}, the step Ray counts resources in (it would ask for {})",
+            units.round() * RAY_RESOURCE_STEP
+        );
+    }
+    if name.starts_with("node:") && amount > 1.0 {
+        bail!("{key} = {amount}: Ray gives each node exactly 1 of its `{name}` resource, so ask for at most 1");
+    }
+    Ok(())
 }
 
 fn default_restarts() -> u32 {
@@ -133,15 +176,8 @@ impl RaySection {
     }
 
     pub fn validate(&self, num_envs: usize, num_workers: usize) -> Result<()> {
-        if self.address.trim().is_empty() {
-            bail!("env.ray.address is empty: give the head's \"host:port\" (what `ray start --head` printed) or \"auto\"");
-        }
+        self.check_for_ray()?;
         self.actors_for(num_envs, num_workers)?;
-        for (k, v) in &self.resources {
-            if k.is_empty() || !v.is_finite() || *v <= 0.0 {
-                bail!("env.ray.resources: {k:?} = {v} must be a resource name with a positive amount (e.g. {{ sim = 1 }})");
-            }
-        }
         if self.max_restarts > 1000 {
             bail!("env.ray.max_restarts = {} is out of range (0 to 1000)", self.max_restarts);
         }
@@ -151,8 +187,34 @@ impl RaySection {
         Ok(())
     }
 
+    /// The address and resources as Ray will read them: what it cannot parse, represent or honour is an error
+    /// here, naming the key, and never a void request or a retry loop inside ray.init.
+    fn check_for_ray(&self) -> Result<()> {
+        let address = self.address.trim();
+        if address.is_empty() {
+            bail!("env.ray.address is empty: give the head's \"host:port\" (what `ray start --head` printed) or \"auto\"");
+        }
+        // `auto`, a `ray://` (Ray Client) address, or host:port with a real port: anything else would only fail
+        // inside ray.init, after its retries.
+        if address != "auto" && !address.contains("://") {
+            let (host, port) = address.rsplit_once(':').unwrap_or((address, ""));
+            if host.trim_matches(['[', ']']).is_empty() || !port.parse::<u16>().is_ok_and(|p| p > 0) {
+                bail!(
+                    "env.ray.address = {:?} must be \"auto\" or the head's \"host:port\" (what `ray start --head` printed, e.g. \"10.0.0.1:6379\")",
+                    self.address
+                );
+            }
+        }
+        for (k, v) in &self.resources {
+            check_resource(k, *v)?;
+        }
+        Ok(())
+    }
+
     /// The resolved settings for a run of `num_envs` envs; `namespace` keeps the run's actors apart.
     pub fn config(&self, num_envs: usize, num_workers: usize, namespace: String) -> Result<RayConfig> {
+        // Checked here too: a caller that skipped `validate` must still never hand Ray a void request.
+        self.check_for_ray()?;
         Ok(RayConfig {
             address: self.address.clone(),
             actors: self.actors_for(num_envs, num_workers)?,

@@ -144,9 +144,13 @@ impl std::fmt::Display for WorkerFailure {
 
 impl Worker {
     pub fn spawn(spec: &SimSpec, startup_timeout: Duration) -> Result<Self> {
+        use std::os::unix::process::CommandExt;
         let mut child = Command::new(&spec.exe)
             .arg(WORKER_SUBCOMMAND)
             .envs(spec.env.iter().map(|(k, v)| (k, v)))
+            // Its own process group, as the Ray driver's: a terminal's Ctrl-C reaches robofft only, whose learner
+            // decides when to stop (at the next safe point); the worker still ends when its stdin closes.
+            .process_group(0)
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())

@@ -7,8 +7,14 @@
 //! Security: every connection proves the run's secret before any frame is read (an HMAC-SHA256 challenge:
 //! [`connect_authenticated`]); the secret reaches the driver through its environment, never its arguments.
 //! Actors listen on their node's cluster address (`host = "node"`), or loopback, never on every interface
-//! unless an address says so. Lifecycle: the actors belong to the driver's Ray job, so they end with it; the
-//! driver ends when robofft shuts it down or when its stdin closes (robofft gone, however it ended).
+//! unless an address says so (a wildcard is then advertised as the node's address). Lifecycle: the actors
+//! belong to the driver's Ray job, so they end with it; the driver ends when robofft shuts it down or when its
+//! stdin closes (robofft gone, however it ended).
+//!
+//! Stopping: the driver runs in a process group of its own, so a Ctrl-C in robofft's terminal reaches robofft
+//! alone, which stops at its next safe point (`robofft_env::interrupt`) with its actors still serving; every wait
+//! on the driver polls that stop request, so a stop during the actors' start-up ends robofft within a second
+//! with the interrupted exit status instead of after the start-up timeout.
 
 use crate::pool::StderrTail;
 use anyhow::{anyhow, bail, Context, Result};
@@ -16,10 +22,14 @@ use serde::{Deserialize, Serialize};
 use std::collections::BTreeMap;
 use std::io::{BufRead, BufReader, Read, Write};
 use std::net::{TcpStream, ToSocketAddrs};
+use std::os::unix::process::CommandExt;
 use std::path::Path;
 use std::process::{Child, ChildStdin, Command, Stdio};
 use std::sync::mpsc::{channel, Receiver, RecvTimeoutError};
-use std::time::Duration;
+use std::time::{Duration, Instant};
+
+/// How often a wait on the driver looks for a stop request.
+const STOP_POLL: Duration = Duration::from_millis(100);
 
 /// The driver, run with the venv's interpreter; it sends the server's source to the actors, so a simulator
 /// node needs the venv (the same path on every node), not a robofft checkout.
@@ -61,6 +71,15 @@ pub struct Endpoint {
 }
 
 impl Endpoint {
+    /// The endpoint as robofft must dial it: a wildcard host (an actor listening on every interface) is its
+    /// node's address, never this machine's.
+    fn reachable(mut self) -> Self {
+        if self.host.parse::<std::net::IpAddr>().is_ok_and(|ip| ip.is_unspecified()) && !self.node_ip.is_empty() {
+            self.host = self.node_ip.clone();
+        }
+        self
+    }
+
     pub fn describe(&self) -> String {
         let id: String = self.node_id.chars().take(12).collect();
         format!(
@@ -111,6 +130,8 @@ pub fn connect_authenticated(ep: &Endpoint, secret: &[u8], timeout: Duration) ->
 /// A fresh per-run secret: 32 bytes from the kernel's CSPRNG.
 fn new_secret() -> Result<Vec<u8>> {
     let mut b = vec![0u8; 32];
+    // The kernel's CSPRNG device, read for 32 bytes: not a file robofft's reader would take.
+    #[allow(clippy::disallowed_methods)]
     std::fs::File::open("/dev/urandom").and_then(|mut f| f.read_exact(&mut b)).context("reading /dev/urandom for the run's secret")?;
     Ok(b)
 }
@@ -145,9 +166,14 @@ impl RayCluster {
             .arg("-c")
             .arg(DRIVER_PY)
             .env("ROBOFFT_SIM_SECRET", hex(&secret))
+            // Plain text in the driver's log lines (its stderr tail is shown in robofft's errors).
+            .env("RAY_COLOR_PREFIX", "0")
             .stdin(Stdio::piped())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())
+            // Its own process group: a terminal's Ctrl-C (sent to the whole foreground group) must not shut the
+            // actors down under a run that stops at its next safe point and still uses them until then.
+            .process_group(0)
             .spawn()
             .with_context(|| format!("starting the Ray driver with {}", python.display()))?;
         let stdout = child.stdout.take().expect("piped");
@@ -176,8 +202,9 @@ impl RayCluster {
             // Run through `-c`, the driver has no directory to import the server from.
             "sim_server_source": SIM_SERVER_PY,
         });
-        let reply = c.request(&setup, timeout + Duration::from_secs(30)).context("starting the Ray actors")?;
-        c.endpoints = serde_json::from_value(reply["actors"].clone()).context("the Ray driver's list of actors")?;
+        let reply = c.request(&setup, timeout + Duration::from_secs(30), true).context("starting the Ray actors")?;
+        let endpoints: Vec<Endpoint> = serde_json::from_value(reply["actors"].clone()).context("the Ray driver's list of actors")?;
+        c.endpoints = endpoints.into_iter().map(Endpoint::reachable).collect();
         if c.endpoints.len() != cfg.actors {
             bail!("the Ray driver reported {} actors, {} were asked for", c.endpoints.len(), cfg.actors);
         }
@@ -188,14 +215,31 @@ impl RayCluster {
         &self.secret
     }
 
-    /// One JSON line to the driver, one back: its value when `ok`, else its error.
-    fn request(&mut self, msg: &serde_json::Value, timeout: Duration) -> Result<serde_json::Value> {
+    /// One JSON line to the driver, one back: its value when `ok`, else its error. An `interruptible` wait ends
+    /// early on a stop request (`robofft_env::interrupt`), with the interruption as the error: the driver is
+    /// then told to stop (SIGTERM: it ends its actors) and takes no more requests.
+    fn request(&mut self, msg: &serde_json::Value, timeout: Duration, interruptible: bool) -> Result<serde_json::Value> {
         let stdin = self.stdin.as_mut().context("the Ray driver is shut down")?;
         writeln!(stdin, "{msg}").and_then(|_| stdin.flush()).map_err(|e| anyhow!("the Ray driver is gone ({e}){}", self.tail()))?;
-        let line = match self.lines.recv_timeout(timeout) {
-            Ok(l) => l,
-            Err(RecvTimeoutError::Timeout) => bail!("the Ray driver did not answer within {:.0} s{}", timeout.as_secs_f64(), self.tail()),
-            Err(RecvTimeoutError::Disconnected) => bail!("the Ray driver exited{}", self.tail()),
+        let deadline = Instant::now() + timeout;
+        let line = loop {
+            if let Some(signal) = robofft_env::interrupt::requested().filter(|_| interruptible) {
+                self.stop_driver();
+                return Err(anyhow::Error::new(robofft_env::interrupt::Interrupted { signal }).context("stopped while waiting for the Ray driver"));
+            }
+            let left = deadline.saturating_duration_since(Instant::now());
+            if left.is_zero() {
+                bail!("the Ray driver did not answer within {:.0} s{}", timeout.as_secs_f64(), self.tail());
+            }
+            match self.lines.recv_timeout(left.min(STOP_POLL)) {
+                Ok(l) => match serde_json::from_str::<serde_json::Value>(&l) {
+                    // What the driver says while it works: which cluster it joined.
+                    Ok(v) if v["progress"] == "joined" => eprintln!("[env] ray: {}", joined(&v)),
+                    _ => break l,
+                },
+                Err(RecvTimeoutError::Timeout) => continue,
+                Err(RecvTimeoutError::Disconnected) => bail!("the Ray driver exited{}", self.tail()),
+            }
         };
         let v: serde_json::Value = serde_json::from_str(&line).with_context(|| format!("the Ray driver's reply {line:?}"))?;
         if v["ok"].as_bool() != Some(true) {
@@ -204,8 +248,17 @@ impl RayCluster {
         Ok(v)
     }
 
+    /// Asks the driver to end (SIGTERM: it kills its actors and leaves the cluster) without waiting for a reply;
+    /// it takes no more requests. Dropping the cluster then waits for it to exit.
+    fn stop_driver(&mut self) {
+        self.stdin = None;
+        if let Ok(None) = self.child.try_wait() {
+            unsafe { libc::kill(self.child.id() as i32, libc::SIGTERM) };
+        }
+    }
+
     fn tail(&self) -> String {
-        self.stderr_tail.render("Ray driver")
+        strip_ansi(&self.stderr_tail.render("Ray driver"))
     }
 
     /// Actor `actor` answering again after a failure of its process `failed_pid`: Ray restarts a dead actor
@@ -214,30 +267,34 @@ impl RayCluster {
     pub fn recover(&mut self, actor: usize, failed_pid: u32, timeout: Duration) -> Result<Endpoint> {
         let t = timeout.as_secs_f64();
         let quick = serde_json::json!({"op": "endpoint", "actor": actor, "timeout_s": t.min(20.0)});
-        let ep = match self.request(&quick, Duration::from_secs_f64(t.min(20.0) + 10.0)) {
+        let ep = match self.request(&quick, Duration::from_secs_f64(t.min(20.0) + 10.0), true) {
             Ok(v) => Some(serde_json::from_value::<Endpoint>(v["endpoint"].clone())?),
+            Err(e) if robofft_env::interrupt::cause(&e).is_some() => return Err(e),
             Err(_) => None,
         };
         let ep = match ep {
             Some(ep) if ep.pid != failed_pid => ep,
             _ => {
                 let v = self
-                    .request(&serde_json::json!({"op": "restart", "actor": actor, "timeout_s": t}), timeout + Duration::from_secs(30))
+                    .request(&serde_json::json!({"op": "restart", "actor": actor, "timeout_s": t}), timeout + Duration::from_secs(30), true)
                     .with_context(|| format!("Ray could not restore actor {actor} (it was pid {failed_pid}); the run stops here and can be resumed"))?;
                 serde_json::from_value(v["endpoint"].clone())?
             }
-        };
+        }
+        .reachable();
         self.endpoints[actor] = ep.clone();
         Ok(ep)
     }
 
     /// Stops every actor and the driver (also what dropping does).
     pub fn shutdown(&mut self) {
+        // Not interruptible: this is how a stopping run ends its actors.
         if self.stdin.is_some() {
-            let _ = self.request(&serde_json::json!({"op": "shutdown"}), Duration::from_secs(30));
+            let _ = self.request(&serde_json::json!({"op": "shutdown"}), Duration::from_secs(30), false);
             self.stdin = None;
         }
-        for _ in 0..100 {
+        // A driver told to stop by SIGTERM may still be ending its actors (it waits up to 10 s for Ray to record them dead).
+        for _ in 0..300 {
             if let Ok(Some(_)) = self.child.try_wait() {
                 return;
             }
@@ -252,4 +309,54 @@ impl Drop for RayCluster {
     fn drop(&mut self) {
         self.shutdown();
     }
+}
+
+/// The driver's `joined` progress line in words: the cluster's GCS and how many nodes are alive in it (with
+/// `auto`, the cluster that happened to be found on this machine).
+fn joined(v: &serde_json::Value) -> String {
+    let gcs = v["gcs"].as_str().unwrap_or("?");
+    let nodes = match v["nodes"].as_u64() {
+        Some(1) => "1 node alive".to_string(),
+        Some(n) => format!("{n} nodes alive"),
+        None => "nodes unknown".to_string(),
+    };
+    let asked = v["address"].as_str().unwrap_or("");
+    if asked == gcs {
+        format!("joined the Ray cluster at {gcs} ({nodes})")
+    } else {
+        format!("joined the Ray cluster at {gcs} ({nodes}) for env.ray.address = {asked:?}")
+    }
+}
+
+/// `text` without ANSI escape sequences (CSI `ESC [ … final`, and two-byte `ESC x`): Ray colours its log lines,
+/// and a colour code shown in an error message is noise, or worse, recolours the user's terminal.
+fn strip_ansi(text: &str) -> String {
+    let mut out = String::with_capacity(text.len());
+    let mut chars = text.chars().peekable();
+    while let Some(c) = chars.next() {
+        if c != '\u{1b}' {
+            out.push(c);
+            continue;
+        }
+        match chars.next() {
+            // Parameters and intermediates, then one final byte in @..~.
+            Some('[') => {
+                for d in chars.by_ref() {
+                    if ('@'..='~').contains(&d) {
+                        break;
+                    }
+                }
+            }
+            // OSC (`ESC ] … BEL` or `ESC ] … ESC \`), as a terminal title would be.
+            Some(']') => {
+                while let Some(d) = chars.next() {
+                    if d == '\u{7}' || (d == '\u{1b}' && chars.next_if_eq(&'\\').is_some()) {
+                        break;
+                    }
+                }
+            }
+            _ => {}
+        }
+    }
+    out
 }

@@ -24,7 +24,10 @@ pub mod flow_policy;
 pub mod gae;
 pub mod grpo;
 pub mod inputs;
-pub mod interrupt;
+/// The stop request lives below every crate that waits on something (`robofft_env::interrupt`: the rollout
+/// and update loops here, the simulator pools and the Ray driver beside LIBERO); named here too, where the
+/// training loops check it.
+pub use robofft_env::interrupt;
 pub mod memory;
 pub mod metrics;
 pub mod optim;

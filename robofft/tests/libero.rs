@@ -1,6 +1,8 @@
 //! The LIBERO bridge against real LIBERO (robosuite 1.4 + MuJoCo, EGL on Mesa): the venv that
 //! `scripts/setup_libero.sh` installs, worker processes that are this package's `robofft` binary.
 //! Kept small (a few envs, tens of steps): one rendered step costs about 0.1–0.25 s on a CPU core.
+// Tests plant and read files freely (links, FIFOs, a user's files): the std calls robofft itself avoids.
+#![allow(clippy::disallowed_methods)]
 
 use robofft_env::VecEnv;
 use robofft_libero_bridge::{LiberoConfig, LiberoEnv, StepLimit, Suite};
@@ -504,10 +506,14 @@ fn the_generic_worker_serves_a_second_simulator_and_restarts_crashed_or_hung_wor
 // ---- Ray: simulator workers as Ray actors on a local two-node cluster (loopback only) --------------------
 
 /// A local Ray cluster of two nodes (a head and a second raylet) on this machine, each offering `sim` units of
-/// the custom resource `sim`; stopped when dropped, also when the test fails.
+/// the custom resource `sim`; stopped when dropped, also when the test fails. It runs in a network namespace of
+/// its own with nothing but loopback (`ray_local_cluster.py --net private`: Ray's services listen on every
+/// interface whatever their address), so a test reaches it from inside that namespace: [`LocalRay::in_net`].
 struct LocalRay {
     child: std::process::Child,
     address: String,
+    /// The cluster script's pid: the root of the cluster's processes, and a process in its namespace.
+    pid: u32,
 }
 
 impl LocalRay {
@@ -525,7 +531,8 @@ impl LocalRay {
         let mut line = String::new();
         std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
         let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("the cluster script said {line:?}: {e}"));
-        LocalRay { child, address: v["address"].as_str().expect("an address").to_string() }
+        assert!(v["netns"].is_string(), "the cluster runs in a network namespace of its own: {v}");
+        LocalRay { address: v["address"].as_str().expect("an address").to_string(), pid: child.id(), child }
     }
 
     fn ray(&self, actors: usize) -> robofft_libero_bridge::ray::RayConfig {
@@ -537,6 +544,22 @@ impl LocalRay {
             host: "loopback".into(),
             namespace: robofft_libero_bridge::ray::run_namespace(),
         }
+    }
+
+    /// Runs `f` on a thread inside the cluster's network namespace (setns(2) moves the calling thread only):
+    /// the processes it starts and the sockets it opens are there too. A panic in `f` is the caller's.
+    fn in_net<T: Send>(&self, f: impl FnOnce() -> T + Send) -> T {
+        use std::os::fd::AsRawFd;
+        // A namespace file of /proc, not a file of a run: opened as it is.
+        #[allow(clippy::disallowed_methods)]
+        let ns = std::fs::File::open(format!("/proc/{}/ns/net", self.pid)).expect("the cluster's network namespace");
+        std::thread::scope(|scope| {
+            let t = scope.spawn(move || {
+                assert_eq!(unsafe { libc::setns(ns.as_raw_fd(), libc::CLONE_NEWNET) }, 0, "setns: {}", std::io::Error::last_os_error());
+                f()
+            });
+            t.join().unwrap_or_else(|p| std::panic::resume_unwind(p))
+        })
     }
 }
 
@@ -554,30 +577,120 @@ impl Drop for LocalRay {
     }
 }
 
-/// The TCP ports listening on this machine (IPv4 and IPv6), from /proc/net.
+/// A file of /proc (the kernel's, never a FIFO planted by anyone), or "" when it is gone.
+fn proc_text(path: &str) -> String {
+    #[allow(clippy::disallowed_methods)]
+    std::fs::read_to_string(path).unwrap_or_default()
+}
+
+/// Listening TCP sockets of a /proc/…/net/tcp or tcp6 table, as (socket inode, address).
+fn listeners_in(table: &str) -> Vec<(String, std::net::SocketAddr)> {
+    let mut out = Vec::new();
+    for line in proc_text(table).lines().skip(1) {
+        let cols: Vec<&str> = line.split_whitespace().collect();
+        // State 0A is LISTEN; the address is hex, each 32-bit word in host (little-endian) order.
+        if cols.len() < 10 || cols[3] != "0A" {
+            continue;
+        }
+        let Some((ip, port)) = cols[1].split_once(':') else { continue };
+        let Ok(port) = u16::from_str_radix(port, 16) else { continue };
+        let words: Vec<u32> = (0..ip.len() / 8).filter_map(|i| u32::from_str_radix(&ip[i * 8..i * 8 + 8], 16).ok()).collect();
+        let bytes: Vec<u8> = words.iter().flat_map(|w| w.to_le_bytes()).collect();
+        let ip: std::net::IpAddr = match bytes.len() {
+            4 => std::net::Ipv4Addr::new(bytes[0], bytes[1], bytes[2], bytes[3]).into(),
+            16 => std::net::Ipv6Addr::from(<[u8; 16]>::try_from(bytes.as_slice()).unwrap()).into(),
+            _ => continue,
+        };
+        out.push((cols[9].to_string(), std::net::SocketAddr::new(ip, port)));
+    }
+    out
+}
+
+/// The TCP ports listening in the calling thread's network namespace (IPv4 and IPv6).
 fn listening_ports() -> std::collections::HashSet<u16> {
-    let mut ports = std::collections::HashSet::new();
-    for f in ["/proc/net/tcp", "/proc/net/tcp6"] {
-        for line in std::fs::read_to_string(f).unwrap_or_default().lines().skip(1) {
-            let cols: Vec<&str> = line.split_whitespace().collect();
-            // State 0A is LISTEN.
-            if cols.len() > 3 && cols[3] == "0A" {
-                if let Some(port) = cols[1].rsplit(':').next().and_then(|p| u16::from_str_radix(p, 16).ok()) {
-                    ports.insert(port);
-                }
+    ["/proc/thread-self/net/tcp", "/proc/thread-self/net/tcp6"].iter().flat_map(|t| listeners_in(t)).map(|(_, a)| a.port()).collect()
+}
+
+/// Every live process below `root` (Ray's workers call setsid: a process group would miss them).
+fn descendants(root: u32) -> Vec<u32> {
+    let mut children: std::collections::HashMap<u32, Vec<u32>> = std::collections::HashMap::new();
+    for e in std::fs::read_dir("/proc").unwrap().filter_map(|e| e.ok()) {
+        let Ok(pid) = e.file_name().to_string_lossy().parse::<u32>() else { continue };
+        let stat = proc_text(&format!("/proc/{pid}/stat"));
+        if let Some(ppid) = stat.rsplit(')').next().and_then(|r| r.split_whitespace().nth(1)).and_then(|p| p.parse().ok()) {
+            children.entry(ppid).or_default().push(pid);
+        }
+    }
+    let (mut out, mut todo) = (Vec::new(), vec![root]);
+    while let Some(p) = todo.pop() {
+        for &c in children.get(&p).map(|v| v.as_slice()).unwrap_or(&[]) {
+            out.push(c);
+            todo.push(c);
+        }
+    }
+    out
+}
+
+/// #32.6: no listening socket of the cluster's processes can be reached from off this machine's loopback.
+/// A listener is unreachable when it is on a loopback address, or when its network namespace is not this
+/// machine's and holds no interface but `lo` (then even a wildcard listener answers loopback only). Also tried
+/// from the outside: the GCS port at this machine's outward address refuses.
+fn assert_cluster_unreachable_from_outside(cluster: &LocalRay) {
+    let host_ns = std::fs::read_link("/proc/self/ns/net").unwrap();
+    let mut seen = Vec::new();
+    for pid in descendants(cluster.pid).into_iter().chain([cluster.pid]) {
+        let inodes: std::collections::HashSet<String> = std::fs::read_dir(format!("/proc/{pid}/fd"))
+            .into_iter()
+            .flatten()
+            .filter_map(|e| std::fs::read_link(e.ok()?.path()).ok())
+            .filter_map(|t| t.to_str()?.strip_prefix("socket:[")?.strip_suffix(']').map(str::to_string))
+            .collect();
+        let Ok(ns) = std::fs::read_link(format!("/proc/{pid}/ns/net")) else { continue };
+        let interfaces: Vec<String> =
+            proc_text(&format!("/proc/{pid}/net/dev")).lines().skip(2).filter_map(|l| l.split(':').next()).map(|i| i.trim().to_string()).collect();
+        let private = ns != host_ns && interfaces == ["lo"];
+        let cmd = proc_text(&format!("/proc/{pid}/comm")).trim().to_string();
+        for (inode, addr) in ["tcp", "tcp6"].iter().flat_map(|t| listeners_in(&format!("/proc/{pid}/net/{t}"))) {
+            if inodes.contains(&inode) {
+                assert!(
+                    addr.ip().is_loopback() || private,
+                    "{cmd} (pid {pid}) of the cluster listens on {addr} in a network with interfaces {interfaces:?}: reachable from outside"
+                );
+                seen.push(addr.port());
             }
         }
     }
-    ports
+    let gcs_port: u16 = cluster.address.rsplit(':').next().unwrap().parse().unwrap();
+    assert!(seen.contains(&gcs_port), "the GCS's listener was found among the cluster's sockets ({seen:?})");
+    // From this machine's own network: a thread that joins it first (this one may be in the cluster's namespace,
+    // which a new thread would inherit); /proc/self is the main thread's, which never leaves it.
+    let answered = std::thread::spawn(move || {
+        use std::os::fd::AsRawFd;
+        #[allow(clippy::disallowed_methods)]
+        let host = std::fs::File::open("/proc/self/ns/net").expect("this machine's network namespace");
+        assert_eq!(unsafe { libc::setns(host.as_raw_fd(), libc::CLONE_NEWNET) }, 0, "setns: {}", std::io::Error::last_os_error());
+        let s = std::net::UdpSocket::bind("0.0.0.0:0").ok()?;
+        s.connect("8.8.8.8:53").ok()?; // no packet is sent: this only picks the route's source address, as Ray does
+        let ip = s.local_addr().ok().map(|a| a.ip()).filter(|ip| !ip.is_loopback())?;
+        Some((ip, std::net::TcpStream::connect_timeout(&(ip, gcs_port).into(), Duration::from_secs(3)).is_ok()))
+    })
+    .join()
+    .unwrap();
+    if let Some((ip, true)) = answered {
+        panic!("the GCS port {gcs_port} answers at this machine's address {ip}");
+    }
 }
 
 fn process_alive(pid: u32) -> bool {
     // A zombie counts as gone: its listener and memory are released.
-    std::fs::read_to_string(format!("/proc/{pid}/stat")).is_ok_and(|s| s.rsplit(')').next().is_some_and(|r| !r.trim_start().starts_with('Z')))
+    let stat = proc_text(&format!("/proc/{pid}/stat"));
+    stat.rsplit(')').next().is_some_and(|r| !r.trim().is_empty() && !r.trim_start().starts_with('Z'))
 }
 
 /// Metrics of a run with the timings left out (they differ between any two runs).
 fn metrics_without_timings(run: &std::path::Path) -> Vec<serde_json::Value> {
+    // A file the test's own run just wrote in the test's temp directory.
+    #[allow(clippy::disallowed_methods)]
     std::fs::read_to_string(run.join("metrics.jsonl"))
         .unwrap()
         .lines()
@@ -596,6 +709,11 @@ fn metrics_without_timings(run: &std::path::Path) -> Vec<serde_json::Value> {
 #[test]
 fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing() {
     let cluster = LocalRay::start(1);
+    assert_cluster_unreachable_from_outside(&cluster);
+    cluster.in_net(|| ray_actors_on_two_nodes(&cluster));
+}
+
+fn ray_actors_on_two_nodes(cluster: &LocalRay) {
     let dir = tempfile::tempdir().unwrap();
     let ck = dir.path().join("tiny");
     ok(&robofft(&["init", "--out", ck.to_str().unwrap()]));
@@ -609,6 +727,8 @@ fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing
         }
         let o = robofft(&args);
         ok(&o);
+        // A file the command just wrote in the test's temp directory.
+        #[allow(clippy::disallowed_methods)]
         let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("eval_info.json")).unwrap()).unwrap();
         let per_task: Vec<serde_json::Value> = info["per_task"]
             .as_array()
@@ -624,7 +744,9 @@ fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing
     let (local, _) = eval(&dir.path().join("eval-local"), false);
     let (remote, stderr) = eval(&dir.path().join("eval-ray"), true);
     assert_eq!(local, remote, "Ray actors give the local pool's per-task results");
-    let places: Vec<&str> = stderr.lines().filter(|l| l.starts_with("[env] ray: ")).collect();
+    let places: Vec<&str> = stderr.lines().filter(|l| l.starts_with("[env] ray: Ray actor ")).collect();
+    let joined = format!("[env] ray: joined the Ray cluster at {} (2 nodes alive)", cluster.address);
+    assert!(stderr.lines().any(|l| l == joined), "the run names the cluster it joined: {stderr}");
     assert_eq!(places.len(), 2, "{stderr}");
     let node = |l: &str| l.split(" node ").nth(1).map(|s| s.trim_end_matches(')').to_string());
     assert_ne!(node(places[0]), node(places[1]), "one actor per node ({{\"sim\": 1}} each): {places:?}");
@@ -650,7 +772,8 @@ fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing
     let out = finetune(&dir.path().join("ft-ray"), &ray_sets);
     ok(&out);
     assert_eq!(metrics_without_timings(&dir.path().join("ft-local")), metrics_without_timings(&dir.path().join("ft-ray")));
-    let ray_lines: Vec<String> = String::from_utf8_lossy(&out.stderr).lines().filter(|l| l.starts_with("[env] ray: ")).map(|l| l.to_string()).collect();
+    let ray_lines: Vec<String> =
+        String::from_utf8_lossy(&out.stderr).lines().filter(|l| l.starts_with("[env] ray: Ray actor ")).map(|l| l.to_string()).collect();
     assert_eq!(ray_lines.len(), 2);
 
     // 3, as a run: an actor killed by SIGKILL in the second iteration's rollout. The run completes (exit 0, every
@@ -768,6 +891,8 @@ fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing
     cfg.fast_render = true;
     cfg.ray = Some(cluster.ray(2));
     let mut env = LiberoEnv::new(cfg).unwrap();
+    // With actors listening too, nothing of the cluster is reachable from outside.
+    assert_cluster_unreachable_from_outside(cluster);
     env.reset_batch(&[(0, 0), (1, 51)]).unwrap();
     let a = vec![vec![0.0, 0.0, 0.0, 0.0, 0.0, 0.0, -1.0]; 2];
     assert!(env.step(&[0, 1], &a).unwrap().iter().all(|(_, o)| !o.done()));
@@ -815,4 +940,302 @@ fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing
         assert!(!process_alive(ep.pid), "actor pid {} outlived its env", ep.pid);
         assert!(!listening.contains(&ep.port), "port {} still listens", ep.port);
     }
+}
+
+/// A robofft command running in the background, its stdout and stderr collected as they come.
+struct Running {
+    child: std::process::Child,
+    out: std::sync::Arc<std::sync::Mutex<String>>,
+    err: std::sync::Arc<std::sync::Mutex<String>>,
+}
+
+impl Running {
+    /// `own_group`: the command leads a process group of its own, as a shell's foreground job does (so a
+    /// signal to that group is a terminal's Ctrl-C, and the test harness is not in it).
+    fn spawn(args: &[String], env: &[(&str, &str)], own_group: bool) -> Self {
+        use std::os::unix::process::CommandExt;
+        let mut cmd = std::process::Command::new(env!("CARGO_BIN_EXE_robofft"));
+        cmd.args(args).envs(env.iter().copied()).stdout(std::process::Stdio::piped()).stderr(std::process::Stdio::piped());
+        if own_group {
+            cmd.process_group(0);
+        }
+        let mut child = cmd.spawn().expect("robofft starts");
+        let collect = |stream: Box<dyn std::io::Read + Send>| {
+            let text = std::sync::Arc::new(std::sync::Mutex::new(String::new()));
+            let sink = text.clone();
+            std::thread::spawn(move || {
+                use std::io::BufRead;
+                for line in std::io::BufReader::new(stream).lines().map_while(|l| l.ok()) {
+                    let mut t = sink.lock().unwrap();
+                    t.push_str(&line);
+                    t.push('\n');
+                }
+            });
+            text
+        };
+        let out = collect(Box::new(child.stdout.take().unwrap()));
+        let err = collect(Box::new(child.stderr.take().unwrap()));
+        Running { child, out, err }
+    }
+
+    fn texts(&self) -> (String, String) {
+        (self.out.lock().unwrap().clone(), self.err.lock().unwrap().clone())
+    }
+
+    /// Waits until `seen(stdout, stderr)` holds; false after `timeout` or once the command has ended without it.
+    fn wait_for(&mut self, timeout: Duration, seen: impl Fn(&str, &str) -> bool) -> bool {
+        let t0 = std::time::Instant::now();
+        loop {
+            let (out, err) = self.texts();
+            if seen(&out, &err) {
+                return true;
+            }
+            if t0.elapsed() > timeout || self.child.try_wait().unwrap().is_some() {
+                std::thread::sleep(Duration::from_millis(300)); // the last lines of an ended command
+                let (out, err) = self.texts();
+                return seen(&out, &err);
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+    }
+
+    /// The exit status within `timeout`, or None (the command is then killed).
+    fn wait_exit(&mut self, timeout: Duration) -> Option<std::process::ExitStatus> {
+        let t0 = std::time::Instant::now();
+        while t0.elapsed() < timeout {
+            if let Some(st) = self.child.try_wait().unwrap() {
+                std::thread::sleep(Duration::from_millis(300));
+                return Some(st);
+            }
+            std::thread::sleep(Duration::from_millis(100));
+        }
+        let _ = self.child.kill();
+        let _ = self.child.wait();
+        None
+    }
+}
+
+/// The pid of the one Ray driver this test process started in the cluster's network namespace.
+fn our_ray_driver(cluster: &LocalRay) -> u32 {
+    let ns = std::fs::read_link(format!("/proc/{}/ns/net", cluster.pid)).unwrap();
+    let me = std::process::id().to_string();
+    let drivers: Vec<u32> = std::fs::read_dir("/proc")
+        .unwrap()
+        .filter_map(|e| e.ok()?.file_name().to_str()?.parse::<u32>().ok())
+        .filter(|pid| proc_text(&format!("/proc/{pid}/stat")).rsplit(')').next().and_then(|r| r.split_whitespace().nth(1)) == Some(me.as_str()))
+        .filter(|pid| proc_text(&format!("/proc/{pid}/cmdline")).contains("robofft's Ray driver"))
+        .filter(|pid| std::fs::read_link(format!("/proc/{pid}/ns/net")).is_ok_and(|n| n == ns))
+        .collect();
+    assert_eq!(drivers.len(), 1, "one Ray driver of this test: {drivers:?}");
+    drivers[0]
+}
+
+/// #32.4 and #32.3 without a cluster: Ray settings beyond what Ray can represent or honour are refused when the
+/// config is read, naming the key, the value and the valid range; an address where something other than a Ray
+/// GCS listens is named within seconds, not after the start-up timeout.
+#[test]
+fn ray_settings_beyond_rays_limits_and_an_address_that_is_no_gcs_are_refused_at_once() {
+    use robofft_libero_bridge::factory::RaySection;
+    let section = |resources: &[(&str, f64)], address: &str| RaySection {
+        address: address.into(),
+        actors: Some(1),
+        envs_per_actor: None,
+        resources: resources.iter().map(|(k, v)| (k.to_string(), *v)).collect(),
+        max_restarts: 3,
+        host: "node".into(),
+    };
+    let refused = |s: &RaySection| {
+        let e = format!("{:#}", s.validate(2, 1).expect_err("refused at validation"));
+        let c = format!("{:#}", s.config(2, 1, "ns".into()).expect_err("refused by config() too"));
+        assert_eq!(e, c, "one message for both");
+        e
+    };
+    let cases: [(&str, f64, &[&str]); 11] = [
+        // 1e15 × 10^4 overflows Ray's int64 fixed point: the actor would be placed as if it asked for nothing.
+        ("sim", 1e15, &["env.ray.resources.sim = 1000000000000000", "0.0001 to 1e14"]),
+        ("sim", 2e14, &["env.ray.resources.sim = 200000000000000", "0.0001 to 1e14"]),
+        ("sim", 0.00001, &["env.ray.resources.sim = 0.00001", "0.0001 to 1e14"]),
+        ("sim", 0.0, &["env.ray.resources.sim = 0", "0.0001 to 1e14"]),
+        ("sim", f64::INFINITY, &["env.ray.resources.sim = inf", "0.0001 to 1e14"]),
+        ("sim", 0.33333, &["env.ray.resources.sim = 0.33333", "multiple of 0.0001", "0.3333"]),
+        ("sïm", 1.0, &["env.ray.resources.sïm", "printable ASCII"]),
+        ("CPU", 1.0, &["env.ray.resources.CPU", "one of Ray's own resources"]),
+        ("memory", 1.0, &["env.ray.resources.memory", "one of Ray's own resources"]),
+        ("object_store_memory", 1.0, &["env.ray.resources.object_store_memory", "one of Ray's own resources"]),
+        ("node:127.0.0.2", 2.0, &["env.ray.resources.node:127.0.0.2 = 2", "at most 1"]),
+    ];
+    for (name, amount, words) in cases {
+        let e = refused(&section(&[(name, amount)], "10.0.0.1:6379"));
+        assert!(words.iter().all(|w| e.contains(w)), "{name} = {amount}: {e}");
+    }
+    for ok in [[("sim", 1.0)], [("sim", 0.5)], [("sim", 1e14)], [("sim", 0.0001)], [("node:127.0.0.2", 0.01)]] {
+        assert!(section(&ok, "10.0.0.1:6379").validate(2, 1).is_ok(), "{ok:?} is a request Ray honours");
+    }
+    for bad in ["10.0.0.1", "10.0.0.1:0", "10.0.0.1:70000", ":6379"] {
+        let e = refused(&section(&[], bad));
+        assert!(e.contains("env.ray.address") && e.contains(bad), "{e}");
+    }
+    for good in ["auto", "10.0.0.1:6379", "[::1]:6379", "ray://10.0.0.1:10001"] {
+        assert!(section(&[], good).validate(2, 1).is_ok(), "{good}");
+    }
+    // Through the CLI too: a run config is refused when it is read, before anything starts.
+    let dir = tempfile::tempdir().unwrap();
+    let smoke = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/libero_smoke.toml");
+    let run = dir.path().join("run");
+    let o = robofft(&[
+        "finetune",
+        "--config",
+        smoke.to_str().unwrap(),
+        "--run-dir",
+        run.to_str().unwrap(),
+        "--set",
+        "env.backend=\"ray\"",
+        "--set",
+        "env.ray.address=\"10.0.0.1:6379\"",
+        "--set",
+        "env.ray.resources={ sim = 1e15 }",
+    ]);
+    let e = String::from_utf8_lossy(&o.stderr);
+    assert!(o.status.code() == Some(1) && e.contains("env.ray.resources.sim = 1000000000000000") && e.contains("0.0001 to 1e14"), "{e}");
+    assert!(!run.exists(), "nothing was made for a refused config");
+
+    // Something else at the address: a service that accepts and stays silent, and a web server. 127.0.0.2, since
+    // Ray replaces 127.0.0.1 by this machine's outward address.
+    let silent = std::net::TcpListener::bind("127.0.0.2:0").unwrap();
+    let web = std::net::TcpListener::bind("127.0.0.2:0").unwrap();
+    let (silent_addr, web_addr) = (silent.local_addr().unwrap(), web.local_addr().unwrap());
+    std::thread::spawn(move || {
+        let kept: Vec<_> = silent.incoming().map_while(|c| c.ok()).collect();
+        drop(kept);
+    });
+    std::thread::spawn(move || {
+        use std::io::Write;
+        for mut c in web.incoming().map_while(|c| c.ok()) {
+            let _ = c.write_all(b"HTTP/1.1 400 Bad Request\r\nContent-Length: 0\r\n\r\n");
+        }
+    });
+    let venv = robofft_libero_bridge::libero_venv(None).expect("the LIBERO venv (scripts/setup_libero.sh)");
+    for (addr, found) in [(silent_addr, "answered nothing"), (web_addr, "HTTP/1.1 400 Bad Request")] {
+        let cfg = robofft_libero_bridge::ray::RayConfig {
+            address: addr.to_string(),
+            actors: 1,
+            resources: Default::default(),
+            max_restarts: 0,
+            host: "loopback".into(),
+            namespace: robofft_libero_bridge::ray::run_namespace(),
+        };
+        let t0 = std::time::Instant::now();
+        let e = robofft_libero_bridge::ray::RayCluster::start(&cfg, &venv.root, &[], Duration::from_secs(120)).err().expect("no GCS there");
+        let e = format!("{e:#}");
+        assert!(t0.elapsed() < Duration::from_secs(30), "named after {:?}, not after the start-up timeout: {e}", t0.elapsed());
+        assert!(e.contains(&format!("{addr} (env.ray.address)")) && e.contains("not a Ray GCS") && e.contains(found), "{e}");
+    }
+}
+
+/// #32.3, #32.4 and the colour codes, on a real cluster: SIGTERM while the actors start ends robofft with 143 at
+/// once (and `auto` says which cluster it joined); a Ctrl-C to the run's whole process group (a terminal's) stops
+/// it at its next safe point with 130 and its resume message, its actors untouched by the signal; actors on a
+/// wildcard host are advertised at their node's address; the Ray driver's stderr tail in an error is plain text.
+#[test]
+fn ray_runs_stop_on_signals_with_their_exit_codes_and_actors_advertise_reachable_addresses() {
+    let cluster = LocalRay::start(1);
+    assert_cluster_unreachable_from_outside(&cluster);
+    cluster.in_net(|| ray_signals_hosts_and_tails(&cluster));
+}
+
+fn ray_signals_hosts_and_tails(cluster: &LocalRay) {
+    use robofft_libero_bridge::pool::{Pool, SimSpec};
+    use robofft_libero_bridge::protocol::Request;
+    let dir = tempfile::tempdir().unwrap();
+    let smoke = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/libero_smoke.toml");
+    let finetune = |run: &str, sets: &[String]| {
+        let mut args: Vec<String> = vec!["finetune".into(), "--config".into(), smoke.to_str().unwrap().into()];
+        args.extend(["--run-dir".into(), dir.path().join(run).to_str().unwrap().into()]);
+        for s in sets {
+            args.extend(["--set".into(), s.clone()]);
+        }
+        args
+    };
+
+    // SIGTERM while the actors wait for a placement they cannot get ({ sim = 2 }, each node offers 1): robofft
+    // stops within seconds, exit 143, instead of waiting out the 300 s start-up timeout. `auto` (here resolved
+    // through RAY_ADDRESS) names the cluster it joined.
+    let sets = ["env.backend=\"ray\"", "env.ray.address=\"auto\"", "env.ray.host=\"loopback\"", "env.ray.resources={ sim = 2 }"].map(String::from);
+    let mut r = Running::spawn(&finetune("ft-term", &sets), &[("RAY_ADDRESS", &cluster.address)], false);
+    let joined = format!("[env] ray: joined the Ray cluster at {} (2 nodes alive) for env.ray.address = \"auto\"", cluster.address);
+    assert!(r.wait_for(Duration::from_secs(180), |_, err| err.lines().any(|l| l == joined)), "{joined:?} in: {:?}", r.texts());
+    std::thread::sleep(Duration::from_secs(2));
+    let t0 = std::time::Instant::now();
+    unsafe { libc::kill(r.child.id() as i32, libc::SIGTERM) };
+    let status = r.wait_exit(Duration::from_secs(90));
+    let (_, err) = r.texts();
+    assert_eq!(status.and_then(|s| s.code()), Some(143), "SIGTERM during the actors' start-up: {err}");
+    assert!(t0.elapsed() < Duration::from_secs(30), "stopped after {:?}: {err}", t0.elapsed());
+    assert!(err.contains("interrupted (SIGTERM)") && !err.contains("[env] ray: Ray actor"), "{err}");
+
+    // Actors on a wildcard host listen on every interface of their node and are advertised at the node's address
+    // (the fake simulator's source travels in the handshake; no LIBERO import).
+    let spec = SimSpec {
+        name: "fake".into(),
+        exe: env!("CARGO_BIN_EXE_robofft").into(),
+        module: "fake_sim".into(),
+        source: Some(include_str!("../../libero_bridge/python/fake_sim.py").into()),
+        sys_path: vec![],
+        site_packages: None,
+        python: None,
+        env: vec![],
+        verbose: false,
+        setup_hint: "(a test simulator)".into(),
+    };
+    let venv = robofft_libero_bridge::libero_venv(None).unwrap();
+    let t = Duration::from_secs(60);
+    let mut cfg = cluster.ray(2);
+    cfg.host = "0.0.0.0".into();
+    let mut pool = Pool::start_ray(spec, &cfg, &venv.root, t).unwrap();
+    let eps = pool.endpoints().unwrap().to_vec();
+    for ep in &eps {
+        assert!(ep.host == ep.node_ip && ep.host.starts_with("127.0.0."), "advertised at its node's address, not the wildcard: {ep:?}");
+    }
+    frames_cross_exactly(&mut pool, t);
+    assert_cluster_unreachable_from_outside(cluster);
+
+    // The driver's stderr tail in an error: a refused connection that actor 0 logs (Ray forwards it to the driver,
+    // colour-coded by default), then the driver killed: the failure shows that line, without escape codes.
+    {
+        use std::io::{Read, Write};
+        let mut stranger = std::net::TcpStream::connect((eps[0].host.as_str(), eps[0].port)).unwrap();
+        stranger.set_read_timeout(Some(Duration::from_secs(20))).unwrap();
+        let mut challenge = [0u8; 13 + 32];
+        stranger.read_exact(&mut challenge).unwrap();
+        stranger.write_all(&[0u8; 32]).unwrap();
+        let _ = stranger.read_to_end(&mut Vec::new());
+    }
+    std::thread::sleep(Duration::from_secs(4)); // Ray's log monitor forwards within about a second
+    unsafe { libc::kill(our_ray_driver(cluster) as i32, libc::SIGKILL) };
+    std::thread::sleep(Duration::from_millis(500));
+    let e = format!("{:#}", pool.batch(&[(0, Request::call("crash", vec![]))], t).expect_err("no driver to restore the actor"));
+    assert!(e.contains("Ray driver") && e.contains("RobofftSimActor pid=") && e.contains("HMAC mismatch"), "the driver's tail: {e}");
+    assert!(!e.contains('\u{1b}'), "no ANSI escape codes in the error: {e:?}");
+    drop(pool);
+
+    // Ctrl-C in a terminal: SIGINT to the run's whole process group while it waits on a step (actor 1 stopped for
+    // a moment). The driver is in a group of its own, so the actors serve on; the run stops at its next safe
+    // point: exit 130, iteration 1 saved, the resume command named.
+    let mut sets: Vec<String> = ["env.backend=\"ray\"", "env.ray.host=\"loopback\"", "env.ray.resources={ sim = 1 }"].map(String::from).to_vec();
+    sets.extend([format!("env.ray.address=\"{}\"", cluster.address), "rl.iterations=3".into(), "run.save_every=100".into(), "eval.every=0".into()]);
+    let mut r = Running::spawn(&finetune("ft-int", &sets), &[], true);
+    assert!(r.wait_for(Duration::from_secs(300), |out, _| out.contains("[it    1/3]")), "the run reached its first iteration: {:?}", r.texts());
+    let (_, err) = r.texts();
+    let line = err.lines().find(|l| l.starts_with("[env] ray: Ray actor 1 ")).expect("actor 1's line").to_string();
+    let actor: i32 = line.split("(pid ").nth(1).unwrap().split(' ').next().unwrap().parse().unwrap();
+    unsafe { libc::kill(actor, libc::SIGSTOP) };
+    std::thread::sleep(Duration::from_secs(1));
+    unsafe { libc::kill(-(r.child.id() as i32), libc::SIGINT) };
+    std::thread::sleep(Duration::from_secs(2));
+    unsafe { libc::kill(actor, libc::SIGCONT) };
+    let status = r.wait_exit(Duration::from_secs(120));
+    let (_, err) = r.texts();
+    assert_eq!(status.and_then(|s| s.code()), Some(130), "Ctrl-C to the process group: {err}");
+    assert!(err.contains("stop requested") && err.contains("iteration 1 is saved") && err.contains("--resume"), "{err}");
+    assert!(!err.contains("could not restore") && !err.contains("failed, restarting it"), "the actors were not shut down under the run: {err}");
 }

@@ -18,8 +18,8 @@ fn user_dir(dir: &Path, extra: &[(&str, &str)]) -> Vec<(PathBuf, Vec<u8>)> {
     snapshot(dir)
 }
 
-/// Every file under `dir` with its bytes, sorted.
-fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
+/// Every file under `dir` with its bytes (a link as its target's name), sorted.
+pub fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
     let mut out = Vec::new();
     let mut stack = vec![dir.to_path_buf()];
     while let Some(d) = stack.pop() {

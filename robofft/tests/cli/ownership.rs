@@ -3,28 +3,9 @@
 //! happened.
 
 use crate::common::*;
+use crate::data_loss::snapshot;
 use crate::planted::{mkfifo, robofft_timed, small_run};
 use std::time::Duration;
-
-/// Every file under `dir` with its bytes (links as their target's name), sorted.
-fn snapshot(dir: &Path) -> Vec<(PathBuf, Vec<u8>)> {
-    let mut out = Vec::new();
-    let mut stack = vec![dir.to_path_buf()];
-    while let Some(d) = stack.pop() {
-        for e in std::fs::read_dir(&d).unwrap().map(|e| e.unwrap()) {
-            let (p, t) = (e.path(), e.file_type().unwrap());
-            if t.is_dir() {
-                stack.push(p);
-            } else if t.is_symlink() {
-                out.push((p.clone(), std::fs::read_link(&p).unwrap().to_string_lossy().as_bytes().to_vec()));
-            } else if t.is_file() {
-                out.push((p.clone(), std::fs::read(&p).unwrap()));
-            }
-        }
-    }
-    out.sort();
-    out
-}
 
 fn copy_of_small_run(to: &Path) -> PathBuf {
     let run = to.join("run");

@@ -60,7 +60,7 @@ fn run_config_errors_name_the_problem() {
             "env.ray.actors = 3 and env.ray.envs_per_actor = 1 disagree: 8 envs",
         ),
         (libero_ray(&["--set", "env.ray.host=\"everywhere\""]), "env.ray.host = \"everywhere\" must be \"node\", \"loopback\" or an IP address"),
-        (libero_ray(&["--set", "env.ray.resources={ sim = -1 }"]), "env.ray.resources: \"sim\" = -1 must be a resource name with a positive amount"),
+        (libero_ray(&["--set", "env.ray.resources={ sim = -1 }"]), "env.ray.resources.sim = -1 is outside Ray's range 0.0001 to 1e14"),
         (libero_ray(&["--set", "env.ray.portt=1"]), "unknown field `portt`"),
     ];
     for (sets, want) in cases {
