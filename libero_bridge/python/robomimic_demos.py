@@ -1,0 +1,551 @@
+"""Scripted demonstrations for robofft's Robomimic tasks, and the two dataset layouts users hold.
+
+robomimic's human datasets cannot be downloaded here, so behaviour cloning starts from finite-state OSC_POSE
+demonstrators (Lift, Can, Square) run on the same envs as the simulator (robomimic_sim.Slot, so the same seeding,
+controller and observation vector). An imperfection dial makes them as good as a behaviour-cloned start should be:
+  p_bad  the fraction of deliberately bad episodes (chosen per episode): a grasp 4-6 cm off the object, or a drop
+         soon after the grasp (Lift: just before the lift; Can, Square: early in the carry);
+  sigma  Gaussian noise on the six arm numbers of every action (then clipped to [-1, 1]); the recorded action is
+         the one executed.
+The demonstrators hold the initial gripper orientation (a small rotation correction) so that noise on the rotation
+numbers does not accumulate; without noise they barely move the rotation numbers.
+
+A demonstration ends when its script is done: a few chunks after the task succeeds, or after the last phase of a
+failed attempt, or at the task's episode cap (robomimic_sim.TASKS). An episode is the same for the same
+(task, seed, episode, dial), whichever process records it.
+
+Layouts (both written from the same recorded arrays; readers return the same dict):
+  DPPO      <dir>/train.npz {states [N, obs_dim], actions [N, action_dim], rewards [N], terminals [N] (all False),
+            traj_lengths [n_demos]} and <dir>/normalization.npz {obs_min, obs_max, action_min, action_max}, as
+            DPPO's script/dataset/process_robomimic_dataset.py --normalize writes them: min/max over all demos,
+            started from 0 (so every range holds 0); states and actions stored scaled to [-1, 1] by
+            2 (x - min) / (max - min + 1e-6) - 1 (a zero-range dimension becomes -1).
+  robomimic one HDF5 file: data.attrs {total, env_args (JSON: env_name, env_version, type 1, env_kwargs)};
+            data/demo_<i> with attrs {num_samples, model_file (the MJCF XML)} and datasets actions [T, A],
+            rewards [T] (r after the action), dones [T] (robomimic's done_mode 2: 1 where the next state succeeds
+            or at the last step), states [T, 1 + nq + nv] (flattened MuJoCo state before the action),
+            obs/<key> and next_obs/<key> [T, d] for DPPO's low-dim keys ("object" in robosuite 1.4.1's layout)
+            plus robot<r>_joint_pos, robot<r>_joint_vel, robot<r>_gripper_qvel.
+
+Functions: record_demos, demo_arrays, write_dppo, read_dppo, write_robomimic_hdf5, read_robomimic_hdf5,
+hdf5_to_dppo. Run with the venv's python: `python robomimic_demos.py TASK N OUT_DIR [--seed S] [--p-bad P]
+[--sigma S]` writes both layouts.
+"""
+
+import json
+import os
+import sys
+
+import numpy as np
+
+sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
+import robomimic_sim as rs  # noqa: E402
+
+OPEN, CLOSED = -1.0, 1.0
+EXTRA_ROBOT_KEYS = ("joint_pos", "joint_vel", "gripper_qvel")
+
+
+# ---- demonstrators ----------------------------------------------------------------------------------------------
+
+class Script:
+    """A finite-state demonstrator: each phase moves the grip site to a target with the gripper open or closed
+    and ends on a condition. Position actions are proportional (the OSC goal is the target, up to 5 cm away);
+    the rotation numbers hold the orientation the gripper had at reset."""
+
+    hold_steps = 12  # steps kept after the task first succeeds: DPPO needs a whole rewarded chunk (4 or 8)
+
+    def __init__(self, env, rng, bad):
+        from scipy.spatial.transform import Rotation
+
+        self.Rotation = Rotation
+        self.env = env
+        self.rng = rng
+        self.bad = bad
+        self.phase = 0
+        self.phase_steps = 0  # steps already spent in the current phase
+        self.entered = None  # the phase whose on_enter ran last
+        self.done = False
+        self.succeeded_steps = 0
+        self.r0 = None
+
+    def move(self, raw, target, gripper, gain=1.0):
+        eef = raw["robot0_eef_pos"]
+        a = np.zeros(7)
+        a[:3] = np.clip(gain * (np.asarray(target) - eef) / 0.05, -1.0, 1.0)
+        r = self.Rotation.from_quat(raw["robot0_eef_quat"])  # xyzw, as scipy wants
+        if self.r0 is None:
+            self.r0 = r
+        # OSC_POSE's rotation delta is applied in the world frame: goal = R(delta) @ R_now.
+        a[3:6] = np.clip((self.r0 * r.inv()).as_rotvec() / 0.5, -1.0, 1.0)
+        a[6] = gripper
+        return a
+
+    def next_phase(self):
+        self.phase += 1
+
+    def on_enter(self, raw):
+        """Called once as each phase starts, before its first action."""
+
+    def act(self, raw, success):
+        if success:
+            self.succeeded_steps += 1
+            if self.succeeded_steps >= self.hold_steps:
+                self.done = True
+        if self.entered != self.phase:
+            self.entered, self.phase_steps = self.phase, 0
+            self.on_enter(raw)
+        a = self.policy(raw)
+        self.phase_steps += 1
+        return a
+
+    @staticmethod
+    def near(raw, target, tol):
+        return bool(np.linalg.norm(raw["robot0_eef_pos"] - np.asarray(target)) < tol)
+
+
+class LiftScript(Script):
+    """Above the cube, down, close, lift 15 cm. Bad: the grasp aims 4-6 cm off the cube, or the gripper opens
+    again before the lift."""
+
+    def __init__(self, env, rng, bad):
+        super().__init__(env, rng, bad)
+        angle = rng.uniform(0, 2 * np.pi)
+        self.offset = np.zeros(3)
+        if bad == "offset":
+            self.offset[:2] = rng.uniform(0.04, 0.06) * np.array([np.cos(angle), np.sin(angle)])
+
+    def policy(self, raw):
+        cube = raw["cube_pos"] + self.offset
+        if self.phase == 0:  # above the cube
+            target = cube + [0, 0, 0.08]
+            if self.near(raw, target, 0.01) or self.phase_steps > 60:
+                self.next_phase()
+            return self.move(raw, target, OPEN)
+        if self.phase == 1:  # down to the cube's centre
+            target = cube + [0, 0, -0.005]
+            if self.near(raw, target, 0.008) or self.phase_steps > 40:
+                self.next_phase()
+            return self.move(raw, target, OPEN)
+        if self.phase == 2:  # close in place (the Panda's fingers need ~10 steps)
+            if self.phase_steps >= 12:
+                self.lift_from = raw["robot0_eef_pos"].copy()
+                self.next_phase()
+            return self.move(raw, cube + [0, 0, -0.005], CLOSED)
+        # lift; a bad "drop" lets go first (opening while lifting fast would still carry the cube past 4 cm)
+        target = self.lift_from + [0, 0, 0.15]
+        gripper = CLOSED
+        if self.bad == "drop":
+            gripper = OPEN
+            if self.phase_steps < 10:
+                target = self.lift_from
+        if self.phase_steps > 50:
+            self.done = True
+        return self.move(raw, target, gripper)
+
+
+class CanScript(Script):
+    """Above the can, down, close, up, across to the can's compartment of the second bin, down, open, back up
+    (PickPlace counts the can as placed only once the gripper is more than ~4.2 cm from it). Bad: the grasp
+    aims 4-6 cm off, or the gripper opens early in the carry (above the first bin)."""
+
+    carry_z = 1.05
+
+    def __init__(self, env, rng, bad):
+        super().__init__(env, rng, bad)
+        angle = rng.uniform(0, 2 * np.pi)
+        self.offset = np.zeros(3)
+        if bad == "offset":
+            self.offset[:2] = rng.uniform(0.04, 0.06) * np.array([np.cos(angle), np.sin(angle)])
+        self.goal = np.array(env.target_bin_placements[env.object_id])
+
+    def policy(self, raw):
+        can = raw["Can_pos"] + self.offset
+        eef = raw["robot0_eef_pos"]
+        if self.phase == 0:  # above the can
+            target = can + [0, 0, 0.10]
+            if self.near(raw, target, 0.01) or self.phase_steps > 60:
+                self.next_phase()
+            return self.move(raw, target, OPEN)
+        if self.phase == 1:  # down around it
+            target = can + [0, 0, 0.0]
+            if self.near(raw, target, 0.008) or self.phase_steps > 40:
+                self.next_phase()
+            return self.move(raw, target, OPEN)
+        if self.phase == 2:  # close
+            if self.phase_steps >= 12:
+                self.next_phase()
+            return self.move(raw, can, CLOSED)
+        if self.phase == 3:  # straight up, clear of the bin walls
+            target = np.array([eef[0], eef[1], self.carry_z])
+            if abs(eef[2] - self.carry_z) < 0.02 or self.phase_steps > 40:
+                self.next_phase()
+            return self.move(raw, target, CLOSED)
+        if self.phase == 4:  # across, above the compartment
+            target = np.array([self.goal[0], self.goal[1], self.carry_z])
+            gripper = OPEN if self.bad == "drop" and self.phase_steps >= 2 else CLOSED
+            if self.near(raw, target, 0.015) or self.phase_steps > 80:
+                self.next_phase()
+            return self.move(raw, target, gripper)
+        if self.phase == 5:  # down until the can is low in the bin
+            target = np.array([self.goal[0], self.goal[1], self.goal[2] + 0.10])
+            if self.near(raw, target, 0.01) or self.phase_steps > 40:
+                self.next_phase()
+            return self.move(raw, target, OPEN if self.bad == "drop" else CLOSED)
+        if self.phase == 6:  # open
+            if self.phase_steps >= 10:
+                self.next_phase()
+            return self.move(raw, np.array([self.goal[0], self.goal[1], self.goal[2] + 0.10]), OPEN)
+        # back up
+        if self.phase_steps > 40:
+            self.done = True
+        return self.move(raw, np.array([self.goal[0], self.goal[1], self.carry_z]), OPEN)
+
+
+def _yaw(R):
+    return float(np.arctan2(R[1, 0], R[0, 0]))
+
+
+def _wrap(angle, period):
+    """angle wrapped into [-period/2, period/2)."""
+    return float((angle + period / 2) % period - period / 2)
+
+
+class SquareScript(Script):
+    """Turn the fingers across the nut's handle, grasp it, lift, turn the nut square to the peg (the hole's inner
+    half-width 22.75 mm leaves 6.75 mm around the 16 mm peg when aligned), bring the nut's centre over the square
+    peg, lower it around the peg, open, back up. Bad: the grasp aims 4-6 cm off, or the gripper opens early in
+    the carry."""
+
+    handle = np.array([0.062, 0.0, 0.0])  # on the handle (its site is at x 0.054; the ring ends at 0.044)
+    carry_z = 1.02
+
+    def __init__(self, env, rng, bad):
+        super().__init__(env, rng, bad)
+        angle = rng.uniform(0, 2 * np.pi)
+        self.offset = np.zeros(3)
+        if bad == "offset":
+            self.offset[:2] = rng.uniform(0.04, 0.06) * np.array([np.cos(angle), np.sin(angle)])
+        self.peg = np.array(env.sim.data.body_xpos[env.peg1_body_id])
+
+    def nut(self, raw):
+        R = self.Rotation.from_quat(raw["SquareNut_quat"]).as_matrix()
+        return raw["SquareNut_pos"], R
+
+    def turn_by(self, raw, angle):
+        """Aim the held orientation at the current one turned by `angle` about world z."""
+        now = self.Rotation.from_quat(raw["robot0_eef_quat"])
+        self.r0 = self.Rotation.from_euler("z", angle) * now
+
+    def on_enter(self, raw):
+        _, R = self.nut(raw)
+        if self.phase == 0:  # turn the fingers (the hand's y axis) across the handle (the nut's y axis)
+            hand = self.Rotation.from_quat(raw["robot0_eef_quat"]).as_matrix()
+            self.turn_by(raw, _wrap(_yaw(R) + np.pi / 2 - float(np.arctan2(hand[1, 1], hand[0, 1])), np.pi))
+        elif self.phase == 3:  # once held, square the nut to the peg's axes
+            # The handle ends up pointing back or sideways, never away from the robot (+x): the grip would then
+            # be ~0.3 m past the peg, at the edge of the Panda's reach. Of those, the smallest turn.
+            yaw = _yaw(R)
+            turns = [_wrap(final - yaw, 2 * np.pi) for final in (np.pi / 2, np.pi, -np.pi / 2)]
+            self.turn_by(raw, min(turns, key=abs))
+
+    def policy(self, raw):
+        pos, R = self.nut(raw)
+        handle = pos + R @ self.handle + self.offset
+        eef = raw["robot0_eef_pos"]
+        if self.phase == 0:  # above the handle, turning
+            target = handle + [0, 0, 0.08]
+            if (self.near(raw, target, 0.01) and self.phase_steps > 15) or self.phase_steps > 60:
+                self.next_phase()
+            return self.move(raw, target, OPEN)
+        if self.phase == 1:  # down to the handle
+            target = handle + [0, 0, 0.0]
+            if self.near(raw, target, 0.006) or self.phase_steps > 40:
+                self.next_phase()
+            return self.move(raw, target, OPEN)
+        if self.phase == 2:  # close
+            if self.phase_steps >= 12:
+                self.next_phase()
+            return self.move(raw, handle, CLOSED)
+        if self.phase == 3:  # up, turning
+            target = np.array([eef[0], eef[1], self.carry_z])
+            if (abs(eef[2] - self.carry_z) < 0.02 and self.phase_steps > 15) or self.phase_steps > 50:
+                self.next_phase()
+            return self.move(raw, target, CLOSED)
+        gripper = OPEN if self.bad == "drop" else CLOSED
+        # Move the grip so that the nut's centre (not the grip) goes where it should.
+        to_peg = self.peg[:2] - pos[:2]
+        if self.phase == 4:  # the nut's centre above the peg
+            target = np.array([eef[0] + to_peg[0], eef[1] + to_peg[1], self.carry_z])
+            if np.linalg.norm(to_peg) < 0.004 or self.phase_steps > 100:
+                self.next_phase()
+            return self.move(raw, target, OPEN if self.bad == "drop" and self.phase_steps >= 2 else CLOSED)
+        if self.phase == 5:  # down around the peg, still centring
+            target = np.array([eef[0] + to_peg[0], eef[1] + to_peg[1], eef[2] - (pos[2] - 0.83)])
+            if pos[2] < 0.84 or self.phase_steps > 60:
+                self.next_phase()
+            return self.move(raw, target, gripper, gain=0.6)
+        if self.phase == 6:  # open
+            if self.phase_steps >= 10:
+                self.next_phase()
+            return self.move(raw, eef, OPEN)
+        if self.phase_steps > 30:
+            self.done = True
+        return self.move(raw, np.array([eef[0], eef[1], self.carry_z]), OPEN)
+
+
+SCRIPTS = {"lift": LiftScript, "can": CanScript, "square": SquareScript}
+BAD_MODES = ("offset", "drop")
+
+
+# ---- recording --------------------------------------------------------------------------------------------------
+
+_slots = {}
+
+
+def _slot(task):
+    # One env per task in this process, reseeded per episode like the simulator's slots.
+    if task not in _slots:
+        _slots[task] = rs.Slot(task)
+    return _slots[task]
+
+
+def _extra(raw, n_robots):
+    return {f"robot{r}_{k}": np.asarray(raw[f"robot{r}_{k}"], dtype=np.float64)
+            for r in range(n_robots) for k in EXTRA_ROBOT_KEYS}
+
+
+def _obs_dict(slot, raw):
+    """robomimic's obs keys for this step: DPPO's low-dim keys (the simulator's vector, split) and extras."""
+    vec = slot.observe(raw)
+    out, i = {}, 0
+    for key, d in zip(slot.keys, rs.describe(slot.task)["key_dims"]):
+        out[key] = vec[i:i + d]
+        i += d
+    out.update(_extra(raw, len(rs.TASKS[slot.task]["robots"])))
+    return out
+
+
+def record_demo(task, seed, episode, p_bad=0.0, sigma=0.0):
+    """One scripted episode. Returns {"obs": {key: [T, d]}, "next_obs": {...}, "states": [T, S],
+    "actions": [T, A], "rewards": [T], "dones": [T], "success": bool, "bad": None | "offset" | "drop",
+    "seed", "episode"}; "success" is DPPO's (some run of act_steps consecutive rewarded steps)."""
+    if task not in SCRIPTS:
+        raise ValueError(f"no scripted demonstrator for task {task!r}; have: {sorted(SCRIPTS)}")
+    if not (0.0 <= p_bad <= 1.0) or sigma < 0:
+        raise ValueError(f"dial out of range: p_bad {p_bad!r} must be in [0, 1], sigma {sigma!r} >= 0")
+    slot = _slot(task)
+    slot.reset(seed, episode)
+    # The dial's draws come from their own stream of (seed, episode), never from the env's generator.
+    rng = np.random.default_rng(np.random.SeedSequence([seed, episode, 0xD1A1]))
+    bad = BAD_MODES[int(rng.integers(len(BAD_MODES)))] if rng.random() < p_bad else None
+    script = SCRIPTS[task](slot.env, rng, bad)
+    act_steps = rs.TASKS[task]["act_steps"]
+    obs, next_obs, states, actions, rewards, dones = [], [], [], [], [], []
+    run = best_run = 0
+    reward = 0.0
+    current = _obs_dict(slot, slot.raw)
+    while not script.done and slot.steps < slot.max_steps:
+        raw = slot.raw
+        obs.append(current)
+        states.append(slot.env.sim.get_state().flatten())
+        a = script.act(raw, reward >= 1.0)
+        if sigma > 0:
+            a[:6] += sigma * rng.standard_normal(6)
+        a = np.clip(a, -1.0, 1.0)
+        reward = slot.step_one(a)
+        actions.append(a)
+        rewards.append(reward)
+        dones.append(int(reward >= 1.0))
+        current = _obs_dict(slot, slot.raw)
+        next_obs.append(current)
+        run = run + 1 if reward >= 1.0 else 0
+        best_run = max(best_run, run)
+    dones[-1] = 1
+    stack = lambda ds: {k: np.stack([d[k] for d in ds]) for k in ds[0]}  # noqa: E731
+    return {
+        "obs": stack(obs),
+        "next_obs": stack(next_obs),
+        "states": np.stack(states),
+        "actions": np.stack(actions),
+        "rewards": np.asarray(rewards, dtype=np.float64),
+        "dones": np.asarray(dones, dtype=np.int64),
+        "success": best_run >= act_steps,
+        "bad": bad,
+        "seed": seed,
+        "episode": episode,
+    }
+
+
+def record_demos(task, seed, n, p_bad=0.0, sigma=0.0, first_episode=0):
+    """n demonstrations, episodes first_episode .. first_episode + n - 1 of `seed`."""
+    return [record_demo(task, seed, first_episode + i, p_bad, sigma) for i in range(n)]
+
+
+def demo_arrays(task, demos):
+    """The demonstrations as DPPO's raw arrays: {states [N, obs_dim] (low-dim keys concatenated in DPPO's order),
+    actions [N, A], rewards [N], terminals [N] bool (all False, as DPPO writes), traj_lengths [n] int64}."""
+    keys = rs.TASKS[task]["low_dim_keys"]
+    return {
+        "states": np.concatenate([np.hstack([d["obs"][k] for k in keys]) for d in demos]),
+        "actions": np.concatenate([d["actions"] for d in demos]),
+        "rewards": np.concatenate([d["rewards"] for d in demos]),
+        "terminals": np.zeros(sum(len(d["actions"]) for d in demos), dtype=bool),
+        "traj_lengths": np.array([len(d["actions"]) for d in demos], dtype=np.int64),
+    }
+
+
+# ---- DPPO layout ------------------------------------------------------------------------------------------------
+
+def dppo_normalization(states, actions):
+    # DPPO starts the running min/max at zeros, so every range includes 0.
+    return {
+        "obs_min": np.minimum(0.0, states.min(axis=0)),
+        "obs_max": np.maximum(0.0, states.max(axis=0)),
+        "action_min": np.minimum(0.0, actions.min(axis=0)),
+        "action_max": np.maximum(0.0, actions.max(axis=0)),
+    }
+
+
+def _scale(x, lo, hi):
+    return 2 * (x - lo) / (hi - lo + 1e-6) - 1
+
+
+def _unscale(y, lo, hi):
+    return (y + 1) / 2 * (hi - lo + 1e-6) + lo
+
+
+def write_dppo(out_dir, arrays, normalize=True):
+    """train.npz (+ normalization.npz when normalize, DPPO's --normalize) from demo_arrays-style raw arrays."""
+    os.makedirs(out_dir, exist_ok=True)
+    states, actions = arrays["states"], arrays["actions"]
+    if normalize:
+        norm = dppo_normalization(states, actions)
+        np.savez_compressed(os.path.join(out_dir, "normalization.npz"), **norm)
+        states = _scale(states, norm["obs_min"], norm["obs_max"])
+        actions = _scale(actions, norm["action_min"], norm["action_max"])
+    np.savez_compressed(
+        os.path.join(out_dir, "train.npz"),
+        states=states,
+        actions=actions,
+        rewards=arrays["rewards"],
+        terminals=np.zeros(len(states), dtype=bool),
+        traj_lengths=np.asarray(arrays["traj_lengths"]),
+    )
+
+
+def read_dppo(out_dir, normalized=None):
+    """train.npz as raw arrays (the keys of demo_arrays). `normalized` None: the states are scaled exactly when a
+    normalization.npz lies beside (DPPO writes one only with --normalize); they are then unscaled with it, and
+    the min/max come back too under "normalization"."""
+    with np.load(os.path.join(out_dir, "train.npz")) as f:
+        out = {k: f[k] for k in ("states", "actions", "rewards", "terminals", "traj_lengths")}
+    norm_path = os.path.join(out_dir, "normalization.npz")
+    if normalized is None:
+        normalized = os.path.exists(norm_path)
+    if normalized:
+        with np.load(norm_path) as f:
+            norm = {k: f[k] for k in ("obs_min", "obs_max", "action_min", "action_max")}
+        out["states"] = _unscale(out["states"], norm["obs_min"], norm["obs_max"])
+        out["actions"] = _unscale(out["actions"], norm["action_min"], norm["action_max"])
+        out["normalization"] = norm
+    return out
+
+
+# ---- robomimic layout -------------------------------------------------------------------------------------------
+
+def write_robomimic_hdf5(path, task, demos, model_xml=True):
+    import h5py
+
+    env = _slot(task).env
+    xml = env.sim.model.get_xml() if model_xml else None
+    with h5py.File(path, "w") as f:
+        data = f.create_group("data")
+        total = 0
+        for i, d in enumerate(demos):
+            g = data.create_group(f"demo_{i}")
+            g.create_dataset("actions", data=d["actions"])
+            g.create_dataset("rewards", data=d["rewards"])
+            g.create_dataset("dones", data=d["dones"])
+            g.create_dataset("states", data=d["states"])
+            for k, v in d["obs"].items():
+                g.create_dataset(f"obs/{k}", data=v)
+            for k, v in d["next_obs"].items():
+                g.create_dataset(f"next_obs/{k}", data=v)
+            g.attrs["num_samples"] = len(d["actions"])
+            if xml is not None:
+                g.attrs["model_file"] = xml
+            total += len(d["actions"])
+        data.attrs["total"] = total
+        data.attrs["env_args"] = rs.env_args_json(task)
+
+
+def read_robomimic_hdf5(path, low_dim_keys=None):
+    """A robomimic low-dim HDF5 as DPPO's raw arrays (the keys of demo_arrays), the way DPPO's
+    process_robomimic_dataset.py reads it: demos in numeric order, lengths from num_samples, states the hstack
+    of the low-dim keys (default: DPPO's, with robot1's when the file's env is TwoArmTransport). Also returns
+    "env_args" (the parsed JSON)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        if low_dim_keys is None:
+            task = next((t for t, s in rs.TASKS.items() if s["env_name"] == env_args["env_name"]), None)
+            if task is None:
+                raise ValueError(f"{path}: env {env_args['env_name']!r} is none of {sorted(rs.TASKS)}; pass low_dim_keys")
+            low_dim_keys = rs.TASKS[task]["low_dim_keys"]
+        demos = sorted(f["data"].keys(), key=lambda name: int(name[5:]))
+        states, actions, rewards, lengths = [], [], [], []
+        for name in demos:
+            g = f["data"][name]
+            lengths.append(int(g.attrs["num_samples"]))
+            states.append(np.hstack([g[f"obs/{k}"][()] for k in low_dim_keys]))
+            actions.append(g["actions"][()])
+            rewards.append(g["rewards"][()])
+    return {
+        "states": np.concatenate(states),
+        "actions": np.concatenate(actions),
+        "rewards": np.concatenate(rewards).astype(np.float64),
+        "terminals": np.zeros(sum(lengths), dtype=bool),
+        "traj_lengths": np.array(lengths, dtype=np.int64),
+        "env_args": env_args,
+    }
+
+
+def hdf5_to_dppo(path, out_dir, normalize=True):
+    """DPPO's process_robomimic_dataset.py (val_split 0): robomimic HDF5 -> train.npz + normalization.npz."""
+    arrays = read_robomimic_hdf5(path)
+    write_dppo(out_dir, arrays, normalize=normalize)
+    return arrays
+
+
+def summary(demos):
+    lengths = [len(d["actions"]) for d in demos]
+    return {
+        "n": len(demos),
+        "success_rate": float(np.mean([d["success"] for d in demos])),
+        "bad": int(sum(d["bad"] is not None for d in demos)),
+        "mean_length": float(np.mean(lengths)),
+        "transitions": int(sum(lengths)),
+    }
+
+
+def main(argv):
+    import argparse
+
+    p = argparse.ArgumentParser(description="Record scripted Robomimic demonstrations in both layouts.")
+    p.add_argument("task", choices=sorted(SCRIPTS))
+    p.add_argument("n", type=int)
+    p.add_argument("out_dir")
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--p-bad", type=float, default=0.0)
+    p.add_argument("--sigma", type=float, default=0.0)
+    a = p.parse_args(argv)
+    demos = record_demos(a.task, a.seed, a.n, a.p_bad, a.sigma)
+    os.makedirs(a.out_dir, exist_ok=True)
+    write_dppo(a.out_dir, demo_arrays(a.task, demos))
+    write_robomimic_hdf5(os.path.join(a.out_dir, "low_dim.hdf5"), a.task, demos)
+    print(json.dumps(summary(demos)))
+
+
+if __name__ == "__main__":
+    main(sys.argv[1:])
