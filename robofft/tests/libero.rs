@@ -418,6 +418,23 @@ fn delta_actions_follow_openpi_pi0_libero_on_real_libero() {
     assert!((moved - moved_wrong).abs() > 0.003, "the wrong convention moves it elsewhere: {moved} vs {moved_wrong}");
 }
 
+/// The fake simulator (`libero_bridge/python/fake_sim.py`) as a worker's module, its source sent in the handshake:
+/// no LIBERO import, so the framing and restart checks cost no simulator.
+fn fake_sim_spec() -> robofft_libero_bridge::pool::SimSpec {
+    robofft_libero_bridge::pool::SimSpec {
+        name: "fake".into(),
+        exe: env!("CARGO_BIN_EXE_robofft").into(),
+        module: "fake_sim".into(),
+        source: Some(include_str!("../../libero_bridge/python/fake_sim.py").into()),
+        sys_path: vec![],
+        site_packages: None,
+        python: None,
+        env: vec![],
+        verbose: false,
+        setup_hint: "(a test simulator)".into(),
+    }
+}
+
 /// The generic Python-simulator worker with a second client described in a few lines: a pure-Python fake
 /// simulator (`libero_bridge/python/fake_sim.py`) imported by name. Framing both ways (floats exactly, byte
 /// arrays as the blob), Python errors that leave the worker alive, and the restart of a crashed or hung worker.
@@ -463,18 +480,8 @@ fn the_generic_worker_serves_a_second_simulator_and_restarts_crashed_or_hung_wor
     use serde_json::json;
 
     let python_dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../libero_bridge/python");
-    let spec = SimSpec {
-        name: "fake".into(),
-        exe: env!("CARGO_BIN_EXE_robofft").into(),
-        module: "fake_sim".into(),
-        source: None,
-        sys_path: vec![python_dir.clone()],
-        site_packages: None,
-        python: None,
-        env: vec![],
-        verbose: false,
-        setup_hint: "(a test simulator)".into(),
-    };
+    // Imported by name from the directory on sys.path, not sent in the handshake.
+    let spec = SimSpec { source: None, sys_path: vec![python_dir.clone()], ..fake_sim_spec() };
     let t = Duration::from_secs(60);
     let mut pool = Pool::start(spec.clone(), 2, t).unwrap();
     assert_eq!(pool.versions()["fake_sim"], json!("1"));
@@ -853,21 +860,10 @@ fn ray_actors_on_two_nodes(cluster: &LocalRay) {
     // The frame contract, now served by sim_server.py on the actors (the fake simulator's source travels in the
     // handshake), and Ray's two ways back: a crashed actor restarted by Ray, a hung one killed, then restarted.
     {
-        use robofft_libero_bridge::pool::{Pool, SimSpec, WorkerFailure};
+        use robofft_libero_bridge::pool::{Pool, WorkerFailure};
         use robofft_libero_bridge::protocol::Request;
         use serde_json::json;
-        let spec = SimSpec {
-            name: "fake".into(),
-            exe: env!("CARGO_BIN_EXE_robofft").into(),
-            module: "fake_sim".into(),
-            source: Some(include_str!("../../libero_bridge/python/fake_sim.py").into()),
-            sys_path: vec![],
-            site_packages: None,
-            python: None,
-            env: vec![],
-            verbose: false,
-            setup_hint: "(a test simulator)".into(),
-        };
+        let spec = fake_sim_spec();
         let venv = robofft_libero_bridge::libero_venv(None).unwrap();
         let t = Duration::from_secs(60);
         let mut pool = Pool::start_ray(spec, &cluster.ray(2), &venv.root, t).unwrap();
@@ -1144,7 +1140,7 @@ fn ray_runs_stop_on_signals_with_their_exit_codes_and_actors_advertise_reachable
 }
 
 fn ray_signals_hosts_and_tails(cluster: &LocalRay) {
-    use robofft_libero_bridge::pool::{Pool, SimSpec};
+    use robofft_libero_bridge::pool::Pool;
     use robofft_libero_bridge::protocol::Request;
     let dir = tempfile::tempdir().unwrap();
     let smoke = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/libero_smoke.toml");
@@ -1175,18 +1171,7 @@ fn ray_signals_hosts_and_tails(cluster: &LocalRay) {
 
     // Actors on a wildcard host listen on every interface of their node and are advertised at the node's address
     // (the fake simulator's source travels in the handshake; no LIBERO import).
-    let spec = SimSpec {
-        name: "fake".into(),
-        exe: env!("CARGO_BIN_EXE_robofft").into(),
-        module: "fake_sim".into(),
-        source: Some(include_str!("../../libero_bridge/python/fake_sim.py").into()),
-        sys_path: vec![],
-        site_packages: None,
-        python: None,
-        env: vec![],
-        verbose: false,
-        setup_hint: "(a test simulator)".into(),
-    };
+    let spec = fake_sim_spec();
     let venv = robofft_libero_bridge::libero_venv(None).unwrap();
     let t = Duration::from_secs(60);
     let mut cfg = cluster.ray(2);
