@@ -67,6 +67,12 @@ class Script:
         self.done = False
         self.succeeded_steps = 0
         self.r0 = None
+        # Where the grasp aims, relative to the object: a bad "offset" episode aims 4-6 cm off in a random
+        # direction (the direction is drawn for every episode, so the rng stream is the same either way).
+        angle = rng.uniform(0, 2 * np.pi)
+        self.offset = np.zeros(3)
+        if bad == "offset":
+            self.offset[:2] = rng.uniform(0.04, 0.06) * np.array([np.cos(angle), np.sin(angle)])
 
     def move(self, raw, target, gripper, gain=1.0):
         eef = raw["robot0_eef_pos"]
@@ -107,13 +113,6 @@ class LiftScript(Script):
     """Above the cube, down, close, lift 15 cm. Bad: the grasp aims 4-6 cm off the cube, or the gripper opens
     again before the lift."""
 
-    def __init__(self, env, rng, bad):
-        super().__init__(env, rng, bad)
-        angle = rng.uniform(0, 2 * np.pi)
-        self.offset = np.zeros(3)
-        if bad == "offset":
-            self.offset[:2] = rng.uniform(0.04, 0.06) * np.array([np.cos(angle), np.sin(angle)])
-
     def policy(self, raw):
         cube = raw["cube_pos"] + self.offset
         if self.phase == 0:  # above the cube
@@ -152,10 +151,6 @@ class CanScript(Script):
 
     def __init__(self, env, rng, bad):
         super().__init__(env, rng, bad)
-        angle = rng.uniform(0, 2 * np.pi)
-        self.offset = np.zeros(3)
-        if bad == "offset":
-            self.offset[:2] = rng.uniform(0.04, 0.06) * np.array([np.cos(angle), np.sin(angle)])
         self.goal = np.array(env.target_bin_placements[env.object_id])
 
     def policy(self, raw):
@@ -221,10 +216,6 @@ class SquareScript(Script):
 
     def __init__(self, env, rng, bad):
         super().__init__(env, rng, bad)
-        angle = rng.uniform(0, 2 * np.pi)
-        self.offset = np.zeros(3)
-        if bad == "offset":
-            self.offset[:2] = rng.uniform(0.04, 0.06) * np.array([np.cos(angle), np.sin(angle)])
         self.peg = np.array(env.sim.data.body_xpos[env.peg1_body_id])
 
     def nut(self, raw):
