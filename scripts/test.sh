@@ -1,5 +1,6 @@
 #!/usr/bin/env bash
-# The test suite, exactly as CI runs it: the reference venv, the LIBERO venv (+ headless rendering packages),
+# The test suite, exactly as CI runs it: the reference venv, the LIBERO venv (+ headless rendering packages), the
+# Robomimic venv (robosuite 1.5),
 # formatting, clippy on the `cuda` build (scripts/check_cuda.sh), then every Rust test in release mode (the
 # model tests are f32 numerics, far too slow unoptimised). One profile is built: release. Each phase prints
 # its wall time.
@@ -9,6 +10,7 @@ t0=$(date +%s)
 phase() { echo "[test.sh] $1: done $(( $(date +%s) - t0 )) s after the start"; }
 bash scripts/setup_test_env.sh
 bash scripts/setup_libero.sh
+bash scripts/setup_robomimic.sh
 phase "venvs"
 # Build against the interpreter the LIBERO workers will embed (its libpython, its version).
 export PYO3_PYTHON="${PYO3_PYTHON:-${ROBOFFT_LIBERO_VENV:-$PWD/.venv-libero}/bin/python}"

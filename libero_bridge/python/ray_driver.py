@@ -3,7 +3,8 @@
 robofft starts this file with the simulator venv's interpreter (`<venv>/bin/python ray_driver.py`), the run's
 secret in ROBOFFT_SIM_SECRET (hex), and one JSON line on stdin:
     {"address", "actors", "resources", "max_restarts", "host": "node"|"loopback"|IP, "env", "venv", "namespace",
-     "startup_timeout_s"}  (and optionally "sim_server_source", the text of sim_server.py, when this file is run
+     "startup_timeout_s", "requires", "setup_hint"}  ("requires": the package the venv must hold, e.g. "libero" or
+     "robosuite"; "setup_hint": how a node gets that venv)  (and optionally "sim_server_source", the text of sim_server.py, when this file is run
      through `python -c` and has no directory of its own)
 Once connected it says which cluster it joined, {"progress": "joined", "address", "gcs", "nodes"} (not an answer), then
 answers ONE JSON line: {"ok": true, "actors": [{"actor", "host", "port", "pid", "node_ip", "node_id"}, ...]} or
@@ -112,6 +113,8 @@ def _config(line):
         "venv": need("venv", str, "the simulator venv's path, the same on every node"),
         "namespace": need("namespace", str, "a Ray namespace"),
         "startup_timeout_s": float(need("startup_timeout_s", (int, float), "seconds to wait for all actors to start")),
+        "requires": need("requires", str, "the Python package the simulator venv must hold (e.g. \"robosuite\")"),
+        "setup_hint": need("setup_hint", str, "how to make the simulator venv on a node"),
         "sim_server_source": c.get("sim_server_source"),
     }
     if out["actors"] < 1:
@@ -171,7 +174,7 @@ class RobofftSimActor:
     this node has the venv, sets the environment (MUJOCO_GL and the like must be set before MuJoCo is imported) and
     listens."""
 
-    def __init__(self, index, server_source, host, env, venv, secret_hex):
+    def __init__(self, index, server_source, host, env, venv, secret_hex, requires, setup_hint):
         import importlib.util
         import types
 
@@ -179,13 +182,13 @@ class RobofftSimActor:
 
         node_ip = ray.util.get_node_ip_address()
         if not os.path.isdir(venv):
-            raise RuntimeError(f"{INIT_MARK} node {node_ip} has no simulator venv at {venv}; run scripts/setup_libero.sh on that node "
-                               f"(with ROBOFFT_LIBERO_VENV={venv}) and start Ray there from that venv")
+            raise RuntimeError(f"{INIT_MARK} node {node_ip} has no simulator venv at {venv} (the same path on every node); on that node "
+                               f"{setup_hint}, and start Ray there from that venv")
         if os.path.realpath(sys.prefix) != os.path.realpath(venv):
             raise RuntimeError(f"{INIT_MARK} node {node_ip} runs its Ray workers in {sys.prefix}, not in the simulator venv {venv}; "
-                               f"run scripts/setup_libero.sh on that node and start Ray there with {venv}/bin/ray")
-        if importlib.util.find_spec("libero") is None:
-            raise RuntimeError(f"{INIT_MARK} node {node_ip}: `libero` is not installed in {venv}; run scripts/setup_libero.sh on that node")
+                               f"start Ray there with {venv}/bin/ray")
+        if importlib.util.find_spec(requires) is None:
+            raise RuntimeError(f"{INIT_MARK} node {node_ip}: `{requires}` is not installed in {venv}; on that node {setup_hint}")
         os.environ.update(env)
         server = types.ModuleType("robofft_sim_server")
         exec(compile(server_source, "sim_server.py", "exec"), server.__dict__)
@@ -375,7 +378,8 @@ class Driver:
         opts = dict(num_cpus=1, resources=cfg["resources"], max_restarts=cfg["max_restarts"], max_task_retries=0)
         for i in range(cfg["actors"]):
             try:
-                a = cls.options(**opts).remote(i, source, cfg["host"], cfg["env"], cfg["venv"], self.secret_hex)
+                a = cls.options(**opts).remote(i, source, cfg["host"], cfg["env"], cfg["venv"], self.secret_hex, cfg["requires"],
+                                                 cfg["setup_hint"])
             except (ValueError, TypeError, UnicodeError) as e:
                 # Ray's own check of the options (a limit _config does not know of): name the setting, not a traceback.
                 raise DriverError(f"Ray refused the actors' options (env.ray.resources = {json.dumps(cfg['resources'])}, env.ray.max_restarts = "

@@ -177,7 +177,8 @@ def main():
 
         print("[2] the driver places 2 actors with {\"sim\": 1}", flush=True)
         cfg = {"address": address, "actors": 2, "resources": {"sim": 1}, "max_restarts": 3, "host": "node", "env": {"MUJOCO_GL": "egl"},
-               "venv": venv, "namespace": f"robofft-selftest-{os.getpid()}", "startup_timeout_s": 120}
+               "venv": venv, "namespace": f"robofft-selftest-{os.getpid()}", "startup_timeout_s": 120,
+               "requires": "json", "setup_hint": "(the selftest's venv)"}
         t = time.monotonic()
         driver = subprocess.Popen([py, os.path.join(HERE, "ray_driver.py")], stdin=subprocess.PIPE, stdout=subprocess.PIPE, stderr=driver_err,
                                   text=True, env=dict(os.environ, ROBOFFT_SIM_SECRET=secret.hex()))
@@ -348,7 +349,7 @@ def main():
         check(r.get("ok") is False and "not enough resources to place 3 actors" in r["error"] and "sim: 2" in r["error"] and p.wait(30) == 1,
               f"3 actors on 2 sim slots: {r.get('error')}")
         p, r = start_driver(venv="/nonexistent/venv")
-        check(r.get("ok") is False and "has no simulator venv at /nonexistent/venv" in r["error"] and "setup_libero.sh" in r["error"] and p.wait(30) == 1,
+        check(r.get("ok") is False and "has no simulator venv at /nonexistent/venv" in r["error"] and "(the selftest's venv)" in r["error"] and p.wait(30) == 1,
               f"a node without the venv: {r.get('error')}")
         p, r = start_driver(address="127.0.0.2:1")
         check(r.get("ok") is False and "cannot connect to the Ray cluster at 127.0.0.2:1" in r["error"] and p.wait(30) == 1, f"a wrong address: {r.get('error')}")

@@ -7,6 +7,7 @@
 use crate::libero_env::{LiberoConfig, LiberoEnv};
 use crate::libero_eval::evaluate_libero;
 use crate::ray::RayConfig;
+use crate::robomimic_env::{evaluate_robomimic, RobomimicConfig, RobomimicEnv, Task as RobomimicTask, EVAL_SEED as ROBOMIMIC_EVAL_SEED};
 use crate::suite::{StepLimit, Suite};
 use anyhow::{bail, Context, Result};
 use robofft_env::arena::ArenaObservation;
@@ -28,6 +29,8 @@ pub enum EnvKind {
     Arena,
     /// Real LIBERO through the bridge.
     Libero,
+    /// Robomimic's state-only tasks on robosuite 1.5 (`robomimic_env.rs`), DPPO's conventions.
+    Robomimic,
 }
 
 /// A run config's `[env]` section.
@@ -38,10 +41,13 @@ pub struct EnvSection {
     /// LIBERO suite: libero_spatial | libero_object | libero_goal | libero_10 | libero_90.
     #[serde(default)]
     pub suite: Option<String>,
+    /// Robomimic task: lift | can | square | transport.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub task: Option<String>,
     /// Task ids the training episodes cycle through (empty = all of the suite).
     #[serde(default)]
     pub tasks: Vec<usize>,
-    /// LIBERO worker processes (the envs, `rl.rollout.num_envs`, are spread over them).
+    /// Simulator worker processes, LIBERO's or Robomimic's (the envs, `rl.rollout.num_envs`, are spread over them).
     #[serde(default = "one")]
     pub num_workers: usize,
     /// "train" (RLinf: 240/240/320/480), "eval" (openpi: 220/280/300/520/400) or a number of steps.
@@ -246,9 +252,16 @@ pub struct RunFacts<'a> {
     pub eval_episodes: usize,
     /// A `[pretrain]` section is present.
     pub pretrain: bool,
+    /// `rl.rollout.replan_steps`: actions executed per policy call.
+    pub replan_steps: usize,
 }
 
 impl EnvSection {
+    /// `env.task`, checked: the Robomimic task.
+    pub fn robomimic_task(&self) -> Result<RobomimicTask> {
+        RobomimicTask::parse(self.task.as_deref().context("env.task is required for env.kind = \"robomimic\" (lift, can, square or transport)")?)
+    }
+
     pub fn suite(&self) -> Result<Suite> {
         Suite::parse(self.suite.as_deref().context("env.suite is required for env.kind = \"libero\"")?)
     }
@@ -283,14 +296,38 @@ impl EnvSection {
                 bail!("env.backend = \"ray\" needs env.ray.address: the head's \"host:port\" (what `ray start --head` printed) or \"auto\"")
             }
             (Backend::Ray, Some(r)) => {
-                if self.kind != EnvKind::Libero {
-                    bail!("env.backend = \"ray\" runs LIBERO's simulator workers as Ray actors; env.kind = \"arena\" runs inside robofft");
+                if self.kind == EnvKind::Arena {
+                    bail!("env.backend = \"ray\" runs a simulator's workers (LIBERO's, Robomimic's) as Ray actors; env.kind = \"arena\" runs inside robofft");
                 }
                 r.validate(run.num_envs, self.num_workers)?;
             }
             (Backend::Local, None) => {}
         }
+        if self.task.is_some() && self.kind != EnvKind::Robomimic {
+            bail!("env.task applies to env.kind = \"robomimic\" only (LIBERO's tasks are env.tasks)");
+        }
         match self.kind {
+            EnvKind::Robomimic => {
+                let task = self.robomimic_task()?;
+                if self.suite.is_some() || !self.tasks.is_empty() || !run.eval_tasks.is_empty() {
+                    bail!("env.suite, env.tasks and eval.tasks are LIBERO's; a Robomimic run has one task, env.task = \"{}\"", task.name());
+                }
+                if self.num_workers == 0 || self.num_workers > run.num_envs {
+                    bail!("env.num_workers = {} must be in 1..=rl.rollout.num_envs ({})", self.num_workers, run.num_envs);
+                }
+                if run.replan_steps != task.act_steps() {
+                    bail!(
+                        "rl.rollout.replan_steps = {} does not fit Robomimic {}: its chunks are {} actions (DPPO's act_steps, which the success criterion counts); set rl.rollout.replan_steps = {}",
+                        run.replan_steps,
+                        task.name(),
+                        task.act_steps(),
+                        task.act_steps()
+                    );
+                }
+                if run.pretrain {
+                    bail!("[pretrain] (behaviour cloning on the built-in task) needs env.kind = \"arena\"; a Robomimic policy is behaviour-cloned by `robofft pretrain --robomimic …`");
+                }
+            }
             EnvKind::Libero => {
                 let suite = self.suite()?;
                 self.step_limit()?;
@@ -359,6 +396,23 @@ pub fn make_env_for(section: &EnvSection, num_envs: usize, cameras: (usize, usiz
             }
             Box::new(ArenaRun::new(cfg, num_envs))
         }
+        EnvKind::Robomimic => {
+            if cameras.0 != 0 {
+                bail!("Robomimic runs state-only: the policy reads {} camera images, and robofft renders none of Robomimic's cameras", cameras.0);
+            }
+            Box::new(RobomimicRun {
+                env: RobomimicEnv::new(RobomimicConfig {
+                    task: section.robomimic_task()?,
+                    num_envs,
+                    num_workers: section.num_workers,
+                    ray: match &section.ray {
+                        Some(r) if section.backend == Backend::Ray => Some(r.config(num_envs, section.num_workers, crate::ray::run_namespace())?),
+                        _ => None,
+                    },
+                    ..Default::default()
+                })?,
+            })
+        }
         EnvKind::Libero => Box::new(LiberoRun {
             train_tasks: section.tasks.clone(),
             env: LiberoEnv::new(LiberoConfig {
@@ -379,6 +433,33 @@ pub fn make_env_for(section: &EnvSection, num_envs: usize, cameras: (usize, usiz
             })?,
         }),
     })
+}
+
+/// Robomimic as a run's environment: training episodes to the cap; evaluations on held-out placements.
+pub struct RobomimicRun {
+    pub env: RobomimicEnv,
+}
+
+impl RunEnv for RobomimicRun {
+    fn vec_env(&mut self) -> &mut dyn VecEnv {
+        &mut self.env
+    }
+
+    fn eval_protocol(&self, r: &EvalRequest) -> EvalProtocol {
+        EvalProtocol {
+            tasks: vec![],
+            episodes: r.episodes,
+            denoise_steps: r.rollout_denoise_steps.max(EVAL_DENOISE_STEPS),
+            replan_steps: r.replan_steps,
+            seed: ROBOMIMIC_EVAL_SEED,
+            max_steps: r.max_steps,
+            videos_per_task: 0,
+        }
+    }
+
+    fn evaluate(&mut self, actor: &mut dyn Actor, p: &EvalProtocol, on_end: &mut dyn FnMut(&EpisodeRecord)) -> Result<EvalReport> {
+        evaluate_robomimic(&mut self.env, actor, p, on_end)
+    }
 }
 
 /// LIBERO as a run's environment: training episodes cycle through the training tasks; evaluations follow

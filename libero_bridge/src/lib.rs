@@ -13,6 +13,9 @@
 //! - `libero_env`: the batched environment the rollouts and the evaluation use, and its `SimSpec`;
 //! - `libero_eval`: openpi's evaluation protocol → the typed report.
 //!
+//! Robomimic (robosuite 1.5 + MuJoCo 3.3, state-only), its second — `python/robomimic_sim.py` plus `robomimic_env`
+//! (the batched environment, DPPO's episode bookkeeping and held-out evaluation, its `SimSpec`).
+//!
 //! `factory`: the `[env]` section and `make_env`, keyed by `env.kind`.
 //!
 //! The generic worker lives here rather than in `robofft-env` so that the env crate (which the trainer, the
@@ -25,6 +28,7 @@ pub mod observation;
 pub mod pool;
 pub mod protocol;
 pub mod ray;
+pub mod robomimic_env;
 pub mod suite;
 pub mod venv;
 pub mod worker;

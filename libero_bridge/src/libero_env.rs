@@ -53,6 +53,7 @@ pub fn libero_sim(exe: PathBuf, venv: &PyVenv, mujoco_gl: &str, verbose: bool) -
         ],
         verbose,
         setup_hint: SETUP_HINT.into(),
+        requires: "libero".into(),
     }
 }
 

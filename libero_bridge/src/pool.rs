@@ -45,6 +45,9 @@ pub struct SimSpec {
     pub verbose: bool,
     /// How to fix a worker that cannot start (the simulator's setup script).
     pub setup_hint: String,
+    /// A top-level Python package the venv must hold (`libero`, `robosuite`): a Ray node whose venv lacks it
+    /// is named at the actor's start, before any request.
+    pub requires: String,
 }
 
 /// How a worker is reached: the pipes of a child process on this machine, or an authenticated TCP connection
@@ -327,7 +330,7 @@ impl Pool {
     /// Starts `cfg.actors` env-pool actors on a Ray cluster (`ray::RayCluster`) and connects to each; the
     /// workers are then driven exactly as local ones.
     pub fn start_ray(spec: SimSpec, cfg: &RayConfig, venv: &Path, startup_timeout: Duration) -> Result<Self> {
-        let cluster = RayCluster::start(cfg, venv, &spec.env, startup_timeout)?;
+        let cluster = RayCluster::start(cfg, venv, &spec, startup_timeout)?;
         let secret = cluster.secret().to_vec();
         let handles: Vec<_> = cluster
             .endpoints

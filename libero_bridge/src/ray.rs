@@ -159,7 +159,7 @@ pub struct RayCluster {
 impl RayCluster {
     /// Starts the driver with `venv`'s interpreter and waits until all `cfg.actors` actors listen (or says why
     /// not: no cluster at the address, resources the cluster lacks, a node without the venv).
-    pub fn start(cfg: &RayConfig, venv: &Path, env: &[(String, String)], timeout: Duration) -> Result<Self> {
+    pub fn start(cfg: &RayConfig, venv: &Path, spec: &crate::pool::SimSpec, timeout: Duration) -> Result<Self> {
         let python = venv.join("bin").join("python");
         let secret = new_secret()?;
         let mut child = Command::new(&python)
@@ -188,7 +188,7 @@ impl RayCluster {
         let stderr_tail = StderrTail::follow(child.stderr.take().expect("piped"), |line| tracing::debug!(target: "ray_driver", "{line}"));
         let stdin = child.stdin.take();
         let mut c = RayCluster { child, stdin, lines, stderr_tail, secret, endpoints: vec![] };
-        let env: BTreeMap<&str, &str> = env.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
+        let env: BTreeMap<&str, &str> = spec.env.iter().map(|(k, v)| (k.as_str(), v.as_str())).collect();
         let setup = serde_json::json!({
             "address": cfg.address,
             "actors": cfg.actors,
@@ -199,6 +199,8 @@ impl RayCluster {
             "venv": venv.display().to_string(),
             "namespace": cfg.namespace,
             "startup_timeout_s": timeout.as_secs_f64(),
+            "requires": spec.requires,
+            "setup_hint": spec.setup_hint,
             // Run through `-c`, the driver has no directory to import the server from.
             "sim_server_source": SIM_SERVER_PY,
         });

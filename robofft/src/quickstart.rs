@@ -81,8 +81,13 @@ fn run_mlp(args: QuickstartArgs) -> Result<()> {
     let out = args.out.unwrap_or_else(|| PathBuf::from("runs/quickstart_mlp"));
     let job = StateArenaJob::default();
     let section: robofft_libero_bridge::EnvSection = serde_json::from_value(serde_json::json!({ "kind": "arena", "observation": "state" }))?;
-    let facts =
-        robofft_libero_bridge::factory::RunFacts { num_envs: job.rl.rollout.num_envs, eval_tasks: &[], eval_episodes: job.eval_episodes, pretrain: true };
+    let facts = robofft_libero_bridge::factory::RunFacts {
+        num_envs: job.rl.rollout.num_envs,
+        eval_tasks: &[],
+        eval_episodes: job.eval_episodes,
+        pretrain: true,
+        replan_steps: job.rl.rollout.replan_steps,
+    };
     section.validate(&facts)?;
     // A report directory: refused unless absent, empty, or a report robofft wrote with nothing else in it, so
     // a user's own `curves.png` or `summary.md` there is never replaced.

@@ -8,6 +8,10 @@ use robofft_env::VecEnv;
 use robofft_libero_bridge::{LiberoConfig, LiberoEnv, StepLimit, Suite};
 use std::time::Duration;
 
+#[path = "shared/local_ray.rs"]
+mod local_ray;
+use local_ray::LocalRay;
+
 fn config(suite: Suite, envs: usize, workers: usize) -> LiberoConfig {
     LiberoConfig { suite, num_envs: envs, num_workers: workers, worker_exe: Some(env!("CARGO_BIN_EXE_robofft").into()), ..Default::default() }
 }
@@ -432,6 +436,7 @@ fn fake_sim_spec() -> robofft_libero_bridge::pool::SimSpec {
         env: vec![],
         verbose: false,
         setup_hint: "(a test simulator)".into(),
+        requires: "json".into(),
     }
 }
 
@@ -511,78 +516,6 @@ fn the_generic_worker_serves_a_second_simulator_and_restarts_crashed_or_hung_wor
 }
 
 // ---- Ray: simulator workers as Ray actors on a local two-node cluster (loopback only) --------------------
-
-/// A local Ray cluster of two nodes (a head and a second raylet) on this machine, each offering `sim` units of
-/// the custom resource `sim`; stopped when dropped, also when the test fails. It runs in a network namespace of
-/// its own with nothing but loopback (`ray_local_cluster.py --net private`: Ray's services listen on every
-/// interface whatever their address), so a test reaches it from inside that namespace: [`LocalRay::in_net`].
-struct LocalRay {
-    child: std::process::Child,
-    address: String,
-    /// The cluster script's pid: the root of the cluster's processes, and a process in its namespace.
-    pid: u32,
-}
-
-impl LocalRay {
-    fn start(sim: usize) -> Self {
-        use std::io::BufRead;
-        let venv = robofft_libero_bridge::libero_venv(None).expect("the LIBERO venv (scripts/setup_libero.sh)");
-        let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../libero_bridge/python/ray_local_cluster.py");
-        let mut child = std::process::Command::new(venv.root.join("bin/python"))
-            .arg(&script)
-            .arg(sim.to_string())
-            .stdin(std::process::Stdio::piped())
-            .stdout(std::process::Stdio::piped())
-            .spawn()
-            .expect("starting the local Ray cluster");
-        let mut line = String::new();
-        std::io::BufReader::new(child.stdout.take().unwrap()).read_line(&mut line).unwrap();
-        let v: serde_json::Value = serde_json::from_str(&line).unwrap_or_else(|e| panic!("the cluster script said {line:?}: {e}"));
-        assert!(v["netns"].is_string(), "the cluster runs in a network namespace of its own: {v}");
-        LocalRay { address: v["address"].as_str().expect("an address").to_string(), pid: child.id(), child }
-    }
-
-    fn ray(&self, actors: usize) -> robofft_libero_bridge::ray::RayConfig {
-        robofft_libero_bridge::ray::RayConfig {
-            address: self.address.clone(),
-            actors,
-            resources: [("sim".to_string(), 1.0)].into(),
-            max_restarts: 3,
-            host: "loopback".into(),
-            namespace: robofft_libero_bridge::ray::run_namespace(),
-        }
-    }
-
-    /// Runs `f` on a thread inside the cluster's network namespace (setns(2) moves the calling thread only):
-    /// the processes it starts and the sockets it opens are there too. A panic in `f` is the caller's.
-    fn in_net<T: Send>(&self, f: impl FnOnce() -> T + Send) -> T {
-        use std::os::fd::AsRawFd;
-        // A namespace file of /proc, not a file of a run: opened as it is.
-        #[allow(clippy::disallowed_methods)]
-        let ns = std::fs::File::open(format!("/proc/{}/ns/net", self.pid)).expect("the cluster's network namespace");
-        std::thread::scope(|scope| {
-            let t = scope.spawn(move || {
-                assert_eq!(unsafe { libc::setns(ns.as_raw_fd(), libc::CLONE_NEWNET) }, 0, "setns: {}", std::io::Error::last_os_error());
-                f()
-            });
-            t.join().unwrap_or_else(|p| std::panic::resume_unwind(p))
-        })
-    }
-}
-
-impl Drop for LocalRay {
-    fn drop(&mut self) {
-        drop(self.child.stdin.take());
-        for _ in 0..600 {
-            if let Ok(Some(_)) = self.child.try_wait() {
-                return;
-            }
-            std::thread::sleep(Duration::from_millis(100));
-        }
-        let _ = self.child.kill();
-        let _ = self.child.wait();
-    }
-}
 
 /// A file of /proc (the kernel's, never a FIFO planted by anyone), or "" when it is gone.
 fn proc_text(path: &str) -> String {
@@ -715,7 +648,7 @@ fn metrics_without_timings(run: &std::path::Path) -> Vec<serde_json::Value> {
 /// corrupt frame are refused without harm; nothing of the run is left afterwards.
 #[test]
 fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing() {
-    let cluster = LocalRay::start(1);
+    let cluster = LocalRay::start_in(&robofft_libero_bridge::libero_venv(None).expect("the LIBERO venv (scripts/setup_libero.sh)"), 1);
     assert_cluster_unreachable_from_outside(&cluster);
     cluster.in_net(|| ray_actors_on_two_nodes(&cluster));
 }
@@ -1121,7 +1054,7 @@ fn ray_settings_beyond_rays_limits_and_an_address_that_is_no_gcs_are_refused_at_
             namespace: robofft_libero_bridge::ray::run_namespace(),
         };
         let t0 = std::time::Instant::now();
-        let e = robofft_libero_bridge::ray::RayCluster::start(&cfg, &venv.root, &[], Duration::from_secs(120)).err().expect("no GCS there");
+        let e = robofft_libero_bridge::ray::RayCluster::start(&cfg, &venv.root, &fake_sim_spec(), Duration::from_secs(120)).err().expect("no GCS there");
         let e = format!("{e:#}");
         assert!(t0.elapsed() < Duration::from_secs(30), "named after {:?}, not after the start-up timeout: {e}", t0.elapsed());
         assert!(e.contains(&format!("{addr} (env.ray.address)")) && e.contains("not a Ray GCS") && e.contains(found), "{e}");
@@ -1134,7 +1067,7 @@ fn ray_settings_beyond_rays_limits_and_an_address_that_is_no_gcs_are_refused_at_
 /// wildcard host are advertised at their node's address; the Ray driver's stderr tail in an error is plain text.
 #[test]
 fn ray_runs_stop_on_signals_with_their_exit_codes_and_actors_advertise_reachable_addresses() {
-    let cluster = LocalRay::start(1);
+    let cluster = LocalRay::start_in(&robofft_libero_bridge::libero_venv(None).expect("the LIBERO venv (scripts/setup_libero.sh)"), 1);
     assert_cluster_unreachable_from_outside(&cluster);
     cluster.in_net(|| ray_signals_hosts_and_tails(&cluster));
 }

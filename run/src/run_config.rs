@@ -250,8 +250,13 @@ impl RunConfig {
         if self.name.is_empty() || self.name.contains('/') {
             bail!("name `{}` must be non-empty and contain no `/`", self.name);
         }
-        let facts =
-            RunFacts { num_envs: self.rl.rollout.num_envs, eval_tasks: &self.eval.tasks, eval_episodes: self.eval.episodes, pretrain: self.pretrain.is_some() };
+        let facts = RunFacts {
+            num_envs: self.rl.rollout.num_envs,
+            eval_tasks: &self.eval.tasks,
+            eval_episodes: self.eval.episodes,
+            pretrain: self.pretrain.is_some(),
+            replan_steps: self.rl.rollout.replan_steps,
+        };
         self.env.validate(&facts)?;
         if let Some(p) = &self.pretrain {
             p.validate()?;
