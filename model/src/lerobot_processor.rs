@@ -32,9 +32,13 @@ fn stats_tensors(prefix: &str, s: &Stats, out: &mut Vec<(String, Vec<f32>)>) {
         out.push((format!("{prefix}.q01"), lo.clone()));
         out.push((format!("{prefix}.q99"), hi.clone()));
     }
+    if let (Some(lo), Some(hi)) = (&s.min, &s.max) {
+        out.push((format!("{prefix}.min"), lo.clone()));
+        out.push((format!("{prefix}.max"), hi.clone()));
+    }
 }
 
-/// The normaliser's state file: `observation.state.{mean,std,q01,q99}` and `action.…`, f32.
+/// The normaliser's state file: `observation.state.{mean,std,q01,q99,min,max}` (those it has) and `action.…`, f32.
 fn write_stats(path: &Path, stats: &NormStats) -> Result<()> {
     let mut named = Vec::new();
     stats_tensors("observation.state", &stats.state, &mut named);
@@ -67,7 +71,11 @@ pub fn write(dir: &Path, cfg: &Pi0Config, stats: &NormStats, mode: NormMode, del
     }
     features.insert("observation.state".into(), json!({"type": "STATE", "shape": [cfg.state_dim]}));
     features.insert("action".into(), json!({"type": "ACTION", "shape": [cfg.action_dim]}));
-    let norm = if mode == NormMode::Quantile { "QUANTILES" } else { "MEAN_STD" };
+    let norm = match mode {
+        NormMode::Quantile => "QUANTILES",
+        NormMode::MinMax => "MIN_MAX",
+        NormMode::Zscore => "MEAN_STD",
+    };
     let norm_map = json!({"VISUAL": "IDENTITY", "STATE": norm, "ACTION": norm});
     let device = json!({"registry_name": "device_processor", "config": {"device": "cpu", "float_dtype": null}});
     let tokenizer = json!({"registry_name": "tokenizer_processor", "config": {"max_length": cfg.max_token_len, "task_key": "task", "padding_side": "right", "padding": "max_length", "truncation": true, "tokenizer_name": "google/paligemma-3b-pt-224"}});

@@ -3,7 +3,9 @@
 //!
 //! Applied exactly as openpi's `transforms.Normalize` / `Unnormalize` do:
 //! - z-score (π0): `(x − mean)/(std + 1e-6)` in, `x·(std + 1e-6) + mean` out;
-//! - quantile (π0.5): `(x − q01)/(q99 − q01 + 1e-6)·2 − 1` in, the inverse out.
+//! - quantile (π0.5): `(x − q01)/(q99 − q01 + 1e-6)·2 − 1` in, the inverse out;
+//! - min-max (DPPO's Robomimic wrapper, `robomimic_lowdim.py`): `2·((x − min)/(max − min + 1e-6) − 0.5)` in,
+//!   `(y + 1)/2·(max − min) + min` out (DPPO's inverse has no 1e-6); a zero-range dimension maps to −1.
 //!
 //! Stats *longer* than the value are cut to its width when normalising (old openpi stats were computed on the
 //! state padded to 32 dims); when unnormalising a value wider than the stats, the extra dims are treated as
@@ -21,6 +23,11 @@ pub struct Stats {
     pub q01: Option<Vec<f32>>,
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub q99: Option<Vec<f32>>,
+    /// DPPO's min-max range (`normalization.npz`: obs_min / obs_max, action_min / action_max).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub min: Option<Vec<f32>>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max: Option<Vec<f32>>,
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -43,6 +50,8 @@ pub enum NormMode {
     #[default]
     Zscore,
     Quantile,
+    /// DPPO's min-max scaling to [−1, 1] (the Robomimic state policies).
+    MinMax,
 }
 
 impl NormMode {
@@ -59,13 +68,45 @@ impl NormMode {
         match self {
             NormMode::Zscore => "zscore",
             NormMode::Quantile => "quantile",
+            NormMode::MinMax => "min_max",
         }
     }
 }
 
 impl Stats {
     pub fn neutral(dim: usize) -> Self {
-        Self { mean: vec![0.0; dim], std: vec![1.0; dim], q01: Some(vec![-1.0; dim]), q99: Some(vec![1.0; dim]) }
+        Self { mean: vec![0.0; dim], std: vec![1.0; dim], q01: Some(vec![-1.0; dim]), q99: Some(vec![1.0; dim]), min: None, max: None }
+    }
+
+    /// DPPO's statistics of a data set's rows: min and max per dimension, started from 0 as its processing script
+    /// does (so every range holds 0), with the mean and std beside them.
+    pub fn min_max_of(rows: &[&[f32]], dim: usize) -> Self {
+        let mut lo = vec![0f32; dim];
+        let mut hi = vec![0f32; dim];
+        let mut sum = vec![0f64; dim];
+        let mut sq = vec![0f64; dim];
+        for r in rows {
+            for (i, &x) in r.iter().take(dim).enumerate() {
+                lo[i] = lo[i].min(x);
+                hi[i] = hi[i].max(x);
+                sum[i] += x as f64;
+                sq[i] += (x as f64) * (x as f64);
+            }
+        }
+        let n = rows.len().max(1) as f64;
+        let mean: Vec<f32> = sum.iter().map(|s| (s / n) as f32).collect();
+        let std = sq.iter().zip(&sum).map(|(q, s)| ((q / n - (s / n).powi(2)).max(0.0)).sqrt() as f32).collect();
+        Self { mean, std, q01: None, q99: None, min: Some(lo), max: Some(hi) }
+    }
+
+    fn min_max(&self) -> Result<(&[f32], &[f32])> {
+        match (&self.min, &self.max) {
+            (Some(lo), Some(hi)) if lo.len() == self.dim() && hi.len() == self.dim() => Ok((lo, hi)),
+            (Some(_), Some(_)) => Err(Error::Input(format!("norm stats: min/max do not have the {} dims of mean/std", self.dim()))),
+            _ => Err(Error::Input(
+                "norm stats have no min/max, which min-max normalisation (DPPO's, the Robomimic state policies) needs: take them from DPPO's normalization.npz or the demonstrations".into(),
+            )),
+        }
     }
     pub fn dim(&self) -> usize {
         self.mean.len()
@@ -96,6 +137,10 @@ impl Stats {
                 let (lo, hi) = self.quantiles()?;
                 x.iter().enumerate().map(|(i, &v)| (v - lo[i]) / (hi[i] - lo[i] + EPS) * 2.0 - 1.0).collect()
             }
+            NormMode::MinMax => {
+                let (lo, hi) = self.min_max()?;
+                x.iter().enumerate().map(|(i, &v)| 2.0 * ((v - lo[i]) / (hi[i] - lo[i] + EPS) - 0.5)).collect()
+            }
         })
     }
 
@@ -110,7 +155,7 @@ impl Stats {
     }
 
     /// Back from model space: the stats' dims inverted, the dims beyond them as openpi pads (z-score: mean 0,
-    /// std 1; quantile: unchanged).
+    /// std 1; quantile and min-max: unchanged).
     pub fn unnormalize(&self, x: &[f32], mode: NormMode) -> Result<Vec<f32>> {
         let d = self.dim();
         Ok(match mode {
@@ -118,6 +163,10 @@ impl Stats {
             NormMode::Quantile => {
                 let (lo, hi) = self.quantiles()?;
                 x.iter().enumerate().map(|(i, &v)| if i < d { (v + 1.0) / 2.0 * (hi[i] - lo[i] + EPS) + lo[i] } else { v }).collect()
+            }
+            NormMode::MinMax => {
+                let (lo, hi) = self.min_max()?;
+                x.iter().enumerate().map(|(i, &v)| if i < d { (v + 1.0) / 2.0 * (hi[i] - lo[i]) + lo[i] } else { v }).collect()
             }
         })
     }
@@ -139,7 +188,14 @@ impl NormStats {
     fn check_named(&self, path: &Path, names: [&str; 2]) -> Result<()> {
         let bad = |msg: String| Error::Config { path: path.into(), msg };
         for (name, s) in [(names[0], &self.state), (names[1], &self.actions)] {
-            let series = [("mean", Some(&s.mean)), ("std", Some(&s.std)), ("q01", s.q01.as_ref()), ("q99", s.q99.as_ref())];
+            let series = [
+                ("mean", Some(&s.mean)),
+                ("std", Some(&s.std)),
+                ("q01", s.q01.as_ref()),
+                ("q99", s.q99.as_ref()),
+                ("min", s.min.as_ref()),
+                ("max", s.max.as_ref()),
+            ];
             for (key, v) in series.iter().filter_map(|(k, v)| Some((k, (*v)?))) {
                 if v.len() != s.mean.len() {
                     return Err(bad(format!("{name}.{key} has {} values, {name}.mean {}", v.len(), s.mean.len())));
@@ -151,9 +207,11 @@ impl NormStats {
             if let Some((i, x)) = s.std.iter().enumerate().find(|(_, x)| **x < 0.0) {
                 return Err(bad(format!("{name}.std[{i}] = {x} is negative")));
             }
-            if let (Some(lo), Some(hi)) = (&s.q01, &s.q99) {
-                if let Some(i) = (0..lo.len()).find(|&i| lo[i] > hi[i]) {
-                    return Err(bad(format!("{name}.q01[{i}] = {} is above {name}.q99[{i}] = {}", lo[i], hi[i])));
+            for (l, h, lo, hi) in [("q01", "q99", &s.q01, &s.q99), ("min", "max", &s.min, &s.max)] {
+                if let (Some(lo), Some(hi)) = (lo, hi) {
+                    if let Some(i) = (0..lo.len()).find(|&i| lo[i] > hi[i]) {
+                        return Err(bad(format!("{name}.{l}[{i}] = {} is above {name}.{h}[{i}] = {}", lo[i], hi[i])));
+                    }
                 }
             }
         }
@@ -191,8 +249,17 @@ impl NormStats {
                 std: get("observation.state.std")?,
                 q01: opt("observation.state.q01"),
                 q99: opt("observation.state.q99"),
+                min: opt("observation.state.min"),
+                max: opt("observation.state.max"),
             },
-            actions: Stats { mean: get("action.mean")?, std: get("action.std")?, q01: opt("action.q01"), q99: opt("action.q99") },
+            actions: Stats {
+                mean: get("action.mean")?,
+                std: get("action.std")?,
+                q01: opt("action.q01"),
+                q99: opt("action.q99"),
+                min: opt("action.min"),
+                max: opt("action.max"),
+            },
         };
         s.check_named(path, ["observation.state", "action"])?;
         Ok(s)

@@ -60,8 +60,12 @@ pub trait FlowPolicy: Send + Sync {
     fn action_horizon(&self) -> usize;
     /// A: the (padded) action width of the model.
     fn action_dim(&self) -> usize;
-    /// Width of `Velocity::action_hidden` (the critic's and the noise head's input).
+    /// Width of `Velocity::action_hidden` (the noise head's input, and by default the critic's).
     fn feature_width(&self) -> usize;
+    /// Width of [`FlowPolicy::critic_features`] (the value head's input).
+    fn critic_width(&self) -> usize {
+        self.feature_width()
+    }
     /// (camera slots, image side) of the observations it takes; the built-in task renders to them.
     fn cameras(&self) -> (usize, usize);
     /// The conditioning of a batch of pre-processed observations, with θ's graph.

@@ -83,7 +83,7 @@ fn stats(rows: impl Iterator<Item = Vec<f32>>, dim: usize) -> Stats {
         q01.push(quantile(0.01));
         q99.push(quantile(0.99));
     }
-    Stats { mean, std, q01: Some(q01), q99: Some(q99) }
+    Stats { mean, std, q01: Some(q01), q99: Some(q99), min: None, max: None }
 }
 
 pub fn norm_stats_from_demos(demos: &[DemoSample], state_dim: usize, action_dim: usize) -> NormStats {

@@ -125,7 +125,7 @@ impl Trainer {
         let reference = arch.build(&reference_params, device)?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
         let width = model.feature_width();
-        let value_head = ValueHead::new(width, &cfg.critic.hidden, &mut rng, device)?;
+        let value_head = ValueHead::new(model.critic_width(), &cfg.critic.hidden, &mut rng, device)?;
         let noise_head = if objective(cfg.algorithm).needs_noise_head() {
             Some(NoiseHead::new(width, model.action_dim(), cfg.pi_rl.noise_std_range, &mut rng, device)?)
         } else {

@@ -368,8 +368,8 @@ fn delta_actions_follow_openpi_pi0_libero_on_real_libero() {
     std::fs::remove_file(ck.join("robofft_io.json")).unwrap();
     std::fs::remove_dir_all(ck.join("assets")).unwrap();
     let stats = NormStats {
-        state: Stats { mean: vec![0.0; 8], std: vec![1.0; 8], q01: None, q99: None },
-        actions: Stats { mean: vec![0.01, -0.02, 0.03, 0.0, 0.0, 0.0, 0.0, 0.0], std: vec![0.5; 8], q01: None, q99: None },
+        state: Stats { mean: vec![0.0; 8], std: vec![1.0; 8], q01: None, q99: None, min: None, max: None },
+        actions: Stats { mean: vec![0.01, -0.02, 0.03, 0.0, 0.0, 0.0, 0.0, 0.0], std: vec![0.5; 8], q01: None, q99: None, min: None, max: None },
     };
     std::fs::create_dir_all(ck.join("physical-intelligence/libero")).unwrap();
     stats.to_openpi_json(&ck.join("physical-intelligence/libero/norm_stats.json")).unwrap();

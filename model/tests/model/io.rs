@@ -45,13 +45,14 @@ fn image_preprocessing() -> R<()> {
 
 #[test]
 fn norm_stats_and_absolute_actions() -> R<()> {
-    let s = Stats { mean: vec![1.0, -2.0], std: vec![2.0, 0.5], q01: None, q99: None };
+    let s = Stats { mean: vec![1.0, -2.0], std: vec![2.0, 0.5], q01: None, q99: None, min: None, max: None };
     let z = s.normalize_padded(&[3.0, -1.0], 4, NormMode::Zscore)?;
     assert!((z[0] - 2.0 / (2.0 + 1e-6)).abs() < 1e-6 && (z[1] - 1.0 / (0.5 + 1e-6)).abs() < 1e-6 && z[2] == 0.0 && z[3] == 0.0);
     let back = s.unnormalize(&z[..2], NormMode::Zscore)?;
     assert!((back[0] - 3.0).abs() < 1e-5 && (back[1] + 1.0).abs() < 1e-5);
     // openpi's rules: stats longer than the value are cut to it (32-wide stats of an 8-D LIBERO state)…
-    let wide = Stats { mean: (0..32).map(|i| i as f32).collect(), std: vec![2.0; 32], q01: Some(vec![-4.0; 32]), q99: Some(vec![4.0; 32]) };
+    let wide =
+        Stats { mean: (0..32).map(|i| i as f32).collect(), std: vec![2.0; 32], q01: Some(vec![-4.0; 32]), q99: Some(vec![4.0; 32]), min: None, max: None };
     let z = wide.normalize_padded(&[1.0; 8], 32, NormMode::Zscore)?;
     assert_eq!(z.len(), 32);
     for (i, v) in z.iter().enumerate() {
@@ -60,7 +61,7 @@ fn norm_stats_and_absolute_actions() -> R<()> {
     }
     // … and a value wider than the stats unnormalises its extra dims as mean 0 / std 1 (z-score) or
     // unchanged (quantile).
-    let narrow = Stats { mean: vec![1.0; 2], std: vec![3.0; 2], q01: Some(vec![0.0; 2]), q99: Some(vec![10.0; 2]) };
+    let narrow = Stats { mean: vec![1.0; 2], std: vec![3.0; 2], q01: Some(vec![0.0; 2]), q99: Some(vec![10.0; 2]), min: None, max: None };
     let u = narrow.unnormalize(&[1.0, -1.0, 0.5, 2.0], NormMode::Zscore)?;
     let (x, y) = (1.0f32, -1.0f32);
     assert_eq!(u, vec![x * (3.0 + 1e-6) + 1.0, y * (3.0 + 1e-6) + 1.0, 0.5 * (1.0 + 1e-6), 2.0 * (1.0 + 1e-6)]);
@@ -93,6 +94,36 @@ fn norm_stats_and_absolute_actions() -> R<()> {
     candle_core::safetensors::save(&m, &lp)?;
     let l = NormStats::from_lerobot_safetensors(&lp)?;
     assert_eq!((l.state.mean.clone(), l.actions.std.clone()), (vec![1.0, 2.0], vec![6.0]));
+    Ok(())
+}
+
+/// DPPO's min-max scaling (env/gym_utils/wrapper/robomimic_lowdim.py): `2·((x − min)/(max − min + 1e-6) − 0.5)`
+/// in, `(y + 1)/2·(max − min) + min` out; ranges started at 0 by the processing script; a zero-range dim → −1.
+/// Tolerance 1e-6: f32 rounding of values of order 1.
+#[test]
+fn min_max_normalisation_is_dppos() -> R<()> {
+    let rows: Vec<&[f32]> = vec![&[0.5, -2.0, 3.0], &[1.5, -1.0, 3.0]];
+    let s = Stats::min_max_of(&rows, 3);
+    assert_eq!((s.min.clone().unwrap(), s.max.clone().unwrap()), (vec![0.0, -2.0, 0.0], vec![1.5, 0.0, 3.0]), "ranges always hold 0");
+    let y = s.normalize(&[0.75, -1.0, 3.0], NormMode::MinMax)?;
+    let want = [2.0 * (0.75 / (1.5 + 1e-6) - 0.5), 2.0 * (1.0 / (2.0 + 1e-6) - 0.5), 2.0 * (3.0 / (3.0 + 1e-6) - 0.5)];
+    for (g, w) in y.iter().zip(want) {
+        assert!((g - w).abs() < 1e-6, "{y:?} vs {want:?}");
+    }
+    let back = s.unnormalize(&[y[0], y[1], y[2], 0.3], NormMode::MinMax)?;
+    assert!((back[0] - 0.75).abs() < 1e-5 && (back[1] + 1.0).abs() < 1e-5 && (back[2] - 3.0).abs() < 1e-5 && back[3] == 0.3, "{back:?}");
+    let flat = Stats::min_max_of(&[&[0.0f32][..]], 1);
+    assert_eq!(flat.normalize(&[0.0], NormMode::MinMax)?, vec![-1.0], "a zero-range dimension maps to −1");
+    let e = Stats::neutral(3).normalize(&[0.0; 3], NormMode::MinMax).unwrap_err().to_string();
+    assert!(e.contains("no min/max"), "{e}");
+    // Checked like the other series, and carried through openpi's JSON.
+    let bad = NormStats { state: Stats { min: Some(vec![2.0, -2.0, 0.0]), ..s.clone() }, actions: Stats::neutral(1) };
+    let dir = tempfile::tempdir()?;
+    let e = bad.to_openpi_json(&dir.path().join("n.json")).unwrap_err().to_string();
+    assert!(e.contains("state.min[0] = 2 is above state.max[0] = 1.5"), "{e}");
+    let good = NormStats { state: s, actions: Stats::neutral(1) };
+    good.to_openpi_json(&dir.path().join("n.json"))?;
+    assert_eq!(NormStats::from_openpi_json(&dir.path().join("n.json"))?, good);
     Ok(())
 }
 

@@ -7,6 +7,7 @@
 mod algorithms;
 mod arena;
 mod common;
+mod flow_mlp;
 mod grpo;
 mod inputs;
 mod loaded_policy;

@@ -1,0 +1,126 @@
+//! ReinFlow's Robomimic FlowMLP (`policies/flow_mlp.rs`): gradients of every block against finite differences,
+//! the network's size at ReinFlow's settings, its time features and activation, and the flow convention.
+
+use super::common::*;
+use robofft_rl::policies::flow_mlp::{mish, sinusoidal, Activation, FlowMlpConfig, FlowMlpPolicy};
+
+fn state_obs(b: usize, d: usize, seed: u64) -> R<Observation> {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    Ok(Observation {
+        images: Tensor::zeros((b, 0, 3, 0, 0), DType::F32, &dev())?,
+        image_masks: vec![vec![]; b],
+        tokens: Tensor::zeros((b, 0), DType::U32, &dev())?,
+        token_masks: vec![vec![]; b],
+        state: gaussian(&mut rng, &[b, d], &dev())?.tanh()?,
+    })
+}
+
+/// d(Σ w ⊙ flow-matching error)/dθ by backprop against central differences (ε = 1e-2 in f32, tolerance 2 %
+/// of the larger magnitude, floored at 0.1: f32 rounding of a loss of order 10 over a step of 1e-2), for three
+/// elements of every weight and bias: both time-embedding layers, the input layer, both layers of each residual
+/// block and the read-out. Mish everywhere (smooth; ReLU's kink would make differences meaningless at 0).
+#[test]
+fn flow_mlp_gradient_matches_finite_differences() -> R<()> {
+    let cfg = FlowMlpConfig { obs_dim: 5, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 2, activation: Activation::Mish };
+    let mut params = cfg.random_params(5, &dev())?;
+    let vars = params.make_trainable(|_| true)?;
+    let o = state_obs(3, 5, 4)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(6);
+    let (h, a) = (cfg.action_horizon, cfg.action_dim);
+    let actions = gaussian(&mut rng, &[3, h, a], &dev())?.tanh()?;
+    let noise = gaussian(&mut rng, &[6, h, a], &dev())?;
+    let t = [0.1f32, 0.35, 0.5, 0.62, 0.8, 1.0];
+    let w = gaussian(&mut rng, &[h, a], &dev())?;
+    let loss = |p: &Params| -> R<Tensor> {
+        let m = FlowMlpPolicy::new(&cfg, p, &dev())?;
+        let c = m.condition(&o)?;
+        Ok(m.flow_matching_error(&c, &o.state, &actions, &t, &noise)?.broadcast_mul(&w)?.sum_all()?)
+    };
+    let grads = loss(&params)?.backward()?;
+    let mut checked = 0;
+    for (name, v) in &vars {
+        let g = grads.get(v).ok_or_else(|| format!("no gradient for {name}"))?.flatten_all()?.to_vec1::<f32>()?;
+        let n = g.len();
+        for &i in &[0, n / 2, n - 1] {
+            let eps = 1e-2f32;
+            let orig = v.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            let at = |d: f32| -> R<f64> {
+                let mut x = orig.clone();
+                x[i] += d;
+                v.set(&Tensor::from_vec(x, v.dims(), &dev())?)?;
+                Ok(loss(&params)?.to_scalar::<f32>()? as f64)
+            };
+            let fd = (at(eps)? - at(-eps)?) / (2.0 * eps as f64);
+            v.set(&Tensor::from_vec(orig, v.dims(), &dev())?)?;
+            let tol = 2e-2 * fd.abs().max(g[i].abs() as f64).max(1e-1);
+            assert!((fd - g[i] as f64).abs() < tol, "{name}[{i}]: backprop {} vs finite differences {fd}", g[i]);
+            checked += 1;
+        }
+    }
+    assert_eq!(checked, 3 * 2 * (2 + 1 + 2 * 2 + 1), "every layer's weight and bias checked");
+    Ok(())
+}
+
+/// ReinFlow's Lift network: [1024]×3 residual is ONE pre-activation block (DPPO's ResidualMLP uses dim_list[1]
+/// and len − 3 hidden layers), so 2 time layers + input + 2 block layers + read-out; the count by hand:
+/// time 32·64+64 + 64·32+32, input (28+32+19)·1024+1024, block 2·(1024²+1024), read-out 1024·28+28.
+#[test]
+fn reinflows_lift_network_has_its_size_and_time_features() -> R<()> {
+    let cfg = FlowMlpConfig::reinflow(19, 4, 7);
+    let params = cfg.random_params(0, &dev())?;
+    let total: usize = params.tensors().values().map(|t| t.elem_count()).sum();
+    assert_eq!(total, (32 * 64 + 64 + 64 * 32 + 32) + (79 * 1024 + 1024) + 2 * (1024 * 1024 + 1024) + (1024 * 28 + 28));
+    assert_eq!(params.tensors().len(), 12, "six linear layers");
+    // SinusoidalPosEmb: sin then cos of t·exp(−i·ln 10000/(half − 1)); exact to f32 rounding (1e-6).
+    let e = sinusoidal(&[0.3], 8, &dev())?.flatten_all()?.to_vec1::<f32>()?;
+    for i in 0..4 {
+        let f = (-(i as f64) * (10000f64).ln() / 3.0).exp();
+        assert!((e[i] as f64 - (0.3 * f).sin()).abs() < 1e-6 && (e[4 + i] as f64 - (0.3 * f).cos()).abs() < 1e-6, "{e:?}");
+    }
+    // Mish = x·tanh(ln(1 + eˣ)), finite and exact at large |x| (tolerance: f32 rounding, 1e-6 relative).
+    let xs = [-30.0f32, -2.0, -0.5, 0.0, 0.7, 3.0, 30.0];
+    let m = mish(&Tensor::new(&xs, &dev())?)?.to_vec1::<f32>()?;
+    for (x, y) in xs.iter().zip(m) {
+        let want = (*x as f64) * ((*x as f64).exp().ln_1p()).tanh();
+        assert!((y as f64 - want).abs() <= 1e-6 * want.abs().max(1.0), "mish({x}) = {y}, want {want}");
+    }
+    Ok(())
+}
+
+/// robofft samples from t = 1 down to 0 with v = ε − a; ReinFlow integrates its network from t = 0 up to 1 with
+/// v = a − ε. The policy's velocity at robofft's t is minus the network's at ReinFlow's 1 − t, and a K-step ODE
+/// sample is ReinFlow's Euler chain x ← x + net(x, k/K)/K, k = 0..K−1 (its corrected grid), then clamped to
+/// [−1, 1]. Tolerance 1e-6: the same f32 ops in another order.
+#[test]
+fn the_flow_is_reinflows_under_t_to_one_minus_t_and_samples_stay_in_range() -> R<()> {
+    let cfg = FlowMlpConfig { obs_dim: 4, action_horizon: 2, action_dim: 3, time_dim: 8, width: 12, blocks: 1, activation: Activation::Relu };
+    let params = cfg.random_params(1, &dev())?;
+    let m = FlowMlpPolicy::new(&cfg, &params, &dev())?;
+    let o = state_obs(2, 4, 2)?;
+    let c = m.condition(&o)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    let x = gaussian(&mut rng, &[2, 2, 3], &dev())?;
+    let close = |a: &Tensor, b: &Tensor| -> R<f32> { Ok((a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?) };
+    let ours = m.velocity(&c, &o.state, &x, &[0.25, 0.7])?.velocity;
+    let (net, _) = m.reinflow_velocity(&o.state, &x, &[0.75, 0.3])?;
+    assert!(close(&ours, &net.neg()?)? < 1e-6, "v(t) = −net(1 − t)");
+    let (wrong, _) = m.reinflow_velocity(&o.state, &x, &[0.25, 0.7])?;
+    assert!(close(&ours, &wrong.neg()?)? > 1e-3, "the time enters: net(t) is another velocity");
+    // Four ODE steps against ReinFlow's chain, from a noise large enough that the clamp acts.
+    let x0 = (x * 3.0)?;
+    let sampled = m.sample(&c, &o.state, &x0, robofft_model::flow::Sampler::Ode { steps: 4 }, &mut rng)?;
+    let mut chain = x0.clone();
+    for k in 0..4 {
+        let (v, _) = m.reinflow_velocity(&o.state, &chain, &[k as f32 / 4.0; 2])?;
+        chain = (chain + (v * 0.25)?)?;
+    }
+    let chain = chain.clamp(-1.0, 1.0)?;
+    assert!(close(&sampled, &chain)? < 1e-6, "robofft's ODE sample is ReinFlow's Euler chain");
+    let s = sampled.flatten_all()?.to_vec1::<f32>()?;
+    assert!(s.iter().all(|v| (-1.0..=1.0).contains(v)) && s.iter().any(|v| v.abs() == 1.0), "clamped to the normalised range: {s:?}");
+    // The critic reads the state itself; the noise head [time embedding, state] per action step.
+    assert_eq!(m.critic_features(&c, &o.state)?.flatten_all()?.to_vec1::<f32>()?, o.state.flatten_all()?.to_vec1::<f32>()?);
+    let hid = m.velocity(&c, &o.state, &x0, &[0.5, 0.5])?.action_hidden;
+    assert_eq!(hid.dims(), &[2, 2, 8 + 4]);
+    Ok(())
+}
