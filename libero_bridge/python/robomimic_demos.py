@@ -27,8 +27,8 @@ Layouts (both written from the same recorded arrays; readers return the same dic
             obs/<key> and next_obs/<key> [T, d] for DPPO's low-dim keys ("object" in robosuite 1.4.1's layout)
             plus robot<r>_joint_pos, robot<r>_joint_vel, robot<r>_gripper_qvel.
 
-Functions: record_demos, demo_arrays, write_dppo, read_dppo, write_robomimic_hdf5, read_robomimic_hdf5,
-hdf5_to_dppo. Run with the venv's python: `python robomimic_demos.py TASK N OUT_DIR [--seed S] [--p-bad P]
+Functions: record_demos, demo_arrays, write_dppo, write_robomimic_hdf5, hdf5_to_dppo; the readers of both layouts
+are the simulator module's (robomimic_sim.read_dppo, read_robomimic_hdf5, read_dataset), which robofft calls. Run with the venv's python: `python robomimic_demos.py TASK N OUT_DIR [--seed S] [--p-bad P]
 [--sigma S]` writes both layouts.
 """
 
@@ -401,10 +401,6 @@ def _scale(x, lo, hi):
     return 2 * (x - lo) / (hi - lo + 1e-6) - 1
 
 
-def _unscale(y, lo, hi):
-    return (y + 1) / 2 * (hi - lo + 1e-6) + lo
-
-
 def write_dppo(out_dir, arrays, normalize=True):
     """train.npz (+ normalization.npz when normalize, DPPO's --normalize) from demo_arrays-style raw arrays."""
     os.makedirs(out_dir, exist_ok=True)
@@ -422,24 +418,6 @@ def write_dppo(out_dir, arrays, normalize=True):
         terminals=np.zeros(len(states), dtype=bool),
         traj_lengths=np.asarray(arrays["traj_lengths"]),
     )
-
-
-def read_dppo(out_dir, normalized=None):
-    """train.npz as raw arrays (the keys of demo_arrays). `normalized` None: the states are scaled exactly when a
-    normalization.npz lies beside (DPPO writes one only with --normalize); they are then unscaled with it, and
-    the min/max come back too under "normalization"."""
-    with np.load(os.path.join(out_dir, "train.npz")) as f:
-        out = {k: f[k] for k in ("states", "actions", "rewards", "terminals", "traj_lengths")}
-    norm_path = os.path.join(out_dir, "normalization.npz")
-    if normalized is None:
-        normalized = os.path.exists(norm_path)
-    if normalized:
-        with np.load(norm_path) as f:
-            norm = {k: f[k] for k in ("obs_min", "obs_max", "action_min", "action_max")}
-        out["states"] = _unscale(out["states"], norm["obs_min"], norm["obs_max"])
-        out["actions"] = _unscale(out["actions"], norm["action_min"], norm["action_max"])
-        out["normalization"] = norm
-    return out
 
 
 # ---- robomimic layout -------------------------------------------------------------------------------------------
@@ -470,41 +448,9 @@ def write_robomimic_hdf5(path, task, demos, model_xml=True):
         data.attrs["env_args"] = rs.env_args_json(task)
 
 
-def read_robomimic_hdf5(path, low_dim_keys=None):
-    """A robomimic low-dim HDF5 as DPPO's raw arrays (the keys of demo_arrays), the way DPPO's
-    process_robomimic_dataset.py reads it: demos in numeric order, lengths from num_samples, states the hstack
-    of the low-dim keys (default: DPPO's, with robot1's when the file's env is TwoArmTransport). Also returns
-    "env_args" (the parsed JSON)."""
-    import h5py
-
-    with h5py.File(path, "r") as f:
-        env_args = json.loads(f["data"].attrs["env_args"])
-        if low_dim_keys is None:
-            task = next((t for t, s in rs.TASKS.items() if s["env_name"] == env_args["env_name"]), None)
-            if task is None:
-                raise ValueError(f"{path}: env {env_args['env_name']!r} is none of {sorted(rs.TASKS)}; pass low_dim_keys")
-            low_dim_keys = rs.TASKS[task]["low_dim_keys"]
-        demos = sorted(f["data"].keys(), key=lambda name: int(name[5:]))
-        states, actions, rewards, lengths = [], [], [], []
-        for name in demos:
-            g = f["data"][name]
-            lengths.append(int(g.attrs["num_samples"]))
-            states.append(np.hstack([g[f"obs/{k}"][()] for k in low_dim_keys]))
-            actions.append(g["actions"][()])
-            rewards.append(g["rewards"][()])
-    return {
-        "states": np.concatenate(states),
-        "actions": np.concatenate(actions),
-        "rewards": np.concatenate(rewards).astype(np.float64),
-        "terminals": np.zeros(sum(lengths), dtype=bool),
-        "traj_lengths": np.array(lengths, dtype=np.int64),
-        "env_args": env_args,
-    }
-
-
 def hdf5_to_dppo(path, out_dir, normalize=True):
     """DPPO's process_robomimic_dataset.py (val_split 0): robomimic HDF5 -> train.npz + normalization.npz."""
-    arrays = read_robomimic_hdf5(path)
+    arrays = rs.read_robomimic_hdf5(path)
     write_dppo(out_dir, arrays, normalize=normalize)
     return arrays
 

@@ -418,6 +418,115 @@ def process_info():
     }
 
 
+# ---- datasets: the two layouts users hold (robomimic_demos.py writes both) ------------------------------------
+
+def _unscale(y, lo, hi):
+    return (y + 1) / 2 * (hi - lo + 1e-6) + lo
+
+
+def read_dppo(out_dir, normalized=None):
+    """train.npz as raw arrays (the keys of demo_arrays). `normalized` None: the states are scaled exactly when a
+    normalization.npz lies beside (DPPO writes one only with --normalize); they are then unscaled with it, and
+    the min/max come back too under "normalization"."""
+    with np.load(os.path.join(out_dir, "train.npz")) as f:
+        out = {k: f[k] for k in ("states", "actions", "rewards", "terminals", "traj_lengths")}
+    norm_path = os.path.join(out_dir, "normalization.npz")
+    if normalized is None:
+        normalized = os.path.exists(norm_path)
+    if normalized:
+        with np.load(norm_path) as f:
+            norm = {k: f[k] for k in ("obs_min", "obs_max", "action_min", "action_max")}
+        out["states"] = _unscale(out["states"], norm["obs_min"], norm["obs_max"])
+        out["actions"] = _unscale(out["actions"], norm["action_min"], norm["action_max"])
+        out["normalization"] = norm
+    return out
+
+
+def read_robomimic_hdf5(path, low_dim_keys=None):
+    """A robomimic low-dim HDF5 as DPPO's raw arrays (the keys of demo_arrays), the way DPPO's
+    process_robomimic_dataset.py reads it: demos in numeric order, lengths from num_samples, states the hstack
+    of the low-dim keys (default: DPPO's, with robot1's when the file's env is TwoArmTransport). Also returns
+    "env_args" (the parsed JSON)."""
+    import h5py
+
+    with h5py.File(path, "r") as f:
+        env_args = json.loads(f["data"].attrs["env_args"])
+        if low_dim_keys is None:
+            task = next((t for t, s in TASKS.items() if s["env_name"] == env_args["env_name"]), None)
+            if task is None:
+                raise ValueError(f"{path}: env {env_args['env_name']!r} is none of {sorted(TASKS)}; pass low_dim_keys")
+            low_dim_keys = TASKS[task]["low_dim_keys"]
+        demos = sorted(f["data"].keys(), key=lambda name: int(name[5:]))
+        states, actions, rewards, lengths = [], [], [], []
+        for name in demos:
+            g = f["data"][name]
+            lengths.append(int(g.attrs["num_samples"]))
+            states.append(np.hstack([g[f"obs/{k}"][()] for k in low_dim_keys]))
+            actions.append(g["actions"][()])
+            rewards.append(g["rewards"][()])
+    return {
+        "states": np.concatenate(states),
+        "actions": np.concatenate(actions),
+        "rewards": np.concatenate(rewards).astype(np.float64),
+        "terminals": np.zeros(sum(lengths), dtype=bool),
+        "traj_lengths": np.array(lengths, dtype=np.int64),
+        "env_args": env_args,
+    }
+
+
+def read_dataset(path, task):
+    """A demonstration set of `task` for robofft's behaviour cloning: DPPO's layout (a directory with train.npz, and
+    normalization.npz when its states are scaled) or robomimic's low-dim HDF5 (a file). Returns {"layout": "dppo" |
+    "robomimic", "n", "obs_dim", "action_dim", "traj_lengths": [int], "normalization": {obs_min, obs_max,
+    action_min, action_max} (DPPO's file, when there is one) or None, "_blob": [states, actions] as little-endian
+    float64 bytes, raw (unscaled) values, row-major [n, obs_dim] and [n, action_dim]}. Every problem is a
+    ValueError naming the file and the value: an unknown task, a missing or unreadable file, a width that is not
+    the task's, lengths that do not add up, a non-finite number."""
+    spec = task_spec(task)
+    if not isinstance(path, str) or not path:
+        raise ValueError(f"the dataset path must be a non-empty string, not {path!r}")
+    if os.path.isdir(path):
+        if not os.path.isfile(os.path.join(path, "train.npz")):
+            raise ValueError(f"{path} is a directory without train.npz (DPPO's layout: train.npz [+ normalization.npz])")
+        layout, where = "dppo", os.path.join(path, "train.npz")
+        try:
+            arrays = read_dppo(path)
+        except (OSError, KeyError, ValueError) as e:
+            raise ValueError(f"{where}: not DPPO's layout (states, actions, rewards, terminals, traj_lengths): {e}") from None
+    elif os.path.isfile(path):
+        layout, where = "robomimic", path
+        try:
+            import h5py  # noqa: F401
+
+            arrays = read_robomimic_hdf5(path, spec["low_dim_keys"])
+        except (OSError, KeyError, ValueError, TypeError) as e:
+            raise ValueError(f"{path}: not a robomimic low-dim HDF5 with {task}'s keys {spec['low_dim_keys']} (data/demo_N/obs/<key>, actions): {e}") from None
+        env_name = arrays.get("env_args", {}).get("env_name")
+        if env_name is not None and env_name != spec["env_name"]:
+            raise ValueError(f"{path} was recorded on robosuite's {env_name}, task {task!r} is {spec['env_name']}")
+    else:
+        raise ValueError(f"dataset {path} does not exist (give DPPO's directory with train.npz, or a robomimic .hdf5 file)")
+    states, actions = np.asarray(arrays["states"], dtype=np.float64), np.asarray(arrays["actions"], dtype=np.float64)
+    lengths = [int(x) for x in np.asarray(arrays["traj_lengths"]).reshape(-1)]
+    for name, a, want in (("states", states, spec["obs_dim"]), ("actions", actions, spec["action_dim"])):
+        if a.ndim != 2 or a.shape[1] != want:
+            raise ValueError(f"{where}: {name} are {list(a.shape)} wide, Robomimic {task} has {want} (a dataset of another task?)")
+        if not np.all(np.isfinite(a)):
+            raise ValueError(f"{where}: {name} hold a non-finite number")
+    if states.shape[0] != actions.shape[0] or sum(lengths) != states.shape[0] or any(n <= 0 for n in lengths):
+        raise ValueError(f"{where}: {states.shape[0]} states, {actions.shape[0]} actions and trajectory lengths summing to {sum(lengths)} disagree")
+    norm = arrays.get("normalization")
+    return {
+        "layout": layout,
+        "n": int(states.shape[0]),
+        "obs_dim": spec["obs_dim"],
+        "action_dim": spec["action_dim"],
+        "traj_lengths": lengths,
+        "normalization": None if norm is None else {k: np.asarray(v, dtype=np.float64).tolist() for k, v in norm.items()},
+        "_blob": [states.astype("<f8").tobytes(), actions.astype("<f8").tobytes()],
+    }
+
+
 def env_args(task):
     """robomimic's env metadata for `task` (what its HDF5 files hold in data.attrs["env_args"])."""
     import robosuite

@@ -515,3 +515,68 @@ pub fn evaluate_robomimic(env: &mut RobomimicEnv, actor: &mut dyn Actor, p: &Eva
         eval_s: t0.elapsed().as_secs_f64(),
     })
 }
+
+/// A demonstration set of a Robomimic task, raw (robosuite's units), as `robomimic_sim.read_dataset` read it.
+#[derive(Debug, Clone)]
+pub struct Dataset {
+    /// "dppo" (train.npz [+ normalization.npz]) or "robomimic" (low-dim HDF5).
+    pub layout: String,
+    /// [n][obs_dim] and [n][action_dim], trajectories back to back.
+    pub states: Vec<Vec<f32>>,
+    pub actions: Vec<Vec<f32>>,
+    pub traj_lengths: Vec<usize>,
+    /// DPPO's normalization.npz, when the set came with one: (obs_min, obs_max, action_min, action_max).
+    pub normalization: Option<[Vec<f32>; 4]>,
+}
+
+impl Dataset {
+    /// The (first index, length) of each trajectory.
+    pub fn trajectories(&self) -> impl Iterator<Item = (usize, usize)> + '_ {
+        self.traj_lengths.iter().scan(0, |start, &n| {
+            let s = *start;
+            *start += n;
+            Some((s, n))
+        })
+    }
+}
+
+/// Reads `path` (DPPO's directory or robomimic's HDF5) for `task` in a worker of the Robomimic venv (h5py and
+/// numpy are there; `worker_exe` serves it, default this executable); no simulator is built. Every problem — a
+/// missing file, another layout, a width that is not the task's — is an error naming the file and the value.
+pub fn read_dataset(path: &Path, task: Task, venv: Option<&Path>, worker_exe: Option<&Path>) -> Result<Dataset> {
+    let venv = robomimic_venv(venv)?;
+    let exe = match worker_exe {
+        Some(p) => p.to_path_buf(),
+        None => std::env::current_exe().context("locating the robofft executable for the worker")?,
+    };
+    let mut pool = Pool::start(robomimic_sim(exe, &venv, false), 1, Duration::from_secs(300))?;
+    let req = Request::call("read_dataset", vec![json!(path.display().to_string()), json!(task.name())]);
+    let (reply, blob) = pool.call(0, &req, Duration::from_secs(600)).map_err(|e| anyhow::anyhow!("reading the dataset {}: {e}", path.display()))?;
+    let v = reply.value.unwrap_or_default();
+    let n = v["n"].as_u64().context("the dataset reply has no `n`")? as usize;
+    let (od, ad) = (task.obs_dim(), task.action_dim());
+    let sizes: Vec<usize> = reply.arrays.iter().map(|s| s.iter().product()).collect();
+    ensure!(
+        sizes == [n * od * 8, n * ad * 8] && blob.len() == sizes.iter().sum::<usize>(),
+        "the dataset reply's arrays {:?} are not [{n}×{od}, {n}×{ad}] float64",
+        reply.arrays
+    );
+    let floats = |bytes: &[u8], d: usize| -> Vec<Vec<f32>> {
+        let all: Vec<f32> = bytes.chunks_exact(8).map(|b| f64::from_le_bytes(b.try_into().expect("8 bytes")) as f32).collect();
+        all.chunks(d).map(|r| r.to_vec()).collect()
+    };
+    let (s, a) = blob.split_at(sizes[0]);
+    let traj_lengths: Vec<usize> = serde_json::from_value(v["traj_lengths"].clone()).context("the dataset reply's traj_lengths")?;
+    let normalization = match &v["normalization"] {
+        serde_json::Value::Null => None,
+        m => {
+            let get = |k: &str, d: usize| -> Result<Vec<f32>> {
+                let x: Vec<f64> = serde_json::from_value(m[k].clone()).with_context(|| format!("normalization.npz's {k}"))?;
+                ensure!(x.len() == d, "{}: normalization.npz's {k} has {} values, the task's width is {d}", path.display(), x.len());
+                Ok(x.into_iter().map(|x| x as f32).collect())
+            };
+            Some([get("obs_min", od)?, get("obs_max", od)?, get("action_min", ad)?, get("action_max", ad)?])
+        }
+    };
+    Ok(Dataset { layout: v["layout"].as_str().unwrap_or_default().into(), states: floats(s, od), actions: floats(a, ad), traj_lengths, normalization })
+}

@@ -130,6 +130,12 @@ impl Checkpoint {
         if !config_path.is_file() {
             return Err(Error::Config { path: config_path, msg: "missing: a checkpoint directory needs config.json next to model.safetensors".into() });
         }
+        if let Some(family) = crate::flow_mlp::non_pi0_family(dir)? {
+            return Err(Error::Config {
+                path: config_path,
+                msg: format!("this bundle holds a {family}, not π0 / π0.5: this command reads π0 bundles (finetune, eval, info and export read both)"),
+            });
+        }
         let mut config = Pi0Config::from_checkpoint_config(&config_path)?;
         let mut weights_path = dir.join("model.safetensors");
         let mut trained = None;
@@ -296,13 +302,20 @@ pub use crate::owned::remove_dead_temps;
 /// rename). A failure — a full disk — leaves `dir` as it was. An output that holds the weights it is made from
 /// is refused: replacing it would delete them.
 pub fn write_checkpoint_dir(dir: &Path, files: &CheckpointFiles, replace: bool) -> Result<()> {
-    let existing = owned::check_writable(dir, owned::Kind::Checkpoint, replace, "--force", &owned::checkpoint_foreign)?;
     let sources: Vec<&Path> = match &files.weights {
         WeightsOut::Tensors(_) => vec![],
         WeightsOut::Merged { base, .. } => vec![base],
         WeightsOut::Delta { base, .. } => vec![base.weights.as_path()],
     };
-    if let Some(src) = sources.into_iter().find(|s| existing != owned::Existing::Absent && owned::contains(dir, s)) {
+    write_bundle_dir(dir, replace, &sources, &|tmp| write_checkpoint_files(tmp, files))
+}
+
+/// [`write_checkpoint_dir`]'s whole-directory write for any policy bundle: `fill` writes the files into a fresh
+/// marked scratch directory, which then replaces `dir` (a checkpoint robofft wrote, with `replace`) or takes its
+/// place. `sources` are the files the bundle is made from, which `dir` must not hold.
+pub fn write_bundle_dir(dir: &Path, replace: bool, sources: &[&Path], fill: &dyn Fn(&Path) -> Result<()>) -> Result<()> {
+    let existing = owned::check_writable(dir, owned::Kind::Checkpoint, replace, "--force", &owned::checkpoint_foreign)?;
+    if let Some(src) = sources.iter().find(|s| existing != owned::Existing::Absent && owned::contains(dir, s)) {
         return Err(Error::Input(format!("the output {} holds {}, which this checkpoint is made from; write it elsewhere", dir.display(), src.display())));
     }
     let name = dir.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_else(|| "checkpoint".into());
@@ -313,7 +326,7 @@ pub fn write_checkpoint_dir(dir: &Path, files: &CheckpointFiles, replace: bool) 
     // A fresh name made exclusively and marked as scratch from the start: nothing already there is reused or
     // deleted, and a kill leaves a directory a later run can prove is its own.
     let tmp = owned::make_fresh_scratch(parent, &tmp_prefix, false)?;
-    let written = write_checkpoint_files(&tmp, files).and_then(|_| owned::write_marker(&tmp, owned::Kind::Checkpoint));
+    let written = fill(&tmp).and_then(|_| owned::write_marker(&tmp, owned::Kind::Checkpoint));
     if let Err(e) = written {
         let _ = std::fs::remove_dir_all(&tmp);
         return Err(e);

@@ -8,6 +8,7 @@ pub mod config;
 pub mod delta;
 pub mod error;
 pub mod flow;
+pub mod flow_mlp;
 pub mod fsio;
 pub mod gemma;
 pub mod host;

@@ -25,6 +25,16 @@ fn asset_id(dir: &Path, stats: &Path) -> Option<String> {
 /// Reads the checkpoint in `src` and writes it to `out` in `layout`; returns a one-line summary.
 /// `replace`: `--force` (a checkpoint robofft wrote at `out` may be replaced).
 pub fn convert_dir(src: &Path, out: &Path, layout: Layout, dtype: DType, tokenizer: Option<&Path>, replace: bool) -> Result<String> {
+    if robofft_model::flow_mlp::non_pi0_family(src)?.is_some() {
+        // A flow MLP bundle has one layout (canonical names, f32): the copy is checked whole and written anew.
+        anyhow::ensure!(tokenizer.is_none(), "{} holds a flow MLP policy, which reads no prompt: drop --tokenizer", src.display());
+        anyhow::ensure!(dtype == DType::F32, "{} holds a flow MLP policy, written in f32 only (its master weights; 9 MB at ReinFlow's size)", src.display());
+        let b = robofft_model::flow_mlp::FlowMlpBundle::open(src)?;
+        let params = b.load(&Device::Cpu)?;
+        robofft_model::flow_mlp::write_bundle(out, &b.config, params.tensors(), &b.norm, replace)?;
+        let _ = layout;
+        return Ok(format!("flow MLP {:?}, {} tensors", b.config.architecture, params.tensors().len()));
+    }
     let Bundle { checkpoint: ck, conventions } = Bundle::open(src).with_context(|| format!("reading {}", src.display()))?;
     // Streamed from the source file (a run checkpoint: its base, with the trained tensors put in): never the
     // whole model in memory.

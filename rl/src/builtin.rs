@@ -52,7 +52,7 @@ pub fn pretrain_builtin_with_progress(
     let data = collect_demos(&arena, demo, demos, 0, model_cfg.action_horizon, pcfg.seed);
     let demo_norm = || norm_stats_from_demos(&data, data[0].obs.state.len(), 2);
     let start = match init {
-        Some(p) if *p.cfg() == model_cfg => p,
+        Some(p) if p.pi0_cfg().is_ok_and(|c| *c == model_cfg) => p,
         Some(p) => p.transplant(model_cfg.clone(), demo_norm(), pcfg.seed, device)?.0,
         None => LoadedPolicy::random(model_cfg.clone(), pcfg.seed, Some(demo_norm()), device)?,
     };
@@ -77,8 +77,9 @@ pub fn eval_success(model: &dyn FlowPolicy, io: &PolicyIo, episodes: usize, step
 
 /// Runs `cfg.iterations` RL iterations on the arena from `start`; calls `on_iter` after each.
 pub fn finetune_builtin(start: &LoadedPolicy, cfg: RlConfig, device: &Device, mut on_iter: impl FnMut(&Trainer, &Metrics)) -> Result<Trainer> {
-    let mut env = ArenaRun::new(arena_config(start.cfg()), cfg.rollout.num_envs);
-    finetune_policy(start.cfg(), &start.params, &start.io, cfg, &mut env, device, &mut |tr, m, _| {
+    let model_cfg = start.pi0_cfg()?;
+    let mut env = ArenaRun::new(arena_config(model_cfg), cfg.rollout.num_envs);
+    finetune_policy(model_cfg, &start.params, &start.io, cfg, &mut env, device, &mut |tr, m, _| {
         on_iter(tr, m);
         Ok(())
     })

@@ -478,8 +478,21 @@ pub const MOVED_KEYS: &[(&str, &str)] = &[
 
 impl RlConfig {
     /// The names `preset` accepts.
-    pub const PRESETS: [&'static str; 10] =
-        ["robofft", "pi_rl_flow_sde", "pi_rl_flow_noise", "fpo", "drwr", "arena_robofft", "arena_flow_sde", "arena_flow_noise", "arena_fpo", "arena_drwr"];
+    pub const PRESETS: [&'static str; 13] = [
+        "robofft",
+        "pi_rl_flow_sde",
+        "pi_rl_flow_noise",
+        "fpo",
+        "drwr",
+        "arena_robofft",
+        "arena_flow_sde",
+        "arena_flow_noise",
+        "arena_fpo",
+        "arena_drwr",
+        "robomimic_robofft",
+        "robomimic_fpo",
+        "robomimic_drwr",
+    ];
 
     /// The paper's VLA setting (RoboFFT on π0/LIBERO): π_RL's data collection and PPO, with the surrogate
     /// log-prob, KL β = 0.5, clip 0.05/0.05, N_mc = 8.
@@ -626,6 +639,56 @@ impl RlConfig {
         c
     }
 
+    /// RoboFFT-F on Robomimic's state tasks, the paper's settings (its Robomimic table, L945–975): 10 denoising
+    /// steps in rollouts and evaluations, the exploration SDE with a fixed η = 0.25, clip 0.02, α_ratio 2, N_mc 1,
+    /// the surrogate's flow times on the inference grid, log-ratio per action dimension, no KL, γ 0.999,
+    /// λ 0.95, 10 epochs, target KL 1e-2, actor lr 2e-6 and critic lr 1e-3, batch 10 000, every weight trained.
+    /// Chunks of 4 executed actions (DPPO's act_steps; Transport: set replan_steps = 8 and α_ratio = 1). The
+    /// value head reads the state ([256]×3, as ReinFlow's and DPPO's critics), without value clipping and with
+    /// a squared loss (Huber δ above any return): DPPO's reward is 1 at every successful step, so returns reach
+    /// the hundreds. The data collection (envs, episodes per iteration) is this machine's budget, not the paper's
+    /// 50 envs: the configs say what they chose.
+    pub fn robomimic_robofft() -> Self {
+        let mut c = Self::robofft_vla();
+        c.iterations = 20;
+        c.train_scope = TrainScope::Full;
+        c.rollout = RolloutConfig { num_envs: 8, episodes_per_env: 1, sampler: RolloutSampler::Sde { eta: 0.25 }, denoise_steps: 10, replan_steps: 4 };
+        c.surrogate.n_mc = 1;
+        c.surrogate.alpha_ratio = 2.0;
+        c.surrogate.kl_beta = 0.0;
+        c.surrogate.t_sampling = TimeSampling::Grid { steps: 10 };
+        c.ppo = PpoConfig {
+            clip_low: 0.02,
+            clip_high: 0.02,
+            beta_neg: 1.0,
+            update_epochs: 10,
+            minibatch_size: 10_000,
+            micro_batch_size: 2_500,
+            target_kl: Some(1e-2),
+        };
+        c.critic = CriticConfig { gamma: 0.999, gae_lambda: 0.95, hidden: vec![256, 256, 256], value_clip: 1e9, huber_delta: 1e9 };
+        (c.optim.actor_lr, c.optim.value_lr, c.optim.weight_decay) = (2e-6, 1e-3, 0.0);
+        c
+    }
+
+    /// FPO on Robomimic: `robomimic_robofft`'s shared settings with FPO's own — ODE rollouts (no SDE), α = 1,
+    /// N_mc 8.
+    pub fn robomimic_fpo() -> Self {
+        let mut c = Self::robomimic_robofft();
+        c.algorithm = Algorithm::Fpo;
+        c.rollout.sampler = RolloutSampler::Ode;
+        (c.surrogate.alpha_ratio, c.surrogate.n_mc) = (1.0, 8);
+        c
+    }
+
+    /// DRWR on Robomimic: the shared settings, reward-weighted flow matching with one draw per chunk.
+    pub fn robomimic_drwr() -> Self {
+        let mut c = Self::robomimic_robofft();
+        c.algorithm = Algorithm::Drwr;
+        c.surrogate.n_mc = 1;
+        c
+    }
+
     /// Whether the update trains anything in the prefix (the VLM): θ's prefix cache then keeps its graph and
     /// θ_old/θ_ref need their own.
     pub fn prefix_trains(&self) -> bool {
@@ -661,6 +724,9 @@ impl RlConfig {
             "arena_flow_noise" => Self::arena_flow_noise(),
             "arena_fpo" => Self::arena_fpo(),
             "arena_drwr" => Self::arena_drwr(),
+            "robomimic_robofft" => Self::robomimic_robofft(),
+            "robomimic_fpo" => Self::robomimic_fpo(),
+            "robomimic_drwr" => Self::robomimic_drwr(),
             _ => return None,
         })
     }

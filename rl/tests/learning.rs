@@ -68,7 +68,7 @@ fn robofft_improves_a_bc_policy_trained_from_scratch() {
     let dev = Device::Cpu;
     let pre = LoadedPolicy::from_dir(Path::new(BC_SCRATCH), &dev).unwrap();
     let k = RlConfig::arena_robofft().rollout.denoise_steps;
-    let bc_model = Pi0::new(pre.cfg(), &pre.params, &dev).unwrap();
+    let bc_model = Pi0::new(pre.pi0_cfg().unwrap(), &pre.params, &dev).unwrap();
     let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
     println!("BC start (checkpoints/arena_bc_scratch): {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
     assert!((0.15..=0.65).contains(&bc), "the BC start should succeed sometimes, not always: {bc}");
@@ -89,7 +89,7 @@ fn bc_start(dev: &Device) -> (LoadedPolicy, f64) {
     let pre = LoadedPolicy::from_dir(Path::new(BC_START), dev).unwrap();
     let bc = *BC.get_or_init(|| {
         let k = RlConfig::arena_robofft().rollout.denoise_steps;
-        let bc_model = Pi0::new(pre.cfg(), &pre.params, dev).unwrap();
+        let bc_model = Pi0::new(pre.pi0_cfg().unwrap(), &pre.params, dev).unwrap();
         let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
         println!("BC start (checkpoints/arena_bc): {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
         bc
@@ -138,8 +138,8 @@ fn robofft_lifts_the_tiny_pi05_from_its_bc_start() {
     let dev = Device::Cpu;
     let k = RlConfig::arena_robofft().rollout.denoise_steps;
     let pre05 = LoadedPolicy::from_dir(Path::new(BC_START_PI05), &dev).unwrap();
-    assert!(pre05.cfg().pi05 && pre05.cfg().discrete_state_input);
-    let bc05 = eval_success(&Pi0::new(pre05.cfg(), &pre05.params, &dev).unwrap(), &pre05.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
+    assert!(pre05.pi0_cfg().unwrap().pi05 && pre05.pi0_cfg().unwrap().discrete_state_input);
+    let bc05 = eval_success(&Pi0::new(pre05.pi0_cfg().unwrap(), &pre05.params, &dev).unwrap(), &pre05.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
     println!("π0.5 BC start (checkpoints/arena_bc_pi05): {:.1}%", bc05 * 100.0);
     assert!((0.2..=0.6).contains(&bc05), "checkpoints/arena_bc_pi05 should start at 20–60 % as its README records: {bc05}");
     let robofft05 = run(&pre05, RlConfig { iterations: 60, ..RlConfig::arena_robofft() }, 0, &dev);

@@ -140,7 +140,11 @@ fn run() -> Result<()> {
             Ok(())
         }
         Command::Info { checkpoint, revision } => {
-            let (dir, bundle) = robofft_policy::bundle::inspect(&checkpoint, &revision)?;
+            let dir = robofft_policy::resolve::resolve_checkpoint_dir(&checkpoint, &revision)?;
+            if robofft_model::flow_mlp::non_pi0_family(&dir)?.is_some() {
+                return info_flow_mlp(&dir);
+            }
+            let bundle = robofft_policy::Bundle::open(&dir)?;
             info(&dir, &bundle)
         }
         Command::Sample(args) => sample::run(args),
@@ -155,6 +159,27 @@ fn run() -> Result<()> {
         Command::Pretrain(args) => pretrain_cmd::run(args),
         Command::SimWorker => robofft_libero_bridge::worker::run(),
     }
+}
+
+/// `info` of a flow MLP bundle: its architecture, size, settings and statistics; the weights are read and checked.
+fn info_flow_mlp(dir: &std::path::Path) -> Result<()> {
+    let b = robofft_model::flow_mlp::FlowMlpBundle::open(dir)?;
+    let params = b.load(&candle_core::Device::Cpu)?;
+    let a = &b.config.architecture;
+    let n: usize = params.tensors().values().map(|t| t.elem_count()).sum();
+    println!("checkpoint      {}", dir.display());
+    println!(
+        "model           flow MLP (ReinFlow's FlowMLP): residual {:?} MLP, width {}, {} block(s), time embedding {}",
+        a.activation, a.width, a.blocks, a.time_dim
+    );
+    println!("weights         {} ({} tensors, {n} parameters, f32, all finite)", b.weights_path.display(), params.tensors().len());
+    println!("observation     state, {} dims (no camera, no prompt)", a.obs_dim);
+    println!("actions         chunks of {} × {} dims, {} executed per call", a.action_horizon, a.action_dim, b.config.n_action_steps);
+    println!("normalisation   {} ({})", b.config.normalization.name(), dir.join(robofft_model::flow_mlp::NORM_STATS).display());
+    if let Some(env) = &b.config.env {
+        println!("made for        {env}");
+    }
+    Ok(())
 }
 
 fn info(dir: &std::path::Path, bundle: &robofft_policy::Bundle) -> Result<()> {

@@ -34,19 +34,35 @@ pub struct PretrainArgs {
     /// Action-expert MLP size instead of the architecture's (or the --expert-width-scaled one).
     #[arg(long)]
     expert_mlp_dim: Option<usize>,
-    #[arg(long, default_value_t = 3000)]
-    steps: usize,
+    /// Optimiser steps [default: 3000; --robomimic: 4000].
+    #[arg(long)]
+    steps: Option<usize>,
     #[arg(long, default_value_t = 300)]
     demos: usize,
-    #[arg(long, default_value_t = 32)]
-    batch_size: usize,
-    #[arg(long, default_value_t = 3e-3)]
-    lr: f64,
+    /// [default: 32; --robomimic: 256, ReinFlow's]
+    #[arg(long)]
+    batch_size: Option<usize>,
+    /// Peak learning rate of the cosine schedule [default: 3e-3; --robomimic: 3e-4].
+    #[arg(long)]
+    lr: Option<f64>,
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Held-out episodes to report the BC policy's success on (0 = skip).
-    #[arg(long, default_value_t = 200)]
-    eval_episodes: usize,
+    /// Held-out episodes to report the BC policy's success on (0 = skip) [default: 200; --robomimic: 0].
+    #[arg(long)]
+    eval_episodes: Option<usize>,
+    /// Instead of the built-in task: behaviour-clone ReinFlow's flow MLP for this Robomimic task (lift | can |
+    /// square | transport) on --dataset, written as a flow MLP bundle.
+    #[arg(long, requires = "dataset", conflicts_with_all = ["init", "preset", "expert_width", "expert_mlp_dim"])]
+    robomimic: Option<String>,
+    /// With --robomimic: DPPO's dataset directory (train.npz [+ normalization.npz]) or robomimic's low-dim HDF5.
+    #[arg(long, requires = "robomimic")]
+    dataset: Option<PathBuf>,
+    /// With --robomimic: the residual MLP's width [default: ReinFlow's 1024].
+    #[arg(long)]
+    width: Option<usize>,
+    /// With --robomimic: simulator workers of the held-out evaluation.
+    #[arg(long, default_value_t = 2)]
+    workers: usize,
     /// Demonstrator: fraction of hesitant episodes.
     #[arg(long, default_value_t = 0.5)]
     p_hesitant: f64,
@@ -61,7 +77,11 @@ pub struct PretrainArgs {
 }
 
 pub fn run(a: PretrainArgs) -> Result<()> {
-    robofft_run::run_config::check_bc_values(a.steps, a.demos, a.batch_size, a.lr).map_err(|e| anyhow::anyhow!("--{}", e.replace('_', "-")))?;
+    if a.robomimic.is_some() {
+        return run_robomimic(a);
+    }
+    let (steps, batch_size, lr, eval_episodes) = (a.steps.unwrap_or(3000), a.batch_size.unwrap_or(32), a.lr.unwrap_or(3e-3), a.eval_episodes.unwrap_or(200));
+    robofft_run::run_config::check_bc_values(steps, a.demos, batch_size, lr).map_err(|e| anyhow::anyhow!("--{}", e.replace('_', "-")))?;
     if !(0.0..=1.0).contains(&a.p_hesitant) {
         bail!("--p-hesitant = {} is out of range ([0, 1])", a.p_hesitant);
     }
@@ -82,13 +102,13 @@ pub fn run(a: PretrainArgs) -> Result<()> {
         }
         None => None,
     };
-    let pcfg = PretrainConfig { steps: a.steps, batch_size: a.batch_size, lr: a.lr, seed: a.seed, ..Default::default() };
+    let pcfg = PretrainConfig { steps, batch_size, lr, seed: a.seed, ..Default::default() };
     let t0 = std::time::Instant::now();
     let demo = Demonstrator { p_hesitant: a.p_hesitant, hesitant_speed: a.hesitant_speed, hesitant_wait: a.hesitant_wait, ..Default::default() };
-    let bar = robofft_run::progress::steps_bar(a.steps as u64, "BC");
+    let bar = robofft_run::progress::steps_bar(steps as u64, "BC");
     let mut model_cfg = match (&a.preset, &init) {
         (Some(p), _) => Pi0Config::preset(p).with_context(|| format!("--preset `{p}` is not one of {:?}", Pi0Config::PRESETS))?,
-        (None, Some(init)) => init.cfg().clone(),
+        (None, Some(init)) => init.pi0_cfg()?.clone(),
         (None, None) => Pi0Config::tiny(),
     };
     let expert = &mut model_cfg.action_expert;
@@ -108,7 +128,7 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     }
     model_cfg.validate().map_err(|e| anyhow::anyhow!("the architecture asked for is invalid: {e}"))?;
     if let Some(init) = &init {
-        let (from, to) = (init.cfg(), &model_cfg);
+        let (from, to) = (init.pi0_cfg()?, &model_cfg);
         if from != to {
             println!(
                 "carrying {} (action expert {}×{}) into {} (action expert {}×{}): tensors of the same name and shape kept, \
@@ -129,17 +149,110 @@ pub fn run(a: PretrainArgs) -> Result<()> {
     bar.finish_and_clear();
     println!(
         "behaviour cloning: {} steps, loss {:.3} → {:.3}, {:.0} s",
-        a.steps,
+        steps,
         curve[0],
         curve.last().copied().unwrap_or(f32::NAN),
         t0.elapsed().as_secs_f64()
     );
-    let cfg = pre.cfg();
-    if a.eval_episodes > 0 {
+    let cfg = pre.pi0_cfg()?;
+    if eval_episodes > 0 {
         let m = Pi0::new(cfg, &pre.params, &dev)?;
-        println!("held-out success (ODE, {} episodes): {:.1}%", a.eval_episodes, 100.0 * eval_success(&m, &pre.io, a.eval_episodes, 10, 5, 50, a.seed)?);
+        println!("held-out success (ODE, {eval_episodes} episodes): {:.1}%", 100.0 * eval_success(&m, &pre.io, eval_episodes, 10, 5, 50, a.seed)?);
     }
     pre.write(&a.out, &pre.params, Layout::Lerobot, DType::F32, "robofft/arena", 5, a.force)?;
+    println!("wrote {}", a.out.display());
+    Ok(())
+}
+
+/// `pretrain --robomimic TASK --dataset PATH`: ReinFlow's flow MLP behaviour-cloned by conditional flow matching
+/// (its pretraining loss: t uniform, x_t between noise and the chunk) on every full chunk of every demonstration
+/// (DPPO's StitchedSequenceDataset: start indices whose next `act_steps` actions lie in the trajectory), the
+/// observations and actions min-max normalised with the dataset's own statistics (DPPO's normalization.npz when
+/// it has one), written as a flow MLP bundle; deterministic for a seed.
+fn run_robomimic(a: PretrainArgs) -> Result<()> {
+    use robofft_libero_bridge::robomimic_env::{evaluate_robomimic, read_dataset, RobomimicConfig, RobomimicEnv, Task, EVAL_SEED};
+    use robofft_model::flow_mlp::{BundleConfig, FlowMlpConfig, BUNDLE_TYPE};
+    use robofft_model::norm_stats::{NormMode, NormStats, Stats};
+    let task = Task::parse(a.robomimic.as_deref().expect("checked by the caller")).map_err(|e| anyhow::anyhow!("--robomimic: {e}"))?;
+    let dataset = a.dataset.clone().context("--robomimic needs --dataset")?;
+    let (steps, batch_size, lr, eval_episodes) = (a.steps.unwrap_or(4000), a.batch_size.unwrap_or(256), a.lr.unwrap_or(3e-4), a.eval_episodes.unwrap_or(0));
+    robofft_run::run_config::check_bc_values(steps, 1, batch_size, lr).map_err(|e| anyhow::anyhow!("--{}", e.replace('_', "-")))?;
+    robofft_model::owned::refuse_overlap(&a.out, "--out", &[("--dataset", &dataset)])?;
+    crate::export::check_out_dir(&a.out, a.force)?;
+    let dev = a.device.open()?;
+    robofft_run::finetune::install_stop_handler();
+    let data = read_dataset(&dataset, task, None, None)?;
+    let h = task.act_steps();
+    let mut demos = Vec::new();
+    for (start, n) in data.trajectories() {
+        for t in 0..(n + 1).saturating_sub(h) {
+            let obs = robofft_env::EnvObservation { images: vec![], image_masks: vec![], prompt: String::new(), state: data.states[start + t].clone() };
+            demos.push(robofft_rl::pretrain::DemoSample { obs, actions: data.actions[start + t..start + t + h].to_vec() });
+        }
+    }
+    if demos.is_empty() {
+        bail!("{}: no trajectory is as long as a chunk ({h} actions)", dataset.display());
+    }
+    let (srows, arows): (Vec<&[f32]>, Vec<&[f32]>) = (data.states.iter().map(|r| r.as_slice()).collect(), data.actions.iter().map(|r| r.as_slice()).collect());
+    let (mut state, mut actions) = (Stats::min_max_of(&srows, task.obs_dim()), Stats::min_max_of(&arows, task.action_dim()));
+    if let Some([omin, omax, amin, amax]) = &data.normalization {
+        (state.min, state.max, actions.min, actions.max) = (Some(omin.clone()), Some(omax.clone()), Some(amin.clone()), Some(amax.clone()));
+    }
+    let norm = NormStats { state, actions };
+    norm.check(&dataset)?;
+    let arch = FlowMlpConfig { width: a.width.unwrap_or(1024), ..FlowMlpConfig::reinflow(task.obs_dim(), h, task.action_dim()) };
+    let config = BundleConfig {
+        kind: BUNDLE_TYPE.into(),
+        architecture: arch.clone(),
+        n_action_steps: h,
+        normalization: NormMode::MinMax,
+        env: Some(serde_json::json!({"kind": "robomimic", "task": task.name()})),
+    };
+    let start = robofft_policy::loaded_policy::LoadedPolicy::flow_mlp(config, arch.random_params(a.seed, &dev)?, norm, "random weights");
+    println!(
+        "[pretrain] Robomimic {}: {} demonstrations ({} layout, {} transitions, {} chunks of {h}), flow MLP width {}, {steps} steps of {batch_size}",
+        task.name(),
+        data.traj_lengths.len(),
+        data.layout,
+        data.states.len(),
+        demos.len(),
+        arch.width
+    );
+    let pcfg = PretrainConfig { steps, batch_size, lr, seed: a.seed, ..Default::default() };
+    let t0 = std::time::Instant::now();
+    let bar = robofft_run::progress::steps_bar(steps as u64, "BC");
+    let (params, curve) = robofft_rl::pretrain::pretrain(&arch, start.params.clone(), &start.io, &demos, task.action_dim(), &pcfg, &dev, &|s, loss| {
+        bar.set_position(s as u64);
+        bar.set_message(format!("loss {loss:.3}"));
+    })?;
+    bar.finish_and_clear();
+    let tail = &curve[curve.len().saturating_sub(50)..];
+    println!(
+        "behaviour cloning: {steps} steps, loss {:.3} → {:.3} (mean of the last {}), {:.0} s",
+        curve[0],
+        tail.iter().sum::<f32>() / tail.len() as f32,
+        tail.len(),
+        t0.elapsed().as_secs_f64()
+    );
+    let pre = start.with_params(params, format!("behaviour cloning on {}", dataset.display()));
+    if eval_episodes > 0 {
+        use robofft_policy::actor::OdeActor;
+        let model = robofft_rl::policies::architecture(&pre.arch).build(&pre.params, &dev)?;
+        let mut env = RobomimicEnv::new(RobomimicConfig { task, num_envs: a.workers.max(1), num_workers: a.workers.max(1), ..Default::default() })?;
+        let p = robofft_env::evaluation::EvalProtocol {
+            tasks: vec![],
+            episodes: eval_episodes,
+            denoise_steps: 10,
+            replan_steps: h,
+            seed: EVAL_SEED,
+            max_steps: None,
+            videos_per_task: 0,
+        };
+        let mut actor = OdeActor::new(&*model, &pre.io, 10, h);
+        let report = evaluate_robomimic(&mut env, &mut actor, &p, &mut |_| {})?;
+        println!("held-out success (ODE, 10 steps, {eval_episodes} episodes): {:.1}%", report.pc_success());
+    }
+    pre.write(&a.out, &pre.params, Layout::OpenpiConverted, DType::F32, "robofft", h, a.force)?;
     println!("wrote {}", a.out.display());
     Ok(())
 }

@@ -175,3 +175,199 @@ fn ray_actors_on_two_nodes_run_the_same_episodes_as_local_workers() {
         assert_ne!(node(&places[0]), node(&places[1]), "one actor per node ({{\"sim\": 1}} each): {places:?}");
     });
 }
+
+// ---- datasets, the flow MLP bundle, bad input ---------------------------------------------------------------
+
+fn exe() -> &'static std::path::Path {
+    std::path::Path::new(env!("CARGO_BIN_EXE_robofft"))
+}
+
+fn robofft(args: &[&str]) -> std::process::Output {
+    std::process::Command::new(env!("CARGO_BIN_EXE_robofft")).args(args).output().expect("running robofft")
+}
+
+fn ok(out: &std::process::Output) -> String {
+    assert!(out.status.success(), "robofft failed: {}\n{}", String::from_utf8_lossy(&out.stdout), String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stdout).into_owned()
+}
+
+fn failed(out: &std::process::Output) -> String {
+    assert!(!out.status.success(), "expected a failure: {}", String::from_utf8_lossy(&out.stdout));
+    assert_ne!(out.status.code(), Some(101), "a panic is no error message: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
+/// Runs `code` in the Robomimic venv's python (numpy, h5py); panics with its stderr on failure.
+fn venv_python(code: &str) {
+    let venv = robomimic_venv(None).expect("the Robomimic venv (scripts/setup_robomimic.sh)");
+    let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../libero_bridge/python");
+    let code = format!("import sys; sys.path.insert(0, {:?})\n{code}", dir.display().to_string());
+    let out = std::process::Command::new(venv.root.join("bin/python")).arg("-c").arg(code).output().expect("the venv's python");
+    assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+}
+
+/// Both layouts, built by hand here with numpy and h5py in exactly the sources' layouts (DPPO's
+/// process_robomimic_dataset.py: train.npz + normalization.npz, states scaled by 2(x − min)/(max − min + 1e-6) − 1
+/// with zero-started ranges; robomimic: data/demo_N/{obs/<key>, actions}, num_samples, env_args), read back raw
+/// (tolerance 1e-6: the f32 the policy reads), and the project's own writer's two files read equal. A dataset
+/// of the wrong width, of another env, or missing is refused naming the file and the value.
+#[test]
+fn both_dataset_layouts_load_raw_and_bad_ones_are_named() {
+    use robofft_libero_bridge::robomimic_env::read_dataset;
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().display().to_string();
+    venv_python(&format!(
+        r#"
+import json, os, numpy as np, h5py
+rng = np.random.default_rng(0)
+S = rng.normal(size=(10, 19)); A = rng.uniform(-1, 1, size=(10, 7))
+lo, hi = np.minimum(0, S.min(0)), np.maximum(0, S.max(0)); alo, ahi = np.minimum(0, A.min(0)), np.maximum(0, A.max(0))
+os.makedirs("{d}/dppo")
+np.savez("{d}/dppo/train.npz", states=2 * (S - lo) / (hi - lo + 1e-6) - 1, actions=2 * (A - alo) / (ahi - alo + 1e-6) - 1,
+         rewards=np.zeros(10), terminals=np.zeros(10, dtype=bool), traj_lengths=np.array([4, 6]))
+np.savez("{d}/dppo/normalization.npz", obs_min=lo, obs_max=hi, action_min=alo, action_max=ahi)
+np.save("{d}/raw_states.npy", S); np.save("{d}/raw_actions.npy", A)
+with h5py.File("{d}/low_dim.hdf5", "w") as f:
+    g = f.create_group("data"); g.attrs["total"] = 10
+    g.attrs["env_args"] = json.dumps({{"env_name": "Lift", "type": 1, "env_kwargs": {{}}}})
+    for i, (a, b) in enumerate([(0, 4), (4, 10)]):
+        e = g.create_group(f"demo_{{i}}"); e.attrs["num_samples"] = b - a
+        e.create_dataset("actions", data=A[a:b]); e.create_dataset("rewards", data=np.zeros(b - a))
+        for k, (s0, s1) in {{"robot0_eef_pos": (0, 3), "robot0_eef_quat": (3, 7), "robot0_gripper_qpos": (7, 9), "object": (9, 19)}}.items():
+            e.create_dataset(f"obs/{{k}}", data=S[a:b, s0:s1])
+        e.create_dataset("obs/robot0_joint_pos", data=np.zeros((b - a, 7)))
+os.makedirs("{d}/wide")
+np.savez("{d}/wide/train.npz", states=np.zeros((3, 23)), actions=np.zeros((3, 7)), rewards=np.zeros(3), terminals=np.zeros(3, dtype=bool), traj_lengths=np.array([3]))
+"#
+    ));
+    let raw = |name: &str, w: usize| -> Vec<Vec<f32>> {
+        let mut v = vec![];
+        venv_python(&format!(
+            "import numpy as np; a = np.load('{d}/{name}.npy'); open('{d}/{name}.txt', 'w').write(' '.join(repr(float(x)) for x in a.ravel()))"
+        ));
+        let text = std::fs::read_to_string(format!("{d}/{name}.txt")).unwrap();
+        let flat: Vec<f32> = text.split(' ').map(|x| x.parse::<f64>().unwrap() as f32).collect();
+        for r in flat.chunks(w) {
+            v.push(r.to_vec());
+        }
+        v
+    };
+    let (s, a) = (raw("raw_states", 19), raw("raw_actions", 7));
+    let close = |x: &[Vec<f32>], y: &[Vec<f32>]| x.iter().flatten().zip(y.iter().flatten()).all(|(p, q)| (p - q).abs() <= 1e-6 * q.abs().max(1.0));
+    let dppo = read_dataset(&dir.path().join("dppo"), Task::Lift, None, Some(exe())).unwrap();
+    assert_eq!((dppo.layout.as_str(), dppo.traj_lengths.clone(), dppo.states.len()), ("dppo", vec![4, 6], 10));
+    assert!(close(&dppo.states, &s) && close(&dppo.actions, &a), "DPPO's scaled states come back raw");
+    let [omin, ..] = dppo.normalization.clone().expect("normalization.npz is read");
+    assert!(omin.iter().all(|&x| x <= 0.0), "DPPO's zero-started minima");
+    let h5 = read_dataset(&dir.path().join("low_dim.hdf5"), Task::Lift, None, Some(exe())).unwrap();
+    assert_eq!((h5.layout.as_str(), h5.traj_lengths.clone()), ("robomimic", vec![4, 6]));
+    assert!(close(&h5.states, &s) && close(&h5.actions, &a) && h5.normalization.is_none(), "the low-dim keys in DPPO's order");
+
+    let e = format!("{:#}", read_dataset(&dir.path().join("wide"), Task::Lift, None, Some(exe())).unwrap_err());
+    assert!(e.contains("wide/train.npz") && e.contains("[3, 23]") && e.contains("lift has 19"), "{e}");
+    let e = format!("{:#}", read_dataset(&dir.path().join("low_dim.hdf5"), Task::Can, None, Some(exe())).unwrap_err());
+    assert!(e.contains("low_dim.hdf5") && e.contains("Lift") && e.contains("PickPlaceCan"), "{e}");
+    let e = format!("{:#}", read_dataset(&dir.path().join("none"), Task::Lift, None, Some(exe())).unwrap_err());
+    assert!(e.contains("none does not exist"), "{e}");
+
+    // The project's writer: one scripted demonstration in both layouts reads back the same.
+    venv_python(&format!("import robomimic_demos as d\nds = d.record_demos('lift', 3, 2, p_bad=0.5)\nd.write_dppo('{d}/ours', d.demo_arrays('lift', ds))\nd.write_robomimic_hdf5('{d}/ours.hdf5', 'lift', ds)"));
+    let (x, y) = (
+        read_dataset(&dir.path().join("ours"), Task::Lift, None, Some(exe())).unwrap(),
+        read_dataset(&dir.path().join("ours.hdf5"), Task::Lift, None, Some(exe())).unwrap(),
+    );
+    assert_eq!(x.traj_lengths, y.traj_lengths);
+    assert!(close(&x.states, &y.states) && close(&x.actions, &y.actions), "the writer's two layouts hold the same demonstrations");
+}
+
+/// The flow MLP as a policy bundle, through the CLI a user runs: behaviour cloning writes it (min-max stats from
+/// DPPO's normalization.npz carried into it), `info` describes it, a finetuning run on real robosuite trains it,
+/// saves, resumes past its checkpoint and exports it (the stats carried out unchanged), and `eval` reports it on
+/// held-out episodes. A policy of another task's widths, an unknown task and a dataset of the wrong width are
+/// refused before any simulator starts, naming the value.
+#[test]
+fn a_flow_mlp_bundle_is_pretrained_described_finetuned_resumed_exported_and_evaluated() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).display().to_string();
+    venv_python(&format!("import robomimic_demos as d\nds = d.record_demos('lift', 5, 3)\nd.write_dppo('{}', d.demo_arrays('lift', ds))", p("demos")));
+    let bc = p("bc");
+    let out = ok(&robofft(&["pretrain", "--robomimic", "lift", "--dataset", &p("demos"), "--out", &bc, "--steps", "30", "--width", "32", "--seed", "3"]));
+    assert!(out.contains("3 demonstrations (dppo layout") && out.contains("wrote"), "{out}");
+    let info = ok(&robofft(&["info", &bc]));
+    assert!(
+        info.contains("flow MLP") && info.contains("width 32") && info.contains("19 dims") && info.contains("min_max") && info.contains("\"task\":\"lift\""),
+        "{info}"
+    );
+    // The bundle's min/max are DPPO's file's, to f32.
+    let stats = |dir: &str| -> serde_json::Value {
+        serde_json::from_str::<serde_json::Value>(&std::fs::read_to_string(format!("{dir}/assets/robofft/norm_stats.json")).unwrap()).unwrap()["norm_stats"]
+            .clone()
+    };
+    venv_python(&format!(
+        "import json, numpy as np; f = np.load('{}/normalization.npz'); json.dump({{k: f[k].tolist() for k in f.files}}, open('{}', 'w'))",
+        p("demos"),
+        p("npz.json")
+    ));
+    let npz: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(p("npz.json")).unwrap()).unwrap();
+    let s = stats(&bc);
+    for (ours, theirs) in [
+        (&s["state"]["min"], &npz["obs_min"]),
+        (&s["state"]["max"], &npz["obs_max"]),
+        (&s["actions"]["min"], &npz["action_min"]),
+        (&s["actions"]["max"], &npz["action_max"]),
+    ] {
+        let (a, b) = (ours.as_array().unwrap(), theirs.as_array().unwrap());
+        assert_eq!(a.len(), b.len());
+        assert!(
+            a.iter().zip(b).all(|(x, y)| (x.as_f64().unwrap() - y.as_f64().unwrap()).abs() <= 1e-6 * y.as_f64().unwrap().abs().max(1.0)),
+            "{ours} vs {theirs}"
+        );
+    }
+
+    // Refused before any simulator starts.
+    let t0 = std::time::Instant::now();
+    let e = failed(&robofft(&["eval", "--checkpoint", &bc, "--robomimic", "can", "--episodes", "1"]));
+    assert!(e.contains("19-D states") && e.contains("can has 23-D states"), "{e}");
+    let e = failed(&robofft(&["pretrain", "--robomimic", "stack", "--dataset", &p("demos"), "--out", &p("x")]));
+    assert!(e.contains("\"stack\"") && e.contains("\"lift\", \"can\", \"square\", \"transport\""), "{e}");
+    let e = failed(&robofft(&["pretrain", "--robomimic", "can", "--dataset", &p("demos"), "--out", &p("x")]));
+    assert!(e.contains("demos/train.npz") && e.contains("can has 23"), "{e}");
+    let cfg = concat!(env!("CARGO_MANIFEST_DIR"), "/../configs/robomimic_lift_robofft.toml");
+    let runs = p("runs");
+    let set = |k: &str, v: &str| format!("{k}={v}");
+    let common = [
+        set("policy.checkpoint", &format!("{bc:?}")),
+        set("run.out_dir", &format!("{runs:?}")),
+        set("rl.rollout.num_envs", "2"),
+        set("rl.rollout.denoise_steps", "2"),
+        set("rl.surrogate.t_sampling.grid.steps", "2"),
+        set("eval.episodes", "1"),
+        set("eval.every", "0"),
+    ];
+    let args = |extra: &[String]| -> Vec<String> {
+        let mut a = vec!["finetune".to_string(), "--config".into(), cfg.into()];
+        for s in common.iter().chain(extra) {
+            a.extend(["--set".to_string(), s.clone()]);
+        }
+        a
+    };
+    let run = |a: Vec<String>| robofft(&a.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    let e = failed(&run(args(&[set("env.task", "\"can\"")])));
+    assert!(e.contains("can has 23-D states"), "{e}");
+    assert!(t0.elapsed() < Duration::from_secs(60), "refused at once, not after simulating: {:?}", t0.elapsed());
+
+    // One iteration on real robosuite, resumed for a second, exported, evaluated.
+    ok(&run(args(&[set("rl.iterations", "1")])));
+    let run_dir = std::fs::read_dir(&runs).unwrap().map(|e| e.unwrap().path()).find(|p| p.is_dir()).unwrap().display().to_string();
+    ok(&robofft(&["finetune", "--resume", &run_dir, "--set", "rl.iterations=2"]));
+    let metrics = std::fs::read_to_string(format!("{run_dir}/metrics.jsonl")).unwrap();
+    let iters: Vec<u64> = metrics.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["iteration"].as_u64()).collect();
+    assert!(iters.contains(&1) && iters.contains(&2), "{iters:?}");
+    let exported = p("exported");
+    ok(&robofft(&["export", "--run", &run_dir, "--out", &exported]));
+    assert_eq!(stats(&exported), stats(&bc), "the statistics travel out unchanged");
+    let ev = p("eval");
+    ok(&robofft(&["eval", "--checkpoint", &exported, "--robomimic", "lift", "--episodes", "2", "--workers", "1", "--out", &ev]));
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(format!("{ev}/eval_info.json")).unwrap()).unwrap();
+    assert_eq!(report["overall"]["n_episodes"].as_u64(), Some(2), "{report}");
+}

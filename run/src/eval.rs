@@ -27,8 +27,15 @@ pub struct EvalArgs {
     #[arg(long, default_value = "main")]
     revision: String,
     /// libero_spatial | libero_object | libero_goal | libero_10 | libero_90
+    #[arg(long, conflicts_with = "robomimic", required_unless_present = "robomimic")]
+    suite: Option<String>,
+    /// Instead of LIBERO: a Robomimic task (lift | can | square | transport) on robosuite, held-out episodes
+    /// (`--episodes`), a state policy (the flow MLP bundle).
     #[arg(long)]
-    suite: String,
+    robomimic: Option<String>,
+    /// With --robomimic: held-out episodes (episode ids 2^50 + 0..N, never trained on).
+    #[arg(long, default_value_t = 50)]
+    episodes: usize,
     /// Comma-separated task ids (default: all of the suite).
     #[arg(long)]
     tasks: Option<String>,
@@ -63,8 +70,9 @@ pub struct EvalArgs {
     /// Denoising steps of the ODE sampler.
     #[arg(long, default_value_t = EVAL_DENOISE_STEPS)]
     denoise_steps: usize,
-    #[arg(long, default_value_t = EVAL_REPLAN_STEPS)]
-    replan_steps: usize,
+    /// Actions per policy call (LIBERO: openpi's 5; Robomimic: the task's act_steps, the only value it takes).
+    #[arg(long)]
+    replan_steps: Option<usize>,
     /// Override the suite's max steps.
     #[arg(long)]
     max_steps: Option<usize>,
@@ -89,7 +97,11 @@ fn parse_tasks(s: &str) -> Result<Vec<usize>> {
 pub fn run(args: EvalArgs) -> Result<()> {
     let dev = args.device.open()?;
     crate::finetune::install_stop_handler();
-    let suite = Suite::parse(&args.suite)?;
+    if let Some(task) = &args.robomimic {
+        return run_robomimic(&args, task, &dev);
+    }
+    let suite = Suite::parse(args.suite.as_deref().context("--suite or --robomimic is required")?)?;
+    let replan_steps = args.replan_steps.unwrap_or(EVAL_REPLAN_STEPS);
     let tasks = match &args.tasks {
         Some(t) => parse_tasks(t)?,
         None => (0..suite.num_tasks()).collect(),
@@ -102,14 +114,15 @@ pub fn run(args: EvalArgs) -> Result<()> {
         policy.io.delta_action_mask = robofft_policy::conventions::delta_mask(d);
     }
     println!("{}: {}; delta mask {:?}", policy.source, policy.io_report, policy.io.delta_action_mask);
+    let pcfg = policy.pi0_cfg().context("LIBERO evaluates π0 / π0.5 policies (a state policy: --robomimic TASK)")?.clone();
     ensure!(
-        policy.cfg().action_dim >= 7 && policy.cfg().num_cameras >= 2,
+        pcfg.action_dim >= 7 && pcfg.num_cameras >= 2,
         "{}: LIBERO needs ≥ 7 action dims and ≥ 2 cameras, the model has {} and {}",
         policy.source,
-        policy.cfg().action_dim,
-        policy.cfg().num_cameras
+        pcfg.action_dim,
+        pcfg.num_cameras
     );
-    let model = robofft_model::Pi0::new(policy.cfg(), &policy.params, &dev)?;
+    let model = robofft_model::Pi0::new(&pcfg, &policy.params, &dev)?;
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("eval-{}-{}", suite.name(), crate::run_dir::utc_timestamp())));
     // A report directory (its table and videos), checked before any work: a user's directory is never
     // written into, and a report robofft wrote is replaced only where it holds nothing else.
@@ -141,7 +154,7 @@ pub fn run(args: EvalArgs) -> Result<()> {
         step_limit,
         seed: args.seed,
         fast_render: args.fast_render,
-        num_cameras: policy.cfg().num_cameras,
+        num_cameras: pcfg.num_cameras,
         record_frames: args.video > 0,
         ray,
         ..Default::default()
@@ -161,13 +174,13 @@ pub fn run(args: EvalArgs) -> Result<()> {
         tasks: tasks.clone(),
         episodes: args.trials,
         denoise_steps: args.denoise_steps,
-        replan_steps: args.replan_steps,
+        replan_steps,
         seed: args.seed,
         max_steps: args.max_steps,
         videos_per_task: args.video,
     };
     let stop = crate::finetune::stop_requested;
-    let mut actor = OdeActor { stop: Some(&stop), ..OdeActor::new(&model, &policy.io, args.denoise_steps, args.replan_steps) };
+    let mut actor = OdeActor { stop: Some(&stop), ..OdeActor::new(&model, &policy.io, args.denoise_steps, replan_steps) };
     let bar = crate::progress::bar((tasks.len() * args.trials) as u64, "eval");
     let mut successes = 0;
     let mut on_end = |r: &robofft_env::EpisodeRecord| {
@@ -183,6 +196,67 @@ pub fn run(args: EvalArgs) -> Result<()> {
     // Checked again now that there is something to write (the directory may have changed meanwhile).
     robofft_model::owned::prepare_report_dir(&out, &["videos"])?;
     report.write_videos(&out, &out.join("videos"), &write_video)?;
+    robofft_model::fsio::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&report.to_json())?.as_bytes())?;
+    robofft_model::owned::write_marker(&out, robofft_model::owned::Kind::Report)?;
+    println!("wrote {}", out.join("eval_info.json").display());
+    Ok(())
+}
+
+/// `eval --robomimic TASK`: a state policy on robosuite's held-out episodes (`robomimic_env::evaluate_robomimic`),
+/// the policy's widths checked against the task's before any simulator starts.
+fn run_robomimic(args: &EvalArgs, task: &str, dev: &candle_core::Device) -> Result<()> {
+    use robofft_libero_bridge::robomimic_env::{evaluate_robomimic, RobomimicConfig, RobomimicEnv, Task, EVAL_SEED};
+    let task = Task::parse(task).map_err(|e| anyhow::anyhow!("--robomimic: {e}"))?;
+    ensure!(
+        args.tasks.is_none() && args.video == 0 && !args.fast_render && args.delta_actions.is_none(),
+        "--tasks, --video, --fast-render and --delta-actions are LIBERO's"
+    );
+    let opts = robofft_policy::LoadOptions {
+        revision: &args.revision,
+        tokenizer: args.tokenizer.as_deref(),
+        precision: args.precision.into(),
+        ..robofft_policy::LoadOptions::new(dev)
+    };
+    let policy = robofft_policy::load(&args.checkpoint, &opts)?;
+    crate::runner::check_policy_fits_env(&policy, &robofft_libero_bridge::EnvKind::Robomimic, Some(task))?;
+    let replan_steps = args.replan_steps.unwrap_or(task.act_steps());
+    ensure!(
+        replan_steps == task.act_steps(),
+        "--replan-steps {replan_steps}: Robomimic {} runs chunks of {} actions (DPPO's act_steps, which its success criterion counts)",
+        task.name(),
+        task.act_steps()
+    );
+    ensure!(args.episodes >= 1, "--episodes 0: evaluate at least one episode");
+    let out = args.out.clone().unwrap_or_else(|| PathBuf::from("runs").join(format!("eval-robomimic_{}-{}", task.name(), crate::run_dir::utc_timestamp())));
+    robofft_model::owned::refuse_overlap(&out, "--out", &[("--checkpoint", std::path::Path::new(&args.checkpoint))])?;
+    robofft_model::owned::check_report_dir(&out, &[])?;
+    let model = robofft_rl::policies::architecture(&policy.arch).build(&policy.params, dev)?;
+    let envs = args.envs.unwrap_or(args.workers);
+    ensure!(
+        args.ray_address.is_none(),
+        "--ray-address with --robomimic: run the evaluation inside a finetuning run on Ray (env.backend = \"ray\"), or locally here"
+    );
+    let mut env = RobomimicEnv::new(RobomimicConfig { task, num_envs: envs, num_workers: args.workers, ..Default::default() })?;
+    println!(
+        "evaluating {} on Robomimic {}, {} held-out episodes, {envs} envs in {} workers → {}",
+        policy.source,
+        task.name(),
+        args.episodes,
+        args.workers,
+        out.display()
+    );
+    let seed = if args.seed == LIBERO_EVAL_SEED { EVAL_SEED } else { args.seed };
+    let protocol =
+        EvalProtocol { tasks: vec![], episodes: args.episodes, denoise_steps: args.denoise_steps, replan_steps, seed, max_steps: None, videos_per_task: 0 };
+    let stop = crate::finetune::stop_requested;
+    let mut actor = OdeActor { stop: Some(&stop), ..OdeActor::new(&*model, &policy.io, args.denoise_steps, replan_steps) };
+    let bar = crate::progress::bar(args.episodes as u64, "eval");
+    let mut on_end = |_: &robofft_env::EpisodeRecord| bar.inc(1);
+    let report = evaluate_robomimic(&mut env, &mut actor, &protocol, &mut on_end);
+    bar.finish_and_clear();
+    let report = report?;
+    print_table(&report);
+    robofft_model::owned::prepare_report_dir(&out, &[])?;
     robofft_model::fsio::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&report.to_json())?.as_bytes())?;
     robofft_model::owned::write_marker(&out, robofft_model::owned::Kind::Report)?;
     println!("wrote {}", out.join("eval_info.json").display());

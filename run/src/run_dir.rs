@@ -577,6 +577,9 @@ pub fn verify_checkpoint(dir: &Path, iteration: usize) -> Result<()> {
         // policy's problem, not this checkpoint's, and must not get it set aside).
         robofft_model::delta::BaseRef::read(&pm)?;
         check_safetensors_size(&pm.join(robofft_model::delta::TRAINED_FILE))?;
+    } else if robofft_model::flow_mlp::non_pi0_family(&pm)?.is_some() {
+        let b = robofft_model::flow_mlp::FlowMlpBundle::open(&pm)?;
+        check_safetensors_size(&b.weights_path)?;
     } else {
         let ck = robofft_model::checkpoint::Checkpoint::open(&pm)?;
         ck.inspect_weights()?;

@@ -76,6 +76,52 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPoli
     Ok(policy)
 }
 
+/// Whether `policy` can act in an env of `kind` (`task` for Robomimic), checked before any simulator starts:
+/// the policy's observation and action widths against the task's, its family against the env's inputs.
+pub fn check_policy_fits_env(
+    policy: &LoadedPolicy,
+    kind: &robofft_libero_bridge::EnvKind,
+    task: Option<robofft_libero_bridge::robomimic_env::Task>,
+) -> Result<()> {
+    use robofft_libero_bridge::EnvKind;
+    use robofft_policy::loaded_policy::PolicyArch;
+    match (&policy.arch, kind, task) {
+        (PolicyArch::FlowMlp(b), EnvKind::Robomimic, Some(t)) => {
+            let a = &b.architecture;
+            if (a.obs_dim, a.action_dim) != (t.obs_dim(), t.action_dim()) {
+                bail!(
+                    "{} is a flow MLP for {}-D states and {}-D actions; Robomimic {} has {}-D states and {}-D actions (a policy of another task?)",
+                    policy.source,
+                    a.obs_dim,
+                    a.action_dim,
+                    t.name(),
+                    t.obs_dim(),
+                    t.action_dim()
+                );
+            }
+            if let Some(made_for) = b.env.as_ref().and_then(|e| e.get("task")).and_then(|t| t.as_str()) {
+                if made_for != t.name() {
+                    bail!("{} was made for Robomimic {made_for}, the run's env.task is {}", policy.source, t.name());
+                }
+            }
+            if a.action_horizon < t.act_steps() {
+                bail!("{} makes chunks of {} actions, Robomimic {} executes {} per call", policy.source, a.action_horizon, t.name(), t.act_steps());
+            }
+            Ok(())
+        }
+        (PolicyArch::Pi0(_), EnvKind::Robomimic, _) => {
+            bail!(
+                "{} is a π0 policy, which reads camera images; Robomimic runs state-only here: use a flow MLP bundle (`robofft pretrain --robomimic …`)",
+                policy.source
+            )
+        }
+        (PolicyArch::FlowMlp(_), EnvKind::Libero | EnvKind::Arena, _) => {
+            bail!("{} is a Robomimic flow MLP (state input); env.kind = {kind:?} needs a π0 policy", policy.source)
+        }
+        _ => Ok(()),
+    }
+}
+
 /// An open run: everything its phases share.
 pub struct Run {
     pub cfg: RunConfig,
@@ -129,8 +175,13 @@ impl Run {
             &base.blake3[..16],
             t0.elapsed().as_secs_f64()
         );
-        let envs = robofft_libero_bridge::make_env(&cfg.env, cfg.rl.rollout.num_envs, start.cfg(), cfg.eval.videos > 0)?;
-        let mut trainer = Trainer::new(cfg.rl.clone(), start.cfg(), start.params.clone(), &device)?;
+        let task = match cfg.env.kind {
+            robofft_libero_bridge::EnvKind::Robomimic => Some(cfg.env.robomimic_task()?),
+            _ => None,
+        };
+        check_policy_fits_env(&start, &cfg.env.kind, task)?;
+        let envs = robofft_libero_bridge::make_env_for(&cfg.env, cfg.rl.rollout.num_envs, start.arch.cameras(), cfg.eval.videos > 0)?;
+        let mut trainer = Trainer::new(cfg.rl.clone(), robofft_rl::policies::architecture(&start.arch), start.params.clone(), &device)?;
         // Decided again at every iteration's start (the free memory moves); this is the first decision.
         println!("[finetune] prefix: {}", trainer.prefix_plan().why);
         let update_bar = crate::progress::steps_bar(0, "update");
@@ -304,6 +355,11 @@ impl Run {
     /// Puts a checkpoint's trained tensors into the trainer, after checking they were trained from this run's
     /// base weights.
     fn restore_trained(&mut self, policy_dir: &std::path::Path) -> Result<()> {
+        if robofft_model::flow_mlp::non_pi0_family(policy_dir)?.is_some() {
+            // A flow MLP run checkpoint is a whole bundle: every tensor of it trains.
+            let tensors = robofft_model::flow_mlp::FlowMlpBundle::open(policy_dir)?.load(&self.device)?.into_tensors();
+            return self.trainer.set_actor_tensors(&tensors, policy_dir);
+        }
         let ck = Checkpoint::open(policy_dir)?;
         let tensors = match &ck.trained {
             Some((_, recorded)) => {

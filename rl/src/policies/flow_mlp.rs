@@ -22,20 +22,11 @@ use crate::config::{RlConfig, TrainScope};
 use crate::flow_policy::{Conditioning, FlowPolicy, PolicyArchitecture, Velocity};
 use anyhow::{bail, ensure, Result};
 use candle_core::{DType, Device, Module, Tensor};
-use rand::{Rng, RngCore, SeedableRng};
-use rand_distr::{Distribution, Uniform};
+use rand::{Rng, RngCore};
 use robofft_model::flow::{gaussian, time_grid, Sampler};
+pub use robofft_model::flow_mlp::{Activation, FlowMlpConfig};
 use robofft_model::layers::Linear;
 use robofft_model::{Observation, Params};
-use std::collections::HashMap;
-
-/// The activation of the residual blocks.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, serde::Serialize, serde::Deserialize)]
-#[serde(rename_all = "snake_case")]
-pub enum Activation {
-    Relu,
-    Mish,
-}
 
 /// mish(x) = x·tanh(softplus(x)), softplus written as max(x, 0) + log(1 + e^−|x|) so that it neither overflows
 /// nor loses precision, from ops that all have a backward.
@@ -44,84 +35,10 @@ pub fn mish(x: &Tensor) -> Result<Tensor> {
     Ok((x * softplus.tanh()?)?)
 }
 
-impl Activation {
-    fn apply(self, x: &Tensor) -> Result<Tensor> {
-        match self {
-            Activation::Relu => Ok(x.relu()?),
-            Activation::Mish => mish(x),
-        }
-    }
-}
-
-/// The architecture, as the bundle's config records it.
-#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
-#[serde(deny_unknown_fields)]
-pub struct FlowMlpConfig {
-    /// Width of the (normalised) state it reads (Robomimic: 19 / 23 / 23 / 59).
-    pub obs_dim: usize,
-    /// Ta: actions per chunk (Robomimic: 4; Transport 8).
-    pub action_horizon: usize,
-    /// Da (Robomimic: 7; Transport 14).
-    pub action_dim: usize,
-    /// Sinusoidal time features and the time embedding's width (ReinFlow's time_dim).
-    pub time_dim: usize,
-    /// Width of the residual MLP (mlp_dims' entries).
-    pub width: usize,
-    /// Pre-activation residual blocks (ReinFlow's [1024]×3 is 1).
-    pub blocks: usize,
-    pub activation: Activation,
-}
-
-/// Tensor names, under `flow_mlp.`.
-const ROOT: &str = "flow_mlp";
-
-impl FlowMlpConfig {
-    /// ReinFlow's Robomimic FlowMLP for a task of these widths.
-    pub fn reinflow(obs_dim: usize, action_horizon: usize, action_dim: usize) -> Self {
-        Self { obs_dim, action_horizon, action_dim, time_dim: 32, width: 1024, blocks: 1, activation: Activation::Relu }
-    }
-
-    fn chunk(&self) -> usize {
-        self.action_horizon * self.action_dim
-    }
-
-    /// (name, in, out) of every linear layer, in forward order.
-    fn layers(&self) -> Vec<(String, usize, usize)> {
-        let (t, w) = (self.time_dim, self.width);
-        let mut l = vec![("time.0".to_string(), t, 2 * t), ("time.1".to_string(), 2 * t, t), ("input".to_string(), self.chunk() + t + self.obs_dim, w)];
-        for b in 0..self.blocks {
-            l.push((format!("block.{b}.l1"), w, w));
-            l.push((format!("block.{b}.l2"), w, w));
-        }
-        l.push(("output".to_string(), w, self.chunk()));
-        l
-    }
-
-    pub fn validate(&self) -> Result<()> {
-        ensure!(self.obs_dim > 0 && self.action_horizon > 0 && self.action_dim > 0 && self.width > 0, "flow MLP: every size must be ≥ 1, got {self:?}");
-        ensure!(self.time_dim >= 4 && self.time_dim.is_multiple_of(2), "flow MLP: time_dim = {} must be even and ≥ 4", self.time_dim);
-        Ok(())
-    }
-
-    /// Weights initialised as PyTorch's `nn.Linear` does (U(±1/√fan_in) for weight and bias), from `seed`.
-    pub fn random_params(&self, seed: u64, device: &Device) -> Result<Params> {
-        self.validate()?;
-        let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-        let mut tensors = HashMap::new();
-        for (name, fan_in, fan_out) in self.layers() {
-            let bound = (1.0 / fan_in as f64).sqrt() as f32;
-            let u = Uniform::new(-bound, bound).expect("a finite bound");
-            let w: Vec<f32> = (0..fan_in * fan_out).map(|_| u.sample(&mut rng)).collect();
-            let b: Vec<f32> = (0..fan_out).map(|_| u.sample(&mut rng)).collect();
-            tensors.insert(format!("{ROOT}.{name}.weight"), Tensor::from_vec(w, (fan_out, fan_in), device)?);
-            tensors.insert(format!("{ROOT}.{name}.bias"), Tensor::from_vec(b, fan_out, device)?);
-        }
-        Ok(Params::new(tensors))
-    }
-
-    /// Multiply-adds of one velocity evaluation of one chunk (the benchmark's FLOP ratio counts 2 per MAC).
-    pub fn macs_per_velocity(&self) -> usize {
-        self.layers().iter().map(|(_, i, o)| i * o).sum()
+fn activate(a: Activation, x: &Tensor) -> Result<Tensor> {
+    match a {
+        Activation::Relu => Ok(x.relu()?),
+        Activation::Mish => mish(x),
     }
 }
 
@@ -151,7 +68,7 @@ pub struct FlowMlpPolicy {
 impl FlowMlpPolicy {
     pub fn new(cfg: &FlowMlpConfig, params: &Params, device: &Device) -> Result<Self> {
         cfg.validate()?;
-        let root = params.root().pp(ROOT);
+        let root = params.root().pp(robofft_model::flow_mlp::ROOT);
         let mut lin = cfg.layers().into_iter().map(|(name, i, o)| root.linear(&name, i, o, true)).collect::<candle_core::Result<Vec<_>>>()?.into_iter();
         let mut next = || lin.next().expect("one layer per name");
         let time = [next(), next()];
@@ -176,7 +93,7 @@ impl FlowMlpPolicy {
         let mut z = self.input.forward(&feat)?;
         for [l1, l2] in &self.blocks {
             let act = self.cfg.activation;
-            z = (l2.forward(&act.apply(&l1.forward(&act.apply(&z)?)?)?)? + &z)?;
+            z = (l2.forward(&activate(act, &l1.forward(&activate(act, &z)?)?)?)? + &z)?;
         }
         let v = self.output.forward(&z)?.reshape((bs, self.cfg.action_horizon, self.cfg.action_dim))?;
         Ok((v, temb))

@@ -254,11 +254,11 @@ fn grpo_trains_with_the_robofft_surrogate_and_with_flow_sde() -> R<()> {
     let pre = LoadedPolicy::from_dir(Path::new(BC_START), &dev())?;
     for preset in ["arena_robofft", "arena_flow_sde"] {
         let rl = grpo(preset, 16, 1);
-        let mut trainer = Trainer::new(rl.clone().checked()?, pre.cfg(), pre.params.clone(), &dev())?;
+        let mut trainer = Trainer::new(rl.clone().checked()?, pre.pi0_cfg().unwrap(), pre.params.clone(), &dev())?;
         assert_eq!(trainer.cfg.algorithm, if preset == "arena_robofft" { Algorithm::Robofft } else { Algorithm::FlowSde });
         let actor_before: Vec<Tensor> = trainer.actor_vars.iter().map(|(_, v)| v.as_tensor().copy()).collect::<candle_core::Result<_>>()?;
         let critic_before: Vec<Tensor> = trainer.value_head.mlp.vars.iter().map(|(_, v)| v.as_tensor().copy()).collect::<candle_core::Result<_>>()?;
-        let mut env = Arena::new(arena_config(pre.cfg()), 16);
+        let mut env = Arena::new(arena_config(pre.pi0_cfg().unwrap()), 16);
         let mut kept = 0.0;
         for _ in 0..2 {
             let m = trainer.iterate(&pre.io, &mut env)?;

@@ -18,11 +18,11 @@ fn a_wider_action_expert_keeps_the_vlm_and_starts_fresh() {
     let dev = Device::Cpu;
     let src = LoadedPolicy::from_dir(Path::new(ARENA_BC), &dev).unwrap();
     let old = src.params.tensors().clone();
-    let mut cfg = src.cfg().clone();
+    let mut cfg = src.pi0_cfg().unwrap().clone();
     (cfg.action_expert.width, cfg.action_expert.mlp_dim) = (64, 128);
     let norm = src.io.norm.clone();
     let (wide, kept, fresh) = src.transplant(cfg.clone(), norm, 7, &dev).unwrap();
-    assert_eq!(wide.cfg(), &cfg);
+    assert_eq!(wide.pi0_cfg().unwrap(), &cfg);
     let new = wide.params.tensors();
     assert_eq!(kept + fresh, new.len());
     let expert_side = |n: &str| n.contains("gemma_expert") || n.contains("action_") || n.contains("state_proj");
@@ -47,7 +47,7 @@ fn a_wider_action_expert_keeps_the_vlm_and_starts_fresh() {
 
     // The prefix Gemma is what the experts share; changing it is refused with what can change.
     let src = LoadedPolicy::from_dir(Path::new(ARENA_BC), &dev).unwrap();
-    let mut other = src.cfg().clone();
+    let mut other = src.pi0_cfg().unwrap().clone();
     other.paligemma.width = 128;
     let norm = src.io.norm.clone();
     let e = match src.transplant(other, norm, 7, &dev) {
