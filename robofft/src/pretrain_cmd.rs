@@ -235,6 +235,9 @@ fn run_robomimic(a: PretrainArgs) -> Result<()> {
         t0.elapsed().as_secs_f64()
     );
     let pre = start.with_params(params, format!("behaviour cloning on {}", dataset.display()));
+    // Written before the evaluation: minutes of behaviour cloning are never lost to a simulator that fails.
+    pre.write(&a.out, &pre.params, Layout::OpenpiConverted, DType::F32, "robofft", h, a.force)?;
+    println!("wrote {}", a.out.display());
     if eval_episodes > 0 {
         use robofft_policy::actor::OdeActor;
         let model = robofft_rl::policies::architecture(&pre.arch).build(&pre.params, &dev)?;
@@ -252,7 +255,5 @@ fn run_robomimic(a: PretrainArgs) -> Result<()> {
         let report = evaluate_robomimic(&mut env, &mut actor, &p, &mut |_| {})?;
         println!("held-out success (ODE, 10 steps, {eval_episodes} episodes): {:.1}%", report.pc_success());
     }
-    pre.write(&a.out, &pre.params, Layout::OpenpiConverted, DType::F32, "robofft", h, a.force)?;
-    println!("wrote {}", a.out.display());
     Ok(())
 }

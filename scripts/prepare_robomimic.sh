@@ -1,0 +1,25 @@
+#!/usr/bin/env bash
+# Makes what a Robomimic finetuning config starts from, deterministically: scripted demonstrations of TASK with
+# the imperfection dial (robomimic_demos.py; both layouts, DPPO's npz and robomimic's HDF5, under
+# data/robomimic/<task>/) and the behaviour-cloned flow MLP bundle checkpoints/robomimic_<task>_bc
+# (`robofft pretrain --robomimic`). The processed Robomimic datasets cannot be downloaded here; with your own,
+# run `robofft pretrain --robomimic TASK --dataset <dir or .hdf5> --out checkpoints/robomimic_<task>_bc` instead.
+#   bash scripts/prepare_robomimic.sh lift        (~4 min of demonstrations + ~8 min of BC on 2 cores)
+# Dials (environment): DEMOS (100), P_BAD (0.5: half the demonstrations grasp off or drop), SIGMA (0), SEED (1),
+# BC_STEPS (2000), FORCE=1 to replace an earlier bundle robofft wrote.
+set -euo pipefail
+cd "$(dirname "$0")/.."
+task=${1:?usage: prepare_robomimic.sh lift|can|square}
+DEMOS=${DEMOS:-100} P_BAD=${P_BAD:-0.5} SIGMA=${SIGMA:-0} SEED=${SEED:-1} BC_STEPS=${BC_STEPS:-2000}
+bash scripts/setup_robomimic.sh
+exe=target/release/robofft
+[ -x "$exe" ] || cargo build --release -p robofft
+data=data/robomimic/$task
+if [ -f "$data/train.npz" ] && [ -f "$data/low_dim.hdf5" ]; then
+  echo "[prepare-robomimic] $data exists: kept (remove it to record again)"
+else
+  echo "[prepare-robomimic] recording $DEMOS scripted $task demonstrations (seed $SEED, p_bad $P_BAD, sigma $SIGMA) → $data"
+  .venv-robomimic/bin/python libero_bridge/python/robomimic_demos.py "$task" "$DEMOS" "$data" --seed "$SEED" --p-bad "$P_BAD" --sigma "$SIGMA" 2>/dev/null | tail -1
+fi
+force=(); [ "${FORCE:-0}" = 1 ] && force=(--force)
+"$exe" pretrain --robomimic "$task" --dataset "$data" --out "checkpoints/robomimic_${task}_bc" --steps "$BC_STEPS" --seed 0 "${force[@]}"
