@@ -5,12 +5,13 @@
 # (`robofft pretrain --robomimic`). The processed Robomimic datasets cannot be downloaded here; with your own,
 # run `robofft pretrain --robomimic TASK --dataset <dir or .hdf5> --out checkpoints/robomimic_<task>_bc` instead.
 #   bash scripts/prepare_robomimic.sh lift        (~4 min of demonstrations + ~8 min of BC on 2 cores)
-# Dials (environment): DEMOS (100), P_BAD (0.5: half the demonstrations grasp off or drop), SIGMA (0), SEED (1),
+# Dials (environment): DEMOS (100), P_BAD (0.8: four in five demonstrations grasp off or drop; Lift's BC then
+# starts at 58 % held-out, inside the paper's 40–70 %), SIGMA (0), SEED (1),
 # BC_STEPS (2000), FORCE=1 to replace an earlier bundle robofft wrote.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 task=${1:?usage: prepare_robomimic.sh lift|can|square}
-DEMOS=${DEMOS:-100} P_BAD=${P_BAD:-0.5} SIGMA=${SIGMA:-0} SEED=${SEED:-1} BC_STEPS=${BC_STEPS:-2000}
+DEMOS=${DEMOS:-100} P_BAD=${P_BAD:-0.8} SIGMA=${SIGMA:-0} SEED=${SEED:-1} BC_STEPS=${BC_STEPS:-2000}
 bash scripts/setup_robomimic.sh
 exe=target/release/robofft
 [ -x "$exe" ] || cargo build --release -p robofft

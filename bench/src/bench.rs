@@ -27,6 +27,9 @@ pub struct BenchArgs {
     /// Comma-separated presets.
     #[arg(long, default_value = "tiny,mid")]
     presets: String,
+    /// robomimic-update: comma-separated Robomimic tasks (default: lift,can,square,transport).
+    #[arg(long, default_value = "lift,can,square,transport")]
+    tasks: String,
     /// Observations per batch.
     #[arg(long, default_value_t = 1)]
     batch: usize,
@@ -195,8 +198,13 @@ pub fn run(args: BenchArgs) -> Result<()> {
             },
         });
     }
+    if args.what == "robomimic-update" {
+        use robofft_libero_bridge::robomimic_env::Task;
+        let tasks = args.tasks.split(',').map(|n| Task::parse(n.trim())).collect::<Result<Vec<_>>>().map_err(|e| anyhow::anyhow!("--tasks: {e}"))?;
+        return crate::bench_robomimic::run(&tasks, args.reps, &device);
+    }
     if args.what != "model" {
-        bail!("unknown benchmark `{}`; available: model, rl, memory, precision, device, sample, update, checkpoint, libero", args.what);
+        bail!("unknown benchmark `{}`; available: model, rl, memory, precision, device, sample, update, checkpoint, libero, robomimic-update", args.what);
     }
     println!(
         "robofft bench model — batch {}, f32 {}, {} threads, median of {} reps",

@@ -6,4 +6,5 @@ mod bench_device;
 mod bench_libero;
 mod bench_memory;
 mod bench_precision;
+mod bench_robomimic;
 mod bench_update;

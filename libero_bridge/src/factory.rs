@@ -449,7 +449,9 @@ impl RunEnv for RobomimicRun {
         EvalProtocol {
             tasks: vec![],
             episodes: r.episodes,
-            denoise_steps: r.rollout_denoise_steps.max(EVAL_DENOISE_STEPS),
+            // Each method evaluates with its own inference steps (RoboFFT-F 10, ReinFlow 4), as the paper and
+            // ReinFlow do: a ReinFlow policy is finetuned as a 4-step chain.
+            denoise_steps: r.rollout_denoise_steps,
             replan_steps: r.replan_steps,
             seed: ROBOMIMIC_EVAL_SEED,
             max_steps: r.max_steps,

@@ -5,7 +5,7 @@
 //! the config check and `robofft bench rl` all go through it, so a benchmark times exactly the loss the trainer
 //! optimises.
 
-use crate::algorithms::{drwr::Drwr, flow_noise::FlowNoise, flow_sde::FlowSde, surrogate_ppo::SurrogatePpo};
+use crate::algorithms::{drwr::Drwr, flow_noise::FlowNoise, flow_sde::FlowSde, reinflow::ReinFlow, surrogate_ppo::SurrogatePpo};
 use crate::config::{Algorithm, RlConfig, RolloutConfig};
 use crate::flow_policy::{Conditioning, FlowPolicy};
 use crate::inputs::ModelInput;
@@ -126,6 +126,22 @@ pub trait PolicyObjective: Sync {
     fn needs_noise_head(&self) -> bool {
         false
     }
+    /// The noise head of an objective that `needs_noise_head`, for a policy of `width` features and chunks
+    /// [horizon, action_dim]: π_RL's per-step head by default.
+    fn build_noise_head(
+        &self,
+        width: usize,
+        _horizon: usize,
+        action_dim: usize,
+        cfg: &RlConfig,
+        rng: &mut StdRng,
+        device: &Device,
+    ) -> Result<Option<NoiseHead>> {
+        Ok(match self.needs_noise_head() {
+            true => Some(NoiseHead::new(width, action_dim, cfg.pi_rl.noise_std_range, rng, device)?),
+            false => None,
+        })
+    }
     /// The objective's state for the update of an iteration of `samples` rollout samples, made once before its
     /// first epoch; `rng` is the update's stream (RoboFFT draws its per-iteration draw seed from it).
     fn begin_update(&self, _cfg: &RlConfig, _samples: usize, _rng: &mut StdRng) -> Result<UpdateState> {
@@ -193,5 +209,6 @@ pub fn objective(algorithm: Algorithm) -> &'static dyn PolicyObjective {
         Algorithm::Drwr => &Drwr,
         Algorithm::FlowSde => &FlowSde,
         Algorithm::FlowNoise => &FlowNoise,
+        Algorithm::Reinflow => &ReinFlow,
     }
 }

@@ -16,6 +16,9 @@ pub enum Algorithm {
     Fpo,
     /// Reward-weighted flow matching: the flow-matching loss weighted by exp(Â/τ), no ratio.
     Drwr,
+    /// ReinFlow: PPO over the Euler chain with a learned per-element noise net, clamped means, normalised and
+    /// clamped log-probs, entropy bonus (`algorithms/reinflow.rs`).
+    Reinflow,
 }
 
 /// `rl.advantage`: how a rollout's chunk samples get their advantages.
@@ -105,7 +108,7 @@ pub enum RolloutSampler {
     Sde { eta: f64 },
     /// π_RL's Flow-SDE sampler (one SDE step at a random index, noise level a).
     FlowSde { noise_level: f64 },
-    /// π_RL's Flow-Noise sampler (learned noise at every step); only with `Algorithm::FlowNoise`.
+    /// The learned-noise chain (noise at every step): π_RL's Flow-Noise or ReinFlow's, by `rl.algorithm`.
     FlowNoise,
 }
 
@@ -478,7 +481,7 @@ pub const MOVED_KEYS: &[(&str, &str)] = &[
 
 impl RlConfig {
     /// The names `preset` accepts.
-    pub const PRESETS: [&'static str; 13] = [
+    pub const PRESETS: [&'static str; 14] = [
         "robofft",
         "pi_rl_flow_sde",
         "pi_rl_flow_noise",
@@ -492,6 +495,7 @@ impl RlConfig {
         "robomimic_robofft",
         "robomimic_fpo",
         "robomimic_drwr",
+        "robomimic_reinflow",
     ];
 
     /// The paper's VLA setting (RoboFFT on π0/LIBERO): π_RL's data collection and PPO, with the surrogate
@@ -689,6 +693,22 @@ impl RlConfig {
         c
     }
 
+    /// ReinFlow as its state config defines it (`cfg/robomimic/finetune/transport/ft_ppo_reflow_mlp.yaml`, the only
+    /// state-input ReinFlow config for Robomimic): 4 denoising steps all finetuned, the noise net's σ in
+    /// [0.08, 0.14], entropy coefficient 0.01, clip 0.01, 5 epochs, target KL 1e-2, actor lr 4.5e-5, critic lr
+    /// 6.5e-4, batch 10 000, γ 0.999, λ 0.95 — on `robomimic_robofft`'s data collection and critic, so that the two
+    /// methods share everything but the policy update.
+    pub fn robomimic_reinflow() -> Self {
+        let mut c = Self::robomimic_robofft();
+        c.algorithm = Algorithm::Reinflow;
+        c.rollout.sampler = RolloutSampler::FlowNoise;
+        c.rollout.denoise_steps = 4;
+        c.pi_rl = PiRlConfig { entropy_bonus: 0.01, noise_std_range: [0.08, 0.14] };
+        (c.ppo.clip_low, c.ppo.clip_high, c.ppo.update_epochs) = (0.01, 0.01, 5);
+        (c.optim.actor_lr, c.optim.value_lr) = (4.5e-5, 6.5e-4);
+        c
+    }
+
     /// Whether the update trains anything in the prefix (the VLM): θ's prefix cache then keeps its graph and
     /// θ_old/θ_ref need their own.
     pub fn prefix_trains(&self) -> bool {
@@ -727,6 +747,7 @@ impl RlConfig {
             "robomimic_robofft" => Self::robomimic_robofft(),
             "robomimic_fpo" => Self::robomimic_fpo(),
             "robomimic_drwr" => Self::robomimic_drwr(),
+            "robomimic_reinflow" => Self::robomimic_reinflow(),
             _ => return None,
         })
     }

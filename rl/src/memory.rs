@@ -75,13 +75,17 @@ pub fn estimate(cfg: &RlConfig, model: &Pi0Config, frozen_bytes_per_param: f64, 
         }
     };
     let width = model.action_expert.width;
-    let noise_head = if cfg.algorithm == Algorithm::FlowNoise { mlp_params(width, &[width, width]) + f(width) * f(model.action_dim) } else { 0.0 };
+    let noise_head = if matches!(cfg.algorithm, Algorithm::FlowNoise | Algorithm::Reinflow) {
+        mlp_params(width, &[width, width]) + f(width) * f(model.action_dim)
+    } else {
+        0.0
+    };
     let (h, a, k) = (f(model.action_horizon), f(model.action_dim), f(cfg.rollout.denoise_steps));
     // The chain states an objective keeps per sample (its `SampleRecord`): Flow-SDE x_k*, x_k*+1; Flow-Noise the
     // whole chain; the surrogate objectives none, whatever their exploration sampler.
     let chain_states = match cfg.algorithm {
         Algorithm::FlowSde => 2.0,
-        Algorithm::FlowNoise => k + 1.0,
+        Algorithm::FlowNoise | Algorithm::Reinflow => k + 1.0,
         Algorithm::Robofft | Algorithm::Fpo | Algorithm::Drwr => 0.0,
     };
     let image = model.vision.image_size as f64;

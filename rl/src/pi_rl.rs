@@ -160,12 +160,17 @@ pub fn flow_sde_log_prob(
     masked_sum(&gaussian_log_prob(x_next, &mean, &s)?, mask)
 }
 
-/// Flow-Noise's learned exploration noise: MLP (width → 128 → 64 → action_dim, tanh hidden) on the expert
-/// output; log σ² mapped into [log σ_min², log σ_max²].
+/// The learned exploration noise, log σ² squashed by tanh into [log σ_min², log σ_max²]:
+/// - π_RL's Flow-Noise head: MLP (width → 128 → 64 → action_dim, tanh hidden) on each action step's features,
+///   one σ per action dimension and step;
+/// - ReinFlow's `ExploreNoiseNet` (`NoiseHead::reinflow`): MLP (width → 128 → 128 → H·A, tanh hidden) on one
+///   feature vector per chunk (the flow MLP's [time embedding, state]), one σ per element of the chunk.
 pub struct NoiseHead {
     pub mlp: Mlp,
     pub log_var_min: f64,
     pub log_var_max: f64,
+    /// ReinFlow's: (H, A) of the chunk its one output vector covers.
+    pub per_chunk: Option<(usize, usize)>,
 }
 
 impl NoiseHead {
@@ -174,15 +179,114 @@ impl NoiseHead {
             mlp: Mlp::new("noise_head", &[width, 128, 64, action_dim], Activation::Tanh, 0.02, rng, device)?,
             log_var_min: (std_range[0] * std_range[0]).ln(),
             log_var_max: (std_range[1] * std_range[1]).ln(),
+            per_chunk: None,
+        })
+    }
+    /// ReinFlow's noise net (its Robomimic/gym configs: hidden [128, 128], Tanh).
+    pub fn reinflow(width: usize, horizon: usize, action_dim: usize, std_range: [f64; 2], rng: &mut impl Rng, device: &Device) -> Result<Self> {
+        Ok(Self {
+            mlp: Mlp::new("noise_head", &[width, 128, 128, horizon * action_dim], Activation::Tanh, 0.02, rng, device)?,
+            log_var_min: (std_range[0] * std_range[0]).ln(),
+            log_var_max: (std_range[1] * std_range[1]).ln(),
+            per_chunk: Some((horizon, action_dim)),
         })
     }
     /// action_hidden [B, H, D] → std [B, H, A].
     pub fn std(&self, action_hidden: &Tensor) -> Result<Tensor> {
-        let h = self.mlp.forward(action_hidden)?;
+        let h = match self.per_chunk {
+            None => self.mlp.forward(action_hidden)?,
+            // The chunk's one feature vector (the flow MLP repeats it over the steps).
+            Some((hz, a)) => {
+                let b = action_hidden.dim(0)?;
+                self.mlp.forward(&action_hidden.narrow(1, 0, 1)?.squeeze(1)?)?.reshape((b, hz, a))?
+            }
+        };
         let unit = ((h.tanh()? + 1.0)? * 0.5)?;
         let log_var = ((unit * (self.log_var_max - self.log_var_min))? + self.log_var_min)?;
         Ok((log_var * 0.5)?.exp()?)
     }
+}
+
+/// ReinFlow's noise draws are clipped at this many σ (`randn_clip_value`).
+pub const REINFLOW_RANDN_CLIP: f64 = 3.0;
+/// ReinFlow's bound on every intermediate mean and on the final action (`denoised_clip_value`, the
+/// normalised action range).
+pub const REINFLOW_ACTION_CLIP: f64 = 1.0;
+
+/// The mean over the counted elements of each row, [rows].
+fn masked_mean(x: &Tensor, mask: &Tensor, n: f64) -> Result<Tensor> {
+    Ok((masked_sum(x, mask)? / n)?)
+}
+
+/// ReinFlow's rollout chain (`PPOFlow.get_actions`): x₀ ~ N(0, I); at every one of the K Euler steps the mean
+/// clamp(x_k − δ·v(x_k, t_k), ±1), the noise net's σ, a draw clipped at ±3σ, the last state clamped to ±1. Its
+/// log-prob: log N(x₀; 0, I) plus every transition's, evaluated on the clamped values (no correction, as
+/// ReinFlow), averaged over the K + 1 terms and the counted elements (ReinFlow normalises by the denoising
+/// horizon and the action dims).
+pub fn reinflow_rollout(
+    model: &dyn FlowPolicy,
+    head: &NoiseHead,
+    cache: &Conditioning,
+    state: &Tensor,
+    noise: &Tensor,
+    steps: usize,
+    mask: &Tensor,
+    rng: &mut impl Rng,
+) -> Result<ChainSample> {
+    let grid = flow_grid(steps);
+    let delta = 1.0 / steps as f64;
+    let b = noise.dim(0)?;
+    let n = robofft_model::host::scalar(&mask.sum_all()?)?;
+    let ones = Tensor::ones(noise.dims(), candle_core::DType::F32, noise.device())?;
+    let mut total = masked_mean(&gaussian_log_prob(noise, &noise.zeros_like()?, &ones)?, mask, n)?;
+    let mut x = noise.clone();
+    let mut chain = vec![x.clone()];
+    for (k, &t) in grid.iter().take(steps).enumerate() {
+        let out = model.velocity(cache, state, &x, &vec![t as f32; b])?;
+        let mean = (&x - (&out.velocity * delta)?)?.clamp(-REINFLOW_ACTION_CLIP, REINFLOW_ACTION_CLIP)?;
+        let std = head.std(&out.action_hidden)?;
+        let eps = gaussian(rng, x.dims(), x.device())?.clamp(-REINFLOW_RANDN_CLIP, REINFLOW_RANDN_CLIP)?;
+        let mut next = (&mean + (eps * &std)?)?;
+        if k + 1 == steps {
+            next = next.clamp(-REINFLOW_ACTION_CLIP, REINFLOW_ACTION_CLIP)?;
+        }
+        total = (total + masked_mean(&gaussian_log_prob(&next, &mean, &std)?, mask, n)?)?;
+        x = next.detach();
+        chain.push(x.clone());
+    }
+    let log_prob = robofft_model::host::to_vec1(&(total / (steps + 1) as f64)?)?;
+    Ok(ChainSample { actions: x, chain, sde_step: None, log_prob })
+}
+
+/// ReinFlow's log-prob of a recorded chain under θ and its noise net (`PPOFlow.get_logprobs`), [B], and its
+/// entropy estimate (`entropy_rate_est`: the Gaussian entropies of x₀'s N(0, 1) and of every transition, averaged
+/// like the log-prob), [B]. All K steps in one batched pass, K rows per observation.
+pub fn reinflow_log_prob(
+    model: &dyn FlowPolicy,
+    head: &NoiseHead,
+    cache: &Conditioning,
+    state: &Tensor,
+    chain: &[Tensor],
+    mask: &Tensor,
+) -> Result<(Tensor, Tensor)> {
+    let steps = chain.len() - 1;
+    let grid = flow_grid(steps);
+    let delta = 1.0 / steps as f64;
+    let (b, h, a) = chain[0].dims3()?;
+    let n = robofft_model::host::scalar(&mask.sum_all()?)?;
+    let xs = Tensor::stack(&chain[..steps], 1)?.reshape((b * steps, h, a))?;
+    let next = Tensor::stack(&chain[1..], 1)?.reshape((b * steps, h, a))?;
+    let t: Vec<f32> = (0..b * steps).map(|r| grid[r % steps] as f32).collect();
+    let out = model.velocity(cache, state, &xs, &t)?;
+    let mean = (&xs - (&out.velocity * delta)?)?.clamp(-REINFLOW_ACTION_CLIP, REINFLOW_ACTION_CLIP)?;
+    let std = head.std(&out.action_hidden)?;
+    let lp_steps = masked_mean(&gaussian_log_prob(&next, &mean, &std)?, mask, n)?.reshape((b, steps))?.sum(1)?;
+    let ones = Tensor::ones((b, h, a), candle_core::DType::F32, xs.device())?;
+    let lp0 = masked_mean(&gaussian_log_prob(&chain[0], &chain[0].zeros_like()?, &ones)?, mask, n)?;
+    let log_prob = ((lp_steps + lp0)? / (steps + 1) as f64)?;
+    let h0 = 0.5 * (2.0 * std::f64::consts::PI * std::f64::consts::E).ln();
+    let entropy = ((masked_entropy(&std, mask, n)?.reshape((b, steps))?.sum(1)? + h0)? / (steps + 1) as f64)?;
+    Ok((log_prob, entropy))
 }
 
 /// Flow-Noise rollout: every step stochastic with the learned std.

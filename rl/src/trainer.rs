@@ -126,11 +126,7 @@ impl Trainer {
         let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
         let width = model.feature_width();
         let value_head = ValueHead::new(model.critic_width(), &cfg.critic.hidden, &mut rng, device)?;
-        let noise_head = if objective(cfg.algorithm).needs_noise_head() {
-            Some(NoiseHead::new(width, model.action_dim(), cfg.pi_rl.noise_std_range, &mut rng, device)?)
-        } else {
-            None
-        };
+        let noise_head = objective(cfg.algorithm).build_noise_head(width, model.action_horizon(), model.action_dim(), &cfg, &mut rng, device)?;
         let adam =
             |lr| AdamWConfig { lr, beta1: cfg.optim.adam_beta1, beta2: cfg.optim.adam_beta2, eps: cfg.optim.adam_eps, weight_decay: cfg.optim.weight_decay };
         let mut actor_all = actor_vars.clone();

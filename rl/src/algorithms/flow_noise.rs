@@ -36,7 +36,7 @@ impl FlowNoiseSample {
 }
 
 /// A micro-batch's kept chains as K + 1 tensors [B, H, A], and the rollout's log-prob [B].
-fn stack(mb: &MicroBatch, states: usize) -> Result<(Vec<Tensor>, Tensor)> {
+pub(crate) fn stack(mb: &MicroBatch, states: usize) -> Result<(Vec<Tensor>, Tensor)> {
     let (b, h, a) = mb.actions.dims3()?;
     let dev = mb.actions.device();
     let kept: Vec<&FlowNoiseSample> = mb.records.iter().map(SampleRecord::get::<FlowNoiseSample>).collect::<Result<_>>()?;

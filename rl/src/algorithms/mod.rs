@@ -3,4 +3,5 @@
 pub mod drwr;
 pub mod flow_noise;
 pub mod flow_sde;
+pub mod reinflow;
 pub mod surrogate_ppo;

@@ -124,3 +124,64 @@ fn the_flow_is_reinflows_under_t_to_one_minus_t_and_samples_stay_in_range() -> R
     assert_eq!(hid.dims(), &[2, 2, 8 + 4]);
     Ok(())
 }
+
+/// ReinFlow's chain on the flow MLP (`pi_rl::reinflow_rollout` / `reinflow_log_prob`), against its definition
+/// computed here step by step: the noise net gives one σ per chunk element within [σ_min, σ_max], every mean and
+/// the final action lie in ±1, the rollout's log-prob is the recomputed one (θ = θ_old: a ratio of 1), and that
+/// log-prob is log N(x₀; 0, I) plus each transition's N(x_{k+1}; clamp(x_k − δ·v), σ_k), averaged over the K + 1
+/// terms and the elements. Tolerance 1e-5: f32 sums in another order. Its gradient reaches the noise net.
+#[test]
+fn reinflows_chain_and_log_prob_follow_its_definition() -> R<()> {
+    use robofft_rl::pi_rl::{gaussian_log_prob, reinflow_log_prob, reinflow_rollout, NoiseHead};
+    let cfg = FlowMlpConfig { obs_dim: 4, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 1, activation: Activation::Relu };
+    let m = FlowMlpPolicy::new(&cfg, &cfg.random_params(7, &dev())?, &dev())?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(8);
+    let head = NoiseHead::reinflow(m.feature_width(), 3, 2, [0.08, 0.14], &mut rng, &dev())?;
+    let o = state_obs(2, 4, 9)?;
+    let c = m.condition(&o)?;
+    let noise = gaussian(&mut rng, &[2, 3, 2], &dev())?;
+    let mask = Tensor::ones((3, 2), DType::F32, &dev())?;
+    let s = reinflow_rollout(&m, &head, &c, &o.state, &noise, 4, &mask, &mut rng)?;
+    assert_eq!(s.chain.len(), 5);
+    let last = s.actions.flatten_all()?.to_vec1::<f32>()?;
+    assert!(last.iter().all(|x| x.abs() <= 1.0), "{last:?}");
+    let (lp, ent) = reinflow_log_prob(&m, &head, &c, &o.state, &s.chain, &mask)?;
+    let lp = lp.to_vec1::<f32>()?;
+    // By hand.
+    let mut want = [0f64; 2];
+    let ones = Tensor::ones((2, 3, 2), DType::F32, &dev())?;
+    let mean_of = |t: &Tensor| -> R<Vec<f64>> { Ok(t.flatten_from(1)?.mean(1)?.to_vec1::<f32>()?.into_iter().map(f64::from).collect()) };
+    for (w, x) in want.iter_mut().zip(mean_of(&gaussian_log_prob(&s.chain[0], &s.chain[0].zeros_like()?, &ones)?)?) {
+        *w += x;
+    }
+    let mut stds = vec![];
+    for k in 0..4 {
+        let t = 1.0 - k as f32 / 4.0;
+        let out = m.velocity(&c, &o.state, &s.chain[k], &[t, t])?;
+        let mean = (&s.chain[k] - (&out.velocity * 0.25)?)?.clamp(-1.0, 1.0)?;
+        let std = head.std(&out.action_hidden)?;
+        stds.extend(std.flatten_all()?.to_vec1::<f32>()?);
+        for (w, x) in want.iter_mut().zip(mean_of(&gaussian_log_prob(&s.chain[k + 1], &mean, &std)?)?) {
+            *w += x;
+        }
+    }
+    for i in 0..2 {
+        let w = want[i] / 5.0;
+        assert!((lp[i] as f64 - w).abs() < 1e-5 * w.abs().max(1.0), "recomputed {} vs by hand {w}", lp[i]);
+        assert!((lp[i] - s.log_prob[i]).abs() < 1e-5 * s.log_prob[i].abs().max(1.0), "rollout {} vs recomputed {}", s.log_prob[i], lp[i]);
+    }
+    assert!(stds.iter().all(|&x| (0.08 - 1e-6..=0.14 + 1e-6).contains(&x)), "{stds:?}");
+    let first: Vec<f32> = stds[..6].to_vec();
+    assert!(first.iter().any(|&x| (x - first[0]).abs() > 1e-7), "one σ per chunk element, not one per step: {first:?}");
+    let e = ent.to_vec1::<f32>()?;
+    let h = |s: f32| 0.5 * (2.0 * std::f32::consts::PI * std::f32::consts::E * s * s).ln();
+    assert!(e.iter().all(|&x| x >= (h(1.0) + 4.0 * h(0.08)) / 5.0 - 1e-4 && x <= (h(1.0) + 4.0 * h(0.14)) / 5.0 + 1e-4), "{e:?}");
+    // The log-prob's gradient reaches the noise net (its σ) and the policy.
+    let mut params = cfg.random_params(7, &dev())?;
+    let vars = params.make_trainable(|_| true)?;
+    let m2 = FlowMlpPolicy::new(&cfg, &params, &dev())?;
+    let (lp2, _) = reinflow_log_prob(&m2, &head, &m2.condition(&o)?, &o.state, &s.chain, &mask)?;
+    let g = lp2.sum_all()?.backward()?;
+    assert!(head.mlp.vars.iter().all(|(_, v)| g.get(v).is_some()) && vars.iter().all(|(_, v)| g.get(v).is_some()), "every weight gets a gradient");
+    Ok(())
+}
