@@ -113,3 +113,40 @@ pub trait FlowPolicy: Send + Sync {
         Ok(out.action_hidden.mean(1)?.detach())
     }
 }
+
+/// The flow-matching error of [`FlowPolicy::flow_matching_error`] computed through the policy's own `velocity`, for
+/// a family whose velocity is its whole network (the state MLPs): x_t = t·ε + (1 − t)·a⁰ of N copies of each chunk,
+/// against the target ε − a⁰.
+pub fn flow_matching_error_via_velocity(p: &dyn FlowPolicy, c: &Conditioning, state: &Tensor, actions: &Tensor, t: &[f32], noise: &Tensor) -> Result<Tensor> {
+    let (b, bs) = (actions.dim(0)?, noise.dim(0)?);
+    anyhow::ensure!(
+        bs % b == 0 && t.len() == bs && noise.dims()[1..] == actions.dims()[1..],
+        "noise {:?} / t [{}] must be N copies of actions {:?}",
+        noise.dims(),
+        t.len(),
+        actions.dims()
+    );
+    let a0 = robofft_model::pi0::repeat_rows(actions, bs / b)?;
+    let tt = Tensor::from_slice(t, (bs, 1, 1), noise.device())?;
+    let x_t = (noise.broadcast_mul(&tt)? + a0.broadcast_mul(&(1.0 - &tt)?)?)?;
+    let v = p.velocity(c, state, &x_t, t)?.velocity;
+    Ok((v - (noise - &a0)?)?.sqr()?)
+}
+
+/// Euler integration of the policy's velocity from `noise` at t = 1 down to t = 0 on `sampler`'s grid: the ODE, or
+/// the paper's SDE (η·√δ Gaussian noise after each step).
+pub fn euler_sample(p: &dyn FlowPolicy, c: &Conditioning, state: &Tensor, noise: &Tensor, sampler: Sampler, mut rng: &mut dyn RngCore) -> Result<Tensor> {
+    let steps = sampler.steps();
+    anyhow::ensure!(steps > 0, "the sampler needs at least one step");
+    let dt = 1.0 / steps as f64;
+    let mut x = noise.clone();
+    let bs = x.dim(0)?;
+    for t in robofft_model::flow::time_grid(steps) {
+        let v = p.velocity(c, state, &x, &vec![t; bs])?.velocity;
+        x = (x - (v * dt)?)?;
+        if let Sampler::Sde { eta, .. } = sampler {
+            x = (&x + (robofft_model::flow::gaussian(&mut rng, x.dims(), x.device())? * (eta * dt.sqrt()))?)?;
+        }
+    }
+    Ok(x)
+}

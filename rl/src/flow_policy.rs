@@ -7,7 +7,7 @@ use crate::config::{RlConfig, TrainScope};
 use anyhow::Result;
 use candle_core::Device;
 use robofft_model::Params;
-pub use robofft_policy::flow_policy::{Conditioning, FlowPolicy, Velocity};
+pub use robofft_policy::flow_policy::{euler_sample, flow_matching_error_via_velocity, Conditioning, FlowPolicy, Velocity};
 
 /// A policy family's architecture: what the trainer and behaviour cloning need before a model exists.
 pub trait PolicyArchitecture {

@@ -47,17 +47,23 @@ pub(crate) fn stack(mb: &MicroBatch, states: usize) -> Result<(Vec<Tensor>, Tens
     Ok((chain, Tensor::from_vec(kept.iter().map(|s| s.log_prob).collect::<Vec<f32>>(), b, dev)?))
 }
 
+/// What a learned-noise objective (`algorithm`: flow_noise, reinflow) needs of the config: the learned-noise
+/// chain as its rollout sampler (its log-prob is of that chain) and a σ range.
+pub(crate) fn learned_noise_problems(cfg: &RlConfig, algorithm: &str) -> Vec<String> {
+    let mut bad = Vec::new();
+    if cfg.rollout.sampler != RolloutSampler::FlowNoise {
+        bad.push(format!("the {algorithm} algorithm needs rl.rollout.sampler = \"flow_noise\" (its log-prob is of the learned-noise chain)"));
+    }
+    let [lo, hi] = cfg.pi_rl.noise_std_range;
+    if !(lo > 0.0 && lo <= hi) {
+        bad.push(format!("rl.pi_rl.noise_std_range must be [σ_min, σ_max] with 0 < σ_min ≤ σ_max, got [{lo}, {hi}]"));
+    }
+    bad
+}
+
 impl PolicyObjective for FlowNoise {
     fn check(&self, cfg: &RlConfig) -> Vec<String> {
-        let mut bad = Vec::new();
-        if cfg.rollout.sampler != RolloutSampler::FlowNoise {
-            bad.push("the flow_noise algorithm needs rl.rollout.sampler = \"flow_noise\" (its log-prob is of that chain)".into());
-        }
-        let [lo, hi] = cfg.pi_rl.noise_std_range;
-        if !(lo > 0.0 && lo <= hi) {
-            bad.push(format!("rl.pi_rl.noise_std_range must be [σ_min, σ_max] with 0 < σ_min ≤ σ_max, got [{lo}, {hi}]"));
-        }
-        bad
+        learned_noise_problems(cfg, "flow_noise")
     }
 
     fn needs_noise_head(&self) -> bool {

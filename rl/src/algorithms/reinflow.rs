@@ -13,7 +13,7 @@
 //! unless `[rl.optim]` schedules them, σ_max fixed (ReinFlow's `learn_decay` lowers it during training).
 
 use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
-use crate::algorithms::flow_noise::{stack, FlowNoiseSample};
+use crate::algorithms::flow_noise::{learned_noise_problems, stack, FlowNoiseSample};
 use crate::config::{RlConfig, RolloutConfig, RolloutSampler};
 use crate::flow_policy::Conditioning;
 use crate::metrics as key;
@@ -31,15 +31,7 @@ pub const LOG_PROB_CLAMP: f64 = 1.0;
 
 impl PolicyObjective for ReinFlow {
     fn check(&self, cfg: &RlConfig) -> Vec<String> {
-        let mut bad = Vec::new();
-        if cfg.rollout.sampler != RolloutSampler::FlowNoise {
-            bad.push("the reinflow algorithm needs rl.rollout.sampler = \"flow_noise\" (its log-prob is of the learned-noise chain)".into());
-        }
-        let [lo, hi] = cfg.pi_rl.noise_std_range;
-        if !(lo > 0.0 && lo <= hi) {
-            bad.push(format!("rl.pi_rl.noise_std_range must be [σ_min, σ_max] with 0 < σ_min ≤ σ_max, got [{lo}, {hi}]"));
-        }
-        bad
+        learned_noise_problems(cfg, "reinflow")
     }
 
     fn needs_noise_head(&self) -> bool {

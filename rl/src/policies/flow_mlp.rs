@@ -19,11 +19,11 @@
 //! do; the noise head reads [time embedding, state] — ReinFlow's exploration-noise input — per action step.
 
 use crate::config::{RlConfig, TrainScope};
-use crate::flow_policy::{Conditioning, FlowPolicy, PolicyArchitecture, Velocity};
+use crate::flow_policy::{euler_sample, flow_matching_error_via_velocity, Conditioning, FlowPolicy, PolicyArchitecture, Velocity};
 use anyhow::{bail, ensure, Result};
 use candle_core::{DType, Device, Module, Tensor};
 use rand::{Rng, RngCore};
-use robofft_model::flow::{gaussian, time_grid, Sampler};
+use robofft_model::flow::{gaussian, Sampler};
 pub use robofft_model::flow_mlp::{Activation, FlowMlpConfig};
 use robofft_model::layers::Linear;
 use robofft_model::{Observation, Params};
@@ -141,35 +141,11 @@ impl FlowPolicy for FlowMlpPolicy {
         Ok(Velocity { velocity: v.neg()?, action_hidden })
     }
     fn flow_matching_error(&self, c: &Conditioning, state: &Tensor, actions: &Tensor, t: &[f32], noise: &Tensor) -> Result<Tensor> {
-        let (b, bs) = (actions.dim(0)?, noise.dim(0)?);
-        ensure!(
-            bs % b == 0 && t.len() == bs && noise.dims()[1..] == actions.dims()[1..],
-            "noise {:?} / t [{}] must be N copies of actions {:?}",
-            noise.dims(),
-            t.len(),
-            actions.dims()
-        );
-        let a0 = robofft_model::pi0::repeat_rows(actions, bs / b)?;
-        let tt = Tensor::from_slice(t, (bs, 1, 1), noise.device())?;
-        let x_t = (noise.broadcast_mul(&tt)? + a0.broadcast_mul(&(1.0 - &tt)?)?)?;
-        let v = self.velocity(c, state, &x_t, t)?.velocity;
-        Ok((v - (noise - &a0)?)?.sqr()?)
+        flow_matching_error_via_velocity(self, c, state, actions, t, noise)
     }
-    fn sample(&self, c: &Conditioning, state: &Tensor, noise: &Tensor, sampler: Sampler, mut rng: &mut dyn RngCore) -> Result<Tensor> {
-        let steps = sampler.steps();
-        ensure!(steps > 0, "the sampler needs at least one step");
-        let dt = 1.0 / steps as f64;
-        let mut x = noise.clone();
-        let bs = x.dim(0)?;
-        for t in time_grid(steps) {
-            let v = self.velocity(c, state, &x, &vec![t; bs])?.velocity;
-            x = (x - (v * dt)?)?;
-            if let Sampler::Sde { eta, .. } = sampler {
-                x = (&x + (gaussian(&mut rng, x.dims(), x.device())? * (eta * dt.sqrt()))?)?;
-            }
-        }
+    fn sample(&self, c: &Conditioning, state: &Tensor, noise: &Tensor, sampler: Sampler, rng: &mut dyn RngCore) -> Result<Tensor> {
         // The actions' normalised range: ReinFlow clamps its last step to it.
-        Ok(x.clamp(-1.0, 1.0)?)
+        Ok(euler_sample(self, c, state, noise, sampler, rng)?.clamp(-1.0, 1.0)?)
     }
     /// ReinFlow's pretraining loss: t uniform on [0, 1), one (t, ε) per chunk; the squared error weighted by
     /// `weights` [H, A], summed per chunk and averaged over the batch.

@@ -40,3 +40,29 @@ pub fn obs(cfg: &Pi0Config, b: usize, seed: u64) -> R<Observation> {
 pub fn scalar(t: &Tensor) -> f64 {
     t.to_dtype(DType::F64).unwrap().to_scalar::<f64>().unwrap()
 }
+
+/// Backprop against central differences for three elements (first, middle, last) of every var: |fd − g| <
+/// `rel`·max(|fd|, |g|, `floor`) with step `eps`. Returns how many elements were checked.
+pub fn check_gradients(vars: &[(String, Var)], params: &Params, loss: &dyn Fn(&Params) -> R<Tensor>, eps: f32, rel: f64, floor: f64) -> R<usize> {
+    let grads = loss(params)?.backward()?;
+    let mut checked = 0;
+    for (name, v) in vars {
+        let g = grads.get(v).ok_or_else(|| format!("no gradient for {name}"))?.flatten_all()?.to_vec1::<f32>()?;
+        let n = g.len();
+        for &i in &[0, n / 2, n - 1] {
+            let orig = v.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+            let at = |d: f32| -> R<f64> {
+                let mut x = orig.clone();
+                x[i] += d;
+                v.set(&Tensor::from_vec(x, v.dims(), &dev())?)?;
+                Ok(loss(params)?.to_scalar::<f32>()? as f64)
+            };
+            let fd = (at(eps)? - at(-eps)?) / (2.0 * eps as f64);
+            v.set(&Tensor::from_vec(orig, v.dims(), &dev())?)?;
+            let tol = rel * fd.abs().max(g[i].abs() as f64).max(floor);
+            assert!((fd - g[i] as f64).abs() < tol, "{name}[{i}]: backprop {} vs finite differences {fd}", g[i]);
+            checked += 1;
+        }
+    }
+    Ok(checked)
+}

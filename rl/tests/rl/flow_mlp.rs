@@ -36,27 +36,7 @@ fn flow_mlp_gradient_matches_finite_differences() -> R<()> {
         let c = m.condition(&o)?;
         Ok(m.flow_matching_error(&c, &o.state, &actions, &t, &noise)?.broadcast_mul(&w)?.sum_all()?)
     };
-    let grads = loss(&params)?.backward()?;
-    let mut checked = 0;
-    for (name, v) in &vars {
-        let g = grads.get(v).ok_or_else(|| format!("no gradient for {name}"))?.flatten_all()?.to_vec1::<f32>()?;
-        let n = g.len();
-        for &i in &[0, n / 2, n - 1] {
-            let eps = 1e-2f32;
-            let orig = v.as_tensor().flatten_all()?.to_vec1::<f32>()?;
-            let at = |d: f32| -> R<f64> {
-                let mut x = orig.clone();
-                x[i] += d;
-                v.set(&Tensor::from_vec(x, v.dims(), &dev())?)?;
-                Ok(loss(&params)?.to_scalar::<f32>()? as f64)
-            };
-            let fd = (at(eps)? - at(-eps)?) / (2.0 * eps as f64);
-            v.set(&Tensor::from_vec(orig, v.dims(), &dev())?)?;
-            let tol = 2e-2 * fd.abs().max(g[i].abs() as f64).max(1e-1);
-            assert!((fd - g[i] as f64).abs() < tol, "{name}[{i}]: backprop {} vs finite differences {fd}", g[i]);
-            checked += 1;
-        }
-    }
+    let checked = check_gradients(&vars, &params, &loss, 1e-2, 2e-2, 1e-1)?;
     assert_eq!(checked, 3 * 2 * (2 + 1 + 2 * 2 + 1), "every layer's weight and bias checked");
     Ok(())
 }
