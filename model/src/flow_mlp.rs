@@ -133,8 +133,9 @@ pub fn non_pi0_family(dir: &Path) -> Result<Option<&'static str>> {
     if !path.is_file() {
         return Ok(None);
     }
-    let text = crate::fsio::read_text(&path, crate::fsio::MAX_TEXT_BYTES)?;
-    let value: serde_json::Value = serde_json::from_str(&text).map_err(|e| Error::Config { path: path.clone(), msg: e.to_string() })?;
+    // A config that does not read or parse is the π0 reader's to name, with its own words for each problem.
+    let Ok(text) = crate::fsio::read_text(&path, crate::fsio::MAX_TEXT_BYTES) else { return Ok(None) };
+    let Ok(value) = serde_json::from_str::<serde_json::Value>(&text) else { return Ok(None) };
     Ok((value.get("type").and_then(|t| t.as_str()) == Some(BUNDLE_TYPE)).then_some("flow MLP policy (robofft_flow_mlp)"))
 }
 

@@ -54,7 +54,10 @@ fn run_config_errors_name_the_problem() {
         (&["--set", "env.backend=\"slurm\""], "unknown variant `slurm`"),
         (&["--set", "env.backend=\"ray\""], "env.backend = \"ray\" needs env.ray.address"),
         (&["--set", "env.ray.address=\"127.0.0.2:6390\""], "[env.ray] is read only with env.backend = \"ray\""),
-        (&["--set", "env.backend=\"ray\"", "--set", "env.ray.address=\"auto\""], "env.backend = \"ray\" runs LIBERO's simulator workers"),
+        (
+            &["--set", "env.backend=\"ray\"", "--set", "env.ray.address=\"auto\""],
+            "env.backend = \"ray\" runs a simulator's workers (LIBERO's, Robomimic's) as Ray actors; env.kind = \"arena\" runs inside robofft",
+        ),
         (
             libero_ray(&["--set", "rl.rollout.num_envs=8", "--set", "env.ray.actors=3", "--set", "env.ray.envs_per_actor=1"]),
             "env.ray.actors = 3 and env.ray.envs_per_actor = 1 disagree: 8 envs",
