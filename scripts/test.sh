@@ -8,9 +8,20 @@ set -euo pipefail
 cd "$(dirname "$0")/.."
 t0=$(date +%s)
 phase() { echo "[test.sh] $1: done $(( $(date +%s) - t0 )) s after the start"; }
-bash scripts/setup_test_env.sh
+# The venvs install side by side (mostly downloads and unpacking): the reference venv, the Robomimic venv and the
+# CUDA compiler wheels in the background, the LIBERO venv (apt packages too) in front; each background log is
+# printed whole once it ends, and a failed one fails the run with its log.
+mkdir -p target/setup-logs
+declare -A bg=()
+bash scripts/setup_test_env.sh > target/setup-logs/ref.log 2>&1 & bg[ref]=$!
+bash scripts/setup_robomimic.sh > target/setup-logs/robomimic.log 2>&1 & bg[robomimic]=$!
+bash scripts/setup_cuda.sh > /dev/null 2> target/setup-logs/cuda.log & bg[cuda]=$!
 bash scripts/setup_libero.sh
-bash scripts/setup_robomimic.sh
+for name in ref robomimic cuda; do
+  if wait "${bg[$name]}"; then cat "target/setup-logs/$name.log"; else
+    cat "target/setup-logs/$name.log"; echo "[test.sh] the $name setup failed (target/setup-logs/$name.log)" >&2; exit 1
+  fi
+done
 phase "venvs"
 # Build against the interpreter the LIBERO workers will embed (its libpython, its version).
 export PYO3_PYTHON="${PYO3_PYTHON:-${ROBOFFT_LIBERO_VENV:-$PWD/.venv-libero}/bin/python}"
