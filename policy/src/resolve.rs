@@ -153,19 +153,45 @@ fn wanted(name: &str) -> bool {
 /// answered that the repo or revision is not there or not public.
 fn hub_failure(spec: &str, revision: &str, e: hf_hub::api::sync::ApiError) -> anyhow::Error {
     let raw = e.to_string();
-    let answered = ["status code 401", "status code 403", "status code 404"].iter().any(|c| raw.contains(c));
-    if answered {
-        anyhow::anyhow!("the Hugging Face hub has no public repo {spec} at revision {revision} ({raw})")
-    } else {
-        anyhow::anyhow!("the Hugging Face hub could not be reached (no network? {raw})")
+    // ureq words a refusal "status code 401" (2.x) or "http status: 401" (3.x).
+    let code = ["401", "403", "404"].into_iter().find(|c| raw.contains(&format!("status code {c}")) || raw.contains(&format!("http status: {c}")));
+    match code {
+        Some(c @ ("401" | "403")) => anyhow::anyhow!(
+            "the Hugging Face hub has no public repo {spec} at revision {revision}: it answered {c} (a gated or private repo needs a token: set HF_TOKEN, or HF_TOKEN_PATH to a token file, or run `huggingface-cli login`) ({raw})"
+        ),
+        Some(c) => anyhow::anyhow!("the Hugging Face hub has no public repo {spec} at revision {revision}: it answered {c} ({raw})"),
+        None => anyhow::anyhow!("the Hugging Face hub could not be reached (no network? {raw})"),
     }
+}
+
+/// Whether an environment flag is on as huggingface_hub reads one: `1`, `ON`, `YES` or `TRUE`, in any case.
+pub fn env_flag(name: &str) -> bool {
+    std::env::var(name).is_ok_and(|v| ["1", "ON", "YES", "TRUE"].contains(&v.trim().to_ascii_uppercase().as_str()))
+}
+
+/// The hub token as huggingface_hub finds it: `HF_TOKEN` when set and not empty, else the token file at
+/// `HF_TOKEN_PATH`, else `$HF_HOME/token` (`~/.cache/huggingface/token`, what `huggingface-cli login` writes).
+/// hf-hub 0.5 reads only that last file itself.
+pub fn hub_token() -> Option<String> {
+    if let Some(t) = std::env::var("HF_TOKEN").ok().map(|t| t.trim().to_string()).filter(|t| !t.is_empty()) {
+        return Some(t);
+    }
+    let path = match std::env::var_os("HF_TOKEN_PATH") {
+        Some(p) => PathBuf::from(p),
+        None => hf_hub::Cache::from_env().token_path(),
+    };
+    robofft_model::fsio::read_text(&path, 64 * 1024).ok().map(|t| t.trim().to_string()).filter(|t| !t.is_empty())
 }
 
 /// Downloads a hub checkpoint into the HF cache through hf-hub; returns its snapshot directory.
 fn download(spec: &str, revision: &str, root: &Path) -> Result<PathBuf> {
     use hf_hub::api::sync::ApiBuilder;
     use hf_hub::{Repo, RepoType};
-    let api = ApiBuilder::from_env().with_cache_dir(root.to_path_buf()).with_progress(std::io::IsTerminal::is_terminal(&std::io::stderr())).build()?;
+    let api = ApiBuilder::from_env()
+        .with_token(hub_token())
+        .with_cache_dir(root.to_path_buf())
+        .with_progress(std::io::IsTerminal::is_terminal(&std::io::stderr()))
+        .build()?;
     let repo = api.repo(Repo::with_revision(spec.to_string(), RepoType::Model, revision.to_string()));
     let info = repo.info().map_err(|e| hub_failure(spec, revision, e))?;
     let files: Vec<String> = info.siblings.iter().map(|s| s.rfilename.clone()).filter(|f| wanted(f)).collect();
@@ -270,7 +296,7 @@ pub fn resolve_checkpoint_dir(spec: &str, revision: &str) -> Result<PathBuf> {
                 c.trim()
             ),
             Err(_) => {
-                let offline = std::env::var("HF_HUB_OFFLINE").is_ok_and(|v| v == "1" || v.eq_ignore_ascii_case("true"));
+                let offline = env_flag("HF_HUB_OFFLINE");
                 let why = if offline {
                     "HF_HUB_OFFLINE is set, so nothing was downloaded".to_string()
                 } else {

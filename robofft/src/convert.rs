@@ -27,6 +27,7 @@ pub struct ConvertArgs {
     /// A tokenizer file to ship instead of the one the source has (or lacks, as RLinf's checkpoints do).
     #[arg(long)]
     tokenizer: Option<PathBuf>,
+    /// Replace an output checkpoint robofft wrote (its `.robofft` marker) that holds nothing else.
     #[arg(long)]
     force: bool,
 }

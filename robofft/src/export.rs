@@ -18,6 +18,7 @@ pub struct ExportArgs {
     /// Iteration to export (default: checkpoints/last).
     #[arg(long)]
     step: Option<usize>,
+    /// The checkpoint directory to write.
     #[arg(long)]
     out: PathBuf,
     /// lerobot (`model.`-prefixed keys) or openpi (openpi-converted keys).
@@ -26,6 +27,7 @@ pub struct ExportArgs {
     /// f32 or bf16 (openpi's released weights are bf16).
     #[arg(long, default_value = "f32")]
     dtype: DTypeArg,
+    /// Replace an --out checkpoint robofft wrote (its `.robofft` marker) that holds nothing else.
     #[arg(long)]
     force: bool,
 }

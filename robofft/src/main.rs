@@ -32,8 +32,10 @@ enum Command {
         /// A robofft architecture JSON file instead of a preset.
         #[arg(long, conflicts_with = "preset")]
         arch: Option<PathBuf>,
+        /// The checkpoint directory to write.
         #[arg(long)]
         out: PathBuf,
+        /// Seed of the random weights.
         #[arg(long, default_value_t = 0)]
         seed: u64,
         /// Weight layout: lerobot (default, `model.` prefix) or openpi (openpi-converted, no prefix).
@@ -45,7 +47,9 @@ enum Command {
     },
     /// Describe a checkpoint (directory or hub id in the HF cache): architecture, parameter counts, layout, dtype.
     Info {
+        /// Checkpoint directory, run checkpoint or Hugging Face hub id (org/name, resolved in the HF cache).
         checkpoint: String,
+        /// With a hub id: the branch, tag or commit.
         #[arg(long, default_value = "main")]
         revision: String,
     },
@@ -72,6 +76,13 @@ enum Command {
     Convert(convert::ConvertArgs),
     /// Behaviour-clone the tiny π0 on the built-in task's demonstrations and write the checkpoint.
     Pretrain(pretrain_cmd::PretrainArgs),
+    /// Write a run's TensorBoard event files (`<run>/tensorboard/`) from its metrics.jsonl: for runs made before
+    /// robofft wrote them, or to make them again. A running finetune writes its own.
+    Tensorboard {
+        /// The run directory.
+        #[arg(long)]
+        run: PathBuf,
+    },
     /// Internal: a simulator worker process serving one Python simulator module (started by robofft itself;
     /// speaks the bridge protocol on stdio). `libero-worker` is its former name, kept for running workers.
     #[command(hide = true, alias = "libero-worker")]
@@ -79,9 +90,16 @@ enum Command {
 }
 
 fn main() {
-    // Logs go to stderr, filtered by RUST_LOG (default: warnings and robofft's own info lines).
+    // `tracing` events go to stderr and, during a run, to its train.log (UTC time stamps), filtered by RUST_LOG
+    // as env_logger's users expect (`RUST_LOG=debug`, `RUST_LOG=robofft_rl=trace,warn`; default: warnings).
+    use tracing_subscriber::layer::SubscriberExt;
+    use tracing_subscriber::util::SubscriberInitExt;
     let filter = tracing_subscriber::EnvFilter::try_from_default_env().unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("warn"));
-    tracing_subscriber::fmt().with_env_filter(filter).with_writer(std::io::stderr).with_target(false).init();
+    tracing_subscriber::registry()
+        .with(filter)
+        .with(tracing_subscriber::fmt::layer().with_writer(std::io::stderr).with_target(false))
+        .with(tracing_subscriber::fmt::layer().with_writer(|| robofft_run::log::TracingSink).with_ansi(false).with_target(true))
+        .init();
     if let Err(e) = run() {
         // A run stopped on request is no success, and no failure either: the shell's code for the signal.
         if let Some(i) = robofft_rl::interrupt::cause(&e) {
@@ -107,18 +125,11 @@ fn tune_allocator() {
     }
 }
 
-/// The command line, parsed. A value outside a closed choice (`--layout jax`) or a malformed one
-/// (`--device tpu`) exits 1 with clap's message (the flag, the value, the possible values), as the commands'
-/// own checks did before clap made them; other usage errors keep clap's exit code 2.
+/// The command line, parsed. Every usage error — an unknown flag, a missing one, a value outside a closed
+/// choice (`--layout jax`) or a malformed one (`--device tpu`) — exits 2 with clap's message (the flag, the
+/// value, the possible values), as command-line tools do; errors of the work itself exit 1.
 fn parse_cli() -> Cli {
-    Cli::try_parse().unwrap_or_else(|e| {
-        use clap::error::ErrorKind;
-        if matches!(e.kind(), ErrorKind::InvalidValue | ErrorKind::ValueValidation) {
-            let _ = e.print();
-            std::process::exit(1);
-        }
-        e.exit()
-    })
+    Cli::parse()
 }
 
 fn run() -> Result<()> {
@@ -157,6 +168,11 @@ fn run() -> Result<()> {
         Command::Export(args) => export::run(args),
         Command::Convert(args) => convert::run(args),
         Command::Pretrain(args) => pretrain_cmd::run(args),
+        Command::Tensorboard { run } => {
+            let [a, b] = robofft_run::tensorboard::write_for_run(&run)?;
+            println!("wrote {} (step = iteration) and {} (step = env steps); view with `tensorboard --logdir {}`", a.display(), b.display(), run.display());
+            Ok(())
+        }
         Command::SimWorker => robofft_libero_bridge::worker::run(),
     }
 }
@@ -266,5 +282,28 @@ fn human(n: usize) -> String {
         n if n >= 1_000_000 => format!("{:.2}M", n as f64 / 1e6),
         n if n >= 1_000 => format!("{:.1}k", n as f64 / 1e3),
         n => n.to_string(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    /// `robofft <command> --help` explains every argument of every command.
+    #[test]
+    fn every_argument_has_help_text() {
+        use clap::CommandFactory;
+        fn walk(c: &clap::Command, path: &str, missing: &mut Vec<String>) {
+            for a in c.get_arguments() {
+                let builtin = matches!(a.get_id().as_str(), "help" | "version");
+                if !builtin && !a.is_hide_set() && a.get_help().is_none() && a.get_long_help().is_none() {
+                    missing.push(format!("{path} {}", a.get_id()));
+                }
+            }
+            for s in c.get_subcommands() {
+                walk(s, &format!("{path} {}", s.get_name()), missing);
+            }
+        }
+        let mut missing = Vec::new();
+        walk(&super::Cli::command(), "robofft", &mut missing);
+        assert!(missing.is_empty(), "arguments without help text: {missing:?}");
     }
 }

@@ -16,6 +16,7 @@ pub struct PretrainArgs {
     /// Where the model runs: cpu, cuda or cuda:N (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     device: DeviceSpec,
+    /// The checkpoint directory to write (new, or one robofft wrote with --force).
     #[arg(long)]
     out: PathBuf,
     /// Continue behaviour cloning from this checkpoint (weights, tokenizer and norm stats kept) instead of
@@ -37,6 +38,7 @@ pub struct PretrainArgs {
     /// Optimiser steps [default: 3000; --robomimic: 4000].
     #[arg(long)]
     steps: Option<usize>,
+    /// Scripted demonstrations of the built-in task to clone.
     #[arg(long, default_value_t = 300)]
     demos: usize,
     /// [default: 32; --robomimic: 256, ReinFlow's]
@@ -45,6 +47,7 @@ pub struct PretrainArgs {
     /// Peak learning rate of the cosine schedule [default: 3e-3; --robomimic: 3e-4].
     #[arg(long)]
     lr: Option<f64>,
+    /// Seed of the initial weights, the demonstrations and the batches: the same seed, the same checkpoint.
     #[arg(long, default_value_t = 0)]
     seed: u64,
     /// Held-out episodes to report the BC policy's success on (0 = skip) [default: 200; --robomimic: 0].
@@ -72,6 +75,7 @@ pub struct PretrainArgs {
     /// Demonstrator: a hesitant episode waits this many steps, then moves at full speed (0 = move slowly).
     #[arg(long, default_value_t = 0)]
     hesitant_wait: usize,
+    /// Replace an --out checkpoint robofft wrote (its `.robofft` marker) that holds nothing else.
     #[arg(long)]
     force: bool,
 }

@@ -58,7 +58,7 @@ pub fn run(args: QuickstartArgs) -> Result<()> {
     let rd = RunDir { root: root.clone() };
     let lock = rd.lock()?;
     rd.mark()?;
-    robofft_run::finetune::run_in(cfg, rd, false, lock)?;
+    robofft_run::finetune::run_in(cfg, rd, false, lock, &[])?;
     crate::export::export_run(&root, None, &out, robofft_model::weights::Layout::Lerobot, candle_core::DType::F32, args.force)?;
     println!("exported the finetuned policy to {} (lerobot layout); run directory {}", out.display(), root.display());
     Ok(())

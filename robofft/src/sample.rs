@@ -18,14 +18,17 @@ pub struct SampleArgs {
     /// Where the model runs: cpu, cuda or cuda:N (a build with `--features cuda`).
     #[arg(long, default_value = "cpu")]
     device: DeviceSpec,
+    /// Checkpoint directory (any of the three layouts, or a run checkpoint).
     #[arg(long)]
     checkpoint: PathBuf,
     /// `f32`; `bf16`: the weights' matrices kept in bf16 (half the memory; products in f32); `bf16-compute`:
     /// kept and multiplied in bf16, as openpi runs its frozen weights.
     #[arg(long, default_value = "f32")]
     precision: PrecisionArg,
+    /// safetensors file of pre-processed inputs (images, image_masks, tokens, token_masks, state; optional noise, x_t, time).
     #[arg(long)]
     inputs: PathBuf,
+    /// safetensors file to write: `actions` (and `velocity` at x_t, time when given).
     #[arg(long)]
     out: PathBuf,
     /// Denoising steps.

@@ -24,6 +24,7 @@ pub struct EvalArgs {
     /// kept and multiplied in bf16, as openpi runs its frozen weights.
     #[arg(long, default_value = "f32")]
     precision: crate::choices::PrecisionArg,
+    /// With a hub id: the branch, tag or commit.
     #[arg(long, default_value = "main")]
     revision: String,
     /// libero_spatial | libero_object | libero_goal | libero_10 | libero_90
@@ -45,6 +46,7 @@ pub struct EvalArgs {
     /// Worker processes (one env each unless --envs says otherwise).
     #[arg(long, default_value_t = 1)]
     workers: usize,
+    /// Environments in all, spread over the workers (default: one per worker).
     #[arg(long)]
     envs: Option<usize>,
     /// Run the workers as Ray actors on this cluster (the head's `host:port`, or `auto`); `--workers` is then
@@ -76,6 +78,7 @@ pub struct EvalArgs {
     /// Override the suite's max steps.
     #[arg(long)]
     max_steps: Option<usize>,
+    /// Seed of the environments and the sampler's noise (openpi's LIBERO evaluation seed by default).
     #[arg(long, default_value_t = LIBERO_EVAL_SEED)]
     seed: u64,
     /// No shadows/reflections/MSAA (smoke tests only: not what pretrained policies saw).

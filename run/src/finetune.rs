@@ -29,6 +29,10 @@ pub struct FinetuneArgs {
     /// nothing else; a directory of other files is never replaced.
     #[arg(long)]
     overwrite: bool,
+    /// Print the resolved config (presets expanded, --set applied; with --resume, the run's) as TOML and exit,
+    /// creating and changing nothing. The output is a config `--config` reads.
+    #[arg(long)]
+    print_config: bool,
 }
 
 extern "C" fn on_stop_signal(signal: libc::c_int) {
@@ -59,6 +63,15 @@ pub fn install_stop_handler() {
 }
 
 pub fn run(args: FinetuneArgs) -> Result<()> {
+    if args.print_config {
+        let cfg = match (&args.resume, &args.config) {
+            (Some(dir), _) => RunConfig::load(&dir.join("config.toml"), &args.set)?,
+            (None, Some(c)) => RunConfig::load(c, &args.set)?,
+            (None, None) => bail!("--print-config needs --config or --resume"),
+        };
+        print!("{}", cfg.to_resolved_toml()?);
+        return Ok(());
+    }
     match &args.resume {
         Some(dir) => {
             let path = dir.join("config.toml");
@@ -70,7 +83,7 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
             // Validated before anything is written: a refused --set leaves the run as it was.
             let cfg = RunConfig::load(&path, &args.set)?;
             refuse_unresumable(&RunConfig::load(&path, &[])?, &cfg, &args.set, dir)?;
-            run_in(cfg, rd, true, lock)
+            run_in(cfg, rd, true, lock, &args.set)
         }
         None => {
             let cfg = RunConfig::load(args.config.as_deref().context("--config or --resume is required")?, &args.set)?;
@@ -118,10 +131,13 @@ pub fn run(args: FinetuneArgs) -> Result<()> {
             rd.mark()?;
             // An initial policy that is a copy of a built-in one costs nothing to make again; a behaviour-cloned one is work.
             let copied_start = cfg.pretrain.is_none();
-            let result = run_in(cfg, rd, false, lock);
+            let result = run_in(cfg, rd, false, lock, &args.set);
             // A run that failed before it produced anything leaves no empty directory behind.
             let nothing_made = |p: &PathBuf| {
                 p.ends_with("config.toml")
+                    || p.ends_with(crate::log::FILE)
+                    || p.ends_with(crate::provenance::FILE)
+                    || p.ends_with(crate::tensorboard::DIR)
                     || (p.ends_with("metrics.jsonl") && std::fs::metadata(p).is_ok_and(|m| m.len() == 0))
                     || (copied_start && p.ends_with("initial_policy"))
             };
@@ -197,18 +213,38 @@ fn run_contents(root: &std::path::Path) -> Result<Vec<PathBuf>> {
 
 /// Runs (or, with `resume`, continues) the run `cfg` in `rd`, whose lock `lock` is held; a stop request ends
 /// it with the interruption as the error. A resumed run's config.toml is rewritten only once its
-/// checkpoint has loaded, so a refused change leaves the run resumable as it was.
-pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool, lock: RunLock) -> Result<()> {
+/// checkpoint has loaded, so a refused change leaves the run resumable as it was. The session is logged
+/// (`train.log`) and recorded (`provenance.json`, with `overrides`, the `--set`s that made this session's config).
+pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool, lock: RunLock, overrides: &[String]) -> Result<()> {
     let config_path = rd.root.join("config.toml");
     let resolved = cfg.to_resolved_toml()?;
     if !resume {
         robofft_model::fsio::write_atomic(&config_path, resolved.as_bytes())?;
     }
+    crate::log::open(&rd)?;
+    crate::say!(
+        "[finetune] {} of {} with robofft {} ({}): {}",
+        if resume { "resume" } else { "start" },
+        rd.root.display(),
+        env!("CARGO_PKG_VERSION"),
+        env!("ROBOFFT_GIT_COMMIT"),
+        std::env::args().collect::<Vec<_>>().join(" ")
+    );
+    crate::provenance::append_session(&rd, if resume { "resume" } else { "start" }, overrides, &cfg.run.device, &resolved)?;
     install_stop_handler();
+    let result = run_session(cfg, rd, resume, lock, &config_path, &resolved);
+    if let Err(e) = &result {
+        crate::log::line(&format!("error: {e:#}"));
+    }
+    crate::log::close();
+    result
+}
+
+fn run_session(cfg: RunConfig, rd: RunDir, resume: bool, lock: RunLock, config_path: &std::path::Path, resolved: &str) -> Result<()> {
     let mut run = Run::open(cfg, rd)?;
     run.resume_or_start(resume)?;
-    if resume && robofft_model::fsio::read_text(&config_path, robofft_model::fsio::MAX_TEXT_BYTES).ok().as_deref() != Some(resolved.as_str()) {
-        robofft_model::fsio::write_atomic(&config_path, resolved.as_bytes())?;
+    if resume && robofft_model::fsio::read_text(config_path, robofft_model::fsio::MAX_TEXT_BYTES).ok().as_deref() != Some(resolved) {
+        robofft_model::fsio::write_atomic(config_path, resolved.as_bytes())?;
     }
     let ended = run.run()?;
     drop(lock);

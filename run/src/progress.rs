@@ -32,7 +32,7 @@ fn plain_interval() -> Option<Duration> {
     (secs > 0.0 && secs.is_finite()).then(|| Duration::from_secs_f64(secs))
 }
 
-fn hms(d: Duration) -> String {
+pub fn hms(d: Duration) -> String {
     let s = d.as_secs();
     if s >= 3600 {
         format!("{}h{:02}m{:02}s", s / 3600, s / 60 % 60, s % 60)
@@ -65,7 +65,7 @@ impl Plain {
         let Some(interval) = self.interval else { return };
         let due = if completed { self.start.elapsed() >= interval } else { self.last_line.elapsed() >= interval };
         if self.pos > 0 && due {
-            eprintln!("{}", self.line());
+            crate::say_err!("{}", self.line());
             self.last_line = Instant::now();
         }
     }

@@ -362,8 +362,9 @@ mod tests {
             if path.extension().is_some_and(|e| e == "toml") && stem.starts_with("study_") {
                 // A study file: every arm's run config resolves and validates.
                 let arms = crate::study::check_file(&path, &dir.join("..")).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
-                // The smallest shipped study compares two arms (study_grpo: GRPO against PPO + critic).
-                assert!(arms >= 2, "{}: {arms} arms", path.display());
+                // A study compares arms, or (study_robomimic_lift_lr: one setting against the runs of another
+                // study) repeats one arm over seeds.
+                assert!(arms >= 1, "{}: {arms} arms", path.display());
             } else if path.extension().is_some_and(|e| e == "toml") {
                 let cfg = RunConfig::load(&path, &[]).unwrap_or_else(|e| panic!("{}: {e:#}", path.display()));
                 n += 1;

@@ -166,7 +166,7 @@ impl RunDir {
     /// Refuses a run directory whose own sub-directories (checkpoints, the initial policy, evaluations, videos,
     /// plots) are links: what the run reads from or writes to them would be somewhere else.
     pub fn check_no_links(&self) -> Result<()> {
-        for name in ["checkpoints", "initial_policy", "eval", "videos", "plots"] {
+        for name in ["checkpoints", "initial_policy", "eval", "videos", "plots", crate::tensorboard::DIR] {
             let p = self.root.join(name);
             if std::fs::symlink_metadata(&p).is_ok_and(|m| m.file_type().is_symlink()) {
                 bail!("{} is a symbolic link; robofft never reads a run's state through, or writes through, a link in a run directory — replace it with the directory itself", p.display());
@@ -205,7 +205,7 @@ impl RunDir {
     fn point_last(&self, cks: &Path, iteration: usize) -> Result<()> {
         let last = cks.join("last");
         if std::fs::symlink_metadata(&last).is_ok_and(|m| !m.file_type().is_symlink()) {
-            eprintln!("warning: {} is not a link robofft made; left as it is (resume finds checkpoints by scanning)", last.display());
+            crate::say_err!("warning: {} is not a link robofft made; left as it is (resume finds checkpoints by scanning)", last.display());
             return Ok(());
         }
         for k in 0..64 {
@@ -257,7 +257,7 @@ impl RunDir {
         robofft_model::owned::remove_empty_dirs(&dir)?;
         if std::fs::remove_dir(&dir).is_err() {
             let strangers: Vec<PathBuf> = robofft_model::owned::walk(&dir)?.into_iter().filter(|(_, t)| !t.is_dir()).map(|(p, _)| p).collect();
-            eprintln!(
+            crate::say_err!(
                 "warning: pruned checkpoint {} holds files robofft did not write ({}); they are kept",
                 dir.display(),
                 robofft_model::owned::describe(&strangers)
@@ -429,7 +429,7 @@ impl RunDir {
         }
         if !unreadable.is_empty() {
             let lines: Vec<String> = unreadable.iter().take(10).map(|n| n.to_string()).collect();
-            eprintln!(
+            crate::say_err!(
                 "warning: {}: line(s) {}{} do not parse as metrics records (damaged, or torn by a kill); set aside unchanged in {}",
                 self.metrics_path().display(),
                 lines.join(", "),
@@ -438,7 +438,7 @@ impl RunDir {
             );
         }
         if later > 0 {
-            println!("[finetune] {later} metrics record(s) of iterations to be re-done (or recorded twice) moved to {}", side.display());
+            crate::say!("[finetune] {later} metrics record(s) of iterations to be re-done (or recorded twice) moved to {}", side.display());
         }
         let mut text = Vec::new();
         for &k in &kept {
@@ -522,15 +522,31 @@ fn key_iteration() -> &'static str {
 }
 
 /// Opens a file of the run directory for appending, never through a link (`O_NOFOLLOW`).
-fn open_append(p: &Path) -> Result<std::fs::File> {
-    use std::os::unix::fs::OpenOptionsExt;
-    std::fs::OpenOptions::new().create(true).append(true).custom_flags(libc::O_NOFOLLOW).open(p).map_err(|e| {
+pub(crate) fn open_append(p: &Path) -> Result<std::fs::File> {
+    use std::os::unix::fs::{FileTypeExt, OpenOptionsExt};
+    // O_NOFOLLOW: never through a link; O_NONBLOCK: a FIFO planted at the name fails to open (ENXIO, no reader)
+    // or opens without waiting, and is then refused below — it must not hang the run.
+    let f = std::fs::OpenOptions::new().create(true).append(true).custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK).open(p).map_err(|e| {
         if e.raw_os_error() == Some(libc::ELOOP) {
             anyhow::anyhow!("{} is a symbolic link; robofft never writes through a link in a run directory — remove it", p.display())
+        } else if e.raw_os_error() == Some(libc::ENXIO) {
+            anyhow::anyhow!("{} is a FIFO, not a file robofft wrote; remove it", p.display())
         } else {
             anyhow::anyhow!("opening {}: {e}", p.display())
         }
-    })
+    })?;
+    let t = f.metadata().with_context(|| format!("reading {}", p.display()))?.file_type();
+    if !t.is_file() {
+        let what = if t.is_fifo() {
+            "a FIFO"
+        } else if t.is_char_device() || t.is_block_device() {
+            "a device"
+        } else {
+            "not a regular file"
+        };
+        bail!("{} is {what}, not a file robofft wrote; remove it", p.display());
+    }
+    Ok(f)
 }
 
 /// Whether `dir` carries robofft's scratch marker.
@@ -553,8 +569,10 @@ fn run_owns(rel: &Path, t: &std::fs::FileType) -> bool {
     let iteration_dir = |s: &str| s.strip_prefix("iteration_").is_some_and(|d| !d.is_empty() && d.bytes().all(|b| b.is_ascii_digit()));
     let (dir, file) = (t.is_dir(), t.is_file());
     match p.as_slice() {
-        [".lock" | ".robofft" | "config.toml" | "metrics.jsonl" | METRICS_SET_ASIDE] => file,
-        ["checkpoints" | "eval" | "videos" | "plots"] => dir,
+        [".lock" | ".robofft" | "config.toml" | "metrics.jsonl" | METRICS_SET_ASIDE | crate::log::FILE | crate::provenance::FILE] => file,
+        ["checkpoints" | "eval" | "videos" | "plots" | crate::tensorboard::DIR] => dir,
+        [crate::tensorboard::DIR, crate::tensorboard::BY_ENV_STEPS] => dir,
+        [crate::tensorboard::DIR, f] | [crate::tensorboard::DIR, crate::tensorboard::BY_ENV_STEPS, f] => file && crate::tensorboard::is_own_file(f),
         ["checkpoints", "last"] => t.is_symlink(),
         ["checkpoints", n] => dir && digits(n, 6),
         ["checkpoints", n, "training_state"] => dir && digits(n, 6),
@@ -627,17 +645,6 @@ fn sync_dir(d: &Path) {
 
 /// UTC timestamp `YYYY-MM-DD_HH-MM-SS` for run names (no time-zone database needed).
 pub fn utc_timestamp() -> String {
-    let secs = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
-    let (days, rem) = (secs / 86_400, secs % 86_400);
-    // Civil-from-days (Howard Hinnant's algorithm).
-    let z = days as i64 + 719_468;
-    let era = z.div_euclid(146_097);
-    let doe = z - era * 146_097;
-    let yoe = (doe - doe / 1460 + doe / 36_524 - doe / 146_096) / 365;
-    let doy = doe - (365 * yoe + yoe / 4 - yoe / 100);
-    let mp = (5 * doy + 2) / 153;
-    let d = doy - (153 * mp + 2) / 5 + 1;
-    let m = if mp < 10 { mp + 3 } else { mp - 9 };
-    let y = yoe + era * 400 + i64::from(m <= 2);
-    format!("{y:04}-{m:02}-{d:02}_{:02}-{:02}-{:02}", rem / 3600, (rem % 3600) / 60, rem % 60)
+    let f = time::macros::format_description!("[year]-[month]-[day]_[hour]-[minute]-[second]");
+    time::OffsetDateTime::now_utc().format(&f).unwrap_or_default()
 }

@@ -6,6 +6,7 @@
 
 use crate::run_config::RunConfig;
 use crate::run_dir::RunDir;
+use crate::{say, say_err};
 use anyhow::{bail, Context, Result};
 use candle_core::{DType, Device};
 use robofft_env::arena::Demonstrator;
@@ -44,7 +45,7 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPoli
         if cfg.policy.checkpoint != "builtin:tiny" {
             bail!("[pretrain] starts from policy.checkpoint = \"builtin:tiny\", not `{}`", cfg.policy.checkpoint);
         }
-        println!("[pretrain] behaviour cloning the tiny π0 on {} built-in demonstrations, {} steps", p.demos, p.steps);
+        say!("[pretrain] behaviour cloning the tiny π0 on {} built-in demonstrations, {} steps", p.demos, p.steps);
         let t0 = std::time::Instant::now();
         let pcfg = PretrainConfig { steps: p.steps, batch_size: p.batch_size, lr: p.lr, seed: cfg.rl.seed, ..Default::default() };
         let bar = crate::progress::steps_bar(p.steps as u64, "BC");
@@ -53,7 +54,7 @@ fn start_policy(cfg: &RunConfig, rd: &RunDir, dev: &Device) -> Result<LoadedPoli
             bar.set_message(format!("loss {loss:.3}"));
         })?;
         bar.finish_and_clear();
-        println!("[pretrain] loss {:.3} → {:.3} in {:.0} s", curve[0], curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
+        say!("[pretrain] loss {:.3} → {:.3} in {:.0} s", curve[0], curve.last().copied().unwrap_or(f32::NAN), t0.elapsed().as_secs_f64());
         let mut pre = LoadedPolicy { source: "builtin:tiny + behaviour cloning".into(), ..pre };
         // Made in memory in f32: kept in the run's precision as a loaded policy is.
         robofft_policy::resolve::apply_precision(&mut pre.params, cfg.policy.precision, &trains)?;
@@ -136,6 +137,10 @@ pub struct Run {
     /// The file of the start policy's weights and its content hash: what every checkpoint refers to for the
     /// tensors the run does not train.
     pub base: BaseRef,
+    /// The run's TensorBoard event files, (re)written from metrics.jsonl once resume has settled it.
+    board: Option<crate::tensorboard::Board>,
+    /// When this process started the run, and the iteration it started from (elapsed time and ETA).
+    session_start: (std::time::Instant, usize),
 }
 
 /// How a run ended.
@@ -154,7 +159,7 @@ impl Run {
         rd.check_no_links()?;
         let mut start = start_policy(&cfg, &rd, &device)?;
         cfg.policy.apply(&mut start.io);
-        println!(
+        say!(
             "[finetune] run {} — policy {}, {:?} on {:?} with {} envs, {} iterations, {}",
             rd.root.display(),
             start.source,
@@ -164,11 +169,11 @@ impl Run {
             cfg.rl.iterations,
             cfg.run.device
         );
-        println!("[finetune] {}", start.io_report);
+        say!("[finetune] {}", start.io_report);
         let base_path = start.base_weights.clone().context("the start policy has no weights file")?;
         let t0 = std::time::Instant::now();
         let base = BaseRef::of(&base_path)?;
-        println!(
+        say!(
             "[finetune] base weights {} ({:.2} GB, blake3 {}…, hashed in {:.1} s)",
             base.weights.display(),
             base.bytes as f64 / 1e9,
@@ -183,7 +188,7 @@ impl Run {
         let envs = robofft_libero_bridge::make_env_for(&cfg.env, cfg.rl.rollout.num_envs, start.arch.cameras(), cfg.eval.videos > 0)?;
         let mut trainer = Trainer::new(cfg.rl.clone(), robofft_rl::policies::architecture(&start.arch), start.params.clone(), &device)?;
         // Decided again at every iteration's start (the free memory moves); this is the first decision.
-        println!("[finetune] prefix: {}", trainer.prefix_plan().why);
+        say!("[finetune] prefix: {}", trainer.prefix_plan().why);
         let update_bar = crate::progress::steps_bar(0, "update");
         trainer.on_update_step = Some(Box::new(move |done, planned| {
             update_bar.set_length(planned as u64);
@@ -198,7 +203,7 @@ impl Run {
             bar.set_length(planned as u64);
             bar.set_position(done as u64);
         }));
-        Ok(Self { cfg, rd, start, trainer, envs, device, env_steps: 0, rollout_bar, base })
+        Ok(Self { cfg, rd, start, trainer, envs, device, env_steps: 0, rollout_bar, base, board: None, session_start: (std::time::Instant::now(), 0) })
     }
 
     /// With `resume`, continues from the newest checkpoint that verifies (training state, env steps,
@@ -208,10 +213,10 @@ impl Run {
     pub fn resume_or_start(&mut self, resume: bool) -> Result<()> {
         let (removed, left) = self.rd.clean_leftovers()?;
         for p in removed {
-            println!("[finetune] removed {}, left half-written by an interrupted process", p.display());
+            say!("[finetune] removed {}, left half-written by an interrupted process", p.display());
         }
         if !left.is_empty() {
-            eprintln!(
+            say_err!(
                 "warning: {} look like temp files of an interrupted write but carry no proof that robofft made them; left as they are (remove them yourself if they are leftovers)",
                 robofft_model::owned::describe(&left)
             );
@@ -220,7 +225,7 @@ impl Run {
             let (found, unusable) = self.rd.newest_valid_checkpoint()?;
             for (dir, why) in &unusable {
                 let aside = self.rd.set_aside(dir)?;
-                println!("[finetune] checkpoint {} is unusable ({why}); moved it to {}", dir.display(), aside.display());
+                say!("[finetune] checkpoint {} is unusable ({why}); moved it to {}", dir.display(), aside.display());
             }
             match found {
                 Some((it, dir)) => {
@@ -258,21 +263,41 @@ impl Run {
                     })?;
                     self.env_steps = c.env_steps;
                     self.rd.truncate_metrics(Some(c.iteration))?;
-                    println!("[finetune] resumed from {} (iteration {it}, {} env steps)", dir.display(), self.env_steps);
+                    self.open_board()?;
+                    say!("[finetune] resumed from {} (iteration {it}, {} env steps)", dir.display(), self.env_steps);
                     return Ok(());
                 }
-                None => println!("[finetune] {} has no usable checkpoint yet: starting at iteration 0", self.rd.root.display()),
+                None => say!("[finetune] {} has no usable checkpoint yet: starting at iteration 0", self.rd.root.display()),
             }
         }
         self.rd.truncate_metrics(None)?;
+        self.open_board()?;
         if self.cfg.eval.every > 0 {
             let ev = self.evaluate(0)?;
-            println!("[eval] iteration 0: success {:.1}%", 100.0 * ev[0].1);
+            say!("[eval] iteration 0: success {:.1}%", 100.0 * ev[0].1);
             let mut rec = json!({ key::ITERATION: 0, key::ENV_STEPS: 0 });
             for (k, v) in ev {
                 rec[k] = json!(v);
             }
-            self.rd.append_metrics(&rec)?;
+            self.append_record(rec)?;
+        }
+        Ok(())
+    }
+
+    /// Writes the event files whole from metrics.jsonl as resume left it (see [`crate::tensorboard`]).
+    fn open_board(&mut self) -> Result<()> {
+        self.session_start = (std::time::Instant::now(), self.trainer.iteration);
+        self.board = Some(crate::tensorboard::Board::rebuild(&self.rd, &self.rd.read_metrics()?, &self.cfg.to_resolved_toml()?)?);
+        Ok(())
+    }
+
+    /// Stamps a record with its wall-clock time and appends it to metrics.jsonl and the event files.
+    fn append_record(&mut self, mut rec: serde_json::Value) -> Result<()> {
+        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
+        rec[crate::tensorboard::WALL_TIME] = json!((now * 1e3).round() / 1e3);
+        self.rd.append_metrics(&rec)?;
+        if let Some(b) = self.board.as_mut() {
+            b.append(&rec)?;
         }
         Ok(())
     }
@@ -322,18 +347,24 @@ impl Run {
     }
 
     /// Appends the iteration's record to metrics.jsonl and prints its console line.
-    pub fn record(&self, m: &Metrics, eval: &[(String, f64)]) -> Result<()> {
+    pub fn record(&mut self, m: &Metrics, eval: &[(String, f64)]) -> Result<()> {
         let it = self.trainer.iteration;
         let mut rec = json!({ key::ITERATION: it, key::ENV_STEPS: self.env_steps });
         for (k, v) in m.iter().filter(|(k, _)| k.as_str() != key::ITERATION).chain(eval.iter().map(|(k, v)| (k, v))) {
             rec[k] = json!(v);
         }
-        self.rd.append_metrics(&rec)?;
+        self.append_record(rec)?;
         // A metric the algorithm does not produce (KL(ref) without a reference, the ratio for DRWR) shows as "–".
         let g = |k: &str, digits: usize| m.get(k).map_or_else(|| "–".to_string(), |v| format!("{v:.digits$}"));
         let eval = eval.iter().find(|(k, _)| k == key::EVAL_SUCCESS).map(|(_, s)| format!("  eval {:.1}%", 100.0 * s)).unwrap_or_default();
-        println!(
-            "[it {it:>4}/{}] success {}  len {}  ratio {} [{}, {}]  clip {}  KL(ref) {}  KL(old) {}  loss π {} V {}  EV {}  {}s + {}s{eval}",
+        // This session's pace carries the ETA (a resumed run's earlier sessions ran on another clock).
+        let (t0, it0) = self.session_start;
+        let elapsed = t0.elapsed();
+        let left = self.cfg.rl.iterations.saturating_sub(it);
+        let eta =
+            if it > it0 && left > 0 { format!("  eta {}", crate::progress::hms(elapsed.mul_f64(left as f64 / (it - it0) as f64))) } else { String::new() };
+        say!(
+            "[it {it:>4}/{}] success {}  len {}  ratio {} [{}, {}]  clip {}  KL(ref) {}  KL(old) {}  loss π {} V {}  EV {}  {}s + {}s{eval}  elapsed {}{eta}",
             self.cfg.rl.iterations,
             g(key::ENV_SUCCESS, 2),
             g(key::ENV_EPISODE_LEN, 0),
@@ -348,6 +379,7 @@ impl Run {
             g(key::EXPLAINED_VARIANCE, 2),
             g(key::TIME_ROLLOUT, 1),
             g(key::TIME_UPDATE, 1),
+            crate::progress::hms(elapsed),
         );
         Ok(())
     }
@@ -479,7 +511,7 @@ impl Run {
                 let dir = self.checkpoint()?;
                 let save_peak = crate::memory::status_kb("VmHWM:").ok().filter(|_| reset);
                 let gb = |kb: Option<u64>| kb.map_or("?".to_string(), |kb| format!("{:.2} GB", kb as f64 / 1e6));
-                println!(
+                say!(
                     "[finetune] saved {} ({:.1} MB) in {:.1} s; RSS {} before the save, peak {} while saving, peak {} in the iterations before",
                     dir.display(),
                     dir_bytes(&dir) as f64 / 1e6,
@@ -508,7 +540,7 @@ impl Run {
             Some((it, _)) => format!("the last checkpoint is iteration {it}; continue with `robofft finetune --resume {}`", self.rd.root.display()),
             None => format!("no checkpoint was saved yet; `robofft finetune --resume {}` starts it again", self.rd.root.display()),
         };
-        eprintln!("[finetune] interrupted {when}; {how}");
+        say_err!("[finetune] interrupted {when}; {how}");
     }
 }
 
@@ -541,19 +573,19 @@ fn summary(rd: &RunDir) -> Result<()> {
         );
     }
     if idle > 0 {
-        eprintln!("warning: {idle} of the run's {} iterations trained nothing (train/optimizer_steps = 0); see the warnings above", steps.len());
+        say_err!("warning: {idle} of the run's {} iterations trained nothing (train/optimizer_steps = 0); see the warnings above", steps.len());
     }
-    println!("[finetune] done: {}", rd.root.display());
+    say!("[finetune] done: {}", rd.root.display());
     if let (Some(first), Some(last)) = (evals.first(), evals.last()) {
-        println!("      | policy                 | held-out success |");
-        println!("      |------------------------|------------------|");
-        println!("      | iteration {:>4}         | {:>15.1}% |", first.0, 100.0 * first.1);
+        say!("      | policy                 | held-out success |");
+        say!("      |------------------------|------------------|");
+        say!("      | iteration {:>4}         | {:>15.1}% |", first.0, 100.0 * first.1);
         if last.0 != first.0 {
-            println!("      | iteration {:>4}         | {:>15.1}% |", last.0, 100.0 * last.1);
+            say!("      | iteration {:>4}         | {:>15.1}% |", last.0, 100.0 * last.1);
         }
     }
     if let Some((it, dir)) = rd.last_checkpoint()? {
-        println!("      last checkpoint: {} (iteration {it}); export with `robofft export --run {} --out DIR`", dir.display(), rd.root.display());
+        say!("      last checkpoint: {} (iteration {it}); export with `robofft export --run {} --out DIR`", dir.display(), rd.root.display());
     }
     Ok(())
 }

@@ -34,6 +34,103 @@ fn hub_ids_resolve_in_a_fake_hf_cache() {
     assert!(err_of(&with(&[("HF_HUB_CACHE", &cache)], &["info", "acme/pi0-tiny"])).contains("no model.safetensors"));
 }
 
+/// A hub on loopback answering the model-info API for one gated repo: 200 with its file list for the right
+/// bearer token, 401 otherwise. Records each request's path and Authorization header.
+struct LoopbackHub {
+    port: u16,
+    seen: std::sync::Arc<std::sync::Mutex<Vec<Request>>>,
+}
+
+/// A request's path and Authorization header.
+type Request = (String, Option<String>);
+
+impl LoopbackHub {
+    fn start(token: &'static str) -> Self {
+        use std::io::{BufRead, Write};
+        let listener = std::net::TcpListener::bind("127.0.0.1:0").unwrap();
+        let port = listener.local_addr().unwrap().port();
+        let seen = std::sync::Arc::new(std::sync::Mutex::new(Vec::new()));
+        let log = seen.clone();
+        std::thread::spawn(move || {
+            for conn in listener.incoming() {
+                let Ok(mut conn) = conn else { continue };
+                let mut reader = std::io::BufReader::new(conn.try_clone().unwrap());
+                let (mut path, mut auth) = (String::new(), None);
+                let mut line = String::new();
+                while reader.read_line(&mut line).is_ok_and(|n| n > 0) && line != "\r\n" {
+                    if path.is_empty() {
+                        path = line.split_whitespace().nth(1).unwrap_or("").to_string();
+                    } else if let Some((k, v)) = line.split_once(':') {
+                        if k.eq_ignore_ascii_case("authorization") {
+                            auth = Some(v.trim().to_string());
+                        }
+                    }
+                    line.clear();
+                }
+                let good = auth.as_deref() == Some(&format!("Bearer {token}"));
+                log.lock().unwrap().push((path, auth));
+                let (status, body) = if good {
+                    ("200 OK", r#"{"sha":"0123456789abcdef0123456789abcdef01234567","siblings":[{"rfilename":"README.md"}]}"#)
+                } else {
+                    ("401 Unauthorized", r#"{"error":"Access to model acme/gated is restricted."}"#)
+                };
+                let _ =
+                    write!(conn, "HTTP/1.1 {status}\r\nContent-Type: application/json\r\nContent-Length: {}\r\nConnection: close\r\n\r\n{body}", body.len());
+            }
+        });
+        Self { port, seen }
+    }
+    fn take(&self) -> Vec<Request> {
+        std::mem::take(&mut self.seen.lock().unwrap())
+    }
+}
+
+/// `HF_TOKEN` (and the file at `HF_TOKEN_PATH`) reach the hub as huggingface_hub sends them; without a token
+/// the gated repo answers 401; `HF_HUB_OFFLINE` in any of huggingface_hub's spellings sends no request at all.
+#[test]
+fn hf_token_reaches_a_loopback_hub_and_offline_sends_nothing() {
+    let hub = LoopbackHub::start("hf_loopback_secret");
+    let dir = tempfile::tempdir().unwrap();
+    let endpoint = format!("http://127.0.0.1:{}", hub.port);
+    let info = |vars: &[(&str, &str)]| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_robofft"));
+        c.args(["info", "acme/gated"]).env("HF_ENDPOINT", &endpoint).env("HF_HOME", dir.path().join("home")).env("HF_HUB_CACHE", dir.path().join("cache"));
+        for k in ["HF_TOKEN", "HF_TOKEN_PATH", "HF_HUB_OFFLINE", "HUGGINGFACE_HUB_CACHE", "HTTPS_PROXY", "HTTP_PROXY", "ALL_PROXY", "https_proxy", "http_proxy"]
+        {
+            c.env_remove(k);
+        }
+        for (k, v) in vars {
+            c.env(k, v);
+        }
+        err_of(&c.output().unwrap())
+    };
+    // The token authorises the request: the hub answers with the repo's files (no weights among them).
+    let e = info(&[("HF_TOKEN", "hf_loopback_secret")]);
+    assert!(e.contains("has no model.safetensors (files: README.md)"), "{e}");
+    let seen = hub.take();
+    assert!(
+        !seen.is_empty() && seen.iter().all(|(p, a)| p.starts_with("/api/models/acme/gated") && a.as_deref() == Some("Bearer hf_loopback_secret")),
+        "{seen:?}"
+    );
+    // HF_TOKEN_PATH names the token file when HF_TOKEN is unset.
+    let file = dir.path().join("token");
+    std::fs::write(&file, "hf_loopback_secret\n").unwrap();
+    let e = info(&[("HF_TOKEN_PATH", file.to_str().unwrap())]);
+    assert!(e.contains("files: README.md"), "{e}");
+    assert!(hub.take().iter().all(|(_, a)| a.as_deref() == Some("Bearer hf_loopback_secret")));
+    // No token: the hub refuses, and the message says so.
+    let e = info(&[]);
+    assert!(e.contains("no public repo acme/gated") && e.contains("401"), "{e}");
+    assert!(hub.take().iter().all(|(_, a)| a.is_none()), "no Authorization header without a token");
+    // Offline: nothing is sent, whatever the spelling.
+    for v in ["1", "ON", "yes", "True"] {
+        let e = info(&[("HF_HUB_OFFLINE", v), ("HF_TOKEN", "hf_loopback_secret")]);
+        assert!(e.contains("HF_HUB_OFFLINE is set"), "{v}: {e}");
+    }
+    std::thread::sleep(std::time::Duration::from_millis(200));
+    assert_eq!(hub.take(), vec![], "HF_HUB_OFFLINE sent a request");
+}
+
 /// The embedded default starts from the compiled-in BC checkpoint at its recorded success, and `pretrain
 /// --init` continues from a checkpoint with its norm stats (the normalised action space stays put).
 #[test]

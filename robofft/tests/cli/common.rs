@@ -76,6 +76,12 @@ pub fn err_of(out: &Output) -> String {
     String::from_utf8_lossy(&out.stderr).into_owned()
 }
 
+/// The message of a usage error (clap's: a bad flag or value), which exits 2.
+pub fn usage_err_of(out: &Output) -> String {
+    assert_eq!(out.status.code(), Some(2), "a usage error exits 2: {}", String::from_utf8_lossy(&out.stderr));
+    String::from_utf8_lossy(&out.stderr).into_owned()
+}
+
 /// A short built-in run: BC of the random tiny π0 for a few steps, 4 RL iterations of 4 episodes, a checkpoint per iteration.
 pub fn small_run_args<'a>(run: &'a str, quick: &'a str) -> Vec<&'a str> {
     let mut v = vec!["finetune", "--config", quick, "--run-dir", run];

@@ -13,7 +13,8 @@ fn metrics_without_times(run: &Path) -> Vec<serde_json::Value> {
         .lines()
         .map(|l| {
             let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
-            v.as_object_mut().unwrap().retain(|k, _| !k.starts_with("time/"));
+            // Times differ between two runs: the phases' seconds and each record's wall-clock time.
+            v.as_object_mut().unwrap().retain(|k, _| !k.starts_with("time/") && k != "wall_time");
             v
         })
         .collect()

@@ -2,7 +2,7 @@
 //! with the tiny presets: every row the GPU run will print, with the step windows the script matches
 //! against its memory log; bad arguments are errors that name them.
 
-use crate::common::{err_of, ok, robofft};
+use crate::common::{err_of, ok, robofft, usage_err_of};
 
 /// The `@ms START-END` window at the end of a row, START ≤ END.
 fn window(line: &str) -> (u128, u128) {
@@ -45,11 +45,9 @@ fn bench_update_times_robofft_against_flow_sde_per_micro_batch() {
 
 #[test]
 fn bench_sample_and_update_name_bad_arguments() {
+    let e = usage_err_of(&robofft(&["bench", "sample", "--presets", "tiny", "--precision", "f16"]));
+    assert!(e.contains("invalid value 'f16' for '--precision <PRECISION>'\n  [possible values: f32, bf16, bf16-compute]"), "{e}");
     for (args, want) in [
-        (
-            &["bench", "sample", "--presets", "tiny", "--precision", "f16"][..],
-            "invalid value 'f16' for '--precision <PRECISION>'\n  [possible values: f32, bf16, bf16-compute]",
-        ),
         (&["bench", "sample", "--presets", "tiny", "--batches", "2,0"][..], "--batches: every batch must be ≥ 1"),
         (&["bench", "update", "--presets", "tiny", "--scope", "vlm"][..], "--scope: `vlm` is not a train scope"),
         (&["bench", "update", "--presets", "tiny", "--precision", "f32,bf16"][..], "one --precision"),

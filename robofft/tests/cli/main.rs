@@ -8,6 +8,7 @@ mod common;
 mod data_loss;
 mod faults;
 mod gpu_bench;
+mod observe;
 mod ownership;
 mod planted;
 mod runs;

@@ -272,7 +272,7 @@ fn a_bf16_run_trains_saves_f32_masters_and_resumes() {
     let d = (&x["actions"] - &y["actions"]).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
     assert!(d > 0.0 && d < 0.075, "bf16-compute vs bf16 actions differ by {d}");
     let o2 = dir.path().join("o2.safetensors");
-    let e = err_of(&robofft(&[
+    let e = usage_err_of(&robofft(&[
         "sample",
         "--precision",
         "f16",
