@@ -174,12 +174,10 @@ pub fn check_creatable(dir: &Path) -> Result<()> {
             Err(e) => return Err(Error::Io { path: cur.into(), io: e }),
         }
     }
-    use std::os::unix::ffi::OsStrExt;
-    let c = std::ffi::CString::new(cur.as_os_str().as_bytes()).map_err(|_| Error::Input(format!("{} has a NUL byte in its name", dir.display())))?;
-    // SAFETY: a NUL-terminated path that lives for the call. access() answers for this process's real ids and
-    // says EROFS for a read-only file system, which a metadata check would not.
-    if unsafe { libc::access(c.as_ptr(), libc::W_OK | libc::X_OK) } != 0 {
-        let e = std::io::Error::last_os_error();
+    // access() answers for this process's real ids and says EROFS for a read-only file system, which a metadata
+    // check would not.
+    if let Err(e) = rustix::fs::access(cur, rustix::fs::Access::WRITE_OK | rustix::fs::Access::EXEC_OK) {
+        let e = std::io::Error::from(e);
         return Err(Error::Input(format!("{} cannot be made: {} does not let this process create entries ({e})", dir.display(), cur.display())));
     }
     Ok(())

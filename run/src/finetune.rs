@@ -35,31 +35,42 @@ pub struct FinetuneArgs {
     print_config: bool,
 }
 
-extern "C" fn on_stop_signal(signal: libc::c_int) {
-    robofft_rl::interrupt::request(signal);
-    // Acknowledged at once (write(2) is async-signal-safe; formatting is not), and a second signal of the same
-    // kind kills at once.
-    const MSG: &[u8] =
-        b"\nrobofft: stop requested - stopping at the next safe point, within seconds (nothing half-updated is saved); press Ctrl-C again to stop at once\n";
-    unsafe {
-        libc::write(2, MSG.as_ptr().cast(), MSG.len());
-        libc::signal(signal, libc::SIG_DFL);
-    }
-}
-
 /// `Err(Interrupted)` once a stop was requested: the check of loops outside the RL crate (`robofft eval`'s).
 pub fn stop_requested() -> Result<()> {
     robofft_rl::interrupt::check()?;
     Ok(())
 }
 
-/// Turns Ctrl-C and SIGTERM into a stop request (see `robofft_rl::interrupt`) for the long commands.
+/// Turns Ctrl-C and SIGTERM into a stop request (see `robofft_rl::interrupt`) for the long commands, with
+/// signal-hook: the first signal is acknowledged at once on stderr and honoured at the next safe point; a
+/// second one (of either kind) takes the signal's default action, ending the process at once.
 pub fn install_stop_handler() {
-    for signal in [libc::SIGINT, libc::SIGTERM] {
-        unsafe {
-            libc::signal(signal, on_stop_signal as *const () as libc::sighandler_t);
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        use signal_hook::consts::{SIGINT, SIGTERM};
+        let seen = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+        for signal in [SIGINT, SIGTERM] {
+            // Registered before the flag's own handler, so it sees the flag as the previous signal left it.
+            let registered = signal_hook::flag::register_conditional_default(signal, seen.clone()).and_then(|_| signal_hook::flag::register(signal, seen.clone()));
+            if let Err(e) = registered {
+                eprintln!("warning: Ctrl-C handling is off ({e}); a stop request ends the process at once");
+                return;
+            }
         }
-    }
+        match signal_hook::iterator::Signals::new([SIGINT, SIGTERM]) {
+            Ok(mut signals) => {
+                std::thread::spawn(move || {
+                    for signal in signals.forever() {
+                        robofft_rl::interrupt::request(signal);
+                        crate::say_err!(
+                            "\nrobofft: stop requested - stopping at the next safe point, within seconds (nothing half-updated is saved); press Ctrl-C again to stop at once"
+                        );
+                    }
+                });
+            }
+            Err(e) => eprintln!("warning: Ctrl-C handling is off ({e}); a stop request ends the process at once"),
+        }
+    });
 }
 
 pub fn run(args: FinetuneArgs) -> Result<()> {

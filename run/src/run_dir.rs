@@ -465,9 +465,8 @@ impl RunDir {
         if !f.metadata().is_ok_and(|m| m.is_file()) {
             bail!("{} is not a regular file; remove it", p.display());
         }
-        use std::os::fd::AsRawFd;
-        // SAFETY: flock on a file descriptor this process owns; no memory is shared.
-        if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_EX | libc::LOCK_NB) } != 0 {
+        // std's lock is flock(2) on Unix: held until the file closes, released by the kernel if the process dies.
+        if f.try_lock().is_err() {
             let holder = robofft_model::fsio::read_text(&p, 64).unwrap_or_default();
             bail!(
                 "{} is in use by another robofft process{}; wait for it to finish (or stop it) before resuming or overwriting this run",
@@ -486,15 +485,14 @@ impl RunDir {
 /// directory, or one still going): for saying "in use" instead of describing the directory's contents. Opened
 /// read-only and never through a link; a shared lock attempt fails only while an exclusive one is held.
 pub fn lock_holder(root: &Path) -> Option<String> {
-    use std::os::fd::AsRawFd;
     use std::os::unix::fs::OpenOptionsExt;
     let p = root.join(".lock");
     let f = std::fs::OpenOptions::new().read(true).custom_flags(libc::O_NOFOLLOW | libc::O_NONBLOCK).open(&p).ok()?;
     if !f.metadata().is_ok_and(|m| m.is_file()) {
         return None;
     }
-    // SAFETY: flock on a file descriptor this process owns; released when `f` closes.
-    if unsafe { libc::flock(f.as_raw_fd(), libc::LOCK_SH | libc::LOCK_NB) } == 0 {
+    // Released when `f` closes.
+    if f.try_lock_shared().is_ok() {
         return None;
     }
     Some(robofft_model::fsio::read_text(&p, 64).unwrap_or_default().trim().to_string())

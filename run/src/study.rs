@@ -307,8 +307,8 @@ pub fn run(args: StudyArgs) -> Result<()> {
             // Ctrl-C in a terminal reaches the runs too; a SIGTERM sent to the study alone is passed on, so each
             // run stops at its next safe point and stays resumable.
             for (_, child, _) in &running {
-                unsafe {
-                    libc::kill(child.id() as libc::pid_t, signal);
+                if let (Some(pid), Some(sig)) = (rustix::process::Pid::from_raw(child.id() as i32), rustix::process::Signal::from_named_raw(signal)) {
+                    let _ = rustix::process::kill_process(pid, sig);
                 }
             }
             forwarded = true;
