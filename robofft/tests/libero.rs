@@ -636,7 +636,7 @@ fn metrics_without_timings(run: &std::path::Path) -> Vec<serde_json::Value> {
         .lines()
         .map(|l| {
             let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
-            v.as_object_mut().unwrap().retain(|k, _| !(k.starts_with("time/") || k.ends_with("_s") || k.contains("seconds")));
+            v.as_object_mut().unwrap().retain(|k, _| !(k.starts_with("time/") || k.ends_with("_s") || k.contains("seconds") || k == "wall_time"));
             v
         })
         .collect()
