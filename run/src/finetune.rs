@@ -48,12 +48,13 @@ pub fn install_stop_handler() {
     static ONCE: std::sync::Once = std::sync::Once::new();
     ONCE.call_once(|| {
         use signal_hook::consts::{SIGINT, SIGTERM};
+        const OFF: &str = "a stop request ends the process at once";
         let seen = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
         for signal in [SIGINT, SIGTERM] {
             // Registered before the flag's own handler, so it sees the flag as the previous signal left it.
             let registered = signal_hook::flag::register_conditional_default(signal, seen.clone()).and_then(|_| signal_hook::flag::register(signal, seen.clone()));
             if let Err(e) = registered {
-                eprintln!("warning: Ctrl-C handling is off ({e}); a stop request ends the process at once");
+                eprintln!("warning: Ctrl-C handling is off ({e}); {OFF}");
                 return;
             }
         }
@@ -68,7 +69,7 @@ pub fn install_stop_handler() {
                     }
                 });
             }
-            Err(e) => eprintln!("warning: Ctrl-C handling is off ({e}); a stop request ends the process at once"),
+            Err(e) => eprintln!("warning: Ctrl-C handling is off ({e}); {OFF}"),
         }
     });
 }

@@ -293,8 +293,7 @@ impl Run {
 
     /// Stamps a record with its wall-clock time and appends it to metrics.jsonl and the event files.
     fn append_record(&mut self, mut rec: serde_json::Value) -> Result<()> {
-        let now = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0);
-        rec[crate::tensorboard::WALL_TIME] = json!((now * 1e3).round() / 1e3);
+        rec[crate::tensorboard::WALL_TIME] = json!((crate::tensorboard::now_unix() * 1e3).round() / 1e3);
         self.rd.append_metrics(&rec)?;
         if let Some(b) = self.board.as_mut() {
             b.append(&rec)?;

@@ -130,7 +130,8 @@ pub fn scalars(record: &serde_json::Value) -> Vec<(String, f32)> {
     map.iter().filter(|(k, _)| !NOT_SCALARS.contains(&k.as_str())).filter_map(|(k, v)| Some((k.clone(), v.as_f64()? as f32))).collect()
 }
 
-fn now_unix() -> f64 {
+/// Now as Unix seconds (an event's and a metrics record's wall time).
+pub(crate) fn now_unix() -> f64 {
     std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs_f64()).unwrap_or(0.0)
 }
 
