@@ -311,7 +311,15 @@ fn robofft_eval_writes_the_openpi_protocol_results() {
         let videos = m["video_paths"].as_array().unwrap();
         assert_eq!(videos.len(), 1, "one video per task");
         let v = std::path::Path::new(videos[0].as_str().unwrap());
-        assert!(v.exists() && v.to_str().unwrap().contains("eval_episode_0_failure"), "{v:?}");
+        assert!(v.exists() && v.to_str().unwrap().contains("eval_episode_0_failure.mp4"), "{v:?}");
+        // FFmpeg's decoder (PyAV in the reference venv) reads it: H.264, one frame per observation the policy
+        // saw (the first after the settle steps, then one per executed step: 1 + 5), square agentview frames.
+        let probe = "import av,json,sys\nwith av.open(sys.argv[1]) as c:\n s=c.streams.video[0]\n n=sum(1 for _ in c.decode(s))\n print(json.dumps([s.codec_context.name,s.codec_context.width,s.codec_context.height,n]))";
+        let py = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv-ref/bin/python");
+        let o = std::process::Command::new(&py).args(["-c", probe, v.to_str().unwrap()]).output().unwrap();
+        assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+        let (codec, w, h, n): (String, u64, u64, u64) = serde_json::from_slice(&o.stdout).unwrap();
+        assert_eq!((codec.as_str(), w == h && w > 0, n), ("h264", true, 6), "{w}x{h}");
     }
     let o = &info["overall"];
     assert_eq!((o["n_episodes"].as_u64(), o["infra_failures"].as_u64(), o["pc_success"].as_f64()), (Some(4), Some(0), Some(0.0)));
@@ -344,8 +352,28 @@ fn libero_smoke_config_runs_finetuning_end_to_end() {
     assert_eq!(lines[2]["env_steps"].as_u64(), Some(40));
     assert!(lines[2].get("eval/success").is_some() && lines[1].get("train/actor/ratio").is_some());
     assert!(run.join("plots/success.png").exists());
-    let videos: Vec<_> = std::fs::read_dir(run.join("videos/iteration_000002/libero_spatial_0")).unwrap().collect();
-    assert_eq!(videos.len(), 1);
+    // The two-task evaluations (iterations 0 and 2): one success per task beside the mean, in metrics.jsonl
+    // and — read by TensorBoard's own reader (the reference venv) — as scalars at step = iteration.
+    let keys = ["eval/success/libero_spatial_0", "eval/success/libero_spatial_1"];
+    let mut want: std::collections::BTreeMap<String, Vec<(i64, f64)>> = Default::default();
+    for it in [0, 2] {
+        let per_task: Vec<f64> = keys.iter().map(|k| lines[it][*k].as_f64().unwrap_or_else(|| panic!("{k} missing from {}", lines[it]))).collect();
+        assert_eq!(lines[it]["eval/success"].as_f64().unwrap(), per_task.iter().sum::<f64>() / 2.0, "one episode per task");
+        for (k, v) in keys.iter().zip(per_task) {
+            want.entry(k.to_string()).or_default().push((it as i64, v));
+        }
+    }
+    assert!(keys.iter().all(|k| lines[1].get(*k).is_none()), "no evaluation at iteration 1");
+    let reader = "import json,sys\nfrom tensorboard.backend.event_processing.event_accumulator import EventAccumulator as E\na=E(sys.argv[1]);a.Reload()\nprint(json.dumps({t:[[e.step,e.value] for e in a.Scalars(t)] for t in a.Tags()['scalars'] if t.startswith('eval/success/')}))";
+    let py = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../.venv-ref/bin/python");
+    let o = std::process::Command::new(&py).args(["-c", reader, run.join("tensorboard").to_str().unwrap()]).output().unwrap();
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let board: std::collections::BTreeMap<String, Vec<(i64, f64)>> = serde_json::from_slice(&o.stdout).unwrap();
+    assert_eq!(board, want, "TensorBoard's per-task curves");
+    for task in ["libero_spatial_0", "libero_spatial_1"] {
+        let videos: Vec<_> = std::fs::read_dir(run.join("videos/iteration_000002").join(task)).unwrap().collect();
+        assert_eq!(videos.len(), 1, "{task}");
+    }
     assert!(run.join("eval/iteration_000002/eval_info.json").exists());
     assert!(run.join("checkpoints/000002/pretrained_model/trained.safetensors").exists());
 }

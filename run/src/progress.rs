@@ -11,18 +11,16 @@ use std::time::{Duration, Instant};
 #[derive(Clone)]
 pub struct Progress(Arc<Inner>);
 
-enum Inner {
-    Bar(ProgressBar),
-    Plain(Mutex<Plain>),
+/// The counters (position, length, message, the phase's clock) are indicatif's own in both modes; without a
+/// terminal the bar draws nowhere and `Plain` only decides when a line is due.
+struct Inner {
+    bar: ProgressBar,
+    plain: Option<Mutex<Plain>>,
 }
 
 struct Plain {
     what: String,
     unit: &'static str,
-    len: u64,
-    pos: u64,
-    msg: String,
-    start: Instant,
     last_line: Instant,
     interval: Option<Duration>,
 }
@@ -44,28 +42,27 @@ pub fn hms(d: Duration) -> String {
 }
 
 impl Plain {
-    /// The line for the current state: `[rollout] 12/64 episodes (19 %)  0.42 episodes/s  elapsed 28s  eta 2m04s  msg`.
-    fn line(&self) -> String {
-        let elapsed = self.start.elapsed();
-        let rate = self.pos as f64 / elapsed.as_secs_f64().max(1e-9);
-        let total =
-            if self.len > 0 { format!("/{} {} ({:.0} %)", self.len, self.unit, 100.0 * self.pos as f64 / self.len as f64) } else { format!(" {}", self.unit) };
-        let eta = if self.len > self.pos && rate > 0.0 {
-            format!("  eta {}", hms(Duration::from_secs_f64((self.len - self.pos) as f64 / rate)))
-        } else {
-            String::new()
-        };
-        let msg = if self.msg.is_empty() { String::new() } else { format!("  {}", self.msg) };
-        format!("[{}] {}{total}  {rate:.2} {}/s  elapsed {}{eta}{msg}", self.what, self.pos, self.unit, hms(elapsed))
+    /// The line for the bar's state: `[rollout] 12/64 episodes (19 %)  0.42 episodes/s  elapsed 28s  eta 2m04s  msg`.
+    /// Rate and ETA from the phase's mean rate (indicatif's own estimate weighs recent steps, which jumps
+    /// when a batch of episodes lands at once).
+    fn line(&self, bar: &ProgressBar) -> String {
+        let (pos, len, elapsed) = (bar.position(), bar.length().unwrap_or(0), bar.elapsed());
+        let rate = pos as f64 / elapsed.as_secs_f64().max(1e-9);
+        let total = if len > 0 { format!("/{len} {} ({:.0} %)", self.unit, 100.0 * pos as f64 / len as f64) } else { format!(" {}", self.unit) };
+        let eta = if len > pos && rate > 0.0 { format!("  eta {}", hms(Duration::from_secs_f64((len - pos) as f64 / rate))) } else { String::new() };
+        let msg = bar.message();
+        let msg = if msg.is_empty() { String::new() } else { format!("  {msg}") };
+        format!("[{}] {pos}{total}  {rate:.2} {}/s  elapsed {}{eta}{msg}", self.what, self.unit, hms(elapsed))
     }
 
     /// Prints when the interval has passed, and once when a phase that lasted an interval completes (a phase
     /// shorter than that prints nothing: the per-iteration line says enough).
-    fn maybe_print(&mut self, completed: bool) {
+    fn maybe_print(&mut self, bar: &ProgressBar) {
         let Some(interval) = self.interval else { return };
-        let due = if completed { self.start.elapsed() >= interval } else { self.last_line.elapsed() >= interval };
-        if self.pos > 0 && due {
-            crate::say_err!("{}", self.line());
+        let completed = bar.length().is_some_and(|len| len > 0 && bar.position() >= len);
+        let due = if completed { bar.elapsed() >= interval } else { self.last_line.elapsed() >= interval };
+        if bar.position() > 0 && due {
+            crate::say_err!("{}", self.line(bar));
             self.last_line = Instant::now();
         }
     }
@@ -74,84 +71,55 @@ impl Plain {
 impl Progress {
     fn new(len: u64, what: &str, unit: &'static str) -> Self {
         if std::io::stderr().is_terminal() {
-            let pb = ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::stderr());
+            let bar = ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::stderr());
             let template = format!("{{prefix:>10}} [{{bar:30}}] {{pos}}/{{len}} {unit}  {{elapsed_precise}} (eta {{eta}})  {{msg}}");
-            pb.set_style(ProgressStyle::with_template(&template).expect("valid template").progress_chars("=> "));
-            pb.set_prefix(what.to_string());
-            return Self(Arc::new(Inner::Bar(pb)));
+            bar.set_style(ProgressStyle::with_template(&template).expect("valid template").progress_chars("=> "));
+            bar.set_prefix(what.to_string());
+            return Self(Arc::new(Inner { bar, plain: None }));
         }
-        let now = Instant::now();
-        Self(Arc::new(Inner::Plain(Mutex::new(Plain {
-            what: what.to_string(),
-            unit,
-            len,
-            pos: 0,
-            msg: String::new(),
-            start: now,
-            last_line: now,
-            interval: plain_interval(),
-        }))))
+        let bar = ProgressBar::with_draw_target(Some(len), ProgressDrawTarget::hidden());
+        let plain = Plain { what: what.to_string(), unit, last_line: Instant::now(), interval: plain_interval() };
+        Self(Arc::new(Inner { bar, plain: Some(Mutex::new(plain)) }))
     }
 
-    fn plain(&self, f: impl FnOnce(&mut Plain)) {
-        if let Inner::Plain(p) = &*self.0 {
+    /// After a change of the counters: a plain line if one is due.
+    fn changed(&self) {
+        if let Some(p) = &self.0.plain {
             // A poisoned lock only means a panic elsewhere: progress keeps going with what it has.
-            f(&mut p.lock().unwrap_or_else(|e| e.into_inner()));
+            p.lock().unwrap_or_else(|e| e.into_inner()).maybe_print(&self.0.bar);
         }
     }
 
     pub fn set_length(&self, len: u64) {
-        match &*self.0 {
-            Inner::Bar(b) => b.set_length(len),
-            Inner::Plain(_) => self.plain(|p| p.len = len),
-        }
+        self.0.bar.set_length(len);
     }
 
     pub fn set_position(&self, pos: u64) {
-        match &*self.0 {
-            Inner::Bar(b) => b.set_position(pos),
-            Inner::Plain(_) => self.plain(|p| {
-                p.pos = pos;
-                let done = p.len > 0 && pos >= p.len;
-                p.maybe_print(done);
-            }),
-        }
+        self.0.bar.set_position(pos);
+        self.changed();
     }
 
     pub fn inc(&self, n: u64) {
-        match &*self.0 {
-            Inner::Bar(b) => b.inc(n),
-            Inner::Plain(_) => self.plain(|p| {
-                p.pos += n;
-                let done = p.len > 0 && p.pos >= p.len;
-                p.maybe_print(done);
-            }),
-        }
+        self.0.bar.inc(n);
+        self.changed();
     }
 
     pub fn set_message(&self, msg: String) {
-        match &*self.0 {
-            Inner::Bar(b) => b.set_message(msg),
-            Inner::Plain(_) => self.plain(|p| p.msg = msg),
-        }
+        self.0.bar.set_message(msg);
     }
 
     /// A new round of the same phase (the next iteration's rollout or update): position 0, clock restarted.
     pub fn reset(&self) {
-        match &*self.0 {
-            Inner::Bar(b) => b.reset(),
-            Inner::Plain(_) => self.plain(|p| {
-                p.pos = 0;
-                p.msg.clear();
-                p.start = Instant::now();
-                p.last_line = p.start;
-            }),
+        self.0.bar.reset();
+        if let Some(p) = &self.0.plain {
+            self.0.bar.set_message("");
+            p.lock().unwrap_or_else(|e| e.into_inner()).last_line = Instant::now();
         }
     }
 
     pub fn finish_and_clear(&self) {
-        if let Inner::Bar(b) = &*self.0 {
-            b.finish_and_clear();
+        if self.0.plain.is_none() {
+            self.0.bar.finish_and_clear();
         }
     }
 }
@@ -172,18 +140,11 @@ mod tests {
 
     #[test]
     fn a_plain_line_names_phase_count_rate_and_eta() {
-        let start = Instant::now() - Duration::from_secs(20);
-        let p = Plain {
-            what: "rollout".into(),
-            unit: "episodes",
-            len: 64,
-            pos: 16,
-            msg: "3 successes".into(),
-            start,
-            last_line: start,
-            interval: Some(Duration::from_secs(10)),
-        };
-        let line = p.line();
+        let bar = ProgressBar::with_draw_target(Some(64), ProgressDrawTarget::hidden()).with_elapsed(Duration::from_secs(20));
+        bar.set_position(16);
+        bar.set_message("3 successes");
+        let p = Plain { what: "rollout".into(), unit: "episodes", last_line: Instant::now(), interval: Some(Duration::from_secs(10)) };
+        let line = p.line(&bar);
         assert!(line.starts_with("[rollout] 16/64 episodes (25 %)  0.80 episodes/s  elapsed 20s  eta 1m00s  3 successes"), "{line}");
         assert_eq!(hms(Duration::from_secs(3725)), "1h02m05s");
     }

@@ -341,6 +341,14 @@ impl Run {
             robofft_model::fsio::write_atomic(&out.join("eval_info.json"), serde_json::to_string_pretty(&report.to_json())?.as_bytes())?;
             metrics.push((key::EVAL_EPISODE_LEN.into(), report.episode_len_mean()));
             metrics.push((key::EVAL_INFRA_FAILURES.into(), report.infra_failures() as f64));
+            // A multi-task suite: each task's success too, `eval/success/<suite>_<task>` (the videos' group
+            // name), so TensorBoard draws one curve per task beside the mean.
+            if report.tasks.len() > 1 {
+                let group = report.protocol.as_ref().map_or(String::new(), |p| p.group.clone());
+                for t in report.tasks.iter().filter(|t| t.n_episodes() > 0) {
+                    metrics.push((format!("{}/{group}_{}", key::EVAL_SUCCESS, t.task_id), t.successes() as f64 / t.n_episodes() as f64));
+                }
+            }
         }
         Ok(metrics)
     }

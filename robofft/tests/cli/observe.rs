@@ -183,3 +183,76 @@ fn usage_errors_exit_2_and_work_errors_exit_1() {
     assert!(String::from_utf8_lossy(&e.stderr).contains("invalid value 'jax' for '--layout <LAYOUT>'"));
     assert_eq!(robofft(&["info", "/no/such/checkpoint"]).status.code(), Some(1));
 }
+
+/// Decodes a video with PyAV (FFmpeg's libavcodec, the reference venv's `av` package) and compares every
+/// decoded frame with the source frames (raw RGB, `w*h*3` bytes each, in `raw`): codec, size, frame count,
+/// frame rate and the mean absolute error per frame.
+const DECODER: &str = r#"
+import json, sys
+import av, numpy as np
+path, raw, w, h = sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4])
+src = np.fromfile(raw, dtype=np.uint8).reshape(-1, h, w, 3).astype(np.int32) if raw else None
+with av.open(path) as c:
+    s = c.streams.video[0]
+    out = {"container": c.format.name, "codec": s.codec_context.name, "width": s.codec_context.width,
+           "height": s.codec_context.height, "rate": float(s.average_rate), "mae": [], "frames": 0}
+    for i, f in enumerate(c.decode(s)):
+        out["frames"] += 1
+        if src is not None:
+            img = f.to_ndarray(format="rgb24").astype(np.int32)[:h, :w]
+            out["mae"].append(float(np.abs(img - src[i]).mean()))
+print(json.dumps(out))
+"#;
+
+pub(crate) fn decode_video(path: &Path, raw: Option<(&Path, usize, usize)>) -> serde_json::Value {
+    let (raw, w, h) = raw.map_or((String::new(), 0, 0), |(p, w, h)| (p.to_str().unwrap().to_string(), w, h));
+    let out = Command::new(reference_python()).args(["-c", DECODER, path.to_str().unwrap(), &raw, &w.to_string(), &h.to_string()]).output().unwrap();
+    assert!(out.status.success(), "PyAV failed on {}: {}", path.display(), String::from_utf8_lossy(&out.stderr));
+    serde_json::from_slice(&out.stdout).unwrap()
+}
+
+/// Evaluation videos are H.264 in MP4, encoded in-process (no ffmpeg binary is looked for): FFmpeg's own
+/// decoder reads back every frame at the source's size and 10 fps, close to the source pixels. Tolerance: a
+/// mean absolute error below 8 (of 255) per frame — QP 18–24 on this scene measured 1.3–3.9 (64×48, 63×47 and
+/// 4×4 sources); a wrong colour conversion, a swapped channel or a frame out of order gives tens. An odd side
+/// is padded to even (4:2:0 chroma), a side under 16 to one macroblock; the source's pixels are the top-left.
+#[test]
+fn eval_videos_are_h264_mp4_that_ffmpeg_decodes_frame_for_frame() {
+    let dir = tempfile::tempdir().unwrap();
+    for (w, h, n) in [(64usize, 48usize, 23usize), (63, 47, 7), (4, 4, 2)] {
+        let frames: Vec<_> = (0..n)
+            .map(|t| {
+                let mut data = vec![0u8; w * h * 3];
+                for y in 0..h {
+                    for x in 0..w {
+                        // A saturated square moving 2 pixels a frame, its edges on even pixels: 4:2:0 chroma
+                        // (one colour per 2×2 block) then never mixes square and background in one block.
+                        let (dx, dy) = (x as isize - 2 * t as isize, y as isize - (h as isize / 4) * 2 + 4);
+                        let inside = (0..8).contains(&dx) && (0..8).contains(&dy);
+                        let px = if inside { [230, 60, 40] } else { [(40 + x * 2) as u8, (50 + y * 3) as u8, 120] };
+                        data[(y * w + x) * 3..][..3].copy_from_slice(&px);
+                    }
+                }
+                robofft_model::preprocess::RgbImage { width: w, height: h, data }
+            })
+            .collect();
+        let stem = dir.path().join(format!("eval_episode_0_success_{w}x{h}"));
+        let path = robofft_run::video::write_video(&stem, &frames).unwrap();
+        assert_eq!(path.extension().unwrap(), "mp4");
+        let raw = dir.path().join(format!("src_{w}x{h}.rgb"));
+        std::fs::write(&raw, frames.iter().flat_map(|f| f.data.iter().copied()).collect::<Vec<u8>>()).unwrap();
+        let v = decode_video(&path, Some((&raw, w, h)));
+        assert_eq!(v["codec"], "h264", "{v}");
+        assert!(v["container"].as_str().unwrap().contains("mp4"), "{v}");
+        let padded = |n: usize| (n + n % 2).max(16) as u64;
+        assert_eq!((v["width"].as_u64(), v["height"].as_u64()), (Some(padded(w)), Some(padded(h))), "{v}");
+        assert_eq!(v["frames"].as_u64(), Some(n as u64), "{v}");
+        assert!((v["rate"].as_f64().unwrap() - 10.0).abs() < 1e-6, "{v}");
+        let mae: Vec<f64> = v["mae"].as_array().unwrap().iter().map(|x| x.as_f64().unwrap()).collect();
+        assert!(mae.iter().all(|&e| e < 8.0), "per-frame mean absolute error {mae:?}");
+        // Written through a temp file and renamed: nothing else is left beside it.
+        let left: Vec<_> =
+            std::fs::read_dir(dir.path()).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).filter(|n| n.starts_with('.')).collect();
+        assert!(left.is_empty(), "{left:?}");
+    }
+}

@@ -144,7 +144,7 @@ fn videos_are_never_written_through_a_link() {
     let (out, outside) = (dir.path().join("report"), dir.path().join("outside"));
     std::fs::create_dir_all(out.join("videos")).unwrap();
     std::fs::create_dir_all(&outside).unwrap();
-    let victim = outside.join("eval_episode_0_failure.gif");
+    let victim = outside.join("eval_episode_0_failure.mp4");
     std::fs::write(&victim, "precious").unwrap();
     let report = || {
         let record = robofft_env::EpisodeRecord { episode: 0, success: false, length: 2, ret: 0.0, infra_failure: false };
@@ -162,7 +162,7 @@ fn videos_are_never_written_through_a_link() {
     // A link at the video's own name: replaced by the video, the target untouched.
     std::fs::remove_file(&task_dir).unwrap();
     std::fs::create_dir(&task_dir).unwrap();
-    std::os::unix::fs::symlink(&victim, task_dir.join("eval_episode_0_failure.gif")).unwrap();
+    std::os::unix::fs::symlink(&victim, task_dir.join("eval_episode_0_failure.mp4")).unwrap();
     let mut r = report();
     r.write_videos(&out, &out.join("videos"), &robofft_run::video::write_video).unwrap();
     let written = r.tasks[0].episodes[0].video.clone().unwrap();
