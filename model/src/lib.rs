@@ -5,6 +5,7 @@
 pub mod attention;
 pub mod checkpoint;
 pub mod config;
+pub mod ddpm;
 pub mod delta;
 pub mod error;
 pub mod flow;
