@@ -84,9 +84,10 @@ impl FlowMlpPolicy {
         Ok(self.time[1].forward(&mish(&self.time[0].forward(&s)?)?)?)
     }
 
-    /// The network as ReinFlow defines it: its velocity (toward data) at its own times `t_rf` for states `state`
-    /// [B, obs_dim] and chunks `x` [B, H, A], and its time embedding [B, time_dim].
-    pub fn reinflow_velocity(&self, state: &Tensor, x: &Tensor, t_rf: &[f32]) -> Result<(Tensor, Tensor)> {
+    /// The network's own output at its own time input `t_rf` for states `state` [B, obs_dim] and chunks `x`
+    /// [B, H, A], and its time embedding [B, time_dim]: ReinFlow's velocity toward data at its flow times, or —
+    /// the same network as DPPO's `DiffusionMLP` (`policies/diffusion_mlp.rs`) — the noise ε at denoising indices.
+    pub fn network(&self, state: &Tensor, x: &Tensor, t_rf: &[f32]) -> Result<(Tensor, Tensor)> {
         let bs = x.dim(0)?;
         let temb = self.time_embedding(t_rf)?;
         let feat = Tensor::cat(&[&x.reshape((bs, self.cfg.chunk()))?, &temb, state], 1)?;
@@ -135,7 +136,7 @@ impl FlowPolicy for FlowMlpPolicy {
         ensure!(b > 0 && bs % b == 0 && t.len() == bs, "flow MLP: {bs} chunks / {} times against {b} observations", t.len());
         let s = robofft_model::pi0::repeat_rows(s, bs / b)?;
         let t_rf: Vec<f32> = t.iter().map(|t| 1.0 - t).collect();
-        let (v, temb) = self.reinflow_velocity(&s, x_t, &t_rf)?;
+        let (v, temb) = self.network(&s, x_t, &t_rf)?;
         let (h, w) = (self.cfg.action_horizon, self.feature_width());
         let action_hidden = Tensor::cat(&[&temb.detach(), &s.detach()], 1)?.unsqueeze(1)?.broadcast_as((bs, h, w))?.contiguous()?;
         Ok(Velocity { velocity: v.neg()?, action_hidden })

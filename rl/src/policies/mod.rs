@@ -1,5 +1,6 @@
 //! The policy families that implement the model interface (`flow_policy.rs`).
 
+pub mod diffusion_mlp;
 pub mod flow_mlp;
 pub mod mlp;
 pub mod pi0;

@@ -82,16 +82,16 @@ fn the_flow_is_reinflows_under_t_to_one_minus_t_and_samples_stay_in_range() -> R
     let x = gaussian(&mut rng, &[2, 2, 3], &dev())?;
     let close = |a: &Tensor, b: &Tensor| -> R<f32> { Ok((a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?) };
     let ours = m.velocity(&c, &o.state, &x, &[0.25, 0.7])?.velocity;
-    let (net, _) = m.reinflow_velocity(&o.state, &x, &[0.75, 0.3])?;
+    let (net, _) = m.network(&o.state, &x, &[0.75, 0.3])?;
     assert!(close(&ours, &net.neg()?)? < 1e-6, "v(t) = −net(1 − t)");
-    let (wrong, _) = m.reinflow_velocity(&o.state, &x, &[0.25, 0.7])?;
+    let (wrong, _) = m.network(&o.state, &x, &[0.25, 0.7])?;
     assert!(close(&ours, &wrong.neg()?)? > 1e-3, "the time enters: net(t) is another velocity");
     // Four ODE steps against ReinFlow's chain, from a noise large enough that the clamp acts.
     let x0 = (x * 3.0)?;
     let sampled = m.sample(&c, &o.state, &x0, robofft_model::flow::Sampler::Ode { steps: 4 }, &mut rng)?;
     let mut chain = x0.clone();
     for k in 0..4 {
-        let (v, _) = m.reinflow_velocity(&o.state, &chain, &[k as f32 / 4.0; 2])?;
+        let (v, _) = m.network(&o.state, &chain, &[k as f32 / 4.0; 2])?;
         chain = (chain + (v * 0.25)?)?;
     }
     let chain = chain.clamp(-1.0, 1.0)?;
