@@ -52,6 +52,10 @@ impl TaskReport {
     pub fn infra_failures(&self) -> usize {
         self.episodes.len() - self.n_episodes()
     }
+    /// Success rate (a fraction) over the episodes that count.
+    pub fn success(&self) -> f64 {
+        frac(self.successes(), self.n_episodes())
+    }
     /// Success rate in percent over the episodes that count.
     pub fn pc_success(&self) -> f64 {
         pct(self.successes(), self.n_episodes())

@@ -346,7 +346,7 @@ impl Run {
             if report.tasks.len() > 1 {
                 let group = report.protocol.as_ref().map_or(String::new(), |p| p.group.clone());
                 for t in report.tasks.iter().filter(|t| t.n_episodes() > 0) {
-                    metrics.push((format!("{}/{group}_{}", key::EVAL_SUCCESS, t.task_id), t.successes() as f64 / t.n_episodes() as f64));
+                    metrics.push((format!("{}/{group}_{}", key::EVAL_SUCCESS, t.task_id), t.success()));
                 }
             }
         }

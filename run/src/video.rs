@@ -48,11 +48,11 @@ fn encoded_size(width: usize, height: usize) -> (usize, usize) {
 }
 
 /// The frame as the encoder takes it: padded to `encoded_size` by repeating the last row and column, so the
-/// source's pixels are the picture's top-left.
-fn padded_rgb(f: &RgbImage) -> (Vec<u8>, usize, usize) {
+/// source's pixels are the picture's top-left (borrowed when no padding is needed).
+fn padded_rgb(f: &RgbImage) -> std::borrow::Cow<'_, [u8]> {
     let (w, h) = encoded_size(f.width, f.height);
     if (w, h) == (f.width, f.height) {
-        return (f.data.clone(), w, h);
+        return std::borrow::Cow::Borrowed(&f.data);
     }
     let mut out = Vec::with_capacity(w * h * 3);
     for y in 0..h {
@@ -62,12 +62,18 @@ fn padded_rgb(f: &RgbImage) -> (Vec<u8>, usize, usize) {
             out.extend_from_slice(&row[row.len() - 3..]);
         }
     }
-    (out, w, h)
+    std::borrow::Cow::Owned(out)
 }
 
-/// Encodes `frames` (all of one size) as H.264 access units: (SPS, PPS, one AVCC sample per frame, key frame?).
-#[allow(clippy::type_complexity)]
-fn encode_h264(frames: &[RgbImage]) -> Result<(Vec<u8>, Vec<u8>, Vec<(Vec<u8>, bool)>, usize, usize)> {
+/// An encoded video: its parameter sets and one AVCC sample per frame with whether it is a key frame.
+struct H264 {
+    sps: Vec<u8>,
+    pps: Vec<u8>,
+    samples: Vec<(Vec<u8>, bool)>,
+}
+
+/// Encodes `frames` (all of one size) as H.264 access units of `encoded_size`.
+fn encode_h264(frames: &[RgbImage]) -> Result<H264> {
     let (w0, h0) = (frames[0].width, frames[0].height);
     // Rate control off, the quantiser held in a high-quality band: eval videos are short and small, and no frame
     // may be skipped (the file holds exactly one sample per rollout frame; a rate-controlled mode would drop
@@ -77,14 +83,12 @@ fn encode_h264(frames: &[RgbImage]) -> Result<(Vec<u8>, Vec<u8>, Vec<(Vec<u8>, b
     let mut encoder = Encoder::with_api_config(OpenH264API::from_source(), config).context("starting the H.264 encoder")?;
     let (mut sps, mut pps) = (None, None);
     let mut samples = Vec::with_capacity(frames.len());
-    let (mut w, mut h) = (0, 0);
+    let (w, h) = encoded_size(w0, h0);
     for (i, f) in frames.iter().enumerate() {
         if (f.width, f.height) != (w0, h0) || f.data.len() != f.width * f.height * 3 {
             bail!("video frame {i} is {}x{} with {} bytes; frame 0 is {w0}x{h0} (RGB, 3 bytes a pixel)", f.width, f.height, f.data.len());
         }
-        let (rgb, ew, eh) = padded_rgb(f);
-        (w, h) = (ew, eh);
-        let yuv = YUVBuffer::from_rgb8_source(RgbSliceU8::new(&rgb, (ew, eh)));
+        let yuv = YUVBuffer::from_rgb8_source(RgbSliceU8::new(&padded_rgb(f), (w, h)));
         let stream = encoder.encode(&yuv).with_context(|| format!("encoding video frame {i}"))?.to_vec();
         let mut sample = Vec::with_capacity(stream.len() + 16);
         let mut key = false;
@@ -107,7 +111,7 @@ fn encode_h264(frames: &[RgbImage]) -> Result<(Vec<u8>, Vec<u8>, Vec<(Vec<u8>, b
     }
     let sps = sps.context("the H.264 encoder wrote no sequence parameter set")?;
     let pps = pps.context("the H.264 encoder wrote no picture parameter set")?;
-    Ok((sps, pps, samples, w, h))
+    Ok(H264 { sps, pps, samples })
 }
 
 /// Writes `frames` to `stem.mp4` (H.264, `FPS` frames a second); returns the path written. The directory of
@@ -121,7 +125,8 @@ pub fn write_video(stem: &Path, frames: &[RgbImage]) -> Result<PathBuf> {
     if frames[0].width == 0 || frames[0].height == 0 || frames[0].width > u16::MAX as usize || frames[0].height > u16::MAX as usize {
         bail!("video frames of {}x{} cannot be encoded for {}", frames[0].width, frames[0].height, stem.display());
     }
-    let (sps, pps, samples, w, h) = encode_h264(frames)?;
+    let H264 { sps, pps, samples } = encode_h264(frames)?;
+    let (w, h) = encoded_size(frames[0].width, frames[0].height);
     let out = stem.with_extension("mp4");
     let (tmp, file) = robofft_model::fsio::create_temp_beside(&out)?;
     let written = (|| -> Result<()> {
@@ -172,8 +177,8 @@ mod tests {
         assert_eq!(encoded_size(63, 47), (64, 48));
         assert_eq!(encoded_size(4, 33), (16, 34));
         let f = RgbImage { width: 3, height: 1, data: (0..9).collect() };
-        let (d, w, h) = padded_rgb(&f);
-        assert_eq!((w, h, d.len()), (16, 16, 16 * 16 * 3));
+        let d = padded_rgb(&f);
+        assert_eq!(d.len(), 16 * 16 * 3);
         let mut row = (0..9).collect::<Vec<u8>>();
         (3..16).for_each(|_| row.extend_from_slice(&[6, 7, 8]));
         assert!(d.chunks(48).all(|r| r == row.as_slice()));

@@ -141,9 +141,8 @@ impl DiffusionMlpPolicy {
             self.cfg.ft_denoising_steps
         );
         let mean = self.schedule.ddpm_mean(k, x_k, &self.eps(state, x_k, k)?, Some(X0_CLIP))?;
-        let std = self.schedule.posterior_std(k).max(std_floor);
-        let z = ((x_prev - mean)? / std)?;
-        Ok(((z.sqr()? * -0.5)? - (std.ln() + 0.5 * (2.0 * std::f64::consts::PI).ln()))?)
+        let std = Tensor::new(self.schedule.posterior_std(k).max(std_floor) as f32, &self.device)?.broadcast_as(mean.shape())?;
+        crate::pi_rl::gaussian_log_prob(x_prev, &mean, &std)
     }
 
     /// The denoising score-matching error per element, (ε_θ(√ᾱ_k·a + √(1 − ᾱ_k)·ε, k) − ε)², for chunks
