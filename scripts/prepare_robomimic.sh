@@ -2,16 +2,22 @@
 # Makes what a Robomimic finetuning config starts from, deterministically: scripted demonstrations of TASK with
 # the imperfection dial (robomimic_demos.py; both layouts, DPPO's npz and robomimic's HDF5, under
 # data/robomimic/<task>/) and the behaviour-cloned flow MLP bundle checkpoints/robomimic_<task>_bc
-# (`robofft pretrain --robomimic`). The processed Robomimic datasets cannot be downloaded here; with your own,
+# (`robofft pretrain --robomimic`), or with FAMILY=diffusion DPPO's diffusion MLP checkpoints/robomimic_<task>_diffusion_bc
+# from the same demonstrations. The processed Robomimic datasets cannot be downloaded here; with your own,
 # run `robofft pretrain --robomimic TASK --dataset <dir or .hdf5> --out checkpoints/robomimic_<task>_bc` instead.
 #   bash scripts/prepare_robomimic.sh lift        (~4 min of demonstrations + ~8 min of BC on 2 cores)
 # Dials (environment): DEMOS (100), P_BAD (0.8: four in five demonstrations grasp off or drop; Lift's BC then
 # starts at 58 % held-out, inside the paper's 40–70 %), SIGMA (0), SEED (1),
-# BC_STEPS (2000), FORCE=1 to replace an earlier bundle robofft wrote.
+# BC_STEPS (2000), FAMILY (flow | diffusion), FORCE=1 to replace an earlier bundle robofft wrote.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 task=${1:?usage: prepare_robomimic.sh lift|can|square}
-DEMOS=${DEMOS:-100} P_BAD=${P_BAD:-0.8} SIGMA=${SIGMA:-0} SEED=${SEED:-1} BC_STEPS=${BC_STEPS:-2000}
+DEMOS=${DEMOS:-100} P_BAD=${P_BAD:-0.8} SIGMA=${SIGMA:-0} SEED=${SEED:-1} BC_STEPS=${BC_STEPS:-2000} FAMILY=${FAMILY:-flow}
+case "$FAMILY" in
+  flow) out="checkpoints/robomimic_${task}_bc" ;;
+  diffusion) out="checkpoints/robomimic_${task}_diffusion_bc" ;;
+  *) echo "FAMILY=$FAMILY: flow or diffusion" >&2; exit 2 ;;
+esac
 bash scripts/setup_robomimic.sh
 exe=target/release/robofft
 [ -x "$exe" ] || cargo build --release -p robofft
@@ -23,4 +29,4 @@ else
   .venv-robomimic/bin/python libero_bridge/python/robomimic_demos.py "$task" "$DEMOS" "$data" --seed "$SEED" --p-bad "$P_BAD" --sigma "$SIGMA" 2>/dev/null | tail -1
 fi
 force=(); [ "${FORCE:-0}" = 1 ] && force=(--force)
-"$exe" pretrain --robomimic "$task" --dataset "$data" --out "checkpoints/robomimic_${task}_bc" --steps "$BC_STEPS" --seed 0 "${force[@]}"
+"$exe" pretrain --robomimic "$task" --family "$FAMILY" --dataset "$data" --out "$out" --steps "$BC_STEPS" --seed 0 "${force[@]}"

@@ -19,6 +19,56 @@ pub const MIN_POSTERIOR_VAR: f64 = 1e-20;
 /// DPPO's std floor of the evaluation sampler's noisy steps.
 pub const EVAL_STD_FLOOR: f64 = 1e-3;
 
+/// A diffusion policy's denoising settings, as its bundle records them (DPPO's Robomimic state runs: 20 steps, the
+/// last 10 finetuned).
+#[derive(Debug, Clone, PartialEq, serde::Serialize, serde::Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DiffusionConfig {
+    /// T: denoising steps of the cosine DDPM.
+    pub denoising_steps: usize,
+    /// K: the last K steps (k < K) are finetuned through a trainable copy; the earlier ones stay frozen.
+    pub ft_denoising_steps: usize,
+    /// σ_min of RoboFFT-D's clipped log-SNR weights (σ̃² = max(1 − ᾱ, σ_min²)). The paper gives no value; robofft's
+    /// 0.05 bounds the weight of the cleanest step at (λ̃_clean − λ̃_0)/2 ≈ 0.58 on DPPO's 20-step schedule.
+    #[serde(default = "default_log_snr_sigma_min")]
+    pub log_snr_sigma_min: f64,
+}
+
+fn default_log_snr_sigma_min() -> f64 {
+    0.05
+}
+
+impl DiffusionConfig {
+    /// DPPO's Robomimic state setting: 20 steps, 10 finetuned.
+    pub fn dppo() -> Self {
+        Self { denoising_steps: 20, ft_denoising_steps: 10, log_snr_sigma_min: default_log_snr_sigma_min() }
+    }
+
+    /// Every value in range, each problem naming its key.
+    pub fn validate(&self) -> Result<()> {
+        if self.denoising_steps == 0 {
+            return Err(Error::Input("diffusion.denoising_steps = 0 is out of range (≥ 1)".into()));
+        }
+        if !(1..=self.denoising_steps).contains(&self.ft_denoising_steps) {
+            return Err(Error::Input(format!(
+                "diffusion.ft_denoising_steps = {} is out of range (1 to diffusion.denoising_steps, {})",
+                self.ft_denoising_steps, self.denoising_steps
+            )));
+        }
+        let s = self.log_snr_sigma_min;
+        if !(s > 0.0 && s * s < 0.5) {
+            return Err(Error::Input(format!("diffusion.log_snr_sigma_min = {s} is out of range (0 < σ_min, σ_min² < 0.5)")));
+        }
+        Ok(())
+    }
+
+    /// RoboFFT-D's weight Δλ̃_k/2 of each finetuned index k = 0..K (the DDPM finetuning grid).
+    pub fn surrogate_weights(&self, schedule: &DdpmSchedule) -> Result<Vec<f64>> {
+        let grid: Vec<usize> = (0..self.ft_denoising_steps).collect();
+        Ok(schedule.delta_log_snr_weights(&grid, self.log_snr_sigma_min.powi(2))?.into_iter().map(|w| w / 2.0).collect())
+    }
+}
+
 /// The noise schedule of a T-step DDPM and the coefficients its forward and reverse steps use.
 #[derive(Debug, Clone, PartialEq)]
 pub struct DdpmSchedule {

@@ -16,12 +16,18 @@ pub enum Sampler {
     Ode { steps: usize },
     /// Euler–Maruyama with constant exploration strength η at every step.
     Sde { steps: usize, eta: f64 },
+    /// A diffusion policy's finetuning rollout: its DDPM chain with every step's std floored at `min_std` (DPPO's
+    /// `min_sampling_denoising_std`). A diffusion policy takes `Ode` as its evaluation sampler (DPPO's
+    /// deterministic DDPM) and refuses `Sde`; a flow policy refuses this one.
+    Ddpm { min_std: f64 },
 }
 
 impl Sampler {
+    /// Network evaluations of a flow sampler (0 for `Ddpm`, whose steps are the policy's own).
     pub fn steps(&self) -> usize {
         match *self {
             Sampler::Ode { steps } | Sampler::Sde { steps, .. } => steps,
+            Sampler::Ddpm { .. } => 0,
         }
     }
 }

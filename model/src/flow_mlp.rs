@@ -1,6 +1,9 @@
-//! The Robomimic flow MLP's architecture (ReinFlow's `FlowMLP`): its config as a bundle records it, its tensor
-//! names and its initialisation, and the bundle directory it travels in. The network itself is the RL crate's
-//! (`robofft_rl::policies::flow_mlp`); this crate holds what loading and writing a bundle needs.
+//! The Robomimic state MLP's architecture (ReinFlow's `FlowMLP`, which is DPPO's `DiffusionMLP` with a flow time in
+//! place of a denoising index): its config as a bundle records it, its tensor names and its initialisation, and
+//! the bundle directory it travels in. One bundle type carries both families of the network: the flow policy
+//! (`robofft_flow_mlp`) and the DDPM policy (`robofft_diffusion_mlp`, with its `diffusion` settings and, once
+//! finetuned, the frozen pretrained copy under `base.`). The networks themselves are the RL crate's
+//! (`robofft_rl::policies::{flow_mlp, diffusion_mlp}`); this crate holds what loading and writing a bundle needs.
 
 use crate::error::{Error, Result};
 use crate::norm_stats::NormStats;
@@ -104,6 +107,11 @@ impl FlowMlpConfig {
 
 /// `config.json`'s `type` of a flow MLP bundle.
 pub const BUNDLE_TYPE: &str = "robofft_flow_mlp";
+/// `config.json`'s `type` of a diffusion MLP bundle (the same network, ε at denoising indices).
+pub const DIFFUSION_BUNDLE_TYPE: &str = "robofft_diffusion_mlp";
+/// Prefix of the frozen pretrained network of a finetuned diffusion policy (DPPO's `actor`, which runs the
+/// denoising steps k ≥ K); the tensors without it are the finetuned one (`actor_ft`).
+pub const BASE_PREFIX: &str = "base.";
 /// Where its normalisation statistics are (openpi's `norm_stats.json` format, with DPPO's min / max).
 pub const NORM_STATS: &str = "assets/robofft/norm_stats.json";
 /// The most bytes a flow MLP's weights file may have (ReinFlow's largest state network is ~9 MB in f32).
@@ -124,6 +132,29 @@ pub struct BundleConfig {
     /// What the policy was made for, e.g. `{"kind": "robomimic", "task": "lift"}` (checked against a run's env).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub env: Option<serde_json::Value>,
+    /// The DDPM settings of a diffusion MLP bundle (present exactly when `type` is [`DIFFUSION_BUNDLE_TYPE`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub diffusion: Option<crate::ddpm::DiffusionConfig>,
+}
+
+impl BundleConfig {
+    /// The `type` a bundle of this family says.
+    pub fn bundle_type(&self) -> &'static str {
+        if self.diffusion.is_some() {
+            DIFFUSION_BUNDLE_TYPE
+        } else {
+            BUNDLE_TYPE
+        }
+    }
+
+    /// For messages: "flow MLP" or "diffusion MLP".
+    pub fn family_name(&self) -> &'static str {
+        if self.diffusion.is_some() {
+            "diffusion MLP"
+        } else {
+            "flow MLP"
+        }
+    }
 }
 
 /// The family a bundle directory holds when it is not π0's (`config.json`'s `type`), for messages; `None` for a
@@ -136,7 +167,11 @@ pub fn non_pi0_family(dir: &Path) -> Result<Option<&'static str>> {
     // A config that does not read or parse is the π0 reader's to name, with its own words for each problem.
     let Ok(text) = crate::fsio::read_text(&path, crate::fsio::MAX_TEXT_BYTES) else { return Ok(None) };
     let Ok(value) = serde_json::from_str::<serde_json::Value>(&text) else { return Ok(None) };
-    Ok((value.get("type").and_then(|t| t.as_str()) == Some(BUNDLE_TYPE)).then_some("flow MLP policy (robofft_flow_mlp)"))
+    Ok(match value.get("type").and_then(|t| t.as_str()) {
+        Some(BUNDLE_TYPE) => Some("flow MLP policy (robofft_flow_mlp)"),
+        Some(DIFFUSION_BUNDLE_TYPE) => Some("diffusion MLP policy (robofft_diffusion_mlp)"),
+        _ => None,
+    })
 }
 
 /// An opened flow MLP bundle: its config and statistics; the weights stay on disk until [`FlowMlpBundle::load`].
@@ -155,10 +190,17 @@ impl FlowMlpBundle {
         let text = crate::fsio::read_text(&path, crate::fsio::MAX_TEXT_BYTES)?;
         let config: BundleConfig = serde_json::from_str(&text).map_err(|e| Error::Config { path: path.clone(), msg: e.to_string() })?;
         let bad = |msg: String| Error::Config { path: path.clone(), msg };
-        if config.kind != BUNDLE_TYPE {
-            return Err(bad(format!("type = {:?}, a flow MLP bundle says {BUNDLE_TYPE:?}", config.kind)));
+        if config.kind != config.bundle_type() {
+            return Err(bad(match config.kind.as_str() {
+                DIFFUSION_BUNDLE_TYPE => format!("type = {DIFFUSION_BUNDLE_TYPE:?} needs the `diffusion` settings (denoising_steps, ft_denoising_steps)"),
+                BUNDLE_TYPE => format!("type = {BUNDLE_TYPE:?} is a flow policy, which has no `diffusion` settings"),
+                other => format!("type = {other:?}; a state MLP bundle says {BUNDLE_TYPE:?} or {DIFFUSION_BUNDLE_TYPE:?}"),
+            }));
         }
         config.architecture.validate().map_err(|e| bad(e.to_string()))?;
+        if let Some(d) = &config.diffusion {
+            d.validate().map_err(|e| bad(e.to_string()))?;
+        }
         let a = &config.architecture;
         if config.n_action_steps == 0 || config.n_action_steps > a.action_horizon {
             return Err(bad(format!("n_action_steps = {} is out of range (1 to the action horizon, {})", config.n_action_steps, a.action_horizon)));
@@ -180,7 +222,8 @@ impl FlowMlpBundle {
         Ok(Self { dir: dir.into(), config, norm, weights_path })
     }
 
-    /// The weights, every tensor of the architecture with its shape and nothing else, finite.
+    /// The weights, every tensor of the architecture with its shape and nothing else, finite; a diffusion bundle
+    /// may hold the frozen pretrained copy beside them (all of its tensors under [`BASE_PREFIX`], or none).
     pub fn load(&self, device: &Device) -> Result<crate::Params> {
         let bytes = crate::fsio::read_regular(&self.weights_path, MAX_WEIGHTS_BYTES)?;
         let st = safetensors::SafeTensors::deserialize(&bytes).map_err(|e| Error::Safetensors { path: self.weights_path.clone(), msg: e.to_string() })?;
@@ -190,9 +233,17 @@ impl FlowMlpBundle {
             want.insert(format!("{ROOT}.{name}.weight"), vec![o, i]);
             want.insert(format!("{ROOT}.{name}.bias"), vec![o]);
         }
+        let mut base_want: HashMap<String, Vec<usize>> = match self.config.diffusion {
+            Some(_) => want.iter().map(|(n, s)| (format!("{BASE_PREFIX}{n}"), s.clone())).collect(),
+            None => HashMap::new(),
+        };
+        let family = self.config.family_name();
         let mut tensors = HashMap::new();
         for (name, view) in st.tensors() {
-            let shape = want.remove(&name).ok_or_else(|| bad(format!("`{name}` is no tensor of this flow MLP ({:?})", self.config.architecture)))?;
+            let shape = want
+                .remove(&name)
+                .or_else(|| base_want.remove(&name))
+                .ok_or_else(|| bad(format!("`{name}` is no tensor of this {family} ({:?})", self.config.architecture)))?;
             if view.shape() != shape.as_slice() || view.dtype() != safetensors::Dtype::F32 {
                 return Err(bad(format!("`{name}` is {:?} {:?}, the architecture's is F32 {shape:?}", view.dtype(), view.shape())));
             }
@@ -204,6 +255,10 @@ impl FlowMlpBundle {
         }
         if let Some(missing) = want.keys().min() {
             return Err(bad(format!("`{missing}` is missing ({} tensors of the architecture are)", want.len())));
+        }
+        let base_total = self.config.architecture.layers().len() * 2;
+        if let Some(missing) = base_want.keys().min().filter(|_| base_want.len() < base_total) {
+            return Err(bad(format!("`{missing}` is missing: the frozen pretrained copy ({BASE_PREFIX}…) is kept whole or not at all")));
         }
         Ok(crate::Params::new(tensors))
     }

@@ -85,6 +85,10 @@ impl Params {
     pub fn tensors(&self) -> &HashMap<String, Tensor> {
         &self.tensors
     }
+    /// Adds tensors (a diffusion policy's frozen copy of its network).
+    pub fn extend(&mut self, tensors: HashMap<String, Tensor>) {
+        self.tensors.extend(tensors);
+    }
     pub fn into_tensors(self) -> HashMap<String, Tensor> {
         self.tensors
     }

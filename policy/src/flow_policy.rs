@@ -53,8 +53,48 @@ pub struct Velocity {
     pub action_hidden: Tensor,
 }
 
+/// Which generative family a policy is: what its samplers and likelihoods are, and so which objectives and
+/// rollout samplers a run may pair with it (checked before any simulator starts).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum PolicyFamily {
+    /// Rectified flow: a velocity field, Euler ODE / SDE samplers (π0, π0.5, the flow MLPs).
+    Flow,
+    /// DDPM with ε-prediction: a chain of Gaussian denoising transitions (the diffusion MLP).
+    Diffusion,
+}
+
+impl PolicyFamily {
+    pub fn name(self) -> &'static str {
+        match self {
+            PolicyFamily::Flow => "flow",
+            PolicyFamily::Diffusion => "diffusion",
+        }
+    }
+}
+
+/// A diffusion policy's chain of Gaussian denoising transitions, what PPO over the chain (DPPO) needs: the chain's
+/// finetuned tail as the rollout records it, and each transition's likelihood under θ.
+pub trait DenoisingChain {
+    /// K: the finetuned transitions x_K → … → x_0.
+    fn finetuned_steps(&self) -> usize;
+    /// Rollout chunks a⁰ from the initial noise `noise` [B, H, A], every step's std floored at `min_std`, with the
+    /// chain's last K + 1 states (x_K first, x_0 = a⁰ last).
+    fn sample_chain(&self, c: &Conditioning, noise: &Tensor, min_std: f64, rng: &mut dyn RngCore) -> Result<(Tensor, Vec<Tensor>)>;
+    /// The elementwise log-likelihood of each recorded transition under θ, [B, K, H, A] (transition i is x_{K−i} →
+    /// x_{K−i−1}), its std floored at `std_floor`; θ's graph kept.
+    fn chain_log_prob(&self, c: &Conditioning, chain: &[Tensor], std_floor: f64) -> Result<Tensor>;
+}
+
 /// A flow policy π_θ(a⁰ | o) as rollout, critic and objectives use it.
 pub trait FlowPolicy: Send + Sync {
+    /// The generative family (flow unless the policy says otherwise).
+    fn family(&self) -> PolicyFamily {
+        PolicyFamily::Flow
+    }
+    /// The denoising chain of a diffusion policy; `None` for a flow policy.
+    fn denoising_chain(&self) -> Option<&dyn DenoisingChain> {
+        None
+    }
     fn device(&self) -> &Device;
     /// H: steps per action chunk.
     fn action_horizon(&self) -> usize;
@@ -76,7 +116,9 @@ pub trait FlowPolicy: Send + Sync {
     /// observation r / (B_s / B)); `t` one flow time per row.
     fn velocity(&self, c: &Conditioning, state: &Tensor, x_t: &Tensor, t: &[f32]) -> Result<Velocity>;
     /// The per-element flow-matching error (v_θ(x_t, t) − (ε − a⁰))², [B·N, H, A], of N noised copies of each
-    /// chunk `actions` [B, H, A] at times `t` [B·N] with noises `noise` [B·N, H, A].
+    /// chunk `actions` [B, H, A] at times `t` [B·N] with noises `noise` [B·N, H, A]. A diffusion policy gives its
+    /// own matching error here, RoboFFT-D's weighted score matching (t ∈ (0, 1) picks the finetuned index), so the
+    /// forward-process surrogate is one objective over both families.
     fn flow_matching_error(&self, c: &Conditioning, state: &Tensor, actions: &Tensor, t: &[f32], noise: &Tensor) -> Result<Tensor>;
     /// Integrates the flow from `noise` with `sampler`: the chunks a⁰ [B, H, A].
     fn sample(&self, c: &Conditioning, state: &Tensor, noise: &Tensor, sampler: Sampler, rng: &mut dyn RngCore) -> Result<Tensor>;
@@ -136,6 +178,7 @@ pub fn flow_matching_error_via_velocity(p: &dyn FlowPolicy, c: &Conditioning, st
 /// Euler integration of the policy's velocity from `noise` at t = 1 down to t = 0 on `sampler`'s grid: the ODE, or
 /// the paper's SDE (η·√δ Gaussian noise after each step).
 pub fn euler_sample(p: &dyn FlowPolicy, c: &Conditioning, state: &Tensor, noise: &Tensor, sampler: Sampler, mut rng: &mut dyn RngCore) -> Result<Tensor> {
+    anyhow::ensure!(!matches!(sampler, Sampler::Ddpm { .. }), "the DDPM sampler is a diffusion policy's; this is a flow policy (use the ODE or SDE sampler)");
     let steps = sampler.steps();
     anyhow::ensure!(steps > 0, "the sampler needs at least one step");
     let dt = 1.0 / steps as f64;

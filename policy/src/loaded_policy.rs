@@ -60,7 +60,7 @@ impl PolicyArch {
     pub fn name(&self) -> String {
         match self {
             PolicyArch::Pi0(c) => c.variant_name().to_string(),
-            PolicyArch::FlowMlp(_) => "flow MLP".into(),
+            PolicyArch::FlowMlp(b) => b.family_name().into(),
         }
     }
 }

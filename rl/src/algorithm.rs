@@ -5,9 +5,9 @@
 //! the config check and `robofft bench rl` all go through it, so a benchmark times exactly the loss the trainer
 //! optimises.
 
-use crate::algorithms::{drwr::Drwr, flow_noise::FlowNoise, flow_sde::FlowSde, reinflow::ReinFlow, surrogate_ppo::SurrogatePpo};
+use crate::algorithms::{dppo::Dppo, drwr::Drwr, flow_noise::FlowNoise, flow_sde::FlowSde, reinflow::ReinFlow, surrogate_ppo::SurrogatePpo};
 use crate::config::{Algorithm, RlConfig, RolloutConfig};
-use crate::flow_policy::{Conditioning, FlowPolicy};
+use crate::flow_policy::{Conditioning, FlowPolicy, PolicyFamily};
 use crate::inputs::ModelInput;
 use crate::pi_rl::NoiseHead;
 use crate::ppo::RatioStats;
@@ -116,6 +116,11 @@ pub type UpdateState = Box<dyn std::any::Any + Send>;
 pub trait PolicyObjective: Sync {
     /// Problems with `cfg` for this algorithm (e.g. the rollout sampler its log-prob is of), each naming its key.
     fn check(&self, cfg: &RlConfig) -> Vec<String>;
+    /// The one policy family the algorithm works on (the chain objectives: their likelihoods are of one family's
+    /// sampler); `None` when any family's matching error serves (the forward-process surrogate, DRWR).
+    fn policy_family(&self, _cfg: &RlConfig) -> Option<PolicyFamily> {
+        None
+    }
     /// One rollout call's chunks a⁰ from `call.noise`, with this objective's record of each sample; `rng` is
     /// the rollout's stream, after the noise was drawn from it. The default runs the configured plain sampler
     /// and keeps nothing (RoboFFT, FPO, DRWR: their losses need only a⁰).
@@ -210,5 +215,28 @@ pub fn objective(algorithm: Algorithm) -> &'static dyn PolicyObjective {
         Algorithm::FlowSde => &FlowSde,
         Algorithm::FlowNoise => &FlowNoise,
         Algorithm::Reinflow => &ReinFlow,
+        Algorithm::Dppo => &Dppo,
     }
+}
+
+/// Whether a policy of `family` (from `source`, for the message) can be trained with `cfg`: the objective's family
+/// and the rollout sampler's, each mismatch naming the key, checked before any simulator starts.
+pub fn check_policy_family(cfg: &RlConfig, family: PolicyFamily, source: &str) -> Result<()> {
+    let mut bad = Vec::new();
+    if let Some(f) = objective(cfg.algorithm).policy_family(cfg).filter(|&f| f != family) {
+        bad.push(format!("rl.algorithm = \"{}\" trains a {} policy", cfg.algorithm.name(), f.name()));
+    }
+    let s = cfg.rollout.sampler;
+    if s.family() != family {
+        bad.push(format!("rl.rollout.sampler = \"{}\" samples a {} policy", s.name(), s.family().name()));
+    }
+    anyhow::ensure!(
+        bad.is_empty(),
+        "{source} is a {} policy, but {} (a {} checkpoint given to a {} config?)",
+        family.name(),
+        bad.join(" and "),
+        family.name(),
+        if family == PolicyFamily::Flow { "diffusion" } else { "flow" }
+    );
+    Ok(())
 }

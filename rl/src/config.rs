@@ -19,6 +19,24 @@ pub enum Algorithm {
     /// ReinFlow: PPO over the Euler chain with a learned per-element noise net, clamped means, normalised and
     /// clamped log-probs, entropy bonus (`algorithms/reinflow.rs`).
     Reinflow,
+    /// DPPO (Ren et al. 2024): PPO over the Gaussian transitions of a diffusion policy's finetuned denoising steps,
+    /// with the denoising discount and the clip interpolated across steps (`algorithms/dppo.rs`).
+    Dppo,
+}
+
+impl Algorithm {
+    /// The name as in a config.
+    pub fn name(self) -> &'static str {
+        match self {
+            Algorithm::Robofft => "robofft",
+            Algorithm::FlowSde => "flow_sde",
+            Algorithm::FlowNoise => "flow_noise",
+            Algorithm::Fpo => "fpo",
+            Algorithm::Drwr => "drwr",
+            Algorithm::Reinflow => "reinflow",
+            Algorithm::Dppo => "dppo",
+        }
+    }
 }
 
 /// `rl.advantage`: how a rollout's chunk samples get their advantages.
@@ -110,6 +128,30 @@ pub enum RolloutSampler {
     FlowSde { noise_level: f64 },
     /// The learned-noise chain (noise at every step): π_RL's Flow-Noise or ReinFlow's, by `rl.algorithm`.
     FlowNoise,
+    /// A diffusion policy's DDPM chain over its own denoising steps, every step's std floored at `min_std` (DPPO's
+    /// `min_sampling_denoising_std`: 0.1; Transport 0.08). `rl.rollout.denoise_steps` does not apply.
+    Ddpm { min_std: f64 },
+}
+
+impl RolloutSampler {
+    /// The policy family the sampler is for (checked against the policy before any simulator starts).
+    pub fn family(self) -> crate::flow_policy::PolicyFamily {
+        match self {
+            RolloutSampler::Ddpm { .. } => crate::flow_policy::PolicyFamily::Diffusion,
+            _ => crate::flow_policy::PolicyFamily::Flow,
+        }
+    }
+
+    /// The name its table takes in a config, for messages.
+    pub fn name(self) -> &'static str {
+        match self {
+            RolloutSampler::Ode => "ode",
+            RolloutSampler::Sde { .. } => "sde",
+            RolloutSampler::FlowSde { .. } => "flow_sde",
+            RolloutSampler::FlowNoise => "flow_noise",
+            RolloutSampler::Ddpm { .. } => "ddpm",
+        }
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
@@ -280,6 +322,9 @@ pub struct RlConfig {
     pub ppo: PpoConfig,
     pub pi_rl: PiRlConfig,
     pub drwr: DrwrConfig,
+    /// Used only with `algorithm = "dppo"`; left out of a resolved config while it is the default.
+    #[serde(default, skip_serializing_if = "DppoConfig::is_default")]
+    pub dppo: DppoConfig,
     /// Used only with `train_scope = "lora"`.
     #[serde(default)]
     pub lora: LoraConfig,
@@ -368,6 +413,37 @@ pub struct PpoConfig {
     pub micro_batch_size: usize,
     /// Stop the update epochs once a minibatch's approx. KL(π_old‖π_θ) exceeds this; absent = never.
     pub target_kl: Option<f64>,
+}
+
+/// `[rl.dppo]`: DPPO's PPO over the denoising chain (irom-princeton/dppo `model/diffusion/diffusion_ppo.py`, its
+/// Robomimic state configs; `docs/dppo.md`). The clip of the last (cleanest) step is `rl.ppo.clip_high`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DppoConfig {
+    /// γ_denoise: transition i of the K finetuned ones (i = 0 the noisiest) has its advantage × γ_denoise^(K−1−i).
+    pub denoising_discount: f64,
+    /// The clip of the noisiest finetuned step (`clip_ploss_coef_base`); the clip rises from it to
+    /// `rl.ppo.clip_high` at the last step along (e^{rate·τ} − 1)/(e^{rate} − 1), τ = i/(K−1).
+    pub clip_base: f64,
+    /// That curve's rate (`clip_ploss_coef_rate`).
+    pub clip_rate: f64,
+    /// The std floor of the transitions' likelihoods (`min_logprob_denoising_std`).
+    pub log_prob_std_floor: f64,
+    /// [min, max] every elementwise log-likelihood is clamped to before the ratio.
+    pub log_prob_clamp: [f64; 2],
+}
+
+impl Default for DppoConfig {
+    /// DPPO's Robomimic state values.
+    fn default() -> Self {
+        Self { denoising_discount: 0.99, clip_base: 1e-3, clip_rate: 3.0, log_prob_std_floor: 0.1, log_prob_clamp: [-5.0, 2.0] }
+    }
+}
+
+impl DppoConfig {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 /// `[rl.pi_rl]`: the π_RL baselines' extras.
@@ -481,7 +557,7 @@ pub const MOVED_KEYS: &[(&str, &str)] = &[
 
 impl RlConfig {
     /// The names `preset` accepts.
-    pub const PRESETS: [&'static str; 14] = [
+    pub const PRESETS: [&'static str; 16] = [
         "robofft",
         "pi_rl_flow_sde",
         "pi_rl_flow_noise",
@@ -496,6 +572,8 @@ impl RlConfig {
         "robomimic_fpo",
         "robomimic_drwr",
         "robomimic_reinflow",
+        "robomimic_robofft_d",
+        "robomimic_dppo",
     ];
 
     /// The paper's VLA setting (RoboFFT on π0/LIBERO): π_RL's data collection and PPO, with the surrogate
@@ -531,6 +609,7 @@ impl RlConfig {
             ppo: PpoConfig { clip_low: 0.05, clip_high: 0.05, beta_neg: 1.0, update_epochs: 4, minibatch_size: 2048, micro_batch_size: 128, target_kl: None },
             pi_rl: PiRlConfig { entropy_bonus: 0.0, noise_std_range: [0.08, 0.16] },
             drwr: DrwrConfig { temperature: 1.0 },
+            dppo: DppoConfig::default(),
             lora: LoraConfig::default(),
             critic: CriticConfig { gamma: 0.99, gae_lambda: 0.95, hidden: vec![512, 256, 128], value_clip: 0.2, huber_delta: 10.0 },
             optim: OptimConfig {
@@ -709,6 +788,46 @@ impl RlConfig {
         c
     }
 
+    /// RoboFFT-D with the paper's Robomimic state settings (its appendix table): DDPM rollouts with DPPO's std floor
+    /// 0.1, N_mc 16 (k_i uniform on the finetuning grid), α_ratio 1 (Square / Transport 0.5), β_neg 0.125
+    /// (Transport 1), target KL 0.05, actor lr 2e-5, batch 2 500, γ 0.999, λ 0.95; DPPO's 10 epochs, critic and
+    /// critic lr 1e-3. The clip is DPPO's last-step clip_ploss_coef 0.01: the paper's table gives none for RoboFFT-D.
+    pub fn robomimic_robofft_d() -> Self {
+        let mut c = Self::robomimic_robofft();
+        c.rollout.sampler = RolloutSampler::Ddpm { min_std: 0.1 };
+        c.rollout.denoise_steps = 20;
+        c.surrogate.n_mc = 16;
+        c.surrogate.alpha_ratio = 1.0;
+        c.surrogate.t_sampling = TimeSampling::Uniform;
+        c.ppo = PpoConfig {
+            clip_low: 0.01,
+            clip_high: 0.01,
+            beta_neg: 0.125,
+            update_epochs: 10,
+            minibatch_size: 2_500,
+            // 500 chunks × N_mc 16 = 8 000 network rows per forward: 40 000 thrash a CPU's caches (2.5× slower per
+            // row, `robofft bench robomimic-update`); gradients accumulate to the 2 500 of the minibatch alike.
+            micro_batch_size: 500,
+            target_kl: Some(0.05),
+        };
+        (c.optim.actor_lr, c.optim.value_lr) = (2e-5, 1e-3);
+        c
+    }
+
+    /// DPPO as its Robomimic state configs define it (`cfg/robomimic/finetune/{lift,can}/ft_ppo_diffusion_mlp.yaml`):
+    /// DDPM rollouts with std floor 0.1, the last 10 of 20 steps finetuned, log-prob std floor 0.1, γ_denoise 0.99,
+    /// clip 1e-3 → 0.01 across the steps, 10 epochs, target KL 1, actor lr 1e-4, critic lr 1e-3, batch 7 500
+    /// transitions (750 chunks of 10), γ 0.999, λ 0.95 — on the data collection and critic RoboFFT-D uses.
+    pub fn robomimic_dppo() -> Self {
+        let mut c = Self::robomimic_robofft_d();
+        c.algorithm = Algorithm::Dppo;
+        c.ppo =
+            PpoConfig { clip_low: 0.01, clip_high: 0.01, beta_neg: 1.0, update_epochs: 10, minibatch_size: 750, micro_batch_size: 750, target_kl: Some(1.0) };
+        c.dppo = DppoConfig::default();
+        (c.optim.actor_lr, c.optim.value_lr) = (1e-4, 1e-3);
+        c
+    }
+
     /// Whether the update trains anything in the prefix (the VLM): θ's prefix cache then keeps its graph and
     /// θ_old/θ_ref need their own.
     pub fn prefix_trains(&self) -> bool {
@@ -748,6 +867,8 @@ impl RlConfig {
             "robomimic_fpo" => Self::robomimic_fpo(),
             "robomimic_drwr" => Self::robomimic_drwr(),
             "robomimic_reinflow" => Self::robomimic_reinflow(),
+            "robomimic_robofft_d" => Self::robomimic_robofft_d(),
+            "robomimic_dppo" => Self::robomimic_dppo(),
             _ => return None,
         })
     }
@@ -775,6 +896,7 @@ impl RlConfig {
         match r.sampler {
             RolloutSampler::Sde { eta } => check("rollout.sampler.sde.eta", &eta, nonneg(eta), "≥ 0"),
             RolloutSampler::FlowSde { noise_level } => check("rollout.sampler.flow_sde.noise_level", &noise_level, pos(noise_level), "> 0"),
+            RolloutSampler::Ddpm { min_std } => check("rollout.sampler.ddpm.min_std", &min_std, pos(min_std), "> 0"),
             RolloutSampler::Ode | RolloutSampler::FlowNoise => {}
         }
         let u = &self.update;
@@ -808,6 +930,13 @@ impl RlConfig {
             check("ppo.target_kl", &t, pos(t), "> 0, or absent for none");
         }
         check("pi_rl.entropy_bonus", &self.pi_rl.entropy_bonus, nonneg(self.pi_rl.entropy_bonus), "≥ 0");
+        let d = &self.dppo;
+        check("dppo.denoising_discount", &d.denoising_discount, d.denoising_discount > 0.0 && d.denoising_discount <= 1.0, "(0, 1]");
+        check("dppo.clip_base", &d.clip_base, pos(d.clip_base), "> 0");
+        check("dppo.clip_rate", &d.clip_rate, pos(d.clip_rate), "> 0");
+        check("dppo.log_prob_std_floor", &d.log_prob_std_floor, pos(d.log_prob_std_floor), "> 0");
+        let [lo, hi] = d.log_prob_clamp;
+        check("dppo.log_prob_clamp", &format!("[{lo}, {hi}]"), lo.is_finite() && hi.is_finite() && lo < hi, "[min, max] with min < max");
         let c = &self.critic;
         check("critic.gamma", &c.gamma, c.gamma > 0.0 && c.gamma <= 1.0, "(0, 1]");
         check("critic.gae_lambda", &c.gae_lambda, (0.0..=1.0).contains(&c.gae_lambda), "[0, 1]");

@@ -85,7 +85,7 @@ pub fn estimate(cfg: &RlConfig, model: &Pi0Config, frozen_bytes_per_param: f64, 
     // whole chain; the surrogate objectives none, whatever their exploration sampler.
     let chain_states = match cfg.algorithm {
         Algorithm::FlowSde => 2.0,
-        Algorithm::FlowNoise | Algorithm::Reinflow => k + 1.0,
+        Algorithm::FlowNoise | Algorithm::Reinflow | Algorithm::Dppo => k + 1.0,
         Algorithm::Robofft | Algorithm::Fpo | Algorithm::Drwr => 0.0,
     };
     let image = model.vision.image_size as f64;

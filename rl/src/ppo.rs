@@ -31,13 +31,32 @@ pub struct RatioStats {
 /// `mean(max(−Â·ρ, −Â·clip(ρ, 1−ε_low, 1+ε_high)))`, with negative-advantage rows scaled by β_neg.
 /// log_ratio and advantages are [B].
 pub fn clipped_objective(log_ratio: &Tensor, advantages: &Tensor, c: ClipConfig) -> Result<(Tensor, RatioStats)> {
+    let n = log_ratio.dim(0)?;
+    clipped_objective_with(log_ratio, advantages, &vec![(c.clip_low, c.clip_high); n], c.beta_neg)
+}
+
+/// [`clipped_objective`] with a symmetric clip of its own for every row (DPPO's clip per denoising step).
+pub fn clipped_objective_per_row(log_ratio: &Tensor, advantages: &Tensor, clips: &[f64], beta_neg: f64) -> Result<(Tensor, RatioStats)> {
+    let clips: Vec<(f64, f64)> = clips.iter().map(|&c| (c, c)).collect();
+    clipped_objective_with(log_ratio, advantages, &clips, beta_neg)
+}
+
+/// The clipped objective with row r clipped to [1 − clips[r].0, 1 + clips[r].1].
+fn clipped_objective_with(log_ratio: &Tensor, advantages: &Tensor, clips: &[(f64, f64)], beta_neg: f64) -> Result<(Tensor, RatioStats)> {
+    let n = log_ratio.dim(0)?;
+    if clips.len() != n || advantages.dim(0)? != n {
+        return Err(candle_core::Error::Msg(format!("clipped objective: {n} log-ratios, {} advantages, {} clips", advantages.dim(0)?, clips.len())));
+    }
+    let dev = log_ratio.device();
     let ratio = log_ratio.exp()?;
+    let lower = Tensor::from_vec(clips.iter().map(|c| (1.0 - c.0) as f32).collect::<Vec<f32>>(), n, dev)?;
+    let upper = Tensor::from_vec(clips.iter().map(|c| (1.0 + c.1) as f32).collect::<Vec<f32>>(), n, dev)?;
     let unclipped = (advantages.neg()? * &ratio)?;
-    let clipped = (advantages.neg()? * ratio.clamp(1.0 - c.clip_low, 1.0 + c.clip_high)?)?;
+    let clipped = (advantages.neg()? * ratio.maximum(&lower)?.minimum(&upper)?)?;
     let per_sample = unclipped.maximum(&clipped)?;
-    let per_sample = if c.beta_neg != 1.0 {
+    let per_sample = if beta_neg != 1.0 {
         let neg = advantages.lt(0f32)?.to_dtype(candle_core::DType::F32)?;
-        let w = ((neg * (c.beta_neg - 1.0))? + 1.0)?;
+        let w = ((neg * (beta_neg - 1.0))? + 1.0)?;
         (per_sample * w)?
     } else {
         per_sample
@@ -46,14 +65,19 @@ pub fn clipped_objective(log_ratio: &Tensor, advantages: &Tensor, c: ClipConfig)
     // The ratio statistics' inputs in one device → host copy.
     let rows = robofft_model::host::to_vec2::<f32>(&Tensor::stack(&[ratio.detach(), advantages.detach(), log_ratio.detach()], 0)?)?;
     let [r, a, lr]: [Vec<f32>; 3] = rows.try_into().map_err(|_| candle_core::Error::Msg("ratio statistics: three rows expected".into()))?;
-    let n = r.len().max(1) as f64;
-    let clipped_n = r.iter().zip(&a).filter(|(&r, &a)| is_clipped(r as f64, a as f64, c)).count();
+    let nf = r.len().max(1) as f64;
+    let clipped_n = r
+        .iter()
+        .zip(&a)
+        .zip(clips)
+        .filter(|((&r, &a), &(lo, hi))| is_clipped(r as f64, a as f64, ClipConfig { clip_low: lo, clip_high: hi, beta_neg }))
+        .count();
     let stats = RatioStats {
-        ratio_mean: r.iter().map(|&x| x as f64).sum::<f64>() / n,
+        ratio_mean: r.iter().map(|&x| x as f64).sum::<f64>() / nf,
         ratio_min: r.iter().cloned().fold(f32::INFINITY, f32::min) as f64,
         ratio_max: r.iter().cloned().fold(f32::NEG_INFINITY, f32::max) as f64,
-        clip_fraction: clipped_n as f64 / n,
-        approx_kl: r.iter().zip(&lr).map(|(&r, &l)| (r as f64 - 1.0) - l as f64).sum::<f64>() / n,
+        clip_fraction: clipped_n as f64 / nf,
+        approx_kl: r.iter().zip(&lr).map(|(&r, &l)| (r as f64 - 1.0) - l as f64).sum::<f64>() / nf,
     };
     Ok((loss, stats))
 }

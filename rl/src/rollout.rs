@@ -124,6 +124,7 @@ pub fn plain_chunks(cfg: &RolloutConfig, call: &ChunkCall, rng: &mut StdRng) -> 
         RolloutSampler::Sde { eta } => m.sample(call.cache, call.state, call.noise, Sampler::Sde { steps: k, eta }, rng)?,
         RolloutSampler::FlowSde { noise_level } => flow_sde_rollout(m, call.cache, call.state, call.noise, k, noise_level, call.mask, rng)?.actions,
         RolloutSampler::FlowNoise => bail!("rl.rollout.sampler = \"flow_noise\" goes with the flow_noise algorithm only"),
+        RolloutSampler::Ddpm { min_std } => m.sample(call.cache, call.state, call.noise, Sampler::Ddpm { min_std }, rng)?,
     })
 }
 

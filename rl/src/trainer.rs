@@ -114,6 +114,7 @@ impl Trainer {
             anyhow::bail!("rl.rollout.replan_steps = {} is out of range (1 to the model's action horizon, {horizon})", cfg.rollout.replan_steps);
         }
         arch.check_memory(&cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
+        arch.prepare_finetuning(&mut params)?;
         let reference_params = params.clone();
         let scope = cfg.train_scope;
         if scope == crate::config::TrainScope::Lora {
@@ -122,6 +123,7 @@ impl Trainer {
         }
         let actor_vars = params.make_trainable(|name| arch.trains(scope, name))?;
         let model = arch.build(&params, device)?;
+        crate::algorithm::check_policy_family(&cfg, model.family(), "the policy")?;
         let reference = arch.build(&reference_params, device)?;
         let mut rng = rand::rngs::StdRng::seed_from_u64(cfg.seed);
         let width = model.feature_width();

@@ -177,17 +177,33 @@ fn run() -> Result<()> {
     }
 }
 
-/// `info` of a flow MLP bundle: its architecture, size, settings and statistics; the weights are read and checked.
+/// `info` of a flow or diffusion MLP bundle: its architecture, size, settings and statistics; the weights are read
+/// and checked.
 fn info_flow_mlp(dir: &std::path::Path) -> Result<()> {
     let b = robofft_model::flow_mlp::FlowMlpBundle::open(dir)?;
     let params = b.load(&candle_core::Device::Cpu)?;
     let a = &b.config.architecture;
     let n: usize = params.tensors().values().map(|t| t.elem_count()).sum();
     println!("checkpoint      {}", dir.display());
+    let origin = if b.config.diffusion.is_some() { "DPPO's DiffusionMLP, ε-prediction" } else { "ReinFlow's FlowMLP" };
     println!(
-        "model           flow MLP (ReinFlow's FlowMLP): residual {:?} MLP, width {}, {} block(s), time embedding {}",
-        a.activation, a.width, a.blocks, a.time_dim
+        "model           {} ({origin}): residual {:?} MLP, width {}, {} block(s), time embedding {}",
+        b.config.family_name(),
+        a.activation,
+        a.width,
+        a.blocks,
+        a.time_dim
     );
+    if let Some(d) = &b.config.diffusion {
+        let frozen = params.tensors().keys().any(|n| n.starts_with(robofft_model::flow_mlp::BASE_PREFIX));
+        println!(
+            "denoising       cosine DDPM, {} steps, the last {} finetuned{}; RoboFFT-D σ_min {}",
+            d.denoising_steps,
+            d.ft_denoising_steps,
+            if frozen { " (frozen pretrained copy for the earlier steps: base.*)" } else { "" },
+            d.log_snr_sigma_min
+        );
+    }
     println!("weights         {} ({} tensors, {n} parameters, f32, all finite)", b.weights_path.display(), params.tensors().len());
     println!("observation     state, {} dims (no camera, no prompt)", a.obs_dim);
     println!("actions         chunks of {} × {} dims, {} executed per call", a.action_horizon, a.action_dim, b.config.n_action_steps);

@@ -60,9 +60,14 @@ pub struct PretrainArgs {
     /// With --robomimic: DPPO's dataset directory (train.npz [+ normalization.npz]) or robomimic's low-dim HDF5.
     #[arg(long, requires = "robomimic")]
     dataset: Option<PathBuf>,
-    /// With --robomimic: the residual MLP's width [default: ReinFlow's 1024].
+    /// With --robomimic: the residual MLP's width [default: ReinFlow's 1024 for a flow policy, DPPO's 512 (Square,
+    /// Transport 1024) for a diffusion policy].
     #[arg(long)]
     width: Option<usize>,
+    /// With --robomimic: the policy family — `flow` (ReinFlow's flow MLP, conditional flow matching) or
+    /// `diffusion` (DPPO's diffusion MLP: cosine DDPM of 20 steps, the last 10 finetuned; denoising score matching).
+    #[arg(long, value_enum, default_value = "flow", requires = "robomimic")]
+    family: Family,
     /// With --robomimic: simulator workers of the held-out evaluation.
     #[arg(long, default_value_t = 2)]
     workers: usize,
@@ -78,6 +83,13 @@ pub struct PretrainArgs {
     /// Replace an --out checkpoint robofft wrote (its `.robofft` marker) that holds nothing else.
     #[arg(long)]
     force: bool,
+}
+
+/// `--family`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum Family {
+    Flow,
+    Diffusion,
 }
 
 pub fn run(a: PretrainArgs) -> Result<()> {
@@ -175,7 +187,7 @@ pub fn run(a: PretrainArgs) -> Result<()> {
 /// it has one), written as a flow MLP bundle; deterministic for a seed.
 fn run_robomimic(a: PretrainArgs) -> Result<()> {
     use robofft_libero_bridge::robomimic_env::{evaluate_robomimic, read_dataset, RobomimicConfig, RobomimicEnv, Task, EVAL_SEED};
-    use robofft_model::flow_mlp::{BundleConfig, FlowMlpConfig, BUNDLE_TYPE};
+    use robofft_model::flow_mlp::{BundleConfig, FlowMlpConfig};
     use robofft_model::norm_stats::{NormMode, NormStats, Stats};
     let task = Task::parse(a.robomimic.as_deref().expect("checked by the caller")).map_err(|e| anyhow::anyhow!("--robomimic: {e}"))?;
     let dataset = a.dataset.clone().context("--robomimic needs --dataset")?;
@@ -204,17 +216,27 @@ fn run_robomimic(a: PretrainArgs) -> Result<()> {
     }
     let norm = NormStats { state, actions };
     norm.check(&dataset)?;
-    let arch = FlowMlpConfig { width: a.width.unwrap_or(1024), ..FlowMlpConfig::reinflow(task.obs_dim(), h, task.action_dim()) };
-    let config = BundleConfig {
-        kind: BUNDLE_TYPE.into(),
+    let (arch, diffusion) = match a.family {
+        Family::Flow => (FlowMlpConfig { width: a.width.unwrap_or(1024), ..FlowMlpConfig::reinflow(task.obs_dim(), h, task.action_dim()) }, None),
+        Family::Diffusion => {
+            let wide = matches!(task, Task::Square | Task::Transport);
+            let d = robofft_rl::policies::diffusion_mlp::DiffusionMlpConfig::dppo(task.obs_dim(), h, task.action_dim(), wide);
+            (FlowMlpConfig { width: a.width.unwrap_or(d.network.width), ..d.network }, Some(d.diffusion))
+        }
+    };
+    let mut config = BundleConfig {
+        kind: String::new(),
         architecture: arch.clone(),
         n_action_steps: h,
         normalization: NormMode::MinMax,
         env: Some(serde_json::json!({"kind": "robomimic", "task": task.name()})),
+        diffusion,
     };
-    let start = robofft_policy::loaded_policy::LoadedPolicy::flow_mlp(config, arch.random_params(a.seed, &dev)?, norm, "random weights");
+    config.kind = config.bundle_type().into();
+    let family = config.family_name();
+    let start = robofft_policy::loaded_policy::LoadedPolicy::flow_mlp(config.clone(), arch.random_params(a.seed, &dev)?, norm, "random weights");
     println!(
-        "[pretrain] Robomimic {}: {} demonstrations ({} layout, {} transitions, {} chunks of {h}), flow MLP width {}, {steps} steps of {batch_size}",
+        "[pretrain] Robomimic {}: {} demonstrations ({} layout, {} transitions, {} chunks of {h}), {family} width {}, {steps} steps of {batch_size}",
         task.name(),
         data.traj_lengths.len(),
         data.layout,
@@ -225,7 +247,7 @@ fn run_robomimic(a: PretrainArgs) -> Result<()> {
     let pcfg = PretrainConfig { steps, batch_size, lr, seed: a.seed, ..Default::default() };
     let t0 = std::time::Instant::now();
     let bar = robofft_run::progress::steps_bar(steps as u64, "BC");
-    let (params, curve) = robofft_rl::pretrain::pretrain(&arch, start.params.clone(), &start.io, &demos, task.action_dim(), &pcfg, &dev, &|s, loss| {
+    let (params, curve) = robofft_rl::pretrain::pretrain(&config, start.params.clone(), &start.io, &demos, task.action_dim(), &pcfg, &dev, &|s, loss| {
         bar.set_position(s as u64);
         bar.set_message(format!("loss {loss:.3}"));
     })?;
@@ -257,7 +279,8 @@ fn run_robomimic(a: PretrainArgs) -> Result<()> {
         };
         let mut actor = OdeActor::new(&*model, &pre.io, 10, h);
         let report = evaluate_robomimic(&mut env, &mut actor, &p, &mut |_| {})?;
-        println!("held-out success (ODE, 10 steps, {eval_episodes} episodes): {:.1}%", report.pc_success());
+        let sampler = if config.diffusion.is_some() { "DDPM evaluation" } else { "ODE, 10 steps" };
+        println!("held-out success ({sampler}, {eval_episodes} episodes): {:.1}%", report.pc_success());
     }
     Ok(())
 }

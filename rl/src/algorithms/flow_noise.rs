@@ -62,6 +62,10 @@ pub(crate) fn learned_noise_problems(cfg: &RlConfig, algorithm: &str) -> Vec<Str
 }
 
 impl PolicyObjective for FlowNoise {
+    fn policy_family(&self, _cfg: &RlConfig) -> Option<crate::flow_policy::PolicyFamily> {
+        Some(crate::flow_policy::PolicyFamily::Flow)
+    }
+
     fn check(&self, cfg: &RlConfig) -> Vec<String> {
         learned_noise_problems(cfg, "flow_noise")
     }

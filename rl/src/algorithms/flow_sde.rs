@@ -54,6 +54,10 @@ fn stack(mb: &MicroBatch) -> Result<Stacked> {
 }
 
 impl PolicyObjective for FlowSde {
+    fn policy_family(&self, _cfg: &RlConfig) -> Option<crate::flow_policy::PolicyFamily> {
+        Some(crate::flow_policy::PolicyFamily::Flow)
+    }
+
     fn check(&self, cfg: &RlConfig) -> Vec<String> {
         match cfg.rollout.sampler {
             RolloutSampler::FlowSde { .. } => vec![],

@@ -1,5 +1,6 @@
 //! One file per policy objective, each implementing `algorithm::PolicyObjective`.
 
+pub mod dppo;
 pub mod drwr;
 pub mod flow_noise;
 pub mod flow_sde;

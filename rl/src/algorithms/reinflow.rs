@@ -30,6 +30,10 @@ pub struct ReinFlow;
 pub const LOG_PROB_CLAMP: f64 = 1.0;
 
 impl PolicyObjective for ReinFlow {
+    fn policy_family(&self, _cfg: &RlConfig) -> Option<crate::flow_policy::PolicyFamily> {
+        Some(crate::flow_policy::PolicyFamily::Flow)
+    }
+
     fn check(&self, cfg: &RlConfig) -> Vec<String> {
         learned_noise_problems(cfg, "reinflow")
     }

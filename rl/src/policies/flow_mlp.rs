@@ -67,8 +67,13 @@ pub struct FlowMlpPolicy {
 
 impl FlowMlpPolicy {
     pub fn new(cfg: &FlowMlpConfig, params: &Params, device: &Device) -> Result<Self> {
+        Self::with_prefix(cfg, params, "", device)
+    }
+
+    /// The network whose tensors are named `{prefix}flow_mlp.…` (the diffusion policy's frozen copy: `base.`).
+    pub fn with_prefix(cfg: &FlowMlpConfig, params: &Params, prefix: &str, device: &Device) -> Result<Self> {
         cfg.validate()?;
-        let root = params.root().pp(robofft_model::flow_mlp::ROOT);
+        let root = params.root().pp(format!("{prefix}{}", robofft_model::flow_mlp::ROOT));
         let mut lin = cfg.layers().into_iter().map(|(name, i, o)| root.linear(&name, i, o, true)).collect::<candle_core::Result<Vec<_>>>()?.into_iter();
         let mut next = || lin.next().expect("one layer per name");
         let time = [next(), next()];

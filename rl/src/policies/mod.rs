@@ -12,6 +12,6 @@ use robofft_policy::loaded_policy::PolicyArch;
 pub fn architecture(arch: &PolicyArch) -> &dyn PolicyArchitecture {
     match arch {
         PolicyArch::Pi0(c) => c,
-        PolicyArch::FlowMlp(b) => &b.architecture,
+        PolicyArch::FlowMlp(b) => b,
     }
 }

@@ -2,12 +2,32 @@
 //! against finite differences, only the finetuned steps trained, the chain DPPO's PPO reads, bad settings.
 
 use super::common::*;
+use robofft_model::ddpm::DiffusionConfig;
+use robofft_model::flow_mlp::BASE_PREFIX;
 use robofft_rl::policies::diffusion_mlp::{DdpmNoise, DiffusionMlpConfig, DiffusionMlpPolicy};
 use robofft_rl::policies::flow_mlp::{Activation, FlowMlpConfig};
 
 fn tiny(t: usize, k: usize) -> DiffusionMlpConfig {
     let network = FlowMlpConfig { obs_dim: 5, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 1, activation: Activation::Mish };
-    DiffusionMlpConfig { network, denoising_steps: t, ft_denoising_steps: k }
+    DiffusionMlpConfig { network, diffusion: DiffusionConfig { denoising_steps: t, ft_denoising_steps: k, log_snr_sigma_min: 0.05 } }
+}
+
+/// A state-only observation batch of `b` rows (images and prompt empty), its state filled in by the caller.
+fn empty_observation(b: usize) -> R<Observation> {
+    Ok(Observation {
+        images: Tensor::zeros((b, 0, 3, 0, 0), DType::F32, &dev())?,
+        image_masks: vec![vec![]; b],
+        tokens: Tensor::zeros((b, 0), DType::U32, &dev())?,
+        token_masks: vec![vec![]; b],
+        state: Tensor::zeros((b, 5), DType::F32, &dev())?,
+    })
+}
+
+/// The finetuned network's tensors with a frozen copy's beside them under `base.`.
+fn with_base(ft: &Params, base: &Params) -> Params {
+    let mut t = ft.tensors().clone();
+    t.extend(base.tensors().iter().map(|(n, v)| (format!("{BASE_PREFIX}{n}"), v.clone())));
+    Params::new(t)
 }
 
 fn states(b: usize, seed: u64) -> R<Tensor> {
@@ -30,7 +50,7 @@ fn dsm_error_gradient_matches_finite_differences() -> R<()> {
     let eps = gaussian(&mut rng, &[4, 3, 2], &dev())?;
     let w = gaussian(&mut rng, &[3, 2], &dev())?;
     let loss = |p: &Params| -> R<Tensor> {
-        let m = DiffusionMlpPolicy::new(&cfg, p, p, &dev())?;
+        let m = DiffusionMlpPolicy::new(&cfg, p, &dev())?;
         Ok(m.dsm_error(&s, &actions, &[0, 2, 3, 5], &eps)?.broadcast_mul(&w)?.sum_all()?)
     };
     let checked = check_gradients(&vars, &params, &loss, 1e-2, 2e-2, 1e-1)?;
@@ -44,11 +64,11 @@ fn dsm_error_gradient_matches_finite_differences() -> R<()> {
 #[test]
 fn the_frozen_early_steps_receive_no_gradient() -> R<()> {
     let cfg = tiny(4, 2);
-    let mut ft = cfg.network.random_params(1, &dev())?;
-    let mut base = cfg.network.random_params(2, &dev())?;
-    let ft_vars = ft.make_trainable(|_| true)?;
-    let base_vars = base.make_trainable(|_| true)?;
-    let m = DiffusionMlpPolicy::new(&cfg, &ft, &base, &dev())?;
+    let mut params = with_base(&cfg.network.random_params(1, &dev())?, &cfg.network.random_params(2, &dev())?);
+    let vars = params.make_trainable(|_| true)?;
+    let (base_vars, ft_vars): (Vec<_>, Vec<_>) = vars.into_iter().partition(|(n, _)| n.starts_with(BASE_PREFIX));
+    assert_eq!(base_vars.len(), ft_vars.len());
+    let m = DiffusionMlpPolicy::new(&cfg, &params, &dev())?;
     let s = states(3, 3)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(7);
     let x_t = gaussian(&mut rng, &[3, 3, 2], &dev())?;
@@ -73,7 +93,7 @@ fn the_frozen_early_steps_receive_no_gradient() -> R<()> {
 fn the_chain_and_the_noise_follow_dppo() -> R<()> {
     let cfg = tiny(5, 2);
     let p = cfg.network.random_params(3, &dev())?;
-    let m = DiffusionMlpPolicy::new(&cfg, &p, &p, &dev())?;
+    let m = DiffusionMlpPolicy::new(&cfg, &p, &dev())?;
     let s = states(2, 1)?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(2);
     let x_t = gaussian(&mut rng, &[2, 3, 2], &dev())?;
@@ -81,7 +101,7 @@ fn the_chain_and_the_noise_follow_dppo() -> R<()> {
     assert_eq!(out.chain.len(), 3);
     let diff = |a: &Tensor, b: &Tensor| -> R<f32> { Ok((a - b)?.abs()?.max_keepdim(0)?.flatten_all()?.max(0)?.to_scalar::<f32>()?) };
     assert_eq!(diff(&out.chain[2], &out.actions)?, 0.0);
-    let all = DiffusionMlpPolicy::new(&tiny(5, 5), &p, &p, &dev())?.sample(&s, &x_t, DdpmNoise::Eval, &mut rng)?;
+    let all = DiffusionMlpPolicy::new(&tiny(5, 5), &p, &dev())?.sample(&s, &x_t, DdpmNoise::Eval, &mut rng)?;
     assert_eq!(all.chain.len(), 6);
     assert_eq!(diff(&all.chain[0], &x_t)?, 0.0, "K = T: the chain starts at the initial noise");
     let eval = |seed: u64| m.sample(&s, &x_t, DdpmNoise::Eval, &mut rand::rngs::StdRng::seed_from_u64(seed)).map(|o| o.actions);
@@ -100,17 +120,132 @@ fn the_chain_and_the_noise_follow_dppo() -> R<()> {
 fn bad_settings_name_the_key() -> R<()> {
     let p = tiny(4, 4).network.random_params(0, &dev())?;
     for (cfg, key) in [(tiny(4, 5), "ft_denoising_steps = 5"), (tiny(4, 0), "ft_denoising_steps = 0"), (tiny(0, 0), "denoising_steps = 0")] {
-        let e = DiffusionMlpPolicy::new(&cfg, &p, &p, &dev()).err().expect("refused").to_string();
+        let e = DiffusionMlpPolicy::new(&cfg, &p, &dev()).err().expect("refused").to_string();
         assert!(e.contains(key), "{e}");
     }
-    let m = DiffusionMlpPolicy::new(&tiny(4, 2), &p, &p, &dev())?;
+    let m = DiffusionMlpPolicy::new(&tiny(4, 2), &with_base(&p, &p), &dev())?;
     let s = states(1, 0)?;
     let x = Tensor::zeros((1, 3, 2), DType::F32, &dev())?;
-    assert!(m.dsm_error(&s, &x, &[2], &x).err().unwrap().to_string().contains("finetuned steps"));
+    assert!(m.dsm_error(&s, &x, &[4], &x).err().unwrap().to_string().contains("below denoising_steps = 4"));
     assert!(m.transition_log_prob(&s, &x, &x, 3, 0.1).is_err());
     // DPPO's Lift network: 16-wide time features, [512]×3 residual (one block), Mish; input 28 + 16 + 19.
     let c = DiffusionMlpConfig::dppo(19, 4, 7, false);
     let total: usize = c.network.random_params(0, &dev())?.tensors().values().map(|t| t.elem_count()).sum();
     assert_eq!(total, (16 * 32 + 32 + 32 * 16 + 16) + (63 * 512 + 512) + 2 * (512 * 512 + 512) + (512 * 28 + 28));
+    Ok(())
+}
+
+/// RoboFFT-D's surrogate through the model interface (`FlowPolicy::flow_matching_error`, what `SurrogatePpo`
+/// reads): row r's t picks index ⌊t·K⌋ and its error is weighted by Δλ̃_k / 2. Checked against the policy's own
+/// `dsm_error` times the weights by hand, and its gradient (the surrogate loss L_θ of two chunks × N_mc 3, with
+/// the frozen copy present) against finite differences at the DSM test's tolerance.
+#[test]
+fn robofft_d_surrogate_is_the_weighted_dsm_error_and_its_gradient_matches_finite_differences() -> R<()> {
+    use robofft_rl::flow_policy::FlowPolicy;
+    let cfg = tiny(6, 4);
+    let base = cfg.network.random_params(8, &dev())?;
+    let mut params = with_base(&cfg.network.random_params(9, &dev())?, &base);
+    let vars = params.make_trainable(|n| !n.starts_with(BASE_PREFIX))?;
+    let s = states(2, 5)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(3);
+    let actions = gaussian(&mut rng, &[2, 3, 2], &dev())?.tanh()?;
+    let noise = gaussian(&mut rng, &[6, 3, 2], &dev())?;
+    let t = [0.05f32, 0.3, 0.55, 0.8, 0.99, 0.26];
+    let m = DiffusionMlpPolicy::new(&cfg, &params, &dev())?;
+    let ks: Vec<usize> = t.iter().map(|&t| m.surrogate_index(t)).collect();
+    assert_eq!(ks, [0, 1, 2, 3, 3, 1], "⌊t·K⌋ on the finetuning grid");
+    let w = cfg.diffusion.surrogate_weights(&m.schedule)?;
+    assert_eq!(m.surrogate_weights(), w.as_slice());
+    let obs = Observation { state: s.clone(), ..empty_observation(2)? };
+    let c = m.condition(&obs)?;
+    let got = m.flow_matching_error(&c, &s, &actions, &t, &noise)?;
+    let a0 = robofft_model::pi0::repeat_rows(&actions, 3)?;
+    let s3 = robofft_model::pi0::repeat_rows(&s, 3)?;
+    let raw = m.dsm_error(&s3, &a0, &ks, &noise)?;
+    let wt = Tensor::from_vec(ks.iter().map(|&k| w[k] as f32).collect::<Vec<f32>>(), (6, 1, 1), &dev())?;
+    let want = raw.broadcast_mul(&wt)?;
+    let err = (got - want)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+    assert!(err < 1e-6, "{err}");
+    let loss = |p: &Params| -> R<Tensor> {
+        let m = DiffusionMlpPolicy::new(&cfg, p, &dev())?;
+        let c = m.condition(&obs)?;
+        Ok(m.flow_matching_error(&c, &s, &actions, &t, &noise)?.sum_all()?)
+    };
+    let checked = check_gradients(&vars, &params, &loss, 1e-2, 2e-2, 1e-1)?;
+    assert_eq!(checked, 3 * 2 * (2 + 1 + 2 + 1));
+    Ok(())
+}
+
+/// DPPO's likelihoods of a whole chain in one pass (`DenoisingChain::chain_log_prob`) are the per-transition ones
+/// (`transition_log_prob`, each at its own index K−1−i) to f32 rounding (1e-5 on values of order 1).
+#[test]
+fn the_batched_chain_likelihood_is_the_per_transition_one() -> R<()> {
+    use robofft_rl::flow_policy::FlowPolicy;
+    let cfg = tiny(6, 3);
+    let p = cfg.network.random_params(4, &dev())?;
+    let m = DiffusionMlpPolicy::new(&cfg, &with_base(&p, &cfg.network.random_params(5, &dev())?), &dev())?;
+    let s = states(3, 2)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(4);
+    let x_t = gaussian(&mut rng, &[3, 3, 2], &dev())?;
+    let chain_of = m.denoising_chain().expect("a diffusion policy has a chain");
+    assert_eq!(chain_of.finetuned_steps(), 3);
+    let obs = Observation { state: s.clone(), ..empty_observation(3)? };
+    let c = m.condition(&obs)?;
+    let (actions, chain) = chain_of.sample_chain(&c, &x_t, 0.1, &mut rng)?;
+    assert_eq!(chain.len(), 4);
+    let d = (&chain[3] - &actions)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+    assert_eq!(d, 0.0);
+    let all = chain_of.chain_log_prob(&c, &chain, 0.1)?;
+    assert_eq!(all.dims(), &[3, 3, 3, 2]);
+    for i in 0..3 {
+        let one = m.transition_log_prob(&s, &chain[i], &chain[i + 1], 2 - i, 0.1)?;
+        let err = (all.narrow(1, i, 1)?.squeeze(1)? - one)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+        assert!(err < 1e-5, "transition {i}: {err}");
+    }
+    Ok(())
+}
+
+/// Finetuning adds the frozen copy (`PolicyArchitecture::prepare_finetuning`) and trains only the rest; a bundle
+/// that has one keeps it; the flow MLP bundle gets none. DPPO's clips run from its base at the noisiest finetuned
+/// step to the PPO clip at the last, along its exponential curve.
+#[test]
+fn finetuning_adds_a_frozen_copy_and_dppo_clips_interpolate() -> R<()> {
+    use robofft_rl::config::TrainScope;
+    use robofft_rl::flow_policy::PolicyArchitecture;
+    let cfg = tiny(4, 2);
+    let bundle = robofft_model::flow_mlp::BundleConfig {
+        kind: robofft_model::flow_mlp::DIFFUSION_BUNDLE_TYPE.into(),
+        architecture: cfg.network.clone(),
+        n_action_steps: 3,
+        normalization: robofft_model::norm_stats::NormMode::MinMax,
+        env: None,
+        diffusion: Some(cfg.diffusion.clone()),
+    };
+    let mut p = cfg.network.random_params(1, &dev())?;
+    let n = p.tensors().len();
+    bundle.prepare_finetuning(&mut p)?;
+    assert_eq!(p.tensors().len(), 2 * n);
+    for (name, t) in p.tensors().clone() {
+        if let Some(orig) = name.strip_prefix(BASE_PREFIX) {
+            let d = (&t - &p.tensors()[orig])?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?;
+            assert_eq!(d, 0.0, "{name} starts as the pretrained network");
+            assert!(!bundle.trains(TrainScope::Full, &name), "{name} is frozen");
+        } else {
+            assert!(bundle.trains(TrainScope::Full, &name), "{name} trains");
+        }
+    }
+    bundle.prepare_finetuning(&mut p)?;
+    assert_eq!(p.tensors().len(), 2 * n, "an existing copy is kept");
+    let flow = robofft_model::flow_mlp::BundleConfig { kind: robofft_model::flow_mlp::BUNDLE_TYPE.into(), diffusion: None, ..bundle.clone() };
+    let mut q = cfg.network.random_params(1, &dev())?;
+    flow.prepare_finetuning(&mut q)?;
+    assert_eq!(q.tensors().len(), n);
+    let c = robofft_rl::algorithms::dppo::transition_clips(10, 1e-3, 0.01, 3.0);
+    assert!((c[0] - 1e-3).abs() < 1e-15 && (c[9] - 0.01).abs() < 1e-15);
+    // τ = 1/2 by hand: 1e-3 + 9e-3·(e^1.5 − 1)/(e^3 − 1).
+    let mid = robofft_rl::algorithms::dppo::transition_clips(3, 1e-3, 0.01, 3.0)[1];
+    assert!((mid - (1e-3 + 9e-3 * (1.5f64.exp() - 1.0) / (3f64.exp() - 1.0))).abs() < 1e-15);
+    assert!(c.windows(2).all(|w| w[0] < w[1]));
+    assert_eq!(robofft_rl::algorithms::dppo::transition_clips(1, 1e-3, 0.01, 3.0), vec![0.01]);
     Ok(())
 }
