@@ -175,7 +175,7 @@ fn time_method(task: Task, method: Method, reps: usize, device: &Device) -> Resu
     let cfg = AdamWConfig { lr: 1e-9, beta1: 0.9, beta2: 0.95, eps: 1e-8, weight_decay: 0.0 };
     let mut actor_opt = AdamW::new(actor_vars.clone(), cfg)?;
     let mut critic_opt = AdamW::new(value.mlp.vars.clone(), cfg)?;
-    let models = Models { theta: &*theta, old: &*old, reference: &*old, noise_head: head.as_ref(), theta_is_old: false, prefix_trains: true };
+    let models = Models { theta: &*theta, old: &*old, reference: &*old, noise_head: head.as_ref(), anchor: None, theta_is_old: false, prefix_trains: true };
     // The objective's per-update state (RoboFFT-F's L_old of the iteration's draws) kept across the timed steps:
     // the later epochs' steps, which are all but one of an iteration's.
     let mut state = obj.begin_update(&rl, batch, &mut rng)?;

@@ -128,6 +128,7 @@ impl UpdateBench {
             old: &self.reference,
             reference: &self.reference,
             noise_head: Some(&self.head),
+            anchor: None,
             theta_is_old,
             prefix_trains: rl.prefix_trains(),
         };

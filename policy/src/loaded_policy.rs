@@ -56,7 +56,14 @@ impl PolicyArch {
             PolicyArch::FlowMlp(b) => b.architecture.action_horizon,
         }
     }
-    /// For messages: "π0", "π0.5", "flow MLP".
+    /// The generative family (the models' own `FlowPolicy::family`, known before one is built).
+    pub fn family(&self) -> crate::flow_policy::PolicyFamily {
+        match self {
+            PolicyArch::FlowMlp(b) if b.diffusion.is_some() => crate::flow_policy::PolicyFamily::Diffusion,
+            _ => crate::flow_policy::PolicyFamily::Flow,
+        }
+    }
+    /// For messages: "π0", "π0.5", "flow MLP", "diffusion MLP".
     pub fn name(&self) -> String {
         match self {
             PolicyArch::Pi0(c) => c.variant_name().to_string(),

@@ -79,6 +79,8 @@ pub struct Models<'a> {
     pub reference: &'a dyn FlowPolicy,
     /// Flow-Noise's learned noise head.
     pub noise_head: Option<&'a NoiseHead>,
+    /// RoboFFT-D's best-evaluation anchor (`rl.surrogate.anchor_weight` > 0).
+    pub anchor: Option<&'a dyn FlowPolicy>,
     /// Until θ takes its first optimiser step of the iteration it *is* θ_old: no separate θ_old pass.
     pub theta_is_old: bool,
     /// Whether the update trains something in the prefix (`RlConfig::prefix_trains`).

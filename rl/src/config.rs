@@ -378,10 +378,20 @@ pub struct SurrogateConfig {
     /// does not grow with the action width); `false` sums over them.
     #[serde(default = "yes")]
     pub per_dim_norm: bool,
+    /// λ_anchor of RoboFFT-D's best-evaluation anchor (0 = off; the paper: Square and Transport 0.05): a frozen
+    /// copy of the policy, the pretrained one at first and θ again whenever a held-out evaluation's success is no
+    /// worse than the best so far, whose samples θ's surrogate matching loss is pulled toward with this weight.
+    /// Left out of a resolved config while 0.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub anchor_weight: f64,
 }
 
 fn yes() -> bool {
     true
+}
+
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// `rl.surrogate.redraw`: how long a rollout sample keeps its Monte-Carlo draws.
@@ -605,6 +615,7 @@ impl RlConfig {
                 redraw: Redraw::PerIteration,
                 shared_draws: true,
                 per_dim_norm: true,
+                anchor_weight: 0.0,
             },
             ppo: PpoConfig { clip_low: 0.05, clip_high: 0.05, beta_neg: 1.0, update_epochs: 4, minibatch_size: 2048, micro_batch_size: 128, target_kl: None },
             pi_rl: PiRlConfig { entropy_bonus: 0.0, noise_std_range: [0.08, 0.16] },
@@ -919,6 +930,7 @@ impl RlConfig {
             check("surrogate.log_ratio_clamp", &c, pos(c), "> 0, or absent for none");
         }
         check("surrogate.kl_beta", &sc.kl_beta, nonneg(sc.kl_beta), "≥ 0");
+        check("surrogate.anchor_weight", &sc.anchor_weight, nonneg(sc.anchor_weight), "≥ 0");
         let p = &self.ppo;
         check("ppo.clip_low", &p.clip_low, unit_open(p.clip_low), "[0, 1)");
         check("ppo.clip_high", &p.clip_high, pos(p.clip_high), "> 0");

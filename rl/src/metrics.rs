@@ -33,6 +33,10 @@ pub const ENTROPY: &str = "train/actor/entropy";
 pub const TARGET_KL_STOP: &str = "train/actor/target_kl_stop";
 /// Fraction of the update's micro-batches whose L_old / L_ref came from an earlier epoch (fixed draws).
 pub const FROZEN_REUSED: &str = "train/actor/frozen_reused";
+/// RoboFFT-D's anchor term: θ's surrogate matching loss on the anchor's samples (before its weight λ_anchor).
+pub const ANCHOR_LOSS: &str = "train/actor/anchor_loss";
+/// Whether the held-out evaluation refreshed RoboFFT-D's best-evaluation anchor (1) or kept it (0).
+pub const ANCHOR_REFRESHED: &str = "eval/anchor_refreshed";
 /// Optimiser steps of the iteration skipped for a non-finite loss or gradient norm.
 pub const SKIPPED_UPDATES: &str = "train/skipped_updates";
 /// Optimiser steps the iteration made. 0 means it trained nothing (GRPO with every group outside its success

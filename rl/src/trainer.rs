@@ -56,6 +56,8 @@ pub struct Trainer {
     pub actor_vars: Vec<(String, Var)>,
     pub value_head: ValueHead,
     pub noise_head: Option<NoiseHead>,
+    /// RoboFFT-D's best-evaluation anchor, when `rl.surrogate.anchor_weight` > 0.
+    pub anchor: Option<Anchor>,
     actor_opt: AdamW,
     critic_opt: AdamW,
     pub iteration: usize,
@@ -68,6 +70,16 @@ pub struct Trainer {
     nonfinite_streak: usize,
     rng: rand::rngs::StdRng,
     device: Device,
+}
+
+/// RoboFFT-D's best-evaluation anchor: a frozen copy of the policy (the pretrained one at first), refreshed to θ
+/// whenever a held-out evaluation's success is no worse than the best recorded.
+pub struct Anchor {
+    pub model: Box<dyn FlowPolicy>,
+    /// Its weights: θ's trainable tensors as of its last refresh (the frozen ones are shared with θ_ref).
+    pub params: Params,
+    /// The best held-out success so far (−∞ before the first evaluation).
+    pub best: f64,
 }
 
 #[derive(Default)]
@@ -135,6 +147,10 @@ impl Trainer {
         if let Some(nh) = &noise_head {
             actor_all.extend(nh.mlp.vars.iter().cloned());
         }
+        let anchor = match cfg.surrogate.anchor_weight > 0.0 {
+            true => Some(Anchor { model: arch.build(&reference_params, device)?, params: reference_params.clone(), best: f64::NEG_INFINITY }),
+            false => None,
+        };
         let actor_opt = AdamW::new(actor_all, adam(cfg.optim.actor_lr))?;
         let critic_opt = AdamW::new(value_head.mlp.vars.clone(), adam(cfg.optim.value_lr))?;
         Ok(Self {
@@ -145,6 +161,7 @@ impl Trainer {
             actor_vars,
             value_head,
             noise_head,
+            anchor,
             actor_opt,
             critic_opt,
             iteration: 0,
@@ -155,6 +172,35 @@ impl Trainer {
             rng,
             device: device.clone(),
         })
+    }
+
+    /// Records a held-out evaluation's success: RoboFFT-D's anchor becomes a frozen copy of θ when `success` is no
+    /// worse than the best so far (the paper's `SR_eval(θ) ≥ SR_best`). Returns whether it was refreshed (`None`
+    /// without an anchor).
+    pub fn record_evaluation(&mut self, success: f64) -> Result<Option<bool>> {
+        let Some(anchor) = self.anchor.as_mut() else { return Ok(None) };
+        if success < anchor.best {
+            return Ok(Some(false));
+        }
+        anchor.params = self.params.snapshot()?;
+        anchor.model = self.model.with_params(&anchor.params)?;
+        anchor.best = success;
+        Ok(Some(true))
+    }
+
+    /// Restores the anchor from a training state: its trainable tensors and best success.
+    pub(crate) fn restore_anchor(&mut self, tensors: &std::collections::HashMap<String, Tensor>, best: f64) -> Result<()> {
+        let Some(anchor) = self.anchor.as_mut() else { return Ok(()) };
+        let mut all = anchor.params.tensors().clone();
+        for (name, v) in &self.actor_vars {
+            let t = tensors.get(name).ok_or_else(|| anyhow::anyhow!("the training state lacks the anchor's `{name}`"))?;
+            anyhow::ensure!(t.dims() == v.as_tensor().dims(), "the anchor's `{name}` has shape {:?}, the model's {:?}", t.dims(), v.as_tensor().dims());
+            all.insert(name.clone(), t.clone());
+        }
+        anchor.params = Params::new(all);
+        anchor.model = self.model.with_params(&anchor.params)?;
+        anchor.best = best;
+        Ok(())
     }
 
     /// The names of trainable tensors (policy, heads) that hold NaN or ±inf; empty when a checkpoint is safe.
@@ -458,6 +504,7 @@ impl Trainer {
             old,
             reference: self.reference.as_ref(),
             noise_head: self.noise_head.as_ref(),
+            anchor: self.anchor.as_ref().map(|a| a.model.as_ref()),
             theta_is_old,
             prefix_trains: cfg.prefix_trains(),
         };

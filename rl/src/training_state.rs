@@ -21,6 +21,9 @@ pub struct TrainingCounters {
     pub critic_opt_step: usize,
     /// Environment steps taken so far (for the x-axis of curves).
     pub env_steps: u64,
+    /// RoboFFT-D's anchor: the best held-out success it was refreshed at (absent without an anchor).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub anchor_best: Option<f64>,
 }
 
 impl AdamW {
@@ -62,12 +65,19 @@ impl Trainer {
         }
         t.extend(self.actor_optimizer().state_tensors("actor_opt"));
         t.extend(self.critic_optimizer().state_tensors("critic_opt"));
+        if let Some(a) = &self.anchor {
+            for (name, _) in &self.actor_vars {
+                t.push((format!("anchor.{name}"), a.params.tensors()[name].clone()));
+            }
+        }
         let c = TrainingCounters {
             iteration: self.iteration,
             episode_counter: self.episode_counter(),
             actor_opt_step: self.actor_optimizer().step,
             critic_opt_step: self.critic_optimizer().step,
             env_steps,
+            // −∞ (no evaluation yet) is not JSON: written as the lowest finite value, which compares the same.
+            anchor_best: self.anchor.as_ref().map(|a| a.best.max(f64::MIN)),
         };
         (t, c)
     }
@@ -116,6 +126,12 @@ impl Trainer {
         self.critic_optimizer_mut().load_state_tensors("critic_opt", &t)?;
         self.actor_optimizer_mut().step = c.actor_opt_step;
         self.critic_optimizer_mut().step = c.critic_opt_step;
+        if self.anchor.is_some() {
+            let best =
+                c.anchor_best.with_context(|| format!("{} has no anchor (was it written by a run without rl.surrogate.anchor_weight?)", jp.display()))?;
+            let anchor: HashMap<String, Tensor> = t.iter().filter_map(|(k, v)| Some((k.strip_prefix("anchor.")?.to_string(), v.clone()))).collect();
+            self.restore_anchor(&anchor, best)?;
+        }
         self.iteration = c.iteration;
         self.set_episode_counter(c.episode_counter);
         Ok(c)

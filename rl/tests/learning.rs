@@ -6,7 +6,9 @@
 //!   80 % of their episodes; the command is in its README), RoboFFT (seeds 0 and 1) reaches ≥ 90 % within 60
 //!   iterations, and π_RL Flow-SDE improves on the same budget;
 //! - from `checkpoints/arena_bc_pi05`, the tiny π0.5 behaviour-cloned the same way (~43 %), RoboFFT with the
-//!   same preset and budget lifts it at least as much as it lifts π0 (`PI0_LIFT`, which the π0 tests pin).
+//!   same preset and budget lifts it at least as much as it lifts π0 (`PI0_LIFT`, which the π0 tests pin);
+//! - on the state-only arena, the MLP flow policy and DPPO's diffusion MLP, each behaviour-cloned from random
+//!   weights, are lifted by RoboFFT (RoboFFT-D for the diffusion policy).
 //!
 //! One RL run per test, so that libtest's two threads share them evenly on 2 cores (tests start in name order).
 // Tests plant and read files freely (links, FIFOs, a user's files): the std calls robofft itself avoids.
@@ -174,3 +176,93 @@ fn robofft_lifts_the_mlp_flow_policy_on_the_state_only_arena() {
     assert!(bc >= 0.5, "BC of the MLP should succeed well above chance (1/3): {bc}");
     assert!(rl >= bc + 0.15, "RoboFFT did not lift the MLP clearly: {bc} → {rl}");
 }
+
+/// The diffusion family through the same pipeline: DPPO's diffusion MLP (ε-prediction, cosine DDPM of 20 steps,
+/// the last 10 finetuned through a trainable copy) behaviour-cloned by denoising score matching from random
+/// weights on the state-only arena's dawdling demonstrations, then RoboFFT-D (the forward-process surrogate on
+/// its Δλ̃-weighted score matching, DDPM rollouts with DPPO's std floor 0.1) through the unchanged trainer,
+/// judged on held-out episodes with DPPO's deterministic-mode DDPM evaluation.
+#[test]
+fn robofft_d_lifts_the_diffusion_mlp_on_the_state_only_arena() {
+    use robofft_model::flow_mlp::{Activation, BundleConfig, FlowMlpConfig, DIFFUSION_BUNDLE_TYPE};
+    use robofft_rl::builtin::finetune_policy;
+    use robofft_rl::flow_policy::PolicyArchitecture;
+    let t = std::time::Instant::now();
+    let dev = Device::Cpu;
+    let arena = arena_for_model(0, 0);
+    assert_eq!(arena.observation, ArenaObservation::State);
+    let (h, a) = (5, 2);
+    let network = FlowMlpConfig {
+        obs_dim: robofft_env::arena::STATE_DIM,
+        action_horizon: h,
+        action_dim: a,
+        time_dim: 16,
+        width: 128,
+        blocks: 1,
+        activation: Activation::Mish,
+    };
+    let bundle = BundleConfig {
+        kind: DIFFUSION_BUNDLE_TYPE.into(),
+        architecture: network.clone(),
+        n_action_steps: 5,
+        normalization: robofft_model::norm_stats::NormMode::MinMax,
+        env: None,
+        diffusion: Some(robofft_model::ddpm::DiffusionConfig::dppo()),
+    };
+    let data = robofft_rl::pretrain::collect_demos(&arena, &Demonstrator::default(), 1000, 0, h, 0);
+    // DPPO's min-max normalisation to [−1, 1], the range its x̂0 clamp assumes.
+    use robofft_model::norm_stats::{NormStats, Stats};
+    let states: Vec<&[f32]> = data.iter().map(|d| d.obs.state.as_slice()).collect();
+    let actions: Vec<&[f32]> = data.iter().flat_map(|d| d.actions.iter().map(|r| r.as_slice())).collect();
+    let norm = NormStats { state: Stats::min_max_of(&states, network.obs_dim), actions: Stats::min_max_of(&actions, a) };
+    let mut io = robofft_policy::policy_io::PolicyIo::state_only(network.obs_dim, a, norm);
+    io.norm_mode = robofft_model::norm_stats::NormMode::MinMax;
+    let pcfg = PretrainConfig { steps: DIFFUSION_BC_STEPS, batch_size: 128, lr: 1e-3, ..PretrainConfig::default() };
+    let (params, _) = robofft_rl::pretrain::pretrain(&bundle, network.random_params(0, &dev).unwrap(), &io, &data, a, &pcfg, &dev, &|_, _| {}).unwrap();
+    let mut rl = RlConfig { iterations: DIFFUSION_ITERATIONS, ..RlConfig::arena_robofft() };
+    rl.rollout.sampler = robofft_rl::config::RolloutSampler::Ddpm { min_std: 0.1 };
+    (rl.surrogate.kl_beta, rl.surrogate.alpha_ratio, rl.surrogate.n_mc) = (0.0, 1.0, 16);
+    rl.surrogate.t_sampling = robofft_rl::config::TimeSampling::Uniform;
+    rl.ppo.beta_neg = 0.125;
+    rl.optim.actor_lr = 5e-5;
+    let mut env = ArenaRun::new(arena, rl.rollout.num_envs);
+    let eval = |m: &dyn robofft_rl::flow_policy::FlowPolicy, env: &mut ArenaRun| -> f64 {
+        use robofft_env::RunEnv;
+        let request = robofft_env::evaluation::EvalRequest {
+            episodes: DIFFUSION_EVAL_EPISODES,
+            tasks: vec![],
+            videos_per_task: 0,
+            max_steps: None,
+            rollout_denoise_steps: 10,
+            replan_steps: 5,
+            run_seed: 0,
+        };
+        let protocol = env.eval_protocol(&request);
+        let mut actor = robofft_rl::eval_actor::trainer_actor(m, &io, protocol.denoise_steps, protocol.replan_steps);
+        env.evaluate(&mut actor, &protocol, &mut |_| {}).unwrap().success()
+    };
+    let bc = eval(&*bundle.build(&params, &dev).unwrap(), &mut env);
+    println!("diffusion MLP, state-only arena: BC {:.1}% ({:.0}s)", bc * 100.0, t.elapsed().as_secs_f64());
+    let trainer = finetune_policy(&bundle, &params, &io, rl, &mut env, &dev, &mut |tr, m, _| {
+        if tr.iteration % 10 == 0 {
+            println!("  RoboFFT-D it {:>3}: rollout success {:.2}, clip {:.3}", tr.iteration, m["env/success_once"], m["train/actor/clip_fraction"]);
+        }
+        Ok(())
+    })
+    .unwrap();
+    let after = eval(&*trainer.model, &mut env);
+    println!("diffusion MLP, state-only arena: BC {:.1}% → RoboFFT-D {:.1}% ({:.0}s)", bc * 100.0, after * 100.0, t.elapsed().as_secs_f64());
+    // Chance is one target in three. Measured here (seed 0, 200 held-out episodes): BC 58.0 %, RoboFFT-D 76.0 %
+    // after 100 iterations (rollout success 0.53 → 0.75). 12 points is ~2.7 standard errors of a paired
+    // 200-episode difference and below the measured lift of 18.
+    assert!(bc >= 0.45, "BC of the diffusion MLP should succeed well above chance (1/3): {bc}");
+    assert!(after >= bc + 0.12, "RoboFFT-D did not lift the diffusion MLP clearly: {bc} → {after}");
+}
+
+/// Behaviour cloning of the arena's diffusion MLP: 8 000 steps of 128 (3 000 of 32, the flow MLP's, leave it at
+/// 19 %: score matching over 20 noise levels needs more data passes than flow matching).
+const DIFFUSION_BC_STEPS: usize = 8000;
+/// RoboFFT-D's iterations; its actor lr is 5e-5 (the arena preset's 3e-4 drives the held-out success down,
+/// 58 → 38 % in 60 iterations, and 1.5e-4 leaves it flat, 58 → 57 %, while the noisy rollouts improve).
+const DIFFUSION_ITERATIONS: usize = 100;
+const DIFFUSION_EVAL_EPISODES: usize = 200;

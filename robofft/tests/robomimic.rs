@@ -371,3 +371,99 @@ fn a_flow_mlp_bundle_is_pretrained_described_finetuned_resumed_exported_and_eval
     let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(format!("{ev}/eval_info.json")).unwrap()).unwrap();
     assert_eq!(report["overall"]["n_episodes"].as_u64(), Some(2), "{report}");
 }
+
+/// DPPO's diffusion MLP as a policy bundle, through the CLI: `pretrain --family diffusion` writes it, `info`
+/// describes its DDPM, RoboFFT-D and DPPO each finetune it on real robosuite (DPPO saved, resumed past its
+/// checkpoint, exported with its frozen pretrained copy, evaluated on held-out episodes). A flow checkpoint given to
+/// a diffusion config, a diffusion checkpoint given to a flow config, N_mc 0 and a bundle whose K exceeds its
+/// steps are refused before any simulator starts, naming the key.
+#[test]
+fn a_diffusion_mlp_bundle_is_pretrained_finetuned_by_robofft_d_and_dppo_resumed_exported_and_evaluated() {
+    let dir = tempfile::tempdir().unwrap();
+    let p = |n: &str| dir.path().join(n).display().to_string();
+    venv_python(&format!("import robomimic_demos as d\nds = d.record_demos('lift', 3, 5)\nd.write_dppo('{}', d.demo_arrays('lift', ds))", p("demos")));
+    let (bc, flow) = (p("bc"), p("flow"));
+    let out = ok(&robofft(&[
+        "pretrain",
+        "--robomimic",
+        "lift",
+        "--family",
+        "diffusion",
+        "--dataset",
+        &p("demos"),
+        "--out",
+        &bc,
+        "--steps",
+        "30",
+        "--width",
+        "32",
+        "--seed",
+        "3",
+    ]));
+    assert!(out.contains("diffusion MLP width 32") && out.contains("wrote"), "{out}");
+    ok(&robofft(&["pretrain", "--robomimic", "lift", "--dataset", &p("demos"), "--out", &flow, "--steps", "5", "--width", "16"]));
+    let info = ok(&robofft(&["info", &bc]));
+    assert!(info.contains("diffusion MLP (DPPO's DiffusionMLP") && info.contains("cosine DDPM, 20 steps, the last 10 finetuned;"), "{info}");
+    let config = std::fs::read_to_string(format!("{bc}/config.json")).unwrap();
+    assert!(config.contains("\"robofft_diffusion_mlp\""), "{config}");
+
+    // Refused before any simulator starts.
+    let t0 = std::time::Instant::now();
+    let cfg_of = |m: &str| format!("{}/../configs/robomimic_lift_{m}.toml", env!("CARGO_MANIFEST_DIR"));
+    let runs = p("runs");
+    let set = |k: &str, v: &str| format!("{k}={v}");
+    let args = |config: &str, ckpt: &str, extra: &[String]| -> Vec<String> {
+        let mut a = vec!["finetune".to_string(), "--config".into(), config.into()];
+        let common = [
+            set("policy.checkpoint", &format!("{ckpt:?}")),
+            set("run.out_dir", &format!("{runs:?}")),
+            set("rl.rollout.num_envs", "2"),
+            set("eval.episodes", "1"),
+            set("eval.every", "0"),
+        ];
+        for s in common.iter().chain(extra) {
+            a.extend(["--set".to_string(), s.clone()]);
+        }
+        a
+    };
+    let run = |a: Vec<String>| robofft(&a.iter().map(|s| s.as_str()).collect::<Vec<_>>());
+    let e = failed(&run(args(&cfg_of("dppo"), &flow, &[])));
+    assert!(
+        e.contains("is a flow policy") && e.contains("rl.algorithm = \"dppo\" trains a diffusion policy") && e.contains("rl.rollout.sampler = \"ddpm\""),
+        "{e}"
+    );
+    let e = failed(&run(args(&cfg_of("robofft"), &bc, &[])));
+    assert!(e.contains("is a diffusion policy") && e.contains("rl.rollout.sampler = \"sde\" samples a flow policy"), "{e}");
+    let e = failed(&run(args(&cfg_of("reinflow"), &bc, &[])));
+    assert!(e.contains("rl.algorithm = \"reinflow\" trains a flow policy"), "{e}");
+    let e = failed(&run(args(&cfg_of("robofft_d"), &bc, &[set("rl.surrogate.n_mc", "0")])));
+    assert!(e.contains("rl.surrogate.n_mc = 0"), "{e}");
+    let bad = p("bad_k");
+    std::fs::create_dir_all(format!("{bad}/assets/robofft")).unwrap();
+    for f in ["model.safetensors", "assets/robofft/norm_stats.json"] {
+        std::fs::copy(format!("{bc}/{f}"), format!("{bad}/{f}")).unwrap();
+    }
+    std::fs::write(format!("{bad}/config.json"), config.replace("\"ft_denoising_steps\": 10", "\"ft_denoising_steps\": 25")).unwrap();
+    let e = failed(&robofft(&["info", &bad]));
+    assert!(e.contains("diffusion.ft_denoising_steps = 25 is out of range (1 to diffusion.denoising_steps, 20)"), "{e}");
+    assert!(t0.elapsed() < Duration::from_secs(60), "refused at once, not after simulating: {:?}", t0.elapsed());
+
+    // RoboFFT-D for one iteration; DPPO for one, resumed for a second, exported and evaluated.
+    ok(&run(args(&cfg_of("robofft_d"), &bc, &[set("rl.iterations", "1")])));
+    ok(&run(args(&cfg_of("dppo"), &bc, &[set("rl.iterations", "1")])));
+    let run_dir =
+        std::fs::read_dir(&runs).unwrap().map(|e| e.unwrap().path()).find(|p| p.is_dir() && p.display().to_string().contains("robomimic_lift_dppo")).unwrap();
+    let run_dir = run_dir.display().to_string();
+    ok(&robofft(&["finetune", "--resume", &run_dir, "--set", "rl.iterations=2"]));
+    let metrics = std::fs::read_to_string(format!("{run_dir}/metrics.jsonl")).unwrap();
+    let rows: Vec<serde_json::Value> = metrics.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    assert!(rows.iter().any(|r| r["iteration"] == 2 && r["train/actor/clip_fraction"].is_number()), "{metrics}");
+    let exported = p("exported");
+    ok(&robofft(&["export", "--run", &run_dir, "--out", &exported]));
+    let info = ok(&robofft(&["info", &exported]));
+    assert!(info.contains("frozen pretrained copy for the earlier steps"), "{info}");
+    let ev = p("eval");
+    ok(&robofft(&["eval", "--checkpoint", &exported, "--robomimic", "lift", "--episodes", "2", "--workers", "1", "--out", &ev]));
+    let report: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(format!("{ev}/eval_info.json")).unwrap()).unwrap();
+    assert_eq!(report["overall"]["n_episodes"].as_u64(), Some(2), "{report}");
+}

@@ -185,6 +185,7 @@ impl Run {
             _ => None,
         };
         check_policy_fits_env(&start, &cfg.env.kind, task)?;
+        robofft_rl::algorithm::check_policy_family(&cfg.rl, start.arch.family(), &start.source)?;
         let envs = robofft_libero_bridge::make_env_for(&cfg.env, cfg.rl.rollout.num_envs, start.arch.cameras(), cfg.eval.videos > 0)?;
         let mut trainer = Trainer::new(cfg.rl.clone(), robofft_rl::policies::architecture(&start.arch), start.params.clone(), &device)?;
         // Decided again at every iteration's start (the free memory moves); this is the first decision.
@@ -331,6 +332,9 @@ impl Run {
         let mut actor = robofft_rl::eval_actor::trainer_actor(&*self.trainer.model, &self.start.io, protocol.denoise_steps, protocol.replan_steps);
         let mut report = self.envs.evaluate(&mut actor, &protocol, &mut |_| {})?;
         let mut metrics = vec![(key::EVAL_SUCCESS.into(), report.success()), (key::EVAL_EPISODES.into(), report.n_episodes() as f64)];
+        if let Some(refreshed) = self.trainer.record_evaluation(report.success())? {
+            metrics.push((key::ANCHOR_REFRESHED.into(), if refreshed { 1.0 } else { 0.0 }));
+        }
         // An env with a protocol record (LIBERO) also keeps its eval_info.json, videos, episode lengths and
         // infrastructure failures; the arena's evaluation records its success and episode count only.
         if report.protocol.is_some() {

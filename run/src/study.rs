@@ -421,7 +421,7 @@ fn at(runs: &[RunResult], iteration: usize) -> Vec<f64> {
 fn render_table(st: &Section, results: &[(String, Vec<RunResult>)], file: &Path) -> String {
     let pct = |(m, s): (f64, f64)| if m.is_finite() { format!("{:.1} ± {:.1}", 100.0 * m, 100.0 * s) } else { "–".into() };
     let mut t = format!(
-        "### {}\n\n`{}` — {} seeds per arm ({:?}), {} iterations from `{}`, held-out ODE success on {} episodes every {} iterations (mean ± sd over seeds, %); seconds are training time (rollout + update, evaluations excluded) per run, each run on its own core(s).\n\n",
+        "### {}\n\n`{}` — {} seeds per arm ({:?}), {} iterations from `{}`, held-out success (each policy's deterministic sampler: the ODE for a flow policy, DPPO's DDPM evaluation for a diffusion one) on {} episodes every {} iterations (mean ± sd over seeds, %); seconds are training time (rollout + update, evaluations excluded) per run, each run on its own core(s).\n\n",
         st.title,
         command_line(file),
         st.seeds.len(),

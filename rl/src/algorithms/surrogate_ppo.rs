@@ -12,7 +12,10 @@
 //!    otherwise L_old is θ's own, detached, before the first optimiser step of the iteration, else θ_old's
 //!    pass, and L_ref the reference's pass (with β > 0);
 //! 4. s = surrogate_log_ratio(L_old, L_θ), the clipped objective on s and Â;
-//! 5. with β > 0, the KL term from L_θ and L_ref.
+//! 5. with β > 0, the KL term from L_θ and L_ref;
+//! 6. with λ_anchor > 0 (RoboFFT-D's best-evaluation anchor), λ_anchor·L_θ on chunks the frozen anchor samples for
+//!    the micro-batch's observations (its evaluation sampler, fresh draws): score matching toward the best policy
+//!    evaluated so far.
 
 use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
 use crate::config::{Redraw, RlConfig};
@@ -179,6 +182,18 @@ impl PolicyObjective for SurrogatePpo {
         }
         if let Some(r) = reused {
             extra.push((key::FROZEN_REUSED.into(), if r { 1.0 } else { 0.0 }));
+        }
+        if sc.anchor_weight > 0.0 {
+            let anchor = models.anchor.ok_or_else(|| anyhow::anyhow!("rl.surrogate.anchor_weight > 0 needs the anchor policy, and none was built"))?;
+            let anchor_cache = models.frozen_cache(anchor, theta_cache, &mb.obs)?;
+            let (b, h, a) = mb.actions.dims3()?;
+            let noise = robofft_model::flow::gaussian(rng, &[b, h, a], mb.actions.device())?;
+            let sampler = robofft_model::flow::Sampler::Ode { steps: cfg.rollout.denoise_steps };
+            let anchor_actions = anchor.sample(&anchor_cache, state_in, &noise, sampler, rng)?.detach();
+            let anchor_draws = McDraws::sample(rng, b, sc.n_mc, h, a, sc.t_sampling, mb.actions.device())?;
+            let l_anchor = surrogate_loss(models.theta, theta_cache, state_in, &anchor_actions, &anchor_draws, &w)?.mean_all()?;
+            extra.push((key::ANCHOR_LOSS.into(), robofft_model::host::scalar(&l_anchor)?));
+            loss = (loss + (l_anchor * sc.anchor_weight)?)?;
         }
         Ok(PolicyLoss { loss, stats, extra })
     }

@@ -249,3 +249,90 @@ fn finetuning_adds_a_frozen_copy_and_dppo_clips_interpolate() -> R<()> {
     assert_eq!(robofft_rl::algorithms::dppo::transition_clips(1, 1e-3, 0.01, 3.0), vec![0.01]);
     Ok(())
 }
+
+/// RoboFFT-D's best-evaluation anchor in the trainer: the pretrained policy at first, refreshed to θ by an
+/// evaluation no worse than the best (ties included), kept by a worse one, and carried exactly through a
+/// training state's save and load.
+#[test]
+fn the_anchor_follows_the_best_evaluation_and_survives_a_resume() -> R<()> {
+    use robofft_rl::trainer::Trainer;
+    let cfg = tiny(4, 2);
+    let bundle = robofft_model::flow_mlp::BundleConfig {
+        kind: robofft_model::flow_mlp::DIFFUSION_BUNDLE_TYPE.into(),
+        architecture: cfg.network.clone(),
+        n_action_steps: 3,
+        normalization: robofft_model::norm_stats::NormMode::MinMax,
+        env: None,
+        diffusion: Some(cfg.diffusion.clone()),
+    };
+    let mut rl = robofft_rl::RlConfig::robomimic_robofft_d();
+    rl.rollout.replan_steps = 3;
+    rl.surrogate.anchor_weight = 0.05;
+    let params = cfg.network.random_params(2, &dev())?;
+    let mut tr = Trainer::new(rl.clone().checked()?, &bundle, params.clone(), &dev())?;
+    let anchor_of = |tr: &Trainer, name: &str| -> R<Vec<f32>> { Ok(tr.anchor.as_ref().unwrap().params.tensors()[name].flatten_all()?.to_vec1::<f32>()?) };
+    let (name, var) = tr.actor_vars[0].clone();
+    let start = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+    assert_eq!(anchor_of(&tr, &name)?, start, "the anchor starts at the pretrained policy");
+    assert_eq!(tr.record_evaluation(0.5)?, Some(true));
+    var.set(&(var.as_tensor() + 1.0)?)?;
+    assert_eq!(tr.record_evaluation(0.4)?, Some(false));
+    assert_eq!(anchor_of(&tr, &name)?, start, "a worse evaluation keeps the anchor");
+    assert_eq!(tr.record_evaluation(0.5)?, Some(true), "a tie refreshes it");
+    let moved = var.as_tensor().flatten_all()?.to_vec1::<f32>()?;
+    assert_eq!(anchor_of(&tr, &name)?, moved);
+    var.set(&(var.as_tensor() + 1.0)?)?;
+    let root = robofft_policy::scratch::temp_dir("test-anchor")?;
+    let dir = root.join("state");
+    tr.save_training_state(&dir, 0)?;
+    let mut back = Trainer::new(rl.checked()?, &bundle, params, &dev())?;
+    back.load_training_state(&dir, &dev())?;
+    assert_eq!(anchor_of(&back, &name)?, moved, "the anchor's weights come back");
+    assert_eq!(back.anchor.as_ref().unwrap().best, 0.5);
+    assert_eq!(back.record_evaluation(0.45)?, Some(false), "and so does its best");
+    std::fs::remove_dir_all(&root)?;
+
+    // The anchor term: λ_anchor times θ's surrogate loss on the anchor's samples, beside the clipped objective, with
+    // a gradient to θ. The same micro-batch and draws without it give the clipped objective alone.
+    use robofft_rl::algorithm::{objective, MicroBatch, Models};
+    let m = back.model.as_ref();
+    let mut rng = rand::rngs::StdRng::seed_from_u64(9);
+    let obs = Observation { state: states(4, 8)?, ..empty_observation(4)? };
+    let mb = MicroBatch {
+        actions: gaussian(&mut rng, &[4, 3, 2], &dev())?.tanh()?,
+        advantages: gaussian(&mut rng, &[4], &dev())?,
+        records: vec![Default::default(); 4],
+        env_dims: 2,
+        samples: (0..4).collect(),
+        obs,
+    };
+    let mut rl = robofft_rl::RlConfig::robomimic_robofft_d();
+    rl.rollout.replan_steps = 3;
+    let loss_with = |weight: f64| -> R<(f64, Vec<(String, f64)>, bool)> {
+        let mut c = rl.clone();
+        c.surrogate.anchor_weight = weight;
+        let models = Models {
+            theta: m,
+            old: back.reference.as_ref(),
+            reference: back.reference.as_ref(),
+            noise_head: None,
+            anchor: back.anchor.as_ref().map(|a| a.model.as_ref()),
+            theta_is_old: false,
+            prefix_trains: true,
+        };
+        let cache = models.theta_cache(&mb.obs)?;
+        let obj = objective(c.algorithm);
+        let mut rng = rand::rngs::StdRng::seed_from_u64(1);
+        let mut state = obj.begin_update(&c, 4, &mut rng)?;
+        let pl = obj.policy_loss(&c, &models, &cache, &mb, &mut state, &mut rng)?;
+        let grads = pl.loss.backward()?;
+        Ok((pl.loss.to_scalar::<f32>()? as f64, pl.extra, grads.get(&back.actor_vars[0].1).is_some()))
+    };
+    let (plain, extra, _) = loss_with(0.0)?;
+    assert!(!extra.iter().any(|(k, _)| k == "train/actor/anchor_loss"));
+    let (with, extra, has_grad) = loss_with(0.05)?;
+    let l_anchor = extra.iter().find(|(k, _)| k == "train/actor/anchor_loss").map(|(_, v)| *v).expect("the anchor term is reported");
+    assert!(l_anchor > 0.0 && has_grad);
+    assert!((with - (plain + 0.05 * l_anchor)).abs() < 1e-5 * (1.0 + with.abs()), "{with} vs {plain} + 0.05·{l_anchor}");
+    Ok(())
+}

@@ -40,6 +40,7 @@ fn reusing_the_rollout_prefix_equals_recomputing_it_to_f32_rounding() -> R<()> {
                 old: m,
                 reference: trainer.reference.as_ref(),
                 noise_head: trainer.noise_head.as_ref(),
+                anchor: None,
                 theta_is_old: true,
                 prefix_trains: false,
             };
