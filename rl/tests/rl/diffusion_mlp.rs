@@ -308,7 +308,9 @@ fn the_anchor_follows_the_best_evaluation_and_survives_a_resume() -> R<()> {
     };
     let mut rl = robofft_rl::RlConfig::robomimic_robofft_d();
     rl.rollout.replan_steps = 3;
-    let loss_with = |weight: f64| -> R<(f64, Vec<(String, f64)>, bool)> {
+    /// (loss, extra metrics, whether θ's first tensor got a gradient).
+    type Outcome = (f64, Vec<(String, f64)>, bool);
+    let loss_with = |weight: f64| -> R<Outcome> {
         let mut c = rl.clone();
         c.surrogate.anchor_weight = weight;
         let models = Models {
