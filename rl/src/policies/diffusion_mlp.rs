@@ -280,12 +280,10 @@ impl FlowPolicy for DiffusionMlpPolicy {
         Ok(c.get::<Tensor>()?.detach())
     }
     fn conditioning_rows(&self, c: &Conditioning, dtype: DType) -> Result<Option<Vec<Conditioning>>> {
-        let s = c.get::<Tensor>()?.detach().to_dtype(dtype)?;
-        Ok(Some((0..c.batch()).map(|i| s.narrow(0, i, 1).map(|r| Conditioning::new(r, 1))).collect::<candle_core::Result<Vec<_>>>()?))
+        super::flow_mlp::state_rows(c, dtype).map(Some)
     }
     fn stack_conditioning(&self, rows: &[&Conditioning]) -> Result<Conditioning> {
-        let r: Vec<Tensor> = rows.iter().map(|c| c.get::<Tensor>().cloned()).collect::<Result<_>>()?;
-        Ok(Conditioning::new(Tensor::cat(&r, 0)?.to_dtype(DType::F32)?, rows.len()))
+        super::flow_mlp::stack_state_rows(rows)
     }
     fn conditioning_row_bytes(&self, dtype: DType) -> usize {
         self.cfg.network.obs_dim * dtype.size_in_bytes()

@@ -55,6 +55,18 @@ pub fn sinusoidal(t: &[f32], n: usize, device: &Device) -> Result<Tensor> {
     Ok(Tensor::from_vec(out, (t.len(), n), device)?)
 }
 
+/// The kept rows of a state policy's conditioning (the state itself), one per observation, in `dtype`.
+pub(crate) fn state_rows(c: &Conditioning, dtype: DType) -> Result<Vec<Conditioning>> {
+    let s = c.get::<Tensor>()?.detach().to_dtype(dtype)?;
+    Ok((0..c.batch()).map(|i| s.narrow(0, i, 1).map(|r| Conditioning::new(r, 1))).collect::<candle_core::Result<Vec<_>>>()?)
+}
+
+/// Kept state rows as one conditioning of their batch, in f32.
+pub(crate) fn stack_state_rows(rows: &[&Conditioning]) -> Result<Conditioning> {
+    let r: Vec<Tensor> = rows.iter().map(|c| c.get::<Tensor>().cloned()).collect::<Result<_>>()?;
+    Ok(Conditioning::new(Tensor::cat(&r, 0)?.to_dtype(DType::F32)?, rows.len()))
+}
+
 /// The flow MLP with its weights.
 pub struct FlowMlpPolicy {
     pub cfg: FlowMlpConfig,
@@ -171,12 +183,10 @@ impl FlowPolicy for FlowMlpPolicy {
         Ok(c.get::<Tensor>()?.detach())
     }
     fn conditioning_rows(&self, c: &Conditioning, dtype: DType) -> Result<Option<Vec<Conditioning>>> {
-        let s = c.get::<Tensor>()?.detach().to_dtype(dtype)?;
-        Ok(Some((0..c.batch()).map(|i| s.narrow(0, i, 1).map(|r| Conditioning::new(r, 1))).collect::<candle_core::Result<Vec<_>>>()?))
+        state_rows(c, dtype).map(Some)
     }
     fn stack_conditioning(&self, rows: &[&Conditioning]) -> Result<Conditioning> {
-        let r: Vec<Tensor> = rows.iter().map(|c| c.get::<Tensor>().cloned()).collect::<Result<_>>()?;
-        Ok(Conditioning::new(Tensor::cat(&r, 0)?.to_dtype(DType::F32)?, rows.len()))
+        stack_state_rows(rows)
     }
     fn conditioning_row_bytes(&self, dtype: DType) -> usize {
         self.cfg.obs_dim * dtype.size_in_bytes()

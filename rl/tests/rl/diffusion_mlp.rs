@@ -23,6 +23,18 @@ fn empty_observation(b: usize) -> R<Observation> {
     })
 }
 
+/// The diffusion MLP bundle of `cfg` (what the trainer builds it from).
+fn bundle_of(cfg: &DiffusionMlpConfig) -> robofft_model::flow_mlp::BundleConfig {
+    robofft_model::flow_mlp::BundleConfig {
+        kind: robofft_model::flow_mlp::DIFFUSION_BUNDLE_TYPE.into(),
+        architecture: cfg.network.clone(),
+        n_action_steps: 3,
+        normalization: robofft_model::norm_stats::NormMode::MinMax,
+        env: None,
+        diffusion: Some(cfg.diffusion.clone()),
+    }
+}
+
 /// The finetuned network's tensors with a frozen copy's beside them under `base.`.
 fn with_base(ft: &Params, base: &Params) -> Params {
     let mut t = ft.tensors().clone();
@@ -213,14 +225,7 @@ fn finetuning_adds_a_frozen_copy_and_dppo_clips_interpolate() -> R<()> {
     use robofft_rl::config::TrainScope;
     use robofft_rl::flow_policy::PolicyArchitecture;
     let cfg = tiny(4, 2);
-    let bundle = robofft_model::flow_mlp::BundleConfig {
-        kind: robofft_model::flow_mlp::DIFFUSION_BUNDLE_TYPE.into(),
-        architecture: cfg.network.clone(),
-        n_action_steps: 3,
-        normalization: robofft_model::norm_stats::NormMode::MinMax,
-        env: None,
-        diffusion: Some(cfg.diffusion.clone()),
-    };
+    let bundle = bundle_of(&cfg);
     let mut p = cfg.network.random_params(1, &dev())?;
     let n = p.tensors().len();
     bundle.prepare_finetuning(&mut p)?;
@@ -257,14 +262,7 @@ fn finetuning_adds_a_frozen_copy_and_dppo_clips_interpolate() -> R<()> {
 fn the_anchor_follows_the_best_evaluation_and_survives_a_resume() -> R<()> {
     use robofft_rl::trainer::Trainer;
     let cfg = tiny(4, 2);
-    let bundle = robofft_model::flow_mlp::BundleConfig {
-        kind: robofft_model::flow_mlp::DIFFUSION_BUNDLE_TYPE.into(),
-        architecture: cfg.network.clone(),
-        n_action_steps: 3,
-        normalization: robofft_model::norm_stats::NormMode::MinMax,
-        env: None,
-        diffusion: Some(cfg.diffusion.clone()),
-    };
+    let bundle = bundle_of(&cfg);
     let mut rl = robofft_rl::RlConfig::robomimic_robofft_d();
     rl.rollout.replan_steps = 3;
     rl.surrogate.anchor_weight = 0.05;
