@@ -154,9 +154,7 @@ fn time_method(task: Task, method: Method, reps: usize, device: &Device) -> Resu
             (None, Method::Dppo) => {
                 let chain_of = theta.denoising_chain().expect("a diffusion policy");
                 let (actions, chain) = chain_of.sample_chain(&cache, &noise, 0.1, &mut rng)?;
-                let states = robofft_model::host::to_vec3(&Tensor::stack(&chain, 0)?.reshape((chain.len(), n, ()))?)?;
-                let records = (0..n).map(|i| SampleRecord::new(DppoSample { chain: states.iter().map(|s| s[i].clone()).collect() })).collect();
-                (actions.detach(), records)
+                (actions.detach(), DppoSample::records(&chain)?)
             }
             // Detached: a rollout's chunks reach the update as data, never with the sampling chain's graph.
             (None, _) => {

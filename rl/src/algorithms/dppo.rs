@@ -1,8 +1,8 @@
 //! DPPO (Ren et al. 2024; irom-princeton/dppo `model/diffusion/diffusion_ppo.py`, facts in `docs/dppo.md`): PPO
 //! over the Gaussian transitions of a diffusion policy's K finetuned denoising steps, each transition a sample of
 //! its own. Its rollouts run the DDPM chain with the std floor (`rl.rollout.sampler = { ddpm = … }`) and each
-//! sample keeps its chain x_K … x_0 and the elementwise log-likelihood of each transition under the policy that
-//! collected it (θ_old). The steps of one micro-batch, in order:
+//! sample keeps its chain x_K … x_0; θ_old's likelihoods of it are computed in the update's first pass over the
+//! sample and kept for the later epochs. The steps of one micro-batch, in order:
 //! 1. θ's elementwise log-likelihoods of the recorded transitions (one batched pass over the K transitions), the
 //!    std floored at `log_prob_std_floor`; θ's and θ_old's both clamped to `log_prob_clamp`;
 //! 2. each transition's log-likelihood the mean over the executed steps × env dims (DPPO averages, not sums);
@@ -18,9 +18,9 @@
 //! waits two critic warm-up iterations, here it trains from the first.
 
 use crate::algorithm::{stack_chunks, MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
-use crate::config::{Algorithm, RlConfig, RolloutConfig, RolloutSampler};
+use crate::config::{RlConfig, RolloutConfig, RolloutSampler};
 use crate::flow_policy::{Conditioning, PolicyFamily};
-use crate::ppo::{clipped_objective_per_row, ClipConfig};
+use crate::ppo::clipped_objective_per_row;
 use crate::rollout::{executed_mask, ChunkCall, SampleRecord, SampledChunks};
 use anyhow::{bail, Context, Result};
 use candle_core::Tensor;
@@ -31,6 +31,15 @@ pub struct Dppo;
 /// What a DPPO rollout sample keeps: its chain's last K + 1 states, x_K … x_0 (each [H·A]).
 pub struct DppoSample {
     pub chain: Vec<Vec<f32>>,
+}
+
+impl DppoSample {
+    /// The record of each sample of a rollout call's chain (K + 1 states [B, H, A]), in one device → host copy.
+    pub fn records(chain: &[Tensor]) -> Result<Vec<SampleRecord>> {
+        let b = chain.first().context("an empty chain")?.dim(0)?;
+        let states = robofft_model::host::to_vec3(&Tensor::stack(chain, 0)?.reshape((chain.len(), b, ()))?)?;
+        Ok((0..b).map(|i| SampleRecord::new(Self { chain: states.iter().map(|s| s[i].clone()).collect() })).collect())
+    }
 }
 
 /// θ_old's per-transition log-likelihoods of each rollout sample ([K] each), once a pass has computed them: the
@@ -66,10 +75,7 @@ impl PolicyObjective for Dppo {
         let RolloutSampler::Ddpm { min_std } = cfg.sampler else { bail!("the dppo algorithm needs the ddpm rollout sampler") };
         let chain_of = call.policy.model.denoising_chain().context("the dppo algorithm needs a diffusion policy")?;
         let (actions, chain) = chain_of.sample_chain(call.cache, call.noise, min_std, rng)?;
-        let b = actions.dim(0)?;
-        let states = robofft_model::host::to_vec3(&Tensor::stack(&chain, 0)?.reshape((chain.len(), b, ()))?)?;
-        let records = (0..b).map(|i| SampleRecord::new(DppoSample { chain: states.iter().map(|s| s[i].clone()).collect() })).collect();
-        Ok(SampledChunks { actions, records })
+        Ok(SampledChunks { records: DppoSample::records(&chain)?, actions })
     }
 
     fn begin_update(&self, _cfg: &RlConfig, samples: usize, _rng: &mut StdRng) -> Result<UpdateState> {
@@ -85,7 +91,6 @@ impl PolicyObjective for Dppo {
         state: &mut UpdateState,
         _rng: &mut StdRng,
     ) -> Result<PolicyLoss> {
-        debug_assert_eq!(cfg.algorithm, Algorithm::Dppo);
         let d = &cfg.dppo;
         let chain_of = models.theta.denoising_chain().context("the dppo algorithm needs a diffusion policy")?;
         let k = chain_of.finetuned_steps();
@@ -125,7 +130,7 @@ impl PolicyObjective for Dppo {
         let adv = mb.advantages.unsqueeze(1)?.broadcast_mul(&Tensor::from_vec(discount, (1, k), dev)?)?.flatten_all()?;
         let clips: Vec<f64> = transition_clips(k, d.clip_base, cfg.ppo.clip_high, d.clip_rate);
         let row_clips: Vec<f64> = (0..b).flat_map(|_| clips.iter().copied()).collect();
-        let (loss, stats) = clipped_objective_per_row(&log_ratio, &adv, &row_clips, ClipConfig::from(&cfg.ppo).beta_neg)?;
+        let (loss, stats) = clipped_objective_per_row(&log_ratio, &adv, &row_clips, cfg.ppo.beta_neg)?;
         Ok(PolicyLoss { loss, stats, extra: vec![] })
     }
 }
