@@ -178,17 +178,58 @@ fn robofft_lifts_the_mlp_flow_policy_on_the_state_only_arena() {
 }
 
 /// The diffusion family through the same pipeline: DPPO's diffusion MLP (ε-prediction, cosine DDPM of 20 steps,
-/// the last 10 finetuned through a trainable copy) behaviour-cloned by denoising score matching from random
-/// weights on the state-only arena's dawdling demonstrations, then RoboFFT-D (the forward-process surrogate on
-/// its Δλ̃-weighted score matching, DDPM rollouts with DPPO's std floor 0.1) through the unchanged trainer,
-/// judged on held-out episodes with DPPO's deterministic-mode DDPM evaluation.
+/// the last 10 finetuned through a trainable copy) behaviour-cloned by denoising score matching on the state-only
+/// arena's dawdling demonstrations (`checkpoints/arena_bc_diffusion`, made by [`write_arena_bc_diffusion`]), then
+/// RoboFFT-D (the forward-process surrogate on its Δλ̃-weighted score matching, DDPM rollouts with DPPO's std
+/// floor 0.1) through the unchanged trainer, judged on held-out episodes with DPPO's deterministic-mode DDPM
+/// evaluation.
 #[test]
 fn robofft_d_lifts_the_diffusion_mlp_on_the_state_only_arena() {
-    use robofft_model::flow_mlp::{Activation, BundleConfig, FlowMlpConfig, DIFFUSION_BUNDLE_TYPE};
     use robofft_rl::builtin::finetune_policy;
     use robofft_rl::flow_policy::PolicyArchitecture;
     let t = std::time::Instant::now();
     let dev = Device::Cpu;
+    let arena = arena_for_model(0, 0);
+    assert_eq!(arena.observation, ArenaObservation::State);
+    let pre = LoadedPolicy::from_dir(Path::new(BC_DIFFUSION), &dev).unwrap();
+    let robofft_policy::loaded_policy::PolicyArch::FlowMlp(bundle) = &pre.arch else { panic!("{BC_DIFFUSION} is not a state-policy bundle") };
+    assert!(bundle.diffusion.is_some(), "{BC_DIFFUSION} is not a diffusion bundle");
+    let mut rl = RlConfig { iterations: DIFFUSION_ITERATIONS, ..RlConfig::arena_robofft() };
+    rl.rollout.sampler = robofft_rl::config::RolloutSampler::Ddpm { min_std: 0.1 };
+    (rl.surrogate.kl_beta, rl.surrogate.alpha_ratio, rl.surrogate.n_mc) = (0.0, 1.0, 16);
+    rl.surrogate.t_sampling = robofft_rl::config::TimeSampling::Uniform;
+    rl.ppo.beta_neg = 0.125;
+    rl.optim.actor_lr = 5e-5;
+    let mut env = ArenaRun::new(arena, rl.rollout.num_envs);
+    let bc = diffusion_arena_success(&*bundle.build(&pre.params, &dev).unwrap(), &pre.io, &mut env);
+    println!("diffusion MLP, state-only arena: BC ({BC_DIFFUSION}) {:.1}%", bc * 100.0);
+    let trainer = finetune_policy(bundle, &pre.params, &pre.io, rl, &mut env, &dev, &mut |tr, m, _| {
+        if tr.iteration % 10 == 0 {
+            println!("  RoboFFT-D it {:>3}: rollout success {:.2}, clip {:.3}", tr.iteration, m["env/success_once"], m["train/actor/clip_fraction"]);
+        }
+        Ok(())
+    })
+    .unwrap();
+    let after = diffusion_arena_success(&*trainer.model, &pre.io, &mut env);
+    println!("diffusion MLP, state-only arena: BC {:.1}% → RoboFFT-D {:.1}% ({:.0}s)", bc * 100.0, after * 100.0, t.elapsed().as_secs_f64());
+    // Chance is one target in three. Measured here (seed 0, 200 held-out episodes): BC 58.0 % (its README),
+    // RoboFFT-D 76.0 % after 100 iterations (rollout success 0.53 → 0.75). 12 points is ~2.7 standard errors of
+    // a paired 200-episode difference and below the measured lift of 18.
+    assert!((0.45..=0.7).contains(&bc), "{BC_DIFFUSION} should start at 45–70 % as its README records (58 %): {bc}");
+    assert!(after >= bc + 0.12, "RoboFFT-D did not lift the diffusion MLP clearly: {bc} → {after}");
+}
+
+/// Writes `checkpoints/arena_bc_diffusion`, the start of the test above (its README has the figures):
+/// `cargo test --release -p robofft-rl --test learning -- --ignored write_arena_bc_diffusion`. DPPO's diffusion
+/// MLP at the arena's widths, behaviour-cloned by denoising score matching from random weights (seed 0) on 1 000
+/// dawdling demonstrations; deterministic for the seed, ~40 s of one core.
+#[test]
+#[ignore = "writes checkpoints/arena_bc_diffusion; run by hand to remake it"]
+fn write_arena_bc_diffusion() {
+    use robofft_model::flow_mlp::{Activation, BundleConfig, FlowMlpConfig, DIFFUSION_BUNDLE_TYPE};
+    use robofft_model::norm_stats::{NormMode, NormStats, Stats};
+    use robofft_rl::flow_policy::PolicyArchitecture;
+    let (dev, t) = (Device::Cpu, std::time::Instant::now());
     let arena = arena_for_model(0, 0);
     assert_eq!(arena.observation, ArenaObservation::State);
     let (h, a) = (5, 2);
@@ -204,61 +245,48 @@ fn robofft_d_lifts_the_diffusion_mlp_on_the_state_only_arena() {
     let bundle = BundleConfig {
         kind: DIFFUSION_BUNDLE_TYPE.into(),
         architecture: network.clone(),
-        n_action_steps: 5,
-        normalization: robofft_model::norm_stats::NormMode::MinMax,
+        n_action_steps: h,
+        normalization: NormMode::MinMax,
         env: None,
         diffusion: Some(robofft_model::ddpm::DiffusionConfig::dppo()),
     };
     let data = robofft_rl::pretrain::collect_demos(&arena, &Demonstrator::default(), 1000, 0, h, 0);
     // DPPO's min-max normalisation to [−1, 1], the range its x̂0 clamp assumes.
-    use robofft_model::norm_stats::{NormStats, Stats};
     let states: Vec<&[f32]> = data.iter().map(|d| d.obs.state.as_slice()).collect();
     let actions: Vec<&[f32]> = data.iter().flat_map(|d| d.actions.iter().map(|r| r.as_slice())).collect();
     let norm = NormStats { state: Stats::min_max_of(&states, network.obs_dim), actions: Stats::min_max_of(&actions, a) };
-    let mut io = robofft_policy::policy_io::PolicyIo::state_only(network.obs_dim, a, norm);
-    io.norm_mode = robofft_model::norm_stats::NormMode::MinMax;
+    let start = LoadedPolicy::flow_mlp(bundle.clone(), network.random_params(0, &dev).unwrap(), norm, "random weights");
     let pcfg = PretrainConfig { steps: DIFFUSION_BC_STEPS, batch_size: 128, lr: 1e-3, ..PretrainConfig::default() };
-    let (params, _) = robofft_rl::pretrain::pretrain(&bundle, network.random_params(0, &dev).unwrap(), &io, &data, a, &pcfg, &dev, &|_, _| {}).unwrap();
-    let mut rl = RlConfig { iterations: DIFFUSION_ITERATIONS, ..RlConfig::arena_robofft() };
-    rl.rollout.sampler = robofft_rl::config::RolloutSampler::Ddpm { min_std: 0.1 };
-    (rl.surrogate.kl_beta, rl.surrogate.alpha_ratio, rl.surrogate.n_mc) = (0.0, 1.0, 16);
-    rl.surrogate.t_sampling = robofft_rl::config::TimeSampling::Uniform;
-    rl.ppo.beta_neg = 0.125;
-    rl.optim.actor_lr = 5e-5;
-    let mut env = ArenaRun::new(arena, rl.rollout.num_envs);
-    let eval = |m: &dyn robofft_rl::flow_policy::FlowPolicy, env: &mut ArenaRun| -> f64 {
-        use robofft_env::RunEnv;
-        let request = robofft_env::evaluation::EvalRequest {
-            episodes: DIFFUSION_EVAL_EPISODES,
-            tasks: vec![],
-            videos_per_task: 0,
-            max_steps: None,
-            rollout_denoise_steps: 10,
-            replan_steps: 5,
-            run_seed: 0,
-        };
-        let protocol = env.eval_protocol(&request);
-        let mut actor = robofft_rl::eval_actor::trainer_actor(m, &io, protocol.denoise_steps, protocol.replan_steps);
-        env.evaluate(&mut actor, &protocol, &mut |_| {}).unwrap().success()
-    };
-    let bc = eval(&*bundle.build(&params, &dev).unwrap(), &mut env);
-    println!("diffusion MLP, state-only arena: BC {:.1}% ({:.0}s)", bc * 100.0, t.elapsed().as_secs_f64());
-    let trainer = finetune_policy(&bundle, &params, &io, rl, &mut env, &dev, &mut |tr, m, _| {
-        if tr.iteration % 10 == 0 {
-            println!("  RoboFFT-D it {:>3}: rollout success {:.2}, clip {:.3}", tr.iteration, m["env/success_once"], m["train/actor/clip_fraction"]);
-        }
-        Ok(())
-    })
-    .unwrap();
-    let after = eval(&*trainer.model, &mut env);
-    println!("diffusion MLP, state-only arena: BC {:.1}% → RoboFFT-D {:.1}% ({:.0}s)", bc * 100.0, after * 100.0, t.elapsed().as_secs_f64());
-    // Chance is one target in three. Measured here (seed 0, 200 held-out episodes): BC 58.0 %, RoboFFT-D 76.0 %
-    // after 100 iterations (rollout success 0.53 → 0.75). 12 points is ~2.7 standard errors of a paired
-    // 200-episode difference and below the measured lift of 18.
-    assert!(bc >= 0.45, "BC of the diffusion MLP should succeed well above chance (1/3): {bc}");
-    assert!(after >= bc + 0.12, "RoboFFT-D did not lift the diffusion MLP clearly: {bc} → {after}");
+    let (params, curve) = robofft_rl::pretrain::pretrain(&bundle, start.params.clone(), &start.io, &data, a, &pcfg, &dev, &|_, _| {}).unwrap();
+    let tail = &curve[curve.len() - 50..];
+    println!("DSM loss {:.3} → {:.3} (mean of the last 50), {:.0} s", curve[0], tail.iter().sum::<f32>() / 50.0, t.elapsed().as_secs_f64());
+    let pre = start.with_params(params, "behaviour cloning on the state-only arena's demonstrations");
+    pre.write(Path::new(BC_DIFFUSION), &pre.params, robofft_model::weights::Layout::OpenpiConverted, candle_core::DType::F32, "robofft/arena", h, true)
+        .unwrap();
+    let mut env = ArenaRun::new(arena, RlConfig::arena_robofft().rollout.num_envs);
+    let bc = diffusion_arena_success(&*bundle.build(&pre.params, &dev).unwrap(), &pre.io, &mut env);
+    println!("wrote {BC_DIFFUSION}: {:.1}% held-out success ({DIFFUSION_EVAL_EPISODES} episodes)", bc * 100.0);
 }
 
+/// Held-out success of a diffusion policy on the state-only arena: the evaluation protocol's episodes (run seed 0),
+/// DPPO's deterministic-mode DDPM (the model's evaluation sampler), chunks of 5.
+fn diffusion_arena_success(m: &dyn robofft_rl::flow_policy::FlowPolicy, io: &robofft_policy::policy_io::PolicyIo, env: &mut ArenaRun) -> f64 {
+    use robofft_env::RunEnv;
+    let request = robofft_env::evaluation::EvalRequest {
+        episodes: DIFFUSION_EVAL_EPISODES,
+        tasks: vec![],
+        videos_per_task: 0,
+        max_steps: None,
+        rollout_denoise_steps: 10,
+        replan_steps: 5,
+        run_seed: 0,
+    };
+    let protocol = env.eval_protocol(&request);
+    let mut actor = robofft_rl::eval_actor::trainer_actor(m, io, protocol.denoise_steps, protocol.replan_steps);
+    env.evaluate(&mut actor, &protocol, &mut |_| {}).unwrap().success()
+}
+
+const BC_DIFFUSION: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc_diffusion");
 /// Behaviour cloning of the arena's diffusion MLP: 8 000 steps of 128 (3 000 of 32, the flow MLP's, leave it at
 /// 19 %: score matching over 20 noise levels needs more data passes than flow matching).
 const DIFFUSION_BC_STEPS: usize = 8000;
