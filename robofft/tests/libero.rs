@@ -340,10 +340,7 @@ fn robofft_eval_writes_the_openpi_protocol_results() {
 
 #[test]
 fn libero_smoke_config_runs_finetuning_end_to_end() {
-    let dir = tempfile::tempdir().unwrap();
-    let run = dir.path().join("run");
-    let cfg = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/libero_smoke.toml");
-    let out = ok(&robofft(&["finetune", "--config", cfg.to_str().unwrap(), "--run-dir", run.to_str().unwrap()]));
+    let (run, out) = local_smoke_run();
     assert!(out.contains("[it    2/2]"), "{out}");
     let lines: Vec<serde_json::Value> = std::fs::read_to_string(run.join("metrics.jsonl")).unwrap().lines().map(|l| serde_json::from_str(l).unwrap()).collect();
     assert_eq!(lines.iter().map(|l| l["iteration"].as_u64().unwrap()).collect::<Vec<_>>(), vec![0, 1, 2]);
@@ -376,6 +373,25 @@ fn libero_smoke_config_runs_finetuning_end_to_end() {
     }
     assert!(run.join("eval/iteration_000002/eval_info.json").exists());
     assert!(run.join("checkpoints/000002/pretrained_model/trained.safetensors").exists());
+}
+
+/// `configs/libero_smoke.toml` finetuned once on the local worker pool, for the two tests that read it (this
+/// binary's first to ask runs it, the other waits): the smoke test's checks and the Ray test's reference metrics.
+/// Its run directory and stdout; the directory is under cargo's temp dir for integration tests, remade by each
+/// process of this binary (cargo runs one at a time).
+fn local_smoke_run() -> (&'static std::path::Path, &'static str) {
+    static RUN: std::sync::OnceLock<(std::path::PathBuf, String)> = std::sync::OnceLock::new();
+    let (run, out) = RUN.get_or_init(|| {
+        let root = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("libero_smoke_local");
+        // This test's own directory from an earlier process.
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        let run = root.join("run");
+        let cfg = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../configs/libero_smoke.toml");
+        let out = ok(&robofft(&["finetune", "--config", cfg.to_str().unwrap(), "--run-dir", run.to_str().unwrap()]));
+        (run, out)
+    });
+    (run.as_path(), out.as_str())
 }
 
 /// openpi's `pi0_libero` convention (`extra_delta_transform`): the model's first 6 action dims are relative
@@ -736,10 +752,9 @@ fn ray_actors_on_two_nodes(cluster: &LocalRay) {
         "env.ray.host=\"loopback\"".to_string(),
         "env.ray.resources={ sim = 1 }".to_string(),
     ];
-    ok(&finetune(&dir.path().join("ft-local"), &[]));
     let out = finetune(&dir.path().join("ft-ray"), &ray_sets);
     ok(&out);
-    assert_eq!(metrics_without_timings(&dir.path().join("ft-local")), metrics_without_timings(&dir.path().join("ft-ray")));
+    assert_eq!(metrics_without_timings(local_smoke_run().0), metrics_without_timings(&dir.path().join("ft-ray")));
     let ray_lines: Vec<String> =
         String::from_utf8_lossy(&out.stderr).lines().filter(|l| l.starts_with("[env] ray: Ray actor ")).map(|l| l.to_string()).collect();
     assert_eq!(ray_lines.len(), 2);
