@@ -32,6 +32,11 @@ pub struct DiffusionConfig {
     /// 0.05 bounds the weight of the cleanest step at (λ̃_clean − λ̃_0)/2 ≈ 0.58 on DPPO's 20-step schedule.
     #[serde(default = "default_log_snr_sigma_min")]
     pub log_snr_sigma_min: f64,
+    /// The evaluation sampler: absent, DPPO's deterministic-mode DDPM over all T steps (its state runs); a number
+    /// n, deterministic DDIM (η = 0) on DPPO's uniform grid of n steps (its pixel runs' evaluation). Rollouts
+    /// always run DDPM.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub eval_ddim_steps: Option<usize>,
 }
 
 fn default_log_snr_sigma_min() -> f64 {
@@ -41,7 +46,7 @@ fn default_log_snr_sigma_min() -> f64 {
 impl DiffusionConfig {
     /// DPPO's Robomimic state setting: 20 steps, 10 finetuned.
     pub fn dppo() -> Self {
-        Self { denoising_steps: 20, ft_denoising_steps: 10, log_snr_sigma_min: default_log_snr_sigma_min() }
+        Self { denoising_steps: 20, ft_denoising_steps: 10, log_snr_sigma_min: default_log_snr_sigma_min(), eval_ddim_steps: None }
     }
 
     /// Every value in range, each problem naming its key.
@@ -58,6 +63,14 @@ impl DiffusionConfig {
         let s = self.log_snr_sigma_min;
         if !(s > 0.0 && s * s < 0.5) {
             return Err(Error::Input(format!("diffusion.log_snr_sigma_min = {s} is out of range (0 < σ_min, σ_min² < 0.5)")));
+        }
+        if let Some(n) = self.eval_ddim_steps {
+            if !(1..=self.denoising_steps).contains(&n) {
+                return Err(Error::Input(format!(
+                    "diffusion.eval_ddim_steps = {n} is out of range (1 to diffusion.denoising_steps, {})",
+                    self.denoising_steps
+                )));
+            }
         }
         Ok(())
     }

@@ -197,11 +197,12 @@ fn info_flow_mlp(dir: &std::path::Path) -> Result<()> {
     if let Some(d) = &b.config.diffusion {
         let frozen = params.tensors().keys().any(|n| n.starts_with(robofft_model::flow_mlp::BASE_PREFIX));
         println!(
-            "denoising       cosine DDPM, {} steps, the last {} finetuned{}; RoboFFT-D σ_min {}",
+            "denoising       cosine DDPM, {} steps, the last {} finetuned{}; RoboFFT-D σ_min {}; evaluation {}",
             d.denoising_steps,
             d.ft_denoising_steps,
             if frozen { " (frozen pretrained copy for the earlier steps: base.*)" } else { "" },
-            d.log_snr_sigma_min
+            d.log_snr_sigma_min,
+            d.eval_ddim_steps.map_or("deterministic-mode DDPM".to_string(), |n| format!("DDIM, {n} steps (η = 0)"))
         );
     }
     println!("weights         {} ({} tensors, {n} parameters, f32, all finite)", b.weights_path.display(), params.tensors().len());

@@ -154,6 +154,18 @@ impl DiffusionMlpPolicy {
         Ok(DdpmSample { actions: x, chain })
     }
 
+    /// Deterministic DDIM (η = 0) from `x_t` on DPPO's uniform grid of `steps` points (noisiest first): the
+    /// evaluation sampler of a bundle with `diffusion.eval_ddim_steps`. Grid points k ≥ K run the frozen copy, as
+    /// in DDPM.
+    pub fn sample_ddim(&self, state: &Tensor, x_t: &Tensor, steps: usize) -> Result<Tensor> {
+        let grid = self.schedule.ddim_grid(steps)?;
+        let mut x = x_t.clone();
+        for (i, &k) in grid.iter().enumerate() {
+            x = self.schedule.ddim_step(&grid, i, &x, &self.eps(state, &x, k)?, Some(X0_CLIP))?;
+        }
+        Ok(x)
+    }
+
     /// Elementwise log N(x_prev; μ_θ(x_k, k), σ²) of the transition k → k − 1 (DPPO's `get_logprobs`): σ the
     /// posterior's std floored at `std_floor` (its `min_logprob_denoising_std`, 0.1). k must be a finetuned step.
     pub fn transition_log_prob(&self, state: &Tensor, x_k: &Tensor, x_prev: &Tensor, k: usize, std_floor: f64) -> Result<Tensor> {
@@ -249,12 +261,15 @@ impl FlowPolicy for DiffusionMlpPolicy {
         let e = self.dsm_error(&s, &a0, &k, noise)?;
         Ok(e.broadcast_mul(&Tensor::from_vec(w, (bs, 1, 1), &self.device)?)?)
     }
-    /// `Ddpm`: the finetuning rollout (std floored at `min_std`); `Ode`: DPPO's deterministic-mode DDPM
-    /// evaluation. Both run the policy's own T steps.
+    /// `Ddpm`: the finetuning rollout (std floored at `min_std`); `Ode`: the evaluation sampler — DPPO's
+    /// deterministic-mode DDPM over the policy's own T steps, or DDIM where the bundle sets `eval_ddim_steps`.
     fn sample(&self, c: &Conditioning, _state: &Tensor, noise: &Tensor, sampler: Sampler, rng: &mut dyn RngCore) -> Result<Tensor> {
         let s = c.get::<Tensor>()?;
         let mode = match sampler {
             Sampler::Ddpm { min_std } => DdpmNoise::Rollout { floor: min_std },
+            Sampler::Ode { .. } if self.cfg.diffusion.eval_ddim_steps.is_some() => {
+                return self.sample_ddim(s, noise, self.cfg.diffusion.eval_ddim_steps.unwrap_or_default());
+            }
             Sampler::Ode { .. } => DdpmNoise::Eval,
             Sampler::Sde { .. } => {
                 bail!("the SDE sampler is a flow policy's; a diffusion policy rolls out with rl.rollout.sampler = {{ ddpm = {{ min_std = 0.1 }} }}")

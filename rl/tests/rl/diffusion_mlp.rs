@@ -9,7 +9,7 @@ use robofft_rl::policies::flow_mlp::{Activation, FlowMlpConfig};
 
 fn tiny(t: usize, k: usize) -> DiffusionMlpConfig {
     let network = FlowMlpConfig { obs_dim: 5, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 1, activation: Activation::Mish };
-    DiffusionMlpConfig { network, diffusion: DiffusionConfig { denoising_steps: t, ft_denoising_steps: k, log_snr_sigma_min: 0.05 } }
+    DiffusionMlpConfig { network, diffusion: DiffusionConfig { denoising_steps: t, ft_denoising_steps: k, log_snr_sigma_min: 0.05, eval_ddim_steps: None } }
 }
 
 /// A state-only observation batch of `b` rows (images and prompt empty), its state filled in by the caller.
@@ -125,6 +125,47 @@ fn the_chain_and_the_noise_follow_dppo() -> R<()> {
     let lp = m.transition_log_prob(&s, &out.chain[0], &mean, k, 0.1)?;
     let want = -(m.schedule.posterior_std(k).max(0.1)).ln() - 0.5 * (2.0 * std::f64::consts::PI).ln();
     assert!(lp.flatten_all()?.to_vec1::<f32>()?.iter().all(|&v| (v as f64 - want).abs() < 1e-5), "{want}");
+    Ok(())
+}
+
+/// DDIM as the evaluation option (`diffusion.eval_ddim_steps`): through the model interface's evaluation sampler
+/// it is exactly the schedule's η = 0 steps on DPPO's grid with ε from the frozen copy at k ≥ K and from θ below
+/// (built by hand here; equal to the bit, the same ops), deterministic whatever the draws, and a different
+/// sampler from the DDPM evaluation. Out-of-range step counts name the key.
+#[test]
+fn ddim_evaluation_is_the_schedules_deterministic_chain() -> R<()> {
+    use robofft_model::flow::Sampler;
+    use robofft_rl::flow_policy::{Conditioning, FlowPolicy};
+    let mut cfg = tiny(8, 4);
+    cfg.diffusion.eval_ddim_steps = Some(4);
+    let (ft, base) = (cfg.network.random_params(1, &dev())?, cfg.network.random_params(2, &dev())?);
+    let m = DiffusionMlpPolicy::new(&cfg, &with_base(&ft, &base), &dev())?;
+    let (s, x_t) = (states(3, 4)?, gaussian(&mut rand::rngs::StdRng::seed_from_u64(5), &[3, 3, 2], &dev())?);
+    let c = Conditioning::new(s.clone(), 3);
+    let sample = |seed: u64| FlowPolicy::sample(&m, &c, &s, &x_t, Sampler::Ode { steps: 10 }, &mut rand::rngs::StdRng::seed_from_u64(seed));
+    let (a, b) = (sample(0)?, sample(1)?);
+    let grid = m.schedule.ddim_grid(4)?;
+    assert_eq!(grid, vec![6, 4, 2, 0]);
+    let (net_ft, net_base) = (
+        robofft_rl::policies::flow_mlp::FlowMlpPolicy::new(&cfg.network, &ft, &dev())?,
+        robofft_rl::policies::flow_mlp::FlowMlpPolicy::new(&cfg.network, &base, &dev())?,
+    );
+    let mut x = x_t.clone();
+    for (i, &k) in grid.iter().enumerate() {
+        let net = if k >= 4 { &net_base } else { &net_ft };
+        let eps = net.network(&s, &x, &[k as f32; 3])?.0;
+        x = m.schedule.ddim_step(&grid, i, &x, &eps, Some(1.0))?;
+    }
+    let diff = |a: &Tensor, b: &Tensor| -> R<f32> { Ok((a - b)?.abs()?.flatten_all()?.max(0)?.to_scalar::<f32>()?) };
+    assert_eq!(diff(&a, &x)?, 0.0, "DDIM through the interface = the schedule's steps by hand");
+    assert_eq!(diff(&a, &b)?, 0.0, "η = 0: no draw enters");
+    let ddpm = DiffusionMlpPolicy::new(&tiny(8, 4), &with_base(&ft, &base), &dev())?;
+    assert!(diff(&FlowPolicy::sample(&ddpm, &c, &s, &x_t, Sampler::Ode { steps: 10 }, &mut rand::rngs::StdRng::seed_from_u64(0))?, &a)? > 1e-4);
+    for n in [0, 9] {
+        cfg.diffusion.eval_ddim_steps = Some(n);
+        let e = DiffusionMlpPolicy::new(&cfg, &ft, &dev()).err().expect("refused").to_string();
+        assert!(e.contains(&format!("diffusion.eval_ddim_steps = {n} is out of range")), "{e}");
+    }
     Ok(())
 }
 
