@@ -8,7 +8,9 @@
 #   bash scripts/prepare_robomimic.sh lift        (~4 min of demonstrations + ~8 min of BC on 2 cores)
 # Dials (environment): DEMOS (100), P_BAD (0.8: four in five demonstrations grasp off or drop; Lift's BC then
 # starts at 58 % held-out, inside the paper's 40–70 %), SIGMA (0), SEED (1),
-# BC_STEPS (2000), FAMILY (flow | diffusion), FORCE=1 to replace an earlier bundle robofft wrote.
+# BC_STEPS (2000), FAMILY (flow | diffusion), DATA (data/robomimic/<task>: where the demonstrations are recorded or
+# found), FORCE=1 to replace an earlier bundle robofft wrote. Can's diffusion start (configs/study_robomimic_can_diffusion.toml):
+#   FAMILY=diffusion P_BAD=0.4 BC_STEPS=8000 DATA=data/robomimic/can_p04 bash scripts/prepare_robomimic.sh can
 set -euo pipefail
 cd "$(dirname "$0")/.."
 task=${1:?usage: prepare_robomimic.sh lift|can|square}
@@ -21,7 +23,7 @@ esac
 bash scripts/setup_robomimic.sh
 exe=target/release/robofft
 [ -x "$exe" ] || cargo build --release -p robofft
-data=data/robomimic/$task
+data=${DATA:-data/robomimic/$task}
 if [ -f "$data/train.npz" ] && [ -f "$data/low_dim.hdf5" ]; then
   echo "[prepare-robomimic] $data exists: kept (remove it to record again)"
 else
