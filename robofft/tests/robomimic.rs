@@ -406,6 +406,24 @@ fn a_diffusion_mlp_bundle_is_pretrained_finetuned_by_robofft_d_and_dppo_resumed_
     assert!(info.contains("diffusion MLP (DPPO's DiffusionMLP") && info.contains("cosine DDPM, 20 steps, the last 10 finetuned;"), "{info}");
     let config = std::fs::read_to_string(format!("{bc}/config.json")).unwrap();
     assert!(config.contains("\"robofft_diffusion_mlp\""), "{config}");
+    assert!(info.contains("evaluation deterministic-mode DDPM"), "{info}");
+    // DDIM as the evaluation option, a bundle setting: reported by `info`; out of range, refused naming the key.
+    let ddim = p("bc-ddim");
+    for (steps, want) in [(5, Ok("evaluation DDIM, 5 steps (η = 0)")), (0, Err("diffusion.eval_ddim_steps = 0 is out of range"))] {
+        let _ = std::fs::remove_dir_all(&ddim);
+        std::fs::create_dir_all(format!("{ddim}/assets/robofft")).unwrap();
+        for f in ["model.safetensors", "assets/robofft/norm_stats.json"] {
+            std::fs::copy(format!("{bc}/{f}"), format!("{ddim}/{f}")).unwrap();
+        }
+        let mut c: serde_json::Value = serde_json::from_str(&config).unwrap();
+        c["diffusion"]["eval_ddim_steps"] = steps.into();
+        std::fs::write(format!("{ddim}/config.json"), c.to_string()).unwrap();
+        let o = robofft(&["info", &ddim]);
+        match want {
+            Ok(line) => assert!(ok(&o).contains(line), "{}", String::from_utf8_lossy(&o.stdout)),
+            Err(msg) => assert!(!o.status.success() && String::from_utf8_lossy(&o.stderr).contains(msg), "{}", String::from_utf8_lossy(&o.stderr)),
+        }
+    }
 
     // Refused before any simulator starts.
     let t0 = std::time::Instant::now();
