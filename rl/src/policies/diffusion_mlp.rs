@@ -265,11 +265,11 @@ impl FlowPolicy for DiffusionMlpPolicy {
     /// deterministic-mode DDPM over the policy's own T steps, or DDIM where the bundle sets `eval_ddim_steps`.
     fn sample(&self, c: &Conditioning, _state: &Tensor, noise: &Tensor, sampler: Sampler, rng: &mut dyn RngCore) -> Result<Tensor> {
         let s = c.get::<Tensor>()?;
+        if let (Sampler::Ode { .. }, Some(steps)) = (sampler, self.cfg.diffusion.eval_ddim_steps) {
+            return self.sample_ddim(s, noise, steps);
+        }
         let mode = match sampler {
             Sampler::Ddpm { min_std } => DdpmNoise::Rollout { floor: min_std },
-            Sampler::Ode { .. } if self.cfg.diffusion.eval_ddim_steps.is_some() => {
-                return self.sample_ddim(s, noise, self.cfg.diffusion.eval_ddim_steps.unwrap_or_default());
-            }
             Sampler::Ode { .. } => DdpmNoise::Eval,
             Sampler::Sde { .. } => {
                 bail!("the SDE sampler is a flow policy's; a diffusion policy rolls out with rl.rollout.sampler = {{ ddpm = {{ min_std = 0.1 }} }}")
