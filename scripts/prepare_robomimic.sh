@@ -28,7 +28,12 @@ if [ -f "$data/train.npz" ] && [ -f "$data/low_dim.hdf5" ]; then
   echo "[prepare-robomimic] $data exists: kept (remove it to record again)"
 else
   echo "[prepare-robomimic] recording $DEMOS scripted $task demonstrations (seed $SEED, p_bad $P_BAD, sigma $SIGMA) → $data"
-  .venv-robomimic/bin/python libero_bridge/python/robomimic_demos.py "$task" "$DEMOS" "$data" --seed "$SEED" --p-bad "$P_BAD" --sigma "$SIGMA" 2>/dev/null | tail -1
+  # robosuite's warnings go to a temporary log; on failure its last lines (the recorder's error) are shown.
+  log=$(mktemp -t robofft-demos.XXXXXX.log)
+  if ! .venv-robomimic/bin/python libero_bridge/python/robomimic_demos.py "$task" "$DEMOS" "$data" --seed "$SEED" --p-bad "$P_BAD" --sigma "$SIGMA" 2>"$log" | tail -1; then
+    tail -5 "$log" >&2; exit 1
+  fi
+  rm -f "$log"
 fi
 force=(); [ "${FORCE:-0}" = 1 ] && force=(--force)
 "$exe" pretrain --robomimic "$task" --family "$FAMILY" --dataset "$data" --out "$out" --steps "$BC_STEPS" --seed 0 "${force[@]}"

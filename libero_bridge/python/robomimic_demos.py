@@ -29,7 +29,8 @@ Layouts (both written from the same recorded arrays; readers return the same dic
 
 Functions: record_demos, demo_arrays, write_dppo, write_robomimic_hdf5, hdf5_to_dppo; the readers of both layouts
 are the simulator module's (robomimic_sim.read_dppo, read_robomimic_hdf5, read_dataset), which robofft calls. Run with the venv's python: `python robomimic_demos.py TASK N OUT_DIR [--seed S] [--p-bad P]
-[--sigma S]` writes both layouts.
+[--sigma S]` writes both layouts and robofft_demos.json (the dial and a summary), each file by one rename; it refuses,
+before recording, a directory holding dataset files without that marker (a user's own) and any symlink there.
 """
 
 import json
@@ -397,6 +398,15 @@ def dppo_normalization(states, actions):
     }
 
 
+def _savez_atomic(path, **arrays):
+    """np.savez_compressed into a temporary file beside `path`, then one rename: a reader never sees half a file.
+    (Through a file object, because savez appends ".npz" to a temporary name that lacks it.)"""
+    tmp = path + ".tmp"
+    with open(tmp, "wb") as f:
+        np.savez_compressed(f, **arrays)
+    os.replace(tmp, path)
+
+
 def _scale(x, lo, hi):
     return 2 * (x - lo) / (hi - lo + 1e-6) - 1
 
@@ -407,10 +417,10 @@ def write_dppo(out_dir, arrays, normalize=True):
     states, actions = arrays["states"], arrays["actions"]
     if normalize:
         norm = dppo_normalization(states, actions)
-        np.savez_compressed(os.path.join(out_dir, "normalization.npz"), **norm)
+        _savez_atomic(os.path.join(out_dir, "normalization.npz"), **norm)
         states = _scale(states, norm["obs_min"], norm["obs_max"])
         actions = _scale(actions, norm["action_min"], norm["action_max"])
-    np.savez_compressed(
+    _savez_atomic(
         os.path.join(out_dir, "train.npz"),
         states=states,
         actions=actions,
@@ -427,7 +437,8 @@ def write_robomimic_hdf5(path, task, demos, model_xml=True):
 
     env = _slot(task).env
     xml = env.sim.model.get_xml() if model_xml else None
-    with h5py.File(path, "w") as f:
+    tmp = path + ".tmp"
+    with h5py.File(tmp, "w") as f:
         data = f.create_group("data")
         total = 0
         for i, d in enumerate(demos):
@@ -446,6 +457,7 @@ def write_robomimic_hdf5(path, task, demos, model_xml=True):
             total += len(d["actions"])
         data.attrs["total"] = total
         data.attrs["env_args"] = rs.env_args_json(task)
+    os.replace(tmp, path)
 
 
 def hdf5_to_dppo(path, out_dir, normalize=True):
@@ -453,6 +465,45 @@ def hdf5_to_dppo(path, out_dir, normalize=True):
     arrays = rs.read_robomimic_hdf5(path)
     write_dppo(out_dir, arrays, normalize=normalize)
     return arrays
+
+
+# ---- the output directory ---------------------------------------------------------------------------------------
+
+OUTPUTS = ("train.npz", "normalization.npz", "low_dim.hdf5")
+# Written into every directory this script records into, before any data file: what it finds there next time is
+# then either robofft's own (replaced) or someone else's (refused).
+MARKER = "robofft_demos.json"
+
+
+def _write_marker(out_dir, record):
+    tmp = os.path.join(out_dir, MARKER + ".tmp")
+    with open(tmp, "w") as f:
+        json.dump(record, f, indent=1)
+    os.replace(tmp, os.path.join(out_dir, MARKER))
+
+
+def claim_out_dir(out_dir, dial):
+    """Makes `out_dir` robofft's before anything is recorded, or raises ValueError naming the path: a symlink (the
+    directory or any file this script would write) is never written through, and a dataset file robofft did not
+    record — DPPO's train.npz or a robomimic HDF5 a user put there, with no marker beside it — is never replaced."""
+    if os.path.islink(out_dir):
+        raise ValueError(f"{out_dir} is a symlink: demonstrations are written only into a real directory")
+    if os.path.exists(out_dir) and not os.path.isdir(out_dir):
+        raise ValueError(f"{out_dir} exists and is not a directory")
+    marker = os.path.join(out_dir, MARKER)
+    ours = os.path.isfile(marker) and not os.path.islink(marker)
+    for name in OUTPUTS + (MARKER,):
+        path = os.path.join(out_dir, name)
+        if os.path.islink(path):
+            raise ValueError(f"{path} is a symlink: robofft does not write through it")
+        if os.path.lexists(path) and not ours:
+            raise ValueError(
+                f"{path} exists and robofft did not record it (no {MARKER} beside it), so it is left as it is: "
+                f"record into another directory, or clone that dataset directly with "
+                f"`robofft pretrain --robomimic {dial['task']} --dataset {out_dir}`"
+            )
+    os.makedirs(out_dir, exist_ok=True)
+    _write_marker(out_dir, {**dial, "summary": None})
 
 
 def summary(demos):
@@ -477,12 +528,19 @@ def main(argv):
     p.add_argument("--p-bad", type=float, default=0.0)
     p.add_argument("--sigma", type=float, default=0.0)
     a = p.parse_args(argv)
+    dial = {"task": a.task, "n": a.n, "seed": a.seed, "p_bad": a.p_bad, "sigma": a.sigma}
+    try:
+        claim_out_dir(a.out_dir, dial)
+    except ValueError as e:
+        print(f"error: {e}", file=sys.stderr)
+        return 2
     demos = record_demos(a.task, a.seed, a.n, a.p_bad, a.sigma)
-    os.makedirs(a.out_dir, exist_ok=True)
     write_dppo(a.out_dir, demo_arrays(a.task, demos))
     write_robomimic_hdf5(os.path.join(a.out_dir, "low_dim.hdf5"), a.task, demos)
+    _write_marker(a.out_dir, {**dial, "summary": summary(demos)})
     print(json.dumps(summary(demos)))
+    return 0
 
 
 if __name__ == "__main__":
-    main(sys.argv[1:])
+    sys.exit(main(sys.argv[1:]))

@@ -280,6 +280,49 @@ np.savez("{d}/wide/train.npz", states=np.zeros((3, 23)), actions=np.zeros((3, 7)
     assert!(close(&x.states, &y.states) && close(&x.actions, &y.actions), "the writer's two layouts hold the same demonstrations");
 }
 
+/// The demonstration recorder's command line (what `scripts/prepare_robomimic.sh` runs) writes only into a
+/// directory that is robofft's: a dataset file a user put there (DPPO's train.npz, no marker beside it) is left
+/// byte for byte and named in the error, a symlinked directory or file is refused, both before any simulator
+/// starts; a directory it recorded into itself (its marker) is recorded into again.
+#[test]
+fn the_demonstration_recorder_never_replaces_a_dataset_it_did_not_record() {
+    let venv = robomimic_venv(None).expect("the Robomimic venv (scripts/setup_robomimic.sh)");
+    let script = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../libero_bridge/python/robomimic_demos.py");
+    let record = |out: &std::path::Path| {
+        std::process::Command::new(venv.root.join("bin/python")).arg(&script).args(["lift", "1"]).arg(out).args(["--seed", "3"]).output().unwrap()
+    };
+    let refused = |out: std::process::Output, needle: &str| {
+        let e = String::from_utf8_lossy(&out.stderr).into_owned();
+        assert!(out.status.code() == Some(2) && e.contains(needle), "expected a refusal naming {needle:?}: {e}");
+        e
+    };
+    let dir = tempfile::tempdir().unwrap();
+    let users = dir.path().join("users");
+    std::fs::create_dir(&users).unwrap();
+    std::fs::write(users.join("train.npz"), b"a user's DPPO dataset").unwrap();
+    let e = refused(record(&users), "users/train.npz exists and robofft did not record it");
+    assert!(e.contains("--dataset"), "the error says what to do instead: {e}");
+    assert_eq!(std::fs::read(users.join("train.npz")).unwrap(), b"a user's DPPO dataset");
+    assert_eq!(std::fs::read_dir(&users).unwrap().count(), 1, "nothing written beside it");
+
+    let ours = dir.path().join("ours");
+    std::os::unix::fs::symlink(&users, dir.path().join("link")).unwrap();
+    refused(record(&dir.path().join("link")), "link is a symlink");
+
+    for _ in 0..2 {
+        let out = record(&ours);
+        assert!(out.status.success(), "{}", String::from_utf8_lossy(&out.stderr));
+        let marker: serde_json::Value = serde_json::from_slice(&std::fs::read(ours.join("robofft_demos.json")).unwrap()).unwrap();
+        assert_eq!((marker["task"].as_str(), marker["summary"]["n"].as_u64()), (Some("lift"), Some(1)), "{marker}");
+        let names: std::collections::BTreeSet<String> = std::fs::read_dir(&ours).unwrap().map(|e| e.unwrap().file_name().into_string().unwrap()).collect();
+        assert_eq!(names, ["low_dim.hdf5", "normalization.npz", "robofft_demos.json", "train.npz"].map(String::from).into(), "no temporary file left");
+    }
+    std::fs::remove_file(ours.join("normalization.npz")).unwrap();
+    std::os::unix::fs::symlink(users.join("train.npz"), ours.join("normalization.npz")).unwrap();
+    refused(record(&ours), "normalization.npz is a symlink");
+    assert_eq!(std::fs::read(users.join("train.npz")).unwrap(), b"a user's DPPO dataset", "nothing written through the link");
+}
+
 /// The flow MLP as a policy bundle, through the CLI a user runs: behaviour cloning writes it (min-max stats from
 /// DPPO's normalization.npz carried into it), `info` describes it, a finetuning run on real robosuite trains it,
 /// saves, resumes past its checkpoint and exports it (the stats carried out unchanged), and `eval` reports it on
