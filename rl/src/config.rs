@@ -488,6 +488,15 @@ pub struct CriticConfig {
     pub value_clip: f64,
     /// Huber δ of the value loss.
     pub huber_delta: f64,
+    /// DPPO's `reward_scale_running` (also ReinFlow's, and the paper's Robomimic runs: "V_φ is trained with reward
+    /// normalisation"): each chunk reward is divided by the running standard deviation of the discounted sum of
+    /// rewards so far in its episode, then clipped to ±10 (`gae::RunningRewardScale`), before GAE. Off by default.
+    #[serde(default)]
+    pub reward_scale_running: bool,
+    /// DPPO's `n_critic_warmup_itr`: the first iterations train the critic alone (the actor takes no step), so that
+    /// the policy's first updates read advantages of a fitted value function rather than of a random one.
+    #[serde(default)]
+    pub warmup_iters: usize,
 }
 
 /// `[rl.optim]`: AdamW for the actor and the critic, schedule, clipping.
@@ -622,7 +631,15 @@ impl RlConfig {
             drwr: DrwrConfig { temperature: 1.0 },
             dppo: DppoConfig::default(),
             lora: LoraConfig::default(),
-            critic: CriticConfig { gamma: 0.99, gae_lambda: 0.95, hidden: vec![512, 256, 128], value_clip: 0.2, huber_delta: 10.0 },
+            critic: CriticConfig {
+                gamma: 0.99,
+                gae_lambda: 0.95,
+                hidden: vec![512, 256, 128],
+                value_clip: 0.2,
+                huber_delta: 10.0,
+                reward_scale_running: false,
+                warmup_iters: 0,
+            },
             optim: OptimConfig {
                 actor_lr: 5e-6,
                 value_lr: 1e-4,
@@ -739,9 +756,11 @@ impl RlConfig {
     /// λ 0.95, 10 epochs, target KL 1e-2, actor lr 2e-6 and critic lr 1e-3, batch 10 000, every weight trained.
     /// Chunks of 4 executed actions (DPPO's act_steps; Transport: set replan_steps = 8 and α_ratio = 1). The
     /// value head reads the state ([256]×3, as ReinFlow's and DPPO's critics), without value clipping and with
-    /// a squared loss (Huber δ above any return): DPPO's reward is 1 at every successful step, so returns reach
-    /// the hundreds. The data collection (envs, episodes per iteration) is this machine's budget, not the paper's
-    /// 50 envs: the configs say what they chose.
+    /// a squared loss (Huber δ above any return): DPPO's reward is 1 at every successful step, so raw returns
+    /// reach the hundreds. Rewards are scaled by DPPO's running reward scaler and the first 2 iterations train the
+    /// critic alone, as DPPO's and ReinFlow's Robomimic configs do (the paper's runs are built on them; its timing
+    /// runs, L1393, name the critic warmup as one they turned off). The data collection (envs, episodes per
+    /// iteration) is this machine's budget, not the paper's 50 envs: the configs say what they chose.
     pub fn robomimic_robofft() -> Self {
         let mut c = Self::robofft_vla();
         c.iterations = 20;
@@ -760,7 +779,16 @@ impl RlConfig {
             micro_batch_size: 2_500,
             target_kl: Some(1e-2),
         };
-        c.critic = CriticConfig { gamma: 0.999, gae_lambda: 0.95, hidden: vec![256, 256, 256], value_clip: 1e9, huber_delta: 1e9 };
+        // DPPO's and ReinFlow's Robomimic configs: reward_scale_running True, n_critic_warmup_itr 2.
+        c.critic = CriticConfig {
+            gamma: 0.999,
+            gae_lambda: 0.95,
+            hidden: vec![256, 256, 256],
+            value_clip: 1e9,
+            huber_delta: 1e9,
+            reward_scale_running: true,
+            warmup_iters: 2,
+        };
         (c.optim.actor_lr, c.optim.value_lr, c.optim.weight_decay) = (2e-6, 1e-3, 0.0);
         c
     }
@@ -962,6 +990,12 @@ impl RlConfig {
         }
         check("critic.value_clip", &c.value_clip, pos(c.value_clip), "> 0");
         check("critic.huber_delta", &c.huber_delta, pos(c.huber_delta), "> 0");
+        check(
+            "critic.warmup_iters",
+            &c.warmup_iters,
+            c.warmup_iters < self.iterations,
+            &format!("below rl.iterations = {}: at least one iteration must train the policy", self.iterations),
+        );
         let o = &self.optim;
         check("optim.actor_lr", &o.actor_lr, pos(o.actor_lr), "> 0");
         check("optim.value_lr", &o.value_lr, pos(o.value_lr), "> 0");
@@ -973,6 +1007,12 @@ impl RlConfig {
         check("optim.lr_min_ratio", &o.lr_min_ratio, (0.0..=1.0).contains(&o.lr_min_ratio), "[0, 1]");
         check("optim.max_nonfinite_updates", &o.max_nonfinite_updates, o.max_nonfinite_updates >= 1, "≥ 1");
         bad.extend(reuse_problem);
+        if self.advantage == Advantage::Grpo && (c.reward_scale_running || c.warmup_iters > 0) {
+            bad.push(format!(
+                "rl.critic.reward_scale_running = {} / rl.critic.warmup_iters = {} need a critic, and rl.advantage = \"grpo\" trains none: remove them",
+                c.reward_scale_running, c.warmup_iters
+            ));
+        }
         bad.extend(self.grpo.problems(self.advantage == Advantage::Grpo, r.num_envs));
         if self.train_scope == TrainScope::Lora {
             bad.extend(self.lora.problems());

@@ -45,6 +45,10 @@ pub const OPTIMIZER_STEPS: &str = "train/optimizer_steps";
 pub const VALUE_LOSS: &str = "train/critic/value_loss";
 pub const VALUE_CLIP_RATIO: &str = "train/critic/value_clip_ratio";
 pub const EXPLAINED_VARIANCE: &str = "train/critic/explained_variance";
+/// The running reward scale's divisor, √(var + ε) (`rl.critic.reward_scale_running`).
+pub const REWARD_SCALE_STD: &str = "train/critic/reward_scale_std";
+/// 1 in a critic-warmup iteration (`rl.critic.warmup_iters`): the actor took no step.
+pub const CRITIC_WARMUP: &str = "train/critic/warmup";
 /// GRPO (critic-free, so no critic metrics): the rollout's groups, those inside the success band (trained on),
 /// their chunk samples, and the mean within-group standard deviation of the return over the kept groups.
 pub const GRPO_GROUPS: &str = "train/grpo/groups";

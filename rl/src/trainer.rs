@@ -5,7 +5,7 @@
 use crate::algorithm::{objective, CheckedRlConfig, MicroBatch, Models, PolicyLoss, UpdateState};
 use crate::critic::{value_loss, ValueHead};
 use crate::flow_policy::{Conditioning, FlowPolicy, PolicyArchitecture};
-use crate::gae::{explained_variance, normalize};
+use crate::gae::{explained_variance, normalize, RunningRewardScale};
 use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
 use crate::pi_rl::NoiseHead;
 use crate::ppo::RatioStats;
@@ -66,6 +66,8 @@ pub struct Trainer {
     /// Called as each rollout episode ends with (episodes ended, episodes planned) of the iteration.
     pub on_rollout_episode: Option<Box<dyn Fn(usize, usize)>>,
     episode_counter: u64,
+    /// DPPO's running reward scale (`rl.critic.reward_scale_running`): its moments over every iteration so far.
+    pub reward_scale: RunningRewardScale,
     /// Optimiser steps skipped in a row for a non-finite loss or gradient.
     nonfinite_streak: usize,
     rng: rand::rngs::StdRng,
@@ -168,6 +170,7 @@ impl Trainer {
             on_update_step: None,
             on_rollout_episode: None,
             episode_counter: 0,
+            reward_scale: RunningRewardScale::default(),
             nonfinite_streak: 0,
             rng,
             device: device.clone(),
@@ -348,6 +351,10 @@ impl Trainer {
         metrics.insert(key::PREFIX_REUSED.into(), f64::from(!samples.is_empty() && samples.iter().all(|s| s.prefix.is_some())));
 
         if cfg.uses_critic() {
+            if cfg.critic.reward_scale_running {
+                self.scale_rewards(&mut samples);
+                metrics.insert(key::REWARD_SCALE_STD.into(), (self.reward_scale.var + RunningRewardScale::EPS).sqrt());
+            }
             // GAE over chunk steps, advantages normalised over the batch.
             compute_advantages(&mut samples, cfg.critic.gamma, cfg.critic.gae_lambda);
             let values: Vec<f32> = samples.iter().map(|s| s.value).collect();
@@ -366,6 +373,25 @@ impl Trainer {
         }
         metrics.insert(key::TIME_ROLLOUT.into(), t0.elapsed().as_secs_f64());
         Ok(Rollout { samples, metrics, env_dims: env.action_dim() })
+    }
+
+    /// Rewards of `samples` (each environment's steps in order; an episode starts at its environment's first step
+    /// and after any terminated or truncated one) through the running reward scale, in place.
+    fn scale_rewards(&mut self, samples: &mut [ChunkSample]) {
+        let mut by_env: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
+        for (k, s) in samples.iter().enumerate() {
+            by_env.entry(s.env).or_default().push(k);
+        }
+        let idx: Vec<Vec<usize>> = by_env.into_values().collect();
+        let mut rewards: Vec<Vec<f32>> = idx.iter().map(|ks| ks.iter().map(|&k| samples[k].reward).collect()).collect();
+        let first: Vec<Vec<bool>> =
+            idx.iter().map(|ks| (0..ks.len()).map(|j| j == 0 || samples[ks[j - 1]].terminated || samples[ks[j - 1]].truncated).collect()).collect();
+        self.reward_scale.scale(&mut rewards, &first);
+        for (ks, rs) in idx.iter().zip(rewards) {
+            for (&k, r) in ks.iter().zip(rs) {
+                samples[k].reward = r;
+            }
+        }
     }
 
     /// The update epochs over a rollout: θ_old snapshot, shuffled minibatches, accumulated micro-batches,
@@ -395,6 +421,9 @@ impl Trainer {
         // What the objective keeps over this update (RoboFFT: its per-iteration draws and frozen losses).
         let objective = objective(cfg.algorithm);
         let mut state = objective.begin_update(&cfg, samples.len(), &mut self.rng)?;
+        // DPPO's critic warmup: the first iterations fit the value function alone; θ stays θ_old.
+        let critic_only = self.iteration < cfg.critic.warmup_iters;
+        metrics.insert(key::CRITIC_WARMUP.into(), f64::from(critic_only));
         'epochs: for _epoch in 0..cfg.ppo.update_epochs {
             order.shuffle(&mut self.rng);
             for mb in order.chunks(cfg.ppo.minibatch_size) {
@@ -408,9 +437,11 @@ impl Trainer {
                     let batch: Vec<&ChunkSample> = micro.iter().map(|&k| &samples[k]).collect();
                     let weight = micro.len() as f64 / mb.len() as f64;
                     // Until the first optimizer step of the iteration θ is θ_old: L_old is θ's own loss, detached.
-                    let (loss, stats, extra) = self.micro_batch_loss(old_model.as_ref(), done_steps == 0, &batch, micro, env_dims, &mut state)?;
+                    let (loss, stats, extra) = self.micro_batch_loss(old_model.as_ref(), done_steps == 0, critic_only, &batch, micro, env_dims, &mut state)?;
                     let grads = (loss * weight)?.backward()?;
-                    actor_acc.add(&self.actor_opt.vars, &grads)?;
+                    if !critic_only {
+                        actor_acc.add(&self.actor_opt.vars, &grads)?;
+                    }
                     if cfg.uses_critic() {
                         critic_acc.add(&self.critic_opt.vars, &grads)?;
                     }
@@ -418,10 +449,12 @@ impl Trainer {
                         finite &= v.is_finite();
                         run.add(&k, v);
                     }
-                    run.add(key::RATIO, stats.ratio_mean);
-                    run.extreme(key::RATIO, stats.ratio_min, stats.ratio_max);
-                    run.add(key::CLIP_FRACTION, stats.clip_fraction);
-                    run.add(key::APPROX_KL, stats.approx_kl);
+                    if !critic_only {
+                        run.add(key::RATIO, stats.ratio_mean);
+                        run.extreme(key::RATIO, stats.ratio_min, stats.ratio_max);
+                        run.add(key::CLIP_FRACTION, stats.clip_fraction);
+                        run.add(key::APPROX_KL, stats.approx_kl);
+                    }
                     epoch_kl += stats.approx_kl * weight;
                 }
                 let gn = actor_acc.clip_global_norm(cfg.optim.max_grad_norm)?;
@@ -445,7 +478,9 @@ impl Trainer {
                 }
                 self.nonfinite_streak = 0;
                 run.add(key::GRAD_NORM, gn);
-                self.actor_opt.apply(&actor_acc.grads)?;
+                if !critic_only {
+                    self.actor_opt.apply(&actor_acc.grads)?;
+                }
                 if cfg.uses_critic() {
                     self.critic_opt.apply(&critic_acc.grads)?;
                 }
@@ -485,11 +520,13 @@ impl Trainer {
         Ok(metrics)
     }
 
-    /// Loss of one micro-batch: the configured algorithm's policy term + the critic's loss.
+    /// Loss of one micro-batch: the configured algorithm's policy term + the critic's loss (the critic's alone
+    /// when `critic_only`: the warmup iterations).
     fn micro_batch_loss(
         &mut self,
         old: &dyn FlowPolicy,
         theta_is_old: bool,
+        critic_only: bool,
         batch: &[&ChunkSample],
         indices: &[usize],
         env_dims: usize,
@@ -515,11 +552,18 @@ impl Trainer {
             Some(rows) if !models.prefix_trains => m.stack_conditioning(&rows)?,
             _ => models.theta_cache(&mb.obs)?,
         };
-        let PolicyLoss { loss: policy_loss, stats, mut extra } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, state, &mut self.rng)?;
-        extra.push((key::POLICY_LOSS.into(), robofft_model::host::scalar(&policy_loss)?));
+        let (policy_loss, stats, mut extra) = match critic_only {
+            // The warmup: no policy term, so no ratio statistics (the update records none).
+            true => (None, RatioStats::default(), Vec::new()),
+            false => {
+                let PolicyLoss { loss, stats, mut extra } = objective(cfg.algorithm).policy_loss(cfg, &models, &cache, &mb, state, &mut self.rng)?;
+                extra.push((key::POLICY_LOSS.into(), robofft_model::host::scalar(&loss)?));
+                (Some(loss), stats, extra)
+            }
+        };
         if !cfg.uses_critic() {
-            // GRPO is critic-free: no value forward, no value loss.
-            return Ok((policy_loss, stats, extra));
+            // GRPO is critic-free: no value forward, no value loss (and no warmup: its config refuses one).
+            return Ok((policy_loss.context("a critic-only iteration without a critic")?, stats, extra));
         }
         // Critic on detached expert features of the current θ.
         let feats = m.critic_features(&m.detach(&cache)?, &mb.obs.state)?;
@@ -529,6 +573,10 @@ impl Trainer {
         let (vloss, vclip) = value_loss(&values, &old_v, &rets, cfg.critic.value_clip, cfg.critic.huber_delta)?;
         extra.push((key::VALUE_LOSS.into(), robofft_model::host::scalar(&vloss)?));
         extra.push((key::VALUE_CLIP_RATIO.into(), vclip));
-        Ok(((policy_loss + vloss)?, stats, extra))
+        let loss = match policy_loss {
+            Some(p) => (p + vloss)?,
+            None => vloss,
+        };
+        Ok((loss, stats, extra))
     }
 }

@@ -1,5 +1,6 @@
 //! Everything a run needs to continue exactly where it stopped, apart from the policy's weights: both
-//! optimisers' moments and step counts, the value (and noise) head, the iteration and the episode counter.
+//! optimisers' moments and step counts, the value (and noise) head, the iteration, the episode counter and the
+//! running reward scale's moments.
 //! Random streams are derived from (seed, iteration), so no RNG state is stored. Saved as `state.safetensors`
 //! (tensors, f32) + `state.json` (counters). The trainable tensors themselves are saved once, with the policy
 //! (a run checkpoint's `pretrained_model/trained.safetensors`), and restored with [`Trainer::set_actor_tensors`];
@@ -24,6 +25,9 @@ pub struct TrainingCounters {
     /// RoboFFT-D's anchor: the best held-out success it was refreshed at (absent without an anchor).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub anchor_best: Option<f64>,
+    /// DPPO's running reward scale: its moments (absent without `rl.critic.reward_scale_running`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub reward_scale: Option<crate::gae::RunningRewardScale>,
 }
 
 impl AdamW {
@@ -78,6 +82,7 @@ impl Trainer {
             env_steps,
             // −∞ (no evaluation yet) is not JSON: written as the lowest finite value, which compares the same.
             anchor_best: self.anchor.as_ref().map(|a| a.best.max(f64::MIN)),
+            reward_scale: self.cfg.critic.reward_scale_running.then_some(self.reward_scale),
         };
         (t, c)
     }
@@ -131,6 +136,17 @@ impl Trainer {
                 c.anchor_best.with_context(|| format!("{} has no anchor (was it written by a run without rl.surrogate.anchor_weight?)", jp.display()))?;
             let anchor: HashMap<String, Tensor> = t.iter().filter_map(|(k, v)| Some((k.strip_prefix("anchor.")?.to_string(), v.clone()))).collect();
             self.restore_anchor(&anchor, best)?;
+        }
+        if self.cfg.critic.reward_scale_running {
+            let r = c
+                .reward_scale
+                .with_context(|| format!("{} has no running reward scale (was it written by a run without rl.critic.reward_scale_running?)", jp.display()))?;
+            ensure!(
+                r.mean.is_finite() && r.var.is_finite() && r.var >= 0.0 && r.count.is_finite() && r.count > 0.0,
+                "{}: the running reward scale {r:?} is not finite and positive",
+                jp.display()
+            );
+            self.reward_scale = r;
         }
         self.iteration = c.iteration;
         self.set_episode_counter(c.episode_counter);

@@ -16,4 +16,5 @@ mod mlp;
 mod pi_rl;
 mod ppo;
 mod prefix_reuse;
+mod reward_scale;
 mod surrogate;
