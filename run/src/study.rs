@@ -21,7 +21,8 @@
 //! ```
 //! Runs are child processes (`robofft finetune --run-dir <out>/runs/<arm>-s<seed>`), so each has its own run
 //! directory, log and metrics; a finished run whose resolved config is still the arm's is kept and not rerun,
-//! so an interrupted study resumes where it stopped, and an edited arm runs again.
+//! so an interrupted study resumes where it stopped, and an edited arm runs again — the earlier run moved aside
+//! (`runs/<run>.superseded-<time>`), not deleted, unless `--rerun` asks to replace it.
 
 use anyhow::{bail, Context, Result};
 use plotters::prelude::*;
@@ -52,7 +53,8 @@ pub struct StudyArgs {
     /// Threads per run (default: the cores divided by the runs at once).
     #[arg(long)]
     threads: Option<usize>,
-    /// Rerun finished runs instead of keeping them.
+    /// Rerun finished runs, replacing them, instead of keeping them (without it, a run whose config changed is
+    /// moved aside and run again).
     #[arg(long)]
     rerun: bool,
 }
@@ -140,6 +142,25 @@ fn slug(name: &str) -> String {
 
 /// A run's evaluations and mean per-iteration times from its `metrics.jsonl`; `None` until it has all
 /// `iterations` and its last evaluation.
+/// Moves the run directory `dir` under `<out>/runs` and its log beside it to `<name>.superseded-<UTC time>[-k]`
+/// (no existing name is replaced; the run keeps its own ownership marker); returns the directory's new path.
+fn set_aside_run(out: &Path, dir: &Path) -> Result<PathBuf> {
+    let name = dir.file_name().and_then(|n| n.to_str()).context("a run directory's name")?.to_string();
+    let runs = out.join("runs");
+    let stamp = crate::run_dir::utc_timestamp();
+    let free = |k: usize| {
+        let base = if k == 0 { format!("{name}.superseded-{stamp}") } else { format!("{name}.superseded-{stamp}-{k}") };
+        (runs.join(&base), runs.join(format!("{base}.log")))
+    };
+    let (to, log_to) = (0..).map(free).find(|(d, l)| !d.exists() && !l.exists()).context("a free name to set a run aside")?;
+    robofft_model::owned::rename_noreplace(dir, &to).with_context(|| format!("moving {} aside to {}", dir.display(), to.display()))?;
+    let log = runs.join(format!("{name}.log"));
+    if std::fs::symlink_metadata(&log).is_ok_and(|m| m.is_file()) {
+        robofft_model::owned::rename_noreplace(&log, &log_to).with_context(|| format!("moving {} aside to {}", log.display(), log_to.display()))?;
+    }
+    Ok(to)
+}
+
 fn read_run(dir: &Path, iterations: usize) -> Result<Option<RunResult>> {
     let path = dir.join("metrics.jsonl");
     let Ok(text) = robofft_model::fsio::read_text(&path, 1 << 30) else { return Ok(None) };
@@ -278,6 +299,12 @@ pub fn run(args: StudyArgs) -> Result<()> {
             let expected = crate::run_config::RunConfig::load(&st.base, &file.overrides(a, seed))?.to_resolved_toml()?;
             // Bounded, and never opening a FIFO or device planted in the config's place.
             let same_config = robofft_model::fsio::read_text(&dir.join("config.toml"), robofft_model::fsio::MAX_TEXT_BYTES).is_ok_and(|c| c == expected);
+            // A run that got anywhere under other settings (an edited study file, or presets that changed with
+            // robofft) is hours of simulation: moved aside with its log, never deleted, unless --rerun says so.
+            if !args.rerun && !same_config && dir.join("metrics.jsonl").exists() {
+                let aside = set_aside_run(&out, &dir)?;
+                println!("[study] set aside: {} → {} (its config is not the arm's as it resolves now; nothing deleted)", dir.display(), aside.display());
+            }
             if args.rerun || !same_config || read_run(&dir, st.iterations)?.is_none() {
                 todo.push((a.clone(), seed, dir));
             }

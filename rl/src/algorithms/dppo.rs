@@ -14,8 +14,9 @@
 //!
 //! Left as robofft does them, and said so: DPPO draws its minibatches over (sample, transition) pairs — here a
 //! minibatch holds whole chains (`rl.ppo.minibatch_size` counts chunks, each K transitions; the preset's 750 is
-//! DPPO's 7 500 transitions); its advantages are normalised per minibatch, here over the iteration; its actor
-//! waits two critic warm-up iterations, here it trains from the first.
+//! DPPO's 7 500 transitions); its advantages are normalised per minibatch, here over the iteration. Its running
+//! reward scale and its two critic warm-up iterations are the trainer's (`rl.critic.reward_scale_running`,
+//! `rl.critic.warmup_iters`, on in the Robomimic presets), shared with every method that trains a critic.
 
 use crate::algorithm::{stack_chunks, MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
 use crate::config::{RlConfig, RolloutConfig, RolloutSampler};

@@ -412,10 +412,21 @@ fn study_runs_arms_by_seeds_keeps_finished_runs_and_names_bad_study_files() {
     let again = ok(&robofft(&["study", "--config", s, "--out", o]));
     assert!(again.contains("0 to run (4 kept)"), "{again}");
     assert_eq!(std::fs::read_to_string(out.join("study.md")).unwrap(), table, "the kept runs give the same table");
-    // An arm whose settings changed runs again; the other arm's runs are kept.
+    // An arm whose settings changed runs again; the other arm's runs are kept, and the changed arm's earlier runs
+    // are moved aside with their logs, metrics byte for byte, not deleted.
+    let old_metrics = std::fs::read(out.join("runs/flow_sde-s0/metrics.jsonl")).unwrap();
     std::fs::write(&study, std::fs::read_to_string(&study).unwrap().replace("rl.preset=arena_flow_sde", "rl.preset=arena_flow_noise")).unwrap();
     let edited = ok(&robofft(&["study", "--config", s, "--out", o]));
-    assert!(edited.contains("2 to run (2 kept)"), "{edited}");
+    assert!(edited.contains("2 to run (2 kept)") && edited.matches("[study] set aside: ").count() == 2, "{edited}");
+    let aside: Vec<String> = std::fs::read_dir(out.join("runs"))
+        .unwrap()
+        .map(|e| e.unwrap().file_name().into_string().unwrap())
+        .filter(|n| n.starts_with("flow_sde-s0.superseded-"))
+        .collect();
+    assert_eq!(aside.len(), 2, "the run directory and its log: {aside:?}");
+    let kept = aside.iter().find(|n| !n.ends_with(".log")).unwrap();
+    assert_eq!(std::fs::read(out.join("runs").join(kept).join("metrics.jsonl")).unwrap(), old_metrics);
+    assert!(out.join("runs/flow_sde-s0/metrics.jsonl").is_file(), "the edited arm ran again");
 
     write("seeds_typo = 1");
     let err = err_of(&robofft(&["study", "--config", s, "--out", o]));
