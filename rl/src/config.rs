@@ -990,12 +990,6 @@ impl RlConfig {
         }
         check("critic.value_clip", &c.value_clip, pos(c.value_clip), "> 0");
         check("critic.huber_delta", &c.huber_delta, pos(c.huber_delta), "> 0");
-        check(
-            "critic.warmup_iters",
-            &c.warmup_iters,
-            c.warmup_iters < self.iterations,
-            &format!("below rl.iterations = {}: at least one iteration must train the policy", self.iterations),
-        );
         let o = &self.optim;
         check("optim.actor_lr", &o.actor_lr, pos(o.actor_lr), "> 0");
         check("optim.value_lr", &o.value_lr, pos(o.value_lr), "> 0");

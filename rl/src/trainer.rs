@@ -128,6 +128,14 @@ impl Trainer {
             anyhow::bail!("rl.rollout.replan_steps = {} is out of range (1 to the model's action horizon, {horizon})", cfg.rollout.replan_steps);
         }
         arch.check_memory(&cfg).map_err(|e| anyhow::anyhow!("{e}"))?;
+        if cfg.uses_critic() && cfg.critic.warmup_iters >= cfg.iterations {
+            // Not an error: a short first leg of a run that is resumed for more iterations is a normal thing to do.
+            tracing::warn!(
+                "rl.critic.warmup_iters = {} ≥ rl.iterations = {}: these iterations train the critic only, the policy stays as it starts",
+                cfg.critic.warmup_iters,
+                cfg.iterations
+            );
+        }
         arch.prepare_finetuning(&mut params)?;
         let reference_params = params.clone();
         let scope = cfg.train_scope;

@@ -386,6 +386,9 @@ fn a_flow_mlp_bundle_is_pretrained_described_finetuned_resumed_exported_and_eval
         set("rl.surrogate.t_sampling.grid.steps", "2"),
         set("eval.episodes", "1"),
         set("eval.every", "0"),
+        // The first iteration trains the critic alone (DPPO's warm-up; the preset's 2, shortened), the resumed
+        // second the policy: the running reward scale's moments cross the resume.
+        set("rl.critic.warmup_iters", "1"),
     ];
     let args = |extra: &[String]| -> Vec<String> {
         let mut a = vec!["finetune".to_string(), "--config".into(), cfg.into()];
@@ -404,8 +407,12 @@ fn a_flow_mlp_bundle_is_pretrained_described_finetuned_resumed_exported_and_eval
     let run_dir = std::fs::read_dir(&runs).unwrap().map(|e| e.unwrap().path()).find(|p| p.is_dir()).unwrap().display().to_string();
     ok(&robofft(&["finetune", "--resume", &run_dir, "--set", "rl.iterations=2"]));
     let metrics = std::fs::read_to_string(format!("{run_dir}/metrics.jsonl")).unwrap();
-    let iters: Vec<u64> = metrics.lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()?["iteration"].as_u64()).collect();
-    assert!(iters.contains(&1) && iters.contains(&2), "{iters:?}");
+    let rows: Vec<serde_json::Value> = metrics.lines().filter_map(|l| serde_json::from_str(l).ok()).collect();
+    let row =
+        |it: u64| rows.iter().find(|r| r["iteration"] == it && r["train/critic/warmup"].is_number()).unwrap_or_else(|| panic!("no iteration {it}: {metrics}"));
+    assert!(row(1)["train/critic/warmup"] == 1.0 && row(1).get("train/actor/clip_fraction").is_none(), "{}", row(1));
+    assert!(row(2)["train/critic/warmup"] == 0.0 && row(2)["train/actor/clip_fraction"].is_number(), "{}", row(2));
+    assert!(row(2)["train/critic/reward_scale_std"].as_f64().is_some_and(|s| s.is_finite() && s > 0.0), "{}", row(2));
     let exported = p("exported");
     ok(&robofft(&["export", "--run", &run_dir, "--out", &exported]));
     assert_eq!(stats(&exported), stats(&bc), "the statistics travel out unchanged");
@@ -509,9 +516,10 @@ fn a_diffusion_mlp_bundle_is_pretrained_finetuned_by_robofft_d_and_dppo_resumed_
     assert!(e.contains("diffusion.ft_denoising_steps = 25 is out of range (1 to diffusion.denoising_steps, 20)"), "{e}");
     assert!(t0.elapsed() < Duration::from_secs(60), "refused at once, not after simulating: {:?}", t0.elapsed());
 
-    // RoboFFT-D for one iteration; DPPO for one, resumed for a second, exported and evaluated.
-    ok(&run(args(&cfg_of("robofft_d"), &bc, &[set("rl.iterations", "1")])));
-    ok(&run(args(&cfg_of("dppo"), &bc, &[set("rl.iterations", "1")])));
+    // RoboFFT-D for one iteration (no critic warm-up, so that its policy update runs); DPPO for one (its critic's
+    // warm-up, shortened to 1), resumed for a second (the policy's first update), exported and evaluated.
+    ok(&run(args(&cfg_of("robofft_d"), &bc, &[set("rl.iterations", "1"), set("rl.critic.warmup_iters", "0")])));
+    ok(&run(args(&cfg_of("dppo"), &bc, &[set("rl.iterations", "1"), set("rl.critic.warmup_iters", "1")])));
     let run_dir =
         std::fs::read_dir(&runs).unwrap().map(|e| e.unwrap().path()).find(|p| p.is_dir() && p.display().to_string().contains("robomimic_lift_dppo")).unwrap();
     let run_dir = run_dir.display().to_string();

@@ -110,13 +110,9 @@ fn critic_warmup_leaves_the_actor_and_a_resume_continues_the_reward_scale_exactl
     Ok(())
 }
 
-/// A warmup as long as the run, and either setting on a critic-free (GRPO) run, are refused naming the key.
+/// Either setting on a critic-free (GRPO) run is refused naming the key; the Robomimic presets carry both.
 #[test]
 fn warmup_and_reward_scale_settings_are_checked() {
-    let mut rl = RlConfig { iterations: 2, ..RlConfig::arena_robofft() };
-    rl.critic.warmup_iters = 2;
-    let e = rl.checked().unwrap_err().to_string();
-    assert!(e.contains("rl.critic.warmup_iters = 2") && e.contains("rl.iterations = 2"), "{e}");
     let mut g = RlConfig::arena_robofft();
     g.advantage = robofft_rl::config::Advantage::Grpo;
     g.critic.reward_scale_running = true;
