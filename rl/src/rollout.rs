@@ -321,11 +321,7 @@ pub fn collect(
 
 /// Fills `advantage` and `ret` per environment trajectory (samples of one env are in time order).
 pub fn compute_advantages(samples: &mut [ChunkSample], gamma: f32, lambda: f32) {
-    let mut by_env: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
-    for (k, s) in samples.iter().enumerate() {
-        by_env.entry(s.env).or_default().push(k);
-    }
-    for idx in by_env.values() {
+    for idx in &by_env(samples) {
         let steps: Vec<ChunkStep> = idx
             .iter()
             .map(|&k| {
@@ -337,6 +333,30 @@ pub fn compute_advantages(samples: &mut [ChunkSample], gamma: f32, lambda: f32) 
         for (j, &k) in idx.iter().enumerate() {
             samples[k].advantage = adv[j];
             samples[k].ret = ret[j];
+        }
+    }
+}
+
+/// The indices of `samples` per environment, each list in collection order (an environment's steps in time).
+fn by_env(samples: &[ChunkSample]) -> Vec<Vec<usize>> {
+    let mut by_env: std::collections::BTreeMap<usize, Vec<usize>> = Default::default();
+    for (k, s) in samples.iter().enumerate() {
+        by_env.entry(s.env).or_default().push(k);
+    }
+    by_env.into_values().collect()
+}
+
+/// The rewards of `samples` through DPPO's running reward scale, in place: per environment in time order, an
+/// episode starting at the environment's first step and after any terminated or truncated one (GAE's boundaries).
+pub fn scale_rewards(samples: &mut [ChunkSample], scale: &mut crate::gae::RunningRewardScale) {
+    let idx = by_env(samples);
+    let mut rewards: Vec<Vec<f32>> = idx.iter().map(|ks| ks.iter().map(|&k| samples[k].reward).collect()).collect();
+    let first: Vec<Vec<bool>> =
+        idx.iter().map(|ks| (0..ks.len()).map(|j| j == 0 || samples[ks[j - 1]].terminated || samples[ks[j - 1]].truncated).collect()).collect();
+    scale.scale(&mut rewards, &first);
+    for (ks, rs) in idx.iter().zip(rewards) {
+        for (&k, r) in ks.iter().zip(rs) {
+            samples[k].reward = r;
         }
     }
 }

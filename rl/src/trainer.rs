@@ -9,7 +9,7 @@ use crate::gae::{explained_variance, normalize, RunningRewardScale};
 use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
 use crate::pi_rl::NoiseHead;
 use crate::ppo::RatioStats;
-use crate::rollout::{collect, compute_advantages, ChunkSample, KeepPrefix, Policy};
+use crate::rollout::{collect, compute_advantages, scale_rewards, ChunkSample, KeepPrefix, Policy};
 use anyhow::{Context, Result};
 use candle_core::{Device, Tensor, Var};
 use rand::seq::SliceRandom;
@@ -360,7 +360,7 @@ impl Trainer {
 
         if cfg.uses_critic() {
             if cfg.critic.reward_scale_running {
-                self.scale_rewards(&mut samples);
+                scale_rewards(&mut samples, &mut self.reward_scale);
                 metrics.insert(key::REWARD_SCALE_STD.into(), (self.reward_scale.var + RunningRewardScale::EPS).sqrt());
             }
             // GAE over chunk steps, advantages normalised over the batch.
@@ -381,25 +381,6 @@ impl Trainer {
         }
         metrics.insert(key::TIME_ROLLOUT.into(), t0.elapsed().as_secs_f64());
         Ok(Rollout { samples, metrics, env_dims: env.action_dim() })
-    }
-
-    /// Rewards of `samples` (each environment's steps in order; an episode starts at its environment's first step
-    /// and after any terminated or truncated one) through the running reward scale, in place.
-    fn scale_rewards(&mut self, samples: &mut [ChunkSample]) {
-        let mut by_env: BTreeMap<usize, Vec<usize>> = BTreeMap::new();
-        for (k, s) in samples.iter().enumerate() {
-            by_env.entry(s.env).or_default().push(k);
-        }
-        let idx: Vec<Vec<usize>> = by_env.into_values().collect();
-        let mut rewards: Vec<Vec<f32>> = idx.iter().map(|ks| ks.iter().map(|&k| samples[k].reward).collect()).collect();
-        let first: Vec<Vec<bool>> =
-            idx.iter().map(|ks| (0..ks.len()).map(|j| j == 0 || samples[ks[j - 1]].terminated || samples[ks[j - 1]].truncated).collect()).collect();
-        self.reward_scale.scale(&mut rewards, &first);
-        for (ks, rs) in idx.iter().zip(rewards) {
-            for (&k, r) in ks.iter().zip(rs) {
-                samples[k].reward = r;
-            }
-        }
     }
 
     /// The update epochs over a rollout: θ_old snapshot, shuffled minibatches, accumulated micro-batches,
