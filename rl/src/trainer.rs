@@ -392,9 +392,13 @@ impl Trainer {
         let Rollout { samples, mut metrics, env_dims } = rollout;
         // Every random stream of an iteration derives from (seed, iteration): a resumed run replays it exactly.
         self.rng = rand::rngs::StdRng::seed_from_u64(cfg.seed.wrapping_add(0x9E37_79B9_7F4A_7C15).wrapping_mul(self.iteration as u64 + 1));
-        // θ_old: a frozen copy of the trainable tensors (frozen ones are shared, not copied).
-        let old_params = self.params.snapshot()?;
-        let old_model = self.model.with_params(&old_params)?;
+        // DPPO's critic warmup: the first iterations fit the value function alone; θ stays θ_old.
+        let critic_only = self.iteration < cfg.critic.warmup_iters;
+        // θ_old: a frozen copy of the trainable tensors (frozen ones are shared, not copied). A warm-up iteration
+        // has no policy term to read it, so nothing is copied there (θ's own tensors stand in, unread): a π0 run
+        // would otherwise copy every trainable tensor for nothing.
+        let old_params = if critic_only { None } else { Some(self.params.snapshot()?) };
+        let old_model = self.model.with_params(old_params.as_ref().unwrap_or(&self.params))?;
 
         let t1 = Instant::now();
         let lr = scheduled_lr(cfg.optim.actor_lr, self.iteration, cfg.optim.lr_warmup_iters, cfg.iterations, cfg.optim.lr_min_ratio);
@@ -410,8 +414,6 @@ impl Trainer {
         // What the objective keeps over this update (RoboFFT: its per-iteration draws and frozen losses).
         let objective = objective(cfg.algorithm);
         let mut state = objective.begin_update(&cfg, samples.len(), &mut self.rng)?;
-        // DPPO's critic warmup: the first iterations fit the value function alone; θ stays θ_old.
-        let critic_only = self.iteration < cfg.critic.warmup_iters;
         metrics.insert(key::CRITIC_WARMUP.into(), f64::from(critic_only));
         'epochs: for _epoch in 0..cfg.ppo.update_epochs {
             order.shuffle(&mut self.rng);

@@ -21,8 +21,9 @@
 //! ```
 //! Runs are child processes (`robofft finetune --run-dir <out>/runs/<arm>-s<seed>`), so each has its own run
 //! directory, log and metrics; a finished run whose resolved config is still the arm's is kept and not rerun,
-//! so an interrupted study resumes where it stopped, and an edited arm runs again — the earlier run moved aside
-//! (`runs/<run>.superseded-<time>`), not deleted, unless `--rerun` asks to replace it.
+//! an interrupted run, or a finished one when `study.iterations` grows, is continued from its newest checkpoint
+//! (resume is exact, so it ends as a fresh run of that length would), and an edited arm runs again — the earlier
+//! run moved aside (`runs/<run>.superseded-<time>`), not deleted, unless `--rerun` asks to replace it.
 
 use anyhow::{bail, Context, Result};
 use plotters::prelude::*;
@@ -44,7 +45,8 @@ pub struct StudyArgs {
     /// Comma-separated seeds instead of the study file's.
     #[arg(long, value_delimiter = ',')]
     seeds: Vec<u64>,
-    /// Iterations instead of the study file's (a quick check of the set-up).
+    /// Iterations instead of the study file's (a quick check of the set-up, or more of them: shorter runs are
+    /// continued from their checkpoints).
     #[arg(long)]
     iterations: Option<usize>,
     /// Only the arms whose names contain one of these (comma-separated).
@@ -214,12 +216,11 @@ impl StudyFile {
             .cloned()
             .chain([
                 format!("rl.seed={seed}"),
-                format!("rl.iterations={}", st.iterations),
                 format!("eval.every={}", st.eval_every),
                 format!("eval.episodes={}", st.eval_episodes),
-                format!("run.save_every={}", st.iterations),
                 format!("name=\"{}-s{seed}\"", slug(&arm.name)),
             ])
+            .chain(schedule_overrides(st.iterations))
             .collect()
     }
 
@@ -233,6 +234,48 @@ impl StudyFile {
                 .with_context(|| format!("{}: arm `{}`", path.display(), arm.name))?;
         }
         Ok(())
+    }
+}
+
+/// The overrides that set a run's length: its iterations, and a checkpoint at the end of them (the one a longer
+/// study continues from).
+fn schedule_overrides(iterations: usize) -> [String; 2] {
+    [format!("rl.iterations={iterations}"), format!("run.save_every={iterations}")]
+}
+
+/// What a study does with the run directory of one (arm, seed).
+#[derive(Debug, PartialEq)]
+enum Plan {
+    /// Finished under the arm's config: kept.
+    Keep,
+    /// Continued (`finetune --resume`) from its newest checkpoint, at this iteration, to the study's length.
+    Continue(usize),
+    /// Run from the start (anything there with metrics is moved aside first).
+    Fresh,
+}
+
+/// A run is continued when that gives exactly the run a fresh start would (resume is bit-exact): its config is
+/// the arm's except for the length (an interrupted study, or `study.iterations` raised: 15 iterations taken on to
+/// 30 cost 15, not 30), the learning-rate schedule does not depend on the length (a cosine decay over
+/// `rl.iterations` would have decayed differently), and it has a checkpoint short of the study's length.
+fn plan_run(dir: &Path, expected: &str, iterations: usize, finished: bool) -> Plan {
+    let config = dir.join("config.toml");
+    let Ok(stored) = robofft_model::fsio::read_text(&config, robofft_model::fsio::MAX_TEXT_BYTES) else { return Plan::Fresh };
+    if stored == expected && finished {
+        return Plan::Keep;
+    }
+    // The run's config with the study's length, resolved by this binary (an unreadable one, or one whose
+    // presets resolve differently now, is no match).
+    let Ok(lengthened) = crate::run_config::RunConfig::load(&config, &schedule_overrides(iterations)) else { return Plan::Fresh };
+    let (Ok(own), Ok(resolved)) = (crate::run_config::RunConfig::load(&config, &[]), lengthened.to_resolved_toml()) else { return Plan::Fresh };
+    let schedule_free = lengthened.rl.optim.lr_min_ratio >= 1.0 || lengthened.rl.iterations <= lengthened.rl.optim.lr_warmup_iters;
+    let flat_before = own.rl.optim.lr_min_ratio >= 1.0 || own.rl.iterations <= own.rl.optim.lr_warmup_iters;
+    if resolved != expected || own.rl.iterations > iterations || !(stored == expected || (schedule_free && flat_before)) {
+        return Plan::Fresh;
+    }
+    match (crate::run_dir::RunDir { root: dir.to_path_buf() }).last_checkpoint() {
+        Ok(Some((from, _))) if from < iterations => Plan::Continue(from),
+        _ => Plan::Fresh,
     }
 }
 
@@ -289,7 +332,8 @@ pub fn run(args: StudyArgs) -> Result<()> {
     let threads = args.threads.unwrap_or_else(|| std::thread::available_parallelism().map(|n| n.get()).unwrap_or(1) / jobs).max(1);
     let exe = std::env::current_exe()?;
 
-    // Every (arm, seed) not yet finished, run `jobs` at a time.
+    // Every (arm, seed) not yet finished, run `jobs` at a time: continued from its newest checkpoint where that
+    // gives exactly the run the arm asks for, otherwise run from the start.
     let mut todo = Vec::new();
     for a in &arms {
         for &seed in &st.seeds {
@@ -297,16 +341,21 @@ pub fn run(args: StudyArgs) -> Result<()> {
             // Kept only when finished *and* made by this arm's settings as they are now: a run whose resolved
             // config differs (the study file was edited) is run again.
             let expected = crate::run_config::RunConfig::load(&st.base, &file.overrides(a, seed))?.to_resolved_toml()?;
-            // Bounded, and never opening a FIFO or device planted in the config's place.
-            let same_config = robofft_model::fsio::read_text(&dir.join("config.toml"), robofft_model::fsio::MAX_TEXT_BYTES).is_ok_and(|c| c == expected);
+            let finished = read_run(&dir, st.iterations)?.is_some();
+            let plan = if args.rerun { Plan::Fresh } else { plan_run(&dir, &expected, st.iterations, finished) };
             // A run that got anywhere under other settings (an edited study file, or presets that changed with
             // robofft) is hours of simulation: moved aside with its log, never deleted, unless --rerun says so.
-            if !args.rerun && !same_config && dir.join("metrics.jsonl").exists() {
+            if plan == Plan::Fresh && !args.rerun && dir.join("metrics.jsonl").exists() {
                 let aside = set_aside_run(&out, &dir)?;
                 println!("[study] set aside: {} → {} (its config is not the arm's as it resolves now; nothing deleted)", dir.display(), aside.display());
             }
-            if args.rerun || !same_config || read_run(&dir, st.iterations)?.is_none() {
-                todo.push((a.clone(), seed, dir));
+            match plan {
+                Plan::Keep => {}
+                Plan::Continue(from) => {
+                    println!("[study] continuing {} from its checkpoint at iteration {from} to {}", dir.display(), st.iterations);
+                    todo.push((a.clone(), seed, dir, true));
+                }
+                Plan::Fresh => todo.push((a.clone(), seed, dir, false)),
             }
         }
     }
@@ -341,13 +390,22 @@ pub fn run(args: StudyArgs) -> Result<()> {
             forwarded = true;
         }
         while running.len() < jobs && stop.is_none() {
-            let Some((arm, seed, dir)) = queue.next() else { break };
+            let Some((arm, seed, dir, resume)) = queue.next() else { break };
             let mut cmd = std::process::Command::new(&exe);
-            cmd.arg("finetune").arg("--config").arg(&st.base);
-            for s in file.overrides(&arm, seed) {
-                cmd.arg("--set").arg(s);
+            if resume {
+                // Only the schedule differs from the run's own config (plan_run): the resumed run rewrites its
+                // config.toml to the arm's, so the next study call keeps it.
+                cmd.arg("finetune").arg("--resume").arg(&dir);
+                for s in schedule_overrides(st.iterations) {
+                    cmd.arg("--set").arg(s);
+                }
+            } else {
+                cmd.arg("finetune").arg("--config").arg(&st.base);
+                for s in file.overrides(&arm, seed) {
+                    cmd.arg("--set").arg(s);
+                }
+                cmd.arg("--run-dir").arg(&dir).arg("--overwrite");
             }
-            cmd.arg("--run-dir").arg(&dir).arg("--overwrite");
             robofft_model::fsio::create_dirs_below(&out, &Path::new("runs").join(dir.file_name().expect("a run name")))?;
             let log_path = out.join("runs").join(format!("{}-s{seed}.log", slug(&arm.name)));
             // Never through a link planted at the log's name.

@@ -162,3 +162,17 @@ set = ["rl.preset=arena_flow_sde"]
     )
     .unwrap()
 }
+
+/// The run's metrics without the wall-clock fields, which differ between any two runs.
+pub fn metrics_without_times(run: &Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(run.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            // Times differ between two runs: the phases' seconds and each record's wall-clock time.
+            v.as_object_mut().unwrap().retain(|k, _| !k.starts_with("time/") && k != "wall_time");
+            v
+        })
+        .collect()
+}

@@ -384,6 +384,47 @@ fn a_full_scope_run_resumes_exactly_and_exports() {
 /// `robofft study`: arms × seeds as finetune runs of one base config, then the table and the plot; a finished
 /// run is kept (the same command again reruns nothing and writes the same table), and a bad study file is
 /// refused naming the problem.
+/// A study continues a run instead of running it again when that ends exactly where a fresh run would: an
+/// interrupted run from its newest checkpoint, and a finished one when `study.iterations` grows (2 → 3 costs 1
+/// iteration). A run whose learning rate decays over `rl.iterations` is run again instead (moved aside), since
+/// its first iterations would have been taken at other learning rates.
+#[test]
+fn a_study_continues_interrupted_and_lengthened_runs_exactly() {
+    let dir = tempfile::tempdir().unwrap();
+    let study = dir.path().join("study.toml");
+    write_two_arm_study(&study, "continue", "[0]", 3, 1, "");
+    let s = study.to_str().unwrap();
+    let study_at =
+        |out: &Path, iterations: &str| ok(&robofft(&["study", "--config", s, "--out", out.to_str().unwrap(), "--arms", "RoboFFT", "--iterations", iterations]));
+    let (grown, fresh) = (dir.path().join("grown"), dir.path().join("fresh"));
+    let first = study_at(&grown, "2");
+    assert!(first.contains("1 to run (0 kept)") && !first.contains("continuing"), "{first}");
+    let run = grown.join("runs/robofft-s0");
+    let before = metrics_without_times(&run);
+    let longer = study_at(&grown, "3");
+    assert!(longer.contains("continuing") && longer.contains("from its checkpoint at iteration 2 to 3") && longer.contains("1 to run (0 kept)"), "{longer}");
+    assert!(!longer.contains("set aside"), "{longer}");
+    study_at(&fresh, "3");
+    let (grown_metrics, fresh_metrics) = (metrics_without_times(&run), metrics_without_times(&fresh.join("runs/robofft-s0")));
+    assert_eq!(&grown_metrics[..before.len()], &before[..], "the first two iterations are the run's own, not rerun");
+    assert_eq!(grown_metrics, fresh_metrics, "2 iterations continued to 3 are the 3-iteration run");
+    assert_eq!(std::fs::read_to_string(run.join("config.toml")).unwrap(), std::fs::read_to_string(fresh.join("runs/robofft-s0/config.toml")).unwrap());
+    let kept = study_at(&grown, "3");
+    assert!(kept.contains("0 to run (1 kept)"), "{kept}");
+
+    // A cosine decay over rl.iterations: lengthening the run changes its first iterations' learning rates.
+    write_two_arm_study(&study, "continue", "[0]", 3, 1, "");
+    std::fs::write(
+        &study,
+        std::fs::read_to_string(&study).unwrap().replace("\"rl.ppo.micro_batch_size=16\"", "\"rl.ppo.micro_batch_size=16\", \"rl.optim.lr_min_ratio=0.1\""),
+    )
+    .unwrap();
+    let decayed = dir.path().join("decayed");
+    study_at(&decayed, "1");
+    let again = study_at(&decayed, "2");
+    assert!(!again.contains("continuing") && again.contains("[study] set aside: "), "{again}");
+}
+
 #[test]
 fn study_runs_arms_by_seeds_keeps_finished_runs_and_names_bad_study_files() {
     let dir = tempfile::tempdir().unwrap();
