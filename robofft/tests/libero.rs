@@ -93,6 +93,9 @@ fn observations_state_and_actions_follow_openpi_conventions() {
 fn success_is_detected_when_the_goal_holds_and_episodes_are_recorded() {
     let mut cfg = config(Suite::Object, 1, 1);
     cfg.record_frames = true;
+    // Frames are counted, not looked at: llvmpipe renders them 3× faster without shadows, reflections and MSAA
+    // (BENCHMARKS "LIBERO: env steps/s"); the observation test keeps the default render.
+    cfg.fast_render = true;
     cfg.step_limit = StepLimit::Custom(40);
     let mut env = LiberoEnv::new(cfg).unwrap();
     let obs = env.reset(0, 0).unwrap();
@@ -264,34 +267,37 @@ fn ok(out: &std::process::Output) -> String {
     String::from_utf8_lossy(&out.stdout).into_owned()
 }
 
+/// The arguments of the LIBERO evaluation that two tests read (tiny π0, libero_object tasks 2 and 5, 2 trials each
+/// on 2 workers, 5 steps, one video per task), without the checkpoint and output paths.
+const EVAL_ARGS: &str = "--suite libero_object --tasks 2,5 --trials 2 --workers 2 --max-steps 5 --video 1 --denoise-steps 2 --fast-render";
+
+/// That evaluation on the local worker pool, run once for the two tests that read it (the protocol test's checks,
+/// the Ray test's reference results; the other waits): its checkpoint, output directory and stdout, under cargo's
+/// temp dir for integration tests, remade by each process of this binary.
+fn local_eval() -> (&'static std::path::Path, &'static std::path::Path, &'static str) {
+    static RUN: std::sync::OnceLock<(std::path::PathBuf, std::path::PathBuf, String)> = std::sync::OnceLock::new();
+    let (ck, out, stdout) = RUN.get_or_init(|| {
+        let root = std::path::Path::new(env!("CARGO_TARGET_TMPDIR")).join("libero_eval_local");
+        // This test's own directory from an earlier process.
+        let _ = std::fs::remove_dir_all(&root);
+        std::fs::create_dir_all(&root).unwrap();
+        let (ck, out) = (root.join("tiny"), root.join("eval"));
+        ok(&robofft(&["init", "--out", ck.to_str().unwrap()]));
+        let stdout = ok(&robofft(&eval_args(&ck, &out)));
+        (ck, out, stdout)
+    });
+    (ck.as_path(), out.as_path(), stdout.as_str())
+}
+
+fn eval_args<'a>(ck: &'a std::path::Path, out: &'a std::path::Path) -> Vec<&'a str> {
+    let mut args = vec!["eval", "--checkpoint", ck.to_str().unwrap(), "--out", out.to_str().unwrap()];
+    args.extend(EVAL_ARGS.split(' '));
+    args
+}
+
 #[test]
 fn robofft_eval_writes_the_openpi_protocol_results() {
-    let dir = tempfile::tempdir().unwrap();
-    let ck = dir.path().join("tiny");
-    ok(&robofft(&["init", "--out", ck.to_str().unwrap()]));
-    let out = dir.path().join("eval");
-    let stdout = ok(&robofft(&[
-        "eval",
-        "--checkpoint",
-        ck.to_str().unwrap(),
-        "--suite",
-        "libero_object",
-        "--tasks",
-        "2,5",
-        "--trials",
-        "2",
-        "--workers",
-        "2",
-        "--max-steps",
-        "5",
-        "--video",
-        "1",
-        "--denoise-steps",
-        "2",
-        "--fast-render",
-        "--out",
-        out.to_str().unwrap(),
-    ]));
+    let (ck, out, stdout) = local_eval();
     assert!(stdout.contains("| all |"), "{stdout}");
     let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("eval_info.json")).unwrap()).unwrap();
     let p = &info["protocol"];
@@ -422,7 +428,8 @@ fn delta_actions_follow_openpi_pi0_libero_on_real_libero() {
     let policy = LoadedPolicy::from_dir(&ck, &Device::Cpu).unwrap();
     assert_eq!(policy.io.delta_action_mask, vec![true, true, true, true, true, true, false]);
 
-    let mut env = LiberoEnv::new(config(Suite::Spatial, 1, 1)).unwrap();
+    // The state is what is checked: the fast render (as the success test).
+    let mut env = LiberoEnv::new(LiberoConfig { fast_render: true, ..config(Suite::Spatial, 1, 1) }).unwrap();
     let obs = env.reset(0, 0).unwrap();
     let s = obs.state.clone();
     // What LIBERO should receive: a small move along +x, gripper open.
@@ -699,19 +706,10 @@ fn ray_actors_on_two_nodes_match_the_local_pool_survive_faults_and_leave_nothing
 
 fn ray_actors_on_two_nodes(cluster: &LocalRay) {
     let dir = tempfile::tempdir().unwrap();
-    let ck = dir.path().join("tiny");
-    ok(&robofft(&["init", "--out", ck.to_str().unwrap()]));
 
-    // 1. An evaluation: the same per-task results as the local pool, same seeds.
-    let eval = |out: &std::path::Path, ray: bool| {
-        let mut args = vec!["eval", "--checkpoint", ck.to_str().unwrap(), "--suite", "libero_object", "--tasks", "2,5", "--trials", "2", "--workers", "2"];
-        args.extend(["--max-steps", "6", "--denoise-steps", "2", "--fast-render", "--out", out.to_str().unwrap()]);
-        if ray {
-            args.extend(["--ray-address", &cluster.address, "--ray-host", "loopback", "--ray-resources", r#"{"sim": 1}"#]);
-        }
-        let o = robofft(&args);
-        ok(&o);
-        // A file the command just wrote in the test's temp directory.
+    // 1. An evaluation: the same per-task results as the local pool (the protocol test's run), same seeds.
+    let per_task_of = |out: &std::path::Path, stderr: String| {
+        // A file a command of this test binary wrote in its temp directory.
         #[allow(clippy::disallowed_methods)]
         let info: serde_json::Value = serde_json::from_slice(&std::fs::read(out.join("eval_info.json")).unwrap()).unwrap();
         let per_task: Vec<serde_json::Value> = info["per_task"]
@@ -723,10 +721,17 @@ fn ray_actors_on_two_nodes(cluster: &LocalRay) {
                 serde_json::json!([t["task_id"], m["init_states"], m["episode_lengths"], m["successes"], m["sum_rewards"], t["pc_success"]])
             })
             .collect();
-        (per_task, String::from_utf8_lossy(&o.stderr).into_owned())
+        (per_task, stderr)
     };
-    let (local, _) = eval(&dir.path().join("eval-local"), false);
-    let (remote, stderr) = eval(&dir.path().join("eval-ray"), true);
+    let eval = |out: &std::path::Path| {
+        let mut args = eval_args(local_eval().0, out);
+        args.extend(["--ray-address", &cluster.address, "--ray-host", "loopback", "--ray-resources", r#"{"sim": 1}"#]);
+        let o = robofft(&args);
+        ok(&o);
+        per_task_of(out, String::from_utf8_lossy(&o.stderr).into_owned())
+    };
+    let (local, _) = per_task_of(local_eval().1, String::new());
+    let (remote, stderr) = eval(&dir.path().join("eval-ray"));
     assert_eq!(local, remote, "Ray actors give the local pool's per-task results");
     let places: Vec<&str> = stderr.lines().filter(|l| l.starts_with("[env] ray: Ray actor ")).collect();
     let joined = format!("[env] ray: joined the Ray cluster at {} (2 nodes alive)", cluster.address);
