@@ -119,12 +119,18 @@ impl GradAccumulator {
     }
 }
 
+/// Whether [`scheduled_lr`] depends on `total` (a cosine decay after the warmup), so that a run lengthened part-way
+/// would have taken its earlier steps at other rates.
+pub fn decays_over_total(warmup: usize, total: usize, min_ratio: f64) -> bool {
+    min_ratio < 1.0 && total > warmup
+}
+
 /// Linear warmup over `warmup` steps, then constant (`min_ratio` = 1) or cosine decay to `min_ratio`·lr at `total`.
 pub fn scheduled_lr(base: f64, step: usize, warmup: usize, total: usize, min_ratio: f64) -> f64 {
     if warmup > 0 && step < warmup {
         return base * (step + 1) as f64 / warmup as f64;
     }
-    if min_ratio >= 1.0 || total <= warmup {
+    if !decays_over_total(warmup, total, min_ratio) {
         return base;
     }
     let p = ((step - warmup) as f64 / (total - warmup) as f64).min(1.0);

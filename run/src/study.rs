@@ -268,9 +268,8 @@ fn plan_run(dir: &Path, expected: &str, iterations: usize, finished: bool) -> Pl
     // presets resolve differently now, is no match).
     let Ok(lengthened) = crate::run_config::RunConfig::load(&config, &schedule_overrides(iterations)) else { return Plan::Fresh };
     let (Ok(own), Ok(resolved)) = (crate::run_config::RunConfig::load(&config, &[]), lengthened.to_resolved_toml()) else { return Plan::Fresh };
-    let schedule_free = lengthened.rl.optim.lr_min_ratio >= 1.0 || lengthened.rl.iterations <= lengthened.rl.optim.lr_warmup_iters;
-    let flat_before = own.rl.optim.lr_min_ratio >= 1.0 || own.rl.iterations <= own.rl.optim.lr_warmup_iters;
-    if resolved != expected || own.rl.iterations > iterations || !(stored == expected || (schedule_free && flat_before)) {
+    let decays = |c: &crate::run_config::RunConfig| robofft_rl::optim::decays_over_total(c.rl.optim.lr_warmup_iters, c.rl.iterations, c.rl.optim.lr_min_ratio);
+    if resolved != expected || own.rl.iterations > iterations || !(stored == expected || !(decays(&lengthened) || decays(&own))) {
         return Plan::Fresh;
     }
     match (crate::run_dir::RunDir { root: dir.to_path_buf() }).last_checkpoint() {
