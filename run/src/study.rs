@@ -108,6 +108,8 @@ struct Point {
 
 struct RunResult {
     points: Vec<Point>,
+    /// The training rollouts' success (`env/success_once`) per iteration, in order; empty where not reported.
+    rollout_success: Vec<f64>,
     update_s: f64,
     rollout_s: f64,
     /// Means over the run of the update's statistics (absent where the algorithm does not report them):
@@ -167,7 +169,7 @@ fn read_run(dir: &Path, iterations: usize) -> Result<Option<RunResult>> {
     let path = dir.join("metrics.jsonl");
     let Ok(text) = robofft_model::fsio::read_text(&path, 1 << 30) else { return Ok(None) };
     let (mut points, mut train_s, mut upd, mut roll, mut n) = (Vec::new(), 0.0f64, 0.0f64, 0.0f64, 0.0f64);
-    let (mut clip, mut kl, mut kl_ref) = (Vec::new(), Vec::new(), Vec::new());
+    let (mut clip, mut kl, mut kl_ref, mut rollout_success) = (Vec::new(), Vec::new(), Vec::new(), Vec::new());
     let mut last_it = 0;
     for (i, line) in text.lines().enumerate().filter(|(_, l)| !l.trim().is_empty()) {
         let r: serde_json::Value = serde_json::from_str(line).with_context(|| format!("{}: line {}", path.display(), i + 1))?;
@@ -177,6 +179,7 @@ fn read_run(dir: &Path, iterations: usize) -> Result<Option<RunResult>> {
             train_s += u + ro;
             (upd, roll, n) = (upd + u, roll + ro, n + 1.0);
         }
+        rollout_success.extend(f(key::ENV_SUCCESS));
         clip.extend(f(key::CLIP_FRACTION));
         kl.extend(f(key::APPROX_KL));
         if 4 * it > 3 * iterations {
@@ -193,6 +196,7 @@ fn read_run(dir: &Path, iterations: usize) -> Result<Option<RunResult>> {
     let mean = |v: &[f64]| (!v.is_empty()).then(|| mean_sd(v).0);
     Ok(Some(RunResult {
         points,
+        rollout_success,
         update_s: upd / n.max(1.0),
         rollout_s: roll / n.max(1.0),
         clip_fraction: mean(&clip),
@@ -322,6 +326,12 @@ pub fn run(args: StudyArgs) -> Result<()> {
     if arms.is_empty() {
         bail!("--arms {:?} matches no arm of {}", args.arms, args.config.display());
     }
+    // A study run for some of its arms is titled as such, so its table and figure are not read as the whole study.
+    let title = if arms.len() == file.arm.len() {
+        file.study.title.clone()
+    } else {
+        format!("{} (arms: {})", file.study.title, arms.iter().map(|a| a.name.as_str()).collect::<Vec<_>>().join(", "))
+    };
     let stem = args.config.file_stem().and_then(|s| s.to_str()).unwrap_or("study").to_string();
     let out = args.out.clone().unwrap_or_else(|| PathBuf::from("results").join(&stem));
     // A report directory (its table, its figure, `runs/`): refused unless robofft wrote it or it is new, so a
@@ -363,7 +373,7 @@ pub fn run(args: StudyArgs) -> Result<()> {
     let total = arms.len() * st.seeds.len();
     println!(
         "[study] {}: {} arms × {} seeds, {} to run ({} kept), {jobs} at a time on {threads} thread(s) each → {}",
-        st.title,
+        title,
         arms.len(),
         st.seeds.len(),
         todo.len(),
@@ -466,12 +476,12 @@ pub fn run(args: StudyArgs) -> Result<()> {
         }
         results.push((a.name.clone(), runs));
     }
-    let table = render_table(st, &results, &args.config);
+    let table = render_table(st, &title, &results, &args.config);
     // The results first: whatever happens to the directory now, the table has been seen.
     println!("{table}");
     robofft_model::fsio::write_atomic(&out.join("study.md"), table.as_bytes())?;
     let plot = out.join("curves.png");
-    draw_curves(&plot, &st.title, &results).map_err(|e| anyhow::anyhow!("{}: {e}", plot.display()))?;
+    draw_curves(&plot, &title, &results).map_err(|e| anyhow::anyhow!("{}: {e}", plot.display()))?;
     robofft_model::owned::write_marker(&out, robofft_model::owned::Kind::Report)?;
     println!("[study] wrote {} and {} ({:.0} s)", out.join("study.md").display(), plot.display(), t0.elapsed().as_secs_f64());
     Ok(())
@@ -497,16 +507,32 @@ fn mean_sd(v: &[f64]) -> (f64, f64) {
     (m, var.sqrt())
 }
 
+/// How many of a run's last held-out evaluations the table also averages: a single 50-episode evaluation
+/// scatters by ±7 points at 50 % (binomial), so the final one alone can over- or under-read a run; three of them
+/// (150 episodes) halve that while still describing the end of the run.
+const LATE_EVALUATIONS: usize = 3;
+/// Iterations at each end of a run over which the training rollouts' success is averaged (8 episodes an
+/// iteration in the Robomimic studies: one iteration alone says little).
+const ROLLOUT_WINDOW: usize = 5;
+
+/// A run's mean held-out success over its last `LATE_EVALUATIONS` evaluations after the start (fewer where the
+/// run has fewer; the start itself only when it is the run's one evaluation).
+fn late_success(run: &RunResult) -> f64 {
+    let after: Vec<f64> = run.points.iter().filter(|p| p.iteration > 0).map(|p| p.success).collect();
+    let pool = if after.is_empty() { run.points.iter().map(|p| p.success).collect() } else { after };
+    mean_sd(&pool[pool.len().saturating_sub(LATE_EVALUATIONS)..]).0
+}
+
 /// The success of every run of an arm at `iteration` (the runs share the evaluation schedule).
 fn at(runs: &[RunResult], iteration: usize) -> Vec<f64> {
     runs.iter().filter_map(|r| r.points.iter().find(|p| p.iteration == iteration).map(|p| p.success)).collect()
 }
 
-fn render_table(st: &Section, results: &[(String, Vec<RunResult>)], file: &Path) -> String {
+fn render_table(st: &Section, title: &str, results: &[(String, Vec<RunResult>)], file: &Path) -> String {
     let pct = |(m, s): (f64, f64)| if m.is_finite() { format!("{:.1} ± {:.1}", 100.0 * m, 100.0 * s) } else { "–".into() };
     let mut t = format!(
         "### {}\n\n`{}` — {} seeds per arm ({:?}), {} iterations from `{}`, held-out success (each policy's deterministic sampler: the ODE for a flow policy, DPPO's DDPM evaluation for a diffusion one) on {} episodes every {} iterations (mean ± sd over seeds, %); seconds are training time (rollout + update, evaluations excluded) per run, each run on its own core(s).\n\n",
-        st.title,
+        title,
         command_line(file),
         st.seeds.len(),
         st.seeds,
@@ -516,18 +542,29 @@ fn render_table(st: &Section, results: &[(String, Vec<RunResult>)], file: &Path)
         st.eval_every
     );
     t += &format!(
-        "| arm | start | it {} | final (it {}) | finals per seed | env steps | train s | update s/it | rollout s/it |\n|---|---|---|---|---|---|---|---|---|\n",
-        st.early_iteration, st.iterations
+        "| arm | start | it {} | final (it {}) | finals per seed | last {LATE_EVALUATIONS} evaluations | rollout success it 1–{w} → last {w} | env steps | train s | update s/it | rollout s/it |\n|---|---|---|---|---|---|---|---|---|---|---|\n",
+        st.early_iteration,
+        st.iterations,
+        w = ROLLOUT_WINDOW
     );
     for (name, runs) in results {
         let finals = at(runs, st.iterations);
         let last = |f: &dyn Fn(&RunResult) -> f64| mean_sd(&runs.iter().map(f).collect::<Vec<_>>()).0;
+        let rollouts = |pick: fn(&[f64]) -> &[f64]| {
+            let v: Vec<f64> = runs.iter().map(|r| pick(&r.rollout_success)).filter(|w| !w.is_empty()).map(|w| mean_sd(w).0).collect();
+            (v.len() == runs.len()).then(|| 100.0 * mean_sd(&v).0)
+        };
+        let rollout_cell = match (rollouts(|v| &v[..v.len().min(ROLLOUT_WINDOW)]), rollouts(|v| &v[v.len().saturating_sub(ROLLOUT_WINDOW)..])) {
+            (Some(a), Some(b)) => format!("{a:.0} % → {b:.0} %"),
+            _ => "–".into(),
+        };
         t += &format!(
-            "| {name} | {} | {} | {} | {} | {:.0} | {:.0} | {:.2} | {:.2} |\n",
+            "| {name} | {} | {} | {} | {} | {} | {rollout_cell} | {:.0} | {:.0} | {:.2} | {:.2} |\n",
             pct(mean_sd(&at(runs, 0))),
             pct(mean_sd(&at(runs, st.early_iteration))),
             pct(mean_sd(&finals)),
             finals.iter().map(|f| format!("{:.1}", 100.0 * f)).collect::<Vec<_>>().join(" / "),
+            pct(mean_sd(&runs.iter().map(late_success).collect::<Vec<_>>())),
             last(&|r| r.points.last().map_or(0.0, |p| p.env_steps)),
             last(&|r| r.points.last().map_or(0.0, |p| p.train_s)),
             last(&|r| r.update_s),
@@ -635,11 +672,50 @@ fn draw_curves(path: &Path, title: &str, results: &[(String, Vec<RunResult>)]) -
 
 #[cfg(test)]
 mod tests {
+    use super::*;
+
+    fn run(evals: &[(usize, f64)], rollouts: &[f64]) -> RunResult {
+        let points =
+            evals.iter().map(|&(iteration, success)| Point { iteration, env_steps: 100.0 * iteration as f64, train_s: iteration as f64, success }).collect();
+        RunResult { points, rollout_success: rollouts.to_vec(), update_s: 1.0, rollout_s: 2.0, clip_fraction: None, approx_kl: None, kl_ref_late: None }
+    }
+
+    #[test]
+    fn the_table_averages_each_runs_last_evaluations_and_its_rollouts_at_both_ends() {
+        // Hand-computed: seed a's last three evaluations (it 10, 15, 20) 0.5, 0.7, 0.6 → 0.6; seed b's 0.7, 0.8,
+        // 0.9 → 0.8; mean 70.0, sd √((0.1² + 0.1²)/1) = 14.1. Rollouts, first five → last five of 12 iterations:
+        // a 0.2 → 0.6, b 0.4 → 0.8: 30 % → 70 %.
+        let a = run(&[(0, 0.4), (5, 0.9), (10, 0.5), (15, 0.7), (20, 0.6)], &[0.2, 0.2, 0.2, 0.2, 0.2, 0.9, 0.9, 0.6, 0.6, 0.6, 0.6, 0.6]);
+        let b = run(&[(0, 0.4), (5, 0.1), (10, 0.7), (15, 0.8), (20, 0.9)], &[0.4, 0.4, 0.4, 0.4, 0.4, 0.0, 0.0, 0.8, 0.8, 0.8, 0.8, 0.8]);
+        assert!((late_success(&a) - 0.6).abs() < 1e-12 && (late_success(&b) - 0.8).abs() < 1e-12);
+        // A run with fewer evaluations averages those after the start; with only the start, the start.
+        assert!((late_success(&run(&[(0, 0.4), (5, 0.5)], &[])) - 0.5).abs() < 1e-12);
+        assert!((late_success(&run(&[(0, 0.4)], &[])) - 0.4).abs() < 1e-12);
+        let st = Section {
+            title: "t".into(),
+            base: "b.toml".into(),
+            seeds: vec![0, 1],
+            iterations: 20,
+            eval_every: 5,
+            eval_episodes: 50,
+            early_iteration: 5,
+            jobs: 1,
+            set: vec![],
+        };
+        let table = render_table(&st, "t (arms: X)", &[("X".into(), vec![a, b])], Path::new("s.toml"));
+        assert!(table.starts_with("### t (arms: X)"), "{table}");
+        let row = table.lines().find(|l| l.starts_with("| X | 40.0")).unwrap_or_else(|| panic!("{table}"));
+        assert!(row.contains("| 70.0 ± 14.1 | 30 % → 70 % |"), "{row}");
+        // Without rollout statistics (an algorithm that reports none) the cell says so instead of a number.
+        let table = render_table(&st, "t", &[("X".into(), vec![run(&[(0, 0.4), (20, 0.5)], &[])])], Path::new("s.toml"));
+        assert!(table.lines().any(|l| l.starts_with("| X |") && l.contains("| 50.0 ± 0.0 | – |")), "{table}");
+    }
+
     #[test]
     fn run_directory_names_spell_the_greek_letters_out() {
-        assert_eq!(super::slug("α 1"), "alpha_1");
-        assert_eq!(super::slug("KL β 0.5"), "kl_beta_0_5");
-        assert_eq!(super::slug("independent (t, ε) for θ_old"), "independent_t_eps_for_theta_old");
-        assert_ne!(super::slug("α 1"), super::slug("β 1"), "arms that differ only in a Greek letter get different directories");
+        assert_eq!(slug("α 1"), "alpha_1");
+        assert_eq!(slug("KL β 0.5"), "kl_beta_0_5");
+        assert_eq!(slug("independent (t, ε) for θ_old"), "independent_t_eps_for_theta_old");
+        assert_ne!(slug("α 1"), slug("β 1"), "arms that differ only in a Greek letter get different directories");
     }
 }
