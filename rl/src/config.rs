@@ -515,7 +515,8 @@ pub struct OptimConfig {
     pub adam_eps: f64,
     /// Decoupled weight decay.
     pub weight_decay: f64,
-    /// Global gradient-norm clip (actor and critic separately).
+    /// Global gradient-norm clip (actor and critic separately); 0 clips nothing (DPPO's and ReinFlow's Robomimic
+    /// configs set no `max_grad_norm`, and their trainers then skip the clip).
     pub max_grad_norm: f64,
     /// Linear warm-up iterations of both learning rates.
     pub lr_warmup_iters: usize,
@@ -790,6 +791,10 @@ impl RlConfig {
             warmup_iters: 2,
         };
         (c.optim.actor_lr, c.optim.value_lr, c.optim.weight_decay) = (2e-6, 1e-3, 0.0);
+        // The optimiser of the code bases these runs are built on: torch's AdamW at its default betas (0.9, 0.999)
+        // for actor and critic, and no gradient clipping (DPPO's and ReinFlow's trainers clip only when a config
+        // sets max_grad_norm, which none of their Robomimic configs does) — not the VLA presets' β₂ 0.95 and clip 1.
+        (c.optim.adam_beta1, c.optim.adam_beta2, c.optim.max_grad_norm) = (0.9, 0.999, 0.0);
         c
     }
 
@@ -997,7 +1002,7 @@ impl RlConfig {
         check("optim.adam_beta2", &o.adam_beta2, unit_open(o.adam_beta2), "[0, 1)");
         check("optim.adam_eps", &o.adam_eps, pos(o.adam_eps), "> 0");
         check("optim.weight_decay", &o.weight_decay, nonneg(o.weight_decay), "≥ 0");
-        check("optim.max_grad_norm", &o.max_grad_norm, pos(o.max_grad_norm), "> 0");
+        check("optim.max_grad_norm", &o.max_grad_norm, nonneg(o.max_grad_norm), "≥ 0; 0: no clip");
         check("optim.lr_min_ratio", &o.lr_min_ratio, (0.0..=1.0).contains(&o.lr_min_ratio), "[0, 1]");
         check("optim.max_nonfinite_updates", &o.max_nonfinite_updates, o.max_nonfinite_updates >= 1, "≥ 1");
         bad.extend(reuse_problem);

@@ -76,6 +76,12 @@ fn adamw_clipping_and_schedule() -> R<()> {
     for _ in 0..2 {
         acc.add(&vars, &(x.as_tensor().sqr()?.sum_all()? * 0.5)?.backward()?)?;
     }
+    // max_norm 0 (the Robomimic presets, as DPPO's and ReinFlow's trainers without max_grad_norm): the norm is
+    // reported, the gradients are left as they are.
+    let mut unclipped = GradAccumulator::new(1);
+    unclipped.add(&vars, &(x.as_tensor().sqr()?.sum_all()? * 0.5)?.backward()?)?;
+    assert!((unclipped.clip_global_norm(0.0)? - 5.0).abs() < 1e-5);
+    assert_eq!(unclipped.grads[0].as_ref().unwrap().to_vec1::<f32>()?, vec![3.0, 4.0]);
     let n = acc.clip_global_norm(1.0)?;
     assert!((n - 10.0).abs() < 1e-5, "2·(3, 4) has norm 10, got {n}");
     let clipped = acc.grads[0].as_ref().unwrap().to_vec1::<f32>()?;

@@ -121,4 +121,9 @@ fn warmup_and_reward_scale_settings_are_checked() {
     let p = RlConfig::robomimic_robofft();
     assert!(p.critic.reward_scale_running && p.critic.warmup_iters == 2, "the Robomimic presets carry DPPO's and ReinFlow's settings");
     assert!(RlConfig::robomimic_dppo().critic.reward_scale_running && RlConfig::robomimic_reinflow().critic.warmup_iters == 2);
+    // And their optimiser: torch AdamW's default betas, no gradient clip, for every Robomimic method.
+    for name in ["robomimic_robofft", "robomimic_fpo", "robomimic_drwr", "robomimic_reinflow", "robomimic_robofft_d", "robomimic_dppo"] {
+        let o = RlConfig::preset(name).unwrap().optim;
+        assert!((o.adam_beta1, o.adam_beta2, o.max_grad_norm) == (0.9, 0.999, 0.0), "{name}: {o:?}");
+    }
 }
