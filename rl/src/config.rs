@@ -522,6 +522,13 @@ pub struct OptimConfig {
     pub lr_warmup_iters: usize,
     /// Cosine decay to this fraction of the lr at the last iteration (1 = constant).
     pub lr_min_ratio: f64,
+    /// 0: after the warm-up one cosine spans the rest of the run. n > 0: DPPO's and ReinFlow's
+    /// `CosineAnnealingWarmupRestarts` instead ([`crate::optim::cyclic_lr`]) — cycles of n iterations, each rising
+    /// linearly from lr_min_ratio·lr to lr over `lr_warmup_iters` and annealing back by a half cosine, the actor's
+    /// counted from the end of the critic warm-up (`rl.critic.warmup_iters`), as their trainers step it. The rates
+    /// then do not depend on the run's length.
+    #[serde(default)]
+    pub lr_cycle_iters: usize,
     /// An optimiser step whose loss or gradient norm is not finite is skipped (and logged); this many in a
     /// row stop the run with an error.
     #[serde(default = "default_max_nonfinite")]
@@ -530,6 +537,26 @@ pub struct OptimConfig {
 
 fn default_max_nonfinite() -> usize {
     3
+}
+
+impl OptimConfig {
+    /// The actor's and the critic's learning rates at (0-based) iteration `iteration` of a run of `total`
+    /// iterations whose first `critic_warmup` train the critic alone.
+    pub fn rates(&self, iteration: usize, total: usize, critic_warmup: usize) -> (f64, f64) {
+        if self.lr_cycle_iters > 0 {
+            let at = |base: f64, step: usize| crate::optim::cyclic_lr(base, step, self.lr_warmup_iters, self.lr_cycle_iters, self.lr_min_ratio);
+            (at(self.actor_lr, iteration.saturating_sub(critic_warmup)), at(self.value_lr, iteration))
+        } else {
+            let at = |base: f64| crate::optim::scheduled_lr(base, iteration, self.lr_warmup_iters, total, self.lr_min_ratio);
+            (at(self.actor_lr), at(self.value_lr))
+        }
+    }
+
+    /// Whether the rates of a run's iterations depend on its length `total` (a cosine decaying over the run), so
+    /// that a run lengthened part-way would have taken its earlier steps at other rates.
+    pub fn depends_on_length(&self, total: usize) -> bool {
+        self.lr_cycle_iters == 0 && crate::optim::decays_over_total(self.lr_warmup_iters, total, self.lr_min_ratio)
+    }
 }
 
 /// The most hidden layers `rl.critic.hidden` may list.
@@ -651,6 +678,7 @@ impl RlConfig {
                 max_grad_norm: 1.0,
                 lr_warmup_iters: 0,
                 lr_min_ratio: 1.0,
+                lr_cycle_iters: 0,
                 max_nonfinite_updates: default_max_nonfinite(),
             },
         }
@@ -819,8 +847,8 @@ impl RlConfig {
     /// ReinFlow as its state config defines it (`cfg/robomimic/finetune/transport/ft_ppo_reflow_mlp.yaml`, the only
     /// state-input ReinFlow config for Robomimic): 4 denoising steps all finetuned, the noise net's σ in
     /// [0.08, 0.14], entropy coefficient 0.01, clip 0.01, 5 epochs, target KL 1e-2, actor lr 4.5e-5, critic lr
-    /// 6.5e-4, batch 10 000, γ 0.999, λ 0.95 — on `robomimic_robofft`'s data collection and critic, so that the two
-    /// methods share everything but the policy update.
+    /// 6.5e-4 in its cosine cycles (warm-up 10 from 2e-5, cycle 100), batch 10 000, γ 0.999, λ 0.95 — on
+    /// `robomimic_robofft`'s data collection and critic, so that the two methods share everything but the policy update.
     pub fn robomimic_reinflow() -> Self {
         let mut c = Self::robomimic_robofft();
         c.algorithm = Algorithm::Reinflow;
@@ -829,6 +857,10 @@ impl RlConfig {
         c.pi_rl = PiRlConfig { entropy_bonus: 0.01, noise_std_range: [0.08, 0.14] };
         (c.ppo.clip_low, c.ppo.clip_high, c.ppo.update_epochs) = (0.01, 0.01, 5);
         (c.optim.actor_lr, c.optim.value_lr) = (4.5e-5, 6.5e-4);
+        // Its schedule: cosine cycles of 100 iterations, 10 of linear warm-up from min_lr 2e-5 (the actor's; the
+        // critic's 3e-4 of 6.5e-4 is a ratio of 0.46 where one ratio for both gives 0.44: 2.9e-4, reached only at the
+        // end of a cycle).
+        (c.optim.lr_warmup_iters, c.optim.lr_cycle_iters, c.optim.lr_min_ratio) = (10, 100, 2e-5 / 4.5e-5);
         c
     }
 
@@ -1006,6 +1038,12 @@ impl RlConfig {
         check("optim.lr_min_ratio", &o.lr_min_ratio, (0.0..=1.0).contains(&o.lr_min_ratio), "[0, 1]");
         check("optim.max_nonfinite_updates", &o.max_nonfinite_updates, o.max_nonfinite_updates >= 1, "≥ 1");
         bad.extend(reuse_problem);
+        if o.lr_cycle_iters > 0 && o.lr_warmup_iters >= o.lr_cycle_iters {
+            bad.push(format!(
+                "rl.optim.lr_warmup_iters = {} must be below rl.optim.lr_cycle_iters = {} (each cycle warms up, then anneals)",
+                o.lr_warmup_iters, o.lr_cycle_iters
+            ));
+        }
         if self.advantage == Advantage::Grpo && (c.reward_scale_running || c.warmup_iters > 0) {
             bad.push(format!(
                 "rl.critic.reward_scale_running = {} / rl.critic.warmup_iters = {} need a critic, and rl.advantage = \"grpo\" trains none: remove them",

@@ -125,6 +125,18 @@ pub fn decays_over_total(warmup: usize, total: usize, min_ratio: f64) -> bool {
     min_ratio < 1.0 && total > warmup
 }
 
+/// DPPO's and ReinFlow's `CosineAnnealingWarmupRestarts` (cycle_mult 1, γ 1), stepped once per iteration: within
+/// each cycle of `cycle` steps the rate rises linearly from min_ratio·base to base over the first `warmup`, then
+/// falls by a half cosine towards min_ratio·base at the cycle's end, and the next cycle starts again at the bottom.
+/// Needs `warmup < cycle` (checked with the config).
+pub fn cyclic_lr(base: f64, step: usize, warmup: usize, cycle: usize, min_ratio: f64) -> f64 {
+    let (lo, s) = (base * min_ratio, step % cycle.max(1));
+    if s < warmup {
+        return lo + (base - lo) * s as f64 / warmup as f64;
+    }
+    lo + (base - lo) * 0.5 * (1.0 + (std::f64::consts::PI * (s - warmup) as f64 / (cycle - warmup).max(1) as f64).cos())
+}
+
 /// Linear warmup over `warmup` steps, then constant (`min_ratio` = 1) or cosine decay to `min_ratio`·lr at `total`.
 pub fn scheduled_lr(base: f64, step: usize, warmup: usize, total: usize, min_ratio: f64) -> f64 {
     if warmup > 0 && step < warmup {

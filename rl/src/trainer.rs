@@ -6,7 +6,7 @@ use crate::algorithm::{objective, CheckedRlConfig, MicroBatch, Models, PolicyLos
 use crate::critic::{value_loss, ValueHead};
 use crate::flow_policy::{Conditioning, FlowPolicy, PolicyArchitecture};
 use crate::gae::{explained_variance, normalize, RunningRewardScale};
-use crate::optim::{scheduled_lr, AdamW, AdamWConfig, GradAccumulator};
+use crate::optim::{AdamW, AdamWConfig, GradAccumulator};
 use crate::pi_rl::NoiseHead;
 use crate::ppo::RatioStats;
 use crate::rollout::{collect, compute_advantages, scale_rewards, ChunkSample, KeepPrefix, Policy};
@@ -401,9 +401,9 @@ impl Trainer {
         let old_model = self.model.with_params(old_params.as_ref().unwrap_or(&self.params))?;
 
         let t1 = Instant::now();
-        let lr = scheduled_lr(cfg.optim.actor_lr, self.iteration, cfg.optim.lr_warmup_iters, cfg.iterations, cfg.optim.lr_min_ratio);
+        let (lr, value_lr) = cfg.optim.rates(self.iteration, cfg.iterations, cfg.critic.warmup_iters);
         self.actor_opt.set_lr(lr);
-        self.critic_opt.set_lr(scheduled_lr(cfg.optim.value_lr, self.iteration, cfg.optim.lr_warmup_iters, cfg.iterations, cfg.optim.lr_min_ratio));
+        self.critic_opt.set_lr(value_lr);
         metrics.insert(key::ACTOR_LR.into(), lr);
         let mut run = Running::default();
         let mut order: Vec<usize> = (0..samples.len()).collect();

@@ -272,7 +272,7 @@ fn plan_run(dir: &Path, expected: &str, iterations: usize, finished: bool) -> Pl
     // presets resolve differently now, is no match).
     let Ok(lengthened) = crate::run_config::RunConfig::load(&config, &schedule_overrides(iterations)) else { return Plan::Fresh };
     let (Ok(own), Ok(resolved)) = (crate::run_config::RunConfig::load(&config, &[]), lengthened.to_resolved_toml()) else { return Plan::Fresh };
-    let decays = |c: &crate::run_config::RunConfig| robofft_rl::optim::decays_over_total(c.rl.optim.lr_warmup_iters, c.rl.iterations, c.rl.optim.lr_min_ratio);
+    let decays = |c: &crate::run_config::RunConfig| c.rl.optim.depends_on_length(c.rl.iterations);
     if resolved != expected || own.rl.iterations > iterations || !(stored == expected || !(decays(&lengthened) || decays(&own))) {
         return Plan::Fresh;
     }

@@ -90,6 +90,19 @@ fn adamw_clipping_and_schedule() -> R<()> {
     assert_eq!(scheduled_lr(1.0, 4, 4, 10, 0.1), 1.0);
     assert!((scheduled_lr(1.0, 10, 4, 10, 0.1) - 0.1).abs() < 1e-12);
     assert_eq!(scheduled_lr(1.0, 7, 0, 10, 1.0), 1.0);
+    // DPPO's / ReinFlow's cosine cycles (their CosineAnnealingWarmupRestarts stepped once per iteration), by hand
+    // for warm-up 10, cycle 100, min 0.4: 0.4 at the start, 0.4 + 0.6·5/10 = 0.7 half-way up, 1 at the top,
+    // 0.4 + 0.6·(1 + cos(π/2))/2 = 0.7 half-way down (step 55), the bottom again at the restart (step 100).
+    use robofft_rl::optim::cyclic_lr;
+    for (step, want) in [(0, 0.4), (5, 0.7), (10, 1.0), (55, 0.7), (100, 0.4), (110, 1.0)] {
+        assert!((cyclic_lr(1.0, step, 10, 100, 0.4) - want).abs() < 1e-12, "step {step}: {}", cyclic_lr(1.0, step, 10, 100, 0.4));
+    }
+    // The ReinFlow preset runs them; the actor's are counted from the end of the critic warm-up (2 iterations),
+    // the critic's from the start; neither depends on the run's length.
+    let o = robofft_rl::RlConfig::robomimic_reinflow().optim;
+    let (a, c) = o.rates(2, 30, 2);
+    assert!((a - 2e-5).abs() < 1e-15 && (c - (6.5e-4 * (2e-5 / 4.5e-5) + (6.5e-4 - 6.5e-4 * (2e-5 / 4.5e-5)) * 0.2)).abs() < 1e-15, "{a} {c}");
+    assert!((o.rates(12, 30, 2).0 - 4.5e-5).abs() < 1e-15 && o.rates(12, 30, 2) == o.rates(12, 300, 2) && !o.depends_on_length(30));
     Ok(())
 }
 

@@ -37,6 +37,10 @@ fn run_config_errors_name_the_problem() {
         (&["--set", "rl.critic.gamma=1.5"], "rl.critic.gamma = 1.5 is out of range ((0, 1])"),
         (&["--set", "rl.critic.gae_lambda=-0.1"], "rl.critic.gae_lambda = -0.1 is out of range ([0, 1])"),
         (&["--set", "rl.optim.max_grad_norm=-1"], "rl.optim.max_grad_norm = -1 is out of range (≥ 0; 0: no clip)"),
+        (
+            &["--set", "rl.optim.lr_cycle_iters=5", "--set", "rl.optim.lr_warmup_iters=5"],
+            "rl.optim.lr_warmup_iters = 5 must be below rl.optim.lr_cycle_iters = 5",
+        ),
         (&["--set", "rl.surrogate.kl_beta=-1"], "rl.surrogate.kl_beta = -1 is out of range (≥ 0)"),
         (&["--set", "rl.optim.weight_decay=-1"], "rl.optim.weight_decay = -1 is out of range (≥ 0)"),
         (&["--set", "rl.critic.value_clip=-1"], "rl.critic.value_clip = -1 is out of range (> 0)"),
