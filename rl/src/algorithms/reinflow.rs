@@ -9,8 +9,9 @@
 //!
 //! Its rollout sampler is `rl.rollout.sampler = "flow_noise"` (learned noise at every step), each sample keeping its
 //! chain and log-prob. Left as robofft does them, and said so: advantages normalised over the iteration's batch
-//! (ReinFlow: per minibatch), the critic's loss and clipping from `[rl.critic]`, the learning rates constant
-//! unless `[rl.optim]` schedules them, σ_max fixed (ReinFlow's `learn_decay` lowers it during training).
+//! (ReinFlow: per minibatch), the critic's loss and clipping from `[rl.critic]`, one `lr_min_ratio` for both
+//! learning-rate cycles (the preset's, `robomimic_reinflow`: its actor's 2e-5 floor exactly, its critic's 3e-4 as
+//! 2.9e-4), σ_max fixed (ReinFlow's `learn_decay` lowers it during training).
 
 use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
 use crate::algorithms::flow_noise::{learned_noise_problems, stack, FlowNoiseSample};
