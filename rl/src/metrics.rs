@@ -25,7 +25,10 @@ pub const CLIP_FRACTION: &str = "train/actor/clip_fraction";
 pub const APPROX_KL: &str = "train/actor/approx_kl";
 /// The surrogate KL(π_θ‖π_ref) (RoboFFT with β > 0).
 pub const KL_REF: &str = "train/actor/kl_ref";
+/// The actor's and the critic's global gradient norms before `rl.optim.max_grad_norm` clips them (mean over the
+/// iteration's optimiser steps).
 pub const GRAD_NORM: &str = "train/actor/grad_norm";
+pub const CRITIC_GRAD_NORM: &str = "train/critic/grad_norm";
 pub const POLICY_LOSS: &str = "train/actor/policy_loss";
 pub const SURROGATE_LOSS: &str = "train/actor/surrogate_loss";
 pub const FM_LOSS: &str = "train/actor/fm_loss";

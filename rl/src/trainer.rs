@@ -469,6 +469,9 @@ impl Trainer {
                 }
                 self.nonfinite_streak = 0;
                 run.add(key::GRAD_NORM, gn);
+                if cfg.uses_critic() {
+                    run.add(key::CRITIC_GRAD_NORM, critic_gn);
+                }
                 if !critic_only {
                     self.actor_opt.apply(&actor_acc.grads)?;
                 }

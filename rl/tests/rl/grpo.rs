@@ -272,7 +272,7 @@ fn grpo_trains_with_the_robofft_surrogate_and_with_flow_sde() -> R<()> {
             );
             assert_eq!(m[key::GRPO_GROUPS], 2.0);
             kept += m[key::GRPO_KEPT_GROUPS];
-            for k in [key::VALUE_LOSS, key::VALUE_CLIP_RATIO, key::EXPLAINED_VARIANCE] {
+            for k in [key::VALUE_LOSS, key::VALUE_CLIP_RATIO, key::EXPLAINED_VARIANCE, key::CRITIC_GRAD_NORM] {
                 assert!(!m.contains_key(k), "{preset}: a critic metric {k} under GRPO");
             }
             if m[key::GRPO_KEPT_GROUPS] > 0.0 {

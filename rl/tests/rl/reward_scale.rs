@@ -75,6 +75,7 @@ fn critic_warmup_leaves_the_actor_and_a_resume_continues_the_reward_scale_exactl
         assert!(m["train/optimizer_steps"] >= 1.0);
         assert_eq!(snapshot(&tr.actor_vars)?, actor0, "the actor took no step in warmup iteration {it}");
         assert_ne!(snapshot(&tr.value_head.mlp.vars)?, critic_before, "the critic trains in warmup iteration {it}");
+        assert!(m["train/critic/grad_norm"] > 0.0 && m["train/actor/grad_norm"] == 0.0, "only the critic has gradients: {m:?}");
         stds.push(m["train/critic/reward_scale_std"]);
         steps += m["env/chunk_samples"];
     }
