@@ -164,7 +164,7 @@ impl DdpmSchedule {
     }
 
     /// The std of step k in a finetuning rollout: the posterior's floored at `floor` at every step, the last
-    /// (k = 0) included (DPPO's `min_sampling_denoising_std`, 0.1 in its Robomimic configs; Transport 0.08).
+    /// (k = 0) included (DPPO's `min_sampling_denoising_std`, 0.1 in all four of its Robomimic state configs).
     pub fn rollout_std(&self, k: usize, floor: f64) -> f64 {
         self.posterior_std(k).max(floor)
     }

@@ -129,7 +129,7 @@ pub enum RolloutSampler {
     /// The learned-noise chain (noise at every step): π_RL's Flow-Noise or ReinFlow's, by `rl.algorithm`.
     FlowNoise,
     /// A diffusion policy's DDPM chain over its own denoising steps, every step's std floored at `min_std` (DPPO's
-    /// `min_sampling_denoising_std`: 0.1; Transport 0.08). `rl.rollout.denoise_steps` does not apply.
+    /// `min_sampling_denoising_std`: 0.1 on all four tasks). `rl.rollout.denoise_steps` does not apply.
     Ddpm { min_std: f64 },
 }
 
