@@ -103,7 +103,7 @@ fn time_method(task: Task, method: Method, reps: usize, device: &Device) -> Resu
     let algorithm = rl.algorithm;
     let (h, a, d) = (task.act_steps(), task.action_dim(), task.obs_dim());
     let (network, diffusion) = if method.diffusion() {
-        let c = DiffusionMlpConfig::dppo(d, h, a, matches!(task, Task::Square | Task::Transport));
+        let c = DiffusionMlpConfig::dppo(task.name(), d, h, a);
         (c.network, Some(c.diffusion))
     } else {
         (FlowMlpConfig::reinflow(d, h, a), None)

@@ -46,6 +46,11 @@ pub struct FlowMlpConfig {
     /// Pre-activation residual blocks (ReinFlow's [1024]×3 is 1).
     pub blocks: usize,
     pub activation: Activation,
+    /// DPPO's `cond_mlp_dims`: an encoder the state passes through before it joins the chunk and the time
+    /// embedding — Linear → activation → … → Linear, no activation after the last (its Square config's
+    /// [512, 64]). Empty, the default (every other DPPO task, ReinFlow's networks): the state enters as it is.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub cond_mlp: Vec<usize>,
 }
 
 /// Tensor names, under `flow_mlp.`.
@@ -54,7 +59,12 @@ pub const ROOT: &str = "flow_mlp";
 impl FlowMlpConfig {
     /// ReinFlow's Robomimic FlowMLP for a task of these widths.
     pub fn reinflow(obs_dim: usize, action_horizon: usize, action_dim: usize) -> Self {
-        Self { obs_dim, action_horizon, action_dim, time_dim: 32, width: 1024, blocks: 1, activation: Activation::Relu }
+        Self { obs_dim, action_horizon, action_dim, time_dim: 32, width: 1024, blocks: 1, activation: Activation::Relu, cond_mlp: vec![] }
+    }
+
+    /// The width of the state as the MLP's input layer reads it (after the encoder, where there is one).
+    pub fn cond_width(&self) -> usize {
+        self.cond_mlp.last().copied().unwrap_or(self.obs_dim)
     }
 
     pub fn chunk(&self) -> usize {
@@ -64,7 +74,13 @@ impl FlowMlpConfig {
     /// (name, in, out) of every linear layer, in forward order.
     pub fn layers(&self) -> Vec<(String, usize, usize)> {
         let (t, w) = (self.time_dim, self.width);
-        let mut l = vec![("time.0".to_string(), t, 2 * t), ("time.1".to_string(), 2 * t, t), ("input".to_string(), self.chunk() + t + self.obs_dim, w)];
+        let mut l = vec![("time.0".to_string(), t, 2 * t), ("time.1".to_string(), 2 * t, t)];
+        let mut from = self.obs_dim;
+        for (i, &to) in self.cond_mlp.iter().enumerate() {
+            l.push((format!("cond.{i}"), from, to));
+            from = to;
+        }
+        l.push(("input".to_string(), self.chunk() + t + self.cond_width(), w));
         for b in 0..self.blocks {
             l.push((format!("block.{b}.l1"), w, w));
             l.push((format!("block.{b}.l2"), w, w));
@@ -74,7 +90,7 @@ impl FlowMlpConfig {
     }
 
     pub fn validate(&self) -> Result<()> {
-        ensure(self.obs_dim > 0 && self.action_horizon > 0 && self.action_dim > 0 && self.width > 0, || {
+        ensure(self.obs_dim > 0 && self.action_horizon > 0 && self.action_dim > 0 && self.width > 0 && !self.cond_mlp.contains(&0), || {
             format!("flow MLP: every size must be ≥ 1, got {self:?}")
         })?;
         ensure(self.time_dim >= 4 && self.time_dim.is_multiple_of(2), || format!("flow MLP: time_dim = {} must be even and ≥ 4", self.time_dim))?;

@@ -241,6 +241,7 @@ fn write_arena_bc_diffusion() {
         width: 128,
         blocks: 1,
         activation: Activation::Mish,
+        cond_mlp: vec![],
     };
     let bundle = BundleConfig {
         kind: DIFFUSION_BUNDLE_TYPE.into(),

@@ -187,12 +187,13 @@ fn info_flow_mlp(dir: &std::path::Path) -> Result<()> {
     println!("checkpoint      {}", dir.display());
     let origin = if b.config.diffusion.is_some() { "DPPO's DiffusionMLP, ε-prediction" } else { "ReinFlow's FlowMLP" };
     println!(
-        "model           {} ({origin}): residual {:?} MLP, width {}, {} block(s), time embedding {}",
+        "model           {} ({origin}): residual {:?} MLP, width {}, {} block(s), time embedding {}{}",
         b.config.family_name(),
         a.activation,
         a.width,
         a.blocks,
-        a.time_dim
+        a.time_dim,
+        if a.cond_mlp.is_empty() { String::new() } else { format!(", state encoder {:?} → {:?}", a.obs_dim, a.cond_mlp) }
     );
     if let Some(d) = &b.config.diffusion {
         let frozen = params.tensors().keys().any(|n| n.starts_with(robofft_model::flow_mlp::BASE_PREFIX));

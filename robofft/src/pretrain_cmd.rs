@@ -219,8 +219,7 @@ fn run_robomimic(a: PretrainArgs) -> Result<()> {
     let (arch, diffusion) = match a.family {
         Family::Flow => (FlowMlpConfig { width: a.width.unwrap_or(1024), ..FlowMlpConfig::reinflow(task.obs_dim(), h, task.action_dim()) }, None),
         Family::Diffusion => {
-            let wide = matches!(task, Task::Square | Task::Transport);
-            let d = robofft_rl::policies::diffusion_mlp::DiffusionMlpConfig::dppo(task.obs_dim(), h, task.action_dim(), wide);
+            let d = robofft_rl::policies::diffusion_mlp::DiffusionMlpConfig::dppo(task.name(), task.obs_dim(), h, task.action_dim());
             (FlowMlpConfig { width: a.width.unwrap_or(d.network.width), ..d.network }, Some(d.diffusion))
         }
     };

@@ -5,7 +5,7 @@
 //! input [noisy chunk (flattened), time embedding, state], a sinusoidal embedding of the time input with
 //! Linear(td, 2td) → Mish → Linear(2td, td), DPPO's residual MLP with one pre-activation block, Mish. DPPO's
 //! settings are `FlowMlpConfig { time_dim: 16, width: 512, blocks: 1, activation: Mish }` (Square and Transport
-//! 32 / 1024); its time input is the integer denoising index k as a float, its output ε.
+//! 32 / 1024, Square with its state encoder `cond_mlp` [512, 64]); its time input is the integer denoising index k as a float, its output ε.
 //!
 //! Finetuning trains the network for the last K denoising steps (k < K, DPPO's `actor_ft`) while the earlier
 //! steps (k ≥ K) run a frozen copy of the pretrained network (`actor`, the bundle's `base.` tensors, added by
@@ -45,11 +45,15 @@ pub struct DiffusionMlpConfig {
 }
 
 impl DiffusionMlpConfig {
-    /// DPPO's Robomimic state policy for a task of these widths (Lift and Can: time_dim 16, [512]×3; `wide`:
-    /// Square and Transport, 32 / [1024]×3).
-    pub fn dppo(obs_dim: usize, action_horizon: usize, action_dim: usize, wide: bool) -> Self {
+    /// DPPO's Robomimic state policy of `task` ("lift", "can", "square", "transport") at these widths, as its
+    /// `cfg/robomimic/finetune/<task>/ft_ppo_diffusion_mlp.yaml` has it: Lift and Can time_dim 16, [512]×3; Square
+    /// and Transport 32, [1024]×3; Square's state first through its `cond_mlp_dims` [512, 64].
+    pub fn dppo(task: &str, obs_dim: usize, action_horizon: usize, action_dim: usize) -> Self {
+        let wide = matches!(task, "square" | "transport");
         let (time_dim, width) = if wide { (32, 1024) } else { (16, 512) };
-        let network = FlowMlpConfig { obs_dim, action_horizon, action_dim, time_dim, width, blocks: 1, activation: super::flow_mlp::Activation::Mish };
+        let cond_mlp = if task == "square" { vec![512, 64] } else { vec![] };
+        let network =
+            FlowMlpConfig { obs_dim, action_horizon, action_dim, time_dim, width, blocks: 1, activation: super::flow_mlp::Activation::Mish, cond_mlp };
         Self { network, diffusion: DiffusionConfig::dppo() }
     }
 

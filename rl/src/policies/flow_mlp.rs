@@ -5,6 +5,7 @@
 //! Its velocity is one residual MLP of [noisy chunk (flattened), time embedding, state]:
 //! - time embedding: sinusoidal features of the flow time (32: sin, cos of t·f_i, f_i = 10000^(−i/(16−1))), then
 //!   Linear(32, 64) → Mish → Linear(64, 32);
+//! - (DPPO's Square only: the state through its `cond_mlp` encoder, Linear → Mish → Linear, first;)
 //! - DPPO's `ResidualMLP` over dims [in, w, …, w, out]: Linear(in, w), then pre-activation blocks
 //!   x + L2(act(L1(act(x)))), then Linear(w, out) (no activation after the first Linear or before the last; only
 //!   the first, second and last dims count, and [1024]×3 is ONE block: 4 linear layers in all).
@@ -71,6 +72,8 @@ pub(crate) fn stack_state_rows(rows: &[&Conditioning]) -> Result<Conditioning> {
 pub struct FlowMlpPolicy {
     pub cfg: FlowMlpConfig,
     time: [Linear; 2],
+    /// DPPO's state encoder (`cond_mlp`), empty where the config has none.
+    cond: Vec<Linear>,
     input: Linear,
     blocks: Vec<[Linear; 2]>,
     output: Linear,
@@ -89,10 +92,11 @@ impl FlowMlpPolicy {
         let mut lin = cfg.layers().into_iter().map(|(name, i, o)| root.linear(&name, i, o, true)).collect::<candle_core::Result<Vec<_>>>()?.into_iter();
         let mut next = || lin.next().expect("one layer per name");
         let time = [next(), next()];
+        let cond = cfg.cond_mlp.iter().map(|_| next()).collect();
         let input = next();
         let blocks = (0..cfg.blocks).map(|_| [next(), next()]).collect();
         let output = next();
-        Ok(Self { cfg: cfg.clone(), time, input, blocks, output, device: device.clone() })
+        Ok(Self { cfg: cfg.clone(), time, cond, input, blocks, output, device: device.clone() })
     }
 
     /// ReinFlow's time embedding of its own flow times `t_rf`, [B, time_dim].
@@ -107,7 +111,14 @@ impl FlowMlpPolicy {
     pub fn network(&self, state: &Tensor, x: &Tensor, t_rf: &[f32]) -> Result<(Tensor, Tensor)> {
         let bs = x.dim(0)?;
         let temb = self.time_embedding(t_rf)?;
-        let feat = Tensor::cat(&[&x.reshape((bs, self.cfg.chunk()))?, &temb, state], 1)?;
+        let mut state = state.clone();
+        for (i, l) in self.cond.iter().enumerate() {
+            state = l.forward(&state)?;
+            if i + 1 < self.cond.len() {
+                state = activate(self.cfg.activation, &state)?;
+            }
+        }
+        let feat = Tensor::cat(&[&x.reshape((bs, self.cfg.chunk()))?, &temb, &state], 1)?;
         let mut z = self.input.forward(&feat)?;
         for [l1, l2] in &self.blocks {
             let act = self.cfg.activation;

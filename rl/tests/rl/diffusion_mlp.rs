@@ -8,7 +8,12 @@ use robofft_rl::policies::diffusion_mlp::{DdpmNoise, DiffusionMlpConfig, Diffusi
 use robofft_rl::policies::flow_mlp::{Activation, FlowMlpConfig};
 
 fn tiny(t: usize, k: usize) -> DiffusionMlpConfig {
-    let network = FlowMlpConfig { obs_dim: 5, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 1, activation: Activation::Mish };
+    tiny_with(t, k, vec![])
+}
+
+/// `tiny` with DPPO's Square-style state encoder of these widths.
+fn tiny_with(t: usize, k: usize, cond_mlp: Vec<usize>) -> DiffusionMlpConfig {
+    let network = FlowMlpConfig { obs_dim: 5, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 1, activation: Activation::Mish, cond_mlp };
     DiffusionMlpConfig { network, diffusion: DiffusionConfig { denoising_steps: t, ft_denoising_steps: k, log_snr_sigma_min: 0.05, eval_ddim_steps: None } }
 }
 
@@ -50,10 +55,16 @@ fn states(b: usize, seed: u64) -> R<Tensor> {
 /// d(Σ w ⊙ DSM error)/dθ by backprop against central differences (ε = 1e-2 in f32; tolerance 2 % of the larger
 /// magnitude floored at 0.1, the flow MLP test's: f32 rounding of a loss of order 10 over a step of 1e-2), three
 /// elements of every weight and bias: both time-embedding layers, the input layer, the residual block, the
-/// read-out. Rows at different denoising indices, so the per-row forward coefficients are in the graph.
+/// read-out — and, with DPPO's Square state encoder (`cond_mlp`, here [7, 4]), its two layers too. Rows at different
+/// denoising indices, so the per-row forward coefficients are in the graph.
 #[test]
 fn dsm_error_gradient_matches_finite_differences() -> R<()> {
-    let cfg = tiny(6, 6);
+    dsm_gradient_check(vec![], 2 + 1 + 2 + 1)?;
+    dsm_gradient_check(vec![7, 4], 2 + 2 + 1 + 2 + 1)
+}
+
+fn dsm_gradient_check(cond_mlp: Vec<usize>, layers: usize) -> R<()> {
+    let cfg = tiny_with(6, 6, cond_mlp);
     let mut params = cfg.network.random_params(5, &dev())?;
     let vars = params.make_trainable(|_| true)?;
     let s = states(4, 4)?;
@@ -66,7 +77,7 @@ fn dsm_error_gradient_matches_finite_differences() -> R<()> {
         Ok(m.dsm_error(&s, &actions, &[0, 2, 3, 5], &eps)?.broadcast_mul(&w)?.sum_all()?)
     };
     let checked = check_gradients(&vars, &params, &loss, 1e-2, 2e-2, 1e-1)?;
-    assert_eq!(checked, 3 * 2 * (2 + 1 + 2 + 1), "every layer's weight and bias checked");
+    assert_eq!(checked, 3 * 2 * layers, "every layer's weight and bias checked");
     Ok(())
 }
 
@@ -75,7 +86,8 @@ fn dsm_error_gradient_matches_finite_differences() -> R<()> {
 /// frozen tensors made `Var`s.
 #[test]
 fn the_frozen_early_steps_receive_no_gradient() -> R<()> {
-    let cfg = tiny(4, 2);
+    // With Square's state encoder, so that its layers are among the tensors checked on both sides.
+    let cfg = tiny_with(4, 2, vec![7, 4]);
     let mut params = with_base(&cfg.network.random_params(1, &dev())?, &cfg.network.random_params(2, &dev())?);
     let vars = params.make_trainable(|_| true)?;
     let (base_vars, ft_vars): (Vec<_>, Vec<_>) = vars.into_iter().partition(|(n, _)| n.starts_with(BASE_PREFIX));
@@ -182,9 +194,14 @@ fn bad_settings_name_the_key() -> R<()> {
     assert!(m.dsm_error(&s, &x, &[4], &x).err().unwrap().to_string().contains("below denoising_steps = 4"));
     assert!(m.transition_log_prob(&s, &x, &x, 3, 0.1).is_err());
     // DPPO's Lift network: 16-wide time features, [512]×3 residual (one block), Mish; input 28 + 16 + 19.
-    let c = DiffusionMlpConfig::dppo(19, 4, 7, false);
-    let total: usize = c.network.random_params(0, &dev())?.tensors().values().map(|t| t.elem_count()).sum();
-    assert_eq!(total, (16 * 32 + 32 + 32 * 16 + 16) + (63 * 512 + 512) + 2 * (512 * 512 + 512) + (512 * 28 + 28));
+    let count = |c: &DiffusionMlpConfig| -> R<usize> { Ok(c.network.random_params(0, &dev())?.tensors().values().map(|t| t.elem_count()).sum()) };
+    assert_eq!(count(&DiffusionMlpConfig::dppo("lift", 19, 4, 7))?, (16 * 32 + 32 + 32 * 16 + 16) + (63 * 512 + 512) + 2 * (512 * 512 + 512) + (512 * 28 + 28));
+    // Square's: 32-wide time features, [1024]×3, the state through Linear(23, 512) → Mish → Linear(512, 64), so the
+    // input layer reads 28 + 32 + 64; Transport's has no encoder (input 112 + 32 + 59).
+    let square = DiffusionMlpConfig::dppo("square", 23, 4, 7);
+    let wide_common = (32 * 64 + 64 + 64 * 32 + 32) + 2 * (1024 * 1024 + 1024);
+    assert_eq!(count(&square)?, wide_common + (23 * 512 + 512 + 512 * 64 + 64) + (124 * 1024 + 1024) + (1024 * 28 + 28));
+    assert_eq!(count(&DiffusionMlpConfig::dppo("transport", 59, 8, 14))?, wide_common + (203 * 1024 + 1024) + (1024 * 112 + 112));
     Ok(())
 }
 

@@ -21,7 +21,7 @@ fn state_obs(b: usize, d: usize, seed: u64) -> R<Observation> {
 /// block and the read-out. Mish everywhere (smooth; ReLU's kink would make differences meaningless at 0).
 #[test]
 fn flow_mlp_gradient_matches_finite_differences() -> R<()> {
-    let cfg = FlowMlpConfig { obs_dim: 5, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 2, activation: Activation::Mish };
+    let cfg = FlowMlpConfig { obs_dim: 5, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 2, activation: Activation::Mish, cond_mlp: vec![] };
     let mut params = cfg.random_params(5, &dev())?;
     let vars = params.make_trainable(|_| true)?;
     let o = state_obs(3, 5, 4)?;
@@ -73,7 +73,7 @@ fn reinflows_lift_network_has_its_size_and_time_features() -> R<()> {
 /// [−1, 1]. Tolerance 1e-6: the same f32 ops in another order.
 #[test]
 fn the_flow_is_reinflows_under_t_to_one_minus_t_and_samples_stay_in_range() -> R<()> {
-    let cfg = FlowMlpConfig { obs_dim: 4, action_horizon: 2, action_dim: 3, time_dim: 8, width: 12, blocks: 1, activation: Activation::Relu };
+    let cfg = FlowMlpConfig { obs_dim: 4, action_horizon: 2, action_dim: 3, time_dim: 8, width: 12, blocks: 1, activation: Activation::Relu, cond_mlp: vec![] };
     let params = cfg.random_params(1, &dev())?;
     let m = FlowMlpPolicy::new(&cfg, &params, &dev())?;
     let o = state_obs(2, 4, 2)?;
@@ -113,7 +113,7 @@ fn the_flow_is_reinflows_under_t_to_one_minus_t_and_samples_stay_in_range() -> R
 #[test]
 fn reinflows_chain_and_log_prob_follow_its_definition() -> R<()> {
     use robofft_rl::pi_rl::{gaussian_log_prob, reinflow_log_prob, reinflow_rollout, NoiseHead};
-    let cfg = FlowMlpConfig { obs_dim: 4, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 1, activation: Activation::Relu };
+    let cfg = FlowMlpConfig { obs_dim: 4, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 1, activation: Activation::Relu, cond_mlp: vec![] };
     let m = FlowMlpPolicy::new(&cfg, &cfg.random_params(7, &dev())?, &dev())?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(8);
     let head = NoiseHead::reinflow(m.feature_width(), 3, 2, [0.08, 0.14], &mut rng, &dev())?;
