@@ -24,11 +24,11 @@ use robofft_model::Observation;
 use robofft_rl::algorithm::{objective, MicroBatch, Models};
 use robofft_rl::algorithms::dppo::DppoSample;
 use robofft_rl::algorithms::flow_noise::FlowNoiseSample;
-use robofft_rl::config::{Algorithm, RlConfig};
+use robofft_rl::config::{Algorithm, RlConfig, RolloutSampler, SdeForm};
 use robofft_rl::critic::{value_loss, ValueHead};
 use robofft_rl::flow_policy::PolicyArchitecture;
 use robofft_rl::optim::{AdamW, AdamWConfig, GradAccumulator};
-use robofft_rl::pi_rl::reinflow_rollout;
+use robofft_rl::pi_rl::{reinflow_rollout, ChainStd};
 use robofft_rl::policies::diffusion_mlp::DiffusionMlpConfig;
 use robofft_rl::rollout::{executed_mask, SampleRecord};
 
@@ -148,7 +148,7 @@ fn time_method(task: Task, method: Method, reps: usize, device: &Device) -> Resu
         let noise = gaussian(&mut rng, &[n, h, a], device)?;
         let (actions, records) = match (&head, method) {
             (Some(hd), _) => {
-                let s = reinflow_rollout(&*theta, hd, &cache, &obs.state, &noise, rl.rollout.denoise_steps, &mask, &mut rng)?;
+                let s = reinflow_rollout(&*theta, ChainStd::Learned(hd), &cache, &obs.state, &noise, rl.rollout.denoise_steps, &mask, &mut rng)?;
                 (s.actions.clone(), FlowNoiseSample::records(&s)?)
             }
             (None, Method::Dppo) => {
@@ -158,8 +158,18 @@ fn time_method(task: Task, method: Method, reps: usize, device: &Device) -> Resu
             }
             // Detached: a rollout's chunks reach the update as data, never with the sampling chain's graph.
             (None, _) => {
-                let sampler = if method.diffusion() { Sampler::Ddpm { min_std: 0.1 } } else { Sampler::Sde { steps: rl.rollout.denoise_steps, eta: 0.25 } };
-                (theta.sample(&cache, &obs.state, &noise, sampler, &mut rng)?.detach(), vec![SampleRecord::default(); n])
+                let k = rl.rollout.denoise_steps;
+                let actions = match rl.rollout.sampler {
+                    RolloutSampler::Sde { eta, form: SdeForm::ReinflowChain } => {
+                        reinflow_rollout(&*theta, ChainStd::Fixed(eta), &cache, &obs.state, &noise, k, &mask, &mut rng)?.actions
+                    }
+                    RolloutSampler::Sde { eta, form: SdeForm::EulerMaruyama } => {
+                        theta.sample(&cache, &obs.state, &noise, Sampler::Sde { steps: k, eta }, &mut rng)?
+                    }
+                    _ if method.diffusion() => theta.sample(&cache, &obs.state, &noise, Sampler::Ddpm { min_std: 0.1 }, &mut rng)?,
+                    _ => theta.sample(&cache, &obs.state, &noise, Sampler::Ode { steps: k }, &mut rng)?,
+                };
+                (actions.detach(), vec![SampleRecord::default(); n])
             }
         };
         let advantages = gaussian(&mut rng, &[n], device)?;

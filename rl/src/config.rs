@@ -122,8 +122,12 @@ impl UpdateConfig {
 pub enum RolloutSampler {
     /// Deterministic Euler (exploration only through the initial noise).
     Ode,
-    /// The paper's Euler–Maruyama sampler with constant η.
-    Sde { eta: f64 },
+    /// The paper's SDE sampler with constant η, in one of two forms (`form`, default its Eq. 3).
+    Sde {
+        eta: f64,
+        #[serde(default, skip_serializing_if = "SdeForm::is_default")]
+        form: SdeForm,
+    },
     /// π_RL's Flow-SDE sampler (one SDE step at a random index, noise level a).
     FlowSde { noise_level: f64 },
     /// The learned-noise chain (noise at every step): π_RL's Flow-Noise or ReinFlow's, by `rl.algorithm`.
@@ -131,6 +135,26 @@ pub enum RolloutSampler {
     /// A diffusion policy's DDPM chain over its own denoising steps, every step's std floored at `min_std` (DPPO's
     /// `min_sampling_denoising_std`: 0.1 on all four tasks). `rl.rollout.denoise_steps` does not apply.
     Ddpm { min_std: f64 },
+}
+
+/// How the SDE sampler's η enters each of the K Euler steps.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum SdeForm {
+    /// The paper's Eq. 3, Euler–Maruyama: x ← x − δ·v + η·√δ·ε, nothing clamped.
+    #[default]
+    EulerMaruyama,
+    /// How the paper's Robomimic runs implement it (RoboFFT-F is built on ReinFlow's code, "η = 0.25, implemented
+    /// by min_std = max_std = 0.25"): ReinFlow's sampling chain with its noise net's σ fixed at η — every
+    /// intermediate mean clamped to ±1, x ← mean + η·clip(ε, ±3), the last state clamped to ±1. Its per-step std
+    /// is η itself, not η·√δ: √K times Eq. 3's (3.16× at K = 10).
+    ReinflowChain,
+}
+
+impl SdeForm {
+    fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
 }
 
 impl RolloutSampler {
@@ -780,7 +804,9 @@ impl RlConfig {
     }
 
     /// RoboFFT-F on Robomimic's state tasks, the paper's settings (its Robomimic table, L945–975): 10 denoising
-    /// steps in rollouts and evaluations, the exploration SDE with a fixed η = 0.25, clip 0.02, α_ratio 2, N_mc 1,
+    /// steps in rollouts and evaluations, the exploration SDE with a fixed η = 0.25 in the form its runs use
+    /// ("implemented by min_std = max_std = 0.25" on ReinFlow's code: `SdeForm::ReinflowChain`, a per-step std of
+    /// η, where Eq. 3's η·√δ would give 0.079), clip 0.02, α_ratio 2, N_mc 1,
     /// the surrogate's flow times on the inference grid, log-ratio per action dimension, no KL, γ 0.999,
     /// λ 0.95, 10 epochs, target KL 1e-2, actor lr 2e-6 and critic lr 1e-3, batch 10 000, every weight trained.
     /// Chunks of 4 executed actions (DPPO's act_steps; Transport: set replan_steps = 8 and α_ratio = 1). The
@@ -794,7 +820,13 @@ impl RlConfig {
         let mut c = Self::robofft_vla();
         c.iterations = 20;
         c.train_scope = TrainScope::Full;
-        c.rollout = RolloutConfig { num_envs: 8, episodes_per_env: 1, sampler: RolloutSampler::Sde { eta: 0.25 }, denoise_steps: 10, replan_steps: 4 };
+        c.rollout = RolloutConfig {
+            num_envs: 8,
+            episodes_per_env: 1,
+            sampler: RolloutSampler::Sde { eta: 0.25, form: SdeForm::ReinflowChain },
+            denoise_steps: 10,
+            replan_steps: 4,
+        };
         c.surrogate.n_mc = 1;
         c.surrogate.alpha_ratio = 2.0;
         c.surrogate.kl_beta = 0.0;
@@ -970,7 +1002,9 @@ impl RlConfig {
         check("rollout.denoise_steps", &r.denoise_steps, (1..=1000).contains(&r.denoise_steps), "1 to 1000");
         check("rollout.replan_steps", &r.replan_steps, r.replan_steps >= 1, "≥ 1, at most the model's action horizon");
         match r.sampler {
-            RolloutSampler::Sde { eta } => check("rollout.sampler.sde.eta", &eta, nonneg(eta), "≥ 0"),
+            RolloutSampler::Sde { eta, form: SdeForm::EulerMaruyama } => check("rollout.sampler.sde.eta", &eta, nonneg(eta), "≥ 0"),
+            // ReinFlow's chain draws from N(mean, η²) at every step: η is a standard deviation, so it must be > 0.
+            RolloutSampler::Sde { eta, form: SdeForm::ReinflowChain } => check("rollout.sampler.sde.eta", &eta, pos(eta), "> 0 with form = \"reinflow_chain\""),
             RolloutSampler::FlowSde { noise_level } => check("rollout.sampler.flow_sde.noise_level", &noise_level, pos(noise_level), "> 0"),
             RolloutSampler::Ddpm { min_std } => check("rollout.sampler.ddpm.min_std", &min_std, pos(min_std), "> 0"),
             RolloutSampler::Ode | RolloutSampler::FlowNoise => {}

@@ -218,14 +218,24 @@ fn masked_mean(x: &Tensor, mask: &Tensor, n: f64) -> Result<Tensor> {
     Ok((masked_sum(x, mask)? / n)?)
 }
 
+/// Where ReinFlow's chain takes each step's σ from.
+#[derive(Clone, Copy)]
+pub enum ChainStd<'a> {
+    /// ReinFlow's noise net (its `NoisyFlowMLP`).
+    Learned(&'a NoiseHead),
+    /// One σ for every step and element: the noise net's range collapsed to a point (min_std = max_std), as
+    /// RoboFFT-F's Robomimic runs use the chain (`SdeForm::ReinflowChain`).
+    Fixed(f64),
+}
+
 /// ReinFlow's rollout chain (`PPOFlow.get_actions`): x₀ ~ N(0, I); at every one of the K Euler steps the mean
-/// clamp(x_k − δ·v(x_k, t_k), ±1), the noise net's σ, a draw clipped at ±3σ, the last state clamped to ±1. Its
-/// log-prob: log N(x₀; 0, I) plus every transition's, evaluated on the clamped values (no correction, as
+/// clamp(x_k − δ·v(x_k, t_k), ±1), the step's σ (`std`), a draw clipped at ±3σ, the last state clamped to ±1.
+/// Its log-prob: log N(x₀; 0, I) plus every transition's, evaluated on the clamped values (no correction, as
 /// ReinFlow), averaged over the K + 1 terms and the counted elements (ReinFlow normalises by the denoising
 /// horizon and the action dims).
 pub fn reinflow_rollout(
     model: &dyn FlowPolicy,
-    head: &NoiseHead,
+    std: ChainStd,
     cache: &Conditioning,
     state: &Tensor,
     noise: &Tensor,
@@ -244,7 +254,10 @@ pub fn reinflow_rollout(
     for (k, &t) in grid.iter().take(steps).enumerate() {
         let out = model.velocity(cache, state, &x, &vec![t as f32; b])?;
         let mean = (&x - (&out.velocity * delta)?)?.clamp(-REINFLOW_ACTION_CLIP, REINFLOW_ACTION_CLIP)?;
-        let std = head.std(&out.action_hidden)?;
+        let std = match std {
+            ChainStd::Learned(head) => head.std(&out.action_hidden)?,
+            ChainStd::Fixed(s) => Tensor::full(s as f32, x.dims(), x.device())?,
+        };
         let eps = gaussian(rng, x.dims(), x.device())?.clamp(-REINFLOW_RANDN_CLIP, REINFLOW_RANDN_CLIP)?;
         let mut next = (&mean + (eps * &std)?)?;
         if k + 1 == steps {

@@ -6,12 +6,12 @@
 //! keep nothing.
 
 use crate::algorithm::PolicyObjective;
-use crate::config::{RolloutConfig, RolloutSampler};
+use crate::config::{RolloutConfig, RolloutSampler, SdeForm};
 use crate::critic::ValueHead;
 use crate::flow_policy::{Conditioning, FlowPolicy};
 use crate::gae::{chunk_advantage, ChunkStep};
 use crate::inputs::ModelInput;
-use crate::pi_rl::{flow_sde_rollout, NoiseHead};
+use crate::pi_rl::{flow_sde_rollout, reinflow_rollout, ChainStd, NoiseHead};
 use crate::surrogate::element_weights;
 use anyhow::{bail, ensure, Context, Result};
 use candle_core::{Device, Tensor};
@@ -114,14 +114,17 @@ pub struct SampledChunks {
 }
 
 /// The configured sampler for the objectives that keep nothing per sample (RoboFFT, FPO, DRWR): ODE, the
-/// paper's SDE, or π_RL's Flow-SDE chain as exploration (its log-prob unused). Flow-Noise's sampler needs the
+/// paper's SDE (its Eq. 3, or ReinFlow's chain with a fixed σ as its Robomimic runs implement it), or π_RL's Flow-SDE chain as exploration (its log-prob unused). Flow-Noise's sampler needs the
 /// Flow-Noise objective's noise head and records.
 pub fn plain_chunks(cfg: &RolloutConfig, call: &ChunkCall, rng: &mut StdRng) -> Result<Tensor> {
     let m = call.policy.model;
     let k = cfg.denoise_steps;
     Ok(match cfg.sampler {
         RolloutSampler::Ode => m.sample(call.cache, call.state, call.noise, Sampler::Ode { steps: k }, rng)?,
-        RolloutSampler::Sde { eta } => m.sample(call.cache, call.state, call.noise, Sampler::Sde { steps: k, eta }, rng)?,
+        RolloutSampler::Sde { eta, form: SdeForm::EulerMaruyama } => m.sample(call.cache, call.state, call.noise, Sampler::Sde { steps: k, eta }, rng)?,
+        RolloutSampler::Sde { eta, form: SdeForm::ReinflowChain } => {
+            reinflow_rollout(m, ChainStd::Fixed(eta), call.cache, call.state, call.noise, k, call.mask, rng)?.actions
+        }
         RolloutSampler::FlowSde { noise_level } => flow_sde_rollout(m, call.cache, call.state, call.noise, k, noise_level, call.mask, rng)?.actions,
         RolloutSampler::FlowNoise => bail!("rl.rollout.sampler = \"flow_noise\" goes with the flow_noise algorithm only"),
         RolloutSampler::Ddpm { min_std } => m.sample(call.cache, call.state, call.noise, Sampler::Ddpm { min_std }, rng)?,

@@ -331,7 +331,12 @@ mod tests {
     fn an_enum_value_replaces_the_presets_whole() {
         // The preset's sampler is `flow_sde = {noise_level = 0.5}`: merging into it would leave two variants.
         let cfg = RunConfig::parse(ARENA, &["rl.rollout.sampler={sde={eta=0.5}}".into()]).unwrap();
-        assert_eq!(cfg.rl.rollout.sampler, RolloutSampler::Sde { eta: 0.5 });
+        assert_eq!(cfg.rl.rollout.sampler, RolloutSampler::Sde { eta: 0.5, form: Default::default() });
+        // The SDE's form is its own key; left out, it is the paper's Eq. 3.
+        let cfg = RunConfig::parse(ARENA, &["rl.rollout.sampler={sde={eta=0.25,form=\"reinflow_chain\"}}".into()]).unwrap();
+        assert_eq!(cfg.rl.rollout.sampler, RolloutSampler::Sde { eta: 0.25, form: robofft_rl::config::SdeForm::ReinflowChain });
+        let e = RunConfig::parse(ARENA, &["rl.rollout.sampler={sde={eta=0.25,form=\"ito\"}}".into()]).unwrap_err().to_string();
+        assert!(e.contains("ito") && e.contains("reinflow_chain"), "{e}");
         let cfg = RunConfig::parse(ARENA, &["rl.rollout.sampler=\"ode\"".into()]).unwrap();
         assert_eq!(cfg.rl.rollout.sampler, RolloutSampler::Ode);
     }

@@ -18,7 +18,7 @@ use crate::algorithms::flow_noise::{learned_noise_problems, stack, FlowNoiseSamp
 use crate::config::{RlConfig, RolloutConfig, RolloutSampler};
 use crate::flow_policy::Conditioning;
 use crate::metrics as key;
-use crate::pi_rl::{reinflow_log_prob, reinflow_rollout, NoiseHead};
+use crate::pi_rl::{reinflow_log_prob, reinflow_rollout, ChainStd, NoiseHead};
 use crate::ppo::{clipped_objective, ClipConfig};
 use crate::rollout::{executed_mask, ChunkCall, SampledChunks};
 use anyhow::{ensure, Context, Result};
@@ -58,7 +58,7 @@ impl PolicyObjective for ReinFlow {
     fn sample_chunks(&self, cfg: &RolloutConfig, call: &ChunkCall, rng: &mut StdRng) -> Result<SampledChunks> {
         ensure!(cfg.sampler == RolloutSampler::FlowNoise, "the reinflow algorithm needs the flow_noise rollout sampler");
         let head = call.policy.noise_head.context("the reinflow sampler needs its noise net")?;
-        let s = reinflow_rollout(call.policy.model, head, call.cache, call.state, call.noise, cfg.denoise_steps, call.mask, rng)?;
+        let s = reinflow_rollout(call.policy.model, ChainStd::Learned(head), call.cache, call.state, call.noise, cfg.denoise_steps, call.mask, rng)?;
         Ok(SampledChunks { records: FlowNoiseSample::records(&s)?, actions: s.actions })
     }
 

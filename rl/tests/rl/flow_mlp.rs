@@ -112,7 +112,7 @@ fn the_flow_is_reinflows_under_t_to_one_minus_t_and_samples_stay_in_range() -> R
 /// terms and the elements. Tolerance 1e-5: f32 sums in another order. Its gradient reaches the noise net.
 #[test]
 fn reinflows_chain_and_log_prob_follow_its_definition() -> R<()> {
-    use robofft_rl::pi_rl::{gaussian_log_prob, reinflow_log_prob, reinflow_rollout, NoiseHead};
+    use robofft_rl::pi_rl::{gaussian_log_prob, reinflow_log_prob, reinflow_rollout, ChainStd, NoiseHead};
     let cfg = FlowMlpConfig { obs_dim: 4, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 1, activation: Activation::Relu, cond_mlp: vec![] };
     let m = FlowMlpPolicy::new(&cfg, &cfg.random_params(7, &dev())?, &dev())?;
     let mut rng = rand::rngs::StdRng::seed_from_u64(8);
@@ -121,7 +121,7 @@ fn reinflows_chain_and_log_prob_follow_its_definition() -> R<()> {
     let c = m.condition(&o)?;
     let noise = gaussian(&mut rng, &[2, 3, 2], &dev())?;
     let mask = Tensor::ones((3, 2), DType::F32, &dev())?;
-    let s = reinflow_rollout(&m, &head, &c, &o.state, &noise, 4, &mask, &mut rng)?;
+    let s = reinflow_rollout(&m, ChainStd::Learned(&head), &c, &o.state, &noise, 4, &mask, &mut rng)?;
     assert_eq!(s.chain.len(), 5);
     let last = s.actions.flatten_all()?.to_vec1::<f32>()?;
     assert!(last.iter().all(|x| x.abs() <= 1.0), "{last:?}");
@@ -163,5 +163,56 @@ fn reinflows_chain_and_log_prob_follow_its_definition() -> R<()> {
     let (lp2, _) = reinflow_log_prob(&m2, &head, &m2.condition(&o)?, &o.state, &s.chain, &mask)?;
     let g = lp2.sum_all()?.backward()?;
     assert!(head.mlp.vars.iter().all(|(_, v)| g.get(v).is_some()) && vars.iter().all(|(_, v)| g.get(v).is_some()), "every weight gets a gradient");
+    Ok(())
+}
+
+/// RoboFFT-F's SDE as its Robomimic runs implement it (`SdeForm::ReinflowChain`: ReinFlow's chain with
+/// min_std = max_std = η), replayed by hand from the same generator: every step's mean clamp(x − δ·v, ±1) plus
+/// η·clip(ε, ±3) (η itself, not Eq. 3's η·√δ), and the last state clamped to ±1. Exact to 1e-6 (the same f32
+/// operations). Against Eq. 3 from the same draws, the chain's first step moves 1/√δ = 2 times as far from the
+/// deterministic mean (4 steps) wherever no clamp acts. The preset uses this form with η 0.25, as the paper's table.
+#[test]
+fn the_sdes_reinflow_chain_form_is_reinflows_chain_with_a_fixed_sigma() -> R<()> {
+    use robofft_rl::config::{RlConfig, RolloutSampler, SdeForm};
+    use robofft_rl::pi_rl::{reinflow_rollout, ChainStd};
+    let cfg = FlowMlpConfig { obs_dim: 4, action_horizon: 3, action_dim: 2, time_dim: 8, width: 16, blocks: 1, activation: Activation::Relu, cond_mlp: vec![] };
+    let m = FlowMlpPolicy::new(&cfg, &cfg.random_params(11, &dev())?, &dev())?;
+    let o = state_obs(3, 4, 12)?;
+    let c = m.condition(&o)?;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(13);
+    let noise = gaussian(&mut rng, &[3, 3, 2], &dev())?;
+    let mask = Tensor::ones((3, 2), DType::F32, &dev())?;
+    let (eta, steps) = (0.25, 4);
+    let mut replay = rng.clone();
+    let s = reinflow_rollout(&m, ChainStd::Fixed(eta), &c, &o.state, &noise, steps, &mask, &mut rng)?;
+    let mut x = noise.clone();
+    let mut first_step = None;
+    for k in 0..steps {
+        let t = 1.0 - k as f32 / steps as f32;
+        let v = m.velocity(&c, &o.state, &x, &[t; 3])?.velocity;
+        let mean = (&x - (&v * 0.25)?)?.clamp(-1.0, 1.0)?;
+        let eps = gaussian(&mut replay, x.dims(), x.device())?.clamp(-3.0, 3.0)?;
+        x = (&mean + (&eps * eta)?)?;
+        if k + 1 == steps {
+            x = x.clamp(-1.0, 1.0)?;
+        }
+        if k == 0 {
+            first_step = Some((mean, eps));
+        }
+        let (got, want) = (s.chain[k + 1].flatten_all()?.to_vec1::<f32>()?, x.flatten_all()?.to_vec1::<f32>()?);
+        assert!(got.iter().zip(&want).all(|(a, b)| (a - b).abs() < 1e-6), "step {k}: {got:?} vs {want:?}");
+    }
+    assert_eq!(s.actions.flatten_all()?.to_vec1::<f32>()?, x.flatten_all()?.to_vec1::<f32>()?);
+    // Eq. 3's step from the same mean and draw would be mean + η·√δ·ε: the chain's deviation is 2× it (δ = 1/4).
+    let (mean, eps) = first_step.unwrap();
+    let dev_chain = (&s.chain[1] - &mean)?.abs()?.sum_all()?.to_scalar::<f32>()?;
+    let dev_eq3 = ((&eps * (eta * 0.5))?.abs()?.sum_all()?).to_scalar::<f32>()?;
+    assert!((dev_chain / dev_eq3 - 2.0).abs() < 1e-4, "chain {dev_chain} vs Eq. 3 {dev_eq3}");
+    // The Robomimic preset samples this way, with the paper's η; a zero σ is refused naming the key.
+    assert_eq!(RlConfig::robomimic_robofft().rollout.sampler, RolloutSampler::Sde { eta: 0.25, form: SdeForm::ReinflowChain });
+    let mut bad = RlConfig::robomimic_robofft();
+    bad.rollout.sampler = RolloutSampler::Sde { eta: 0.0, form: SdeForm::ReinflowChain };
+    let e = bad.checked().unwrap_err().to_string();
+    assert!(e.contains("rl.rollout.sampler.sde.eta = 0") && e.contains("reinflow_chain"), "{e}");
     Ok(())
 }
