@@ -10,8 +10,9 @@
 //!   Transport 10 000), 10 epochs (Transport 5), θ_old's log-likelihoods once per iteration.
 //!
 //! One optimiser step of each is timed side by side (median of `reps`), then projected onto an iteration of the
-//! paper's data (50 envs × n_steps chunk decisions: 300 / 300 / 400 / 400; early stopping by target KL not
-//! counted) and compared with the ratio of multiply-adds.
+//! paper's data (50 envs × n_steps chunk decisions: 300 / 300 / 400 / 400, each `rl.ppo.repeat_samples` times per
+//! epoch — 10 for both flow methods, ReinFlow's trainer; early stopping by target KL not counted) and compared with
+//! the ratio of multiply-adds.
 
 use crate::bench::device_name;
 use anyhow::Result;
@@ -213,7 +214,9 @@ fn time_method(task: Task, method: Method, reps: usize, device: &Device) -> Resu
     times.sort_by(|x, y| x.total_cmp(y));
     let step_s = times[times.len() / 2];
     let samples = decisions_per_iteration(task) as f64;
-    let steps_per_epoch = (samples / batch as f64).ceil();
+    // The epoch's rows: every decision `rl.ppo.repeat_samples` times (ReinFlow's trainer, both flow methods).
+    let rows = robofft_rl::trainer::epoch_rows(decisions_per_iteration(task), rl.ppo.repeat_samples, batch).len() as f64;
+    let steps_per_epoch = (rows / batch as f64).ceil();
     let iteration_s = step_s * steps_per_epoch * rl.ppo.update_epochs as f64;
     // Multiply-adds per iteration: velocity passes (backward ≈ 2 forwards), the noise net's per chain step, and the
     // critic's forward and backward per epoch.
@@ -223,7 +226,7 @@ fn time_method(task: Task, method: Method, reps: usize, device: &Device) -> Resu
         head.as_ref().map_or(0.0, |hd| hd.mlp.vars.iter().filter(|(n, _)| n.ends_with("weight")).map(|(_, w)| w.as_tensor().elem_count() as f64).sum::<f64>());
     let critic: f64 = value.mlp.vars.iter().filter(|(n, _)| n.ends_with("weight")).map(|(_, w)| w.as_tensor().elem_count() as f64).sum();
     let noise_passes = if method == Method::Reinflow { train } else { 0.0 };
-    let macs = samples * (3.0 * train * v + frozen * v + 3.0 * noise_passes * noise + 3.0 * rl.ppo.update_epochs as f64 * critic);
+    let macs = rows * (3.0 * train * v + 3.0 * noise_passes * noise + 3.0 * rl.ppo.update_epochs as f64 * critic) + samples * frozen * v;
     Ok(Timed { step_s, iteration_s, macs })
 }
 

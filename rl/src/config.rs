@@ -447,6 +447,19 @@ pub struct PpoConfig {
     pub micro_batch_size: usize,
     /// Stop the update epochs once a minibatch's approx. KL(π_old‖π_θ) exceeds this; absent = never.
     pub target_kl: Option<f64>,
+    /// Copies of every sample an epoch goes over (ReinFlow's `repeat_samples`, whose trainer the paper's RoboFFT-F
+    /// runs use: 10, "to align with PPODiffusion's batch" of chunks × 10 denoising transitions), so an epoch
+    /// takes ⌈r·samples / minibatch_size⌉ optimiser steps, each copy with the sample's stored draws. 1 = none.
+    #[serde(default = "one", skip_serializing_if = "is_one")]
+    pub repeat_samples: usize,
+}
+
+fn one() -> usize {
+    1
+}
+
+fn is_one(v: &usize) -> bool {
+    *v == 1
 }
 
 /// `[rl.dppo]`: DPPO's PPO over the denoising chain (irom-princeton/dppo `model/diffusion/diffusion_ppo.py`, its
@@ -678,7 +691,16 @@ impl RlConfig {
                 per_dim_norm: true,
                 anchor_weight: 0.0,
             },
-            ppo: PpoConfig { clip_low: 0.05, clip_high: 0.05, beta_neg: 1.0, update_epochs: 4, minibatch_size: 2048, micro_batch_size: 128, target_kl: None },
+            ppo: PpoConfig {
+                clip_low: 0.05,
+                clip_high: 0.05,
+                beta_neg: 1.0,
+                update_epochs: 4,
+                minibatch_size: 2048,
+                micro_batch_size: 128,
+                target_kl: None,
+                repeat_samples: 1,
+            },
             pi_rl: PiRlConfig { entropy_bonus: 0.0, noise_std_range: [0.08, 0.16] },
             drwr: DrwrConfig { temperature: 1.0 },
             dppo: DppoConfig::default(),
@@ -839,6 +861,9 @@ impl RlConfig {
             minibatch_size: 10_000,
             micro_batch_size: 2_500,
             target_kl: Some(1e-2),
+            // The paper's table: "the repeat-samples trick" (ReinFlow's trainer, 10 copies per epoch). At the
+            // paper's 15 000 decisions per iteration an epoch is 15 steps of 10 000, not 2.
+            repeat_samples: 10,
         };
         // DPPO's and ReinFlow's Robomimic configs: reward_scale_running True, n_critic_warmup_itr 2.
         c.critic = CriticConfig {
@@ -917,6 +942,8 @@ impl RlConfig {
             // row, `robofft bench robomimic-update`); gradients accumulate to the 2 500 of the minibatch alike.
             micro_batch_size: 500,
             target_kl: Some(0.05),
+            // DPPO's trainer, which RoboFFT-D is built on, has no repeat (its batches count transitions already).
+            repeat_samples: 1,
         };
         (c.optim.actor_lr, c.optim.value_lr) = (2e-5, 1e-3);
         c
@@ -929,8 +956,16 @@ impl RlConfig {
     pub fn robomimic_dppo() -> Self {
         let mut c = Self::robomimic_robofft_d();
         c.algorithm = Algorithm::Dppo;
-        c.ppo =
-            PpoConfig { clip_low: 0.01, clip_high: 0.01, beta_neg: 1.0, update_epochs: 10, minibatch_size: 750, micro_batch_size: 750, target_kl: Some(1.0) };
+        c.ppo = PpoConfig {
+            clip_low: 0.01,
+            clip_high: 0.01,
+            beta_neg: 1.0,
+            update_epochs: 10,
+            minibatch_size: 750,
+            micro_batch_size: 750,
+            target_kl: Some(1.0),
+            repeat_samples: 1,
+        };
         c.dppo = DppoConfig::default();
         (c.optim.actor_lr, c.optim.value_lr) = (1e-4, 1e-3);
         c
@@ -1036,6 +1071,7 @@ impl RlConfig {
         check("ppo.beta_neg", &p.beta_neg, p.beta_neg > 0.0 && p.beta_neg <= 1.0, "(0, 1]");
         check("ppo.update_epochs", &p.update_epochs, p.update_epochs >= 1, "≥ 1");
         check("ppo.minibatch_size", &p.minibatch_size, p.minibatch_size >= 1, "≥ 1");
+        check("ppo.repeat_samples", &p.repeat_samples, (1..=1000).contains(&p.repeat_samples), "1 to 1000");
         check("ppo.micro_batch_size", &p.micro_batch_size, (1..=p.minibatch_size.max(1)).contains(&p.micro_batch_size), "1 to ppo.minibatch_size");
         if let Some(t) = p.target_kl {
             check("ppo.target_kl", &t, pos(t), "> 0, or absent for none");

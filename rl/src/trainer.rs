@@ -406,9 +406,9 @@ impl Trainer {
         self.critic_opt.set_lr(value_lr);
         metrics.insert(key::ACTOR_LR.into(), lr);
         let mut run = Running::default();
-        let mut order: Vec<usize> = (0..samples.len()).collect();
+        let mut order = epoch_rows(samples.len(), cfg.ppo.repeat_samples, cfg.ppo.minibatch_size);
         let mut stopped_early = 0.0;
-        let planned = cfg.ppo.update_epochs * samples.len().div_ceil(cfg.ppo.minibatch_size.max(1));
+        let planned = cfg.ppo.update_epochs * order.len().div_ceil(cfg.ppo.minibatch_size.max(1));
         let mut done_steps = 0;
         let mut skipped = 0usize;
         // What the objective keeps over this update (RoboFFT: its per-iteration draws and frozen losses).
@@ -573,4 +573,14 @@ impl Trainer {
         };
         Ok((loss, stats, extra))
     }
+}
+
+/// The rows an epoch shuffles and cuts into minibatches: every sample `repeat` times (`rl.ppo.repeat_samples`),
+/// its copies sharing the sample's stored draws and frozen losses. When all the copies fit one minibatch, that
+/// minibatch's gradient is the mean over `repeat` identical copies of each sample — the unrepeated mean — so the
+/// epoch keeps one copy of each: the same step at 1/`repeat` of the compute (an 8-env Robomimic iteration of 600
+/// chunks against the preset's 10 copies and minibatch 10 000).
+pub fn epoch_rows(samples: usize, repeat: usize, minibatch: usize) -> Vec<usize> {
+    let repeat = if samples * repeat <= minibatch { 1 } else { repeat.max(1) };
+    (0..samples * repeat).map(|i| i % samples.max(1)).collect()
 }

@@ -128,3 +128,51 @@ fn warmup_and_reward_scale_settings_are_checked() {
         assert!((o.adam_beta1, o.adam_beta2, o.max_grad_norm) == (0.9, 0.999, 0.0), "{name}: {o:?}");
     }
 }
+
+/// `rl.ppo.repeat_samples` (ReinFlow's repeat-samples trick, 10 in the Robomimic flow presets): an epoch goes over
+/// every sample r times, ⌈r·n / minibatch⌉ optimiser steps, each index r times; where all r·n rows fit one minibatch
+/// the epoch keeps one copy of each (the same mean gradient), and the trainer then takes the unrepeated step bit for
+/// bit. Counts by hand on the state arena's iteration of n chunk samples.
+#[test]
+fn repeated_samples_multiply_an_epochs_steps_and_collapse_inside_one_minibatch() -> R<()> {
+    use robofft_rl::trainer::epoch_rows;
+    let rows = epoch_rows(15_000, 10, 10_000);
+    assert_eq!(rows.len(), 150_000, "the paper's Lift iteration: 15 steps of 10 000 per epoch, not 2");
+    let mut counts = vec![0usize; 15_000];
+    rows.iter().for_each(|&k| counts[k] += 1);
+    assert!(counts.iter().all(|&c| c == 10));
+    assert_eq!(epoch_rows(600, 10, 10_000), (0..600).collect::<Vec<_>>(), "600 × 10 ≤ 10 000: one copy each");
+    assert_eq!(epoch_rows(600, 10, 5_999).len(), 6_000);
+    assert!(
+        robofft_rl::config::RlConfig::robomimic_robofft().ppo.repeat_samples == 10
+            && robofft_rl::config::RlConfig::robomimic_robofft_d().ppo.repeat_samples == 1
+    );
+
+    let (policy, _) = pretrain_state_policy(
+        &mlp_for_state_arena(),
+        &Demonstrator::default(),
+        8,
+        &PretrainConfig { steps: 5, ..PretrainConfig::default() },
+        &dev(),
+        &|_, _| {},
+    )?;
+    let arena = robofft_env::arena_run::arena_for_model(0, 0);
+    let run = |repeat: usize, minibatch: usize| -> R<(f64, f64, Vec<Vec<f32>>)> {
+        let mut rl = RlConfig { iterations: 1, ..RlConfig::arena_robofft() };
+        rl.rollout.num_envs = 2;
+        (rl.ppo.update_epochs, rl.ppo.minibatch_size, rl.ppo.micro_batch_size, rl.ppo.target_kl, rl.ppo.repeat_samples) =
+            (2, minibatch, minibatch.min(64), None, repeat);
+        let mut tr = Trainer::new(rl.checked()?, &policy.cfg, policy.params.clone(), &dev())?;
+        let mut env = robofft_env::arena_run::ArenaRun::new(arena.clone(), 2);
+        let m = tr.iterate(&policy.io, env.vec_env())?;
+        let theta = tr.actor_vars.iter().map(|(_, v)| v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()).collect();
+        Ok((m["env/chunk_samples"], m["train/optimizer_steps"], theta))
+    };
+    let (n, steps, _) = run(3, 16)?;
+    assert_eq!(steps, 2.0 * (3.0 * n / 16.0).ceil(), "{n} samples × 3 copies in minibatches of 16, 2 epochs");
+    let (n1, one_step, plain) = run(1, 4096)?;
+    let (_, collapsed_steps, collapsed) = run(3, 4096)?;
+    assert!(n1 * 3.0 <= 4096.0 && one_step == 2.0 && collapsed_steps == 2.0);
+    assert_eq!(collapsed, plain, "3 copies inside one minibatch: the unrepeated step");
+    Ok(())
+}
