@@ -14,10 +14,35 @@ fn main() {
     };
     let commit = git(&["rev-parse", "HEAD"]).unwrap_or_else(|| "unknown".into());
     println!("cargo:rustc-env=ROBOFFT_GIT_COMMIT={commit}");
-    // A new commit or checkout changes HEAD or a ref; packed refs move on gc.
+    // Whether the binary's sources differ from that commit (a build of uncommitted changes records a commit it is
+    // not): tracked changes under what the binary is built from. `git status` prints nothing for a clean tree.
+    let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace root").to_path_buf();
+    let sources = ["model", "env", "policy", "rl", "libero_bridge", "run", "bench", "robofft", "Cargo.toml", "Cargo.lock"];
+    let mut status = vec!["-C", root.to_str().unwrap_or("."), "status", "--porcelain", "--untracked-files=no", "--"];
+    status.extend(sources);
+    let dirty = match git(&status) {
+        Some(_) => "true",
+        None if commit == "unknown" => "unknown",
+        None => "false",
+    };
+    println!("cargo:rustc-env=ROBOFFT_GIT_DIRTY={dirty}");
+    // A new commit or checkout changes HEAD or a ref; packed refs move on gc; `git add` moves the index; an edit
+    // of a source (cargo scans a directory's files) may make the tree dirty or clean again.
     if let Some(dir) = git(&["rev-parse", "--absolute-git-dir"]) {
-        for p in ["HEAD", "refs/heads", "packed-refs"] {
+        for p in ["HEAD", "refs/heads", "packed-refs", "index"] {
             println!("cargo:rerun-if-changed={dir}/{p}");
+        }
+    }
+    for s in sources {
+        let p = root.join(s);
+        if p.is_dir() {
+            for sub in ["src", "python", "Cargo.toml"] {
+                if p.join(sub).exists() {
+                    println!("cargo:rerun-if-changed={}", p.join(sub).display());
+                }
+            }
+        } else {
+            println!("cargo:rerun-if-changed={}", p.display());
         }
     }
     println!("cargo:rerun-if-changed=build.rs");

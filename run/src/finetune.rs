@@ -235,11 +235,12 @@ pub fn run_in(cfg: RunConfig, rd: RunDir, resume: bool, lock: RunLock, overrides
     }
     crate::log::open(&rd)?;
     crate::say!(
-        "[finetune] {} of {} with robofft {} ({}): {}",
+        "[finetune] {} of {} with robofft {} ({}{}): {}",
         if resume { "resume" } else { "start" },
         rd.root.display(),
         env!("CARGO_PKG_VERSION"),
         env!("ROBOFFT_GIT_COMMIT"),
+        if env!("ROBOFFT_GIT_DIRTY") == "true" { " with uncommitted changes" } else { "" },
         std::env::args().collect::<Vec<_>>().join(" ")
     );
     crate::provenance::append_session(&rd, if resume { "resume" } else { "start" }, overrides, &cfg.run.device, &resolved)?;

@@ -1,6 +1,6 @@
 //! `<run>/provenance.json`: how a run was made, so that it can be made again. One entry per session of the run
-//! — its start and each resume — appended, never rewritten: robofft's version and the git commit it was built
-//! from, the command line, the host, its CPU and GPU, the device the run asked for, the session's start time
+//! — its start and each resume — appended, never rewritten: robofft's version, the git commit it was built
+//! from and whether its sources had uncommitted changes to it, the command line, the host, its CPU and GPU, the device the run asked for, the session's start time
 //! (UTC), the `--set` overrides of that session and the resolved config it ran with. The first session's config
 //! is therefore kept even after resumes with `--set` have rewritten config.toml.
 
@@ -13,7 +13,13 @@ pub const FILE: &str = "provenance.json";
 
 /// robofft's version and the commit it was built from (`unknown` outside a git checkout).
 pub fn build() -> Value {
-    json!({ "version": env!("CARGO_PKG_VERSION"), "git_commit": env!("ROBOFFT_GIT_COMMIT") })
+    // git_dirty: the binary was built from sources with uncommitted changes to that commit ("unknown" outside git).
+    let dirty = match env!("ROBOFFT_GIT_DIRTY") {
+        "true" => json!(true),
+        "false" => json!(false),
+        other => json!(other),
+    };
+    json!({ "version": env!("CARGO_PKG_VERSION"), "git_commit": env!("ROBOFFT_GIT_COMMIT"), "git_dirty": dirty })
 }
 
 /// The CPU's model name and the number of logical CPUs this process may use.

@@ -150,6 +150,7 @@ fn tensorboard_reads_back_metrics_jsonl_across_a_resume_from_an_older_checkpoint
     for x in s {
         let commit = x["robofft"]["git_commit"].as_str().unwrap();
         assert!(commit.len() == 40 && commit.bytes().all(|b| b.is_ascii_hexdigit()), "built from a git checkout: {commit}");
+        assert!(x["robofft"]["git_dirty"].is_boolean(), "whether the build had uncommitted changes: {}", x["robofft"]);
         assert_eq!(x["robofft"]["version"].as_str(), Some(env!("CARGO_PKG_VERSION")));
         assert!(x["command_line"].as_array().unwrap().iter().any(|a| a == "finetune"));
         assert!(x["host"].as_str().is_some_and(|h| !h.is_empty()) && x["cpu"]["logical_cpus"].as_u64().is_some_and(|n| n >= 1));
