@@ -42,20 +42,26 @@ fn the_running_reward_scale_is_dppos_by_hand() {
     assert_eq!(big, vec![vec![10.0, -10.0]]);
 }
 
-/// The trainer on the state-only arena with both settings on: the warmup iterations step the critic and leave
-/// every actor tensor bit-equal (and report no ratio), the next iteration moves the actor; the reward scale's
-/// moments are reported and advance; a trainer restored from the state saved after the warmup takes the same
-/// third iteration bit for bit.
-#[test]
-fn critic_warmup_leaves_the_actor_and_a_resume_continues_the_reward_scale_exactly() -> R<()> {
-    let (policy, _) = pretrain_state_policy(
+/// The state-only arena's MLP flow policy after 5 behaviour-cloning steps: a policy the trainer can step.
+fn briefly_cloned_state_policy() -> R<robofft_rl::builtin::StatePolicy> {
+    Ok(pretrain_state_policy(
         &mlp_for_state_arena(),
         &Demonstrator::default(),
         8,
         &PretrainConfig { steps: 5, ..PretrainConfig::default() },
         &dev(),
         &|_, _| {},
-    )?;
+    )?
+    .0)
+}
+
+/// The trainer on the state-only arena with both settings on: the warmup iterations step the critic and leave
+/// every actor tensor bit-equal (and report no ratio), the next iteration moves the actor; the reward scale's
+/// moments are reported and advance; a trainer restored from the state saved after the warmup takes the same
+/// third iteration bit for bit.
+#[test]
+fn critic_warmup_leaves_the_actor_and_a_resume_continues_the_reward_scale_exactly() -> R<()> {
+    let policy = briefly_cloned_state_policy()?;
     let mut rl = RlConfig { iterations: 3, ..RlConfig::arena_robofft() };
     rl.rollout.num_envs = 4;
     (rl.critic.reward_scale_running, rl.critic.warmup_iters) = (true, 2);
@@ -148,14 +154,7 @@ fn repeated_samples_multiply_an_epochs_steps_and_collapse_inside_one_minibatch()
             && robofft_rl::config::RlConfig::robomimic_robofft_d().ppo.repeat_samples == 1
     );
 
-    let (policy, _) = pretrain_state_policy(
-        &mlp_for_state_arena(),
-        &Demonstrator::default(),
-        8,
-        &PretrainConfig { steps: 5, ..PretrainConfig::default() },
-        &dev(),
-        &|_, _| {},
-    )?;
+    let policy = briefly_cloned_state_policy()?;
     let arena = robofft_env::arena_run::arena_for_model(0, 0);
     let run = |repeat: usize, minibatch: usize| -> R<(f64, f64, Vec<Vec<f32>>)> {
         let mut rl = RlConfig { iterations: 1, ..RlConfig::arena_robofft() };
