@@ -17,9 +17,18 @@ fn main() {
     // Whether the binary's sources differ from that commit (a build of uncommitted changes records a commit it is
     // not): tracked changes under what the binary is built from. `git status` prints nothing for a clean tree.
     let root = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).parent().expect("the workspace root").to_path_buf();
-    let sources = ["model", "env", "policy", "rl", "libero_bridge", "run", "bench", "robofft", "Cargo.toml", "Cargo.lock"];
+    // What the binary is compiled from: each crate's src/ and Cargo.toml, the bridge's Python, the lock file.
+    let crates = ["model", "env", "policy", "rl", "libero_bridge", "run", "bench", "robofft"];
+    let mut sources: Vec<String> = vec!["Cargo.toml".into(), "Cargo.lock".into()];
+    for c in crates {
+        for sub in ["src", "python", "Cargo.toml"] {
+            if root.join(c).join(sub).exists() {
+                sources.push(format!("{c}/{sub}"));
+            }
+        }
+    }
     let mut status = vec!["-C", root.to_str().unwrap_or("."), "status", "--porcelain", "--untracked-files=no", "--"];
-    status.extend(sources);
+    status.extend(sources.iter().map(String::as_str));
     let dirty = match git(&status) {
         Some(_) => "true",
         None if commit == "unknown" => "unknown",
@@ -33,17 +42,8 @@ fn main() {
             println!("cargo:rerun-if-changed={dir}/{p}");
         }
     }
-    for s in sources {
-        let p = root.join(s);
-        if p.is_dir() {
-            for sub in ["src", "python", "Cargo.toml"] {
-                if p.join(sub).exists() {
-                    println!("cargo:rerun-if-changed={}", p.join(sub).display());
-                }
-            }
-        } else {
-            println!("cargo:rerun-if-changed={}", p.display());
-        }
+    for s in &sources {
+        println!("cargo:rerun-if-changed={}", root.join(s).display());
     }
     println!("cargo:rerun-if-changed=build.rs");
 }
