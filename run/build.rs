@@ -27,7 +27,9 @@ fn main() {
             }
         }
     }
-    let mut status = vec!["-C", root.to_str().unwrap_or("."), "status", "--porcelain", "--untracked-files=no", "--"];
+    // --no-optional-locks: `git status` would otherwise refresh (rewrite) the index, and a build must not touch the
+    // repository it describes.
+    let mut status = vec!["--no-optional-locks", "-C", root.to_str().unwrap_or("."), "status", "--porcelain", "--untracked-files=no", "--"];
     status.extend(sources.iter().map(String::as_str));
     let dirty = match git(&status) {
         Some(_) => "true",
@@ -35,11 +37,16 @@ fn main() {
         None => "false",
     };
     println!("cargo:rustc-env=ROBOFFT_GIT_DIRTY={dirty}");
-    // A new commit or checkout changes HEAD or a ref; packed refs move on gc; `git add` moves the index; an edit
-    // of a source (cargo scans a directory's files) may make the tree dirty or clean again.
+    // A new commit or checkout changes HEAD or a ref; packed refs move on gc; an edit of a source (cargo scans a
+    // directory's files) may make the tree dirty or clean again. (Staging changes neither: status counts staged
+    // changes too.)
     if let Some(dir) = git(&["rev-parse", "--absolute-git-dir"]) {
-        for p in ["HEAD", "refs/heads", "packed-refs", "index"] {
-            println!("cargo:rerun-if-changed={dir}/{p}");
+        // Only paths that exist: cargo counts a missing one as changed, and would rerun this script (and rebuild
+        // every crate above it) on every build of a repository without packed refs.
+        for p in ["HEAD", "refs/heads", "packed-refs"] {
+            if std::path::Path::new(&dir).join(p).exists() {
+                println!("cargo:rerun-if-changed={dir}/{p}");
+            }
         }
     }
     for s in &sources {
