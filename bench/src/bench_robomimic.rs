@@ -19,19 +19,19 @@ use anyhow::Result;
 use candle_core::{DType, Device, Tensor};
 use rand::SeedableRng;
 use robofft_libero_bridge::robomimic_env::Task;
-use robofft_model::flow::{gaussian, Sampler};
+use robofft_model::flow::gaussian;
 use robofft_model::flow_mlp::{BundleConfig, FlowMlpConfig};
 use robofft_model::Observation;
 use robofft_rl::algorithm::{objective, MicroBatch, Models};
 use robofft_rl::algorithms::dppo::DppoSample;
 use robofft_rl::algorithms::flow_noise::FlowNoiseSample;
-use robofft_rl::config::{Algorithm, RlConfig, RolloutSampler, SdeForm};
+use robofft_rl::config::{Algorithm, RlConfig};
 use robofft_rl::critic::{value_loss, ValueHead};
 use robofft_rl::flow_policy::PolicyArchitecture;
 use robofft_rl::optim::{AdamW, AdamWConfig, GradAccumulator};
 use robofft_rl::pi_rl::{reinflow_rollout, ChainStd};
 use robofft_rl::policies::diffusion_mlp::DiffusionMlpConfig;
-use robofft_rl::rollout::{executed_mask, SampleRecord};
+use robofft_rl::rollout::{executed_mask, plain_sample, SampleRecord};
 
 /// The four methods the paper times, two per policy family.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -159,17 +159,7 @@ fn time_method(task: Task, method: Method, reps: usize, device: &Device) -> Resu
             }
             // Detached: a rollout's chunks reach the update as data, never with the sampling chain's graph.
             (None, _) => {
-                let k = rl.rollout.denoise_steps;
-                let actions = match rl.rollout.sampler {
-                    RolloutSampler::Sde { eta, form: SdeForm::ReinflowChain } => {
-                        reinflow_rollout(&*theta, ChainStd::Fixed(eta), &cache, &obs.state, &noise, k, &mask, &mut rng)?.actions
-                    }
-                    RolloutSampler::Sde { eta, form: SdeForm::EulerMaruyama } => {
-                        theta.sample(&cache, &obs.state, &noise, Sampler::Sde { steps: k, eta }, &mut rng)?
-                    }
-                    _ if method.diffusion() => theta.sample(&cache, &obs.state, &noise, Sampler::Ddpm { min_std: 0.1 }, &mut rng)?,
-                    _ => theta.sample(&cache, &obs.state, &noise, Sampler::Ode { steps: k }, &mut rng)?,
-                };
+                let actions = plain_sample(&rl.rollout, &*theta, &cache, &obs.state, &noise, &mask, &mut rng)?;
                 (actions.detach(), vec![SampleRecord::default(); n])
             }
         };
@@ -213,9 +203,10 @@ fn time_method(task: Task, method: Method, reps: usize, device: &Device) -> Resu
     }
     times.sort_by(|x, y| x.total_cmp(y));
     let step_s = times[times.len() / 2];
-    let samples = decisions_per_iteration(task) as f64;
+    let decisions = decisions_per_iteration(task);
+    let samples = decisions as f64;
     // The epoch's rows: every decision `rl.ppo.repeat_samples` times (ReinFlow's trainer, both flow methods).
-    let rows = robofft_rl::trainer::epoch_rows(decisions_per_iteration(task), rl.ppo.repeat_samples, batch).len() as f64;
+    let rows = robofft_rl::trainer::epoch_rows(decisions, rl.ppo.repeat_samples, batch).len() as f64;
     let steps_per_epoch = (rows / batch as f64).ceil();
     let iteration_s = step_s * steps_per_epoch * rl.ppo.update_epochs as f64;
     // Multiply-adds per iteration: velocity passes (backward ≈ 2 forwards), the noise net's per chain step, and the

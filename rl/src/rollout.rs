@@ -114,20 +114,31 @@ pub struct SampledChunks {
 }
 
 /// The configured sampler for the objectives that keep nothing per sample (RoboFFT, FPO, DRWR): ODE, the
-/// paper's SDE (its Eq. 3, or ReinFlow's chain with a fixed σ as its Robomimic runs implement it), or π_RL's Flow-SDE chain as exploration (its log-prob unused). Flow-Noise's sampler needs the
-/// Flow-Noise objective's noise head and records.
+/// paper's SDE (its Eq. 3, or ReinFlow's chain with a fixed σ as its Robomimic runs implement it), or π_RL's
+/// Flow-SDE chain as exploration (its log-prob unused). Flow-Noise's sampler needs the Flow-Noise objective's noise
+/// head and records.
 pub fn plain_chunks(cfg: &RolloutConfig, call: &ChunkCall, rng: &mut StdRng) -> Result<Tensor> {
-    let m = call.policy.model;
+    plain_sample(cfg, call.policy.model, call.cache, call.state, call.noise, call.mask, rng)
+}
+
+/// `plain_chunks` on its parts (the update bench samples its chunks with it, without a rollout's policy).
+pub fn plain_sample(
+    cfg: &RolloutConfig,
+    m: &dyn FlowPolicy,
+    cache: &Conditioning,
+    state: &Tensor,
+    noise: &Tensor,
+    mask: &Tensor,
+    rng: &mut StdRng,
+) -> Result<Tensor> {
     let k = cfg.denoise_steps;
     Ok(match cfg.sampler {
-        RolloutSampler::Ode => m.sample(call.cache, call.state, call.noise, Sampler::Ode { steps: k }, rng)?,
-        RolloutSampler::Sde { eta, form: SdeForm::EulerMaruyama } => m.sample(call.cache, call.state, call.noise, Sampler::Sde { steps: k, eta }, rng)?,
-        RolloutSampler::Sde { eta, form: SdeForm::ReinflowChain } => {
-            reinflow_rollout(m, ChainStd::Fixed(eta), call.cache, call.state, call.noise, k, call.mask, rng)?.actions
-        }
-        RolloutSampler::FlowSde { noise_level } => flow_sde_rollout(m, call.cache, call.state, call.noise, k, noise_level, call.mask, rng)?.actions,
+        RolloutSampler::Ode => m.sample(cache, state, noise, Sampler::Ode { steps: k }, rng)?,
+        RolloutSampler::Sde { eta, form: SdeForm::EulerMaruyama } => m.sample(cache, state, noise, Sampler::Sde { steps: k, eta }, rng)?,
+        RolloutSampler::Sde { eta, form: SdeForm::ReinflowChain } => reinflow_rollout(m, ChainStd::Fixed(eta), cache, state, noise, k, mask, rng)?.actions,
+        RolloutSampler::FlowSde { noise_level } => flow_sde_rollout(m, cache, state, noise, k, noise_level, mask, rng)?.actions,
         RolloutSampler::FlowNoise => bail!("rl.rollout.sampler = \"flow_noise\" goes with the flow_noise algorithm only"),
-        RolloutSampler::Ddpm { min_std } => m.sample(call.cache, call.state, call.noise, Sampler::Ddpm { min_std }, rng)?,
+        RolloutSampler::Ddpm { min_std } => m.sample(cache, state, noise, Sampler::Ddpm { min_std }, rng)?,
     })
 }
 
