@@ -501,6 +501,41 @@ pub struct PiRlConfig {
     pub entropy_bonus: f64,
     /// Flow-Noise: the learned noise std's range [σ_min, σ_max].
     pub noise_std_range: [f64; 2],
+    /// ReinFlow's `learn_decay` noise schedule: σ_max lowered over the run (absent: the range stays fixed, ReinFlow's
+    /// `learn`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub max_std_decay: Option<MaxStdDecay>,
+}
+
+/// ReinFlow's `learn_decay` (`train_ppo_flow_agent.py`, `max_noise_hold_ratio` / `max_noise_decay_ratio`): the noise
+/// net's upper bound σ_max is held for the first `hold_ratio` of the run's iterations, then lowered along a half
+/// cosine over the rest to σ_min·(1 − decay_ratio) + σ_max·decay_ratio; σ_min never moves. Why: late in a run, the
+/// noisiest samples mostly hurt a policy that already succeeds.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct MaxStdDecay {
+    /// Fraction of `rl.iterations` before the decay starts (ReinFlow: 0.35).
+    pub hold_ratio: f64,
+    /// Where σ_max ends, as a fraction of the way from σ_min to the initial σ_max (ReinFlow: 0.7).
+    pub decay_ratio: f64,
+}
+
+impl PiRlConfig {
+    /// The noise range `[σ_min, σ_max]` of the iteration with 0-based index `iteration` of a run of `total`. ReinFlow
+    /// sets its bound after each iteration's update from the cosine schedule at that iteration's index, so index 0
+    /// runs at the initial σ_max and index i ≥ 1 at the schedule's value at i − 1. Its schedule truncates the hold
+    /// and the anneal to whole iterations (`int(n_itr · 0.35)`, `int(n_itr · 0.65)`); an anneal of 0 iterations
+    /// (a run of 1 or 2) is taken as 1.
+    pub fn noise_std_range_at(&self, iteration: usize, total: usize) -> [f64; 2] {
+        let [lo, hi] = self.noise_std_range;
+        let Some(d) = self.max_std_decay else { return [lo, hi] };
+        let Some(x) = iteration.checked_sub(1) else { return [lo, hi] };
+        let hold = (total as f64 * d.hold_ratio) as usize;
+        let anneal = ((total as f64 * (1.0 - d.hold_ratio)) as usize).max(1);
+        let end = lo * (1.0 - d.decay_ratio) + hi * d.decay_ratio;
+        let progress = ((x as f64 - hold as f64) / anneal as f64).clamp(0.0, 1.0);
+        [lo, end + (hi - end) * 0.5 * (1.0 + (std::f64::consts::PI * progress).cos())]
+    }
 }
 
 /// `[rl.drwr]`: reward-weighted flow matching.
@@ -640,6 +675,14 @@ pub const MOVED_KEYS: &[(&str, &str)] = &[
 ];
 
 impl RlConfig {
+    /// Whether any iteration's schedule (learning rates, ReinFlow's σ_max) depends on the run's length
+    /// `rl.iterations`, so that a run lengthened part-way would have taken its earlier iterations differently.
+    pub fn depends_on_length(&self) -> bool {
+        let [lo, hi] = self.pi_rl.noise_std_range;
+        let noise_decays = self.pi_rl.max_std_decay.is_some_and(|d| d.decay_ratio < 1.0 && hi > lo);
+        self.optim.depends_on_length(self.iterations) || noise_decays
+    }
+
     /// The names `preset` accepts.
     pub const PRESETS: [&'static str; 16] = [
         "robofft",
@@ -701,7 +744,7 @@ impl RlConfig {
                 target_kl: None,
                 repeat_samples: 1,
             },
-            pi_rl: PiRlConfig { entropy_bonus: 0.0, noise_std_range: [0.08, 0.16] },
+            pi_rl: PiRlConfig { entropy_bonus: 0.0, noise_std_range: [0.08, 0.16], max_std_decay: None },
             drwr: DrwrConfig { temperature: 1.0 },
             dppo: DppoConfig::default(),
             lora: LoraConfig::default(),
@@ -911,7 +954,9 @@ impl RlConfig {
         c.algorithm = Algorithm::Reinflow;
         c.rollout.sampler = RolloutSampler::FlowNoise;
         c.rollout.denoise_steps = 4;
-        c.pi_rl = PiRlConfig { entropy_bonus: 0.01, noise_std_range: [0.08, 0.14] };
+        // Its noise schedule `learn_decay`: σ_max held for 35 % of the run, then down to 0.08·0.3 + 0.14·0.7 = 0.122.
+        let decay = MaxStdDecay { hold_ratio: 0.35, decay_ratio: 0.7 };
+        c.pi_rl = PiRlConfig { entropy_bonus: 0.01, noise_std_range: [0.08, 0.14], max_std_decay: Some(decay) };
         (c.ppo.clip_low, c.ppo.clip_high, c.ppo.update_epochs) = (0.01, 0.01, 5);
         (c.optim.actor_lr, c.optim.value_lr) = (4.5e-5, 6.5e-4);
         // Its schedule: cosine cycles of 100 iterations, 10 of linear warm-up from min_lr 2e-5 (the actor's; the
@@ -1077,6 +1122,10 @@ impl RlConfig {
             check("ppo.target_kl", &t, pos(t), "> 0, or absent for none");
         }
         check("pi_rl.entropy_bonus", &self.pi_rl.entropy_bonus, nonneg(self.pi_rl.entropy_bonus), "≥ 0");
+        if let Some(d) = &self.pi_rl.max_std_decay {
+            check("pi_rl.max_std_decay.hold_ratio", &d.hold_ratio, (0.0..1.0).contains(&d.hold_ratio), "[0, 1)");
+            check("pi_rl.max_std_decay.decay_ratio", &d.decay_ratio, (0.0..=1.0).contains(&d.decay_ratio), "[0, 1]");
+        }
         let d = &self.dppo;
         check("dppo.denoising_discount", &d.denoising_discount, d.denoising_discount > 0.0 && d.denoising_discount <= 1.0, "(0, 1]");
         check("dppo.clip_base", &d.clip_base, pos(d.clip_base), "> 0");

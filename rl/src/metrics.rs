@@ -33,6 +33,8 @@ pub const POLICY_LOSS: &str = "train/actor/policy_loss";
 pub const SURROGATE_LOSS: &str = "train/actor/surrogate_loss";
 pub const FM_LOSS: &str = "train/actor/fm_loss";
 pub const ENTROPY: &str = "train/actor/entropy";
+/// The learned noise net's upper bound σ_max this iteration (ReinFlow's `learn_decay` lowers it).
+pub const NOISE_STD_MAX: &str = "train/actor/noise_std_max";
 pub const TARGET_KL_STOP: &str = "train/actor/target_kl_stop";
 /// Fraction of the update's micro-batches whose L_old / L_ref came from an earlier epoch (fixed draws).
 pub const FROZEN_REUSED: &str = "train/actor/frozen_reused";

@@ -191,6 +191,11 @@ impl NoiseHead {
             per_chunk: Some((horizon, action_dim)),
         })
     }
+    /// Sets the range [σ_min, σ_max] the squash maps into (ReinFlow's `set_noise_range`).
+    pub fn set_std_range(&mut self, std_range: [f64; 2]) {
+        self.log_var_min = (std_range[0] * std_range[0]).ln();
+        self.log_var_max = (std_range[1] * std_range[1]).ln();
+    }
     /// action_hidden [B, H, D] → std [B, H, A].
     pub fn std(&self, action_hidden: &Tensor) -> Result<Tensor> {
         let h = match self.per_chunk {

@@ -341,6 +341,13 @@ impl Trainer {
             resets += 1;
             Some(base + counter)
         };
+        // ReinFlow's σ_max schedule: the bound this iteration's rollout and update both use (θ_old's log-probs and
+        // θ's are of the same noise net), a function of the iteration alone, so a resumed run sets it alike.
+        if let Some(head) = &mut self.noise_head {
+            let range = cfg.pi_rl.noise_std_range_at(self.iteration, cfg.iterations);
+            head.set_std_range(range);
+            metrics.insert(key::NOISE_STD_MAX.into(), range[1]);
+        }
         let (mut samples, episodes, times) = collect(&self.policy(io), &cfg.rollout, env, &mut next, &mut rng, &mut on_end).context("rollout")?;
         metrics.insert(key::TIME_ROLLOUT_PREFIX.into(), times.prefix);
         metrics.insert(key::TIME_ROLLOUT_DENOISE.into(), times.denoise);

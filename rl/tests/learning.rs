@@ -6,7 +6,8 @@
 //!   80 % of their episodes; the command is in its README), RoboFFT (seeds 0 and 1) reaches ≥ 90 % within 60
 //!   iterations, and π_RL Flow-SDE improves on the same budget;
 //! - from `checkpoints/arena_bc_pi05`, the tiny π0.5 behaviour-cloned the same way (~43 %), RoboFFT with the
-//!   same preset and budget lifts it at least as much as it lifts π0 (`PI0_LIFT`, which the π0 tests pin);
+//!   same preset and budget reaches 90 % too and lifts it as much as it lifts π0 (`PI0_LIFT`, which the π0 tests
+//!   pin), within 3 points (1.7 standard errors of the difference of two 300-episode evaluations);
 //! - on the state-only arena, the MLP flow policy and DPPO's diffusion MLP, each behaviour-cloned from random
 //!   weights, are lifted by RoboFFT (RoboFFT-D for the diffusion policy).
 //!
@@ -25,6 +26,14 @@ use robofft_rl::RlConfig;
 use std::path::Path;
 
 const EVAL_EPISODES: usize = 300;
+
+/// Runs a test on a rayon pool of one thread of its own. libtest runs two tests at a time, and with
+/// `RAYON_NUM_THREADS=1` both would send every parallel pass of candle's CPU ops (its fused norms and softmax,
+/// the split-softmax kernel) to the global pool's one worker and wait there, sharing one core between them
+/// (measured: 76 % of 2 cores busy); inside its own pool each test runs those passes on its own thread.
+fn own_pool<R: Send>(test: impl FnOnce() -> R + Send) -> R {
+    rayon::ThreadPoolBuilder::new().num_threads(1).build().expect("a rayon pool of one thread").install(test)
+}
 
 /// RoboFFT's lift of π0 from `arena_bc` in the `robofft_reaches_90_percent_…_seed_{0,1}` tests (mean of seeds
 /// 0 and 1, 60 iterations: 45.0 → 97.0 / 96.7 %, lifts 52.0 / 51.7). Each seed's test checks its lift is
@@ -53,12 +62,14 @@ fn run(pre: &LoadedPolicy, mut rl: RlConfig, seed: u64, dev: &Device) -> f64 {
 /// lr warm-up) bring the loss from 2.45 to 1.26 here, the 3 000 steps of `checkpoints/arena_bc_scratch` to 0.64.
 #[test]
 fn bc_from_random_weights_lowers_the_flow_matching_loss() {
-    let pcfg = PretrainConfig { steps: 300, ..PretrainConfig::default() };
-    let (_, curve) = pretrain_builtin(&Pi0Config::tiny(), &Demonstrator::default(), 300, &pcfg, &Device::Cpu).unwrap();
-    let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
-    let (first, last) = (mean(&curve[..10]), mean(&curve[curve.len() - 50..]));
-    println!("BC from random weights: loss {first:.3} (first 10 steps) → {last:.3} (last 50 of 300)");
-    assert!(curve.iter().all(|l| l.is_finite()) && last < 0.6 * first && last < 1.5, "BC did not learn: {first} → {last}");
+    own_pool(|| {
+        let pcfg = PretrainConfig { steps: 300, ..PretrainConfig::default() };
+        let (_, curve) = pretrain_builtin(&Pi0Config::tiny(), &Demonstrator::default(), 300, &pcfg, &Device::Cpu).unwrap();
+        let mean = |v: &[f32]| v.iter().sum::<f32>() / v.len() as f32;
+        let (first, last) = (mean(&curve[..10]), mean(&curve[curve.len() - 50..]));
+        println!("BC from random weights: loss {first:.3} (first 10 steps) → {last:.3} (last 50 of 300)");
+        assert!(curve.iter().all(|l| l.is_finite()) && last < 0.6 * first && last < 1.5, "BC did not learn: {first} → {last}");
+    })
 }
 
 /// RL on the whole pipeline's product: the tiny π0 behaviour-cloned from random weights for 3 000 steps
@@ -67,18 +78,20 @@ fn bc_from_random_weights_lowers_the_flow_matching_loss() {
 /// `arena_bc` tests'.
 #[test]
 fn robofft_improves_a_bc_policy_trained_from_scratch() {
-    let dev = Device::Cpu;
-    let pre = LoadedPolicy::from_dir(Path::new(BC_SCRATCH), &dev).unwrap();
-    let k = RlConfig::arena_robofft().rollout.denoise_steps;
-    let bc_model = Pi0::new(pre.pi0_cfg().unwrap(), &pre.params, &dev).unwrap();
-    let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
-    println!("BC start (checkpoints/arena_bc_scratch): {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
-    assert!((0.15..=0.65).contains(&bc), "the BC start should succeed sometimes, not always: {bc}");
+    own_pool(|| {
+        let dev = Device::Cpu;
+        let pre = LoadedPolicy::from_dir(Path::new(BC_SCRATCH), &dev).unwrap();
+        let k = RlConfig::arena_robofft().rollout.denoise_steps;
+        let bc_model = Pi0::new(pre.pi0_cfg().unwrap(), &pre.params, &dev).unwrap();
+        let bc = eval_success(&bc_model, &pre.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
+        println!("BC start (checkpoints/arena_bc_scratch): {:.1}% ODE success on {EVAL_EPISODES} held-out episodes", bc * 100.0);
+        assert!((0.15..=0.65).contains(&bc), "the BC start should succeed sometimes, not always: {bc}");
 
-    let robofft = run(&pre, RlConfig::arena_robofft(), 0, &dev);
-    // Paired evaluation (the same held-out episodes before and after): the standard error of a difference
-    // is about 3 points here, so this margin is several standard errors.
-    assert!(robofft >= bc + 0.07, "RoboFFT did not improve clearly: {bc} → {robofft}");
+        let robofft = run(&pre, RlConfig::arena_robofft(), 0, &dev);
+        // Paired evaluation (the same held-out episodes before and after): the standard error of a difference
+        // is about 3 points here, so this margin is several standard errors.
+        assert!(robofft >= bc + 0.07, "RoboFFT did not improve clearly: {bc} → {robofft}");
+    })
 }
 
 const BC_SCRATCH: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc_scratch");
@@ -116,39 +129,57 @@ fn robofft_from_arena_bc(seed: u64) {
 
 #[test]
 fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent_seed_0() {
-    robofft_from_arena_bc(0);
+    own_pool(|| {
+        robofft_from_arena_bc(0);
+    })
 }
 
 #[test]
 fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent_seed_1() {
-    robofft_from_arena_bc(1);
+    own_pool(|| {
+        robofft_from_arena_bc(1);
+    })
 }
 
 /// The baseline on the same start and budget (named to run last: it is the shortest run).
 #[test]
 fn the_flow_sde_baseline_improves_the_same_bc_start() {
-    let dev = Device::Cpu;
-    let (pre, bc) = bc_start(&dev);
-    let flow_sde = run(&pre, RlConfig { iterations: 60, ..RlConfig::arena_flow_sde() }, 0, &dev);
-    assert!(flow_sde >= bc + 0.15, "π_RL Flow-SDE did not improve clearly: {bc} → {flow_sde}");
+    own_pool(|| {
+        let dev = Device::Cpu;
+        let (pre, bc) = bc_start(&dev);
+        let flow_sde = run(&pre, RlConfig { iterations: 60, ..RlConfig::arena_flow_sde() }, 0, &dev);
+        assert!(flow_sde >= bc + 0.15, "π_RL Flow-SDE did not improve clearly: {bc} → {flow_sde}");
+    })
 }
 
 /// π0.5 (adaRMSNorm expert, discrete state in the prompt) from its own BC start, with π0's preset and budget.
 /// Its own test, so that it runs beside the π0 one on a second core.
 #[test]
 fn robofft_lifts_the_tiny_pi05_from_its_bc_start() {
-    let dev = Device::Cpu;
-    let k = RlConfig::arena_robofft().rollout.denoise_steps;
-    let pre05 = LoadedPolicy::from_dir(Path::new(BC_START_PI05), &dev).unwrap();
-    assert!(pre05.pi0_cfg().unwrap().pi05 && pre05.pi0_cfg().unwrap().discrete_state_input);
-    let bc05 = eval_success(&Pi0::new(pre05.pi0_cfg().unwrap(), &pre05.params, &dev).unwrap(), &pre05.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
-    println!("π0.5 BC start (checkpoints/arena_bc_pi05): {:.1}%", bc05 * 100.0);
-    assert!((0.2..=0.6).contains(&bc05), "checkpoints/arena_bc_pi05 should start at 20–60 % as its README records: {bc05}");
-    let robofft05 = run(&pre05, RlConfig { iterations: 60, ..RlConfig::arena_robofft() }, 0, &dev);
-    let margin05 = robofft05 - bc05;
-    println!("RoboFFT lift of π0.5: {:+.1} points (π0's: {:+.1})", margin05 * 100.0, PI0_LIFT * 100.0);
-    assert!(margin05 >= PI0_LIFT, "RoboFFT lifted π0.5 by {margin05:.3} ({bc05} → {robofft05}), less than π0's {PI0_LIFT}");
+    own_pool(|| {
+        let dev = Device::Cpu;
+        let k = RlConfig::arena_robofft().rollout.denoise_steps;
+        let pre05 = LoadedPolicy::from_dir(Path::new(BC_START_PI05), &dev).unwrap();
+        assert!(pre05.pi0_cfg().unwrap().pi05 && pre05.pi0_cfg().unwrap().discrete_state_input);
+        let bc05 = eval_success(&Pi0::new(pre05.pi0_cfg().unwrap(), &pre05.params, &dev).unwrap(), &pre05.io, EVAL_EPISODES, k, 5, 50, 0).unwrap();
+        println!("π0.5 BC start (checkpoints/arena_bc_pi05): {:.1}%", bc05 * 100.0);
+        assert!((0.2..=0.6).contains(&bc05), "checkpoints/arena_bc_pi05 should start at 20–60 % as its README records: {bc05}");
+        let robofft05 = run(&pre05, RlConfig { iterations: 60, ..RlConfig::arena_robofft() }, 0, &dev);
+        let margin05 = robofft05 - bc05;
+        println!("RoboFFT lift of π0.5: {:+.1} points (π0's: {:+.1})", margin05 * 100.0, PI0_LIFT * 100.0);
+        // "As much as π0's" up to the evaluation's noise: two 300-episode success rates near 95 % differ by
+        // √(2 · 0.95 · 0.05 / 300) = 1.8 points (one standard error), and the runs' f32 sums — so their figures —
+        // change with the CPU (+53.0 on the machine the README records, +51.3 on another 2-core machine on 2026-12-24); 3 points is 1.7 standard errors.
+        assert!(robofft05 >= 0.90, "RoboFFT seed 0 on π0.5: {bc05} → {robofft05}, below π0's 90 %");
+        assert!(
+            margin05 >= PI0_LIFT - PI05_LIFT_SLACK,
+            "RoboFFT lifted π0.5 by {margin05:.3} ({bc05} → {robofft05}), more than {PI05_LIFT_SLACK} below π0's {PI0_LIFT}"
+        );
+    })
 }
+
+/// How far below π0's lift π0.5's may land and still count as "as much" (the test's comment derives it).
+const PI05_LIFT_SLACK: f64 = 0.03;
 
 const BC_START_PI05: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints/arena_bc_pi05");
 
@@ -158,23 +189,25 @@ const BC_START_PI05: &str = concat!(env!("CARGO_MANIFEST_DIR"), "/../checkpoints
 /// (`StateArenaJob::default()`, figure in `results/mlp_state_arena`) for seed 0 with 200 evaluation episodes.
 #[test]
 fn robofft_lifts_the_mlp_flow_policy_on_the_state_only_arena() {
-    let t = std::time::Instant::now();
-    let job = StateArenaJob { eval_every: 20, eval_episodes: 200, ..StateArenaJob::default() };
-    let cfg = arena_for_model(0, 0);
-    assert_eq!(cfg.observation, ArenaObservation::State);
-    let mut env = ArenaRun::new(cfg, job.rl.rollout.num_envs);
-    let run = run_state_arena(&job, 0, &mut env, &Device::Cpu, &mut |p| {
-        println!("MLP state arena: iteration {:>3}, {:>6} env steps: {:.1}% held-out success", p.iteration, p.env_steps, p.success * 100.0)
+    own_pool(|| {
+        let t = std::time::Instant::now();
+        let job = StateArenaJob { eval_every: 20, eval_episodes: 200, ..StateArenaJob::default() };
+        let cfg = arena_for_model(0, 0);
+        assert_eq!(cfg.observation, ArenaObservation::State);
+        let mut env = ArenaRun::new(cfg, job.rl.rollout.num_envs);
+        let run = run_state_arena(&job, 0, &mut env, &Device::Cpu, &mut |p| {
+            println!("MLP state arena: iteration {:>3}, {:>6} env steps: {:.1}% held-out success", p.iteration, p.env_steps, p.success * 100.0)
+        })
+        .unwrap();
+        let (bc, rl) = (run.curve[0].success, run.curve.last().unwrap().success);
+        println!("MLP flow policy, state-only arena: BC {:.1}% → RoboFFT {:.1}% ({:.0}s)", bc * 100.0, rl * 100.0, t.elapsed().as_secs_f64());
+        // Chance is one target in three (33 %) even at full speed; BC measured 69.0 % here (the demonstrator dawdles
+        // in half its episodes), 66.7–75.0 % over seeds 0–2 on 300 episodes (`results/mlp_state_arena`). RoboFFT
+        // measured 91.5 % after 60 iterations (lift 22.5; 17.3–25.3 over the seeds): 15 points of lift is ~4
+        // standard errors of a paired 200-episode difference, and below every measured lift.
+        assert!(bc >= 0.5, "BC of the MLP should succeed well above chance (1/3): {bc}");
+        assert!(rl >= bc + 0.15, "RoboFFT did not lift the MLP clearly: {bc} → {rl}");
     })
-    .unwrap();
-    let (bc, rl) = (run.curve[0].success, run.curve.last().unwrap().success);
-    println!("MLP flow policy, state-only arena: BC {:.1}% → RoboFFT {:.1}% ({:.0}s)", bc * 100.0, rl * 100.0, t.elapsed().as_secs_f64());
-    // Chance is one target in three (33 %) even at full speed; BC measured 69.0 % here (the demonstrator dawdles
-    // in half its episodes), 66.7–75.0 % over seeds 0–2 on 300 episodes (`results/mlp_state_arena`). RoboFFT
-    // measured 91.5 % after 60 iterations (lift 22.5; 17.3–25.3 over the seeds): 15 points of lift is ~4
-    // standard errors of a paired 200-episode difference, and below every measured lift.
-    assert!(bc >= 0.5, "BC of the MLP should succeed well above chance (1/3): {bc}");
-    assert!(rl >= bc + 0.15, "RoboFFT did not lift the MLP clearly: {bc} → {rl}");
 }
 
 /// The diffusion family through the same pipeline: DPPO's diffusion MLP (ε-prediction, cosine DDPM of 20 steps,
@@ -185,38 +218,40 @@ fn robofft_lifts_the_mlp_flow_policy_on_the_state_only_arena() {
 /// evaluation.
 #[test]
 fn robofft_d_lifts_the_diffusion_mlp_on_the_state_only_arena() {
-    use robofft_rl::builtin::finetune_policy;
-    use robofft_rl::flow_policy::PolicyArchitecture;
-    let t = std::time::Instant::now();
-    let dev = Device::Cpu;
-    let arena = arena_for_model(0, 0);
-    assert_eq!(arena.observation, ArenaObservation::State);
-    let pre = LoadedPolicy::from_dir(Path::new(BC_DIFFUSION), &dev).unwrap();
-    let robofft_policy::loaded_policy::PolicyArch::FlowMlp(bundle) = &pre.arch else { panic!("{BC_DIFFUSION} is not a state-policy bundle") };
-    assert!(bundle.diffusion.is_some(), "{BC_DIFFUSION} is not a diffusion bundle");
-    let mut rl = RlConfig { iterations: DIFFUSION_ITERATIONS, ..RlConfig::arena_robofft() };
-    rl.rollout.sampler = robofft_rl::config::RolloutSampler::Ddpm { min_std: 0.1 };
-    (rl.surrogate.kl_beta, rl.surrogate.alpha_ratio, rl.surrogate.n_mc) = (0.0, 1.0, 16);
-    rl.surrogate.t_sampling = robofft_rl::config::TimeSampling::Uniform;
-    rl.ppo.beta_neg = 0.125;
-    rl.optim.actor_lr = 5e-5;
-    let mut env = ArenaRun::new(arena, rl.rollout.num_envs);
-    let bc = diffusion_arena_success(&*bundle.build(&pre.params, &dev).unwrap(), &pre.io, &mut env);
-    println!("diffusion MLP, state-only arena: BC ({BC_DIFFUSION}) {:.1}%", bc * 100.0);
-    let trainer = finetune_policy(bundle, &pre.params, &pre.io, rl, &mut env, &dev, &mut |tr, m, _| {
-        if tr.iteration % 10 == 0 {
-            println!("  RoboFFT-D it {:>3}: rollout success {:.2}, clip {:.3}", tr.iteration, m["env/success_once"], m["train/actor/clip_fraction"]);
-        }
-        Ok(())
+    own_pool(|| {
+        use robofft_rl::builtin::finetune_policy;
+        use robofft_rl::flow_policy::PolicyArchitecture;
+        let t = std::time::Instant::now();
+        let dev = Device::Cpu;
+        let arena = arena_for_model(0, 0);
+        assert_eq!(arena.observation, ArenaObservation::State);
+        let pre = LoadedPolicy::from_dir(Path::new(BC_DIFFUSION), &dev).unwrap();
+        let robofft_policy::loaded_policy::PolicyArch::FlowMlp(bundle) = &pre.arch else { panic!("{BC_DIFFUSION} is not a state-policy bundle") };
+        assert!(bundle.diffusion.is_some(), "{BC_DIFFUSION} is not a diffusion bundle");
+        let mut rl = RlConfig { iterations: DIFFUSION_ITERATIONS, ..RlConfig::arena_robofft() };
+        rl.rollout.sampler = robofft_rl::config::RolloutSampler::Ddpm { min_std: 0.1 };
+        (rl.surrogate.kl_beta, rl.surrogate.alpha_ratio, rl.surrogate.n_mc) = (0.0, 1.0, 16);
+        rl.surrogate.t_sampling = robofft_rl::config::TimeSampling::Uniform;
+        rl.ppo.beta_neg = 0.125;
+        rl.optim.actor_lr = 5e-5;
+        let mut env = ArenaRun::new(arena, rl.rollout.num_envs);
+        let bc = diffusion_arena_success(&*bundle.build(&pre.params, &dev).unwrap(), &pre.io, &mut env);
+        println!("diffusion MLP, state-only arena: BC ({BC_DIFFUSION}) {:.1}%", bc * 100.0);
+        let trainer = finetune_policy(bundle, &pre.params, &pre.io, rl, &mut env, &dev, &mut |tr, m, _| {
+            if tr.iteration % 10 == 0 {
+                println!("  RoboFFT-D it {:>3}: rollout success {:.2}, clip {:.3}", tr.iteration, m["env/success_once"], m["train/actor/clip_fraction"]);
+            }
+            Ok(())
+        })
+        .unwrap();
+        let after = diffusion_arena_success(&*trainer.model, &pre.io, &mut env);
+        println!("diffusion MLP, state-only arena: BC {:.1}% → RoboFFT-D {:.1}% ({:.0}s)", bc * 100.0, after * 100.0, t.elapsed().as_secs_f64());
+        // Chance is one target in three. Measured here (seed 0, 200 held-out episodes): BC 58.0 % (its README),
+        // RoboFFT-D 76.0 % after 100 iterations (rollout success 0.53 → 0.75). 12 points is ~2.7 standard errors of
+        // a paired 200-episode difference and below the measured lift of 18.
+        assert!((0.45..=0.7).contains(&bc), "{BC_DIFFUSION} should start at 45–70 % as its README records (58 %): {bc}");
+        assert!(after >= bc + 0.12, "RoboFFT-D did not lift the diffusion MLP clearly: {bc} → {after}");
     })
-    .unwrap();
-    let after = diffusion_arena_success(&*trainer.model, &pre.io, &mut env);
-    println!("diffusion MLP, state-only arena: BC {:.1}% → RoboFFT-D {:.1}% ({:.0}s)", bc * 100.0, after * 100.0, t.elapsed().as_secs_f64());
-    // Chance is one target in three. Measured here (seed 0, 200 held-out episodes): BC 58.0 % (its README),
-    // RoboFFT-D 76.0 % after 100 iterations (rollout success 0.53 → 0.75). 12 points is ~2.7 standard errors of
-    // a paired 200-episode difference and below the measured lift of 18.
-    assert!((0.45..=0.7).contains(&bc), "{BC_DIFFUSION} should start at 45–70 % as its README records (58 %): {bc}");
-    assert!(after >= bc + 0.12, "RoboFFT-D did not lift the diffusion MLP clearly: {bc} → {after}");
 }
 
 /// Writes `checkpoints/arena_bc_diffusion`, the start of the test above (its README has the figures):

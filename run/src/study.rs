@@ -260,8 +260,8 @@ enum Plan {
 
 /// A run is continued when that gives exactly the run a fresh start would (resume is bit-exact): its config is
 /// the arm's except for the length (an interrupted study, or `study.iterations` raised: 15 iterations taken on to
-/// 30 cost 15, not 30), the learning-rate schedule does not depend on the length (a cosine decay over
-/// `rl.iterations` would have decayed differently), and it has a checkpoint short of the study's length.
+/// 30 cost 15, not 30), no schedule depends on the length (a cosine decay of the learning rate or of ReinFlow's
+/// σ_max over `rl.iterations` would have decayed differently), and it has a checkpoint short of the study's length.
 fn plan_run(dir: &Path, expected: &str, iterations: usize, finished: bool) -> Plan {
     let config = dir.join("config.toml");
     let Ok(stored) = robofft_model::fsio::read_text(&config, robofft_model::fsio::MAX_TEXT_BYTES) else { return Plan::Fresh };
@@ -272,7 +272,7 @@ fn plan_run(dir: &Path, expected: &str, iterations: usize, finished: bool) -> Pl
     // presets resolve differently now, is no match).
     let Ok(lengthened) = crate::run_config::RunConfig::load(&config, &schedule_overrides(iterations)) else { return Plan::Fresh };
     let (Ok(own), Ok(resolved)) = (crate::run_config::RunConfig::load(&config, &[]), lengthened.to_resolved_toml()) else { return Plan::Fresh };
-    let decays = |c: &crate::run_config::RunConfig| c.rl.optim.depends_on_length(c.rl.iterations);
+    let decays = |c: &crate::run_config::RunConfig| c.rl.depends_on_length();
     if resolved != expected || own.rl.iterations > iterations || !(stored == expected || !(decays(&lengthened) || decays(&own))) {
         return Plan::Fresh;
     }

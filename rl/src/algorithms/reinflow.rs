@@ -11,7 +11,8 @@
 //! chain and log-prob. Left as robofft does them, and said so: advantages normalised over the iteration's batch
 //! (ReinFlow: per minibatch), the critic's loss and clipping from `[rl.critic]`, one `lr_min_ratio` for both
 //! learning-rate cycles (the preset's, `robomimic_reinflow`: its actor's 2e-5 floor exactly, its critic's 3e-4 as
-//! 2.9e-4), σ_max fixed (ReinFlow's `learn_decay` lowers it during training).
+//! 2.9e-4). ReinFlow's `learn_decay` σ_max schedule is `rl.pi_rl.max_std_decay` (the trainer sets each
+//! iteration's range, `PiRlConfig::noise_std_range_at`).
 
 use crate::algorithm::{MicroBatch, Models, PolicyLoss, PolicyObjective, UpdateState};
 use crate::algorithms::flow_noise::{learned_noise_problems, stack, FlowNoiseSample};

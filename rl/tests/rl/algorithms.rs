@@ -47,6 +47,33 @@ fn every_algorithm_updates_pi0_and_pi05_through_the_trainer() -> R<()> {
     Ok(())
 }
 
+/// The learned-noise trainer applies `rl.pi_rl.max_std_decay`: each iteration's rollout and update run the noise
+/// net at that iteration's range (recorded as `train/actor/noise_std_max`), and the head keeps the last one.
+#[test]
+fn the_trainer_runs_each_iteration_at_its_scheduled_noise_range() -> R<()> {
+    use robofft_rl::config::MaxStdDecay;
+    let model_cfg = Pi0Config::tiny();
+    let mut rl = small("pi_rl_flow_noise");
+    rl.iterations = 4;
+    rl.pi_rl.max_std_decay = Some(MaxStdDecay { hold_ratio: 0.0, decay_ratio: 0.5 });
+    let start = LoadedPolicy::random(model_cfg.clone(), 3, None, &dev())?;
+    let mut env = Arena::new(arena_config(&model_cfg), rl.rollout.num_envs);
+    let mut trainer = Trainer::new(rl.clone().checked()?, &model_cfg, start.params.clone(), &dev())?;
+    let mut seen = Vec::new();
+    for i in 0..rl.iterations {
+        let m = trainer.iterate(&start.io, &mut env)?;
+        let want = rl.pi_rl.noise_std_range_at(i, rl.iterations)[1];
+        seen.push(m[robofft_rl::metrics::NOISE_STD_MAX]);
+        assert_eq!(m[robofft_rl::metrics::NOISE_STD_MAX], want, "iteration index {i}");
+    }
+    // No hold, an anneal of 4 towards 0.08·0.5 + 0.16·0.5 = 0.12: 0.16 for indices 0 and 1 (the bound is set after
+    // an update), then the cosine at 1/4 and half-way, 0.14.
+    assert!(seen[0] == 0.16 && seen[1] == 0.16 && seen[2] < 0.16 && seen[2] > 0.14 && (seen[3] - 0.14).abs() < 1e-12, "{seen:?}");
+    let head = trainer.noise_head.as_ref().unwrap();
+    assert!((head.log_var_max - (seen[3] * seen[3]).ln()).abs() < 1e-12 && (head.log_var_min - (0.08f64 * 0.08).ln()).abs() < 1e-12);
+    Ok(())
+}
+
 /// LoRA scope through the whole trainer, for a likelihood-ratio algorithm (Flow-SDE: θ_old/θ_ref's own prefix
 /// passes) and RoboFFT, with adapters on the prefix only and on both stacks: every base weight stays as it
 /// was (θ_ref shares it, no copy trains), the adapters and the small projections move.

@@ -106,6 +106,39 @@ fn adamw_clipping_and_schedule() -> R<()> {
     Ok(())
 }
 
+/// ReinFlow's `learn_decay` (`rl.pi_rl.max_std_decay`) at its own length (201 iterations: hold int(70.35) = 70,
+/// anneal int(130.65) = 130, σ_max 0.14 → 0.08·0.3 + 0.14·0.7 = 0.122), its bound set after each iteration's update
+/// from the schedule at that iteration, so iteration index i runs at f(i − 1); σ_min stays.
+#[test]
+fn reinflows_max_std_is_held_then_lowered_along_its_cosine() -> R<()> {
+    let p = robofft_rl::RlConfig::robomimic_reinflow().pi_rl;
+    let end = 0.08 * 0.3 + 0.14 * 0.7;
+    for (i, want) in [
+        (0, 0.14),
+        (1, 0.14),
+        (71, 0.14),
+        (72, end + (0.14 - end) * 0.5 * (1.0 + (std::f64::consts::PI / 130.0).cos())),
+        (136, (0.14 + end) / 2.0),
+        (201, end),
+        (300, end),
+    ] {
+        let [lo, hi] = p.noise_std_range_at(i, 201);
+        assert!(lo == 0.08 && (hi - want).abs() < 1e-12, "iteration index {i}: [{lo}, {hi}], want σ_max {want}");
+    }
+    // The schedule follows the run's length, so a ReinFlow run is not lengthened part-way; without the decay (or
+    // with a range of one point) nothing does.
+    let mut c = robofft_rl::RlConfig::robomimic_reinflow();
+    assert!(c.depends_on_length() && !robofft_rl::RlConfig::robomimic_robofft().depends_on_length());
+    c.pi_rl.noise_std_range = [0.1, 0.1];
+    assert!(!c.depends_on_length());
+    // Out-of-range ratios are refused by name.
+    let mut bad = robofft_rl::RlConfig::robomimic_reinflow();
+    bad.pi_rl.max_std_decay = Some(robofft_rl::config::MaxStdDecay { hold_ratio: 1.0, decay_ratio: 1.5 });
+    let err = format!("{:#}", bad.checked().unwrap_err());
+    assert!(err.contains("rl.pi_rl.max_std_decay.hold_ratio = 1") && err.contains("rl.pi_rl.max_std_decay.decay_ratio = 1.5"), "{err}");
+    Ok(())
+}
+
 #[test]
 fn critic_loss_is_clipped_huber() -> R<()> {
     let v = Tensor::new(&[0.5f32, 2.0], &dev())?;
