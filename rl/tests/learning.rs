@@ -3,7 +3,7 @@
 //! - behaviour cloning from random weights learns, and from its 3 000-step product (`checkpoints/arena_bc_scratch`,
 //!   ~30 %) RoboFFT improves;
 //! - from the behaviour-cloned checkpoint `checkpoints/arena_bc` (~44 %: BC on demonstrations that dawdle in
-//!   80 % of their episodes; the command is in its README), RoboFFT (seeds 0 and 1) reaches ≥ 90 % within 60
+//!   80 % of their episodes; the command is in its README), RoboFFT (seed 0; seed 1 by hand) reaches ≥ 90 % within 60
 //!   iterations, and π_RL Flow-SDE improves on the same budget;
 //! - from `checkpoints/arena_bc_pi05`, the tiny π0.5 behaviour-cloned the same way (~43 %), RoboFFT with the
 //!   same preset and budget reaches 90 % too and lifts it as much as it lifts π0 (`PI0_LIFT`, which the π0 tests
@@ -134,7 +134,11 @@ fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent_seed_0() {
     })
 }
 
+/// The second seed: the same claim, left out of CI's run for its time (one more 60-iteration run, ~35 s of the
+/// suite's wall time on 2 cores; the 30-minute CI bound); the studies' 3 seeds carry the seed spread.
+///   cargo test --release -p robofft-rl --test learning -- --ignored seed_1
 #[test]
+#[ignore = "the second seed of the arena_bc claim, out of CI for time; run by hand with --ignored"]
 fn robofft_reaches_90_percent_from_a_bc_start_of_about_45_percent_seed_1() {
     own_pool(|| {
         robofft_from_arena_bc(1);

@@ -5,6 +5,9 @@
 
 mod checkpoints;
 mod common;
+// The longest test (its corruption cases' robofft commands, one after another); named to start early among libtest's name-ordered
+// tests, so that the other thread's tests overlap it instead of leaving a core idle at the end.
+mod corruption_sweep;
 mod data_loss;
 mod faults;
 mod gpu_bench;
@@ -14,5 +17,4 @@ mod planted;
 mod runs;
 mod sample;
 mod sizes;
-mod sweep;
 mod tokenizer;
