@@ -173,12 +173,17 @@ pub struct NoiseHead {
     pub per_chunk: Option<(usize, usize)>,
 }
 
+/// log σ², the bound the noise head's squash works in.
+fn log_var(std: f64) -> f64 {
+    (std * std).ln()
+}
+
 impl NoiseHead {
     pub fn new(width: usize, action_dim: usize, std_range: [f64; 2], rng: &mut impl Rng, device: &Device) -> Result<Self> {
         Ok(Self {
             mlp: Mlp::new("noise_head", &[width, 128, 64, action_dim], Activation::Tanh, 0.02, rng, device)?,
-            log_var_min: (std_range[0] * std_range[0]).ln(),
-            log_var_max: (std_range[1] * std_range[1]).ln(),
+            log_var_min: log_var(std_range[0]),
+            log_var_max: log_var(std_range[1]),
             per_chunk: None,
         })
     }
@@ -186,15 +191,14 @@ impl NoiseHead {
     pub fn reinflow(width: usize, horizon: usize, action_dim: usize, std_range: [f64; 2], rng: &mut impl Rng, device: &Device) -> Result<Self> {
         Ok(Self {
             mlp: Mlp::new("noise_head", &[width, 128, 128, horizon * action_dim], Activation::Tanh, 0.02, rng, device)?,
-            log_var_min: (std_range[0] * std_range[0]).ln(),
-            log_var_max: (std_range[1] * std_range[1]).ln(),
+            log_var_min: log_var(std_range[0]),
+            log_var_max: log_var(std_range[1]),
             per_chunk: Some((horizon, action_dim)),
         })
     }
     /// Sets the range [σ_min, σ_max] the squash maps into (ReinFlow's `set_noise_range`).
     pub fn set_std_range(&mut self, std_range: [f64; 2]) {
-        self.log_var_min = (std_range[0] * std_range[0]).ln();
-        self.log_var_max = (std_range[1] * std_range[1]).ln();
+        (self.log_var_min, self.log_var_max) = (log_var(std_range[0]), log_var(std_range[1]));
     }
     /// action_hidden [B, H, D] → std [B, H, A].
     pub fn std(&self, action_hidden: &Tensor) -> Result<Tensor> {
