@@ -13,7 +13,7 @@
 #   FAMILY=diffusion P_BAD=0.4 BC_STEPS=8000 DATA=data/robomimic/can_p04 bash scripts/prepare_robomimic.sh can
 set -euo pipefail
 cd "$(dirname "$0")/.."
-task=${1:?usage: prepare_robomimic.sh lift|can|square}
+task=${1:?usage: prepare_robomimic.sh lift|can|square|transport}
 DEMOS=${DEMOS:-100} P_BAD=${P_BAD:-0.8} SIGMA=${SIGMA:-0} SEED=${SEED:-1} BC_STEPS=${BC_STEPS:-2000} FAMILY=${FAMILY:-flow}
 case "$FAMILY" in
   flow) out="checkpoints/robomimic_${task}_bc" ;;

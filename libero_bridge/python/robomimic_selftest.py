@@ -257,6 +257,7 @@ DIALS = [
     ("lift", 0.0, 0.0), ("lift", 0.5, 0.0), ("lift", 0.0, 0.5),
     ("can", 0.0, 0.0), ("can", 0.5, 0.0), ("can", 0.0, 0.3),
     ("square", 0.0, 0.0), ("square", 0.5, 0.0),
+    ("transport", 0.0, 0.0),  # no p_bad row: an "offset" along the hammer's handle can still grip it
 ]
 
 

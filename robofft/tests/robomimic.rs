@@ -108,6 +108,24 @@ fn dppos_chunk_success_on_a_scripted_success_and_failure_and_the_cap() {
     assert!(outs.last().unwrap().terminated && outs.last().unwrap().success);
 }
 
+/// The two-arm demonstrator (lid, trash, hammer handed over in the air) replayed through the worker: Transport's
+/// success is robosuite's (hammer in the target bin and trash in the trash bin at once) counted in DPPO's chunks
+/// of 8. Replayed as an evaluation (ends at the first successful chunk: ~450 of the 800 steps) to keep CI short.
+#[test]
+fn the_transport_handover_demonstration_succeeds_by_dppos_chunks_of_8() {
+    let (demo, ok) = scripted(Task::Transport, 0, 0.0);
+    assert!(ok, "the clean two-arm demonstrator transports the hammer");
+    assert!(demo.iter().all(|a| a.len() == 14), "both arms' 7 numbers");
+    let mut env = RobomimicEnv::new(config(Task::Transport, 1, 1)).unwrap();
+    env.set_end_on_success(true);
+    let outs = replay(&mut env, 0, &demo);
+    let last = outs.last().unwrap();
+    assert!(last.success && last.terminated, "the replayed handover succeeds before the cap ({} steps)", outs.len());
+    assert_eq!(outs.len() % 8, 0, "success is reported at the end of a whole chunk of 8 (step {})", outs.len());
+    assert!(outs[outs.len() - 8..].iter().all(|o| o.reward == 1.0), "every step of the successful chunk was rewarded");
+    assert!(outs.len() < 800 && env.take_episodes().pop().unwrap().success);
+}
+
 #[test]
 fn the_same_episode_id_is_the_same_episode_on_any_worker_and_a_killed_worker_is_restarted() {
     // Two workers, one env each: episode 5 in both, then episode 6 in one.
