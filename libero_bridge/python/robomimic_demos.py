@@ -97,11 +97,15 @@ class Script:
     def on_enter(self, raw):
         """Called once as each phase starts, before its first action."""
 
-    def act(self, raw, success):
+    def count_success(self, success):
+        """Ends the demonstration hold_steps rewarded steps after the task first succeeds."""
         if success:
             self.succeeded_steps += 1
             if self.succeeded_steps >= self.hold_steps:
                 self.done = True
+
+    def act(self, raw, success):
+        self.count_success(success)
         if self.entered != self.phase:
             self.entered, self.phase_steps = self.phase, 0
             self.on_enter(raw)
@@ -392,10 +396,7 @@ class TransportScript(Script):
     # -- the phase machinery, one per arm --------------------------------------------------------------------------
 
     def act(self, raw, success):
-        if success:
-            self.succeeded_steps += 1
-            if self.succeeded_steps >= self.hold_steps:
-                self.done = True
+        self.count_success(success)
         out = []
         for arm, policy in ((0, self.policy0), (1, self.policy1)):
             if self.ph_entered[arm] != self.ph[arm]:
@@ -406,7 +407,6 @@ class TransportScript(Script):
             self.last_eef[arm] = raw[f"robot{arm}_eef_pos"].copy()
         if all(self.finished):
             self.done = True
-        self.phase = self.ph[0]  # the base class's view: robot0's phase
         return np.concatenate(out)
 
     def down_to(self, raw, arm, target):
